@@ -1,0 +1,101 @@
+//! Measurement updates, one file per kind of measurement (as PX4 EKF2's `aid_sources/`).
+//! Each file linearises its measurement (innovation, Jacobian, noise); [`update`] does the
+//! gating, the Joseph-form update and the covariance hygiene shared by all of them.
+
+pub(crate) mod heading;
+pub(crate) mod odometry;
+pub(crate) mod position;
+pub(crate) mod velocity;
+
+use crate::config::Config;
+use crate::math::wrap_pi;
+use crate::state::*;
+use nalgebra::{SMatrix, SVector};
+
+/// A linearised measurement of dimension M: innovation ν = z − h(x̂) (angles wrapped), its
+/// Jacobian H = ∂h/∂x at x̂, and the measurement noise R.
+pub(crate) struct Linearized<const M: usize> {
+    pub nu: SVector<f64, M>,
+    pub h: SMatrix<f64, M, N>,
+    pub r: SMatrix<f64, M, M>,
+}
+
+/// What the shared update did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Update {
+    Applied { nis: f64, test_ratio: f64 },
+    Gated { nis: f64, test_ratio: f64 },
+    NotPositiveDefinite,
+}
+
+/// Gated EKF update (eqs. 8–14). The snapshot changes only when the result is `Applied`.
+pub(crate) fn update<const M: usize>(
+    s: &mut Snapshot,
+    lin: &Linearized<M>,
+    gate: f64,
+    cfg: &Config,
+) -> Update {
+    // eq. 8: S = H P Hᵀ + R (symmetrised).
+    let ph_t = s.p * lin.h.transpose();
+    let mut sm = lin.h * ph_t + lin.r;
+    sm = 0.5 * (sm + sm.transpose());
+    let Some(chol) = sm.cholesky() else {
+        return Update::NotPositiveDefinite;
+    };
+    // eq. 9–10: NIS = νᵀ S⁻¹ ν, test ratio = NIS / gate².
+    let s_inv_nu = chol.solve(&lin.nu);
+    let nis = lin.nu.dot(&s_inv_nu);
+    let test_ratio = nis / (gate * gate);
+    if !nis.is_finite() {
+        return Update::NotPositiveDefinite;
+    }
+    if test_ratio > 1.0 {
+        return Update::Gated { nis, test_ratio };
+    }
+    // eq. 11: K = P Hᵀ S⁻¹, computed as (S⁻¹ H P)ᵀ.
+    let k = chol.solve(&ph_t.transpose()).transpose();
+    // eq. 12: x ← x + K ν.
+    let mut x = s.x + k * lin.nu;
+    x[YAW] = wrap_pi(x[YAW]);
+    x[C_YAW] = wrap_pi(x[C_YAW]);
+    // eq. 13: Joseph form, P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ.
+    let ikh = Covariance::identity() - k * lin.h;
+    let mut p = ikh * s.p * ikh.transpose() + k * lin.r * k.transpose();
+    if !condition(&mut p, cfg) || !x.iter().all(|v| v.is_finite()) {
+        return Update::NotPositiveDefinite;
+    }
+    s.x = x;
+    s.p = p;
+    Update::Applied { nis, test_ratio }
+}
+
+/// Covariance hygiene (eq. 14): symmetrise, clamp the variances between their floors and
+/// ceilings (a ceiling scales the row and column, which keeps P positive definite), and check
+/// positive (semi-)definiteness by a Cholesky factorisation of P + 10⁻⁹·diag(P). Right after a
+/// clone (eq. 6) P is singular by construction (the clone equals the state it copies), so the
+/// check must accept semi-definite P; a negative eigenvalue larger than 10⁻⁹ of the variances
+/// fails it. Returns false when P fails.
+pub(crate) fn condition(p: &mut Covariance, cfg: &Config) -> bool {
+    *p = 0.5 * (*p + p.transpose());
+    for i in 0..N {
+        let v = p[(i, i)];
+        if !v.is_finite() {
+            return false;
+        }
+        if v > cfg.variance_ceiling[i] {
+            let f = crate::math::sqrt(cfg.variance_ceiling[i] / v);
+            for j in 0..N {
+                p[(i, j)] *= f;
+                p[(j, i)] *= f;
+            }
+        }
+        if p[(i, i)] < cfg.variance_floor[i] {
+            p[(i, i)] = cfg.variance_floor[i];
+        }
+    }
+    let mut jittered = *p;
+    for i in 0..N {
+        jittered[(i, i)] *= 1.0 + 1e-9;
+    }
+    jittered.cholesky().is_some()
+}

@@ -1,0 +1,76 @@
+//! Time update: the constant-velocity process model (EQUATIONS.md eqs. 2–5).
+
+use crate::config::Config;
+use crate::state::*;
+
+/// Propagates a snapshot to time `t` (≥ its time). Sparse form of P ← F P Fᵀ + Q (eq. 4),
+/// which touches only the position rows and columns: O(N) instead of O(N³).
+pub(crate) fn propagate(s: &mut Snapshot, t: f64, cfg: &Config) {
+    let dt = t - s.t;
+    if dt <= 0.0 {
+        return;
+    }
+    // eq. 2: p ← p + v·dt; every other state is constant.
+    s.x[P_N] += s.x[V_N] * dt;
+    s.x[P_E] += s.x[V_E] * dt;
+    // eq. 4, F P Fᵀ with F = I + dt·(e_pn e_vnᵀ + e_pe e_veᵀ): rows first, then columns.
+    let p = &mut s.p;
+    for j in 0..N {
+        p[(P_N, j)] += dt * p[(V_N, j)];
+        p[(P_E, j)] += dt * p[(V_E, j)];
+    }
+    for i in 0..N {
+        p[(i, P_N)] += dt * p[(i, V_N)];
+        p[(i, P_E)] += dt * p[(i, V_E)];
+    }
+    // eq. 5: discretised white-noise acceleration, heading and scale random walks.
+    let qa = cfg.accel_noise * cfg.accel_noise;
+    let (dt2, dt3) = (dt * dt, dt * dt * dt);
+    for (pi, vi) in [(P_N, V_N), (P_E, V_E)] {
+        p[(pi, pi)] += qa * dt3 / 3.0;
+        p[(pi, vi)] += qa * dt2 / 2.0;
+        p[(vi, pi)] += qa * dt2 / 2.0;
+        p[(vi, vi)] += qa * dt;
+    }
+    p[(YAW, YAW)] += cfg.yaw_noise * cfg.yaw_noise * dt;
+    p[(SCALE, SCALE)] += cfg.scale_noise * cfg.scale_noise * dt;
+    s.t = t;
+}
+
+/// The dense F and Q of eqs. 3 and 5, for checks against other implementations.
+pub fn transition(dt: f64, cfg: &Config) -> (Covariance, Covariance) {
+    let mut f = Covariance::identity();
+    f[(P_N, V_N)] = dt;
+    f[(P_E, V_E)] = dt;
+    let mut q = Covariance::zeros();
+    let qa = cfg.accel_noise * cfg.accel_noise;
+    for (pi, vi) in [(P_N, V_N), (P_E, V_E)] {
+        q[(pi, pi)] = qa * dt * dt * dt / 3.0;
+        q[(pi, vi)] = qa * dt * dt / 2.0;
+        q[(vi, pi)] = qa * dt * dt / 2.0;
+        q[(vi, vi)] = qa * dt;
+    }
+    q[(YAW, YAW)] = cfg.yaw_noise * cfg.yaw_noise * dt;
+    q[(SCALE, SCALE)] = cfg.scale_noise * cfg.scale_noise * dt;
+    (f, q)
+}
+
+/// Stochastic cloning (eq. 6): copies position and heading into the clone states, with
+/// P ← J P Jᵀ, where J replaces the clone rows by the position and heading rows.
+pub(crate) fn clone_pose(s: &mut Snapshot) {
+    s.x[C_N] = s.x[P_N];
+    s.x[C_E] = s.x[P_E];
+    s.x[C_YAW] = s.x[YAW];
+    let p = &mut s.p;
+    for (c, o) in [(C_N, P_N), (C_E, P_E), (C_YAW, YAW)] {
+        for j in 0..N {
+            p[(c, j)] = p[(o, j)];
+        }
+    }
+    for (c, o) in [(C_N, P_N), (C_E, P_E), (C_YAW, YAW)] {
+        for i in 0..N {
+            p[(i, c)] = p[(i, o)];
+        }
+    }
+    s.clone_t = s.t;
+}

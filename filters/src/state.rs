@@ -1,0 +1,77 @@
+//! State vector layout (EQUATIONS.md eq. 1) and the filter's snapshot.
+
+use nalgebra::{SMatrix, SVector};
+
+/// Number of states.
+pub const N: usize = 9;
+/// North position, m.
+pub const P_N: usize = 0;
+/// East position, m.
+pub const P_E: usize = 1;
+/// North velocity, m/s.
+pub const V_N: usize = 2;
+/// East velocity, m/s.
+pub const V_E: usize = 3;
+/// Heading ψ, rad, clockwise from north, in (−π, π].
+pub const YAW: usize = 4;
+/// Visual-odometry scale factor s (VO translation = s · true translation).
+pub const SCALE: usize = 5;
+/// Stochastic clone of north position at the start of the current odometry interval, m.
+pub const C_N: usize = 6;
+/// Clone of east position, m.
+pub const C_E: usize = 7;
+/// Clone of heading, rad.
+pub const C_YAW: usize = 8;
+
+/// Human-readable names of the states, by index.
+pub const NAMES: [&str; N] =
+    ["p_n", "p_e", "v_n", "v_e", "yaw", "vo_scale", "clone_p_n", "clone_p_e", "clone_yaw"];
+
+pub type StateVector = SVector<f64, N>;
+pub type Covariance = SMatrix<f64, N, N>;
+
+/// The navigation state in named fields (a view of the state vector without the clone).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct NavState {
+    /// Time of validity, s.
+    pub t: f64,
+    pub p_n: f64,
+    pub p_e: f64,
+    pub v_n: f64,
+    pub v_e: f64,
+    /// rad, clockwise from north.
+    pub yaw: f64,
+    pub vo_scale: f64,
+}
+
+/// Everything that a replay has to restore: the estimate, its covariance, its time, and the
+/// bookkeeping that measurement processing reads.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Snapshot {
+    pub t: f64,
+    pub x: StateVector,
+    pub p: Covariance,
+    /// Time the clone was taken; NaN when there is none yet.
+    pub clone_t: f64,
+    /// Time of the last accepted absolute position fix; NaN when none.
+    pub last_fix_t: f64,
+    /// Time of the last accepted measurement of any kind; NaN when none.
+    pub last_aid_t: f64,
+    pub reset_counter: u32,
+    pub rejected: crate::reset::RejectedFixes,
+}
+
+impl Snapshot {
+    pub fn nav(&self) -> NavState {
+        NavState {
+            t: self.t,
+            p_n: self.x[P_N],
+            p_e: self.x[P_E],
+            v_n: self.x[V_N],
+            v_e: self.x[V_E],
+            yaw: self.x[YAW],
+            vo_scale: self.x[SCALE],
+        }
+    }
+}

@@ -1,0 +1,172 @@
+//! Map matching by normalised cross-correlation (NCC) of gradient magnitude.
+//!
+//! The frame (north-aligned, scale known) is searched for in a larger window of the reference
+//! map rendered around a prior position. Gradient magnitude rather than intensity makes the
+//! score insensitive to the brightness and contrast changes between dates and sensors; the
+//! peak of OpenCV's `TM_CCOEFF_NORMED` is refined to sub-pixel by a parabola through its
+//! neighbours in each axis. ../shared/DATA.md measured this across the two Longmont dates with a
+//! 400×400 search window and a prior up to 20 m off: 100 of 100 frames found, median 1.2 m,
+//! p95 2.5 m.
+
+use super::FixError;
+use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
+use crate::map::{MapSource, RenderRequest};
+use opencv::core::{self, Mat, Point, Scalar};
+use opencv::imgproc;
+use opencv::prelude::*;
+
+/// Configuration of the matcher.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct NccConfig {
+    /// Width of the reference search window, px (default 400).
+    pub search_width: u32,
+    /// Height of the reference search window, px (default 400).
+    pub search_height: u32,
+    /// Gaussian blur σ applied before the gradient, px (default 1.0; 0 disables).
+    pub blur_sigma: f64,
+    /// Radius around the best peak excluded when looking for the second peak, px (default 8).
+    pub peak_exclusion: i32,
+}
+
+impl Default for NccConfig {
+    fn default() -> Self {
+        Self { search_width: 400, search_height: 400, blur_sigma: 1.0, peak_exclusion: 8 }
+    }
+}
+
+/// The outcome of one match.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NccMatch {
+    /// Where the frame centre lies on the reference map.
+    pub position: LatLon,
+    /// That position relative to the prior, m.
+    pub offset_from_prior: Ned,
+    /// Correlation at the peak, in [-1, 1].
+    pub score: f64,
+    /// Best correlation outside the exclusion zone around the peak.
+    pub second_score: f64,
+    /// Peak position in the score map, px (sub-pixel).
+    pub peak_px: (f64, f64),
+}
+
+impl NccMatch {
+    /// Peak distinctiveness: score / second score (larger is more certain).
+    pub fn peak_ratio(&self) -> f64 {
+        self.score / self.second_score.max(1e-6)
+    }
+}
+
+fn to_mat(data: &[u8], width: u32, height: u32) -> Result<Mat, FixError> {
+    if data.len() != (width * height) as usize {
+        return Err(FixError::BadFrame { width, height, len: data.len() });
+    }
+    let mut m =
+        Mat::new_rows_cols_with_default(height as i32, width as i32, core::CV_8UC1, Scalar::all(0.0))?;
+    m.data_bytes_mut()?.copy_from_slice(data);
+    Ok(m)
+}
+
+/// Gradient magnitude (Sobel 3×3 after an optional Gaussian blur), 32-bit float.
+pub fn gradient_magnitude(img: &Mat, blur_sigma: f64) -> Result<Mat, FixError> {
+    let mut src = Mat::default();
+    if blur_sigma > 0.0 {
+        imgproc::gaussian_blur_def(img, &mut src, core::Size::new(0, 0), blur_sigma)?;
+    } else {
+        src = img.try_clone()?;
+    }
+    let mut gx = Mat::default();
+    let mut gy = Mat::default();
+    imgproc::sobel_def(&src, &mut gx, core::CV_32F, 1, 0)?;
+    imgproc::sobel_def(&src, &mut gy, core::CV_32F, 0, 1)?;
+    let mut mag = Mat::default();
+    core::magnitude(&gx, &gy, &mut mag)?;
+    Ok(mag)
+}
+
+/// Parabolic sub-pixel offset of a peak from its two neighbours, in (-0.5, 0.5).
+fn parabolic(l: f64, c: f64, r: f64) -> f64 {
+    let den = l - 2.0 * c + r;
+    if den.abs() < 1e-12 { 0.0 } else { (0.5 * (l - r) / den).clamp(-0.5, 0.5) }
+}
+
+/// Matches a grey frame against a reference map around a prior.
+///
+/// `frame` is `width`×`height` bytes, row-major, with square pixels of `mpp` ground metres and
+/// its up direction `rotation` radians clockwise from north (both known from the altimeter and
+/// the attitude). The search window is rendered from `map` at the same scale and rotation.
+#[allow(clippy::too_many_arguments)]
+pub fn match_frame(
+    frame: &[u8],
+    width: u32,
+    height: u32,
+    mpp: f64,
+    rotation: f64,
+    prior: LatLon,
+    map: &dyn MapSource,
+    cfg: &NccConfig,
+) -> Result<NccMatch, FixError> {
+    if cfg.search_width <= width || cfg.search_height <= height {
+        return Err(FixError::BadConfig {
+            field: "search_width/search_height",
+            value: format!("{}×{}", cfg.search_width, cfg.search_height),
+            reason: "the search window must be larger than the frame",
+        });
+    }
+    let req =
+        RenderRequest::north_up(prior, cfg.search_width, cfg.search_height, mpp).with_rotation(rotation);
+    let reference = map.render(&req)?;
+    let ref_mat = to_mat(&reference.data, reference.width, reference.height)?;
+    let frame_mat = to_mat(frame, width, height)?;
+    let g_ref = gradient_magnitude(&ref_mat, cfg.blur_sigma)?;
+    let g_frame = gradient_magnitude(&frame_mat, cfg.blur_sigma)?;
+    let mut scores = Mat::default();
+    imgproc::match_template_def(&g_ref, &g_frame, &mut scores, imgproc::TM_CCOEFF_NORMED)?;
+
+    let mut max_val = 0.0;
+    let mut max_loc = Point::default();
+    core::min_max_loc(&scores, None, Some(&mut max_val), None, Some(&mut max_loc), &core::no_array())?;
+    let (cols, rows) = (scores.cols(), scores.rows());
+    let at = |x: i32, y: i32| -> Result<f64, FixError> { Ok(*scores.at_2d::<f32>(y, x)? as f64) };
+    let sx = if max_loc.x > 0 && max_loc.x < cols - 1 {
+        parabolic(at(max_loc.x - 1, max_loc.y)?, max_val, at(max_loc.x + 1, max_loc.y)?)
+    } else {
+        0.0
+    };
+    let sy = if max_loc.y > 0 && max_loc.y < rows - 1 {
+        parabolic(at(max_loc.x, max_loc.y - 1)?, max_val, at(max_loc.x, max_loc.y + 1)?)
+    } else {
+        0.0
+    };
+
+    // Second peak: mask out the neighbourhood of the best one.
+    let mut masked = scores.try_clone()?;
+    let r = cfg.peak_exclusion;
+    imgproc::rectangle(
+        &mut masked,
+        core::Rect::new(max_loc.x - r, max_loc.y - r, 2 * r + 1, 2 * r + 1),
+        Scalar::all(-1.0),
+        -1,
+        imgproc::LINE_8,
+        0,
+    )?;
+    let mut second = 0.0;
+    core::min_max_loc(&masked, None, Some(&mut second), None, None, &core::no_array())?;
+
+    // Frame centre in reference-window pixels, then ground offset from the window centre.
+    let px = max_loc.x as f64 + sx;
+    let py = max_loc.y as f64 + sy;
+    let cu = px + 0.5 * (width as f64 - 1.0);
+    let cv = py + 0.5 * (height as f64 - 1.0);
+    let (dn, de) = req.pixel_offset_ne(cu, cv);
+    let frame_l = LocalFrame::new(Geodetic::new(prior.lat, prior.lon, 0.0));
+    let offset = Ned::new(dn, de, 0.0);
+    let position = frame_l.to_geodetic(offset).latlon();
+    Ok(NccMatch {
+        position,
+        offset_from_prior: offset,
+        score: max_val,
+        second_score: second,
+        peak_px: (px, py),
+    })
+}

@@ -1,0 +1,21 @@
+//! pilotage: navigation for drones and boats without GNSS.
+//!
+//! Data flows one way (../shared/DESIGN.md): `geo` and `map` at the bottom, then `vo` and `fix`
+//! (measurement sources), `nav` (the navigator), and `eval` / `viz` downstream. The navigation
+//! filter lives in its own crate, [`pilotage_filters`], re-exported here as [`filters`].
+
+pub use pilotage_filters as filters;
+
+pub mod eval;
+pub mod fix;
+pub mod geo;
+pub mod map;
+
+/// The data folder: `$PILOTAGE_DATA`, or `data/` under the current directory.
+pub fn data_dir() -> std::path::PathBuf {
+    std::env::var_os("PILOTAGE_DATA")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::PathBuf::from("data"))
+}
+#[cfg(feature = "rerun")]
+pub mod viz;

@@ -1,0 +1,69 @@
+//! Reference maps: the [`MapSource`] trait and its implementations.
+//!
+//! A map source renders a north-referenced window of W×H pixels centred on a position, at a
+//! chosen ground resolution and rotation, by bilinear sampling. Tiles come through an LRU cache
+//! with a memory limit ([`TileCache`]).
+
+mod cache;
+mod render;
+mod xyz;
+
+pub use cache::TileCache;
+pub use render::{RenderRequest, Window};
+pub use xyz::XyzTiles;
+
+use crate::geo::{GeoError, LatLon, TileId};
+use std::path::PathBuf;
+use thiserror::Error;
+
+/// Errors of the map module. Each names the file, tile or value at fault.
+#[derive(Debug, Error)]
+pub enum MapError {
+    #[error("map folder {path}: {reason}")]
+    BadMapFolder { path: PathBuf, reason: String },
+    #[error("tile {tile} is missing: {path} does not exist, but the map covers it")]
+    MissingTile { tile: TileId, path: PathBuf },
+    #[error("tile {tile} in {path} is corrupt: {reason}")]
+    CorruptTile { tile: TileId, path: PathBuf, reason: String },
+    #[error("cannot read {path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error(
+        "window of {width}×{height} px at {mpp} m/px centred on {centre} reaches outside the map \
+         ({missing} of its pixels have no data); set a fill value to render it anyway"
+    )]
+    OutsideMap { centre: LatLon, width: u32, height: u32, mpp: f64, missing: usize },
+    #[error("render request: {field} = {value} is invalid: {reason}")]
+    BadRequest { field: &'static str, value: String, reason: &'static str },
+    #[error(transparent)]
+    Geo(#[from] GeoError),
+}
+
+/// A latitude/longitude box.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GeoBounds {
+    pub south: f64,
+    pub west: f64,
+    pub north: f64,
+    pub east: f64,
+}
+
+impl GeoBounds {
+    pub fn contains(&self, p: LatLon) -> bool {
+        p.lat >= self.south && p.lat <= self.north && p.lon >= self.west && p.lon <= self.east
+    }
+    pub fn centre(&self) -> LatLon {
+        LatLon::new(0.5 * (self.south + self.north), 0.5 * (self.west + self.east))
+    }
+}
+
+/// A reference map that can render views of itself.
+pub trait MapSource: Send + Sync {
+    /// A short name for messages (the folder or file).
+    fn name(&self) -> String;
+    /// The area that holds data.
+    fn bounds(&self) -> GeoBounds;
+    /// Finest ground resolution the source holds, metres per pixel, at the centre of its bounds.
+    fn native_resolution(&self) -> f64;
+    /// Renders a window. Fails (or fills, when the request says so) where the window has no data.
+    fn render(&self, req: &RenderRequest) -> Result<Window, MapError>;
+}

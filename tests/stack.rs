@@ -1,0 +1,68 @@
+//! The heavy stack links and runs: libtorch through tch (without LD_LIBRARY_PATH), rerun
+//! recordings that the real `rerun` CLI accepts, and the CLI's honesty about unfinished commands.
+
+mod common;
+
+#[cfg(feature = "nn")]
+#[test]
+fn libtorch_runs_a_convolution() {
+    use tch::{Kind, Tensor};
+    // A horizontal ramp 0,1,2,... convolved with the Sobel x kernel gives 8 everywhere inside
+    // (central difference 2 × weights 1+2+1).
+    let ramp = Tensor::arange(8, (Kind::Float, tch::Device::Cpu)).repeat([8, 1]).view([1, 1, 8, 8]);
+    let k = Tensor::from_slice(&[-1.0f32, 0.0, 1.0, -2.0, 0.0, 2.0, -1.0, 0.0, 1.0]).view([1, 1, 3, 3]);
+    let out = ramp.conv2d(&k, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1);
+    assert_eq!(out.size(), vec![1, 1, 6, 6]);
+    let min = out.min().double_value(&[]);
+    let max = out.max().double_value(&[]);
+    assert_eq!((min, max), (8.0, 8.0));
+}
+
+#[cfg(all(feature = "rerun", feature = "vision"))]
+#[test]
+fn locate_writes_a_recording_that_rerun_verifies() {
+    let out = std::env::temp_dir().join(format!("pilotage-test-locate-{}", std::process::id()));
+    let data = common::data();
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["locate", "--out"])
+        .arg(&out)
+        .env("PILOTAGE_DATA", &data)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&st.stdout);
+    assert!(st.status.success(), "locate failed: {stdout}\n{}", String::from_utf8_lossy(&st.stderr));
+    // The printed error is a real number below the cross-date bound of tests/locate.rs.
+    let line = stdout.lines().find(|l| l.starts_with("error")).expect("an error line");
+    let err_m: f64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
+    assert!(err_m < 5.0, "{line}");
+    let rrd = out.join("locate.rrd");
+    let v = std::process::Command::new(common::venv_bin("rerun"))
+        .args(["rrd", "verify"])
+        .arg(&rrd)
+        .output()
+        .unwrap();
+    assert!(
+        v.status.success(),
+        "rerun rrd verify {}: {}{}",
+        rrd.display(),
+        String::from_utf8_lossy(&v.stdout),
+        String::from_utf8_lossy(&v.stderr)
+    );
+    for f in ["frame.png", "reference.png"] {
+        let img = image::open(out.join(f)).unwrap();
+        assert!(img.width() >= 320);
+    }
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[cfg(all(feature = "vision", feature = "nn", feature = "rerun"))]
+#[test]
+fn unfinished_subcommands_name_their_issue_and_print_nothing_else() {
+    for (cmd, issue) in [("fly", 8), ("sim", 3), ("train", 5), ("index", 6), ("eval", 8)] {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage")).arg(cmd).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{cmd}");
+        assert!(o.stdout.is_empty(), "{cmd} printed to stdout");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(&format!("issue {issue}")), "{cmd}: {err}");
+    }
+}
