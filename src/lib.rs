@@ -6,6 +6,7 @@
 
 pub use pilotage_filters as filters;
 
+pub mod camera;
 pub mod eval;
 pub mod fix;
 pub mod geo;

@@ -12,7 +12,8 @@ pub struct Config {
     pub yaw_noise: f64,
     /// Random-walk noise of the VO scale factor, 1/s/√Hz (default 1e-3).
     pub scale_noise: f64,
-    /// Innovation gate for odometry, in standard deviations (default 5).
+    /// Innovation gate for odometry, in standard deviations (default 5). The test ratio is
+    /// NIS / gate², accepted when ≤ 1; +∞ turns gating off.
     pub odometry_gate: f64,
     /// Innovation gate for position fixes, in standard deviations (default 5).
     pub position_gate: f64,
@@ -101,10 +102,18 @@ impl Config {
         nonneg("accel_noise", self.accel_noise)?;
         nonneg("yaw_noise", self.yaw_noise)?;
         nonneg("scale_noise", self.scale_noise)?;
-        pos("odometry_gate", self.odometry_gate)?;
-        pos("position_gate", self.position_gate)?;
-        pos("heading_gate", self.heading_gate)?;
-        pos("velocity_gate", self.velocity_gate)?;
+        // A gate may be +∞: gating off (used to compare with textbook filters).
+        let gate = |field: &'static str, value: f64| {
+            if value > 0.0 {
+                Ok(())
+            } else {
+                Err(ConfigError { field, value, reason: "must be > 0 (or +inf to turn gating off)" })
+            }
+        };
+        gate("odometry_gate", self.odometry_gate)?;
+        gate("position_gate", self.position_gate)?;
+        gate("heading_gate", self.heading_gate)?;
+        gate("velocity_gate", self.velocity_gate)?;
         nonneg("delay_horizon", self.delay_horizon)?;
         if self.reset_min_fixes < 2 {
             return Err(ConfigError {

@@ -198,8 +198,12 @@ impl<const H: usize> Ekf<H> {
             return PredictOutcome::InPast { by: self.live.t - t };
         }
         let dt = t - self.live.t;
-        propagate(&mut self.live, t, &self.cfg);
-        fuse::condition(&mut self.live.p, &self.cfg);
+        let mut s = self.live;
+        propagate(&mut s, t, &self.cfg);
+        if !fuse::condition(&mut s.p, &self.cfg) || !s.x.iter().all(|v| v.is_finite()) {
+            return PredictOutcome::Overflow { dt };
+        }
+        self.live = s;
         PredictOutcome::Propagated { dt }
     }
 
@@ -348,7 +352,9 @@ impl<const H: usize> Ekf<H> {
         }
         if s.t < self.live.t {
             propagate(&mut s, self.live.t, &self.cfg);
-            fuse::condition(&mut s.p, &self.cfg);
+            if !fuse::condition(&mut s.p, &self.cfg) {
+                return (FuseOutcome::NotPositiveDefinite, nis);
+            }
         }
         self.live = s;
         (o, nis)

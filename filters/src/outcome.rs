@@ -45,6 +45,10 @@ pub enum PredictOutcome {
         by: f64,
     },
     NotFinite,
+    /// The step is so long that the covariance would overflow; nothing changed.
+    Overflow {
+        dt: f64,
+    },
 }
 
 /// Overall health, the equivalent of PX4's `estimator_status` flags.

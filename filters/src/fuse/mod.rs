@@ -58,9 +58,10 @@ pub(crate) fn update<const M: usize>(
     let mut x = s.x + k * lin.nu;
     x[YAW] = wrap_pi(x[YAW]);
     x[C_YAW] = wrap_pi(x[C_YAW]);
-    // eq. 13: Joseph form, P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ.
-    let ikh = Covariance::identity() - k * lin.h;
-    let mut p = ikh * s.p * ikh.transpose() + k * lin.r * k.transpose();
+    // eq. 13: Joseph form, P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ, expanded (not simplified) as
+    // A − (A Hᵀ) Kᵀ + K R Kᵀ with A = P − K (H P): the same expression, a third of the flops.
+    let a = s.p - k * ph_t.transpose();
+    let mut p = a - (a * lin.h.transpose()) * k.transpose() + k * lin.r * k.transpose();
     if !condition(&mut p, cfg) || !x.iter().all(|v| v.is_finite()) {
         return Update::NotPositiveDefinite;
     }
@@ -93,9 +94,25 @@ pub(crate) fn condition(p: &mut Covariance, cfg: &Config) -> bool {
             p[(i, i)] = cfg.variance_floor[i];
         }
     }
-    let mut jittered = *p;
-    for i in 0..N {
-        jittered[(i, i)] *= 1.0 + 1e-9;
+    positive_definite_jittered(p)
+}
+
+/// Whether P + 10⁻⁹·diag(P) has a Cholesky factor: an in-place, allocation-free factorisation
+/// on a copy (about four times faster than nalgebra's generic one for 9×9).
+fn positive_definite_jittered(p: &Covariance) -> bool {
+    let mut l = [[0.0f64; N]; N];
+    for j in 0..N {
+        let d = p[(j, j)] * (1.0 + 1e-9) - l[j][..j].iter().map(|v| v * v).sum::<f64>();
+        if d.is_nan() || d <= 0.0 {
+            return false;
+        }
+        let djj = crate::math::sqrt(d);
+        l[j][j] = djj;
+        let inv = 1.0 / djj;
+        for i in j + 1..N {
+            let v = p[(i, j)] - l[i][..j].iter().zip(&l[j][..j]).map(|(a, b)| a * b).sum::<f64>();
+            l[i][j] = v * inv;
+        }
     }
-    jittered.cholesky().is_some()
+    true
 }

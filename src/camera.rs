@@ -1,0 +1,220 @@
+//! Pinhole camera: intrinsics, pose, ground footprint and the image ↔ ground homography for flat
+//! ground, nadir and oblique.
+//!
+//! Frames: local NED (metres, origin at the point on the ground below the camera), body FRD
+//! (x forward, y right, z down) and the OpenCV camera frame (x right, y down, z along the optical
+//! axis). A camera mounted looking straight down has its image "up" pointing forward; a mount
+//! tilt turns it forward about the camera x axis (0 = nadir, 45° = oblique).
+
+use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use thiserror::Error;
+
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum CameraError {
+    #[error("camera {field} = {value} is invalid: {reason}")]
+    BadParameter { field: &'static str, value: f64, reason: &'static str },
+    #[error("pixel ({u}, {v}) looks at or above the horizon: its ray never meets the ground")]
+    AboveHorizon { u: f64, v: f64 },
+}
+
+/// Pinhole intrinsics in pixels. Pixel centres sit at integer coordinates.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Intrinsics {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Intrinsics {
+    /// From the image size and the horizontal field of view (radians), square pixels, principal
+    /// point at the image centre ((W−1)/2, (H−1)/2).
+    pub fn from_hfov(width: u32, height: u32, hfov: f64) -> Result<Self, CameraError> {
+        if width == 0 || height == 0 {
+            return Err(CameraError::BadParameter {
+                field: "width/height",
+                value: width.min(height) as f64,
+                reason: "must be > 0",
+            });
+        }
+        if !(hfov.is_finite() && hfov > 0.0 && hfov < std::f64::consts::PI) {
+            return Err(CameraError::BadParameter {
+                field: "hfov",
+                value: hfov,
+                reason: "must be in (0, π)",
+            });
+        }
+        let f = 0.5 * width as f64 / (0.5 * hfov).tan();
+        Ok(Self {
+            width,
+            height,
+            fx: f,
+            fy: f,
+            cx: 0.5 * (width as f64 - 1.0),
+            cy: 0.5 * (height as f64 - 1.0),
+        })
+    }
+
+    /// From explicit focal lengths and principal point.
+    pub fn new(width: u32, height: u32, fx: f64, fy: f64, cx: f64, cy: f64) -> Result<Self, CameraError> {
+        for (field, value) in [("fx", fx), ("fy", fy)] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(CameraError::BadParameter { field, value, reason: "must be finite and > 0" });
+            }
+        }
+        for (field, value) in [("cx", cx), ("cy", cy)] {
+            if !value.is_finite() {
+                return Err(CameraError::BadParameter { field, value, reason: "must be finite" });
+            }
+        }
+        Ok(Self { width, height, fx, fy, cx, cy })
+    }
+
+    pub fn k(&self) -> Matrix3<f64> {
+        Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
+    }
+
+    pub fn hfov(&self) -> f64 {
+        2.0 * (0.5 * self.width as f64 / self.fx).atan()
+    }
+}
+
+/// Where the camera is and how the vehicle is oriented.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Pose {
+    pub position: LatLon,
+    /// Height above the (flat) ground, m.
+    pub altitude_agl: f64,
+    /// Body attitude, radians (ZYX: yaw about down, pitch about right, roll about forward).
+    pub roll: f64,
+    pub pitch: f64,
+    pub yaw: f64,
+}
+
+impl Pose {
+    pub fn validate(&self) -> Result<(), CameraError> {
+        let vals = [
+            ("lat", self.position.lat),
+            ("lon", self.position.lon),
+            ("altitude_agl", self.altitude_agl),
+            ("roll", self.roll),
+            ("pitch", self.pitch),
+            ("yaw", self.yaw),
+        ];
+        for (field, value) in vals {
+            if !value.is_finite() {
+                return Err(CameraError::BadParameter { field, value, reason: "not finite" });
+            }
+        }
+        if self.altitude_agl <= 0.0 {
+            return Err(CameraError::BadParameter {
+                field: "altitude_agl",
+                value: self.altitude_agl,
+                reason: "must be > 0 (above the ground)",
+            });
+        }
+        Ok(())
+    }
+
+    /// Rotation body → NED.
+    pub fn r_ned_body(&self) -> Rotation3<f64> {
+        Rotation3::from_euler_angles(self.roll, self.pitch, self.yaw)
+    }
+}
+
+/// A camera: intrinsics and its mount on the body.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Camera {
+    pub intrinsics: Intrinsics,
+    /// Mount tilt forward from nadir, radians (0 = straight down).
+    pub tilt: f64,
+}
+
+impl Camera {
+    pub fn nadir(intrinsics: Intrinsics) -> Self {
+        Self { intrinsics, tilt: 0.0 }
+    }
+
+    /// Rotation camera → body. Nadir: camera x = body right, camera y = body backward (image up
+    /// is forward), camera z = body down; the tilt turns the optical axis forward.
+    pub fn r_body_cam(&self) -> Rotation3<f64> {
+        let nadir = Rotation3::from_matrix_unchecked(Matrix3::new(
+            0.0, -1.0, 0.0, //
+            1.0, 0.0, 0.0, //
+            0.0, 0.0, 1.0,
+        ));
+        // Positive tilt turns the optical axis forward: about camera x, Rx(tilt)·z = (0, −sin, cos),
+        // which the nadir mount maps to body (sin tilt, 0, cos tilt).
+        nadir * Rotation3::from_axis_angle(&Vector3::x_axis(), self.tilt)
+    }
+
+    /// Rotation camera → NED for a pose.
+    pub fn r_ned_cam(&self, pose: &Pose) -> Rotation3<f64> {
+        pose.r_ned_body() * self.r_body_cam()
+    }
+
+    /// Homography from ground (north, east, 1) in metres, relative to the point below the
+    /// camera, to image pixels (u, v, 1), for flat ground `altitude_agl` below the camera.
+    pub fn ground_to_image(&self, pose: &Pose) -> Matrix3<f64> {
+        // x ~ K R_cn (X − C), C = (0, 0, −h): for X = (n, e, 0), x ~ K [r1 r2 h·r3] (n, e, 1).
+        let r_cn = self.r_ned_cam(pose).inverse().into_inner();
+        let h = pose.altitude_agl;
+        let m = Matrix3::from_columns(&[
+            r_cn.column(0).into_owned(),
+            r_cn.column(1).into_owned(),
+            r_cn.column(2) * h,
+        ]);
+        self.intrinsics.k() * m
+    }
+
+    /// Inverse of [`Self::ground_to_image`].
+    pub fn image_to_ground(&self, pose: &Pose) -> Option<Matrix3<f64>> {
+        self.ground_to_image(pose).try_inverse()
+    }
+
+    /// The ground point (north, east relative to the point below the camera) seen at pixel
+    /// (u, v), by intersecting the pixel's ray with the ground.
+    pub fn pixel_to_ground(&self, pose: &Pose, u: f64, v: f64) -> Result<Ned, CameraError> {
+        let k = &self.intrinsics;
+        let d_cam = Vector3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0);
+        let d = self.r_ned_cam(pose) * d_cam;
+        // The ray must go down, and not graze the horizon (beyond 89°).
+        if d.z <= d.norm() * (1.0f64.to_radians()).sin() {
+            return Err(CameraError::AboveHorizon { u, v });
+        }
+        let t = pose.altitude_agl / d.z;
+        Ok(Ned::new(t * d.x, t * d.y, 0.0))
+    }
+
+    /// The pixel at which a ground point (relative north/east, m) appears; `None` behind the
+    /// camera.
+    pub fn ground_to_pixel(&self, pose: &Pose, ground: Ned) -> Option<(f64, f64)> {
+        let x = self.ground_to_image(pose) * Vector3::new(ground.n, ground.e, 1.0);
+        (x.z > 0.0).then(|| (x.x / x.z, x.y / x.z))
+    }
+
+    /// The ground footprint: the four image corners on the ground, as latitude/longitude, in
+    /// the order top-left, top-right, bottom-right, bottom-left.
+    pub fn footprint(&self, pose: &Pose) -> Result<[LatLon; 4], CameraError> {
+        pose.validate()?;
+        let k = &self.intrinsics;
+        let (w, h) = (k.width as f64 - 1.0, k.height as f64 - 1.0);
+        let lf = LocalFrame::new(Geodetic::new(pose.position.lat, pose.position.lon, 0.0));
+        let mut out = [pose.position; 4];
+        for (i, (u, v)) in
+            [(-0.5, -0.5), (w + 0.5, -0.5), (w + 0.5, h + 0.5), (-0.5, h + 0.5)].iter().enumerate()
+        {
+            let g = self.pixel_to_ground(pose, *u, *v)?;
+            out[i] = lf.to_geodetic(g).latlon();
+        }
+        Ok(out)
+    }
+
+    /// Ground sample distance at the image centre for a level nadir pose, m/px.
+    pub fn nadir_gsd(&self, altitude_agl: f64) -> f64 {
+        altitude_agl / self.intrinsics.fx
+    }
+}
