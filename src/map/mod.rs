@@ -5,10 +5,12 @@
 //! with a memory limit ([`TileCache`]).
 
 mod cache;
+pub mod geotiff;
 mod render;
 mod xyz;
 
 pub use cache::TileCache;
+pub use geotiff::GeoTiff;
 pub use render::{RenderRequest, Window};
 pub use xyz::XyzTiles;
 
@@ -19,6 +21,10 @@ use thiserror::Error;
 /// Errors of the map module. Each names the file, tile or value at fault.
 #[derive(Debug, Error)]
 pub enum MapError {
+    #[error("GeoTIFF {path}: {reason}")]
+    BadGeoTiff { path: PathBuf, reason: String },
+    #[error("GeoTIFF {path}: CRS EPSG:{epsg} is not supported (UTM 326zz/327zz or 4326 are)")]
+    UnknownCrs { path: PathBuf, epsg: u32 },
     #[error("map folder {path}: {reason}")]
     BadMapFolder { path: PathBuf, reason: String },
     #[error("tile {tile} is missing: {path} does not exist, but the map covers it")]
