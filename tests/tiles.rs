@@ -3,7 +3,7 @@
 mod common;
 
 use pilotage::geo::{LatLon, TileId, Utm, WebMercator, utm::Hemisphere};
-use pilotage::map::{MapSource, XyzTiles};
+use pilotage::map::{MapSource, TilePyramid, XyzTiles};
 
 /// Mean and standard deviation of a tile's valid pixels, and the valid fraction.
 fn tile_stats(map: &XyzTiles, id: TileId) -> (f64, f64, f64) {

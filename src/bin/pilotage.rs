@@ -3,7 +3,7 @@
 use clap::{Parser, Subcommand};
 use pilotage::eval::cross_date::{self, CrossDateConfig};
 use pilotage::geo::{Geodetic, LatLon, LocalFrame, Ned};
-use pilotage::map::{MapSource, RenderRequest, XyzTiles};
+use pilotage::map::{MapSource, RenderRequest, TilePyramid, XyzTiles};
 use pilotage::viz::Marker;
 use std::path::PathBuf;
 use std::process::ExitCode;

@@ -18,14 +18,26 @@ impl Tile {
     }
 }
 
+/// Identifies one tile source inside a shared cache.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct SourceId(u32);
+
+impl SourceId {
+    /// A fresh id, unique within the process.
+    pub fn next() -> Self {
+        static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        SourceId(NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed))
+    }
+}
+
 /// Least-recently-used tile cache that keeps its decoded size under a byte limit.
-/// Shared between threads.
+/// Shared between threads and between sources (tiles are keyed by source and address).
 pub struct TileCache {
     inner: Mutex<Inner>,
 }
 
 struct Inner {
-    lru: LruCache<TileId, Arc<Tile>>,
+    lru: LruCache<(SourceId, TileId), Arc<Tile>>,
     bytes: usize,
     limit: usize,
     hits: u64,
@@ -47,10 +59,15 @@ impl TileCache {
     }
 
     /// Returns the cached tile, or loads it with `load` and inserts it.
-    pub fn get_or_load<E>(&self, id: TileId, load: impl FnOnce() -> Result<Tile, E>) -> Result<Arc<Tile>, E> {
+    pub fn get_or_load<E>(
+        &self,
+        source: SourceId,
+        id: TileId,
+        load: impl FnOnce() -> Result<Tile, E>,
+    ) -> Result<Arc<Tile>, E> {
         {
             let mut g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-            if let Some(t) = g.lru.get(&id) {
+            if let Some(t) = g.lru.get(&(source, id)) {
                 let t = Arc::clone(t);
                 g.hits += 1;
                 return Ok(t);
@@ -61,7 +78,7 @@ impl TileCache {
         let tile = Arc::new(load()?);
         let mut g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
         let size = tile.bytes();
-        if let Some(old) = g.lru.put(id, Arc::clone(&tile)) {
+        if let Some(old) = g.lru.put((source, id), Arc::clone(&tile)) {
             g.bytes -= old.bytes();
         }
         g.bytes += size;

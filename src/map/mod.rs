@@ -6,11 +6,15 @@
 
 mod cache;
 pub mod geotiff;
+mod mbtiles;
+mod pyramid;
 mod render;
 mod xyz;
 
 pub use cache::TileCache;
 pub use geotiff::GeoTiff;
+pub use mbtiles::MbTiles;
+pub use pyramid::{TilePyramid, TileRange};
 pub use render::{RenderRequest, Window};
 pub use xyz::XyzTiles;
 
@@ -25,6 +29,8 @@ pub enum MapError {
     BadGeoTiff { path: PathBuf, reason: String },
     #[error("GeoTIFF {path}: CRS EPSG:{epsg} is not supported (UTM 326zz/327zz or 4326 are)")]
     UnknownCrs { path: PathBuf, epsg: u32 },
+    #[error("MBTiles {path}: {reason}")]
+    BadMbTiles { path: PathBuf, reason: String },
     #[error("map folder {path}: {reason}")]
     BadMapFolder { path: PathBuf, reason: String },
     #[error("tile {tile} is missing: {path} does not exist, but the map covers it")]

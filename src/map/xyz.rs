@@ -1,27 +1,13 @@
 //! A folder of XYZ tiles, `{root}/{z}/{x}/{y}.png` (or `.jpg`), as gdal2tiles `--xyz` writes.
 
-use super::cache::{Tile, TileCache};
+use super::cache::{SourceId, Tile, TileCache};
+use super::pyramid::{TilePyramid, TileRange, pyramid_bounds, pyramid_resolution, render_pyramid};
 use super::{GeoBounds, MapError, MapSource, RenderRequest, Window};
+use crate::geo::TileId;
 use crate::geo::tiles::TILE_SIZE;
-use crate::geo::{TileId, WebMercator};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-
-/// The rectangle of tiles that exists at one zoom level.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct TileRange {
-    pub x_min: u32,
-    pub x_max: u32,
-    pub y_min: u32,
-    pub y_max: u32,
-}
-
-impl TileRange {
-    pub fn contains(&self, x: u32, y: u32) -> bool {
-        (self.x_min..=self.x_max).contains(&x) && (self.y_min..=self.y_max).contains(&y)
-    }
-}
 
 /// An XYZ tile pyramid on disk.
 pub struct XyzTiles {
@@ -29,6 +15,7 @@ pub struct XyzTiles {
     ext: String,
     levels: BTreeMap<u8, TileRange>,
     cache: Arc<TileCache>,
+    source: SourceId,
 }
 
 /// Default cache limit: 256 MiB of decoded tiles (about 2000 tiles).
@@ -82,20 +69,12 @@ impl XyzTiles {
         if !matches!(ext.as_str(), "png" | "jpg" | "jpeg") {
             return Err(bad(format!("tile extension .{ext} is not png or jpg")));
         }
-        Ok(Self { root, ext, levels, cache })
+        Ok(Self { root, ext, levels, cache, source: SourceId::next() })
     }
 
     /// Zoom levels present, lowest first.
     pub fn zoom_levels(&self) -> Vec<u8> {
         self.levels.keys().copied().collect()
-    }
-
-    pub fn max_zoom(&self) -> u8 {
-        *self.levels.keys().next_back().expect("open() guarantees a level")
-    }
-
-    pub fn min_zoom(&self) -> u8 {
-        *self.levels.keys().next().expect("open() guarantees a level")
     }
 
     pub fn range(&self, z: u8) -> Option<TileRange> {
@@ -109,15 +88,21 @@ impl XyzTiles {
     pub fn cache(&self) -> &Arc<TileCache> {
         &self.cache
     }
+}
+
+impl TilePyramid for XyzTiles {
+    fn levels(&self) -> &BTreeMap<u8, TileRange> {
+        &self.levels
+    }
 
     /// Loads (through the cache) one tile. `Ok(None)` when the tile lies outside the pyramid.
-    pub fn tile(&self, id: TileId) -> Result<Option<Arc<Tile>>, MapError> {
+    fn tile(&self, id: TileId) -> Result<Option<Arc<Tile>>, MapError> {
         match self.levels.get(&id.z) {
             Some(r) if r.contains(id.x, id.y) => {}
             _ => return Ok(None),
         }
         let path = self.tile_path(id);
-        self.cache.get_or_load(id, || decode_tile(id, &path)).map(Some)
+        self.cache.get_or_load(self.source, id, || decode_tile(id, &path)).map(Some)
     }
 }
 
@@ -130,8 +115,14 @@ pub fn decode_tile(id: TileId, path: &Path) -> Result<Tile, MapError> {
         }
         Err(e) => return Err(MapError::Io { path: path.to_path_buf(), source: e }),
     };
-    let corrupt = |reason: String| MapError::CorruptTile { tile: id, path: path.to_path_buf(), reason };
-    let img = image::load_from_memory(&bytes).map_err(|e| corrupt(e.to_string()))?;
+    decode_tile_bytes(id, &bytes, path)
+}
+
+/// Decodes an encoded tile (PNG or JPEG, grey, grey+alpha, RGB or RGBA) into grey + validity;
+/// `origin` names the file (or the MBTiles row) in errors.
+pub fn decode_tile_bytes(id: TileId, bytes: &[u8], origin: &Path) -> Result<Tile, MapError> {
+    let corrupt = |reason: String| MapError::CorruptTile { tile: id, path: origin.to_path_buf(), reason };
+    let img = image::load_from_memory(bytes).map_err(|e| corrupt(e.to_string()))?;
     if img.width() != TILE_SIZE || img.height() != TILE_SIZE {
         return Err(corrupt(format!(
             "size {}×{}, expected {TILE_SIZE}×{TILE_SIZE}",
@@ -161,117 +152,15 @@ impl MapSource for XyzTiles {
     }
 
     fn bounds(&self) -> GeoBounds {
-        let z = self.max_zoom();
-        let r = self.levels[&z];
-        let nw = TileId::new(z, r.x_min, r.y_min).nw_corner();
-        let se = TileId::new(z, r.x_max, r.y_max).se_corner();
-        GeoBounds { south: se.lat, west: nw.lon, north: nw.lat, east: se.lon }
+        pyramid_bounds(self)
     }
 
     fn native_resolution(&self) -> f64 {
-        let (ppm_e, _) = WebMercator::pixels_per_metre(self.bounds().centre().lat, self.max_zoom());
-        1.0 / ppm_e
+        pyramid_resolution(self)
     }
 
     fn render(&self, req: &RenderRequest) -> Result<Window, MapError> {
-        req.validate()?;
-        let lat = req.centre.lat;
-        let z = WebMercator::zoom_for_resolution(lat, req.mpp, self.max_zoom()).max(self.min_zoom());
-        let (gx0, gy0) = WebMercator::latlon_to_global_pixel(z, req.centre)?;
-        let (ppm_e, ppm_n) = WebMercator::pixels_per_metre(lat, z);
-        // Global pixel of output pixel (u, v) is affine: g = g00 + du·u + dv·v.
-        let map = |u: f64, v: f64| {
-            let (dn, de) = req.pixel_offset_ne(u, v);
-            (gx0 + de * ppm_e, gy0 - dn * ppm_n)
-        };
-        let (ox, oy) = map(0.0, 0.0);
-        let (ux, uy) = map(1.0, 0.0);
-        let (vx, vy) = map(0.0, 1.0);
-        let (dux, duy, dvx, dvy) = (ux - ox, uy - oy, vx - ox, vy - oy);
-
-        // The tiles that the window's footprint touches.
-        let (w, h) = (req.width as f64 - 1.0, req.height as f64 - 1.0);
-        let corners = [map(0.0, 0.0), map(w, 0.0), map(0.0, h), map(w, h)];
-        let ts = TILE_SIZE as f64;
-        let max_index = (1i64 << z) - 1;
-        let fl = |a: f64| ((a - 1.0) / ts).floor() as i64;
-        let ce = |a: f64| ((a + 1.0) / ts).floor() as i64;
-        let tx0 = corners.iter().map(|c| fl(c.0)).min().unwrap_or(0).clamp(0, max_index);
-        let tx1 = corners.iter().map(|c| ce(c.0)).max().unwrap_or(0).clamp(0, max_index);
-        let ty0 = corners.iter().map(|c| fl(c.1)).min().unwrap_or(0).clamp(0, max_index);
-        let ty1 = corners.iter().map(|c| ce(c.1)).max().unwrap_or(0).clamp(0, max_index);
-        let ntx = (tx1 - tx0 + 1) as usize;
-        let nty = (ty1 - ty0 + 1) as usize;
-        if ntx * nty > 4096 {
-            return Err(MapError::BadRequest {
-                field: "mpp",
-                value: req.mpp.to_string(),
-                reason: "window spans more than 4096 tiles at the chosen zoom",
-            });
-        }
-        let mut grid: Vec<Option<Arc<Tile>>> = Vec::with_capacity(ntx * nty);
-        for ty in ty0..=ty1 {
-            for tx in tx0..=tx1 {
-                let id = TileId::new(z, tx as u32, ty as u32);
-                match self.tile(id) {
-                    Ok(t) => grid.push(t),
-                    Err(MapError::MissingTile { .. }) if req.fill.is_some() => grid.push(None),
-                    Err(e) => return Err(e),
-                }
-            }
-        }
-
-        let sample = |ix: i64, iy: i64| -> Option<u8> {
-            let tx = ix.div_euclid(TILE_SIZE as i64) - tx0;
-            let ty = iy.div_euclid(TILE_SIZE as i64) - ty0;
-            if tx < 0 || ty < 0 || tx >= ntx as i64 || ty >= nty as i64 {
-                return None;
-            }
-            let t = grid[ty as usize * ntx + tx as usize].as_deref()?;
-            let k = (iy.rem_euclid(TILE_SIZE as i64) * TILE_SIZE as i64 + ix.rem_euclid(TILE_SIZE as i64))
-                as usize;
-            (t.valid[k] != 0).then_some(t.gray[k])
-        };
-
-        let mut data = vec![0u8; (req.width * req.height) as usize];
-        let mut missing = 0usize;
-        let fill = req.fill.unwrap_or(0);
-        for v in 0..req.height {
-            let (mut gx, mut gy) = (ox + dvx * v as f64, oy + dvy * v as f64);
-            let row = &mut data[(v * req.width) as usize..((v + 1) * req.width) as usize];
-            for px in row.iter_mut() {
-                // Pixel centres of the source sit at integer + 0.5 in global pixel coordinates.
-                let fx = gx - 0.5;
-                let fy = gy - 0.5;
-                let ix = fx.floor();
-                let iy = fy.floor();
-                let (ax, ay) = (fx - ix, fy - iy);
-                let (ix, iy) = (ix as i64, iy as i64);
-                match (sample(ix, iy), sample(ix + 1, iy), sample(ix, iy + 1), sample(ix + 1, iy + 1)) {
-                    (Some(p00), Some(p10), Some(p01), Some(p11)) => {
-                        let top = p00 as f64 + (p10 as f64 - p00 as f64) * ax;
-                        let bot = p01 as f64 + (p11 as f64 - p01 as f64) * ax;
-                        *px = (top + (bot - top) * ay + 0.5) as u8;
-                    }
-                    _ => {
-                        missing += 1;
-                        *px = fill;
-                    }
-                }
-                gx += dux;
-                gy += duy;
-            }
-        }
-        if missing > 0 && req.fill.is_none() {
-            return Err(MapError::OutsideMap {
-                centre: req.centre,
-                width: req.width,
-                height: req.height,
-                mpp: req.mpp,
-                missing,
-            });
-        }
-        Ok(Window { request: *req, width: req.width, height: req.height, data, filled: missing })
+        render_pyramid(self, req)
     }
 }
 
