@@ -11,6 +11,8 @@ pub mod eval;
 pub mod fix;
 pub mod geo;
 pub mod map;
+pub mod sim;
+pub mod vo;
 
 /// The data folder: `$PILOTAGE_DATA`, or `data/` under the current directory.
 pub fn data_dir() -> std::path::PathBuf {

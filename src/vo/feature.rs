@@ -1,0 +1,238 @@
+//! ORB features and a homography between two grey frames (OpenCV): RANSAC on the ratio-tested
+//! matches, then a least-squares refit on the inliers.
+
+use nalgebra::Matrix3;
+use opencv::core::{self, DMatch, KeyPoint, Mat, Point2f, Scalar, Vector};
+use opencv::prelude::*;
+use opencv::{calib3d, features2d};
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum FeatureError {
+    #[error("opencv: {0}")]
+    OpenCv(#[from] opencv::Error),
+    #[error("frame of {width}×{height} px with {len} bytes: expected width·height bytes")]
+    BadFrame { width: u32, height: u32, len: usize },
+    #[error("only {inliers} RANSAC inliers of {matches} matches (need {needed})")]
+    TooFewInliers { inliers: usize, matches: usize, needed: usize },
+}
+
+/// Settings (defaults from ../shared/DATA.md's measurement: 2000 ORB features, ratio 0.8).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct OrbConfig {
+    pub features: i32,
+    pub ratio: f32,
+    /// RANSAC reprojection threshold, px.
+    pub ransac_px: f64,
+    pub min_inliers: usize,
+}
+
+impl Default for OrbConfig {
+    fn default() -> Self {
+        Self { features: 2000, ratio: 0.8, ransac_px: 2.0, min_inliers: 15 }
+    }
+}
+
+/// A homography x₂ ~ H x₁ from frame 1 to frame 2, with its support.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HomographyEstimate {
+    pub h: Matrix3<f64>,
+    pub matches: usize,
+    pub inliers: usize,
+}
+
+fn to_mat(data: &[u8], width: u32, height: u32) -> Result<Mat, FeatureError> {
+    if data.len() != (width * height) as usize {
+        return Err(FeatureError::BadFrame { width, height, len: data.len() });
+    }
+    let mut m =
+        Mat::new_rows_cols_with_default(height as i32, width as i32, core::CV_8UC1, Scalar::all(0.0))?;
+    m.data_bytes_mut()?.copy_from_slice(data);
+    Ok(m)
+}
+
+fn to_matrix3(m: &Mat) -> Result<Matrix3<f64>, FeatureError> {
+    let mut h = Matrix3::zeros();
+    for r in 0..3 {
+        for c in 0..3 {
+            h[(r, c)] = *m.at_2d::<f64>(r as i32, c as i32)?;
+        }
+    }
+    Ok(h / h[(2, 2)])
+}
+
+/// Estimates the homography from frame 1 to frame 2.
+pub fn estimate_homography(
+    f1: &[u8],
+    f2: &[u8],
+    width: u32,
+    height: u32,
+    cfg: &OrbConfig,
+) -> Result<HomographyEstimate, FeatureError> {
+    let (m1, m2) = (to_mat(f1, width, height)?, to_mat(f2, width, height)?);
+    let mut orb = features2d::ORB::create_def()?;
+    orb.set_max_features(cfg.features)?;
+    let (mut k1, mut k2) = (Vector::<KeyPoint>::new(), Vector::<KeyPoint>::new());
+    let (mut d1, mut d2) = (Mat::default(), Mat::default());
+    orb.detect_and_compute_def(&m1, &core::no_array(), &mut k1, &mut d1)?;
+    orb.detect_and_compute_def(&m2, &core::no_array(), &mut k2, &mut d2)?;
+    let mut knn = Vector::<Vector<DMatch>>::new();
+    if !d1.empty() && !d2.empty() {
+        let matcher = features2d::BFMatcher::new(core::NORM_HAMMING, false)?;
+        matcher.knn_train_match_def(&d1, &d2, &mut knn, 2)?;
+    }
+    let (mut p1, mut p2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+    for m in knn.iter() {
+        if m.len() == 2 {
+            let (a, b) = (m.get(0)?, m.get(1)?);
+            if a.distance < cfg.ratio * b.distance {
+                p1.push(k1.get(a.query_idx as usize)?.pt());
+                p2.push(k2.get(a.train_idx as usize)?.pt());
+            }
+        }
+    }
+    let matches = p1.len();
+    if matches < cfg.min_inliers.max(4) {
+        return Err(FeatureError::TooFewInliers { inliers: 0, matches, needed: cfg.min_inliers });
+    }
+    let mut mask = Mat::default();
+    let h = calib3d::find_homography(&p1, &p2, &mut mask, calib3d::RANSAC, cfg.ransac_px)?;
+    let (mut q1, mut q2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+    for i in 0..matches {
+        if *mask.at_2d::<u8>(i as i32, 0)? != 0 {
+            q1.push(p1.get(i)?);
+            q2.push(p2.get(i)?);
+        }
+    }
+    let inliers = q1.len();
+    if inliers < cfg.min_inliers || h.empty() {
+        return Err(FeatureError::TooFewInliers { inliers, matches, needed: cfg.min_inliers });
+    }
+    // Least-squares refit on the inliers (method 0).
+    let mut none = Mat::default();
+    let refit = calib3d::find_homography(&q1, &q2, &mut none, 0, 3.0)?;
+    let h = if refit.empty() { to_matrix3(&h)? } else { to_matrix3(&refit)? };
+    Ok(HomographyEstimate { h, matches, inliers })
+}
+
+/// Settings of the sub-pixel refinement.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct RefineConfig {
+    /// Grid of patch centres, columns × rows, over the central part of the frame.
+    pub grid: (u32, u32),
+    /// Patch side, px (odd).
+    pub patch: i32,
+    /// Search radius around the first estimate, px.
+    pub search: i32,
+    /// Patches whose correlation peak is below this are dropped.
+    pub min_score: f64,
+    /// Fraction of the frame on each side left out of the grid (border, warp edges).
+    pub margin: f64,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        Self { grid: (12, 9), patch: 31, search: 4, min_score: 0.7, margin: 0.12 }
+    }
+}
+
+fn from_matrix3(h: &Matrix3<f64>) -> Result<Mat, FeatureError> {
+    let mut m = Mat::new_rows_cols_with_default(3, 3, core::CV_64F, Scalar::all(0.0))?;
+    for r in 0..3 {
+        for c in 0..3 {
+            *m.at_2d_mut::<f64>(r, c)? = h[(r as usize, c as usize)];
+        }
+    }
+    Ok(m)
+}
+
+fn parabolic(l: f64, c: f64, r: f64) -> f64 {
+    let den = l - 2.0 * c + r;
+    if den.abs() < 1e-12 { 0.0 } else { (0.5 * (l - r) / den).clamp(-0.5, 0.5) }
+}
+
+/// Refines a homography estimate to sub-pixel accuracy: frame 2 is warped into frame 1 by the
+/// estimate, a grid of patches of frame 1 is located in the warped frame by normalised
+/// cross-correlation with a parabolic sub-pixel peak, and the homography is fitted again by
+/// least squares on those correspondences (RANSAC first, 0.5 px). ../shared/DATA.md: ORB +
+/// homography alone reaches a median 0.49 px; ≤ 0.3 px takes a step like this one.
+pub fn refine_homography(
+    f1: &[u8],
+    f2: &[u8],
+    width: u32,
+    height: u32,
+    h0: &Matrix3<f64>,
+    cfg: &RefineConfig,
+) -> Result<HomographyEstimate, FeatureError> {
+    let (m1, m2) = (to_mat(f1, width, height)?, to_mat(f2, width, height)?);
+    let mut warped = Mat::default();
+    opencv::imgproc::warp_perspective(
+        &m2,
+        &mut warped,
+        &from_matrix3(h0)?,
+        core::Size::new(width as i32, height as i32),
+        opencv::imgproc::INTER_LINEAR | opencv::imgproc::WARP_INVERSE_MAP,
+        core::BORDER_CONSTANT,
+        Scalar::all(0.0),
+    )?;
+    let half = cfg.patch / 2;
+    let (gx, gy) = cfg.grid;
+    let (mut p1, mut p2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+    let (w, h) = (width as f64, height as f64);
+    for j in 0..gy {
+        for i in 0..gx {
+            let x =
+                (w * (cfg.margin + (1.0 - 2.0 * cfg.margin) * (i as f64 + 0.5) / gx as f64)).round() as i32;
+            let y =
+                (h * (cfg.margin + (1.0 - 2.0 * cfg.margin) * (j as f64 + 0.5) / gy as f64)).round() as i32;
+            let r = half + cfg.search;
+            if x - r < 0 || y - r < 0 || x + r >= width as i32 || y + r >= height as i32 {
+                continue;
+            }
+            let tpl = Mat::roi(&m1, core::Rect::new(x - half, y - half, cfg.patch, cfg.patch))?;
+            let win = Mat::roi(&warped, core::Rect::new(x - r, y - r, 2 * r + 1, 2 * r + 1))?;
+            let mut sc = Mat::default();
+            opencv::imgproc::match_template_def(&win, &tpl, &mut sc, opencv::imgproc::TM_CCOEFF_NORMED)?;
+            let mut best = 0.0;
+            let mut loc = core::Point::default();
+            core::min_max_loc(&sc, None, Some(&mut best), None, Some(&mut loc), &core::no_array())?;
+            let n = sc.cols();
+            if best < cfg.min_score || loc.x <= 0 || loc.y <= 0 || loc.x >= n - 1 || loc.y >= n - 1 {
+                continue;
+            }
+            let at = |xx: i32, yy: i32| -> Result<f64, FeatureError> { Ok(*sc.at_2d::<f32>(yy, xx)? as f64) };
+            let sx = parabolic(at(loc.x - 1, loc.y)?, best, at(loc.x + 1, loc.y)?);
+            let sy = parabolic(at(loc.x, loc.y - 1)?, best, at(loc.x, loc.y + 1)?);
+            // The patch of frame 1 at (x, y) sits at (x, y) + δ in the warped frame 2, that is at
+            // H0 ((x, y) + δ) in frame 2.
+            let (qx, qy) = (
+                x as f64 + loc.x as f64 + sx - cfg.search as f64,
+                y as f64 + loc.y as f64 + sy - cfg.search as f64,
+            );
+            let q = h0 * nalgebra::Vector3::new(qx, qy, 1.0);
+            p1.push(Point2f::new(x as f32, y as f32));
+            p2.push(Point2f::new((q.x / q.z) as f32, (q.y / q.z) as f32));
+        }
+    }
+    let n = p1.len();
+    if n < 8 {
+        return Err(FeatureError::TooFewInliers { inliers: n, matches: n, needed: 8 });
+    }
+    let mut mask = Mat::default();
+    calib3d::find_homography(&p1, &p2, &mut mask, calib3d::RANSAC, 0.5)?;
+    let (mut q1, mut q2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+    for i in 0..n {
+        if *mask.at_2d::<u8>(i as i32, 0)? != 0 {
+            q1.push(p1.get(i)?);
+            q2.push(p2.get(i)?);
+        }
+    }
+    if q1.len() < 8 {
+        return Err(FeatureError::TooFewInliers { inliers: q1.len(), matches: n, needed: 8 });
+    }
+    let mut none = Mat::default();
+    let hm = calib3d::find_homography(&q1, &q2, &mut none, 0, 3.0)?;
+    Ok(HomographyEstimate { h: to_matrix3(&hm)?, matches: n, inliers: q1.len() })
+}
