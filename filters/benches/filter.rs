@@ -34,7 +34,8 @@ fn bench(c: &mut Criterion) {
         let mut t = 0.0;
         b.iter(|| {
             t += 0.1;
-            let p = PositionFix { t, north: 0.5 * t, east: 0.0, cov: Matrix2::identity() * 25.0 };
+            // Consistent with the 5 m/s the filter starts with, so every fix is accepted.
+            let p = PositionFix { t, north: 5.0 * t, east: 0.0, cov: Matrix2::identity() * 25.0 };
             black_box(f.fuse_position(black_box(&p)))
         })
     });

@@ -299,8 +299,9 @@ impl<const H: usize> Ekf<H> {
 
     /// In time order: apply to a copy of the live state and keep it when the state changed.
     fn fuse_direct(&mut self, input: Input) -> (FuseOutcome, Option<f64>) {
+        // `s` is a copy already, so the raw form (no rollback copy of its own) is enough.
         let mut s = self.live;
-        let (o, nis) = apply(&mut s, &input, &self.cfg);
+        let (o, nis) = apply_raw(&mut s, &input, &self.cfg);
         if o.changed_state() {
             self.make_room();
             self.live = s;
@@ -372,6 +373,21 @@ fn max_std(c: &Matrix2<f64>) -> f64 {
 /// for a rejected fix's bookkeeping). Returns the outcome and the NIS when it was gated.
 fn apply(s: &mut Snapshot, input: &Input, cfg: &Config) -> (FuseOutcome, Option<f64>) {
     let before = *s;
+    let r = apply_raw(s, input, cfg);
+    if !r.0.changed_state() {
+        let rejected = s.rejected;
+        *s = before;
+        if let FuseOutcome::Rejected { .. } = r.0 {
+            s.rejected = rejected;
+        }
+    }
+    r
+}
+
+/// [`apply`] without the rollback: when the outcome does not change the state, `s` is left
+/// unspecified except for `s.rejected`, the rejected-fix memory (eq. 18). For callers that work
+/// on a copy anyway.
+fn apply_raw(s: &mut Snapshot, input: &Input, cfg: &Config) -> (FuseOutcome, Option<f64>) {
     let result = match input {
         Input::Odometry(o) => {
             if s.clone_t != o.t0 {
@@ -403,12 +419,7 @@ fn apply(s: &mut Snapshot, input: &Input, cfg: &Config) -> (FuseOutcome, Option<
                     s.last_aid_t = m.t;
                 }
                 Update::Gated { test_ratio, nis } => {
-                    s.rejected.push(RejectedFix {
-                        t: m.t,
-                        nu: lin.nu,
-                        r: m.cov,
-                        z: Vector2::new(m.north, m.east),
-                    });
+                    s.rejected.push(RejectedFix { t: m.t, nu: lin.nu, r: m.cov });
                     // Never confirmed by a fix counts as unconfirmed for ever.
                     let since = if s.last_fix_t.is_nan() { f64::INFINITY } else { m.t - s.last_fix_t };
                     let lost = since >= cfg.reset_after
@@ -421,12 +432,8 @@ fn apply(s: &mut Snapshot, input: &Input, cfg: &Config) -> (FuseOutcome, Option<
                             s.last_aid_t = m.t;
                             return (FuseOutcome::Reset { counter }, Some(nis));
                         }
-                        *s = before;
                         return (FuseOutcome::NotPositiveDefinite, Some(nis));
                     }
-                    let rejected = s.rejected;
-                    *s = before;
-                    s.rejected = rejected;
                     return (FuseOutcome::Rejected { test_ratio }, Some(nis));
                 }
                 Update::NotPositiveDefinite => {}
@@ -454,14 +461,8 @@ fn apply(s: &mut Snapshot, input: &Input, cfg: &Config) -> (FuseOutcome, Option<
     };
     match result {
         Update::Applied { nis, test_ratio } => (FuseOutcome::Accepted { test_ratio, nis }, Some(nis)),
-        Update::Gated { nis, test_ratio } => {
-            *s = before;
-            (FuseOutcome::Rejected { test_ratio }, Some(nis))
-        }
-        Update::NotPositiveDefinite => {
-            *s = before;
-            (FuseOutcome::NotPositiveDefinite, None)
-        }
+        Update::Gated { nis, test_ratio } => (FuseOutcome::Rejected { test_ratio }, Some(nis)),
+        Update::NotPositiveDefinite => (FuseOutcome::NotPositiveDefinite, None),
     }
 }
 

@@ -11,7 +11,6 @@ pub(crate) struct RejectedFix {
     /// Innovation z − p̂ at the fix's time, m.
     pub nu: Vector2<f64>,
     pub r: Matrix2<f64>,
-    pub z: Vector2<f64>,
 }
 
 /// The rejected position fixes since the last accepted one (most recent last).
@@ -23,7 +22,7 @@ pub(crate) struct RejectedFixes {
 
 impl Default for RejectedFixes {
     fn default() -> Self {
-        let empty = RejectedFix { t: 0.0, nu: Vector2::zeros(), r: Matrix2::zeros(), z: Vector2::zeros() };
+        let empty = RejectedFix { t: 0.0, nu: Vector2::zeros(), r: Matrix2::zeros() };
         Self { items: [empty; MAX_REJECTED], len: 0 }
     }
 }

@@ -10,9 +10,17 @@ pub struct Tile {
     pub gray: Vec<u8>,
     /// 1 where the pixel holds map data, 0 where it is transparent.
     pub valid: Vec<u8>,
+    /// Every pixel holds data (lets the renderer skip the per-pixel check).
+    pub all_valid: bool,
 }
 
 impl Tile {
+    /// A tile from grey values and validity.
+    pub fn new(gray: Vec<u8>, valid: Vec<u8>) -> Self {
+        let all_valid = valid.iter().all(|&v| v != 0);
+        Self { gray, valid, all_valid }
+    }
+
     pub fn bytes(&self) -> usize {
         self.gray.len() + self.valid.len() + std::mem::size_of::<Self>()
     }

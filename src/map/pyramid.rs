@@ -127,6 +127,28 @@ pub(crate) fn render_pyramid(p: &dyn TilePyramid, req: &RenderRequest) -> Result
             let iy = fy.floor();
             let (ax, ay) = (fx - ix, fy - iy);
             let (ix, iy) = (ix as i64, iy as i64);
+            // Fast path: all four neighbours in one fully valid tile (255 of 256 columns/rows).
+            let (lx, ly) = (ix & 255, iy & 255);
+            if ix >= 0 && iy >= 0 && lx < 255 && ly < 255 {
+                let (tx, ty) = ((ix >> 8) - tx0, (iy >> 8) - ty0);
+                if tx >= 0
+                    && ty >= 0
+                    && (tx as usize) < ntx
+                    && (ty as usize) < nty
+                    && let Some(t) = grid[ty as usize * ntx + tx as usize].as_deref()
+                    && t.all_valid
+                {
+                    let k = (ly * 256 + lx) as usize;
+                    let g = &t.gray[k..k + 258];
+                    let (p00, p10, p01, p11) = (g[0] as f64, g[1] as f64, g[256] as f64, g[257] as f64);
+                    let top = p00 + (p10 - p00) * ax;
+                    let bot = p01 + (p11 - p01) * ax;
+                    *px = (top + (bot - top) * ay + 0.5) as u8;
+                    gx += dux;
+                    gy += duy;
+                    continue;
+                }
+            }
             match (sample(ix, iy), sample(ix + 1, iy), sample(ix, iy + 1), sample(ix + 1, iy + 1)) {
                 (Some(p00), Some(p10), Some(p01), Some(p11)) => {
                     let top = p00 as f64 + (p10 as f64 - p00 as f64) * ax;

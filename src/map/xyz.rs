@@ -143,7 +143,7 @@ pub fn decode_tile_bytes(id: TileId, bytes: &[u8], origin: &Path) -> Result<Tile
     } else {
         (img.to_luma8().into_raw(), vec![1u8; n])
     };
-    Ok(Tile { gray, valid })
+    Ok(Tile::new(gray, valid))
 }
 
 impl MapSource for XyzTiles {
