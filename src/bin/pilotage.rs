@@ -26,8 +26,9 @@ enum Cmd {
     Locate(LocateArgs),
     /// Fly a route with VO + fixes + EKF and report the error (issue 8: not yet implemented).
     Fly,
-    /// Simulate a route over map tiles: frames, ground truth, sensors (issue 3: not yet implemented).
-    Sim,
+    /// Fly a route over a map: camera frames, groundtruth.csv and groundtruth.tum (for evo).
+    /// Sensor noise and photometric effects are still to come (issue 3).
+    Sim(SimArgs),
     /// Train the Siamese VO or the descriptor / regression networks (issues 5–7: not yet implemented).
     Train,
     /// Build a descriptor index of map tiles for retrieval fixes (issue 6: not yet implemented).
@@ -38,6 +39,123 @@ enum Cmd {
     Bench,
     /// Print the effective configuration (issue 8: not yet implemented).
     Config,
+}
+
+#[derive(clap::Args)]
+struct SimArgs {
+    /// The map the camera sees: XYZ tile folder, .mbtiles or GeoTIFF.
+    #[arg(long)]
+    map: PathBuf,
+    /// Route: .toml ([[waypoint]] lat_deg, lon_deg, alt_m, speed_mps) or .geojson LineString.
+    #[arg(long)]
+    route: PathBuf,
+    /// Output folder (frames/, groundtruth.csv, groundtruth.tum).
+    #[arg(long)]
+    out: PathBuf,
+    /// Stop after this many frames.
+    #[arg(long)]
+    max_frames: Option<usize>,
+    /// Camera rate, Hz.
+    #[arg(long, default_value_t = 10.0)]
+    rate_hz: f64,
+    #[arg(long, default_value_t = 320)]
+    width: u32,
+    #[arg(long, default_value_t = 240)]
+    height: u32,
+    /// Horizontal field of view, degrees.
+    #[arg(long, default_value_t = 60.0)]
+    hfov_deg: f64,
+    /// Camera tilt forward from nadir, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    tilt_deg: f64,
+    /// Largest turn rate, °/s.
+    #[arg(long, default_value_t = 30.0)]
+    max_turn_rate_deg_s: f64,
+    /// Wind crab angle (yaw minus course), degrees.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    crab_deg: f64,
+    /// Roll/pitch oscillation amplitude, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    oscillation_deg: f64,
+}
+
+fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
+    use pilotage::camera::{Camera, Intrinsics, Pose};
+    use pilotage::sim::{Route, TrajectoryConfig, fly, render_view};
+    use std::io::Write as _;
+    let map = pilotage::map::open(&a.map)?;
+    let route = Route::load(&a.route)?;
+    route.check_inside(&a.route, &map.bounds(), &map.name())?;
+    let cfg = TrajectoryConfig {
+        rate_hz: a.rate_hz,
+        max_turn_rate_deg_s: a.max_turn_rate_deg_s,
+        crab_deg: a.crab_deg,
+        oscillation_deg: a.oscillation_deg,
+        ..TrajectoryConfig::default()
+    };
+    let samples = fly(&route, &cfg)?;
+    let cam = Camera {
+        intrinsics: Intrinsics::from_hfov(a.width, a.height, a.hfov_deg.to_radians())?,
+        tilt: a.tilt_deg.to_radians(),
+    };
+    let n = a.max_frames.unwrap_or(samples.len()).min(samples.len());
+    let frames = a.out.join("frames");
+    std::fs::create_dir_all(&frames).map_err(|e| format!("cannot create {}: {e}", frames.display()))?;
+    let csv_path = a.out.join("groundtruth.csv");
+    let tum_path = a.out.join("groundtruth.tum");
+    let mut csv = std::io::BufWriter::new(
+        std::fs::File::create(&csv_path).map_err(|e| format!("{}: {e}", csv_path.display()))?,
+    );
+    let mut tum = std::io::BufWriter::new(
+        std::fs::File::create(&tum_path).map_err(|e| format!("{}: {e}", tum_path.display()))?,
+    );
+    writeln!(csv, "t,lat_deg,lon_deg,alt_m,roll_deg,pitch_deg,yaw_deg")?;
+    writeln!(
+        tum,
+        "# t x_east y_north z_up qx qy qz qw (body FLU to local ENU; origin at the first waypoint)"
+    )?;
+    let pb = indicatif::ProgressBar::new(n as u64);
+    for (i, s) in samples.iter().take(n).enumerate() {
+        let pose =
+            Pose { position: s.position, altitude_agl: s.alt_agl, roll: s.roll, pitch: s.pitch, yaw: s.yaw };
+        let view = render_view(map.as_ref(), &cam, &pose, None)?;
+        view.save_png(&frames.join(format!("{i:06}.png")))?;
+        writeln!(
+            csv,
+            "{:.3},{:.9},{:.9},{:.3},{:.4},{:.4},{:.4}",
+            s.t,
+            s.position.lat_deg(),
+            s.position.lon_deg(),
+            s.alt_agl,
+            s.roll.to_degrees(),
+            s.pitch.to_degrees(),
+            s.yaw.to_degrees()
+        )?;
+        // ENU = C·NED, FLU = D·FRD with C, D proper rotations: R_enu_flu = C R_ned_frd D.
+        let r = pose.r_ned_body().into_inner();
+        let c = nalgebra::Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0);
+        let d = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, -1.0, -1.0));
+        let q = nalgebra::UnitQuaternion::from_matrix(&(c * r * d));
+        writeln!(
+            tum,
+            "{:.3} {:.4} {:.4} {:.4} {:.9} {:.9} {:.9} {:.9}",
+            s.t, s.ned.e, s.ned.n, -s.ned.d, q.i, q.j, q.k, q.w
+        )?;
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let km = route.length() / 1000.0;
+    println!("route   {}  ({} waypoints, {km:.2} km)", a.route.display(), route.waypoints.len());
+    println!(
+        "flown   {} samples at {} Hz ({:.1} s); wrote {n} frames of {}×{} px",
+        samples.len(),
+        a.rate_hz,
+        samples.last().map_or(0.0, |s| s.t),
+        a.width,
+        a.height
+    );
+    println!("output  {}/frames/, {}, {}", a.out.display(), csv_path.display(), tum_path.display());
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -202,7 +320,13 @@ fn main() -> ExitCode {
             }
         },
         Cmd::Fly => not_yet("fly", 8),
-        Cmd::Sim => not_yet("sim", 3),
+        Cmd::Sim(a) => match sim(a) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("pilotage sim: {e}");
+                ExitCode::FAILURE
+            }
+        },
         Cmd::Train => not_yet("train", 5),
         Cmd::Index => not_yet("index", 6),
         Cmd::Eval => not_yet("eval", 8),

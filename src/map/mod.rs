@@ -79,3 +79,20 @@ pub trait MapSource: Send + Sync {
     /// Renders a window. Fails (or fills, when the request says so) where the window has no data.
     fn render(&self, req: &RenderRequest) -> Result<Window, MapError>;
 }
+
+/// Opens a map by its path: a folder of XYZ tiles, an `.mbtiles` file, or a GeoTIFF
+/// (`.tif`/`.tiff`).
+pub fn open(path: &std::path::Path) -> Result<Box<dyn MapSource>, MapError> {
+    if path.is_dir() {
+        return Ok(Box::new(XyzTiles::open(path)?));
+    }
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    match ext.as_str() {
+        "mbtiles" => Ok(Box::new(MbTiles::open(path)?)),
+        "tif" | "tiff" => Ok(Box::new(GeoTiff::open(path)?)),
+        _ => Err(MapError::BadMapFolder {
+            path: path.to_path_buf(),
+            reason: "not a tile folder, .mbtiles or GeoTIFF".into(),
+        }),
+    }
+}
