@@ -77,6 +77,37 @@ struct SimArgs {
     /// Roll/pitch oscillation amplitude, degrees.
     #[arg(long, default_value_t = 0.0)]
     oscillation_deg: f64,
+    /// Cross-date mode: the map the navigator will use as its reference (for example the
+    /// WorldView-2 tiles while the camera sees WorldView-3); recorded in run.toml.
+    #[arg(long)]
+    reference_map: Option<PathBuf>,
+    /// Seed of the sensor noise and the photometric effects.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Photometric: Gaussian noise σ, grey levels.
+    #[arg(long, default_value_t = 0.0)]
+    noise_std: f64,
+    /// Photometric: brightness offset, grey levels.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    brightness: f64,
+    /// Photometric: contrast factor.
+    #[arg(long, default_value_t = 1.0)]
+    contrast: f64,
+    /// Photometric: gamma.
+    #[arg(long, default_value_t = 1.0)]
+    gamma: f64,
+    /// Photometric: motion blur along the image x axis, px.
+    #[arg(long, default_value_t = 0.0)]
+    blur_px: f64,
+    /// Photometric: haze fraction 0..1.
+    #[arg(long, default_value_t = 0.0)]
+    haze: f64,
+    /// Photometric: vignetting (corner darkening fraction) 0..1.
+    #[arg(long, default_value_t = 0.0)]
+    vignetting: f64,
+    /// Photometric: number of cloud shadows per frame.
+    #[arg(long, default_value_t = 0)]
+    clouds: u32,
 }
 
 fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
@@ -94,6 +125,25 @@ fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         ..TrajectoryConfig::default()
     };
     let samples = fly(&route, &cfg)?;
+    let photo = pilotage::sim::Photometric {
+        noise_std: a.noise_std,
+        brightness: a.brightness,
+        contrast: a.contrast,
+        gamma: a.gamma,
+        blur_px: a.blur_px,
+        haze: a.haze,
+        vignetting: a.vignetting,
+        cloud_shadows: a.clouds,
+        ..Default::default()
+    };
+    photo
+        .validate()
+        .map_err(|(field, value)| format!("--{}: {value} is out of range", field.replace('_', "-")))?;
+    if let Some(r) = &a.reference_map {
+        let reference = pilotage::map::open(r)?;
+        route.check_inside(&a.route, &reference.bounds(), &reference.name())?;
+    }
+    let mut sensors = pilotage::sim::Sensors::new(pilotage::sim::SensorConfig::default(), a.seed)?;
     let cam = Camera {
         intrinsics: Intrinsics::from_hfov(a.width, a.height, a.hfov_deg.to_radians())?,
         tilt: a.tilt_deg.to_radians(),
@@ -109,6 +159,11 @@ fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     let mut tum = std::io::BufWriter::new(
         std::fs::File::create(&tum_path).map_err(|e| format!("{}: {e}", tum_path.display()))?,
     );
+    let sensors_path = a.out.join("sensors.csv");
+    let mut sen = std::io::BufWriter::new(
+        std::fs::File::create(&sensors_path).map_err(|e| format!("{}: {e}", sensors_path.display()))?,
+    );
+    writeln!(sen, "t,roll_deg,pitch_deg,baro_alt_m,compass_deg")?;
     writeln!(csv, "t,lat_deg,lon_deg,alt_m,roll_deg,pitch_deg,yaw_deg")?;
     writeln!(
         tum,
@@ -118,8 +173,24 @@ fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     for (i, s) in samples.iter().take(n).enumerate() {
         let pose =
             Pose { position: s.position, altitude_agl: s.alt_agl, roll: s.roll, pitch: s.pitch, yaw: s.yaw };
-        let view = render_view(map.as_ref(), &cam, &pose, None)?;
+        let mut view = render_view(map.as_ref(), &cam, &pose, None)?;
+        photo.apply(
+            &mut view.data,
+            view.width,
+            view.height,
+            a.seed.wrapping_mul(1_000_003).wrapping_add(i as u64),
+        );
         view.save_png(&frames.join(format!("{i:06}.png")))?;
+        let r = sensors.read(s);
+        writeln!(
+            sen,
+            "{:.3},{:.4},{:.4},{:.3},{:.4}",
+            r.t,
+            r.roll.to_degrees(),
+            r.pitch.to_degrees(),
+            r.baro_alt,
+            r.compass_heading.to_degrees()
+        )?;
         writeln!(
             csv,
             "{:.3},{:.9},{:.9},{:.3},{:.4},{:.4},{:.4}",
@@ -144,6 +215,20 @@ fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         pb.inc(1);
     }
     pb.finish_and_clear();
+    let run = format!(
+        "# Written by pilotage sim.\ncamera_map = {:?}\nreference_map = {:?}\nroute = {:?}\nseed = {}\nframes = {n}\nwidth = {}\nheight = {}\nhfov_deg = {}\ntilt_deg = {}\nrate_hz = {}\n",
+        map.name(),
+        a.reference_map.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| map.name()),
+        a.route.display().to_string(),
+        a.seed,
+        a.width,
+        a.height,
+        a.hfov_deg,
+        a.tilt_deg,
+        a.rate_hz
+    );
+    std::fs::write(a.out.join("run.toml"), run)
+        .map_err(|e| format!("{}: {e}", a.out.join("run.toml").display()))?;
     let km = route.length() / 1000.0;
     println!("route   {}  ({} waypoints, {km:.2} km)", a.route.display(), route.waypoints.len());
     println!(
@@ -154,7 +239,13 @@ fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         a.width,
         a.height
     );
-    println!("output  {}/frames/, {}, {}", a.out.display(), csv_path.display(), tum_path.display());
+    println!(
+        "output  {}/frames/, {}, {}, {}, run.toml",
+        a.out.display(),
+        csv_path.display(),
+        tum_path.display(),
+        sensors_path.display()
+    );
     Ok(())
 }
 
