@@ -139,3 +139,56 @@ fn round_trips_are_exact_to_1e_9_degrees() {
     assert!(worst < 1e-9, "{worst}°");
     assert!(worst_h < 1e-6, "{worst_h} m");
 }
+
+#[test]
+fn haversine_bearing_and_destination_agree_with_each_other_and_the_ellipsoid() {
+    // Spherical formulas against the ellipsoidal geodesic on the GeodTest pairs: the mean-radius
+    // sphere is within 0.5% of the WGS84 distance (the flattening is 0.34%).
+    for c in geodtest_cases() {
+        let (p1, p2) = (LatLon::from_deg(c[0], c[1]), LatLon::from_deg(c[3], c[4]));
+        let d = pilotage::geo::haversine_distance(p1, p2);
+        assert!((d / c[6] - 1.0).abs() < 0.005, "{d} vs {}", c[6]);
+        // Destination along the initial bearing by the haversine distance returns to p2.
+        let b = pilotage::geo::initial_bearing(p1, p2);
+        let q = pilotage::geo::destination(p1, b, d);
+        assert!(pilotage::geo::haversine_distance(q, p2) < 1e-6, "{q} vs {p2}");
+    }
+    // Quarter meridian on the sphere: πR/2 due north.
+    let d = pilotage::geo::haversine_distance(LatLon::from_deg(0.0, 10.0), LatLon::from_deg(90.0, 10.0));
+    assert!((d - std::f64::consts::FRAC_PI_2 * pilotage::geo::sphere::EARTH_RADIUS_MEAN).abs() < 1e-6);
+    let b = pilotage::geo::initial_bearing(LatLon::from_deg(0.0, 0.0), LatLon::from_deg(0.0, 1.0));
+    assert!((b.to_degrees() - 90.0).abs() < 1e-9);
+}
+
+#[test]
+fn slippy_tile_math_round_trips_and_matches_known_values() {
+    use pilotage::geo::{TileId, WebMercator};
+    // 156543.034 m/px at zoom 0 on the equator: the figure every tile server quotes.
+    assert!((WebMercator::metres_per_pixel(0.0, 0) - 156_543.033_928).abs() < 1e-3);
+    // Zoom 1 splits the world into four tiles around (0, 0).
+    let (t, px, py) = WebMercator::tile_of(1, LatLon::from_deg(10.0, 10.0)).unwrap();
+    assert_eq!((t.x, t.y), (1, 0));
+    assert!(px > 0.0 && py > 200.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for _ in 0..1000 {
+        let ll = LatLon::from_deg(rng.random_range(-85.0..85.0), rng.random_range(-180.0..180.0));
+        let z = rng.random_range(0..=22u8);
+        let (gx, gy) = WebMercator::latlon_to_global_pixel(z, ll).unwrap();
+        let back = WebMercator::global_pixel_to_latlon(z, gx, gy);
+        assert!(
+            (back.lat_deg() - ll.lat_deg()).abs() < 1e-9
+                && wrap_deg(back.lon_deg() - ll.lon_deg()).abs() < 1e-9
+        );
+        let (t, _, _) = WebMercator::tile_of(z, ll).unwrap();
+        // TMS ↔ XYZ is an involution.
+        assert_eq!(TileId::from_tms(z, t.x, t.tms_row()), t);
+        let (nw, se) = (t.nw_corner(), t.se_corner());
+        assert!(
+            ll.lat <= nw.lat + 1e-12
+                && ll.lat >= se.lat - 1e-12
+                && ll.lon >= nw.lon - 1e-12
+                && ll.lon <= se.lon + 1e-12
+        );
+    }
+    assert!(WebMercator::latlon_to_global_pixel(5, LatLon::from_deg(86.0, 0.0)).is_err());
+}

@@ -147,3 +147,26 @@ fn pilotage_sim_writes_frames_that_match_their_ground_truth() {
     }
     std::fs::remove_dir_all(&out).ok();
 }
+
+#[test]
+fn the_in_process_simulator_is_deterministic_per_seed() {
+    use pilotage::camera::{Camera, Intrinsics};
+    use pilotage::sim::{Photometric, SensorConfig, Simulator};
+    let map = common::wv3();
+    let route = Route::load(fixture("survey.toml")).unwrap();
+    let cam = Camera::nadir(Intrinsics::from_hfov(160, 120, 1.0).unwrap());
+    let photo = Photometric { noise_std: 3.0, ..Default::default() };
+    let run = |seed| {
+        Simulator::new(&map, cam, &route, &TrajectoryConfig::default(), SensorConfig::default(), photo, seed)
+            .unwrap()
+            .take(5)
+            .map(|f| {
+                let f = f.unwrap();
+                (f.image.data, f.sensors.baro_alt.to_bits())
+            })
+            .collect::<Vec<_>>()
+    };
+    let (a, b, c) = (run(4), run(4), run(5));
+    assert_eq!(a, b, "same seed, same frames and readings, bit for bit");
+    assert_ne!(a, c);
+}

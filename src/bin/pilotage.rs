@@ -112,7 +112,7 @@ struct SimArgs {
 
 fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     use pilotage::camera::{Camera, Intrinsics, Pose};
-    use pilotage::sim::{Route, TrajectoryConfig, fly, render_view};
+    use pilotage::sim::{Route, Simulator, TrajectoryConfig};
     use std::io::Write as _;
     let map = pilotage::map::open(&a.map)?;
     let route = Route::load(&a.route)?;
@@ -124,7 +124,6 @@ fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         oscillation_deg: a.oscillation_deg,
         ..TrajectoryConfig::default()
     };
-    let samples = fly(&route, &cfg)?;
     let photo = pilotage::sim::Photometric {
         noise_std: a.noise_std,
         brightness: a.brightness,
@@ -143,12 +142,23 @@ fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         let reference = pilotage::map::open(r)?;
         route.check_inside(&a.route, &reference.bounds(), &reference.name())?;
     }
-    let mut sensors = pilotage::sim::Sensors::new(pilotage::sim::SensorConfig::default(), a.seed)?;
+
     let cam = Camera {
         intrinsics: Intrinsics::from_hfov(a.width, a.height, a.hfov_deg.to_radians())?,
         tilt: a.tilt_deg.to_radians(),
     };
-    let n = a.max_frames.unwrap_or(samples.len()).min(samples.len());
+    let simulator = Simulator::new(
+        map.as_ref(),
+        cam,
+        &route,
+        &cfg,
+        pilotage::sim::SensorConfig::default(),
+        photo,
+        a.seed,
+    )?;
+    let total = simulator.remaining();
+    let duration = total.saturating_sub(1) as f64 / a.rate_hz;
+    let n = a.max_frames.unwrap_or(total).min(total);
     let frames = a.out.join("frames");
     std::fs::create_dir_all(&frames).map_err(|e| format!("cannot create {}: {e}", frames.display()))?;
     let csv_path = a.out.join("groundtruth.csv");
@@ -170,18 +180,10 @@ fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         "# t x_east y_north z_up qx qy qz qw (body FLU to local ENU; origin at the first waypoint)"
     )?;
     let pb = indicatif::ProgressBar::new(n as u64);
-    for (i, s) in samples.iter().take(n).enumerate() {
-        let pose =
-            Pose { position: s.position, altitude_agl: s.alt_agl, roll: s.roll, pitch: s.pitch, yaw: s.yaw };
-        let mut view = render_view(map.as_ref(), &cam, &pose, None)?;
-        photo.apply(
-            &mut view.data,
-            view.width,
-            view.height,
-            a.seed.wrapping_mul(1_000_003).wrapping_add(i as u64),
-        );
-        view.save_png(&frames.join(format!("{i:06}.png")))?;
-        let r = sensors.read(s);
+    for frame in simulator.take(n) {
+        let f = frame?;
+        let (i, s, r) = (f.index, f.truth, f.sensors);
+        f.image.save_png(&frames.join(format!("{i:06}.png")))?;
         writeln!(
             sen,
             "{:.3},{:.4},{:.4},{:.3},{:.4}",
@@ -203,6 +205,8 @@ fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
             s.yaw.to_degrees()
         )?;
         // ENU = C·NED, FLU = D·FRD with C, D proper rotations: R_enu_flu = C R_ned_frd D.
+        let pose =
+            Pose { position: s.position, altitude_agl: s.alt_agl, roll: s.roll, pitch: s.pitch, yaw: s.yaw };
         let r = pose.r_ned_body().into_inner();
         let c = nalgebra::Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0);
         let d = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, -1.0, -1.0));
@@ -233,11 +237,7 @@ fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     println!("route   {}  ({} waypoints, {km:.2} km)", a.route.display(), route.waypoints.len());
     println!(
         "flown   {} samples at {} Hz ({:.1} s); wrote {n} frames of {}×{} px",
-        samples.len(),
-        a.rate_hz,
-        samples.last().map_or(0.0, |s| s.t),
-        a.width,
-        a.height
+        total, a.rate_hz, duration, a.width, a.height
     );
     println!(
         "output  {}/frames/, {}, {}, {}, run.toml",
