@@ -170,3 +170,39 @@ fn the_in_process_simulator_is_deterministic_per_seed() {
     assert_eq!(a, b, "same seed, same frames and readings, bit for bit");
     assert_ne!(a, c);
 }
+
+#[cfg(all(feature = "vision", feature = "nn", feature = "rerun"))]
+#[test]
+fn evo_reads_the_tum_ground_truth_and_measures_the_same_path() {
+    let out = std::env::temp_dir().join(format!("pilotage-sim-evo-{}", std::process::id()));
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["sim", "--width", "64", "--height", "48", "--max-frames", "300", "--route"])
+        .arg(fixture("loop.toml"))
+        .arg("--map")
+        .arg(common::data().join("tiles/wv3"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // evo (PyPI, in the venv) parses the TUM file on its own.
+    let e = std::process::Command::new(common::venv_bin("evo_traj"))
+        .arg("tum")
+        .arg(out.join("groundtruth.tum"))
+        .env("HOME", &out)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&e.stdout);
+    assert!(e.status.success(), "{text}{}", String::from_utf8_lossy(&e.stderr));
+    let info = text.lines().find(|l| l.contains("path length")).expect("evo infos line");
+    let num = |key: &str| -> f64 {
+        let i = info.find(key).unwrap();
+        let head = info[..i].trim_end();
+        head.rsplit([' ', '\t', ',']).next().unwrap().trim_end_matches(['m', 's']).parse().unwrap()
+    };
+    let (poses, length) = (num("poses"), num("path length"));
+    // 300 samples at 10 Hz along the first, straight 600 m leg at 10 m/s: 29.9 s, 299.0 m.
+    assert_eq!(poses, 300.0, "{info}");
+    assert!((length - 299.0).abs() < 0.01, "{info}");
+    std::fs::remove_dir_all(&out).ok();
+}
