@@ -125,7 +125,16 @@ impl<const H: usize> Ekf<H> {
         clone_pose(&mut live);
         live.clone_t = f64::NAN; // a clone exists in the vector but not yet for an interval
         fuse::condition(&mut live.p, &cfg);
-        Ok(Self { cfg, live, base: live, history: History::new(), stats: [SourceStats::new(); SOURCES] })
+        // The history's unused slots need some record; it is never read.
+        let filler =
+            Record { input: Input::Heading(HeadingFix { t: init.t, heading: 0.0, var: 1.0 }), after: live };
+        Ok(Self {
+            cfg,
+            live,
+            base: live,
+            history: History::new(filler),
+            stats: [SourceStats::new(); SOURCES],
+        })
     }
 
     pub fn config(&self) -> &Config {

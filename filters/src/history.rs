@@ -13,14 +13,16 @@ pub(crate) struct Record {
 /// Records in time order (by fuse time), oldest first.
 #[derive(Debug, Clone)]
 pub(crate) struct History<const H: usize> {
-    buf: [Option<Record>; H],
+    /// Slots outside [head, head + len) hold stale records that are never read.
+    buf: [Record; H],
     head: usize,
     len: usize,
 }
 
 impl<const H: usize> History<H> {
-    pub fn new() -> Self {
-        Self { buf: [None; H], head: 0, len: 0 }
+    /// An empty history; `fill` initialises the slots (any record: they are not read).
+    pub fn new(fill: Record) -> Self {
+        Self { buf: [fill; H], head: 0, len: 0 }
     }
 
     pub fn len(&self) -> usize {
@@ -36,23 +38,25 @@ impl<const H: usize> History<H> {
     }
 
     pub fn get(&self, i: usize) -> &Record {
-        self.buf[self.slot(i)].as_ref().expect("index below len holds a record")
+        debug_assert!(i < self.len);
+        &self.buf[self.slot(i)]
     }
 
     pub fn get_mut(&mut self, i: usize) -> &mut Record {
+        debug_assert!(i < self.len);
         let s = self.slot(i);
-        self.buf[s].as_mut().expect("index below len holds a record")
+        &mut self.buf[s]
     }
 
-    /// Removes and returns the oldest record.
-    pub fn pop_front(&mut self) -> Option<Record> {
+    /// Removes the oldest record and returns a reference to it (valid until the next insert).
+    pub fn pop_front(&mut self) -> Option<&Record> {
         if self.len == 0 {
             return None;
         }
-        let r = self.buf[self.head].take();
+        let h = self.head;
         self.head = (self.head + 1) % H;
         self.len -= 1;
-        r
+        Some(&self.buf[h])
     }
 
     /// Inserts at position `i` (0 = oldest), shifting the newer ones. Needs `!is_full()`.
@@ -66,7 +70,7 @@ impl<const H: usize> History<H> {
             j -= 1;
         }
         let s = self.slot(i);
-        self.buf[s] = Some(rec);
+        self.buf[s] = rec;
         self.len += 1;
     }
 

@@ -13,5 +13,6 @@ pub(crate) fn linearize(s: &Snapshot, m: &HeadingFix) -> Linearized<1> {
         nu: SVector::<f64, 1>::new(wrap_pi(m.heading - s.x[YAW])),
         h,
         r: SMatrix::<f64, 1, 1>::new(m.var),
+        sel: Some([YAW]),
     }
 }

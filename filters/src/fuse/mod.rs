@@ -18,6 +18,9 @@ pub(crate) struct Linearized<const M: usize> {
     pub nu: SVector<f64, M>,
     pub h: SMatrix<f64, M, N>,
     pub r: SMatrix<f64, M, M>,
+    /// When H only selects states (one 1 per row), their indices: the update then reads P's
+    /// columns instead of multiplying by H (same values, a fraction of the flops).
+    pub sel: Option<[usize; M]>,
 }
 
 /// What the shared update did.
@@ -36,8 +39,14 @@ pub(crate) fn update<const M: usize>(
     cfg: &Config,
 ) -> Update {
     // eq. 8: S = H P Hᵀ + R (symmetrised).
-    let ph_t = s.p * lin.h.transpose();
-    let mut sm = lin.h * ph_t + lin.r;
+    let ph_t: SMatrix<f64, N, M> = match lin.sel {
+        Some(sel) => SMatrix::from_fn(|i, j| s.p[(i, sel[j])]),
+        None => s.p * lin.h.transpose(),
+    };
+    let mut sm = match lin.sel {
+        Some(sel) => SMatrix::<f64, M, M>::from_fn(|i, j| ph_t[(sel[i], j)]) + lin.r,
+        None => lin.h * ph_t + lin.r,
+    };
     sm = 0.5 * (sm + sm.transpose());
     let Some(chol) = sm.cholesky() else {
         return Update::NotPositiveDefinite;
@@ -61,7 +70,22 @@ pub(crate) fn update<const M: usize>(
     // eq. 13: Joseph form, P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ, expanded (not simplified) as
     // A − (A Hᵀ) Kᵀ + K R Kᵀ with A = P − K (H P): the same expression, a third of the flops.
     let a = s.p - k * ph_t.transpose();
-    let mut p = a - (a * lin.h.transpose()) * k.transpose() + k * lin.r * k.transpose();
+    let a_ht: SMatrix<f64, N, M> = match lin.sel {
+        Some(sel) => SMatrix::from_fn(|i, j| a[(i, sel[j])]),
+        None => a * lin.h.transpose(),
+    };
+    // One pass over the 9×9 entries, without 9×9 temporaries.
+    let rk = lin.r * k.transpose();
+    let mut p = a;
+    for j in 0..N {
+        for i in 0..N {
+            let mut v = p[(i, j)];
+            for m in 0..M {
+                v += k[(i, m)] * rk[(m, j)] - a_ht[(i, m)] * k[(j, m)];
+            }
+            p[(i, j)] = v;
+        }
+    }
     if !condition(&mut p, cfg) || !x.iter().all(|v| v.is_finite()) {
         return Update::NotPositiveDefinite;
     }
@@ -77,7 +101,13 @@ pub(crate) fn update<const M: usize>(
 /// check must accept semi-definite P; a negative eigenvalue larger than 10⁻⁹ of the variances
 /// fails it. Returns false when P fails.
 pub(crate) fn condition(p: &mut Covariance, cfg: &Config) -> bool {
-    *p = 0.5 * (*p + p.transpose());
+    for j in 0..N {
+        for i in j + 1..N {
+            let v = 0.5 * (p[(i, j)] + p[(j, i)]);
+            p[(i, j)] = v;
+            p[(j, i)] = v;
+        }
+    }
     for i in 0..N {
         let v = p[(i, i)];
         if !v.is_finite() {
@@ -100,18 +130,25 @@ pub(crate) fn condition(p: &mut Covariance, cfg: &Config) -> bool {
 /// Whether P + 10⁻⁹·diag(P) has a Cholesky factor: an in-place, allocation-free factorisation
 /// on a copy (about four times faster than nalgebra's generic one for 9×9).
 fn positive_definite_jittered(p: &Covariance) -> bool {
-    let mut l = [[0.0f64; N]; N];
+    // Column-major lower factor in a flat array; plain index loops the compiler unrolls.
+    let mut l = [0.0f64; N * N];
     for j in 0..N {
-        let d = p[(j, j)] * (1.0 + 1e-9) - l[j][..j].iter().map(|v| v * v).sum::<f64>();
+        let mut d = p[(j, j)] * (1.0 + 1e-9);
+        for k in 0..j {
+            d -= l[j * N + k] * l[j * N + k];
+        }
         if d.is_nan() || d <= 0.0 {
             return false;
         }
         let djj = crate::math::sqrt(d);
-        l[j][j] = djj;
         let inv = 1.0 / djj;
+        l[j * N + j] = djj;
         for i in j + 1..N {
-            let v = p[(i, j)] - l[i][..j].iter().zip(&l[j][..j]).map(|(a, b)| a * b).sum::<f64>();
-            l[i][j] = v * inv;
+            let mut v = p[(i, j)];
+            for k in 0..j {
+                v -= l[i * N + k] * l[j * N + k];
+            }
+            l[i * N + j] = v * inv;
         }
     }
     true

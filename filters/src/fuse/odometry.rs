@@ -44,5 +44,5 @@ pub(crate) fn linearize(snap: &Snapshot, m: &Odometry) -> Linearized<3> {
     h[(1, C_YAW)] = s * (-cc * dn - sc * de);
     h[(2, YAW)] = 1.0;
     h[(2, C_YAW)] = -1.0;
-    Linearized { nu, h, r: m.cov }
+    Linearized { nu, h, r: m.cov, sel: None }
 }
