@@ -236,3 +236,62 @@ pub fn refine_homography(
     let hm = calib3d::find_homography(&q1, &q2, &mut none, 0, 3.0)?;
     Ok(HomographyEstimate { h: to_matrix3(&hm)?, matches: n, inliers: q1.len() })
 }
+
+/// Visual odometry from ORB features and a refined homography, for a level nadir camera over flat
+/// ground: the body-frame displacement (x forward, y right) and heading change between two
+/// frames, as the filter's [`pilotage_filters::Odometry`] measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeatureOdometry {
+    pub camera: crate::camera::Camera,
+    pub orb: OrbConfig,
+    pub refine: RefineConfig,
+    /// Position noise of the refined homography at the frame centre, px (1σ per axis; default
+    /// 0.15). tests/vo_feature.rs measures 0.023 px mean, 0.047 px max on rendered same-date
+    /// frames; the margin is for real cameras (blur, noise, parallax, rolling shutter).
+    pub sigma_px: f64,
+}
+
+impl FeatureOdometry {
+    pub fn new(camera: crate::camera::Camera) -> Self {
+        Self { camera, orb: OrbConfig::default(), refine: RefineConfig::default(), sigma_px: 0.15 }
+    }
+
+    /// The odometry from frame 1 (taken at `t0`) to frame 2 (at `t1`), at `altitude_agl` metres
+    /// above the ground.
+    pub fn measure(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+    ) -> Result<pilotage_filters::Odometry, FeatureError> {
+        let k = self.camera.intrinsics;
+        let (w, h) = (k.width, k.height);
+        let orb = estimate_homography(f1, f2, w, h, &self.orb)?;
+        let est = refine_homography(f1, f2, w, h, &orb.h, &self.refine)?;
+        let Some(hinv) = est.h.try_inverse() else {
+            return Err(FeatureError::TooFewInliers {
+                inliers: est.inliers,
+                matches: est.matches,
+                needed: 8,
+            });
+        };
+        let map1 = |u: f64, v: f64| {
+            let p = hinv * nalgebra::Vector3::new(u, v, 1.0);
+            (p.x / p.z, p.y / p.z)
+        };
+        // Frame 2's centre seen in frame 1 gives the displacement; its "up" axis, the turn.
+        let (u1, v1) = map1(k.cx, k.cy);
+        let lever = 0.25 * h as f64;
+        let (ua, va) = map1(k.cx, k.cy - lever);
+        let gsd = altitude_agl / k.fx;
+        let dx = (k.cy - v1) * gsd;
+        let dy = (u1 - k.cx) * gsd;
+        let dtheta = (ua - u1).atan2(-(va - v1));
+        let var_xy = (self.sigma_px * gsd).powi(2);
+        let var_th = (self.sigma_px * std::f64::consts::SQRT_2 / lever).powi(2);
+        let cov = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(var_xy, var_xy, var_th));
+        Ok(pilotage_filters::Odometry { t0, t1, dx, dy, dtheta, cov })
+    }
+}
