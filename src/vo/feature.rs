@@ -22,6 +22,9 @@ pub enum FeatureError {
 #[serde(default)]
 pub struct OrbConfig {
     pub features: i32,
+    /// Use SIFT (float descriptors, L2) instead of ORB: slower, more robust to viewpoint and
+    /// scale changes (oblique photographs). Default false.
+    pub sift: bool,
     pub ratio: f32,
     /// RANSAC reprojection threshold, px.
     pub ransac_px: f64,
@@ -30,7 +33,7 @@ pub struct OrbConfig {
 
 impl Default for OrbConfig {
     fn default() -> Self {
-        Self { features: 2000, ratio: 0.8, ransac_px: 2.0, min_inliers: 15 }
+        Self { features: 2000, sift: false, ratio: 0.8, ransac_px: 2.0, min_inliers: 15 }
     }
 }
 
@@ -71,15 +74,23 @@ pub fn estimate_homography(
     cfg: &OrbConfig,
 ) -> Result<HomographyEstimate, FeatureError> {
     let (m1, m2) = (to_mat(f1, width, height)?, to_mat(f2, width, height)?);
-    let mut orb = features2d::ORB::create_def()?;
-    orb.set_max_features(cfg.features)?;
     let (mut k1, mut k2) = (Vector::<KeyPoint>::new(), Vector::<KeyPoint>::new());
     let (mut d1, mut d2) = (Mat::default(), Mat::default());
-    orb.detect_and_compute_def(&m1, &core::no_array(), &mut k1, &mut d1)?;
-    orb.detect_and_compute_def(&m2, &core::no_array(), &mut k2, &mut d2)?;
+    let norm = if cfg.sift {
+        let mut sift = features2d::SIFT::create(cfg.features, 3, 0.04, 10.0, 1.6)?;
+        sift.detect_and_compute_def(&m1, &core::no_array(), &mut k1, &mut d1)?;
+        sift.detect_and_compute_def(&m2, &core::no_array(), &mut k2, &mut d2)?;
+        core::NORM_L2
+    } else {
+        let mut orb = features2d::ORB::create_def()?;
+        orb.set_max_features(cfg.features)?;
+        orb.detect_and_compute_def(&m1, &core::no_array(), &mut k1, &mut d1)?;
+        orb.detect_and_compute_def(&m2, &core::no_array(), &mut k2, &mut d2)?;
+        core::NORM_HAMMING
+    };
     let mut knn = Vector::<Vector<DMatch>>::new();
     if !d1.empty() && !d2.empty() {
-        let matcher = features2d::BFMatcher::new(core::NORM_HAMMING, false)?;
+        let matcher = features2d::BFMatcher::new(norm, false)?;
         matcher.knn_train_match_def(&d1, &d2, &mut knn, 2)?;
     }
     let (mut p1, mut p2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
