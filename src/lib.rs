@@ -7,6 +7,8 @@
 pub use pilotage_filters as filters;
 
 pub mod camera;
+#[cfg(feature = "vision")]
+mod cv;
 pub mod eval;
 pub mod fix;
 pub mod geo;

@@ -58,13 +58,9 @@ impl NccMatch {
 }
 
 fn to_mat(data: &[u8], width: u32, height: u32) -> Result<Mat, FixError> {
-    if data.len() != (width * height) as usize {
-        return Err(FixError::BadFrame { width, height, len: data.len() });
-    }
-    let mut m =
-        Mat::new_rows_cols_with_default(height as i32, width as i32, core::CV_8UC1, Scalar::all(0.0))?;
-    m.data_bytes_mut()?.copy_from_slice(data);
-    Ok(m)
+    crate::cv::gray_mat(data, width, height)
+        .ok_or(FixError::BadFrame { width, height, len: data.len() })?
+        .map_err(Into::into)
 }
 
 /// Gradient magnitude (Sobel 3×3 after an optional Gaussian blur), 32-bit float.

@@ -2,6 +2,7 @@
 //! (EPSG:4326), one band of 8 or 16 bits. 16-bit data is stretched to 8 bits as
 //! scripts/stretch8.py does (1st–99th percentile of the non-zero values onto 1..255).
 
+use super::render::bilinear;
 use super::{GeoBounds, MapError, MapSource, RenderRequest, Window};
 use crate::geo::utm::{Hemisphere, Utm};
 use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
@@ -295,9 +296,7 @@ impl MapSource for GeoTiff {
                 let px = &mut data[(v * req.width + u) as usize];
                 match (self.at(ix, iy), self.at(ix + 1, iy), self.at(ix, iy + 1), self.at(ix + 1, iy + 1)) {
                     (Some(a), Some(b), Some(c), Some(d)) => {
-                        let top = a as f64 + (b as f64 - a as f64) * ax;
-                        let bot = c as f64 + (d as f64 - c as f64) * ax;
-                        *px = (top + (bot - top) * ay + 0.5) as u8;
+                        *px = bilinear(a as f64, b as f64, c as f64, d as f64, ax, ay);
                     }
                     _ => {
                         missing += 1;
@@ -306,15 +305,6 @@ impl MapSource for GeoTiff {
                 }
             }
         }
-        if missing > 0 && req.fill.is_none() {
-            return Err(MapError::OutsideMap {
-                centre: req.centre,
-                width: req.width,
-                height: req.height,
-                mpp: req.mpp,
-                missing,
-            });
-        }
-        Ok(Window { request: *req, width: req.width, height: req.height, data, filled: missing })
+        Window::finish(req, data, missing)
     }
 }

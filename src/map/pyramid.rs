@@ -2,6 +2,7 @@
 //! the renderer (bilinear sampling of rotated windows on the Web Mercator pixel grid).
 
 use super::cache::Tile;
+use super::render::bilinear;
 use super::{GeoBounds, MapError, RenderRequest, Window};
 use crate::geo::tiles::TILE_SIZE;
 use crate::geo::{TileId, WebMercator};
@@ -141,9 +142,7 @@ pub(crate) fn render_pyramid(p: &dyn TilePyramid, req: &RenderRequest) -> Result
                     let k = (ly * 256 + lx) as usize;
                     let g = &t.gray[k..k + 258];
                     let (p00, p10, p01, p11) = (g[0] as f64, g[1] as f64, g[256] as f64, g[257] as f64);
-                    let top = p00 + (p10 - p00) * ax;
-                    let bot = p01 + (p11 - p01) * ax;
-                    *px = (top + (bot - top) * ay + 0.5) as u8;
+                    *px = bilinear(p00, p10, p01, p11, ax, ay);
                     gx += dux;
                     gy += duy;
                     continue;
@@ -151,9 +150,7 @@ pub(crate) fn render_pyramid(p: &dyn TilePyramid, req: &RenderRequest) -> Result
             }
             match (sample(ix, iy), sample(ix + 1, iy), sample(ix, iy + 1), sample(ix + 1, iy + 1)) {
                 (Some(p00), Some(p10), Some(p01), Some(p11)) => {
-                    let top = p00 as f64 + (p10 as f64 - p00 as f64) * ax;
-                    let bot = p01 as f64 + (p11 as f64 - p01 as f64) * ax;
-                    *px = (top + (bot - top) * ay + 0.5) as u8;
+                    *px = bilinear(p00 as f64, p10 as f64, p01 as f64, p11 as f64, ax, ay);
                 }
                 _ => {
                     missing += 1;
@@ -164,14 +161,5 @@ pub(crate) fn render_pyramid(p: &dyn TilePyramid, req: &RenderRequest) -> Result
             gy += duy;
         }
     }
-    if missing > 0 && req.fill.is_none() {
-        return Err(MapError::OutsideMap {
-            centre: req.centre,
-            width: req.width,
-            height: req.height,
-            mpp: req.mpp,
-            missing,
-        });
-    }
-    Ok(Window { request: *req, width: req.width, height: req.height, data, filled: missing })
+    Window::finish(req, data, missing)
 }

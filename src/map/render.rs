@@ -68,6 +68,14 @@ impl RenderRequest {
     }
 }
 
+/// Bilinear interpolation of four neighbours at fractional offsets (ax, ay), rounded.
+#[inline]
+pub(crate) fn bilinear(p00: f64, p10: f64, p01: f64, p11: f64, ax: f64, ay: f64) -> u8 {
+    let top = p00 + (p10 - p00) * ax;
+    let bot = p01 + (p11 - p01) * ax;
+    (top + (bot - top) * ay + 0.5) as u8
+}
+
 /// A rendered 8-bit grey window, row-major, with the request that made it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Window {
@@ -80,6 +88,21 @@ pub struct Window {
 }
 
 impl Window {
+    /// The window a render produced, or `OutsideMap` when `missing` pixels had no data and the
+    /// request has no fill value.
+    pub(crate) fn finish(req: &RenderRequest, data: Vec<u8>, missing: usize) -> Result<Self, MapError> {
+        if missing > 0 && req.fill.is_none() {
+            return Err(MapError::OutsideMap {
+                centre: req.centre,
+                width: req.width,
+                height: req.height,
+                mpp: req.mpp,
+                missing,
+            });
+        }
+        Ok(Window { request: *req, width: req.width, height: req.height, data, filled: missing })
+    }
+
     pub fn get(&self, u: u32, v: u32) -> u8 {
         self.data[(v * self.width + u) as usize]
     }

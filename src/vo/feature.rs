@@ -46,13 +46,9 @@ pub struct HomographyEstimate {
 }
 
 fn to_mat(data: &[u8], width: u32, height: u32) -> Result<Mat, FeatureError> {
-    if data.len() != (width * height) as usize {
-        return Err(FeatureError::BadFrame { width, height, len: data.len() });
-    }
-    let mut m =
-        Mat::new_rows_cols_with_default(height as i32, width as i32, core::CV_8UC1, Scalar::all(0.0))?;
-    m.data_bytes_mut()?.copy_from_slice(data);
-    Ok(m)
+    crate::cv::gray_mat(data, width, height)
+        .ok_or(FeatureError::BadFrame { width, height, len: data.len() })?
+        .map_err(Into::into)
 }
 
 fn to_matrix3(m: &Mat) -> Result<Matrix3<f64>, FeatureError> {
