@@ -62,3 +62,40 @@ fn feature_odometry_matches_the_true_motion_frame_to_frame() {
     assert!(worst_d < 3.0 * 0.15 * gsd * std::f64::consts::SQRT_2, "{worst_d} m");
     assert!(worst_th < 3.0 * (vo.sigma_px * std::f64::consts::SQRT_2 / 60.0), "{worst_th} rad");
 }
+
+#[test]
+fn texture_less_pairs_are_a_typed_failure_not_a_wrong_answer() {
+    use pilotage::camera::Pose;
+    use pilotage::geo::{Geodetic, LocalFrame, Ned};
+    use pilotage::sim::render_view;
+    use pilotage::vo::feature::FeatureError;
+    let map = common::wv3();
+    let cam = Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians()).unwrap());
+    let vo = FeatureOdometry::new(cam);
+    // Over the south-east fields (UTM 13N E 488330, N 4442800), 1.2 m forward between frames.
+    let p = pilotage::geo::Utm {
+        zone: 13,
+        hemisphere: pilotage::geo::Hemisphere::North,
+        easting: 488_330.0,
+        northing: 4_442_800.0,
+    }
+    .to_latlon();
+    let q = LocalFrame::new(Geodetic::new(p.lat, p.lon, 0.0)).to_geodetic(Ned::new(1.2, 0.0, 0.0)).latlon();
+    let pose = |position| Pose { position, altitude_agl: 100.0, roll: 0.0, pitch: 0.0, yaw: 0.0 };
+    let a = render_view(&map, &cam, &pose(p), None).unwrap();
+    let b = render_view(&map, &cam, &pose(q), None).unwrap();
+    // The fields still hold enough texture at 0.35 m/px for a centimetre answer...
+    let o = vo.measure(&a.data, 0.0, &b.data, 0.1, 100.0).unwrap();
+    assert!((o.dx - 1.2).abs() < 0.03 && o.dy.abs() < 0.03, "{o:?}");
+    // ...but under heavy haze and sensor noise there is nothing to match: a typed failure.
+    for (haze, noise) in [(0.8, 4.0), (0.95, 3.0)] {
+        let ph = Photometric { haze, noise_std: noise, ..Default::default() };
+        let (mut a2, mut b2) = (a.data.clone(), b.data.clone());
+        ph.apply(&mut a2, 320, 240, 1);
+        ph.apply(&mut b2, 320, 240, 2);
+        match vo.measure(&a2, 0.0, &b2, 0.1, 100.0) {
+            Err(FeatureError::TooFewInliers { .. }) => {}
+            other => panic!("haze {haze}, noise {noise}: {other:?}"),
+        }
+    }
+}
