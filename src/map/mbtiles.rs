@@ -1,10 +1,10 @@
 //! MBTiles (SQLite, spec 1.3): tiles in a `tiles(zoom_level, tile_column, tile_row, tile_data)`
 //! table with TMS rows (row 0 at the south): `y_xyz = 2^z − 1 − tile_row`.
 
+use super::MapError;
 use super::cache::{SourceId, Tile, TileCache};
-use super::pyramid::{TilePyramid, TileRange, pyramid_bounds, pyramid_resolution, render_pyramid};
+use super::pyramid::{TilePyramid, TileRange};
 use super::xyz::{DEFAULT_CACHE_BYTES, decode_tile_bytes};
-use super::{GeoBounds, MapError, MapSource, RenderRequest, Window};
 use crate::geo::TileId;
 use crate::geo::tiles::flip_row;
 use rusqlite::{Connection, OpenFlags, OptionalExtension};
@@ -102,7 +102,7 @@ impl MbTiles {
             .unwrap_or_default()
     }
 
-    fn load(&self, id: TileId) -> Result<Tile, MapError> {
+    fn load_tile(&self, id: TileId) -> Result<Tile, MapError> {
         let blob: Option<Vec<u8>> = {
             let conn = self.conn.lock().unwrap_or_else(|p| p.into_inner());
             conn.query_row(
@@ -125,30 +125,16 @@ impl MbTiles {
 }
 
 impl TilePyramid for MbTiles {
+    fn pyramid_name(&self) -> String {
+        self.path.display().to_string()
+    }
     fn levels(&self) -> &BTreeMap<u8, TileRange> {
         &self.levels
     }
-
-    fn tile(&self, id: TileId) -> Result<Option<Arc<Tile>>, MapError> {
-        match self.levels.get(&id.z) {
-            Some(r) if r.contains(id.x, id.y) => {}
-            _ => return Ok(None),
-        }
-        self.cache.get_or_load(self.source, id, || self.load(id)).map(Some)
+    fn tile_cache(&self) -> (&TileCache, SourceId) {
+        (&self.cache, self.source)
     }
-}
-
-impl MapSource for MbTiles {
-    fn name(&self) -> String {
-        self.path.display().to_string()
-    }
-    fn bounds(&self) -> GeoBounds {
-        pyramid_bounds(self)
-    }
-    fn native_resolution(&self) -> f64 {
-        pyramid_resolution(self)
-    }
-    fn render(&self, req: &RenderRequest) -> Result<Window, MapError> {
-        render_pyramid(self, req)
+    fn load(&self, id: TileId) -> Result<Tile, MapError> {
+        self.load_tile(id)
     }
 }

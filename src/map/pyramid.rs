@@ -1,9 +1,9 @@
 //! What every tile pyramid shares: the zoom levels it holds, tile access through the cache, and
 //! the renderer (bilinear sampling of rotated windows on the Web Mercator pixel grid).
 
-use super::cache::Tile;
+use super::cache::{SourceId, Tile, TileCache};
 use super::render::bilinear;
-use super::{GeoBounds, MapError, RenderRequest, Window};
+use super::{GeoBounds, MapError, MapSource, RenderRequest, Window};
 use crate::geo::tiles::TILE_SIZE;
 use crate::geo::{TileId, WebMercator};
 use std::collections::BTreeMap;
@@ -24,12 +24,27 @@ impl TileRange {
     }
 }
 
-/// A pyramid of 256×256 XYZ tiles (rows from the north), whatever its storage.
+/// A pyramid of 256×256 XYZ tiles (rows from the north), whatever its storage. Every pyramid
+/// is a [`MapSource`] through the blanket implementation below.
 pub trait TilePyramid: Send + Sync {
+    /// A short name for messages (the folder or file); `MapSource::name` of the pyramid.
+    fn pyramid_name(&self) -> String;
     /// Zoom levels and the tile range present at each (at least one level).
     fn levels(&self) -> &BTreeMap<u8, TileRange>;
+    /// The cache the pyramid's tiles go through, and this pyramid's key in it.
+    fn tile_cache(&self) -> (&TileCache, SourceId);
+    /// Reads and decodes one tile from storage, bypassing the cache.
+    fn load(&self, id: TileId) -> Result<Tile, MapError>;
+
     /// One tile through the cache; `Ok(None)` outside the pyramid's ranges.
-    fn tile(&self, id: TileId) -> Result<Option<Arc<Tile>>, MapError>;
+    fn tile(&self, id: TileId) -> Result<Option<Arc<Tile>>, MapError> {
+        match self.levels().get(&id.z) {
+            Some(r) if r.contains(id.x, id.y) => {}
+            _ => return Ok(None),
+        }
+        let (cache, source) = self.tile_cache();
+        cache.get_or_load(source, id, || self.load(id)).map(Some)
+    }
 
     fn max_zoom(&self) -> u8 {
         *self.levels().keys().next_back().expect("a pyramid has a level")
@@ -162,4 +177,19 @@ pub(crate) fn render_pyramid(p: &dyn TilePyramid, req: &RenderRequest) -> Result
         }
     }
     Window::finish(req, data, missing)
+}
+
+impl<T: TilePyramid> MapSource for T {
+    fn name(&self) -> String {
+        self.pyramid_name()
+    }
+    fn bounds(&self) -> GeoBounds {
+        pyramid_bounds(self)
+    }
+    fn native_resolution(&self) -> f64 {
+        pyramid_resolution(self)
+    }
+    fn render(&self, req: &RenderRequest) -> Result<Window, MapError> {
+        render_pyramid(self, req)
+    }
 }

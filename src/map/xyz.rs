@@ -1,8 +1,8 @@
 //! A folder of XYZ tiles, `{root}/{z}/{x}/{y}.png` (or `.jpg`), as gdal2tiles `--xyz` writes.
 
+use super::MapError;
 use super::cache::{SourceId, Tile, TileCache};
-use super::pyramid::{TilePyramid, TileRange, pyramid_bounds, pyramid_resolution, render_pyramid};
-use super::{GeoBounds, MapError, MapSource, RenderRequest, Window};
+use super::pyramid::{TilePyramid, TileRange};
 use crate::geo::TileId;
 use crate::geo::tiles::TILE_SIZE;
 use std::collections::BTreeMap;
@@ -91,18 +91,17 @@ impl XyzTiles {
 }
 
 impl TilePyramid for XyzTiles {
+    fn pyramid_name(&self) -> String {
+        self.root.display().to_string()
+    }
     fn levels(&self) -> &BTreeMap<u8, TileRange> {
         &self.levels
     }
-
-    /// Loads (through the cache) one tile. `Ok(None)` when the tile lies outside the pyramid.
-    fn tile(&self, id: TileId) -> Result<Option<Arc<Tile>>, MapError> {
-        match self.levels.get(&id.z) {
-            Some(r) if r.contains(id.x, id.y) => {}
-            _ => return Ok(None),
-        }
-        let path = self.tile_path(id);
-        self.cache.get_or_load(self.source, id, || decode_tile(id, &path)).map(Some)
+    fn tile_cache(&self) -> (&TileCache, SourceId) {
+        (&self.cache, self.source)
+    }
+    fn load(&self, id: TileId) -> Result<Tile, MapError> {
+        decode_tile(id, &self.tile_path(id))
     }
 }
 
@@ -144,24 +143,6 @@ pub fn decode_tile_bytes(id: TileId, bytes: &[u8], origin: &Path) -> Result<Tile
         (img.to_luma8().into_raw(), vec![1u8; n])
     };
     Ok(Tile::new(gray, valid))
-}
-
-impl MapSource for XyzTiles {
-    fn name(&self) -> String {
-        self.root.display().to_string()
-    }
-
-    fn bounds(&self) -> GeoBounds {
-        pyramid_bounds(self)
-    }
-
-    fn native_resolution(&self) -> f64 {
-        pyramid_resolution(self)
-    }
-
-    fn render(&self, req: &RenderRequest) -> Result<Window, MapError> {
-        render_pyramid(self, req)
-    }
 }
 
 impl std::fmt::Debug for XyzTiles {
