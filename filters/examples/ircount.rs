@@ -35,4 +35,7 @@ fn main() {
             }
         }
     }
+    let tiny = f.covariance().iter().filter(|v| **v != 0.0 && v.abs() < f64::MIN_POSITIVE).count();
+    let small = f.covariance().iter().filter(|v| **v != 0.0 && v.abs() < 1e-200).count();
+    eprintln!("{tiny} subnormal and {small} below 1e-200 covariance entries after the run");
 }

@@ -262,3 +262,20 @@ mod abuse {
         }
     }
 }
+
+#[test]
+fn a_fixes_only_flight_leaves_no_subnormal_covariance() {
+    // Without odometry the clone's cross-covariances decay by a constant factor per fix; without
+    // the flush of eq. 14, 8 entries are subnormal after these 50 000 fixes and every update
+    // runs ~2.4× slower (fuse_position 1.2 µs → 0.5 µs with the flush, docs/benchmarks.md).
+    let mut f: Ekf =
+        Ekf::new(Config::default(), InitialState { v_n: 5.0, ..InitialState::default() }).unwrap();
+    for k in 1..=50_000 {
+        let t = k as f64 * 0.1;
+        let out =
+            f.fuse_position(&PositionFix { t, north: 5.0 * t, east: 0.0, cov: Matrix2::identity() * 25.0 });
+        assert!(matches!(out, FuseOutcome::Accepted { .. }), "fix {k}: {out:?}");
+    }
+    let subnormal = f.covariance().iter().filter(|v| v.is_subnormal()).count();
+    assert_eq!(subnormal, 0);
+}

@@ -103,7 +103,13 @@ pub(crate) fn update<const M: usize>(
 pub(crate) fn condition(p: &mut Covariance, cfg: &Config) -> bool {
     for j in 0..N {
         for i in j + 1..N {
-            let v = 0.5 * (p[(i, j)] + p[(j, i)]);
+            let mut v = 0.5 * (p[(i, j)] + p[(j, i)]);
+            // Flush to zero what decays towards subnormal numbers (cross-covariances of states
+            // no measurement touches, e.g. the clone while VO is out): subnormal arithmetic is
+            // ~100× slower on x86, and the change is below 1e-290.
+            if v.abs() < 1e-290 {
+                v = 0.0;
+            }
             p[(i, j)] = v;
             p[(j, i)] = v;
         }
