@@ -13,6 +13,8 @@ pub mod eval;
 pub mod fix;
 pub mod geo;
 pub mod map;
+#[cfg(feature = "vision")]
+pub mod nav;
 pub mod sim;
 pub mod vo;
 
