@@ -26,8 +26,8 @@ enum Cmd {
     Locate(LocateArgs),
     /// Fly a route with VO + fixes + EKF and report the error (issue 8: not yet implemented).
     Fly,
-    /// Fly a route over a map: camera frames, groundtruth.csv and groundtruth.tum (for evo).
-    /// Sensor noise and photometric effects are still to come (issue 3).
+    /// Fly a route over a map: camera frames (through the camera model, with optional
+    /// photometric effects), groundtruth.csv, groundtruth.tum (for evo), sensors.csv, run.toml.
     Sim(SimArgs),
     /// Train the Siamese VO or the descriptor / regression networks (issues 5–7: not yet implemented).
     Train,
@@ -35,7 +35,8 @@ enum Cmd {
     Index,
     /// Evaluate a flight against ground truth: ATE/RPE, NEES (issue 8: not yet implemented).
     Eval,
-    /// Micro-benchmarks of the hot paths (issues 3–4 add criterion benches: not yet implemented).
+    /// Per-stage timing of a flight (issue 8: not yet implemented; the criterion benchmarks are
+    /// `cargo bench`, see docs/benchmarks.md).
     Bench,
     /// Print the effective configuration (issue 8: not yet implemented).
     Config,
@@ -421,7 +422,7 @@ fn main() -> ExitCode {
         Cmd::Train => not_yet("train", 5),
         Cmd::Index => not_yet("index", 6),
         Cmd::Eval => not_yet("eval", 8),
-        Cmd::Bench => not_yet("bench", 3),
+        Cmd::Bench => not_yet("bench", 8),
         Cmd::Config => not_yet("config", 8),
     }
 }
