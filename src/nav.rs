@@ -55,7 +55,10 @@ pub struct Step {
     pub error: f64,
     pub position_std: f64,
     pub heading_error: f64,
+    /// The odometry's fuse outcome; `None` on the first frame and when VO failed.
     pub odometry: Option<FuseOutcome>,
+    /// Feature VO found no usable homography between this frame and the previous one.
+    pub vo_failed: bool,
     pub fix: Option<FuseOutcome>,
 }
 
@@ -114,12 +117,12 @@ impl<'a> Navigator<'a> {
     pub fn step(&mut self, frame: Frame) -> Step {
         let alt = frame.sensors.baro_alt;
         let mut odometry = None;
+        let mut vo_failed = false;
         if let Some(prev) = &self.last {
-            let o = self.vo.measure(&prev.image.data, prev.truth.t, &frame.image.data, frame.truth.t, alt);
-            odometry = Some(match o {
-                Ok(m) => self.ekf.fuse_odometry(&m),
-                Err(_) => FuseOutcome::NotFinite,
-            });
+            match self.vo.measure(&prev.image.data, prev.truth.t, &frame.image.data, frame.truth.t, alt) {
+                Ok(m) => odometry = Some(self.ekf.fuse_odometry(&m)),
+                Err(_) => vo_failed = true,
+            }
         }
         self.ekf.predict(frame.truth.t);
         let t = frame.truth.t;
@@ -157,6 +160,7 @@ impl<'a> Navigator<'a> {
             position_std: self.ekf.position_std(),
             heading_error: crate::geo::wrap_pi(self.ekf.state().yaw - frame.truth.yaw),
             odometry,
+            vo_failed,
             fix,
         };
         self.last = Some(frame);

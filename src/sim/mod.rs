@@ -47,7 +47,7 @@ impl<'a> Simulator<'a> {
         photometric: Photometric,
         seed: u64,
     ) -> Result<Self, RouteError> {
-        photometric.validate().map_err(|(field, value)| RouteError::Pattern {
+        photometric.validate().map_err(|(field, value)| RouteError::Setting {
             field,
             value,
             reason: "out of range",

@@ -18,6 +18,8 @@ pub enum RouteError {
     OutsideMap { path: PathBuf, index: usize, at: LatLon, map: String },
     #[error("route pattern: {field} = {value} is invalid: {reason}")]
     Pattern { field: &'static str, value: f64, reason: &'static str },
+    #[error("simulator setting {field} = {value} is invalid: {reason}")]
+    Setting { field: &'static str, value: f64, reason: &'static str },
 }
 
 /// A waypoint: where, how high above the ground, how fast towards the next.

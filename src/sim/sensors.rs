@@ -68,7 +68,7 @@ impl Sensors {
         ];
         for (field, value) in vals {
             if !(value.is_finite() && value >= 0.0) {
-                return Err(super::RouteError::Pattern { field, value, reason: "must be finite and ≥ 0" });
+                return Err(super::RouteError::Setting { field, value, reason: "must be finite and ≥ 0" });
             }
         }
         for (field, value) in [
@@ -77,7 +77,7 @@ impl Sensors {
             ("compass_bias_deg", cfg.compass_bias_deg),
         ] {
             if !value.is_finite() {
-                return Err(super::RouteError::Pattern { field, value, reason: "must be finite" });
+                return Err(super::RouteError::Setting { field, value, reason: "must be finite" });
             }
         }
         Ok(Self { cfg, rng: ChaCha8Rng::seed_from_u64(seed) })

@@ -57,7 +57,7 @@ pub struct Sample {
 }
 
 fn check(field: &'static str, value: f64, ok: bool) -> Result<(), RouteError> {
-    if ok { Ok(()) } else { Err(RouteError::Pattern { field, value, reason: "out of range" }) }
+    if ok { Ok(()) } else { Err(RouteError::Setting { field, value, reason: "out of range" }) }
 }
 
 /// Flies a route. The local frame of the samples has its origin at the first waypoint.
