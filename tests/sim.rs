@@ -38,6 +38,7 @@ fn generated_patterns_stay_inside_the_map() {
         r.check_inside(Path::new("<generated>"), &b, "wv3").unwrap();
         assert!(r.waypoints.len() >= 5);
     }
+    // 150 m inside a ~1 km square leaves ~700 m lines; 80 m apart that is 9 lines, ~6.9 km.
     assert!(routes[0].length() > 5000.0);
     assert!(Route::lawnmower(&b, 900.0, 80.0, 120.0, 12.0).is_err(), "a margin larger than the map");
 }
