@@ -33,13 +33,119 @@ enum Cmd {
     Train,
     /// Build a descriptor index of map tiles for retrieval fixes (issue 6: not yet implemented).
     Index,
-    /// Evaluate a flight against ground truth: ATE/RPE, NEES (issue 8: not yet implemented).
-    Eval,
+    /// Trajectory metrics that match evo: `eval ape` (ATE) and `eval rpe` on TUM or KITTI files.
+    #[command(subcommand)]
+    Eval(EvalCmd),
     /// Per-stage timing of a flight (issue 8: not yet implemented; the criterion benchmarks are
     /// `cargo bench`, see docs/benchmarks.md).
     Bench,
     /// Print the effective configuration (issue 8: not yet implemented).
     Config,
+}
+
+#[derive(Subcommand)]
+enum EvalCmd {
+    /// Absolute pose error (ATE), as `evo_ape`.
+    Ape(TrajArgs),
+    /// Relative pose error between poses --delta frames apart, as `evo_rpe`.
+    Rpe(TrajArgs),
+}
+
+#[derive(clap::Args)]
+struct TrajArgs {
+    /// File format of both trajectories.
+    #[arg(value_enum)]
+    format: TrajFormat,
+    /// Reference (ground truth) trajectory.
+    reference: PathBuf,
+    /// Estimated trajectory.
+    estimate: PathBuf,
+    /// SE(3) Umeyama alignment of the estimate onto the reference (evo's -a).
+    #[arg(short = 'a', long)]
+    align: bool,
+    /// With --align, also correct the scale: Sim(3) (evo's -s).
+    #[arg(short = 's', long)]
+    correct_scale: bool,
+    /// Pose relation: the translation (m) or the rotation angle (degrees).
+    #[arg(short = 'r', long, value_enum, default_value_t = Relation::TransPart)]
+    pose_relation: Relation,
+    /// RPE: the pair distance in frames.
+    #[arg(short = 'd', long, default_value_t = 1)]
+    delta: usize,
+    /// Largest timestamp difference when associating TUM files, s (evo's default).
+    #[arg(long, default_value_t = 0.01)]
+    t_max_diff: f64,
+    /// Print the statistics as one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum TrajFormat {
+    Tum,
+    Kitti,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Relation {
+    TransPart,
+    AngleDeg,
+}
+
+fn eval_traj(cmd: EvalCmd) -> Result<(), Box<dyn std::error::Error>> {
+    use pilotage::eval::traj::{self, Align, PoseRelation, Trajectory};
+    let (is_rpe, a) = match cmd {
+        EvalCmd::Ape(a) => (false, a),
+        EvalCmd::Rpe(a) => (true, a),
+    };
+    let read = |p: &PathBuf| match a.format {
+        TrajFormat::Tum => Trajectory::read_tum(p),
+        TrajFormat::Kitti => Trajectory::read_kitti(p),
+    };
+    let (r, e) = (read(&a.reference)?, read(&a.estimate)?);
+    let (r, e) = match a.format {
+        TrajFormat::Tum => traj::associate(&r, &e, a.t_max_diff)?,
+        TrajFormat::Kitti => (r, e),
+    };
+    let align = match (a.align, a.correct_scale) {
+        (false, false) => Align::None,
+        (true, false) => Align::Se3,
+        (_, true) => Align::Sim3,
+    };
+    let rel = match a.pose_relation {
+        Relation::TransPart => PoseRelation::Translation,
+        Relation::AngleDeg => PoseRelation::AngleDeg,
+    };
+    let res = if is_rpe { traj::rpe(&r, &e, rel, a.delta, align)? } else { traj::ape(&r, &e, rel, align)? };
+    let s = res.stats;
+    if a.json {
+        println!("{}", serde_json::to_string(&s)?);
+    } else {
+        let unit = if matches!(rel, PoseRelation::Translation) { "m" } else { "deg" };
+        println!(
+            "{} w.r.t. {} ({unit}), {} values{}",
+            if is_rpe { format!("RPE (delta {} frames)", a.delta) } else { "APE".into() },
+            if matches!(rel, PoseRelation::Translation) { "translation part" } else { "rotation angle" },
+            res.errors.len(),
+            match align {
+                Align::None => "",
+                Align::Se3 => ", SE(3) Umeyama alignment",
+                Align::Sim3 => ", Sim(3) Umeyama alignment",
+            }
+        );
+        for (k, v) in [
+            ("max", s.max),
+            ("mean", s.mean),
+            ("median", s.median),
+            ("min", s.min),
+            ("rmse", s.rmse),
+            ("sse", s.sse),
+            ("std", s.std),
+        ] {
+            println!("  {k:>6}  {v:.6}");
+        }
+    }
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -421,7 +527,13 @@ fn main() -> ExitCode {
         },
         Cmd::Train => not_yet("train", 5),
         Cmd::Index => not_yet("index", 6),
-        Cmd::Eval => not_yet("eval", 8),
+        Cmd::Eval(c) => match eval_traj(c) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("pilotage eval: {e}");
+                ExitCode::FAILURE
+            }
+        },
         Cmd::Bench => not_yet("bench", 8),
         Cmd::Config => not_yet("config", 8),
     }

@@ -2,6 +2,7 @@
 
 #[cfg(feature = "vision")]
 pub mod cross_date;
+pub mod traj;
 
 /// Summary statistics of a sample of errors.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
