@@ -15,6 +15,8 @@ pub mod geo;
 pub mod map;
 #[cfg(feature = "vision")]
 pub mod nav;
+#[cfg(feature = "vision")]
+pub mod plot;
 pub mod sim;
 pub mod vo;
 

@@ -55,3 +55,168 @@ pub fn record_match(
     rec.flush_blocking().map_err(|e| err(&e))?;
     Ok(())
 }
+
+/// A rerun recording of a flight, written step by step (`run.rrd` of `pilotage fly`).
+///
+/// Timeline `flight_time` (s). Entities: `camera/frame` (JPEG, every `frame_every` s),
+/// `world/{truth,fused,vo_only}` (2D, east/north metres, points per step and the whole path at
+/// the end), `world/fused/ellipse` (2σ), `map/{truth,fused}` (GeoPoints and GeoLineStrings for
+/// rerun's map view), `metrics/...` (error, σ, NIS as time series), `log/fixes` (text).
+#[cfg(feature = "vision")]
+pub struct FlightRecorder {
+    rec: rerun::RecordingStream,
+    path: String,
+    frame_every: f64,
+    next_frame_t: f64,
+}
+
+#[cfg(feature = "vision")]
+impl FlightRecorder {
+    pub fn create(path: &Path, frame_every: f64) -> Result<Self, VizError> {
+        let p = path.display().to_string();
+        let rec = rerun::RecordingStreamBuilder::new("pilotage_fly")
+            .save(path)
+            .map_err(|e| VizError::Recording { path: p.clone(), reason: e.to_string() })?;
+        Ok(Self { rec, path: p, frame_every, next_frame_t: f64::NEG_INFINITY })
+    }
+
+    fn err(&self, e: impl std::fmt::Display) -> VizError {
+        VizError::Recording { path: self.path.clone(), reason: e.to_string() }
+    }
+
+    /// Logs one navigator step and its camera frame.
+    pub fn step(&mut self, frame: &crate::sim::Frame, s: &crate::nav::Step) -> Result<(), VizError> {
+        let r = &self.rec;
+        r.set_duration_secs("flight_time", s.t);
+        if s.t + 1e-9 >= self.next_frame_t {
+            self.next_frame_t = s.t + self.frame_every;
+            let img =
+                image::GrayImage::from_raw(frame.image.width, frame.image.height, frame.image.data.clone())
+                    .ok_or_else(|| self.err("frame buffer size"))?;
+            let mut jpeg = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80)
+                .encode_image(&img)
+                .map_err(|e| self.err(e))?;
+            r.log(
+                "camera/frame",
+                &rerun::EncodedImage::from_file_contents(jpeg).with_media_type(rerun::MediaType::JPEG),
+            )
+            .map_err(|e| self.err(e))?;
+            let ell = crate::plot::ellipse_en(s, 2.0);
+            r.log(
+                "world/fused/ellipse",
+                &rerun::LineStrips2D::new([ell
+                    .iter()
+                    .map(|&(e, n)| [e as f32, n as f32])
+                    .collect::<Vec<_>>()])
+                .with_colors([rerun::Color::from_rgb(20, 80, 220)]),
+            )
+            .map_err(|e| self.err(e))?;
+            for (name, ll, rgb) in [("truth", s.truth, [0, 0, 0]), ("fused", s.estimate, [20, 80, 220])] {
+                r.log(
+                    format!("map/{name}/now"),
+                    &rerun::GeoPoints::from_lat_lon([[ll.lat.to_degrees(), ll.lon.to_degrees()]])
+                        .with_radii([rerun::Radius::new_ui_points(5.0)])
+                        .with_colors([rerun::Color::from_rgb(rgb[0], rgb[1], rgb[2])]),
+                )
+                .map_err(|e| self.err(e))?;
+            }
+        }
+        for (name, (n, e), rgb) in [
+            ("truth", s.truth_ne, [0u8, 0, 0]),
+            ("fused", s.estimate_ne, [20, 80, 220]),
+            ("vo_only", s.vo_only_ne, [230, 120, 0]),
+        ] {
+            r.log(
+                format!("world/{name}/now"),
+                &rerun::Points2D::new([[e as f32, n as f32]])
+                    .with_radii([rerun::Radius::new_ui_points(4.0)])
+                    .with_colors([rerun::Color::from_rgb(rgb[0], rgb[1], rgb[2])]),
+            )
+            .map_err(|e| self.err(e))?;
+        }
+        let scalars = [
+            ("metrics/error/fused", s.error),
+            ("metrics/error/vo_only", s.vo_only_error),
+            ("metrics/sigma/fused", s.position_std),
+            ("metrics/heading_error_deg", s.heading_error.to_degrees()),
+        ];
+        for (path, v) in scalars {
+            r.log(path, &rerun::Scalars::new([v])).map_err(|e| self.err(e))?;
+        }
+        if let Some(e) = s.fix_only_error {
+            r.log("metrics/error/fixes_only", &rerun::Scalars::new([e])).map_err(|e| self.err(e))?;
+        }
+        if let Some(crate::filters::FuseOutcome::Accepted { nis, .. }) = s.odometry {
+            r.log("metrics/nis/odometry", &rerun::Scalars::new([nis])).map_err(|e| self.err(e))?;
+        }
+        if let Some(f) = &s.fix {
+            if let Some(crate::filters::FuseOutcome::Accepted { nis, .. }) = f.outcome {
+                r.log("metrics/nis/fix", &rerun::Scalars::new([nis])).map_err(|e| self.err(e))?;
+            }
+            let what = match (&f.outcome, &f.skipped) {
+                (Some(o), _) => format!("{o:?}"),
+                (None, Some(k)) => format!("{k:?}"),
+                (None, None) => String::new(),
+            };
+            let level = if f.outcome.is_some_and(|o| o.changed_state()) { "INFO" } else { "WARN" };
+            r.log(
+                "log/fixes",
+                &rerun::TextLog::new(format!(
+                    "fix at {:.1} s: {what}; score {:.3}, peak ratio {:.2}, error {:.2} m, window {} px",
+                    f.t, f.score, f.peak_ratio, f.error, f.search_px
+                ))
+                .with_level(level),
+            )
+            .map_err(|e| self.err(e))?;
+        }
+        if s.vo_failed {
+            r.log("log/vo", &rerun::TextLog::new(format!("VO failed at {:.1} s", s.t)).with_level("WARN"))
+                .map_err(|e| self.err(e))?;
+        }
+        Ok(())
+    }
+
+    /// Logs the whole paths (static) and closes the file.
+    pub fn finish(self, log: &crate::nav::flight::FlightLog) -> Result<(), VizError> {
+        let r = &self.rec;
+        let s = &log.steps;
+        for (name, f, rgb) in [
+            (
+                "truth",
+                (|s: &crate::nav::Step| s.truth_ne) as fn(&crate::nav::Step) -> (f64, f64),
+                [0u8, 0, 0],
+            ),
+            ("fused", |s| s.estimate_ne, [20, 80, 220]),
+            ("vo_only", |s| s.vo_only_ne, [230, 120, 0]),
+        ] {
+            let strip: Vec<[f32; 2]> = s.iter().map(f).map(|(n, e)| [e as f32, n as f32]).collect();
+            r.log_static(
+                format!("world/{name}/path"),
+                &rerun::LineStrips2D::new([strip])
+                    .with_colors([rerun::Color::from_rgb(rgb[0], rgb[1], rgb[2])]),
+            )
+            .map_err(|e| self.err(e))?;
+        }
+        for (name, f, rgb) in [
+            (
+                "truth",
+                (|s: &crate::nav::Step| s.truth) as fn(&crate::nav::Step) -> crate::geo::LatLon,
+                [0u8, 0, 0],
+            ),
+            ("fused", |s| s.estimate, [20, 80, 220]),
+        ] {
+            let line: Vec<[f64; 2]> =
+                s.iter().map(f).map(|p| [p.lat.to_degrees(), p.lon.to_degrees()]).collect();
+            r.log_static(
+                format!("map/{name}/path"),
+                &rerun::GeoLineStrings::from_lat_lon([line])
+                    .with_radii([rerun::Radius::new_ui_points(2.0)])
+                    .with_colors([rerun::Color::from_rgb(rgb[0], rgb[1], rgb[2])]),
+            )
+            .map_err(|e| self.err(e))?;
+        }
+        r.flush_blocking().map_err(|e| self.err(e))?;
+        Ok(())
+    }
+}

@@ -4,7 +4,7 @@
 
 mod common;
 
-use pilotage::eval::traj::{self, Align, EvoStats, PoseRelation, Trajectory};
+use pilotage::eval::traj::{self, Align, Delta, EvoStats, PoseRelation, Trajectory};
 use std::path::PathBuf;
 
 fn evo_dir() -> PathBuf {
@@ -52,10 +52,17 @@ fn kitti_00_ape_and_rpe_match_evo() {
     let ours = traj::ape(&g, &e, PoseRelation::Translation, Align::None).unwrap();
     assert_same("APE", &ours.stats, &evo(&["evo_ape", "kitti", gs, es]));
 
-    let ours = traj::rpe(&g, &e, PoseRelation::Translation, 1, Align::None).unwrap();
+    let ours = traj::rpe(&g, &e, PoseRelation::Translation, Delta::Frames(1), false, Align::None).unwrap();
     assert_same("RPE", &ours.stats, &evo(&["evo_rpe", "kitti", gs, es]));
-    let ours = traj::rpe(&g, &e, PoseRelation::Translation, 10, Align::None).unwrap();
+    let ours = traj::rpe(&g, &e, PoseRelation::Translation, Delta::Frames(10), false, Align::None).unwrap();
     assert_same("RPE d10", &ours.stats, &evo(&["evo_rpe", "kitti", gs, es, "--delta", "10"]));
+    // KITTI-style drift: pairs 100 m apart along the path, chosen on either trajectory.
+    let ours =
+        traj::rpe(&g, &e, PoseRelation::Translation, Delta::Meters(100.0), false, Align::None).unwrap();
+    assert_same("RPE 100 m", &ours.stats, &evo(&["evo_rpe", "kitti", gs, es, "-d", "100", "-u", "m"]));
+    let ours = traj::rpe(&g, &e, PoseRelation::Translation, Delta::Meters(100.0), true, Align::None).unwrap();
+    let theirs = evo(&["evo_rpe", "kitti", gs, es, "-d", "100", "-u", "m", "--pairs_from_reference"]);
+    assert_same("RPE 100 m from reference", &ours.stats, &theirs);
 }
 
 #[test]
@@ -71,9 +78,9 @@ fn tum_freiburg1_with_association_matches_evo() {
     assert_same("TUM APE -a", &ours.stats, &evo(&["evo_ape", "tum", gs, es, "-a"]));
     let ours = traj::ape(&ga, &ea, PoseRelation::AngleDeg, Align::Se3).unwrap();
     assert_same("TUM APE angle", &ours.stats, &evo(&["evo_ape", "tum", gs, es, "-a", "-r", "angle_deg"]));
-    let ours = traj::rpe(&ga, &ea, PoseRelation::Translation, 1, Align::None).unwrap();
+    let ours = traj::rpe(&ga, &ea, PoseRelation::Translation, Delta::Frames(1), false, Align::None).unwrap();
     assert_same("TUM RPE", &ours.stats, &evo(&["evo_rpe", "tum", gs, es]));
-    let ours = traj::rpe(&ga, &ea, PoseRelation::AngleDeg, 1, Align::None).unwrap();
+    let ours = traj::rpe(&ga, &ea, PoseRelation::AngleDeg, Delta::Frames(1), false, Align::None).unwrap();
     assert_same("TUM RPE angle", &ours.stats, &evo(&["evo_rpe", "tum", gs, es, "-r", "angle_deg"]));
 }
 

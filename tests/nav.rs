@@ -51,15 +51,17 @@ fn a_cross_date_flight_stays_within_a_few_metres() {
             s.error,
             s.position_std,
             s.heading_error.to_degrees(),
-            s.fix.map(|f| matches!(f, FuseOutcome::Accepted { .. }))
+            s.fix.as_ref().map(|f| f.outcome.is_some_and(|o| o.changed_state()))
         );
     }
     let n = steps.len() as f64;
     let mean = steps.iter().map(|s| s.error).sum::<f64>() / n;
     let max = steps.iter().map(|s| s.error).fold(0.0, f64::max);
     let head = steps.iter().map(|s| s.heading_error.abs()).sum::<f64>() / n;
-    let fixes = steps.iter().filter_map(|s| s.fix).count();
-    let accepted = steps.iter().filter(|s| matches!(s.fix, Some(FuseOutcome::Accepted { .. }))).count();
+    // The navigator's own records: a fix held for confirmation is updated when it is fused.
+    let records = nav.as_ref().unwrap().fixes();
+    let fixes = records.len();
+    let accepted = records.iter().filter(|f| f.outcome.is_some_and(|o| o.changed_state())).count();
     let vo_ok = steps.iter().filter(|s| matches!(s.odometry, Some(FuseOutcome::Accepted { .. }))).count();
     eprintln!(
         "{} frames ({:.0} s): error mean {mean:.2} m, max {max:.2} m, final {:.2} m; heading error mean {:.3}°; fixes {accepted}/{fixes} accepted; VO accepted {vo_ok}",

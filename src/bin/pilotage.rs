@@ -24,8 +24,11 @@ enum Cmd {
     /// Render a camera frame from one date's tiles and find where it lies on the other date's
     /// tiles (cross-date map matching by gradient NCC). Works today.
     Locate(LocateArgs),
-    /// Fly a route with VO + fixes + EKF and report the error (issue 8: not yet implemented).
-    Fly,
+    /// Fly a route with no GNSS: feature VO + cross-date map fixes + the EKF, beside the
+    /// VO-only and fixes-only baselines. Prints the summary; writes out/<run>/ (trajectory.csv,
+    /// *.tum, fixes.csv, report.json, run.rrd). Default: the 6.3 km Longmont survey, camera on
+    /// WorldView-3, reference map WorldView-2. Also trajectory.png.
+    Fly(FlyArgs),
     /// Fly a route over a map: camera frames (through the camera model, with optional
     /// photometric effects), groundtruth.csv, groundtruth.tum (for evo), sensors.csv, run.toml.
     Sim(SimArgs),
@@ -41,6 +44,146 @@ enum Cmd {
     Bench,
     /// Print the effective configuration (issue 8: not yet implemented).
     Config,
+}
+
+#[derive(clap::Args)]
+struct FlyArgs {
+    /// Route (.toml or .geojson). Default: fixtures/routes/survey.toml.
+    #[arg(long)]
+    route: Option<PathBuf>,
+    /// The reference map the navigator fixes against. Default: $PILOTAGE_DATA/tiles/wv2.
+    #[arg(long)]
+    map: Option<PathBuf>,
+    /// The map the simulated camera sees. Default: $PILOTAGE_DATA/tiles/wv3 (another date).
+    #[arg(long)]
+    camera_map: Option<PathBuf>,
+    /// TOML configuration with optional tables [nav], [nav.filter], [nav.ncc], [trajectory],
+    /// [sensors], [photometric], and `seed` (`pilotage config` prints the defaults).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output folder. Default: out/<route name>-<unix time>.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Stop after this many frames.
+    #[arg(long)]
+    max_frames: Option<usize>,
+    /// Print report.json to stdout instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// `pilotage fly --config` file: every table and field optional.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct FlyConfig {
+    seed: u64,
+    nav: pilotage::nav::NavConfig,
+    trajectory: pilotage::sim::TrajectoryConfig,
+    sensors: pilotage::sim::SensorConfig,
+    photometric: pilotage::sim::Photometric,
+}
+
+impl Default for FlyConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            nav: Default::default(),
+            trajectory: Default::default(),
+            sensors: Default::default(),
+            photometric: Default::default(),
+        }
+    }
+}
+
+fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
+    use pilotage::camera::{Camera, Intrinsics};
+    use pilotage::eval::flight::{self, Summary};
+    use pilotage::nav::flight::FlightSetup;
+    let data = pilotage::data_dir();
+    let route_path = a
+        .route
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/survey.toml"));
+    let map_path = a.map.unwrap_or_else(|| data.join("tiles/wv2"));
+    let cam_path = a.camera_map.unwrap_or_else(|| data.join("tiles/wv3"));
+    let cfg: FlyConfig = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?
+        }
+        None => FlyConfig::default(),
+    };
+    let reference = pilotage::map::open(&map_path)?;
+    let camera_map = pilotage::map::open(&cam_path)?;
+    let route = pilotage::sim::Route::load(&route_path)?;
+    route.check_inside(&route_path, &camera_map.bounds(), &camera_map.name())?;
+    route.check_inside(&route_path, &reference.bounds(), &reference.name())?;
+    let camera = Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians())?);
+    let setup = FlightSetup {
+        route,
+        camera,
+        trajectory: cfg.trajectory,
+        sensors: cfg.sensors,
+        photometric: cfg.photometric,
+        nav: cfg.nav,
+        seed: cfg.seed,
+        max_frames: a.max_frames,
+    };
+    let name = route_path.file_stem().map_or("route".into(), |s| s.to_string_lossy().into_owned());
+    let out = a.out.unwrap_or_else(|| {
+        let secs =
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+        PathBuf::from("out").join(format!("{name}-{secs}"))
+    });
+    std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+    if !a.json {
+        eprintln!(
+            "flying {} ({:.2} km): camera on {}, fixes on {}",
+            route_path.display(),
+            setup.route.length() / 1e3,
+            camera_map.name(),
+            reference.name()
+        );
+    }
+    let pb = indicatif::ProgressBar::new(0);
+    if a.json {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let mut recorder = pilotage::viz::FlightRecorder::create(&out.join("run.rrd"), 1.0)?;
+    let mut rec_err = None;
+    let log = pilotage::nav::flight::fly(&setup, camera_map.as_ref(), reference.as_ref(), |f, s, i, n| {
+        pb.set_length(n as u64);
+        pb.set_position(i as u64);
+        if rec_err.is_none()
+            && let Err(e) = recorder.step(f, s)
+        {
+            rec_err = Some(e);
+        }
+    })?;
+    pb.finish_and_clear();
+    if let Some(e) = rec_err {
+        return Err(e.into());
+    }
+    recorder.finish(&log)?;
+    let summary = Summary::of(&log).ok_or("the flight produced no frames")?;
+    flight::write_trajectories(&log, &out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let report = serde_json::json!({
+        "route": route_path,
+        "camera_map": cam_path,
+        "reference_map": map_path,
+        "origin_deg": [log.origin_lat_deg, log.origin_lon_deg],
+        "config": cfg,
+        "summary": summary,
+    });
+    pilotage::plot::trajectory_png(&log, &out.join("trajectory.png"), 1600, 1000, 10.0)?;
+    let json = serde_json::to_string_pretty(&report)?;
+    std::fs::write(out.join("report.json"), &json).map_err(|e| format!("{}: {e}", out.display()))?;
+    if a.json {
+        println!("{json}");
+    } else {
+        println!("{}", summary.table());
+        println!("wrote {}", out.display());
+    }
+    Ok(())
 }
 
 #[derive(Subcommand)]
@@ -69,9 +212,15 @@ struct TrajArgs {
     /// Pose relation: the translation (m) or the rotation angle (degrees).
     #[arg(short = 'r', long, value_enum, default_value_t = Relation::TransPart)]
     pose_relation: Relation,
-    /// RPE: the pair distance in frames.
-    #[arg(short = 'd', long, default_value_t = 1)]
-    delta: usize,
+    /// RPE: the pair distance, in --delta-unit.
+    #[arg(short = 'd', long, default_value_t = 1.0)]
+    delta: f64,
+    /// RPE: the unit of --delta, f (frames) or m (metres of path).
+    #[arg(short = 'u', long, default_value = "f", value_parser = ["f", "m"])]
+    delta_unit: String,
+    /// RPE: choose the pairs on the reference's path instead of the estimate's.
+    #[arg(long)]
+    pairs_from_reference: bool,
     /// Largest timestamp difference when associating TUM files, s (evo's default).
     #[arg(long, default_value_t = 0.01)]
     t_max_diff: f64,
@@ -116,7 +265,18 @@ fn eval_traj(cmd: EvalCmd) -> Result<(), Box<dyn std::error::Error>> {
         Relation::TransPart => PoseRelation::Translation,
         Relation::AngleDeg => PoseRelation::AngleDeg,
     };
-    let res = if is_rpe { traj::rpe(&r, &e, rel, a.delta, align)? } else { traj::ape(&r, &e, rel, align)? };
+    let delta = if a.delta_unit == "m" {
+        traj::Delta::Meters(a.delta)
+    } else if a.delta >= 1.0 && a.delta.fract() == 0.0 {
+        traj::Delta::Frames(a.delta as usize)
+    } else {
+        return Err(format!("--delta {} must be a whole number of frames (or use -u m)", a.delta).into());
+    };
+    let res = if is_rpe {
+        traj::rpe(&r, &e, rel, delta, a.pairs_from_reference, align)?
+    } else {
+        traj::ape(&r, &e, rel, align)?
+    };
     let s = res.stats;
     if a.json {
         println!("{}", serde_json::to_string(&s)?);
@@ -124,7 +284,7 @@ fn eval_traj(cmd: EvalCmd) -> Result<(), Box<dyn std::error::Error>> {
         let unit = if matches!(rel, PoseRelation::Translation) { "m" } else { "deg" };
         println!(
             "{} w.r.t. {} ({unit}), {} values{}",
-            if is_rpe { format!("RPE (delta {} frames)", a.delta) } else { "APE".into() },
+            if is_rpe { format!("RPE (delta {} {})", a.delta, a.delta_unit) } else { "APE".into() },
             if matches!(rel, PoseRelation::Translation) { "translation part" } else { "rotation angle" },
             res.errors.len(),
             match align {
@@ -517,7 +677,13 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
-        Cmd::Fly => not_yet("fly", 8),
+        Cmd::Fly(a) => match fly(a) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("pilotage fly: {e}");
+                ExitCode::FAILURE
+            }
+        },
         Cmd::Sim(a) => match sim(a) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {

@@ -2,6 +2,8 @@
 
 #[cfg(feature = "vision")]
 pub mod cross_date;
+#[cfg(feature = "vision")]
+pub mod flight;
 pub mod traj;
 
 /// Summary statistics of a sample of errors.

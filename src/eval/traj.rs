@@ -370,33 +370,67 @@ pub fn ape(
     Ok(MetricResult { errors, stats, alignment })
 }
 
-/// The relative pose error between poses `delta` frames apart (consecutive pairs).
+/// How far apart the two poses of an RPE pair are (evo's `--delta` with `--delta_unit f|m`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Delta {
+    Frames(usize),
+    /// Path length, m: consecutive pairs, each starting where the previous ended, each ending
+    /// at the first pose at least this far along the path (evo's `filter_pairs_by_path`).
+    Meters(f64),
+}
+
+fn id_pairs(poses: &[Pose], delta: Delta) -> Vec<(usize, usize)> {
+    let ids: Vec<usize> = match delta {
+        Delta::Frames(d) => (0..poses.len()).step_by(d.max(1)).collect(),
+        Delta::Meters(d) => {
+            let mut ids = vec![0];
+            let mut path = 0.0;
+            for i in 1..poses.len() {
+                path += (poses[i].t - poses[i - 1].t).norm();
+                if path >= d {
+                    ids.push(i);
+                    path = 0.0;
+                }
+            }
+            ids
+        }
+    };
+    ids.windows(2).map(|w| (w[0], w[1])).collect()
+}
+
+/// The relative pose error over consecutive pairs `delta` apart. The pairs are chosen on the
+/// estimate's poses (evo's default) or on the reference's (`pairs_from_reference`).
 pub fn rpe(
     reference: &Trajectory,
     estimate: &Trajectory,
     relation: PoseRelation,
-    delta: usize,
+    delta: Delta,
+    pairs_from_reference: bool,
     align: Align,
 ) -> Result<MetricResult, TrajError> {
-    if delta == 0 {
-        return Err(TrajError::Mismatch("delta must be at least 1 frame".into()));
+    match delta {
+        Delta::Frames(0) => return Err(TrajError::Mismatch("delta must be at least 1 frame".into())),
+        Delta::Meters(d) if d.is_nan() || d <= 0.0 => {
+            return Err(TrajError::Mismatch(format!("delta must be a positive distance, not {d} m")));
+        }
+        _ => {}
     }
     let (est, alignment) = aligned(reference, estimate, align)?;
-    let n = reference.len();
-    let mut errors = Vec::new();
-    let mut i = 0;
-    while i + delta < n {
-        let j = i + delta;
-        let q = reference.poses[i].relative(&reference.poses[j]);
-        let p = est.poses[i].relative(&est.poses[j]);
-        let e = q.relative(&p);
-        errors.push(match relation {
-            PoseRelation::Translation => e.t.norm(),
-            PoseRelation::AngleDeg => rot_angle_deg(&e.r),
-        });
-        i = j;
-    }
-    let stats = EvoStats::of(&errors)
-        .ok_or_else(|| TrajError::Mismatch(format!("{n} poses give no pair {delta} frames apart")))?;
+    let pairs = id_pairs(if pairs_from_reference { &reference.poses } else { &est.poses }, delta);
+    let errors: Vec<f64> = pairs
+        .iter()
+        .map(|&(i, j)| {
+            let q = reference.poses[i].relative(&reference.poses[j]);
+            let p = est.poses[i].relative(&est.poses[j]);
+            let e = q.relative(&p);
+            match relation {
+                PoseRelation::Translation => e.t.norm(),
+                PoseRelation::AngleDeg => rot_angle_deg(&e.r),
+            }
+        })
+        .collect();
+    let stats = EvoStats::of(&errors).ok_or_else(|| {
+        TrajError::Mismatch(format!("{} poses give no pair {delta:?} apart", reference.len()))
+    })?;
     Ok(MetricResult { errors, stats, alignment })
 }

@@ -15,6 +15,10 @@ pub enum FeatureError {
     BadFrame { width: u32, height: u32, len: usize },
     #[error("only {inliers} RANSAC inliers of {matches} matches (need {needed})")]
     TooFewInliers { inliers: usize, matches: usize, needed: usize },
+    /// The homography is not the near-similarity that a level nadir camera over flat ground
+    /// sees between two frames (a wrong model fitted to repetitive or featureless ground).
+    #[error("degenerate homography: {what} = {value:.4} (allowed {limit})")]
+    Degenerate { what: &'static str, value: f64, limit: f64 },
 }
 
 /// Settings (defaults from ../shared/DATA.md's measurement: 2000 ORB features, ratio 0.8).
@@ -256,11 +260,64 @@ pub struct FeatureOdometry {
     /// 0.15). tests/vo_feature.rs measures 0.023 px mean, 0.047 px max on rendered same-date
     /// frames; the margin is for real cameras (blur, noise, parallax, rolling shutter).
     pub sigma_px: f64,
+    /// Largest scale change between two frames, as |s − 1| (default 0.15: a 15% altitude change
+    /// in one frame interval is far beyond any drone's climb rate).
+    pub max_scale_change: f64,
+    /// Largest anisotropy of the homography's local Jacobian at the frame centre, as
+    /// σ₁/σ₂ − 1 (default 0.1; 0 for a pure similarity). Roll/pitch changes between frames
+    /// add a little; a wrong fit adds a lot.
+    pub max_anisotropy: f64,
 }
 
 impl FeatureOdometry {
     pub fn new(camera: crate::camera::Camera) -> Self {
-        Self { camera, orb: OrbConfig::default(), refine: RefineConfig::default(), sigma_px: 0.15 }
+        Self {
+            camera,
+            orb: OrbConfig::default(),
+            refine: RefineConfig::default(),
+            sigma_px: 0.15,
+            max_scale_change: 0.15,
+            max_anisotropy: 0.1,
+        }
+    }
+
+    /// Rejects a homography that a level camera over flat ground cannot produce.
+    fn check_shape(&self, hinv: &Matrix3<f64>, cx: f64, cy: f64) -> Result<(), FeatureError> {
+        // Jacobian of x ↦ H⁻¹x (dehomogenised) at the frame centre.
+        let p = hinv * nalgebra::Vector3::new(cx, cy, 1.0);
+        if p.z.abs() < 1e-12 {
+            return Err(FeatureError::Degenerate { what: "w at the centre", value: p.z, limit: 0.0 });
+        }
+        let (x, y, w) = (p.x, p.y, p.z);
+        let j = nalgebra::Matrix2::new(
+            (hinv[(0, 0)] * w - x * hinv[(2, 0)]) / (w * w),
+            (hinv[(0, 1)] * w - x * hinv[(2, 1)]) / (w * w),
+            (hinv[(1, 0)] * w - y * hinv[(2, 0)]) / (w * w),
+            (hinv[(1, 1)] * w - y * hinv[(2, 1)]) / (w * w),
+        );
+        let det = j.determinant();
+        if det.is_nan() || det <= 0.0 {
+            return Err(FeatureError::Degenerate { what: "Jacobian determinant", value: det, limit: 0.0 });
+        }
+        let sv = j.singular_values();
+        let (s1, s2) = (sv[0].max(sv[1]), sv[0].min(sv[1]));
+        let scale = (s1 * s2).sqrt();
+        if (scale - 1.0).abs() > self.max_scale_change {
+            return Err(FeatureError::Degenerate {
+                what: "scale change",
+                value: scale - 1.0,
+                limit: self.max_scale_change,
+            });
+        }
+        let aniso = s1 / s2 - 1.0;
+        if aniso > self.max_anisotropy {
+            return Err(FeatureError::Degenerate {
+                what: "anisotropy",
+                value: aniso,
+                limit: self.max_anisotropy,
+            });
+        }
+        Ok(())
     }
 
     /// The odometry from frame 1 (taken at `t0`) to frame 2 (at `t1`), at `altitude_agl` metres
@@ -284,6 +341,7 @@ impl FeatureOdometry {
                 needed: 8,
             });
         };
+        self.check_shape(&hinv, k.cx, k.cy)?;
         let map1 = |u: f64, v: f64| {
             let p = hinv * nalgebra::Vector3::new(u, v, 1.0);
             (p.x / p.z, p.y / p.z)

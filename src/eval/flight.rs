@@ -1,0 +1,333 @@
+//! The summary and the files of a flight (`pilotage fly`): error statistics of the fused
+//! estimate and of the two baselines, fix counts, speed per stage, and the trajectory as CSV and
+//! TUM (for evo). ATE and RPE come from [`super::traj`], which matches evo.
+
+use super::traj::{self, Align, Pose, PoseRelation, Trajectory};
+use crate::filters::FuseOutcome;
+use crate::nav::flight::FlightLog;
+use crate::nav::{FixSkip, Step};
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use std::path::Path;
+
+/// Error statistics of one estimate against the truth, m.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Errors {
+    pub mean: f64,
+    pub median: f64,
+    pub p95: f64,
+    pub max: f64,
+    pub final_m: f64,
+    /// ATE RMSE (evo's APE, translation, no alignment: the flight starts where the truth does).
+    pub ate_rmse: f64,
+}
+
+fn errors(e: &[f64], ate_rmse: f64) -> Option<Errors> {
+    let s = super::ErrorStats::of(e)?;
+    Some(Errors { mean: s.mean, median: s.median, p95: s.p95, max: s.max, final_m: *e.last()?, ate_rmse })
+}
+
+/// Fix counts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct FixCounts {
+    pub requested: usize,
+    /// Fused by the filter (accepted or reset).
+    pub accepted: usize,
+    /// Rejected by the filter's innovation gate.
+    pub rejected: usize,
+    /// Refused before the filter: weak or ambiguous peak, no match, or not confirmed.
+    pub refused: usize,
+    /// Median error of the fixes that the filter fused, m.
+    pub fused_error_median: f64,
+    pub fused_error_max: f64,
+}
+
+/// Mean time per frame in each stage, ms.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Speed {
+    pub frames: usize,
+    pub wall_s: f64,
+    /// Flight duration / wall time.
+    pub real_time_factor: f64,
+    pub render_ms: f64,
+    pub vo_ms: f64,
+    pub filter_ms: f64,
+    pub fix_ms: f64,
+    /// Mean time of one fix request, ms.
+    pub fix_request_ms: f64,
+}
+
+/// What `pilotage fly` prints and writes to report.json.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Summary {
+    pub distance_m: f64,
+    pub duration_s: f64,
+    pub fused: Errors,
+    pub heading_error_mean_deg: f64,
+    pub heading_error_max_deg: f64,
+    /// RPE over 1 s (10 frames at 10 Hz), translation, m.
+    pub rpe_1s_rmse: f64,
+    pub vo_only: Errors,
+    /// VO-only drift, KITTI style: the RPE translation RMSE over consecutive 100 m stretches
+    /// of the true path, as % of 100 m. A heading offset at the start does not count here (it
+    /// is the same rotation at both ends of a stretch).
+    pub vo_drift_percent: f64,
+    /// VO-only final error as a share of the distance flown, %: this one includes the
+    /// initial heading error (the compass's, σ 2° by default).
+    pub vo_final_percent: f64,
+    /// Fixes-only (held between fixes), from the first usable fix on.
+    pub fixes_only: Option<Errors>,
+    pub fixes: FixCounts,
+    pub resets: u32,
+    pub vo_failures: usize,
+    /// Frames flagged as lost track.
+    pub lost_frames: usize,
+    pub speed: Speed,
+}
+
+fn ne_trajectory(steps: &[Step], ne: impl Fn(&Step) -> (f64, f64), yaw: impl Fn(&Step) -> f64) -> Trajectory {
+    // TUM convention here: x east, y north, z up; the yaw as a rotation about z (ENU heading).
+    Trajectory {
+        stamps: steps.iter().map(|s| s.t).collect(),
+        poses: steps
+            .iter()
+            .map(|s| {
+                let (n, e) = ne(s);
+                let r: Matrix3<f64> =
+                    Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2 - yaw(s))
+                        .into_inner();
+                Pose::new(r, Vector3::new(e, n, 0.0))
+            })
+            .collect(),
+    }
+}
+
+/// The truth, fused, and VO-only trajectories, as evo reads them.
+pub fn trajectories(log: &FlightLog) -> (Trajectory, Trajectory, Trajectory) {
+    let s = &log.steps;
+    (
+        ne_trajectory(s, |s| s.truth_ne, |s| s.truth_yaw),
+        ne_trajectory(s, |s| s.estimate_ne, |s| s.yaw),
+        ne_trajectory(s, |s| s.vo_only_ne, |s| s.vo_only_yaw),
+    )
+}
+
+impl Summary {
+    pub fn of(log: &FlightLog) -> Option<Self> {
+        let s = &log.steps;
+        let first = s.first()?;
+        let last = s.last()?;
+        let distance_m: f64 = s
+            .windows(2)
+            .map(|w| (w[1].truth_ne.0 - w[0].truth_ne.0).hypot(w[1].truth_ne.1 - w[0].truth_ne.1))
+            .sum();
+        let duration_s = last.t - first.t;
+        let (truth, fused, vo) = trajectories(log);
+        let ate = |est: &Trajectory| {
+            traj::ape(&truth, est, PoseRelation::Translation, Align::None)
+                .map(|r| r.stats.rmse)
+                .unwrap_or(f64::NAN)
+        };
+        let e: Vec<f64> = s.iter().map(|s| s.error).collect();
+        let ve: Vec<f64> = s.iter().map(|s| s.vo_only_error).collect();
+        let fe: Vec<f64> = s.iter().filter_map(|s| s.fix_only_error).collect();
+        let h: Vec<f64> = s.iter().map(|s| s.heading_error.abs().to_degrees()).collect();
+        let rate = (s.len() as f64 - 1.0) / duration_s.max(1e-9);
+        let delta = (rate.round() as usize).max(1);
+        let rpe = traj::rpe(
+            &truth,
+            &fused,
+            PoseRelation::Translation,
+            traj::Delta::Frames(delta),
+            false,
+            Align::None,
+        )
+        .map(|r| r.stats.rmse)
+        .unwrap_or(f64::NAN);
+        let mut fixes = FixCounts { requested: log.fixes.len(), ..FixCounts::default() };
+        let mut fused_err = Vec::new();
+        for f in &log.fixes {
+            match (f.outcome, &f.skipped) {
+                (Some(o), _) if o.changed_state() => {
+                    fixes.accepted += 1;
+                    fused_err.push(f.error);
+                }
+                (Some(FuseOutcome::Rejected { .. }), _) => fixes.rejected += 1,
+                (Some(_), _) => fixes.refused += 1,
+                (None, Some(FixSkip::Pending)) | (None, _) => fixes.refused += 1,
+            }
+        }
+        if let Some(st) = super::ErrorStats::of(&fused_err) {
+            fixes.fused_error_median = st.median;
+            fixes.fused_error_max = st.max;
+        }
+        let n = s.len() as f64;
+        let fix_ms: f64 = s.iter().map(|s| s.times.fix).sum::<f64>() * 1e3;
+        let speed = Speed {
+            frames: s.len(),
+            wall_s: log.wall_s,
+            real_time_factor: duration_s / log.wall_s.max(1e-9),
+            render_ms: log.render_s * 1e3 / n,
+            vo_ms: s.iter().map(|s| s.times.vo).sum::<f64>() * 1e3 / n,
+            filter_ms: s.iter().map(|s| s.times.filter).sum::<f64>() * 1e3 / n,
+            fix_ms: fix_ms / n,
+            fix_request_ms: fix_ms / (log.fixes.len().max(1) as f64),
+        };
+        Some(Self {
+            distance_m,
+            duration_s,
+            fused: errors(&e, ate(&fused))?,
+            heading_error_mean_deg: h.iter().sum::<f64>() / n,
+            heading_error_max_deg: h.iter().copied().fold(0.0, f64::max),
+            rpe_1s_rmse: rpe,
+            vo_only: errors(&ve, ate(&vo))?,
+            vo_drift_percent: traj::rpe(
+                &truth,
+                &vo,
+                PoseRelation::Translation,
+                traj::Delta::Meters(100.0),
+                true,
+                Align::None,
+            )
+            .map(|r| r.stats.rmse)
+            .unwrap_or(f64::NAN),
+            vo_final_percent: 100.0 * last.vo_only_error / distance_m.max(1e-9),
+            fixes_only: errors(&fe, f64::NAN).map(|mut x| {
+                x.ate_rmse = (fe.iter().map(|v| v * v).sum::<f64>() / fe.len() as f64).sqrt();
+                x
+            }),
+            fixes,
+            resets: log.resets,
+            vo_failures: s.iter().filter(|s| s.vo_failed).count(),
+            lost_frames: s.iter().filter(|s| s.lost).count(),
+            speed,
+        })
+    }
+
+    /// The printed table.
+    pub fn table(&self) -> String {
+        use std::fmt::Write;
+        let mut o = String::new();
+        let _ = writeln!(
+            o,
+            "distance {:.0} m, duration {:.1} s, {} frames; real-time factor {:.1}× ({:.1} s wall)",
+            self.distance_m,
+            self.duration_s,
+            self.speed.frames,
+            self.speed.real_time_factor,
+            self.speed.wall_s
+        );
+        let _ = writeln!(
+            o,
+            "{:<22} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}",
+            "horizontal error, m", "ATE rmse", "mean", "median", "max", "final", "drift %"
+        );
+        let row = |o: &mut String, name: &str, e: &Errors, drift: Option<f64>| {
+            let _ = writeln!(
+                o,
+                "{name:<22} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>9}",
+                e.ate_rmse,
+                e.mean,
+                e.median,
+                e.max,
+                e.final_m,
+                drift.map_or("".into(), |d| format!("{d:.2}"))
+            );
+        };
+        row(&mut o, "fused (VO + fixes)", &self.fused, None);
+        row(&mut o, "VO only", &self.vo_only, Some(self.vo_drift_percent));
+        let _ = writeln!(
+            o,
+            "  (VO drift: RPE per 100 m of path; final error / distance {:.2}%, which includes the start heading error)",
+            self.vo_final_percent
+        );
+        if let Some(f) = &self.fixes_only {
+            row(&mut o, "fixes only (held)", f, None);
+        }
+        let _ = writeln!(
+            o,
+            "heading error mean {:.2}°, max {:.2}°; RPE (1 s) rmse {:.3} m",
+            self.heading_error_mean_deg, self.heading_error_max_deg, self.rpe_1s_rmse
+        );
+        let f = &self.fixes;
+        let _ = writeln!(
+            o,
+            "fixes: {} requested, {} accepted, {} rejected by the filter, {} refused (weak/ambiguous/unconfirmed); fused fixes' error median {:.2} m, max {:.2} m; resets {}",
+            f.requested,
+            f.accepted,
+            f.rejected,
+            f.refused,
+            f.fused_error_median,
+            f.fused_error_max,
+            self.resets
+        );
+        let _ = writeln!(o, "VO failures {}, lost-track frames {}", self.vo_failures, self.lost_frames);
+        let p = &self.speed;
+        let _ = write!(
+            o,
+            "per frame: render {:.2} ms, VO {:.2} ms, filter {:.3} ms, fixes {:.2} ms ({:.1} ms per request)",
+            p.render_ms, p.vo_ms, p.filter_ms, p.fix_ms, p.fix_request_ms
+        );
+        o
+    }
+}
+
+/// Writes trajectory.csv, truth.tum, estimate.tum, vo_only.tum and fixes.csv into `dir`.
+pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
+    use std::fmt::Write;
+    let (truth, fused, vo) = trajectories(log);
+    truth.write_tum(dir.join("truth.tum"))?;
+    fused.write_tum(dir.join("estimate.tum"))?;
+    vo.write_tum(dir.join("vo_only.tum"))?;
+    let mut c = String::from(
+        "t,truth_lat_deg,truth_lon_deg,est_lat_deg,est_lon_deg,truth_n,truth_e,est_n,est_e,error_m,sigma_m,cov_nn,cov_ne,cov_ee,yaw_deg,truth_yaw_deg,vo_only_n,vo_only_e,vo_only_error_m,fix_only_error_m,vo_failed,health\n",
+    );
+    for s in &log.steps {
+        let _ = writeln!(
+            c,
+            "{:.3},{:.9},{:.9},{:.9},{:.9},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{:?}",
+            s.t,
+            s.truth.lat.to_degrees(),
+            s.truth.lon.to_degrees(),
+            s.estimate.lat.to_degrees(),
+            s.estimate.lon.to_degrees(),
+            s.truth_ne.0,
+            s.truth_ne.1,
+            s.estimate_ne.0,
+            s.estimate_ne.1,
+            s.error,
+            s.position_std,
+            s.position_cov[0][0],
+            s.position_cov[0][1],
+            s.position_cov[1][1],
+            s.yaw.to_degrees(),
+            s.truth_yaw.to_degrees(),
+            s.vo_only_ne.0,
+            s.vo_only_ne.1,
+            s.vo_only_error,
+            s.fix_only_error.map_or(String::new(), |e| format!("{e:.3}")),
+            s.vo_failed as u8,
+            s.health
+        );
+    }
+    std::fs::write(dir.join("trajectory.csv"), c)?;
+    let mut f = String::from("t,lat_deg,lon_deg,error_m,score,peak_ratio,search_px,outcome\n");
+    for r in &log.fixes {
+        let (la, lo) = r.position.map_or((f64::NAN, f64::NAN), |p| (p.lat.to_degrees(), p.lon.to_degrees()));
+        let what = match (&r.outcome, &r.skipped) {
+            (Some(o), _) => format!("{o:?}"),
+            (None, Some(s)) => format!("{s:?}"),
+            (None, None) => String::new(),
+        };
+        let _ = writeln!(
+            f,
+            "{:.3},{la:.9},{lo:.9},{:.3},{:.4},{:.4},{},\"{}\"",
+            r.t,
+            r.error,
+            r.score,
+            r.peak_ratio,
+            r.search_px,
+            what.replace('"', "'")
+        );
+    }
+    std::fs::write(dir.join("fixes.csv"), f)
+}

@@ -1,0 +1,111 @@
+//! A whole flight: the simulator's frames through the navigator, with the time of each stage.
+//! What the flight produced is a [`FlightLog`]; `eval::flight` turns it into the summary and the
+//! files of `pilotage fly`.
+
+use super::{NavConfig, Navigator, Step};
+use crate::camera::Camera;
+use crate::map::MapSource;
+use crate::sim::{Photometric, Route, RouteError, SensorConfig, Simulator, TrajectoryConfig};
+use std::time::Instant;
+
+/// Everything a flight needs besides the maps.
+#[derive(Debug, Clone)]
+pub struct FlightSetup {
+    pub route: Route,
+    pub camera: Camera,
+    pub trajectory: TrajectoryConfig,
+    pub sensors: SensorConfig,
+    pub photometric: Photometric,
+    pub nav: NavConfig,
+    pub seed: u64,
+    /// Stop after this many frames (all when `None`).
+    pub max_frames: Option<usize>,
+}
+
+/// A flown route: every step, and the wall time spent rendering frames (the simulator) and in
+/// the navigator.
+#[derive(Debug, Clone)]
+pub struct FlightLog {
+    pub steps: Vec<Step>,
+    pub fixes: Vec<super::FixRecord>,
+    pub render_s: f64,
+    pub wall_s: f64,
+    /// The local frame's origin (the start), degrees.
+    pub origin_lat_deg: f64,
+    pub origin_lon_deg: f64,
+    pub resets: u32,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FlightError {
+    #[error(transparent)]
+    Route(#[from] RouteError),
+    #[error("frame {index}: {source}")]
+    View { index: usize, source: crate::sim::view::ViewError },
+    #[error("filter configuration: {0:?}")]
+    Filter(crate::filters::ConfigError),
+    #[error("the route gave no frames")]
+    Empty,
+}
+
+/// Flies `setup.route`: the camera sees `camera_map`, fixes match against `reference`.
+/// `observe(frame, step, done, total)` is called after every frame (progress, recording).
+pub fn fly(
+    setup: &FlightSetup,
+    camera_map: &dyn MapSource,
+    reference: &dyn MapSource,
+    mut observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
+) -> Result<FlightLog, FlightError> {
+    let start = Instant::now();
+    let mut sim = Simulator::new(
+        camera_map,
+        setup.camera,
+        &setup.route,
+        &setup.trajectory,
+        setup.sensors,
+        setup.photometric,
+        setup.seed,
+    )?;
+    let total = setup.max_frames.map_or(sim.remaining(), |m| m.min(sim.remaining()));
+    let mut nav: Option<Navigator> = None;
+    let mut steps = Vec::with_capacity(total);
+    let mut render_s = 0.0;
+    for i in 0..total {
+        let c = Instant::now();
+        let Some(f) = sim.next() else { break };
+        let f = f.map_err(|source| FlightError::View { index: i, source })?;
+        render_s += c.elapsed().as_secs_f64();
+        if nav.is_none() {
+            // Start where the vehicle is (the last GNSS position before the outage), heading
+            // from the compass.
+            nav = Some(
+                Navigator::new(
+                    setup.nav,
+                    setup.camera,
+                    reference,
+                    f.truth.position,
+                    f.sensors.compass_heading,
+                    f.truth.t,
+                )
+                .map_err(FlightError::Filter)?,
+            );
+        }
+        let n = nav.as_mut().expect("set above");
+        let step = n.step(f);
+        if let Some(f) = n.last_frame() {
+            observe(f, &step, i + 1, total);
+        }
+        steps.push(step);
+    }
+    let nav = nav.ok_or(FlightError::Empty)?;
+    let o = nav.origin().origin();
+    Ok(FlightLog {
+        steps,
+        fixes: nav.fixes().to_vec(),
+        render_s,
+        wall_s: start.elapsed().as_secs_f64(),
+        origin_lat_deg: o.lat.to_degrees(),
+        origin_lon_deg: o.lon.to_degrees(),
+        resets: nav.filter().reset_counter(),
+    })
+}

@@ -1,0 +1,479 @@
+//! The navigator: camera frames → feature VO → the EKF, with absolute fixes from cross-date
+//! map matching on a schedule and whenever the position uncertainty grows past a threshold.
+//! Each fix is fused at the time of the frame it came from.
+//!
+//! Beside the fused estimate it keeps the two baselines that issue 8 compares against: VO-only
+//! dead reckoning (a second filter fed the same odometry and nothing else) and fixes-only (the
+//! last map fix that passed the quality checks, held until the next one, no filter).
+//!
+//! Fix policy, and why:
+//! - a match is used only when its NCC peak is strong and distinct (`min_fix_score`,
+//!   `min_peak_ratio`): over repetitive or saturated ground (the large flat roofs in the
+//!   Longmont scene) the best peak can be a wrong one with a score close to the second;
+//! - when the filter is uncertain (σ above `confirm_above_std`), its innovation gate is wide
+//!   enough to let a wrong fix through, so a fix must be confirmed: the next frame's match must
+//!   agree with it after the VO motion between the two (`confirm_tolerance`);
+//! - lost track (VO failing `lost_after_vo_failures` times in a row, or the filter in
+//!   `DeadReckoning`) widens the search window to `lost_search_px` and asks for a fix every frame.
+
+pub mod flight;
+
+use crate::camera::Camera;
+use crate::filters::{Ekf, FuseOutcome, Health, InitialState, PositionFix};
+use crate::fix::ncc::{NccConfig, NccMatch, match_frame};
+use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
+use crate::map::MapSource;
+use crate::sim::Frame;
+use crate::vo::feature::FeatureOdometry;
+use nalgebra::Matrix2;
+use std::time::Instant;
+
+/// Navigator settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NavConfig {
+    /// Request a map fix every this many seconds (default 5).
+    pub fix_every: f64,
+    /// ... and whenever the position σ exceeds this, m (default 8).
+    pub fix_when_std_above: f64,
+    /// σ given to a map fix, m (default 2: DATA.md's cross-date p95 is 2.5 m).
+    pub fix_sigma: f64,
+    /// Least NCC peak score for a fix to be used (default 0.15; correct cross-date matches
+    /// over the Longmont survey score 0.24–0.8).
+    pub min_fix_score: f64,
+    /// Least ratio of the best to the second-best peak (default 1.1).
+    pub min_peak_ratio: f64,
+    /// Above this position σ (m), a fix must be confirmed by the next frame's (default 6).
+    pub confirm_above_std: f64,
+    /// Two fixes agree when their difference matches the VO motion within this, m (default 3).
+    pub confirm_tolerance: f64,
+    /// VO failures in a row that count as lost track (default 5).
+    pub lost_after_vo_failures: u32,
+    /// Search window side when lost, px (default 800; normal: `ncc.search_width`). Where the
+    /// window would reach outside the map it shrinks towards the normal size.
+    pub lost_search_px: u32,
+    /// Vehicle limits that VO must respect: an odometry step implying a faster turn (°/s) or a
+    /// higher speed (m/s) is dropped as a VO failure (defaults 60 °/s and 40 m/s).
+    pub max_turn_rate_deg_s: f64,
+    pub max_speed: f64,
+    /// Motion consistency: the velocity and turn rate that one VO step implies may differ from
+    /// the previous step's by at most `max_accel`·Δt + `vo_rate_slack` (m/s) and
+    /// `max_yaw_accel_deg_s2`·Δt + `vo_yaw_rate_slack_deg_s` (°/s), Δt being the time between
+    /// the two steps. Defaults 8 m/s², 0.3 m/s, 300 °/s², 3 °/s. Over saturated roofs ORB finds
+    /// 15–25 matches and the occasional wrong homography (1.2 m → 0.17 m in one frame at 12 m/s,
+    /// measured on the default survey at t = 38.9 s) fails this test by a wide margin. A
+    /// rejected step still becomes the reference, so one outlier costs two frames, not the track.
+    pub max_accel: f64,
+    pub vo_rate_slack: f64,
+    pub max_yaw_accel_deg_s2: f64,
+    pub vo_yaw_rate_slack_deg_s: f64,
+    pub ncc: NccConfig,
+    pub filter: crate::filters::Config,
+}
+
+impl Default for NavConfig {
+    fn default() -> Self {
+        Self {
+            fix_every: 5.0,
+            fix_when_std_above: 8.0,
+            fix_sigma: 2.0,
+            min_fix_score: 0.15,
+            min_peak_ratio: 1.1,
+            confirm_above_std: 6.0,
+            confirm_tolerance: 3.0,
+            lost_after_vo_failures: 5,
+            lost_search_px: 800,
+            max_turn_rate_deg_s: 60.0,
+            max_speed: 40.0,
+            max_accel: 8.0,
+            vo_rate_slack: 0.3,
+            max_yaw_accel_deg_s2: 300.0,
+            vo_yaw_rate_slack_deg_s: 3.0,
+            ncc: NccConfig::default(),
+            // A drone turns at up to 30°/s and pulls ~5 m/s² in a turn. The filter's random-walk
+            // heading and white-noise acceleration must allow that, or each frame keeps a share
+            // of the turn unexplained: with the filter's defaults (0.05 rad/s/√Hz) the heading
+            // lagged 5–7° after a 90° corner (tests/nav.rs), although VO measured the turn to
+            // 0.07°.
+            filter: crate::filters::Config {
+                yaw_noise: 0.5,
+                accel_noise: 3.0,
+                ..crate::filters::Config::default()
+            },
+        }
+    }
+}
+
+/// Why a requested fix was not fused.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub enum FixSkip {
+    /// The matcher gave no answer (the search window left the map, for example).
+    NoMatch(String),
+    /// Peak score below `min_fix_score`.
+    WeakPeak,
+    /// Best/second peak ratio below `min_peak_ratio`.
+    Ambiguous,
+    /// Held until the next frame's match confirms it.
+    Pending,
+    /// The next frame's match disagreed with the held one.
+    Disagreed,
+}
+
+/// One requested fix and what became of it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FixRecord {
+    pub t: f64,
+    /// The match's position (when the matcher answered).
+    pub position: Option<LatLon>,
+    pub score: f64,
+    pub peak_ratio: f64,
+    /// Distance of the match from the truth, m (evaluation only).
+    pub error: f64,
+    /// Search window side, px.
+    pub search_px: u32,
+    /// The filter's outcome, when it was fused.
+    pub outcome: Option<FuseOutcome>,
+    pub skipped: Option<FixSkip>,
+}
+
+/// Time spent in each stage for one step, s.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct StageTimes {
+    pub vo: f64,
+    pub filter: f64,
+    pub fix: f64,
+}
+
+/// One navigator step, with the truth beside it for evaluation.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Step {
+    pub t: f64,
+    pub estimate: LatLon,
+    pub truth: LatLon,
+    /// Estimate and truth in the local frame of the start, m.
+    pub estimate_ne: (f64, f64),
+    pub truth_ne: (f64, f64),
+    /// Horizontal error, m.
+    pub error: f64,
+    pub position_std: f64,
+    /// Position covariance (north, east), m².
+    pub position_cov: [[f64; 2]; 2],
+    pub yaw: f64,
+    pub truth_yaw: f64,
+    pub heading_error: f64,
+    /// The odometry's fuse outcome; `None` on the first frame and when VO failed.
+    pub odometry: Option<FuseOutcome>,
+    /// Feature VO found no usable homography between this frame and the previous one.
+    pub vo_failed: bool,
+    /// VO-only dead reckoning (baseline), local frame, and its error, m.
+    pub vo_only_ne: (f64, f64),
+    pub vo_only_yaw: f64,
+    pub vo_only_error: f64,
+    /// Fixes-only baseline: the last usable fix, held; `None` before the first.
+    pub fix_only_ne: Option<(f64, f64)>,
+    pub fix_only_error: Option<f64>,
+    /// The fix requested at this frame, if any.
+    pub fix: Option<FixRecord>,
+    pub health: Health,
+    pub lost: bool,
+    pub times: StageTimes,
+}
+
+struct Pending {
+    t: f64,
+    fix_ne: Ned,
+    est_ne: Ned,
+    record_index: usize,
+}
+
+/// A navigator flying one camera over frames, fixing against a reference map.
+pub struct Navigator<'a> {
+    cfg: NavConfig,
+    vo: FeatureOdometry,
+    reference: &'a dyn MapSource,
+    origin: LocalFrame,
+    ekf: Ekf,
+    dead_reckoning: Ekf,
+    last: Option<Frame>,
+    last_fix_t: f64,
+    vo_failures_in_a_row: u32,
+    /// The last VO step that passed the per-step limits: (t1, v_x, v_y, ω) in the body frame.
+    last_vo_rate: Option<(f64, f64, f64, f64)>,
+    fix_only: Option<Ned>,
+    pending: Option<Pending>,
+    /// Every fix record so far (a pending one is updated when it is confirmed).
+    fixes: Vec<FixRecord>,
+}
+
+impl<'a> Navigator<'a> {
+    /// Starts at `start` (north/east 0 of the local frame) with heading `yaw` (rad), both
+    /// uncertain by the initial state's σ.
+    pub fn new(
+        cfg: NavConfig,
+        camera: Camera,
+        reference: &'a dyn MapSource,
+        start: LatLon,
+        yaw: f64,
+        t0: f64,
+    ) -> Result<Self, crate::filters::ConfigError> {
+        let origin = LocalFrame::new(Geodetic::new(start.lat, start.lon, 0.0));
+        // The speed is unknown at the start: a wide velocity σ lets the first odometry set it.
+        let init = InitialState {
+            t: t0,
+            yaw,
+            std_yaw: 3f64.to_radians(),
+            std_velocity: 20.0,
+            ..InitialState::default()
+        };
+        Ok(Self {
+            cfg,
+            vo: FeatureOdometry::new(camera),
+            reference,
+            origin,
+            ekf: Ekf::new(cfg.filter, init)?,
+            dead_reckoning: Ekf::new(cfg.filter, init)?,
+            last: None,
+            last_fix_t: t0,
+            vo_failures_in_a_row: 0,
+            last_vo_rate: None,
+            fix_only: None,
+            pending: None,
+            fixes: Vec::new(),
+        })
+    }
+
+    pub fn filter(&self) -> &Ekf {
+        &self.ekf
+    }
+
+    pub fn config(&self) -> &NavConfig {
+        &self.cfg
+    }
+
+    /// The local frame (north/east metres) the filter works in.
+    pub fn origin(&self) -> &LocalFrame {
+        &self.origin
+    }
+
+    /// The frame of the last step.
+    pub fn last_frame(&self) -> Option<&Frame> {
+        self.last.as_ref()
+    }
+
+    /// Every fix requested so far.
+    pub fn fixes(&self) -> &[FixRecord] {
+        &self.fixes
+    }
+
+    fn estimate_ne(&self) -> Ned {
+        let s = self.ekf.state();
+        Ned::new(s.p_n, s.p_e, 0.0)
+    }
+
+    fn lost(&self) -> bool {
+        self.vo_failures_in_a_row >= self.cfg.lost_after_vo_failures
+            || matches!(self.ekf.health(), Health::DeadReckoning)
+    }
+
+    fn fuse_fix(&mut self, t: f64, ne: Ned) -> FuseOutcome {
+        let cov = Matrix2::identity() * self.cfg.fix_sigma.powi(2);
+        self.ekf.fuse_position(&PositionFix { t, north: ne.n, east: ne.e, cov })
+    }
+
+    /// Requests, checks and (maybe) fuses one map fix for `frame`.
+    fn fix(&mut self, frame: &Frame, lost: bool) -> FixRecord {
+        let t = frame.truth.t;
+        let k = self.vo.camera.intrinsics;
+        let mpp = frame.sensors.baro_alt / k.fx;
+        let mut ncc = self.cfg.ncc;
+        if lost {
+            ncc.search_width = ncc.search_width.max(self.cfg.lost_search_px);
+            ncc.search_height = ncc.search_height.max(self.cfg.lost_search_px);
+        }
+        let prior = self.origin.to_geodetic(self.estimate_ne()).latlon();
+        let truth_ne = self.origin.latlon_to_ned(frame.truth.position);
+        let mut rec = FixRecord {
+            t,
+            position: None,
+            score: f64::NAN,
+            peak_ratio: f64::NAN,
+            error: f64::NAN,
+            search_px: ncc.search_width,
+            outcome: None,
+            skipped: None,
+        };
+        let yaw = self.ekf.state().yaw;
+        let mut result =
+            match_frame(&frame.image.data, k.width, k.height, mpp, yaw, prior, self.reference, &ncc);
+        // A wide window near the edge of the map: shrink it until it fits.
+        while matches!(result, Err(crate::fix::FixError::Map(_)))
+            && ncc.search_width > self.cfg.ncc.search_width
+        {
+            ncc.search_width = (ncc.search_width - 100).max(self.cfg.ncc.search_width);
+            ncc.search_height = (ncc.search_height - 100).max(self.cfg.ncc.search_height);
+            rec.search_px = ncc.search_width;
+            result = match_frame(&frame.image.data, k.width, k.height, mpp, yaw, prior, self.reference, &ncc);
+        }
+        let m: NccMatch = match result {
+            Ok(m) => m,
+            Err(e) => {
+                rec.skipped = Some(FixSkip::NoMatch(e.to_string()));
+                return rec;
+            }
+        };
+        let ne = self.origin.latlon_to_ned(m.position);
+        rec.position = Some(m.position);
+        rec.score = m.score;
+        rec.peak_ratio = m.peak_ratio();
+        rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
+        if m.score < self.cfg.min_fix_score {
+            rec.skipped = Some(FixSkip::WeakPeak);
+            return rec;
+        }
+        if m.peak_ratio() < self.cfg.min_peak_ratio {
+            rec.skipped = Some(FixSkip::Ambiguous);
+            return rec;
+        }
+        self.fix_only = Some(ne);
+        let est = self.estimate_ne();
+        if self.ekf.position_std() > self.cfg.confirm_above_std {
+            match self.pending.take() {
+                Some(p) => {
+                    // The two fixes' difference against the filter's (VO-driven) motion.
+                    let d = ((ne.n - p.fix_ne.n) - (est.n - p.est_ne.n))
+                        .hypot((ne.e - p.fix_ne.e) - (est.e - p.est_ne.e));
+                    if d <= self.cfg.confirm_tolerance && t - p.t < 2.0 {
+                        let first = self.fuse_fix(p.t, p.fix_ne);
+                        self.fixes[p.record_index].outcome = Some(first);
+                        self.fixes[p.record_index].skipped = None;
+                        rec.outcome = Some(self.fuse_fix(t, ne));
+                    } else {
+                        self.fixes[p.record_index].skipped = Some(FixSkip::Disagreed);
+                        self.pending =
+                            Some(Pending { t, fix_ne: ne, est_ne: est, record_index: self.fixes.len() });
+                        rec.skipped = Some(FixSkip::Pending);
+                    }
+                }
+                None => {
+                    self.pending =
+                        Some(Pending { t, fix_ne: ne, est_ne: est, record_index: self.fixes.len() });
+                    rec.skipped = Some(FixSkip::Pending);
+                }
+            }
+        } else {
+            self.pending = None;
+            rec.outcome = Some(self.fuse_fix(t, ne));
+        }
+        rec
+    }
+
+    /// Processes one frame: odometry from the previous frame, then a fix when due.
+    pub fn step(&mut self, frame: Frame) -> Step {
+        let mut times = StageTimes::default();
+        let alt = frame.sensors.baro_alt;
+        let t = frame.truth.t;
+        let mut odometry = None;
+        let mut vo_failed = false;
+        if let Some(prev) = &self.last {
+            let c = Instant::now();
+            let m = self.vo.measure(&prev.image.data, prev.truth.t, &frame.image.data, t, alt);
+            times.vo = c.elapsed().as_secs_f64();
+            let c = Instant::now();
+            let m = m.map_err(|e| e.to_string()).and_then(|m| {
+                let dt = (m.t1 - m.t0).max(1e-3);
+                if m.dtheta.abs().to_degrees() > self.cfg.max_turn_rate_deg_s * dt {
+                    Err(format!("turn {:.1}° in {dt:.2} s", m.dtheta.to_degrees()))
+                } else if m.dx.hypot(m.dy) > self.cfg.max_speed * dt {
+                    Err(format!("{:.1} m in {dt:.2} s", m.dx.hypot(m.dy)))
+                } else {
+                    let rate = (m.t1, m.dx / dt, m.dy / dt, m.dtheta / dt);
+                    let verdict = match self.last_vo_rate {
+                        Some((t, vx, vy, w)) => {
+                            let gap = (m.t1 - t).max(dt);
+                            let dv = (rate.1 - vx).hypot(rate.2 - vy);
+                            let dw = (rate.3 - w).abs().to_degrees();
+                            let (lv, lw) = (
+                                self.cfg.max_accel * gap + self.cfg.vo_rate_slack,
+                                self.cfg.max_yaw_accel_deg_s2 * gap + self.cfg.vo_yaw_rate_slack_deg_s,
+                            );
+                            if dv > lv {
+                                Err(format!("velocity jumps by {dv:.2} m/s (limit {lv:.2})"))
+                            } else if dw > lw {
+                                Err(format!("turn rate jumps by {dw:.1}°/s (limit {lw:.1})"))
+                            } else {
+                                Ok(m)
+                            }
+                        }
+                        None => Ok(m),
+                    };
+                    self.last_vo_rate = Some(rate);
+                    verdict
+                }
+            });
+            match m {
+                Ok(m) => {
+                    odometry = Some(self.ekf.fuse_odometry(&m));
+                    self.dead_reckoning.fuse_odometry(&m);
+                    self.vo_failures_in_a_row = 0;
+                }
+                Err(_) => {
+                    vo_failed = true;
+                    self.vo_failures_in_a_row += 1;
+                }
+            }
+            times.filter = c.elapsed().as_secs_f64();
+        }
+        let c = Instant::now();
+        self.ekf.predict(t);
+        self.dead_reckoning.predict(t);
+        times.filter += c.elapsed().as_secs_f64();
+
+        let lost = self.lost();
+        let due = t - self.last_fix_t >= self.cfg.fix_every
+            || self.ekf.position_std() > self.cfg.fix_when_std_above
+            || self.pending.is_some()
+            || lost;
+        let mut fix = None;
+        if due {
+            let c = Instant::now();
+            let rec = self.fix(&frame, lost);
+            times.fix = c.elapsed().as_secs_f64();
+            self.fixes.push(rec.clone());
+            fix = Some(rec);
+            self.last_fix_t = t;
+        }
+
+        let est = self.estimate_ne();
+        let estimate = self.origin.to_geodetic(est).latlon();
+        let truth = frame.truth.position;
+        let g = self.origin.latlon_to_ned(truth);
+        let dr = self.dead_reckoning.state();
+        let pc = self.ekf.position_covariance();
+        let step = Step {
+            t,
+            estimate,
+            truth,
+            estimate_ne: (est.n, est.e),
+            truth_ne: (g.n, g.e),
+            error: (est.n - g.n).hypot(est.e - g.e),
+            position_std: self.ekf.position_std(),
+            position_cov: [[pc[(0, 0)], pc[(0, 1)]], [pc[(1, 0)], pc[(1, 1)]]],
+            yaw: self.ekf.state().yaw,
+            truth_yaw: frame.truth.yaw,
+            heading_error: crate::geo::wrap_pi(self.ekf.state().yaw - frame.truth.yaw),
+            odometry,
+            vo_failed,
+            vo_only_ne: (dr.p_n, dr.p_e),
+            vo_only_yaw: dr.yaw,
+            vo_only_error: (dr.p_n - g.n).hypot(dr.p_e - g.e),
+            fix_only_ne: self.fix_only.map(|f| (f.n, f.e)),
+            fix_only_error: self.fix_only.map(|f| (f.n - g.n).hypot(f.e - g.e)),
+            fix,
+            health: self.ekf.health(),
+            lost,
+            times,
+        };
+        self.last = Some(frame);
+        step
+    }
+}

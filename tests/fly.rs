@@ -1,0 +1,106 @@
+//! `pilotage fly` end to end on the default run (issue 8): the 6.3 km Longmont survey with the
+//! camera on WorldView-3 and the map fixes on WorldView-2, through the real binary. Checks the
+//! accuracy bounds of the issue, the files, evo's agreement on the TUM files it wrote, and that
+//! rerun accepts the recording.
+#![cfg(all(feature = "vision", feature = "nn", feature = "rerun"))]
+
+mod common;
+
+use serde_json::Value;
+
+fn num(v: &Value, path: &[&str]) -> f64 {
+    let mut x = v;
+    for p in path {
+        x = &x[*p];
+    }
+    x.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number: {x}"))
+}
+
+#[test]
+fn the_default_flight_stays_bounded_and_writes_its_files() {
+    let _ = common::data();
+    let out = std::env::temp_dir().join(format!("pilotage-fly-{}", std::process::id()));
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["fly", "--json", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let s = &r["summary"];
+    eprintln!("{}", serde_json::to_string_pretty(s).unwrap());
+
+    // The route: at least 3 km (issue 8's default run).
+    assert!(num(s, &["distance_m"]) >= 3000.0);
+    // Issue 8's bounds for the fused estimate.
+    let (mean, max) = (num(s, &["fused", "mean"]), num(s, &["fused", "max"]));
+    assert!(mean <= 3.0, "fused mean {mean} m");
+    assert!(max <= 10.0, "fused max {max} m");
+    let head = num(s, &["heading_error_mean_deg"]);
+    assert!(head <= 1.0, "heading error mean {head}°");
+    // The filter helps: the fused estimate beats both baselines by a wide margin.
+    let fixes_only = num(s, &["fixes_only", "mean"]);
+    let vo_only = num(s, &["vo_only", "mean"]);
+    assert!(mean * 5.0 < fixes_only, "fused {mean} vs fixes only {fixes_only}");
+    assert!(mean * 5.0 < vo_only, "fused {mean} vs VO only {vo_only}");
+    // Most fixes that were asked for were fused, and what was fused was good (the cross-date
+    // matcher's own p95 is 2.5 m, DATA.md; 3σ of the 2 m fix σ is 6 m).
+    let f = &s["fixes"];
+    assert!(num(f, &["accepted"]) >= 0.6 * num(f, &["requested"]));
+    assert!(num(f, &["fused_error_max"]) <= 6.0);
+
+    // Files.
+    for f in
+        ["trajectory.csv", "truth.tum", "estimate.tum", "vo_only.tum", "fixes.csv", "report.json", "run.rrd"]
+    {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let png = image::open(out.join("trajectory.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (1600, 1000));
+
+    // evo on the files we wrote gives the ATE we report.
+    let script = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peer/evo_stats.py");
+    let e = std::process::Command::new(common::venv_bin("python"))
+        .arg(script)
+        .args(["evo_ape", "tum"])
+        .args([out.join("truth.tum"), out.join("estimate.tum")])
+        .output()
+        .unwrap();
+    assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
+    let evo: Value = serde_json::from_slice(&e.stdout).unwrap();
+    let (ours, theirs) = (num(s, &["fused", "ate_rmse"]), num(&evo, &["rmse"]));
+    // The TUM files carry 9 decimals (1 nm): the only difference is that rounding.
+    assert!((ours - theirs).abs() < 1e-6, "ATE ours {ours}, evo {theirs}");
+
+    let v = std::process::Command::new(common::venv_bin("rerun"))
+        .args(["rrd", "verify"])
+        .arg(out.join("run.rrd"))
+        .output()
+        .unwrap();
+    assert!(
+        v.status.success(),
+        "rerun rrd verify: {}{}",
+        String::from_utf8_lossy(&v.stdout),
+        String::from_utf8_lossy(&v.stderr)
+    );
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn a_bad_config_names_the_file_and_field() {
+    let dir = std::env::temp_dir().join(format!("pilotage-flycfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("bad.toml");
+    std::fs::write(&cfg, "[nav]\nfix_evry = 5.0\n").unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["fly", "--max-frames", "3", "--out"])
+        .arg(dir.join("out"))
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("bad.toml") && err.contains("fix_evry"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
