@@ -67,6 +67,8 @@ pub struct Summary {
     /// RPE over 1 s (10 frames at 10 Hz), translation, m.
     pub rpe_1s_rmse: f64,
     pub vo_only: Errors,
+    /// VO + compass dead reckoning (no map fixes).
+    pub vo_compass: Errors,
     /// VO-only drift, KITTI style: the RPE translation RMSE over consecutive 100 m stretches
     /// of the true path, as % of 100 m. A heading offset at the start does not count here (it
     /// is the same rotation at both ends of a stretch).
@@ -129,6 +131,8 @@ impl Summary {
         };
         let e: Vec<f64> = s.iter().map(|s| s.error).collect();
         let ve: Vec<f64> = s.iter().map(|s| s.vo_only_error).collect();
+        let vce: Vec<f64> = s.iter().map(|s| s.vo_compass_error).collect();
+        let vc = ne_trajectory(s, |s| s.vo_compass_ne, |s| s.yaw);
         let fe: Vec<f64> = s.iter().filter_map(|s| s.fix_only_error).collect();
         let h: Vec<f64> = s.iter().map(|s| s.heading_error.abs().to_degrees()).collect();
         let rate = (s.len() as f64 - 1.0) / duration_s.max(1e-9);
@@ -180,6 +184,7 @@ impl Summary {
             heading_error_max_deg: h.iter().copied().fold(0.0, f64::max),
             rpe_1s_rmse: rpe,
             vo_only: errors(&ve, ate(&vo))?,
+            vo_compass: errors(&vce, ate(&vc))?,
             vo_drift_percent: traj::rpe(
                 &truth,
                 &vo,
@@ -240,6 +245,7 @@ impl Summary {
             "  (VO drift: RPE per 100 m of path; final error / distance {:.2}%, which includes the start heading error)",
             self.vo_final_percent
         );
+        row(&mut o, "VO + compass", &self.vo_compass, None);
         if let Some(f) = &self.fixes_only {
             row(&mut o, "fixes only (held)", f, None);
         }

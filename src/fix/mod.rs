@@ -19,6 +19,8 @@ pub enum FixError {
     OpenCv(#[from] opencv::Error),
     #[error("frame of {width}×{height} px with {len} bytes: expected width·height bytes")]
     BadFrame { width: u32, height: u32, len: usize },
+    #[error("the frame has too little texture to match: {fraction:.2} of it is textured, {needed:.2} needed")]
+    LowTexture { fraction: f64, needed: f64 },
     #[error("{field} = {value} is invalid: {reason}")]
     BadConfig { field: &'static str, value: String, reason: &'static str },
 }

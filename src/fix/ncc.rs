@@ -27,11 +27,25 @@ pub struct NccConfig {
     pub blur_sigma: f64,
     /// Radius around the best peak excluded when looking for the second peak, px (default 8).
     pub peak_exclusion: i32,
+    /// Least share of the frame's 16×16 px blocks that must carry texture (mean Sobel gradient
+    /// magnitude ≥ `texture_threshold`, grey levels per px) for a match to be tried (defaults
+    /// 0.5 and 4). A frame that is mostly water or a flat roof correlates with whatever edge
+    /// it has left, and two consecutive frames agree on the same wrong place: on a flat disc
+    /// painted over both dates such pairs were confirmed 22 m off (tests/lost_track.rs).
+    pub min_texture_fraction: f64,
+    pub texture_threshold: f64,
 }
 
 impl Default for NccConfig {
     fn default() -> Self {
-        Self { search_width: 400, search_height: 400, blur_sigma: 1.0, peak_exclusion: 8 }
+        Self {
+            search_width: 400,
+            search_height: 400,
+            blur_sigma: 1.0,
+            peak_exclusion: 8,
+            min_texture_fraction: 0.5,
+            texture_threshold: 4.0,
+        }
     }
 }
 
@@ -65,19 +79,7 @@ fn to_mat(data: &[u8], width: u32, height: u32) -> Result<Mat, FixError> {
 
 /// Gradient magnitude (Sobel 3×3 after an optional Gaussian blur), 32-bit float.
 pub fn gradient_magnitude(img: &Mat, blur_sigma: f64) -> Result<Mat, FixError> {
-    let mut src = Mat::default();
-    if blur_sigma > 0.0 {
-        imgproc::gaussian_blur_def(img, &mut src, core::Size::new(0, 0), blur_sigma)?;
-    } else {
-        src = img.try_clone()?;
-    }
-    let mut gx = Mat::default();
-    let mut gy = Mat::default();
-    imgproc::sobel_def(&src, &mut gx, core::CV_32F, 1, 0)?;
-    imgproc::sobel_def(&src, &mut gy, core::CV_32F, 0, 1)?;
-    let mut mag = Mat::default();
-    core::magnitude(&gx, &gy, &mut mag)?;
-    Ok(mag)
+    Ok(crate::cv::gradient_magnitude(img, blur_sigma)?)
 }
 
 /// Parabolic sub-pixel offset of a peak from its two neighbours, in (-0.5, 0.5).
@@ -109,13 +111,17 @@ pub fn match_frame(
             reason: "the search window must be larger than the frame",
         });
     }
+    let frame_mat = to_mat(frame, width, height)?;
+    let g_frame = gradient_magnitude(&frame_mat, cfg.blur_sigma)?;
+    let textured = crate::cv::texture_fraction(&g_frame, cfg.texture_threshold)?;
+    if textured < cfg.min_texture_fraction {
+        return Err(FixError::LowTexture { fraction: textured, needed: cfg.min_texture_fraction });
+    }
     let req =
         RenderRequest::north_up(prior, cfg.search_width, cfg.search_height, mpp).with_rotation(rotation);
     let reference = map.render(&req)?;
     let ref_mat = to_mat(&reference.data, reference.width, reference.height)?;
-    let frame_mat = to_mat(frame, width, height)?;
     let g_ref = gradient_magnitude(&ref_mat, cfg.blur_sigma)?;
-    let g_frame = gradient_magnitude(&frame_mat, cfg.blur_sigma)?;
     let mut scores = Mat::default();
     imgproc::match_template_def(&g_ref, &g_frame, &mut scores, imgproc::TM_CCOEFF_NORMED)?;
 

@@ -19,7 +19,7 @@
 pub mod flight;
 
 use crate::camera::Camera;
-use crate::filters::{Ekf, FuseOutcome, Health, InitialState, PositionFix};
+use crate::filters::{Ekf, FuseOutcome, HeadingFix, Health, InitialState, PositionFix};
 use crate::fix::ncc::{NccConfig, NccMatch, match_frame};
 use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
 use crate::map::MapSource;
@@ -52,6 +52,11 @@ pub struct NavConfig {
     /// Search window side when lost, px (default 800; normal: `ncc.search_width`). Where the
     /// window would reach outside the map it shrinks towards the normal size.
     pub lost_search_px: u32,
+    /// When lost and the position σ exceeds `coarse_above_std` (m, default 30), first search
+    /// at `coarse_factor` times coarser resolution (default 4: a 400 px window then spans
+    /// ±310 m at 120 m AGL), then refine at full resolution around the coarse peak.
+    pub coarse_above_std: f64,
+    pub coarse_factor: u32,
     /// Vehicle limits that VO must respect: an odometry step implying a faster turn (°/s) or a
     /// higher speed (m/s) is dropped as a VO failure (defaults 60 °/s and 40 m/s).
     pub max_turn_rate_deg_s: f64,
@@ -67,6 +72,15 @@ pub struct NavConfig {
     pub vo_rate_slack: f64,
     pub max_yaw_accel_deg_s2: f64,
     pub vo_yaw_rate_slack_deg_s: f64,
+    /// Fuse the compass (magnetometer) heading every this many seconds, with σ
+    /// `compass_sigma_deg` (defaults 1 s and 3°; `compass_every` ≤ 0 turns it off). Drones and
+    /// boats carry one, GNSS or not. It bounds the heading σ, which otherwise grows without
+    /// limit when VO fails (no absolute heading), and lets a position fix swing the heading
+    /// by tens of degrees (measured: 110° over a featureless patch, tests/lost_track.rs). The σ
+    /// is above the simulated 2° noise to leave room for a real compass's bias; at 1 Hz the
+    /// filter does not average the noise down to a false precision.
+    pub compass_every: f64,
+    pub compass_sigma_deg: f64,
     pub ncc: NccConfig,
     pub filter: crate::filters::Config,
 }
@@ -83,12 +97,16 @@ impl Default for NavConfig {
             confirm_tolerance: 3.0,
             lost_after_vo_failures: 5,
             lost_search_px: 800,
+            coarse_above_std: 30.0,
+            coarse_factor: 4,
             max_turn_rate_deg_s: 60.0,
             max_speed: 40.0,
             max_accel: 8.0,
             vo_rate_slack: 0.3,
             max_yaw_accel_deg_s2: 300.0,
             vo_yaw_rate_slack_deg_s: 3.0,
+            compass_every: 1.0,
+            compass_sigma_deg: 3.0,
             ncc: NccConfig::default(),
             // A drone turns at up to 30°/s and pulls ~5 m/s² in a turn. The filter's random-walk
             // heading and white-noise acceleration must allow that, or each frame keeps a share
@@ -169,6 +187,9 @@ pub struct Step {
     pub vo_only_ne: (f64, f64),
     pub vo_only_yaw: f64,
     pub vo_only_error: f64,
+    /// VO + compass dead reckoning (baseline), local frame, and its error, m.
+    pub vo_compass_ne: (f64, f64),
+    pub vo_compass_error: f64,
     /// Fixes-only baseline: the last usable fix, held; `None` before the first.
     pub fix_only_ne: Option<(f64, f64)>,
     pub fix_only_error: Option<f64>,
@@ -194,7 +215,9 @@ pub struct Navigator<'a> {
     origin: LocalFrame,
     ekf: Ekf,
     dead_reckoning: Ekf,
+    vo_compass: Ekf,
     last: Option<Frame>,
+    last_compass_t: f64,
     last_fix_t: f64,
     vo_failures_in_a_row: u32,
     /// The last VO step that passed the per-step limits: (t1, v_x, v_y, ω) in the body frame.
@@ -232,7 +255,9 @@ impl<'a> Navigator<'a> {
             origin,
             ekf: Ekf::new(cfg.filter, init)?,
             dead_reckoning: Ekf::new(cfg.filter, init)?,
+            vo_compass: Ekf::new(cfg.filter, init)?,
             last: None,
+            last_compass_t: f64::NEG_INFINITY,
             last_fix_t: t0,
             vo_failures_in_a_row: 0,
             last_vo_rate: None,
@@ -290,7 +315,26 @@ impl<'a> Navigator<'a> {
             ncc.search_width = ncc.search_width.max(self.cfg.lost_search_px);
             ncc.search_height = ncc.search_height.max(self.cfg.lost_search_px);
         }
-        let prior = self.origin.to_geodetic(self.estimate_ne()).latlon();
+        let mut prior = self.origin.to_geodetic(self.estimate_ne()).latlon();
+        if lost && self.ekf.position_std() > self.cfg.coarse_above_std && self.cfg.coarse_factor > 1 {
+            // Coarse to fine: the frame and the reference at `coarse_factor`× the pixel size.
+            if let Some(Ok((small, sw, sh))) =
+                crate::cv::downsample(&frame.image.data, k.width, k.height, self.cfg.coarse_factor)
+            {
+                let cmpp = mpp * self.cfg.coarse_factor as f64;
+                let mut c = self.cfg.ncc;
+                c.search_width = c.search_width.max(sw + 16);
+                c.search_height = c.search_height.max(sh + 16);
+                c.peak_exclusion = (c.peak_exclusion / self.cfg.coarse_factor as i32).max(2);
+                let yaw = self.ekf.state().yaw;
+                if let Ok(m) = match_frame(&small, sw, sh, cmpp, yaw, prior, self.reference, &c)
+                    && m.score >= self.cfg.min_fix_score
+                    && m.peak_ratio() >= self.cfg.min_peak_ratio
+                {
+                    prior = m.position;
+                }
+            }
+        }
         let truth_ne = self.origin.latlon_to_ned(frame.truth.position);
         let mut rec = FixRecord {
             t,
@@ -414,6 +458,7 @@ impl<'a> Navigator<'a> {
                 Ok(m) => {
                     odometry = Some(self.ekf.fuse_odometry(&m));
                     self.dead_reckoning.fuse_odometry(&m);
+                    self.vo_compass.fuse_odometry(&m);
                     self.vo_failures_in_a_row = 0;
                 }
                 Err(_) => {
@@ -426,6 +471,17 @@ impl<'a> Navigator<'a> {
         let c = Instant::now();
         self.ekf.predict(t);
         self.dead_reckoning.predict(t);
+        self.vo_compass.predict(t);
+        if self.cfg.compass_every > 0.0 && t - self.last_compass_t >= self.cfg.compass_every - 1e-9 {
+            self.last_compass_t = t;
+            let h = HeadingFix {
+                t,
+                heading: frame.sensors.compass_heading,
+                var: self.cfg.compass_sigma_deg.to_radians().powi(2),
+            };
+            self.ekf.fuse_heading(&h);
+            self.vo_compass.fuse_heading(&h);
+        }
         times.filter += c.elapsed().as_secs_f64();
 
         let lost = self.lost();
@@ -448,6 +504,7 @@ impl<'a> Navigator<'a> {
         let truth = frame.truth.position;
         let g = self.origin.latlon_to_ned(truth);
         let dr = self.dead_reckoning.state();
+        let dc = self.vo_compass.state();
         let pc = self.ekf.position_covariance();
         let step = Step {
             t,
@@ -465,6 +522,8 @@ impl<'a> Navigator<'a> {
             vo_failed,
             vo_only_ne: (dr.p_n, dr.p_e),
             vo_only_yaw: dr.yaw,
+            vo_compass_ne: (dc.p_n, dc.p_e),
+            vo_compass_error: (dc.p_n - g.n).hypot(dc.p_e - g.e),
             vo_only_error: (dr.p_n - g.n).hypot(dr.p_e - g.e),
             fix_only_ne: self.fix_only.map(|f| (f.n, f.e)),
             fix_only_error: self.fix_only.map(|f| (f.n - g.n).hypot(f.e - g.e)),

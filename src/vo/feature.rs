@@ -17,6 +17,10 @@ pub enum FeatureError {
     TooFewInliers { inliers: usize, matches: usize, needed: usize },
     /// The homography is not the near-similarity that a level nadir camera over flat ground
     /// sees between two frames (a wrong model fitted to repetitive or featureless ground).
+    /// Too little of a frame carries texture (water, snow, a flat roof): features there are
+    /// few, and those on the edge of the flat part give wrong homographies.
+    #[error("frame {which} has too little texture: {fraction:.2} of it is textured, {needed:.2} needed")]
+    LowTexture { which: u8, fraction: f64, needed: f64 },
     #[error("degenerate homography: {what} = {value:.4} (allowed {limit})")]
     Degenerate { what: &'static str, value: f64, limit: f64 },
 }
@@ -267,6 +271,12 @@ pub struct FeatureOdometry {
     /// σ₁/σ₂ − 1 (default 0.1; 0 for a pure similarity). Roll/pitch changes between frames
     /// add a little; a wrong fit adds a lot.
     pub max_anisotropy: f64,
+    /// Least share of each frame's 16×16 px blocks with a mean Sobel gradient of at least
+    /// `texture_threshold` grey levels per px (defaults 0.5 and 4, as the map matcher's
+    /// `NccConfig`). Measured over a flat disc painted on the tiles (tests/lost_track.rs): frames
+    /// a quarter textured gave 1.2 m steps with 3–5° heading errors.
+    pub min_texture_fraction: f64,
+    pub texture_threshold: f64,
 }
 
 impl FeatureOdometry {
@@ -278,6 +288,8 @@ impl FeatureOdometry {
             sigma_px: 0.15,
             max_scale_change: 0.15,
             max_anisotropy: 0.1,
+            min_texture_fraction: 0.5,
+            texture_threshold: 4.0,
         }
     }
 
@@ -332,6 +344,22 @@ impl FeatureOdometry {
     ) -> Result<pilotage_filters::Odometry, FeatureError> {
         let k = self.camera.intrinsics;
         let (w, h) = (k.width, k.height);
+        if self.min_texture_fraction > 0.0 {
+            for (which, f) in [(1u8, f1), (2, f2)] {
+                let m = to_mat(f, w, h)?;
+                let fraction = crate::cv::texture_fraction(
+                    &crate::cv::gradient_magnitude(&m, 1.0)?,
+                    self.texture_threshold,
+                )?;
+                if fraction < self.min_texture_fraction {
+                    return Err(FeatureError::LowTexture {
+                        which,
+                        fraction,
+                        needed: self.min_texture_fraction,
+                    });
+                }
+            }
+        }
         let orb = estimate_homography(f1, f2, w, h, &self.orb)?;
         let est = refine_homography(f1, f2, w, h, &orb.h, &self.refine)?;
         let Some(hinv) = est.h.try_inverse() else {
