@@ -38,6 +38,10 @@ fn the_default_flight_stays_bounded_and_writes_its_files() {
     assert!(max <= 10.0, "fused max {max} m");
     let head = num(s, &["heading_error_mean_deg"]);
     assert!(head <= 1.0, "heading error mean {head}°");
+    // VO alone (issue 8: drift ≤ 1% of distance), KITTI style: the RPE over 100 m stretches
+    // of the true path, which a start heading error (the compass's) does not enter.
+    let drift = num(s, &["vo_drift_percent"]);
+    assert!(drift <= 1.0, "VO drift {drift}% per 100 m");
     // The filter helps: the fused estimate beats both baselines by a wide margin.
     let fixes_only = num(s, &["fixes_only", "mean"]);
     let vo_only = num(s, &["vo_only", "mean"]);

@@ -1,4 +1,5 @@
-//! Criterion benchmarks of the hot paths: predict, fuse_odometry, fuse_position.
+//! Criterion benchmarks of the hot paths: predict (both motion models), fuse_odometry,
+//! fuse_position.
 //! `cargo bench -p pilotage-filters` (numbers in docs/benchmarks.md).
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -13,6 +14,15 @@ fn filter() -> Ekf {
 fn bench(c: &mut Criterion) {
     c.bench_function("predict", |b| {
         let mut f = filter();
+        let mut t = 0.0;
+        b.iter(|| {
+            t += 0.01;
+            black_box(f.predict(black_box(t)))
+        })
+    });
+    c.bench_function("predict_body_frame", |b| {
+        let cfg = Config { body_frame_velocity: true, ..Config::default() };
+        let mut f: Ekf = Ekf::new(cfg, InitialState { v_n: 5.0, ..InitialState::default() }).unwrap();
         let mut t = 0.0;
         b.iter(|| {
             t += 0.01;

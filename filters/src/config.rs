@@ -37,6 +37,15 @@ pub struct Config {
     pub dead_reckoning_after: f64,
     /// Health: degraded when the horizontal position σ exceeds this, m (default 100).
     pub degraded_position_std: f64,
+    /// Motion model (EQUATIONS.md §2b). `false` (default): states 2–3 are the velocity in the
+    /// local frame (north, east), constant between updates. `true`: they are the velocity in
+    /// the body frame of the heading ψ (forward, right), so that the predicted motion turns
+    /// with the heading. A vehicle that turns (a fixed-wing, a boat, a multirotor flying a
+    /// survey) keeps its velocity along its nose; with the local-frame model, dead reckoning
+    /// from VO alone lost 6–9° of heading in every 180° turn (pilotage docs/results.md),
+    /// because the lagging velocity was explained by rotating the heading instead.
+    /// [`NavState::v_n`](crate::NavState) and `v_e` are in the local frame in both models.
+    pub body_frame_velocity: bool,
     /// Variance floors per state (position m², velocity m²/s², heading rad², scale, clones).
     pub variance_floor: [f64; crate::N],
     /// Variance ceilings per state.
@@ -59,6 +68,7 @@ impl Default for Config {
             lost_position_std: 50.0,
             dead_reckoning_after: 15.0,
             degraded_position_std: 100.0,
+            body_frame_velocity: false,
             variance_floor: [1e-6, 1e-6, 1e-8, 1e-8, 1e-10, 1e-10, 1e-6, 1e-6, 1e-10],
             variance_ceiling: [1e12, 1e12, 1e6, 1e6, 1e2, 1.0, 1e12, 1e12, 1e2],
         }

@@ -96,9 +96,16 @@ impl<const H: usize> Ekf<H> {
         let mut x = StateVector::zeros();
         x[P_N] = init.p_n;
         x[P_E] = init.p_e;
-        x[V_N] = init.v_n;
-        x[V_E] = init.v_e;
         x[YAW] = crate::math::wrap_pi(init.yaw);
+        if cfg.body_frame_velocity {
+            // Into the body frame: forward = (cos ψ, sin ψ)·v, right = (−sin ψ, cos ψ)·v.
+            let (sn, cs) = crate::math::sin_cos(x[YAW]);
+            x[V_N] = cs * init.v_n + sn * init.v_e;
+            x[V_E] = -sn * init.v_n + cs * init.v_e;
+        } else {
+            x[V_N] = init.v_n;
+            x[V_E] = init.v_e;
+        }
         x[SCALE] = init.vo_scale;
         let mut p = Covariance::zeros();
         let d = [
@@ -148,7 +155,7 @@ impl<const H: usize> Ekf<H> {
 
     /// The estimate in named fields.
     pub fn state(&self) -> NavState {
-        self.live.nav()
+        self.live.nav(self.cfg.body_frame_velocity)
     }
 
     /// The full state vector, clone included (indices in [`crate::state`]).
@@ -460,7 +467,7 @@ fn apply_raw(s: &mut Snapshot, input: &Input, cfg: &Config) -> (FuseOutcome, Opt
         }
         Input::Velocity(m) => {
             propagate(s, m.t, cfg);
-            let lin = fuse::velocity::linearize(s, m);
+            let lin = fuse::velocity::linearize(s, m, cfg.body_frame_velocity);
             let u = fuse::update(s, &lin, cfg.velocity_gate, cfg);
             if let Update::Applied { .. } = u {
                 s.last_aid_t = m.t;

@@ -10,6 +10,11 @@ pub(crate) fn propagate(s: &mut Snapshot, t: f64, cfg: &Config) {
     if dt <= 0.0 {
         return;
     }
+    if cfg.body_frame_velocity {
+        propagate_body(s, dt, cfg);
+        s.t = t;
+        return;
+    }
     // eq. 2: p ← p + v·dt; every other state is constant.
     s.x[P_N] += s.x[V_N] * dt;
     s.x[P_E] += s.x[V_E] * dt;
@@ -35,6 +40,46 @@ pub(crate) fn propagate(s: &mut Snapshot, t: f64, cfg: &Config) {
     p[(YAW, YAW)] += cfg.yaw_noise * cfg.yaw_noise * dt;
     p[(SCALE, SCALE)] += cfg.scale_noise * cfg.scale_noise * dt;
     s.t = t;
+}
+
+/// Body-frame velocity (EQUATIONS.md §2b): p ← p + R(ψ)·v_b·dt, with the dense F P Fᵀ.
+fn propagate_body(s: &mut Snapshot, dt: f64, cfg: &Config) {
+    let (f, q) = transition_body(&s.x, dt, cfg);
+    let (sn, cs) = crate::math::sin_cos(s.x[YAW]);
+    let (vx, vy) = (s.x[V_N], s.x[V_E]);
+    s.x[P_N] += (cs * vx - sn * vy) * dt;
+    s.x[P_E] += (sn * vx + cs * vy) * dt;
+    s.p = f * s.p * f.transpose() + q;
+}
+
+/// F and Q of the body-frame model at state `x` (eqs. 2b–5b).
+pub fn transition_body(x: &StateVector, dt: f64, cfg: &Config) -> (Covariance, Covariance) {
+    let (sn, cs) = crate::math::sin_cos(x[YAW]);
+    let (vx, vy) = (x[V_N], x[V_E]);
+    let mut f = Covariance::identity();
+    f[(P_N, V_N)] = cs * dt;
+    f[(P_N, V_E)] = -sn * dt;
+    f[(P_E, V_N)] = sn * dt;
+    f[(P_E, V_E)] = cs * dt;
+    f[(P_N, YAW)] = (-sn * vx - cs * vy) * dt;
+    f[(P_E, YAW)] = (cs * vx - sn * vy) * dt;
+    let mut q = Covariance::zeros();
+    let qa = cfg.accel_noise * cfg.accel_noise;
+    let (a, b, c) = (qa * dt * dt * dt / 3.0, qa * dt * dt / 2.0, qa * dt);
+    q[(P_N, P_N)] = a;
+    q[(P_E, P_E)] = a;
+    q[(V_N, V_N)] = c;
+    q[(V_E, V_E)] = c;
+    // cov(p_ned, v_body) = R(ψ)·q_a dt²/2.
+    for (pi, r) in [(P_N, [cs, -sn]), (P_E, [sn, cs])] {
+        for (k, vi) in [V_N, V_E].into_iter().enumerate() {
+            q[(pi, vi)] = r[k] * b;
+            q[(vi, pi)] = r[k] * b;
+        }
+    }
+    q[(YAW, YAW)] = cfg.yaw_noise * cfg.yaw_noise * dt;
+    q[(SCALE, SCALE)] = cfg.scale_noise * cfg.scale_noise * dt;
+    (f, q)
 }
 
 /// The dense F and Q of eqs. 3 and 5, for checks against other implementations.

@@ -63,13 +63,20 @@ pub(crate) struct Snapshot {
 }
 
 impl Snapshot {
-    pub fn nav(&self) -> NavState {
+    /// The navigation state; `body` says the velocity states are in the body frame.
+    pub fn nav(&self, body: bool) -> NavState {
+        let (v_n, v_e) = if body {
+            let (sn, cs) = crate::math::sin_cos(self.x[YAW]);
+            (cs * self.x[V_N] - sn * self.x[V_E], sn * self.x[V_N] + cs * self.x[V_E])
+        } else {
+            (self.x[V_N], self.x[V_E])
+        };
         NavState {
             t: self.t,
             p_n: self.x[P_N],
             p_e: self.x[P_E],
-            v_n: self.x[V_N],
-            v_e: self.x[V_E],
+            v_n,
+            v_e,
             yaw: self.x[YAW],
             vo_scale: self.x[SCALE],
         }

@@ -108,14 +108,16 @@ impl Default for NavConfig {
             compass_every: 1.0,
             compass_sigma_deg: 3.0,
             ncc: NccConfig::default(),
-            // A drone turns at up to 30°/s and pulls ~5 m/s² in a turn. The filter's random-walk
-            // heading and white-noise acceleration must allow that, or each frame keeps a share
-            // of the turn unexplained: with the filter's defaults (0.05 rad/s/√Hz) the heading
-            // lagged 5–7° after a 90° corner (tests/nav.rs), although VO measured the turn to
-            // 0.07°.
+            // The velocity lives in the body frame (pilotage-filters EQUATIONS.md §2b), so the
+            // predicted motion turns with the heading that VO's dθ drives. Noise tuned on the
+            // default survey (docs/results.md, six settings tried): accel 0.7 m/s²/√Hz and
+            // heading 0.1 rad/s/√Hz gave VO-only drift 0.93% per 100 m and fused max 3.9 m;
+            // with the local-frame velocity the best was 1.73% (accel 10, heading 0.1), and
+            // the previous default (accel 3, heading 0.5, local frame) 15%.
             filter: crate::filters::Config {
-                yaw_noise: 0.5,
-                accel_noise: 3.0,
+                yaw_noise: 0.1,
+                accel_noise: 0.7,
+                body_frame_velocity: true,
                 ..crate::filters::Config::default()
             },
         }
