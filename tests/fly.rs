@@ -108,3 +108,71 @@ fn a_bad_config_names_the_file_and_field() {
     assert!(err.contains("bad.toml") && err.contains("fix_evry"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_recorded_flight_flies_like_the_simulated_one() {
+    // `pilotage sim` writes a recording; `pilotage fly --dataset` flies it. The same route,
+    // seed and frames in-process must give the same result up to the CSV's rounding.
+    let data = common::data();
+    let dir = std::env::temp_dir().join(format!("pilotage-dataset-{}", std::process::id()));
+    let route = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml");
+    let bin = env!("CARGO_BIN_EXE_pilotage");
+    let o = std::process::Command::new(bin)
+        .args(["sim", "--max-frames", "300", "--seed", "3", "--map"])
+        .arg(data.join("tiles/wv3"))
+        .arg("--route")
+        .arg(&route)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = std::process::Command::new(bin)
+        .args(["fly", "--json", "--dataset"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(dir.join("fly"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let recorded: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = std::process::Command::new(bin)
+        .args(["fly", "--json", "--max-frames", "300", "--route"])
+        .arg(&route)
+        .arg("--out")
+        .arg(dir.join("fly-sim"))
+        .arg("--config")
+        .arg({
+            let c = dir.join("seed3.toml");
+            std::fs::write(&c, "seed = 3\n").unwrap();
+            c
+        })
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let simulated: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (a, b) = (&recorded["summary"], &simulated["summary"]);
+    eprintln!("recorded {}, simulated {}", a["fused"], b["fused"]);
+    assert_eq!(num(a, &["speed", "frames"]), 300.0);
+    for k in ["mean", "max", "final_m"] {
+        let (x, y) = (num(a, &["fused", k]), num(b, &["fused", k]));
+        // Only the rounding of sensors.csv differs (measured 2e-4 m).
+        assert!((x - y).abs() < 0.01, "fused {k}: recorded {x}, simulated {y}");
+    }
+    // A broken recording names the file.
+    std::fs::remove_file(dir.join("frames/000010.png")).unwrap();
+    let o = std::process::Command::new(bin)
+        .args(["fly", "--dataset"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(dir.join("x"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("000010.png"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -67,6 +67,11 @@ struct FlyArgs {
     /// Stop after this many frames.
     #[arg(long)]
     max_frames: Option<usize>,
+    /// Fly a recorded flight instead of simulating one: a folder in `pilotage sim`'s format
+    /// (run.toml, groundtruth.csv, sensors.csv, frames/). --route, --camera-map and the
+    /// [trajectory], [sensors], [photometric] settings then do not apply.
+    #[arg(long, conflicts_with_all = ["route", "camera_map"])]
+    dataset: Option<PathBuf>,
     /// Print report.json to stdout instead of the table.
     #[arg(long)]
     json: bool,
@@ -113,22 +118,25 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
         None => FlyConfig::default(),
     };
     let reference = pilotage::map::open(&map_path)?;
-    let camera_map = pilotage::map::open(&cam_path)?;
-    let route = pilotage::sim::Route::load(&route_path)?;
-    route.check_inside(&route_path, &camera_map.bounds(), &camera_map.name())?;
-    route.check_inside(&route_path, &reference.bounds(), &reference.name())?;
     let camera = Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians())?);
-    let setup = FlightSetup {
-        route,
-        camera,
-        trajectory: cfg.trajectory,
-        sensors: cfg.sensors,
-        photometric: cfg.photometric,
-        nav: cfg.nav,
-        seed: cfg.seed,
-        max_frames: a.max_frames,
+    let dataset = match &a.dataset {
+        Some(d) => Some(pilotage::sim::Dataset::open(d)?),
+        None => None,
     };
-    let name = route_path.file_stem().map_or("route".into(), |s| s.to_string_lossy().into_owned());
+    let camera_map = if dataset.is_none() { Some(pilotage::map::open(&cam_path)?) } else { None };
+    let route = match &camera_map {
+        Some(cm) => {
+            let route = pilotage::sim::Route::load(&route_path)?;
+            route.check_inside(&route_path, &cm.bounds(), &cm.name())?;
+            route.check_inside(&route_path, &reference.bounds(), &reference.name())?;
+            Some(route)
+        }
+        None => None,
+    };
+    let name = match &a.dataset {
+        Some(d) => d.file_name().map_or("dataset".into(), |s| s.to_string_lossy().into_owned()),
+        None => route_path.file_stem().map_or("route".into(), |s| s.to_string_lossy().into_owned()),
+    };
     let out = a.out.unwrap_or_else(|| {
         let secs =
             std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
@@ -136,13 +144,19 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
     });
     std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
     if !a.json {
-        eprintln!(
-            "flying {} ({:.2} km): camera on {}, fixes on {}",
-            route_path.display(),
-            setup.route.length() / 1e3,
-            camera_map.name(),
-            reference.name()
-        );
+        match (&a.dataset, &route, &camera_map) {
+            (Some(d), _, _) => {
+                eprintln!("flying the recording {}: fixes on {}", d.display(), reference.name())
+            }
+            (None, Some(r), Some(cm)) => eprintln!(
+                "flying {} ({:.2} km): camera on {}, fixes on {}",
+                route_path.display(),
+                r.length() / 1e3,
+                cm.name(),
+                reference.name()
+            ),
+            _ => {}
+        }
     }
     let pb = indicatif::ProgressBar::new(0);
     if a.json {
@@ -150,7 +164,7 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
     }
     let mut recorder = pilotage::viz::FlightRecorder::create(&out.join("run.rrd"), 1.0)?;
     let mut rec_err = None;
-    let log = pilotage::nav::flight::fly(&setup, camera_map.as_ref(), reference.as_ref(), |f, s, i, n| {
+    let observe = |f: &pilotage::sim::Frame, s: &pilotage::nav::Step, i: usize, n: usize| {
         pb.set_length(n as u64);
         pb.set_position(i as u64);
         if rec_err.is_none()
@@ -158,7 +172,26 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
         {
             rec_err = Some(e);
         }
-    })?;
+    };
+    let log = match (dataset, route, &camera_map) {
+        (Some(d), _, _) => {
+            pilotage::nav::flight::fly_dataset(d, a.max_frames, cfg.nav, reference.as_ref(), observe)?
+        }
+        (None, Some(route), Some(cm)) => {
+            let setup = FlightSetup {
+                route,
+                camera,
+                trajectory: cfg.trajectory,
+                sensors: cfg.sensors,
+                photometric: cfg.photometric,
+                nav: cfg.nav,
+                seed: cfg.seed,
+                max_frames: a.max_frames,
+            };
+            pilotage::nav::flight::fly(&setup, cm.as_ref(), reference.as_ref(), observe)?
+        }
+        _ => return Err("no frame source".into()),
+    };
     pb.finish_and_clear();
     if let Some(e) = rec_err {
         return Err(e.into());
@@ -167,8 +200,9 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
     let summary = Summary::of(&log).ok_or("the flight produced no frames")?;
     flight::write_trajectories(&log, &out).map_err(|e| format!("{}: {e}", out.display()))?;
     let report = serde_json::json!({
-        "route": route_path,
-        "camera_map": cam_path,
+        "route": if a.dataset.is_some() { None } else { Some(&route_path) },
+        "dataset": a.dataset,
+        "camera_map": if a.dataset.is_some() { None } else { Some(&cam_path) },
         "reference_map": map_path,
         "origin_deg": [log.origin_lat_deg, log.origin_lon_deg],
         "config": cfg,

@@ -42,6 +42,8 @@ pub enum FlightError {
     Route(#[from] RouteError),
     #[error("frame {index}: {source}")]
     View { index: usize, source: crate::sim::view::ViewError },
+    #[error(transparent)]
+    Dataset(#[from] crate::sim::dataset::DatasetError),
     #[error("filter configuration: {0:?}")]
     Filter(crate::filters::ConfigError),
     #[error("the route gave no frames")]
@@ -54,10 +56,9 @@ pub fn fly(
     setup: &FlightSetup,
     camera_map: &dyn MapSource,
     reference: &dyn MapSource,
-    mut observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
+    observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
 ) -> Result<FlightLog, FlightError> {
-    let start = Instant::now();
-    let mut sim = Simulator::new(
+    let sim = Simulator::new(
         camera_map,
         setup.camera,
         &setup.route,
@@ -67,21 +68,51 @@ pub fn fly(
         setup.seed,
     )?;
     let total = setup.max_frames.map_or(sim.remaining(), |m| m.min(sim.remaining()));
+    let frames =
+        sim.take(total).enumerate().map(|(index, f)| f.map_err(|source| FlightError::View { index, source }));
+    fly_frames(frames, total, setup.camera, setup.nav, reference, observe)
+}
+
+/// Flies a recorded flight (`pilotage sim`'s format, [`crate::sim::Dataset`]).
+pub fn fly_dataset(
+    mut dataset: crate::sim::Dataset,
+    max_frames: Option<usize>,
+    nav: NavConfig,
+    reference: &dyn MapSource,
+    observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
+) -> Result<FlightLog, FlightError> {
+    let total = max_frames.map_or(dataset.remaining(), |m| m.min(dataset.remaining()));
+    let camera = dataset.camera;
+    let frames = dataset.by_ref().take(total).map(|f| f.map_err(FlightError::from));
+    fly_frames(frames, total, camera, nav, reference, observe)
+}
+
+/// Any frame source through the navigator. The time spent producing frames (rendering or
+/// reading them) is `FlightLog::render_s`.
+pub fn fly_frames(
+    mut frames: impl Iterator<Item = Result<crate::sim::Frame, FlightError>>,
+    total: usize,
+    camera: Camera,
+    nav_cfg: NavConfig,
+    reference: &dyn MapSource,
+    mut observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
+) -> Result<FlightLog, FlightError> {
+    let start = Instant::now();
     let mut nav: Option<Navigator> = None;
     let mut steps = Vec::with_capacity(total);
     let mut render_s = 0.0;
     for i in 0..total {
         let c = Instant::now();
-        let Some(f) = sim.next() else { break };
-        let f = f.map_err(|source| FlightError::View { index: i, source })?;
+        let Some(f) = frames.next() else { break };
+        let f = f?;
         render_s += c.elapsed().as_secs_f64();
         if nav.is_none() {
             // Start where the vehicle is (the last GNSS position before the outage), heading
             // from the compass.
             nav = Some(
                 Navigator::new(
-                    setup.nav,
-                    setup.camera,
+                    nav_cfg,
+                    camera,
                     reference,
                     f.truth.position,
                     f.sensors.compass_heading,

@@ -1,6 +1,7 @@
 //! Simulation: routes, smooth trajectories along them, what a camera sees of a map (view
 //! rendering), sensor readings with noise and bias, and photometric effects.
 
+pub mod dataset;
 pub mod patch;
 pub mod photometric;
 pub mod route;
@@ -8,6 +9,7 @@ pub mod sensors;
 pub mod trajectory;
 pub mod view;
 
+pub use dataset::Dataset;
 pub use patch::FlatPatch;
 pub use photometric::Photometric;
 pub use route::{Route, RouteError, Waypoint};
