@@ -61,13 +61,16 @@ pub fn record_match(
 /// Timeline `flight_time` (s). Entities: `camera/frame` (JPEG, every `frame_every` s),
 /// `world/{truth,fused,vo_only}` (2D, east/north metres, points per step and the whole path at
 /// the end), `world/fused/ellipse` (2σ), `map/{truth,fused}` (GeoPoints and GeoLineStrings for
-/// rerun's map view), `metrics/...` (error, σ, NIS as time series), `log/fixes` (text).
+/// rerun's map view), `metrics/...` (error, σ, NIS as time series), `log/fixes` (text), and at
+/// every fix that found a peak `fix/frame` with `fix/reference` (the reference map's crop
+/// around the match, in the frame's scale and orientation, the match and the truth marked).
 #[cfg(feature = "vision")]
 pub struct FlightRecorder {
     rec: rerun::RecordingStream,
     path: String,
     frame_every: f64,
     next_frame_t: f64,
+    next_fix_t: f64,
 }
 
 #[cfg(feature = "vision")]
@@ -77,7 +80,18 @@ impl FlightRecorder {
         let rec = rerun::RecordingStreamBuilder::new("pilotage_fly")
             .save(path)
             .map_err(|e| VizError::Recording { path: p.clone(), reason: e.to_string() })?;
-        Ok(Self { rec, path: p, frame_every, next_frame_t: f64::NEG_INFINITY })
+        Ok(Self { rec, path: p, frame_every, next_frame_t: f64::NEG_INFINITY, next_fix_t: f64::NEG_INFINITY })
+    }
+
+    /// A grey image as a JPEG (quality 80) for the recording: 10× smaller than raw pixels.
+    fn jpeg(&self, data: Vec<u8>, width: u32, height: u32) -> Result<rerun::EncodedImage, VizError> {
+        let img =
+            image::GrayImage::from_raw(width, height, data).ok_or_else(|| self.err("image buffer size"))?;
+        let mut out = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 80)
+            .encode_image(&img)
+            .map_err(|e| self.err(e))?;
+        Ok(rerun::EncodedImage::from_file_contents(out).with_media_type(rerun::MediaType::JPEG))
     }
 
     fn err(&self, e: impl std::fmt::Display) -> VizError {
@@ -85,21 +99,55 @@ impl FlightRecorder {
     }
 
     /// Logs one navigator step and its camera frame.
-    pub fn step(&mut self, frame: &crate::sim::Frame, s: &crate::nav::Step) -> Result<(), VizError> {
+    /// Logs one navigator step and its camera frame. With `reference` (the navigator's map) and
+    /// the camera's focal length `fx` (px), a fix step also logs the reference crop.
+    pub fn step(
+        &mut self,
+        frame: &crate::sim::Frame,
+        s: &crate::nav::Step,
+        reference: Option<(&dyn crate::map::MapSource, f64)>,
+    ) -> Result<(), VizError> {
         let r = &self.rec;
         r.set_duration_secs("flight_time", s.t);
+        if let (Some((map, fx)), Some(f)) = (reference, &s.fix)
+            && let Some(p) = f.position
+            && s.t + 1e-9 >= self.next_fix_t
+        {
+            self.next_fix_t = s.t + self.frame_every;
+            let mpp = frame.sensors.baro_alt / fx;
+            let req = crate::map::RenderRequest::north_up(p, 400, 400, mpp).with_rotation(s.yaw);
+            let mut req = req;
+            req.fill = Some(0);
+            if let Ok(w) = map.render(&req) {
+                r.log("fix/reference", &self.jpeg(w.data, w.width, w.height)?).map_err(|e| self.err(e))?;
+                // The truth in the crop's pixels (north/east offset → right/down along the
+                // crop's rotated axes).
+                let lf = crate::geo::LocalFrame::new(crate::geo::Geodetic::new(p.lat, p.lon, 0.0));
+                let d = lf.latlon_to_ned(s.truth);
+                let (sn, cs) = s.yaw.sin_cos();
+                let right = -d.n * sn + d.e * cs;
+                let down = -(d.n * cs + d.e * sn);
+                let c = 199.5f32;
+                r.log(
+                    "fix/reference/marks",
+                    &rerun::Points2D::new([[c, c], [c + (right / mpp) as f32, c + (down / mpp) as f32]])
+                        .with_radii([rerun::Radius::new_ui_points(5.0)])
+                        .with_colors([rerun::Color::from_rgb(20, 80, 220), rerun::Color::from_rgb(0, 0, 0)])
+                        .with_labels(["match", "truth"]),
+                )
+                .map_err(|e| self.err(e))?;
+                r.log(
+                    "fix/frame",
+                    &self.jpeg(frame.image.data.clone(), frame.image.width, frame.image.height)?,
+                )
+                .map_err(|e| self.err(e))?;
+            }
+        }
         if s.t + 1e-9 >= self.next_frame_t {
             self.next_frame_t = s.t + self.frame_every;
-            let img =
-                image::GrayImage::from_raw(frame.image.width, frame.image.height, frame.image.data.clone())
-                    .ok_or_else(|| self.err("frame buffer size"))?;
-            let mut jpeg = Vec::new();
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80)
-                .encode_image(&img)
-                .map_err(|e| self.err(e))?;
             r.log(
                 "camera/frame",
-                &rerun::EncodedImage::from_file_contents(jpeg).with_media_type(rerun::MediaType::JPEG),
+                &self.jpeg(frame.image.data.clone(), frame.image.width, frame.image.height)?,
             )
             .map_err(|e| self.err(e))?;
             let ell = crate::plot::ellipse_en(s, 2.0);

@@ -87,6 +87,24 @@ fn the_default_flight_stays_bounded_and_writes_its_files() {
         String::from_utf8_lossy(&v.stdout),
         String::from_utf8_lossy(&v.stderr)
     );
+    // What the recording holds, as rerun itself lists it.
+    let p = std::process::Command::new(common::venv_bin("rerun"))
+        .args(["rrd", "print"])
+        .arg(out.join("run.rrd"))
+        .output()
+        .unwrap();
+    let listing = String::from_utf8_lossy(&p.stdout);
+    for e in [
+        "/camera/frame",
+        "/fix/reference",
+        "/fix/frame",
+        "/world/fused/ellipse",
+        "/map/truth/path",
+        "/metrics/error/fused",
+        "/log/fixes",
+    ] {
+        assert!(listing.contains(e), "{e} is not in run.rrd");
+    }
     std::fs::remove_dir_all(&out).ok();
 }
 

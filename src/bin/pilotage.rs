@@ -162,13 +162,14 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
     if a.json {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
+    let fx = dataset.as_ref().map_or(camera.intrinsics.fx, |d| d.camera.intrinsics.fx);
     let mut recorder = pilotage::viz::FlightRecorder::create(&out.join("run.rrd"), 1.0)?;
     let mut rec_err = None;
     let observe = |f: &pilotage::sim::Frame, s: &pilotage::nav::Step, i: usize, n: usize| {
         pb.set_length(n as u64);
         pb.set_position(i as u64);
         if rec_err.is_none()
-            && let Err(e) = recorder.step(f, s)
+            && let Err(e) = recorder.step(f, s, Some((reference.as_ref(), fx)))
         {
             rec_err = Some(e);
         }
