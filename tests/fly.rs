@@ -194,3 +194,40 @@ fn a_recorded_flight_flies_like_the_simulated_one() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn pilotage_config_prints_a_file_that_fly_accepts() {
+    let dir = std::env::temp_dir().join(format!("pilotage-config-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bin = env!("CARGO_BIN_EXE_pilotage");
+    let o = std::process::Command::new(bin).arg("config").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout).into_owned();
+    for key in
+        ["[nav]", "[nav.filter]", "body_frame_velocity = true", "[nav.ncc]", "[photometric]", "seed = 1"]
+    {
+        assert!(text.contains(key), "{key} missing from:\n{text}");
+    }
+    // Round trip: the printed defaults, edited, are read back by `config --config`.
+    let f = dir.join("c.toml");
+    std::fs::write(&f, text.replace("fix_every = 5.0", "fix_every = 2.5")).unwrap();
+    let o = std::process::Command::new(bin).args(["config", "--config"]).arg(&f).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("fix_every = 2.5"));
+    // A partial [nav.filter] keeps the navigator's other filter settings.
+    std::fs::write(&f, "[nav.filter]\naccel_noise = 1.5\n").unwrap();
+    let o = std::process::Command::new(bin).args(["config", "--config"]).arg(&f).output().unwrap();
+    let t = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        t.contains("accel_noise = 1.5")
+            && t.contains("body_frame_velocity = true")
+            && t.contains("yaw_noise = 0.1"),
+        "{t}"
+    );
+    // An unknown filter field is an error naming it and the file.
+    std::fs::write(&f, "[nav.filter]\naccel_nois = 1.5\n").unwrap();
+    let o = std::process::Command::new(bin).args(["config", "--config"]).arg(&f).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success() && e.contains("accel_nois") && e.contains("c.toml"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

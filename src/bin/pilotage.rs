@@ -42,8 +42,26 @@ enum Cmd {
     /// Per-stage timing of a flight (issue 8: not yet implemented; the criterion benchmarks are
     /// `cargo bench`, see docs/benchmarks.md).
     Bench,
-    /// Print the effective configuration (issue 8: not yet implemented).
-    Config,
+    /// Print the effective `pilotage fly` configuration as TOML: the defaults, or with
+    /// --config FILE that file's values over them (a file for `fly --config`).
+    Config(ConfigArgs),
+}
+
+#[derive(clap::Args)]
+struct ConfigArgs {
+    /// A configuration file to check and print merged over the defaults.
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
+fn load_fly_config(path: Option<&std::path::Path>) -> Result<FlyConfig, Box<dyn std::error::Error>> {
+    Ok(match path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?
+        }
+        None => FlyConfig::default(),
+    })
 }
 
 #[derive(clap::Args)]
@@ -110,13 +128,7 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/survey.toml"));
     let map_path = a.map.unwrap_or_else(|| data.join("tiles/wv2"));
     let cam_path = a.camera_map.unwrap_or_else(|| data.join("tiles/wv3"));
-    let cfg: FlyConfig = match &a.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?
-        }
-        None => FlyConfig::default(),
-    };
+    let cfg = load_fly_config(a.config.as_deref())?;
     let reference = pilotage::map::open(&map_path)?;
     let camera = Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians())?);
     let dataset = match &a.dataset {
@@ -736,6 +748,15 @@ fn main() -> ExitCode {
             }
         },
         Cmd::Bench => not_yet("bench", 8),
-        Cmd::Config => not_yet("config", 8),
+        Cmd::Config(a) => match load_fly_config(a.config.as_deref()).and_then(|c| Ok(toml::to_string(&c)?)) {
+            Ok(t) => {
+                print!("# pilotage fly configuration (pilotage config)\n{t}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("pilotage config: {e}");
+                ExitCode::FAILURE
+            }
+        },
     }
 }

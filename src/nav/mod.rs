@@ -82,7 +82,28 @@ pub struct NavConfig {
     pub compass_every: f64,
     pub compass_sigma_deg: f64,
     pub ncc: NccConfig,
+    /// A `[nav.filter]` table in a file sets only the fields it names; the others keep the
+    /// navigator's defaults below (not the filter crate's own, which differ).
+    #[serde(deserialize_with = "filter_over_nav_defaults")]
     pub filter: crate::filters::Config,
+}
+
+fn filter_over_nav_defaults<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> Result<crate::filters::Config, D::Error> {
+    use serde::Deserialize;
+    use serde::de::Error;
+    let given = toml::Value::deserialize(d)?;
+    let mut base = toml::Value::try_from(NavConfig::default().filter).map_err(D::Error::custom)?;
+    match (&mut base, given) {
+        (toml::Value::Table(b), toml::Value::Table(g)) => {
+            for (k, v) in g {
+                b.insert(k, v);
+            }
+        }
+        _ => return Err(D::Error::custom("[nav.filter] must be a table")),
+    }
+    base.try_into().map_err(D::Error::custom)
 }
 
 impl Default for NavConfig {
