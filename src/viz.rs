@@ -115,8 +115,7 @@ impl FlightRecorder {
         {
             self.next_fix_t = s.t + self.frame_every;
             let mpp = frame.sensors.baro_alt / fx;
-            let req = crate::map::RenderRequest::north_up(p, 400, 400, mpp).with_rotation(s.yaw);
-            let mut req = req;
+            let mut req = crate::map::RenderRequest::north_up(p, 400, 400, mpp).with_rotation(s.yaw);
             req.fill = Some(0);
             if let Ok(w) = map.render(&req) {
                 r.log("fix/reference", &self.jpeg(w.data, w.width, w.height)?).map_err(|e| self.err(e))?;

@@ -43,7 +43,7 @@ fn dead_reckoning_over_water_then_recovery() {
     };
     let log = fly(&setup, &camera_map, &reference, |_, _, _, _| {}).unwrap();
     let s = &log.steps;
-    for st in s.iter().step_by(if std::env::var_os("LOST_TRACE").is_some() { 5 } else { 50 }) {
+    for st in s.iter().step_by(50) {
         eprintln!(
             "t {:5.1}: error {:6.2} m, σ {:6.2} m, {:?}, lost {}, vo failed {}, heading error {:+.1}°, odo {:?}, fix {:?}",
             st.t,

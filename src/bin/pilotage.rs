@@ -714,49 +714,33 @@ fn not_yet(what: &str, issue: u32) -> ExitCode {
     ExitCode::from(2)
 }
 
+/// The exit status of a command: its error, if any, on stderr after the command's name.
+fn finish<T>(cmd: &str, r: Result<T, Box<dyn std::error::Error>>) -> ExitCode {
+    match r {
+        Ok(_) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("pilotage {cmd}: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.cmd {
-        Cmd::Locate(a) => match locate(a) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("pilotage locate: {e}");
-                ExitCode::FAILURE
-            }
-        },
-        Cmd::Fly(a) => match fly(a) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("pilotage fly: {e}");
-                ExitCode::FAILURE
-            }
-        },
-        Cmd::Sim(a) => match sim(a) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("pilotage sim: {e}");
-                ExitCode::FAILURE
-            }
-        },
+        Cmd::Locate(a) => finish("locate", locate(a)),
+        Cmd::Fly(a) => finish("fly", fly(a)),
+        Cmd::Sim(a) => finish("sim", sim(a)),
         Cmd::Train => not_yet("train", 5),
         Cmd::Index => not_yet("index", 6),
-        Cmd::Eval(c) => match eval_traj(c) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("pilotage eval: {e}");
-                ExitCode::FAILURE
-            }
-        },
+        Cmd::Eval(c) => finish("eval", eval_traj(c)),
         Cmd::Bench => not_yet("bench", 8),
-        Cmd::Config(a) => match load_fly_config(a.config.as_deref()).and_then(|c| Ok(toml::to_string(&c)?)) {
-            Ok(t) => {
-                print!("# pilotage fly configuration (pilotage config)\n{t}");
-                ExitCode::SUCCESS
-            }
-            Err(e) => {
-                eprintln!("pilotage config: {e}");
-                ExitCode::FAILURE
-            }
-        },
+        Cmd::Config(a) => finish(
+            "config",
+            load_fly_config(a.config.as_deref()).and_then(|c| {
+                print!("# pilotage fly configuration (pilotage config)\n{}", toml::to_string(&c)?);
+                Ok(())
+            }),
+        ),
     }
 }

@@ -4,8 +4,8 @@
 
 use super::traj::{self, Align, Pose, PoseRelation, Trajectory};
 use crate::filters::FuseOutcome;
+use crate::nav::Step;
 use crate::nav::flight::FlightLog;
-use crate::nav::{FixSkip, Step};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use std::path::Path;
 
@@ -132,7 +132,7 @@ impl Summary {
         let e: Vec<f64> = s.iter().map(|s| s.error).collect();
         let ve: Vec<f64> = s.iter().map(|s| s.vo_only_error).collect();
         let vce: Vec<f64> = s.iter().map(|s| s.vo_compass_error).collect();
-        let vc = ne_trajectory(s, |s| s.vo_compass_ne, |s| s.yaw);
+        let vc = ne_trajectory(s, |s| s.vo_compass_ne, |s| s.vo_compass_yaw);
         let fe: Vec<f64> = s.iter().filter_map(|s| s.fix_only_error).collect();
         let h: Vec<f64> = s.iter().map(|s| s.heading_error.abs().to_degrees()).collect();
         let rate = (s.len() as f64 - 1.0) / duration_s.max(1e-9);
@@ -157,7 +157,7 @@ impl Summary {
                 }
                 (Some(FuseOutcome::Rejected { .. }), _) => fixes.rejected += 1,
                 (Some(_), _) => fixes.refused += 1,
-                (None, Some(FixSkip::Pending)) | (None, _) => fixes.refused += 1,
+                (None, _) => fixes.refused += 1,
             }
         }
         if let Some(st) = super::ErrorStats::of(&fused_err) {

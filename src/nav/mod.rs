@@ -212,6 +212,7 @@ pub struct Step {
     pub vo_only_error: f64,
     /// VO + compass dead reckoning (baseline), local frame, and its error, m.
     pub vo_compass_ne: (f64, f64),
+    pub vo_compass_yaw: f64,
     pub vo_compass_error: f64,
     /// Fixes-only baseline: the last usable fix, held; `None` before the first.
     pub fix_only_ne: Option<(f64, f64)>,
@@ -546,6 +547,7 @@ impl<'a> Navigator<'a> {
             vo_only_ne: (dr.p_n, dr.p_e),
             vo_only_yaw: dr.yaw,
             vo_compass_ne: (dc.p_n, dc.p_e),
+            vo_compass_yaw: dc.yaw,
             vo_compass_error: (dc.p_n - g.n).hypot(dc.p_e - g.e),
             vo_only_error: (dr.p_n - g.n).hypot(dr.p_e - g.e),
             fix_only_ne: self.fix_only.map(|f| (f.n, f.e)),
