@@ -71,3 +71,37 @@ pub(crate) fn downsample(
         Ok((small.data_bytes()?.to_vec(), w, h))
     })())
 }
+
+/// Phase correlation (OpenCV `phaseCorrelate`, Hanning window) of two equally sized grey
+/// images: (dx, dy, response), where `b` shows the scene of `a` moved by (dx, dy) px.
+pub(crate) fn phase_shift(a: &Mat, b: &Mat) -> opencv::Result<(f64, f64, f64)> {
+    let (mut fa, mut fb) = (Mat::default(), Mat::default());
+    a.convert_to_def(&mut fa, core::CV_64F)?;
+    b.convert_to_def(&mut fb, core::CV_64F)?;
+    let mut win = Mat::default();
+    imgproc::create_hanning_window(&mut win, a.size()?, core::CV_64F)?;
+    let mut response = 0.0;
+    let p = imgproc::phase_correlate(&fa, &fb, &win, Some(&mut response))?;
+    Ok((p.x, p.y, response))
+}
+
+/// `src` warped into the frame of a homography `h` (x_src ~ h x_dst), bilinear, 0 outside.
+pub(crate) fn warp_inverse(src: &Mat, h: &nalgebra::Matrix3<f64>) -> opencv::Result<Mat> {
+    let mut m = Mat::new_rows_cols_with_default(3, 3, core::CV_64F, Scalar::all(0.0))?;
+    for r in 0..3 {
+        for c in 0..3 {
+            *m.at_2d_mut::<f64>(r, c)? = h[(r as usize, c as usize)];
+        }
+    }
+    let mut out = Mat::default();
+    imgproc::warp_perspective(
+        src,
+        &mut out,
+        &m,
+        src.size()?,
+        imgproc::INTER_LINEAR | imgproc::WARP_INVERSE_MAP,
+        core::BORDER_CONSTANT,
+        Scalar::all(0.0),
+    )?;
+    Ok(out)
+}

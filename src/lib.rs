@@ -15,6 +15,8 @@ pub mod geo;
 pub mod map;
 #[cfg(feature = "vision")]
 pub mod nav;
+#[cfg(feature = "nn")]
+pub mod nn;
 #[cfg(feature = "vision")]
 pub mod plot;
 pub mod sim;

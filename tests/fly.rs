@@ -231,3 +231,37 @@ fn pilotage_config_prints_a_file_that_fly_accepts() {
     assert!(!o.status.success() && e.contains("accel_nois") && e.contains("c.toml"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `pilotage fly --vo hybrid` (issue 5's hybrid in the navigator) over the first 1500 frames
+/// of the survey, beside the default features on the same frames: it keeps the odometry alive
+/// where ORB fails over the fields (measured 11 VO failures against 133, 1 lost-track frame
+/// against 112) at the same fused accuracy (1.97 m against 1.91 m ATE).
+#[test]
+fn hybrid_odometry_flies_where_features_fail() {
+    let bin = env!("CARGO_BIN_EXE_pilotage");
+    let dir = std::env::temp_dir().join(format!("pilotage-fly-hybrid-{}", std::process::id()));
+    let run = |vo: &str| -> Value {
+        let o = std::process::Command::new(bin)
+            .args(["fly", "--json", "--max-frames", "1500", "--vo", vo, "--out"])
+            .arg(dir.join(vo))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{vo}: {}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let (f, h) = (run("features"), run("hybrid"));
+    assert_eq!(h["odometry"], "hybrid");
+    let (fs, hs) = (&f["summary"], &h["summary"]);
+    let (f_fail, h_fail) = (num(fs, &["vo_failures"]), num(hs, &["vo_failures"]));
+    let (f_lost, h_lost) = (num(fs, &["lost_frames"]), num(hs, &["lost_frames"]));
+    let (f_ate, h_ate) = (num(fs, &["fused", "ate_rmse"]), num(hs, &["fused", "ate_rmse"]));
+    eprintln!(
+        "VO failures {f_fail} → {h_fail}, lost frames {f_lost} → {h_lost}, fused ATE {f_ate:.2} → {h_ate:.2} m"
+    );
+    // The hybrid answers where features fail: at most a quarter of their failures remain.
+    assert!(h_fail <= 0.25 * f_fail, "VO failures {h_fail} (features {f_fail})");
+    assert!(h_lost <= 0.25 * f_lost.max(4.0), "lost-track frames {h_lost} (features {f_lost})");
+    // And it does not cost accuracy: fused ATE within 20% (or 0.5 m) of the features'.
+    assert!(h_ate <= (1.2 * f_ate).max(f_ate + 0.5), "fused ATE {h_ate} m (features {f_ate} m)");
+    std::fs::remove_dir_all(&dir).ok();
+}

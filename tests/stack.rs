@@ -58,7 +58,7 @@ fn locate_writes_a_recording_that_rerun_verifies() {
 #[cfg(all(feature = "vision", feature = "nn", feature = "rerun"))]
 #[test]
 fn unfinished_subcommands_name_their_issue_and_print_nothing_else() {
-    for (cmd, issue) in [("train", 5), ("index", 6), ("bench", 8)] {
+    for (cmd, issue) in [("index", 6), ("bench", 8)] {
         let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage")).arg(cmd).output().unwrap();
         assert_eq!(o.status.code(), Some(2), "{cmd}");
         assert!(o.stdout.is_empty(), "{cmd} printed to stdout");

@@ -8,6 +8,11 @@ use pilotage::viz::Marker;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+#[path = "cmd/eval_vo.rs"]
+mod eval_vo;
+#[path = "cmd/train.rs"]
+mod train_cmd;
+
 #[derive(Parser)]
 #[command(
     name = "pilotage",
@@ -32,11 +37,14 @@ enum Cmd {
     /// Fly a route over a map: camera frames (through the camera model, with optional
     /// photometric effects), groundtruth.csv, groundtruth.tum (for evo), sensors.csv, run.toml.
     Sim(SimArgs),
-    /// Train the Siamese VO or the descriptor / regression networks (issues 5–7: not yet implemented).
-    Train,
+    /// Train a network: `train siamese` (the VO network). The descriptor and regression
+    /// networks come with issues 6 and 7.
+    #[command(subcommand)]
+    Train(train_cmd::TrainCmd),
     /// Build a descriptor index of map tiles for retrieval fixes (issue 6: not yet implemented).
     Index,
-    /// Trajectory metrics that match evo: `eval ape` (ATE) and `eval rpe` on TUM or KITTI files.
+    /// Evaluation: `eval ape` / `eval rpe` (trajectory metrics that match evo, on TUM or KITTI
+    /// files) and `eval vo` (the three VO methods on held-out pairs).
     #[command(subcommand)]
     Eval(EvalCmd),
     /// Per-stage timing of a flight (issue 8: not yet implemented; the criterion benchmarks are
@@ -93,6 +101,37 @@ struct FlyArgs {
     /// Print report.json to stdout instead of the table.
     #[arg(long)]
     json: bool,
+    /// Frame-to-frame odometry: `features` (ORB + refined homography, the default), `hybrid`
+    /// (the Siamese network seeding and checking the features, falling back to it) or
+    /// `siamese` (the network alone: for experiments; at 10 Hz the motion between frames,
+    /// about 1% of the footprint, is below its noise and the estimate diverges).
+    #[arg(long, value_enum, default_value_t = VoKind::Features)]
+    vo: VoKind,
+    /// The Siamese model for --vo hybrid / siamese. Default: fixtures/models/siamese.safetensors.
+    #[arg(long)]
+    siamese_model: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum VoKind {
+    Features,
+    Hybrid,
+    Siamese,
+}
+
+/// The odometry source of `pilotage fly --vo` for `camera` (`None`: the navigator's default).
+fn odometry_source(
+    kind: VoKind,
+    model: Option<&std::path::Path>,
+    camera: pilotage::camera::Camera,
+) -> Result<Option<Box<dyn pilotage::vo::OdometrySource>>, Box<dyn std::error::Error>> {
+    use pilotage::vo::{hybrid::HybridOdometry, siamese::SiameseOdometry};
+    let path = model.map(PathBuf::from).unwrap_or_else(eval_vo::default_model);
+    Ok(match kind {
+        VoKind::Features => None,
+        VoKind::Siamese => Some(Box::new(SiameseOdometry::load(&path, camera)?)),
+        VoKind::Hybrid => Some(Box::new(HybridOdometry::load(&path, camera)?)),
+    })
 }
 
 /// `pilotage fly --config` file: every table and field optional.
@@ -186,9 +225,12 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
             rec_err = Some(e);
         }
     };
+    let vo_camera = dataset.as_ref().map_or(camera, |d| d.camera);
+    let vo = odometry_source(a.vo, a.siamese_model.as_deref(), vo_camera)?;
+    let vo_name = vo.as_ref().map_or("features", |v| v.name());
     let log = match (dataset, route, &camera_map) {
         (Some(d), _, _) => {
-            pilotage::nav::flight::fly_dataset(d, a.max_frames, cfg.nav, reference.as_ref(), observe)?
+            pilotage::nav::flight::fly_dataset(d, a.max_frames, cfg.nav, reference.as_ref(), vo, observe)?
         }
         (None, Some(route), Some(cm)) => {
             let setup = FlightSetup {
@@ -201,7 +243,7 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
                 seed: cfg.seed,
                 max_frames: a.max_frames,
             };
-            pilotage::nav::flight::fly(&setup, cm.as_ref(), reference.as_ref(), observe)?
+            pilotage::nav::flight::fly_with(&setup, cm.as_ref(), reference.as_ref(), vo, observe)?
         }
         _ => return Err("no frame source".into()),
     };
@@ -217,6 +259,7 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
         "dataset": a.dataset,
         "camera_map": if a.dataset.is_some() { None } else { Some(&cam_path) },
         "reference_map": map_path,
+        "odometry": vo_name,
         "origin_deg": [log.origin_lat_deg, log.origin_lon_deg],
         "config": cfg,
         "summary": summary,
@@ -239,6 +282,9 @@ enum EvalCmd {
     Ape(TrajArgs),
     /// Relative pose error between poses --delta frames apart, as `evo_rpe`.
     Rpe(TrajArgs),
+    /// Visual odometry: FeatureOdometry, the Siamese network and the hybrid side by side on
+    /// pairs from the map's held-out region (clean, mixed and hard sets).
+    Vo(eval_vo::EvalVoArgs),
 }
 
 #[derive(clap::Args)]
@@ -293,6 +339,7 @@ fn eval_traj(cmd: EvalCmd) -> Result<(), Box<dyn std::error::Error>> {
     let (is_rpe, a) = match cmd {
         EvalCmd::Ape(a) => (false, a),
         EvalCmd::Rpe(a) => (true, a),
+        EvalCmd::Vo(a) => return eval_vo::run(a),
     };
     let read = |p: &PathBuf| match a.format {
         TrajFormat::Tum => Trajectory::read_tum(p),
@@ -731,7 +778,7 @@ fn main() -> ExitCode {
         Cmd::Locate(a) => finish("locate", locate(a)),
         Cmd::Fly(a) => finish("fly", fly(a)),
         Cmd::Sim(a) => finish("sim", sim(a)),
-        Cmd::Train => not_yet("train", 5),
+        Cmd::Train(c) => finish("train", train_cmd::run(c)),
         Cmd::Index => not_yet("index", 6),
         Cmd::Eval(c) => finish("eval", eval_traj(c)),
         Cmd::Bench => not_yet("bench", 8),

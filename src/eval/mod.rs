@@ -5,6 +5,8 @@ pub mod cross_date;
 #[cfg(feature = "vision")]
 pub mod flight;
 pub mod traj;
+#[cfg(all(feature = "vision", feature = "nn"))]
+pub mod vo;
 
 /// Summary statistics of a sample of errors.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]

@@ -177,16 +177,5 @@ pub fn match_frame(
 /// `phaseCorrelate` with a Hanning window): returns (dx, dy, response), where `b` shows the scene
 /// of `a` moved by (dx, dy) pixels (x right, y down). For registration checks and VO seeding.
 pub fn phase_shift(a: &[u8], b: &[u8], width: u32, height: u32) -> Result<(f64, f64, f64), FixError> {
-    let to_f = |d: &[u8]| -> Result<Mat, FixError> {
-        let m = to_mat(d, width, height)?;
-        let mut f = Mat::default();
-        m.convert_to_def(&mut f, core::CV_64F)?;
-        Ok(f)
-    };
-    let (fa, fb) = (to_f(a)?, to_f(b)?);
-    let mut win = Mat::default();
-    imgproc::create_hanning_window(&mut win, core::Size::new(width as i32, height as i32), core::CV_64F)?;
-    let mut response = 0.0;
-    let p = imgproc::phase_correlate(&fa, &fb, &win, Some(&mut response))?;
-    Ok((p.x, p.y, response))
+    Ok(crate::cv::phase_shift(&to_mat(a, width, height)?, &to_mat(b, width, height)?)?)
 }

@@ -6,6 +6,7 @@ use super::{NavConfig, Navigator, Step};
 use crate::camera::Camera;
 use crate::map::MapSource;
 use crate::sim::{Photometric, Route, RouteError, SensorConfig, Simulator, TrajectoryConfig};
+use crate::vo::OdometrySource;
 use std::time::Instant;
 
 /// Everything a flight needs besides the maps.
@@ -58,6 +59,17 @@ pub fn fly(
     reference: &dyn MapSource,
     observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
 ) -> Result<FlightLog, FlightError> {
+    fly_with(setup, camera_map, reference, None, observe)
+}
+
+/// As [`fly`], on another odometry source than the default ORB features (`None`: those).
+pub fn fly_with<'a>(
+    setup: &FlightSetup,
+    camera_map: &dyn MapSource,
+    reference: &'a dyn MapSource,
+    vo: Option<Box<dyn OdometrySource + 'a>>,
+    observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
+) -> Result<FlightLog, FlightError> {
     let sim = Simulator::new(
         camera_map,
         setup.camera,
@@ -70,35 +82,50 @@ pub fn fly(
     let total = setup.max_frames.map_or(sim.remaining(), |m| m.min(sim.remaining()));
     let frames =
         sim.take(total).enumerate().map(|(index, f)| f.map_err(|source| FlightError::View { index, source }));
-    fly_frames(frames, total, setup.camera, setup.nav, reference, observe)
+    fly_frames_with(frames, total, setup.camera, setup.nav, reference, vo, observe)
 }
 
-/// Flies a recorded flight (`pilotage sim`'s format, [`crate::sim::Dataset`]).
-pub fn fly_dataset(
+/// Flies a recorded flight (`pilotage sim`'s format, [`crate::sim::Dataset`]), on `vo` (`None`:
+/// the default ORB features).
+pub fn fly_dataset<'a>(
     mut dataset: crate::sim::Dataset,
     max_frames: Option<usize>,
     nav: NavConfig,
-    reference: &dyn MapSource,
+    reference: &'a dyn MapSource,
+    vo: Option<Box<dyn OdometrySource + 'a>>,
     observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
 ) -> Result<FlightLog, FlightError> {
     let total = max_frames.map_or(dataset.remaining(), |m| m.min(dataset.remaining()));
     let camera = dataset.camera;
     let frames = dataset.by_ref().take(total).map(|f| f.map_err(FlightError::from));
-    fly_frames(frames, total, camera, nav, reference, observe)
+    fly_frames_with(frames, total, camera, nav, reference, vo, observe)
 }
 
 /// Any frame source through the navigator. The time spent producing frames (rendering or
 /// reading them) is `FlightLog::render_s`.
 pub fn fly_frames(
-    mut frames: impl Iterator<Item = Result<crate::sim::Frame, FlightError>>,
+    frames: impl Iterator<Item = Result<crate::sim::Frame, FlightError>>,
     total: usize,
     camera: Camera,
     nav_cfg: NavConfig,
     reference: &dyn MapSource,
+    observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
+) -> Result<FlightLog, FlightError> {
+    fly_frames_with(frames, total, camera, nav_cfg, reference, None, observe)
+}
+
+/// As [`fly_frames`], on another odometry source (`None`: the default ORB features).
+pub fn fly_frames_with<'a>(
+    mut frames: impl Iterator<Item = Result<crate::sim::Frame, FlightError>>,
+    total: usize,
+    camera: Camera,
+    nav_cfg: NavConfig,
+    reference: &'a dyn MapSource,
+    mut vo: Option<Box<dyn OdometrySource + 'a>>,
     mut observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
 ) -> Result<FlightLog, FlightError> {
     let start = Instant::now();
-    let mut nav: Option<Navigator> = None;
+    let mut nav: Option<Box<Navigator>> = None;
     let mut steps = Vec::with_capacity(total);
     let mut render_s = 0.0;
     for i in 0..total {
@@ -108,8 +135,9 @@ pub fn fly_frames(
         render_s += c.elapsed().as_secs_f64();
         if nav.is_none() {
             // Start where the vehicle is (the last GNSS position before the outage), heading
-            // from the compass.
-            nav = Some(
+            // from the compass. Boxed: the navigator holds three filters, too large for a
+            // debug build's test-thread stack when kept inline in this frame.
+            let mut n = Box::new(
                 Navigator::new(
                     nav_cfg,
                     camera,
@@ -120,6 +148,10 @@ pub fn fly_frames(
                 )
                 .map_err(FlightError::Filter)?,
             );
+            if let Some(v) = vo.take() {
+                n.set_odometry(v);
+            }
+            nav = Some(n);
         }
         let n = nav.as_mut().expect("set above");
         let step = n.step(f);

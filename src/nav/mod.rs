@@ -234,7 +234,7 @@ struct Pending {
 /// A navigator flying one camera over frames, fixing against a reference map.
 pub struct Navigator<'a> {
     cfg: NavConfig,
-    vo: FeatureOdometry,
+    vo: Box<dyn crate::vo::OdometrySource + 'a>,
     reference: &'a dyn MapSource,
     origin: LocalFrame,
     ekf: Ekf,
@@ -274,7 +274,7 @@ impl<'a> Navigator<'a> {
         };
         Ok(Self {
             cfg,
-            vo: FeatureOdometry::new(camera),
+            vo: Box::new(FeatureOdometry::new(camera)),
             reference,
             origin,
             ekf: Ekf::new(cfg.filter, init)?,
@@ -289,6 +289,18 @@ impl<'a> Navigator<'a> {
             pending: None,
             fixes: Vec::new(),
         })
+    }
+
+    /// Flies on another odometry source from now on (default: ORB features). Its camera must
+    /// be the navigator's: the fix matcher uses that camera's intrinsics. (A `&mut` setter, not
+    /// a by-value builder: a navigator holds three filters and is large to move.)
+    pub fn set_odometry(&mut self, vo: Box<dyn crate::vo::OdometrySource + 'a>) {
+        self.vo = vo;
+    }
+
+    /// The odometry source's name.
+    pub fn odometry_name(&self) -> &'static str {
+        self.vo.name()
     }
 
     pub fn filter(&self) -> &Ekf {
@@ -332,7 +344,7 @@ impl<'a> Navigator<'a> {
     /// Requests, checks and (maybe) fuses one map fix for `frame`.
     fn fix(&mut self, frame: &Frame, lost: bool) -> FixRecord {
         let t = frame.truth.t;
-        let k = self.vo.camera.intrinsics;
+        let k = self.vo.camera().intrinsics;
         let mpp = frame.sensors.baro_alt / k.fx;
         let mut ncc = self.cfg.ncc;
         if lost {
@@ -444,10 +456,10 @@ impl<'a> Navigator<'a> {
         let mut vo_failed = false;
         if let Some(prev) = &self.last {
             let c = Instant::now();
-            let m = self.vo.measure(&prev.image.data, prev.truth.t, &frame.image.data, t, alt);
+            let m = self.vo.odometry(&prev.image.data, prev.truth.t, &frame.image.data, t, alt);
             times.vo = c.elapsed().as_secs_f64();
             let c = Instant::now();
-            let m = m.map_err(|e| e.to_string()).and_then(|m| {
+            let m = m.and_then(|m| {
                 let dt = (m.t1 - m.t0).max(1e-3);
                 if m.dtheta.abs().to_degrees() > self.cfg.max_turn_rate_deg_s * dt {
                     Err(format!("turn {:.1}° in {dt:.2} s", m.dtheta.to_degrees()))

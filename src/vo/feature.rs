@@ -77,6 +77,21 @@ pub fn estimate_homography(
     height: u32,
     cfg: &OrbConfig,
 ) -> Result<HomographyEstimate, FeatureError> {
+    estimate_homography_with_prior(f1, f2, width, height, cfg, None)
+}
+
+/// As [`estimate_homography`], with an optional prior `(h0, radius_px)`: windowed matching.
+/// A feature of frame 1 may only match one of frame 2 within `radius_px` of where `h0` puts
+/// it, and the ratio test compares the two best candidates inside that window, so that
+/// repetitive texture elsewhere in the frame no longer vetoes a good match.
+pub fn estimate_homography_with_prior(
+    f1: &[u8],
+    f2: &[u8],
+    width: u32,
+    height: u32,
+    cfg: &OrbConfig,
+    prior: Option<(&Matrix3<f64>, f64)>,
+) -> Result<HomographyEstimate, FeatureError> {
     let (m1, m2) = (to_mat(f1, width, height)?, to_mat(f2, width, height)?);
     let (mut k1, mut k2) = (Vector::<KeyPoint>::new(), Vector::<KeyPoint>::new());
     let (mut d1, mut d2) = (Mat::default(), Mat::default());
@@ -93,18 +108,38 @@ pub fn estimate_homography(
         core::NORM_HAMMING
     };
     let mut knn = Vector::<Vector<DMatch>>::new();
+    let k = if prior.is_some() { 8 } else { 2 };
     if !d1.empty() && !d2.empty() {
         let matcher = features2d::BFMatcher::new(norm, false)?;
-        matcher.knn_train_match_def(&d1, &d2, &mut knn, 2)?;
+        matcher.knn_train_match_def(&d1, &d2, &mut knn, k)?;
     }
     let (mut p1, mut p2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
     for m in knn.iter() {
-        if m.len() == 2 {
-            let (a, b) = (m.get(0)?, m.get(1)?);
-            if a.distance < cfg.ratio * b.distance {
-                p1.push(k1.get(a.query_idx as usize)?.pt());
-                p2.push(k2.get(a.train_idx as usize)?.pt());
+        // Candidates in order of descriptor distance; with a prior, only those in the window.
+        let mut cands = Vec::with_capacity(2);
+        for c in m.iter() {
+            if let Some((h0, r)) = prior {
+                let (a, b) = (k1.get(c.query_idx as usize)?.pt(), k2.get(c.train_idx as usize)?.pt());
+                let q = h0 * nalgebra::Vector3::new(a.x as f64, a.y as f64, 1.0);
+                if ((q.x / q.z - b.x as f64).powi(2) + (q.y / q.z - b.y as f64).powi(2)).sqrt() > r {
+                    continue;
+                }
             }
+            cands.push(c);
+            if cands.len() == 2 {
+                break;
+            }
+        }
+        let keep = match cands.as_slice() {
+            [a, b] => a.distance < cfg.ratio * b.distance,
+            // A single candidate passes only inside a prior's window.
+            [_] => prior.is_some(),
+            _ => false,
+        };
+        if keep {
+            let a = cands[0];
+            p1.push(k1.get(a.query_idx as usize)?.pt());
+            p2.push(k2.get(a.train_idx as usize)?.pt());
         }
     }
     let matches = p1.len();
@@ -342,6 +377,19 @@ impl FeatureOdometry {
         t1: f64,
         altitude_agl: f64,
     ) -> Result<pilotage_filters::Odometry, FeatureError> {
+        self.measure_with_support(f1, t0, f2, t1, altitude_agl).map(|(o, _)| o)
+    }
+
+    /// As [`measure`](Self::measure), with the refined homography and its support (patch
+    /// inliers of the refinement grid).
+    pub fn measure_with_support(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+    ) -> Result<(pilotage_filters::Odometry, HomographyEstimate), FeatureError> {
         let k = self.camera.intrinsics;
         let (w, h) = (k.width, k.height);
         if self.min_texture_fraction > 0.0 {
@@ -362,6 +410,20 @@ impl FeatureOdometry {
         }
         let orb = estimate_homography(f1, f2, w, h, &self.orb)?;
         let est = refine_homography(f1, f2, w, h, &orb.h, &self.refine)?;
+        Ok((self.odometry_from_homography(&est, t0, t1, altitude_agl)?, est))
+    }
+
+    /// Checks a frame-1 → frame-2 homography (a level camera over flat ground must give a
+    /// near-similarity) and turns it into the odometry at `altitude_agl`.
+    pub fn odometry_from_homography(
+        &self,
+        est: &HomographyEstimate,
+        t0: f64,
+        t1: f64,
+        altitude_agl: f64,
+    ) -> Result<pilotage_filters::Odometry, FeatureError> {
+        let k = self.camera.intrinsics;
+        let h = k.height;
         let Some(hinv) = est.h.try_inverse() else {
             return Err(FeatureError::TooFewInliers {
                 inliers: est.inliers,

@@ -1,5 +1,83 @@
-//! Visual odometry sources (feature `vision`): ORB features + homography today; the Siamese
-//! network and the hybrid come with issue 5.
+//! Visual odometry sources, each producing a `pilotage_filters::Odometry`: ORB features and a
+//! refined homography (feature `vision`), the Siamese network (feature `nn`), and the hybrid of
+//! both (both features). [`OdometrySource`] is the seam the navigator flies on.
 
 #[cfg(feature = "vision")]
 pub mod feature;
+#[cfg(all(feature = "vision", feature = "nn"))]
+pub mod hybrid;
+#[cfg(feature = "nn")]
+pub mod siamese;
+
+use crate::camera::Camera;
+use pilotage_filters::Odometry;
+
+/// A frame-to-frame odometry source: two grey frames of the camera (row-major, the camera's
+/// size) and the altitude above ground in, the filter's measurement or why not out.
+pub trait OdometrySource {
+    /// Short name for reports ("features", "hybrid", ...).
+    fn name(&self) -> &'static str;
+    fn camera(&self) -> &Camera;
+    fn odometry(&self, f1: &[u8], t0: f64, f2: &[u8], t1: f64, altitude_agl: f64)
+    -> Result<Odometry, String>;
+}
+
+#[cfg(feature = "vision")]
+impl OdometrySource for feature::FeatureOdometry {
+    fn name(&self) -> &'static str {
+        "features"
+    }
+    fn camera(&self) -> &Camera {
+        &self.camera
+    }
+    fn odometry(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+    ) -> Result<Odometry, String> {
+        self.measure(f1, t0, f2, t1, altitude_agl).map_err(|e| e.to_string())
+    }
+}
+
+#[cfg(feature = "nn")]
+impl OdometrySource for siamese::SiameseOdometry {
+    fn name(&self) -> &'static str {
+        "siamese"
+    }
+    fn camera(&self) -> &Camera {
+        &self.camera
+    }
+    fn odometry(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+    ) -> Result<Odometry, String> {
+        self.measure(f1, t0, f2, t1, altitude_agl).map_err(|e| e.to_string())
+    }
+}
+
+#[cfg(all(feature = "vision", feature = "nn"))]
+impl OdometrySource for hybrid::HybridOdometry {
+    fn name(&self) -> &'static str {
+        "hybrid"
+    }
+    fn camera(&self) -> &Camera {
+        &self.features.camera
+    }
+    fn odometry(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+    ) -> Result<Odometry, String> {
+        self.measure(f1, t0, f2, t1, altitude_agl).map(|m| m.odometry).map_err(|e| e.to_string())
+    }
+}

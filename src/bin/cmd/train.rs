@@ -1,0 +1,172 @@
+//! `pilotage train siamese`: trains the Siamese displacement network on pairs rendered from a
+//! map's training region and validates it on the held-out region after every epoch.
+
+use pilotage::nn::train::{self, EpochRecord, Progress, TrainConfig};
+use std::path::PathBuf;
+
+#[derive(clap::Subcommand)]
+pub enum TrainCmd {
+    /// The Siamese VO network (issue 5): (dx, dy, dθ) and their σ from two frames.
+    Siamese(SiameseArgs),
+}
+
+#[derive(clap::Args)]
+pub struct SiameseArgs {
+    /// Tiles the pairs are rendered from (default: the WorldView-3 camera date).
+    #[arg(long)]
+    map: Option<PathBuf>,
+    /// The model to write (NAME.safetensors + NAME.json); the checkpoint goes beside it
+    /// (NAME.ckpt.safetensors + .json) after every epoch.
+    #[arg(long)]
+    out: PathBuf,
+    /// A TOML file of training settings (`[net]`, `[pairs]` and the fields below); flags win.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    pairs_per_epoch: Option<usize>,
+    #[arg(long)]
+    val_pairs: Option<usize>,
+    #[arg(long)]
+    batch: Option<usize>,
+    #[arg(long)]
+    lr: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// libtorch threads (default: libtorch's choice).
+    #[arg(long)]
+    threads: Option<i32>,
+    /// Threads rendering pairs beside training.
+    #[arg(long)]
+    render_threads: Option<usize>,
+    /// Continue from the checkpoint beside --out (same network, pairs and seed).
+    #[arg(long)]
+    resume: bool,
+    /// Print the effective training configuration as TOML and stop.
+    #[arg(long)]
+    print_config: bool,
+}
+
+struct Bars {
+    bar: indicatif::ProgressBar,
+    epochs: usize,
+}
+
+impl Progress for Bars {
+    fn epoch_start(&mut self, epoch: usize, batches: usize) {
+        self.bar.reset();
+        self.bar.set_length(batches as u64);
+        self.bar.set_prefix(format!("epoch {epoch}/{}", self.epochs));
+    }
+    fn batch(&mut self, batch: usize, loss: f64) {
+        self.bar.set_position(batch as u64 + 1);
+        self.bar.set_message(format!("nll {loss:.3}"));
+    }
+    fn epoch_end(&mut self, r: &EpochRecord) {
+        let line = format!(
+            "epoch {:>3}: train nll {:+.3}, lr {:.1e}, {:.0} s | held-out: translation median {:.2}% p90 {:.2}% of the footprint, rotation median {:.2}° p90 {:.2}°, within 1σ {:.0}/{:.0}/{:.0}%, nll {:+.3}",
+            r.epoch,
+            r.train_nll,
+            r.lr,
+            r.seconds,
+            r.val.median_translation_pct,
+            r.val.p90_translation_pct,
+            r.val.median_rotation_deg,
+            r.val.p90_rotation_deg,
+            100.0 * r.val.within_1sigma[0],
+            100.0 * r.val.within_1sigma[1],
+            100.0 * r.val.within_1sigma[2],
+            r.val.nll
+        );
+        // A hidden bar (stderr not a terminal) drops println: say it on stderr instead.
+        if self.bar.is_hidden() { eprintln!("{line}") } else { self.bar.println(line) }
+    }
+}
+
+pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
+    let TrainCmd::Siamese(a) = cmd;
+    let mut cfg: TrainConfig = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?
+        }
+        None => TrainConfig::default(),
+    };
+    if let Some(v) = a.epochs {
+        cfg.epochs = v;
+    }
+    if let Some(v) = a.pairs_per_epoch {
+        cfg.pairs_per_epoch = v;
+    }
+    if let Some(v) = a.val_pairs {
+        cfg.val_pairs = v;
+    }
+    if let Some(v) = a.batch {
+        cfg.batch = v;
+    }
+    if let Some(v) = a.lr {
+        cfg.lr = v;
+    }
+    if let Some(v) = a.seed {
+        cfg.seed = v;
+    }
+    if let Some(v) = a.render_threads {
+        cfg.render_threads = v;
+    }
+    cfg.validate()?;
+    if a.print_config {
+        print!("{}", toml::to_string(&cfg)?);
+        return Ok(());
+    }
+    if let Some(n) = a.threads {
+        if n < 1 {
+            return Err(format!("--threads {n}: must be at least 1").into());
+        }
+        tch::set_num_threads(n);
+    }
+    let device = pilotage::nn::parse_device(&a.device)?;
+    let map_path = a.map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
+    let map = pilotage::map::open(&map_path)?;
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} batches {msg} ({elapsed}, eta {eta})",
+        )
+        .expect("a valid template")
+        .progress_chars("=> "),
+    );
+    eprintln!(
+        "training on {} (region west of {:.0}%), validating on the held-out east; {} epochs × {} pairs, batch {}, device {:?}, {} libtorch threads",
+        map.name(),
+        100.0 * (1.0 - cfg.pairs.held_out),
+        cfg.epochs,
+        cfg.pairs_per_epoch,
+        cfg.batch,
+        device,
+        tch::get_num_threads()
+    );
+    let t0 = std::time::Instant::now();
+    let mut bars = Bars { bar, epochs: cfg.epochs };
+    let st = train::train(map.as_ref(), &cfg, device, &a.out, a.resume, &command, &mut bars)?;
+    bars.bar.finish_and_clear();
+    let best = &st.history.iter().find(|r| r.epoch == st.best_epoch).ok_or("no epoch was trained")?.val;
+    println!(
+        "wrote {} (epoch {} of {}, {:.0} s this run): held-out translation median {:.2}% of the footprint, rotation median {:.2}°, within 1σ {:.0}%",
+        a.out.display(),
+        st.best_epoch,
+        st.epoch,
+        t0.elapsed().as_secs_f64(),
+        best.median_translation_pct,
+        best.median_rotation_deg,
+        100.0 * best.within_1sigma_all
+    );
+    Ok(())
+}
