@@ -1,0 +1,77 @@
+//! `pilotage train siamese`'s loop (issue 5): a checkpoint after every epoch, resume from it,
+//! and refusal to resume a different run. A tiny run (2 + 1 epochs of 64 pairs): what is
+//! tested is the bookkeeping, not what the network learns (fixtures/models/README.md).
+#![cfg(feature = "nn")]
+
+use pilotage::nn::SiameseDisplacementNet;
+use pilotage::nn::train::{TrainConfig, TrainState, checkpoint_path, train};
+
+fn card(path: &std::path::Path) -> TrainState {
+    let text = std::fs::read_to_string(path.with_extension("json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    serde_json::from_value(v["training"].clone()).unwrap()
+}
+
+#[test]
+fn checkpoints_resume_and_refuse_another_run() {
+    tch::set_num_threads(1);
+    let map = pilotage::map::open(&pilotage::data_dir().join("tiles/wv3")).expect("run scripts/setup first");
+    let dir = std::env::temp_dir().join(format!("pilotage-train-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("tiny.safetensors");
+    let cfg =
+        TrainConfig { epochs: 2, batch: 8, pairs_per_epoch: 64, val_pairs: 16, ..TrainConfig::default() };
+    let st = train(map.as_ref(), &cfg, tch::Device::Cpu, &out, false, "test", &mut ()).unwrap();
+    assert_eq!(st.epoch, 2);
+    assert_eq!(st.history.len(), 2);
+    let ckpt = checkpoint_path(&out);
+    assert!(out.exists() && ckpt.exists(), "model and checkpoint written");
+    let first = card(&ckpt);
+    assert_eq!(first.epoch, 2);
+    for r in &first.history {
+        assert!(r.train_nll.is_finite() && r.val.pairs == 16, "{r:?}");
+    }
+    // Resume to 3 epochs: the first two records are kept as they were, one more is added.
+    let more = TrainConfig { epochs: 3, ..cfg.clone() };
+    let st = train(map.as_ref(), &more, tch::Device::Cpu, &out, true, "test --resume", &mut ()).unwrap();
+    assert_eq!(st.epoch, 3);
+    assert_eq!(st.history.len(), 3);
+    for (a, b) in first.history.iter().zip(&st.history) {
+        assert_eq!((a.epoch, a.train_nll.to_bits()), (b.epoch, b.train_nll.to_bits()));
+    }
+    assert_eq!(card(&ckpt).epoch, 3);
+    // The best model loads and answers.
+    let (net, _) = SiameseDisplacementNet::load(&out, tch::Device::Cpu).unwrap();
+    assert_eq!(net.config, cfg.net);
+    // Resuming with another seed is refused, naming the checkpoint's card.
+    let other = TrainConfig { epochs: 4, seed: 2, ..cfg.clone() };
+    let e = train(map.as_ref(), &other, tch::Device::Cpu, &out, true, "x", &mut ())
+        .expect_err("resumed another run");
+    assert!(e.to_string().contains("tiny.ckpt.json"), "{e}");
+    // Bad settings are errors that name the field.
+    let bad = TrainConfig { batch: 1, ..cfg };
+    let e =
+        train(map.as_ref(), &bad, tch::Device::Cpu, &out, false, "x", &mut ()).expect_err("batch 1 trained");
+    assert!(e.to_string().contains("batch"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[cfg(all(feature = "vision", feature = "rerun"))]
+#[test]
+fn the_cli_names_a_bad_device_and_prints_its_config() {
+    let bin = env!("CARGO_BIN_EXE_pilotage");
+    let o = std::process::Command::new(bin)
+        .args(["train", "siamese", "--out", "/tmp/never.safetensors", "--device", "tpu"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("device") && err.contains("tpu"), "{err}");
+    let o = std::process::Command::new(bin)
+        .args(["train", "siamese", "--out", "/tmp/never.safetensors", "--print-config", "--epochs", "3"])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let cfg: TrainConfig = toml::from_str(&String::from_utf8_lossy(&o.stdout)).unwrap();
+    assert_eq!(cfg.epochs, 3);
+}
