@@ -99,3 +99,54 @@ fn texture_less_pairs_are_a_typed_failure_not_a_wrong_answer() {
         }
     }
 }
+
+/// The matching options (issue 5): cross-checked matches and an affine or similarity RANSAC
+/// model instead of the homography. On 40 clean held-out pairs (≥ 50% overlap, turn ±30°) each
+/// variant stays sub-pixel (the issue's 0.3 px median) and never wrong (every answer within
+/// 2 px; measured worst 1.7 px, affine). Measured medians 0.025–0.026 px; the similarity model
+/// also removed the default's two 0.6 px answers on this set (0.04–0.08 px there).
+#[cfg(feature = "nn")]
+#[test]
+fn cross_check_and_affine_or_similarity_models() {
+    use pilotage::eval::vo::{answer, set_pairs, standard_sets};
+    use pilotage::vo::feature::MotionModel;
+    let map = common::wv3();
+    let base = pilotage::nn::PairConfig::default();
+    let clean = standard_sets().into_iter().find(|s| s.name == "clean").unwrap();
+    let pairs = set_pairs(&map, base, &clean, 40, 3).unwrap();
+    let default = FeatureOdometry::new(base.camera().unwrap());
+    // (The default itself is covered by tests/vo_hybrid.rs on 200 pairs.)
+    let mut variants = Vec::new();
+    for (cross_check, model) in [
+        (true, MotionModel::Homography),
+        (false, MotionModel::Affine),
+        (false, MotionModel::Similarity),
+        (true, MotionModel::Similarity),
+    ] {
+        let mut v = default;
+        v.orb.cross_check = cross_check;
+        v.orb.model = model;
+        variants.push(v);
+    }
+    for v in &variants {
+        let mut px = Vec::new();
+        let mut answered = 0;
+        for p in &pairs {
+            let gsd = p.footprint / p.width as f64;
+            let Ok(o) = v.measure(&p.f1, 0.0, &p.f2, 0.1, p.altitude) else { continue };
+            answered += 1;
+            let e = answer(p, &o).err_m / gsd;
+            px.push(e);
+        }
+        px.sort_by(f64::total_cmp);
+        let median = px.get(px.len() / 2).copied().unwrap_or(f64::NAN);
+        eprintln!(
+            "cross_check {} model {:?}: answered {answered}/40, median {median:.3} px",
+            v.orb.cross_check, v.orb.model
+        );
+        // Most pairs answered (the default answers 93% of this set, docs/results.md).
+        assert!(answered >= 30, "{:?}: answered {answered} of 40", v.orb);
+        assert!(median <= 0.3, "{:?}: median {median} px", v.orb);
+        assert!(px.last().is_some_and(|&w| w <= 2.0), "{:?}: worst {:?} px", v.orb, px.last());
+    }
+}

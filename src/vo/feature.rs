@@ -34,14 +34,38 @@ pub struct OrbConfig {
     /// scale changes (oblique photographs). Default false.
     pub sift: bool,
     pub ratio: f32,
+    /// Keep a match only if it is also the best match the other way, frame 2 → frame 1
+    /// (default false: the ratio test and RANSAC already suffice on the flights here).
+    pub cross_check: bool,
+    /// The model RANSAC fits to the matches before the refinement (which always fits a full
+    /// homography): `homography` (default), `affine` (6 dof) or `similarity` (4 dof: rotation,
+    /// scale, shift — a level camera over flat ground; needs fewer inliers).
+    pub model: MotionModel,
     /// RANSAC reprojection threshold, px.
     pub ransac_px: f64,
     pub min_inliers: usize,
 }
 
+/// The transform RANSAC fits between the matched features.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MotionModel {
+    Homography,
+    Affine,
+    Similarity,
+}
+
 impl Default for OrbConfig {
     fn default() -> Self {
-        Self { features: 2000, sift: false, ratio: 0.8, ransac_px: 2.0, min_inliers: 15 }
+        Self {
+            features: 2000,
+            sift: false,
+            ratio: 0.8,
+            cross_check: false,
+            model: MotionModel::Homography,
+            ransac_px: 2.0,
+            min_inliers: 15,
+        }
     }
 }
 
@@ -67,6 +91,21 @@ fn to_matrix3(m: &Mat) -> Result<Matrix3<f64>, FeatureError> {
         }
     }
     Ok(h / h[(2, 2)])
+}
+
+/// A 2×3 affine `Mat` as a 3×3 one (last row 0 0 1); empty stays empty.
+fn affine_to_3x3(a: &Mat) -> Result<Mat, FeatureError> {
+    if a.empty() {
+        return Ok(Mat::default());
+    }
+    let mut m = Mat::new_rows_cols_with_default(3, 3, core::CV_64F, Scalar::all(0.0))?;
+    for r in 0..2 {
+        for c in 0..3 {
+            *m.at_2d_mut::<f64>(r, c)? = *a.at_2d::<f64>(r, c)?;
+        }
+    }
+    *m.at_2d_mut::<f64>(2, 2)? = 1.0;
+    Ok(m)
 }
 
 /// Estimates the homography from frame 1 to frame 2.
@@ -113,6 +152,17 @@ pub fn estimate_homography_with_prior(
         let matcher = features2d::BFMatcher::new(norm, false)?;
         matcher.knn_train_match_def(&d1, &d2, &mut knn, k)?;
     }
+    // Cross-check: the best frame-1 feature for every frame-2 feature.
+    let mut back = Vector::<DMatch>::new();
+    if cfg.cross_check && !d1.empty() && !d2.empty() {
+        features2d::BFMatcher::new(norm, false)?.train_match_def(&d2, &d1, &mut back)?;
+    }
+    let mut reverse = vec![-1i32; k2.len()];
+    for m in back.iter() {
+        if let Some(r) = reverse.get_mut(m.query_idx as usize) {
+            *r = m.train_idx;
+        }
+    }
     let (mut p1, mut p2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
     for m in knn.iter() {
         // Candidates in order of descriptor distance; with a prior, only those in the window.
@@ -136,6 +186,8 @@ pub fn estimate_homography_with_prior(
             [_] => prior.is_some(),
             _ => false,
         };
+        let keep = keep
+            && (!cfg.cross_check || reverse.get(cands[0].train_idx as usize) == Some(&cands[0].query_idx));
         if keep {
             let a = cands[0];
             p1.push(k1.get(a.query_idx as usize)?.pt());
@@ -147,7 +199,40 @@ pub fn estimate_homography_with_prior(
         return Err(FeatureError::TooFewInliers { inliers: 0, matches, needed: cfg.min_inliers });
     }
     let mut mask = Mat::default();
-    let h = calib3d::find_homography(&p1, &p2, &mut mask, calib3d::RANSAC, cfg.ransac_px)?;
+    let h = match cfg.model {
+        MotionModel::Homography => {
+            calib3d::find_homography(&p1, &p2, &mut mask, calib3d::RANSAC, cfg.ransac_px)?
+        }
+        MotionModel::Affine | MotionModel::Similarity => {
+            let a = if cfg.model == MotionModel::Affine {
+                calib3d::estimate_affine_2d(
+                    &p1,
+                    &p2,
+                    &mut mask,
+                    calib3d::RANSAC,
+                    cfg.ransac_px,
+                    2000,
+                    0.99,
+                    10,
+                )?
+            } else {
+                calib3d::estimate_affine_partial_2d(
+                    &p1,
+                    &p2,
+                    &mut mask,
+                    calib3d::RANSAC,
+                    cfg.ransac_px,
+                    2000,
+                    0.99,
+                    10,
+                )?
+            };
+            affine_to_3x3(&a)?
+        }
+    };
+    if h.empty() {
+        return Err(FeatureError::TooFewInliers { inliers: 0, matches, needed: cfg.min_inliers });
+    }
     let (mut q1, mut q2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
     for i in 0..matches {
         if *mask.at_2d::<u8>(i as i32, 0)? != 0 {
@@ -159,9 +244,31 @@ pub fn estimate_homography_with_prior(
     if inliers < cfg.min_inliers || h.empty() {
         return Err(FeatureError::TooFewInliers { inliers, matches, needed: cfg.min_inliers });
     }
-    // Least-squares refit on the inliers (method 0).
+    // Least-squares refit on the inliers (method 0), in the chosen model.
     let mut none = Mat::default();
-    let refit = calib3d::find_homography(&q1, &q2, &mut none, 0, 3.0)?;
+    let refit = match cfg.model {
+        MotionModel::Homography => calib3d::find_homography(&q1, &q2, &mut none, 0, 3.0)?,
+        MotionModel::Affine => affine_to_3x3(&calib3d::estimate_affine_2d(
+            &q1,
+            &q2,
+            &mut none,
+            calib3d::LMEDS,
+            3.0,
+            2000,
+            0.99,
+            10,
+        )?)?,
+        MotionModel::Similarity => affine_to_3x3(&calib3d::estimate_affine_partial_2d(
+            &q1,
+            &q2,
+            &mut none,
+            calib3d::LMEDS,
+            3.0,
+            2000,
+            0.99,
+            10,
+        )?)?,
+    };
     let h = if refit.empty() { to_matrix3(&h)? } else { to_matrix3(&refit)? };
     Ok(HomographyEstimate { h, matches, inliers })
 }
