@@ -106,21 +106,31 @@ pub struct SiameseOutput {
     pub sigma: [f64; 3],
 }
 
-/// Scale of the robust re-weighting of the correspondences, input px (one cell).
-const ROBUST_PX: f64 = 8.0;
+/// The turn hypotheses in normalised units ([`THETA_SCALE`]), [K] on `device`.
+fn hypothesis_turns(device: Device) -> Tensor {
+    Tensor::from_slice(&HYPOTHESES_DEG.map(|d| (d.to_radians() / THETA_SCALE) as f32)).to_device(device)
+}
 
-/// Squared distance [n, cells] of each correspondence from where the motion `geo` [n, 3]
-/// (normalised) puts it: the inverse of [`procrustes_motion`].
-fn fit_residual2(p: &Tensor, q: &Tensor, geo: &Tensor, width: f64) -> Tensor {
+/// Where the motion `geo` [n, 3] (normalised) puts frame 1's cells `p` [cells, 2] in frame 2:
+/// q = R(φ)(p − p*), the inverse of [`procrustes_motion`]. Returns (qx, qy), each [n, cells].
+fn motion_to_positions(p: &Tensor, geo: &Tensor, width: f64) -> (Tensor, Tensor) {
     let psx = geo.select(1, 1) * width;
     let psy = -geo.select(1, 0) * width;
     let phi = -geo.select(1, 2) * THETA_SCALE;
     let (c, s) = (phi.cos().unsqueeze(1), phi.sin().unsqueeze(1));
     let px = p.select(1, 0).unsqueeze(0) - psx.unsqueeze(1);
     let py = p.select(1, 1).unsqueeze(0) - psy.unsqueeze(1);
-    let ex = q.select(2, 0) - (&c * &px - &s * &py);
-    let ey = q.select(2, 1) - (&s * &px + &c * &py);
-    ex.square() + ey.square()
+    (&c * &px - &s * &py, &s * &px + &c * &py)
+}
+
+/// Scale of the robust re-weighting of the correspondences, input px (one cell).
+const ROBUST_PX: f64 = 8.0;
+
+/// Squared distance [n, cells] of each correspondence from where the motion `geo` [n, 3]
+/// (normalised) puts it: the inverse of [`procrustes_motion`].
+fn fit_residual2(p: &Tensor, q: &Tensor, geo: &Tensor, width: f64) -> Tensor {
+    let (qx, qy) = motion_to_positions(p, geo, width);
+    (q.select(2, 0) - qx).square() + (q.select(2, 1) - qy).square()
 }
 
 /// Inputs the geometric read-out adds to the head: its (dx, dy, dθ), ln of its mean weight, and
@@ -294,8 +304,7 @@ impl SiameseDisplacementNet {
     /// [N, 3] in normalised units. The targets of the training's correspondence loss.
     pub fn match_targets(&self, y: &Tensor, chosen: &Tensor) -> (Tensor, Tensor) {
         // In the chosen hypothesis' frame the turn is dθ + α_k.
-        let alpha = Tensor::from_slice(&HYPOTHESES_DEG.map(|d| (d.to_radians() / THETA_SCALE) as f32))
-            .to_device(y.device());
+        let alpha = hypothesis_turns(y.device());
         let y = &Tensor::stack(
             &[y.select(1, 0), y.select(1, 1), y.select(1, 2) + alpha.index_select(0, chosen)],
             1,
@@ -303,16 +312,7 @@ impl SiameseDisplacementNet {
         let (cw, ch) = self.config.cells();
         let iw = self.config.input_width as f64;
         let ih = self.config.input_height as f64;
-        // Frame 2's centre in frame 1 (input px, x right, y down), and the scene's turn φ = −dθ.
-        let psx = y.select(1, 1) * iw;
-        let psy = -y.select(1, 0) * iw;
-        let phi = -y.select(1, 2) * THETA_SCALE;
-        let (c, s) = (phi.cos().unsqueeze(1), phi.sin().unsqueeze(1));
-        let px = self.cells.select(1, 0).unsqueeze(0) - psx.unsqueeze(1);
-        let py = self.cells.select(1, 1).unsqueeze(0) - psy.unsqueeze(1);
-        // q = R(φ)(p − p*)
-        let qx = &c * &px - &s * &py;
-        let qy = &s * &px + &c * &py;
+        let (qx, qy) = motion_to_positions(&self.cells, y, iw);
         let col = ((qx + 0.5 * (iw - 1.0) - 3.5) / 8.0).round();
         let row = ((qy + 0.5 * (ih - 1.0) - 3.5) / 8.0).round();
         let inside = col
@@ -396,8 +396,7 @@ impl SiameseDisplacementNet {
             None => hyp_logits.argmax(1, false),
         };
         let pick = Tensor::arange(n, (Kind::Int64, dev)) * kk + &chosen;
-        let alpha =
-            Tensor::from_slice(&HYPOTHESES_DEG.map(|d| (d.to_radians() / THETA_SCALE) as f32)).to_device(dev);
+        let alpha = hypothesis_turns(dev);
         // dθ = dθ_k − α_k (frame 2 was turned by α_k before matching); translation unchanged.
         let geo_k = geo.index_select(0, &pick);
         let geo_c = &geo_k
@@ -432,8 +431,7 @@ impl SiameseDisplacementNet {
     /// smallest residual turn dθ + α_k.
     pub fn true_hypothesis(&self, y: &Tensor) -> Tensor {
         let dev = y.device();
-        let alpha =
-            Tensor::from_slice(&HYPOTHESES_DEG.map(|d| (d.to_radians() / THETA_SCALE) as f32)).to_device(dev);
+        let alpha = hypothesis_turns(dev);
         (y.select(1, 2).unsqueeze(1) + alpha.unsqueeze(0)).abs().argmin(1, false)
     }
 

@@ -108,6 +108,31 @@ fn affine_to_3x3(a: &Mat) -> Result<Mat, FeatureError> {
     Ok(m)
 }
 
+/// Fits `model` to the correspondences as a 3×3 `Mat` (empty when OpenCV finds none): robustly
+/// (RANSAC at `threshold` px, inlier `mask`) or as a refit of inliers (least squares for the
+/// homography, LMedS for the affine models, which have no plain least-squares method).
+fn fit_model(
+    model: MotionModel,
+    a: &Vector<Point2f>,
+    b: &Vector<Point2f>,
+    mask: &mut Mat,
+    robust: bool,
+    threshold: f64,
+) -> Result<Mat, FeatureError> {
+    let method = if robust { calib3d::RANSAC } else { calib3d::LMEDS };
+    Ok(match model {
+        MotionModel::Homography => {
+            calib3d::find_homography(a, b, mask, if robust { calib3d::RANSAC } else { 0 }, threshold)?
+        }
+        MotionModel::Affine => {
+            affine_to_3x3(&calib3d::estimate_affine_2d(a, b, mask, method, threshold, 2000, 0.99, 10)?)?
+        }
+        MotionModel::Similarity => affine_to_3x3(&calib3d::estimate_affine_partial_2d(
+            a, b, mask, method, threshold, 2000, 0.99, 10,
+        )?)?,
+    })
+}
+
 /// Estimates the homography from frame 1 to frame 2.
 pub fn estimate_homography(
     f1: &[u8],
@@ -199,37 +224,7 @@ pub fn estimate_homography_with_prior(
         return Err(FeatureError::TooFewInliers { inliers: 0, matches, needed: cfg.min_inliers });
     }
     let mut mask = Mat::default();
-    let h = match cfg.model {
-        MotionModel::Homography => {
-            calib3d::find_homography(&p1, &p2, &mut mask, calib3d::RANSAC, cfg.ransac_px)?
-        }
-        MotionModel::Affine | MotionModel::Similarity => {
-            let a = if cfg.model == MotionModel::Affine {
-                calib3d::estimate_affine_2d(
-                    &p1,
-                    &p2,
-                    &mut mask,
-                    calib3d::RANSAC,
-                    cfg.ransac_px,
-                    2000,
-                    0.99,
-                    10,
-                )?
-            } else {
-                calib3d::estimate_affine_partial_2d(
-                    &p1,
-                    &p2,
-                    &mut mask,
-                    calib3d::RANSAC,
-                    cfg.ransac_px,
-                    2000,
-                    0.99,
-                    10,
-                )?
-            };
-            affine_to_3x3(&a)?
-        }
-    };
+    let h = fit_model(cfg.model, &p1, &p2, &mut mask, true, cfg.ransac_px)?;
     if h.empty() {
         return Err(FeatureError::TooFewInliers { inliers: 0, matches, needed: cfg.min_inliers });
     }
@@ -241,34 +236,11 @@ pub fn estimate_homography_with_prior(
         }
     }
     let inliers = q1.len();
-    if inliers < cfg.min_inliers || h.empty() {
+    if inliers < cfg.min_inliers {
         return Err(FeatureError::TooFewInliers { inliers, matches, needed: cfg.min_inliers });
     }
-    // Least-squares refit on the inliers (method 0), in the chosen model.
-    let mut none = Mat::default();
-    let refit = match cfg.model {
-        MotionModel::Homography => calib3d::find_homography(&q1, &q2, &mut none, 0, 3.0)?,
-        MotionModel::Affine => affine_to_3x3(&calib3d::estimate_affine_2d(
-            &q1,
-            &q2,
-            &mut none,
-            calib3d::LMEDS,
-            3.0,
-            2000,
-            0.99,
-            10,
-        )?)?,
-        MotionModel::Similarity => affine_to_3x3(&calib3d::estimate_affine_partial_2d(
-            &q1,
-            &q2,
-            &mut none,
-            calib3d::LMEDS,
-            3.0,
-            2000,
-            0.99,
-            10,
-        )?)?,
-    };
+    // Refit on the inliers alone, in the chosen model.
+    let refit = fit_model(cfg.model, &q1, &q2, &mut Mat::default(), false, 3.0)?;
     let h = if refit.empty() { to_matrix3(&h)? } else { to_matrix3(&refit)? };
     Ok(HomographyEstimate { h, matches, inliers })
 }
@@ -295,16 +267,6 @@ impl Default for RefineConfig {
     }
 }
 
-fn from_matrix3(h: &Matrix3<f64>) -> Result<Mat, FeatureError> {
-    let mut m = Mat::new_rows_cols_with_default(3, 3, core::CV_64F, Scalar::all(0.0))?;
-    for r in 0..3 {
-        for c in 0..3 {
-            *m.at_2d_mut::<f64>(r, c)? = h[(r as usize, c as usize)];
-        }
-    }
-    Ok(m)
-}
-
 fn parabolic(l: f64, c: f64, r: f64) -> f64 {
     let den = l - 2.0 * c + r;
     if den.abs() < 1e-12 { 0.0 } else { (0.5 * (l - r) / den).clamp(-0.5, 0.5) }
@@ -324,16 +286,7 @@ pub fn refine_homography(
     cfg: &RefineConfig,
 ) -> Result<HomographyEstimate, FeatureError> {
     let (m1, m2) = (to_mat(f1, width, height)?, to_mat(f2, width, height)?);
-    let mut warped = Mat::default();
-    opencv::imgproc::warp_perspective(
-        &m2,
-        &mut warped,
-        &from_matrix3(h0)?,
-        core::Size::new(width as i32, height as i32),
-        opencv::imgproc::INTER_LINEAR | opencv::imgproc::WARP_INVERSE_MAP,
-        core::BORDER_CONSTANT,
-        Scalar::all(0.0),
-    )?;
+    let warped = crate::cv::warp_inverse(&m2, h0)?;
     let half = cfg.patch / 2;
     let (gx, gy) = cfg.grid;
     let (mut p1, mut p2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());

@@ -179,9 +179,7 @@ impl HybridOdometry {
                 rejected.push(format!("features: {e}"));
                 return answer(net, HybridSource::Network, rejected);
             }
-            Err(FeatureError::BadFrame { width, height, len }) => {
-                return Err(FeatureError::BadFrame { width, height, len }.into());
-            }
+            Err(e @ FeatureError::BadFrame { .. }) => return Err(e.into()),
             Err(e) => rejected.push(format!("features: {e}")),
         }
         let h0 = homography_from_motion(&o, w as f64, k.cx, k.cy);
