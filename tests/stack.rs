@@ -58,11 +58,10 @@ fn locate_writes_a_recording_that_rerun_verifies() {
 #[cfg(all(feature = "vision", feature = "nn", feature = "rerun"))]
 #[test]
 fn unfinished_subcommands_name_their_issue_and_print_nothing_else() {
-    for (cmd, issue) in [("index", 6), ("bench", 8)] {
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage")).arg(cmd).output().unwrap();
-        assert_eq!(o.status.code(), Some(2), "{cmd}");
-        assert!(o.stdout.is_empty(), "{cmd} printed to stdout");
-        let err = String::from_utf8_lossy(&o.stderr);
-        assert!(err.contains(&format!("issue {issue}")), "{cmd}: {err}");
-    }
+    let (cmd, issue) = ("bench", 8);
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage")).arg(cmd).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{cmd}");
+    assert!(o.stdout.is_empty(), "{cmd} printed to stdout");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(&format!("issue {issue}")), "{cmd}: {err}");
 }

@@ -75,3 +75,57 @@ fn the_cli_names_a_bad_device_and_prints_its_config() {
     let cfg: TrainConfig = toml::from_str(&String::from_utf8_lossy(&o.stdout)).unwrap();
     assert_eq!(cfg.epochs, 3);
 }
+
+/// `pilotage train retrieval`'s loop: the same bookkeeping (checkpoint every epoch, resume
+/// keeps the history, another seed refused, bad settings named), on a tiny run of 2 + 1
+/// epochs of 3 batches.
+#[cfg(feature = "vision")]
+#[test]
+fn retrieval_training_checkpoints_resumes_and_refuses_another_run() {
+    use pilotage::nn::retrieval::{RetrievalTrainConfig, RetrievalTrainState, checkpoint_path, train};
+    tch::set_num_threads(1);
+    let data = pilotage::data_dir();
+    let cam = pilotage::map::open(&data.join("tiles/wv3")).expect("run scripts/setup first");
+    let reference = pilotage::map::open(&data.join("tiles/wv2")).unwrap();
+    let dir = std::env::temp_dir().join(format!("pilotage-train-retrieval-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("tiny.safetensors");
+    let cfg = RetrievalTrainConfig {
+        epochs: 2,
+        batch: 8,
+        batches_per_epoch: 3,
+        val_queries: 8,
+        net: pilotage::nn::DescriptorConfig { base_channels: 8, ..Default::default() },
+        ..RetrievalTrainConfig::default()
+    };
+    let st = train(cam.as_ref(), reference.as_ref(), &cfg, tch::Device::Cpu, &out, false, "test", &mut ())
+        .unwrap();
+    assert_eq!((st.epoch, st.history.len()), (2, 2));
+    for r in &st.history {
+        // 8 views: 56 triplets; the loss of unit descriptors is ln(1 + e^(10 Δd)) with |Δd| ≤ 2.
+        assert!(r.train_loss.is_finite() && r.train_loss < 20.1 && r.val.queries == 8, "{r:?}");
+        assert!((1.0..10.0).contains(&r.gem_p), "{r:?}");
+    }
+    let ckpt = checkpoint_path(&out);
+    assert!(out.exists() && ckpt.exists());
+    let more = RetrievalTrainConfig { epochs: 3, ..cfg.clone() };
+    let st2 = train(cam.as_ref(), reference.as_ref(), &more, tch::Device::Cpu, &out, true, "resume", &mut ())
+        .unwrap();
+    assert_eq!(st2.history.len(), 3);
+    for (a, b) in st.history.iter().zip(&st2.history) {
+        assert_eq!(a.train_loss.to_bits(), b.train_loss.to_bits());
+    }
+    let text = std::fs::read_to_string(ckpt.with_extension("json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let saved: RetrievalTrainState = serde_json::from_value(v["training"].clone()).unwrap();
+    assert_eq!(saved.epoch, 3);
+    let other = RetrievalTrainConfig { epochs: 4, seed: 9, ..cfg.clone() };
+    let e = train(cam.as_ref(), reference.as_ref(), &other, tch::Device::Cpu, &out, true, "x", &mut ())
+        .expect_err("resumed another run");
+    assert!(e.to_string().contains("tiny.ckpt.json"), "{e}");
+    let bad = RetrievalTrainConfig { alpha: 0.0, ..cfg };
+    let e = train(cam.as_ref(), reference.as_ref(), &bad, tch::Device::Cpu, &out, false, "x", &mut ())
+        .expect_err("alpha 0 trained");
+    assert!(e.to_string().contains("alpha"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

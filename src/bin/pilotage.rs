@@ -8,8 +8,12 @@ use pilotage::viz::Marker;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+#[path = "cmd/eval_fixes.rs"]
+mod eval_fixes;
 #[path = "cmd/eval_vo.rs"]
 mod eval_vo;
+#[path = "cmd/index.rs"]
+mod index_cmd;
 #[path = "cmd/train.rs"]
 mod train_cmd;
 
@@ -37,12 +41,13 @@ enum Cmd {
     /// Fly a route over a map: camera frames (through the camera model, with optional
     /// photometric effects), groundtruth.csv, groundtruth.tum (for evo), sensors.csv, run.toml.
     Sim(SimArgs),
-    /// Train a network: `train siamese` (the VO network). The descriptor and regression
-    /// networks come with issues 6 and 7.
+    /// Train a network: `train siamese` (the VO network), `train retrieval` (the place
+    /// descriptors for retrieval fixes). The regression network comes with issue 7.
     #[command(subcommand)]
     Train(train_cmd::TrainCmd),
-    /// Build a descriptor index of map tiles for retrieval fixes (issue 6: not yet implemented).
-    Index,
+    /// Descriptor indexes of reference maps for retrieval fixes: `index build`.
+    #[command(subcommand)]
+    Index(index_cmd::IndexCmd),
     /// Evaluation: `eval ape` / `eval rpe` (trajectory metrics that match evo, on TUM or KITTI
     /// files) and `eval vo` (the three VO methods on held-out pairs).
     #[command(subcommand)]
@@ -285,6 +290,9 @@ enum EvalCmd {
     /// Visual odometry: FeatureOdometry, the Siamese network and the hybrid side by side on
     /// pairs from the map's held-out region (clean, mixed and hard sets).
     Vo(eval_vo::EvalVoArgs),
+    /// Retrieval fixes: held-out camera views of one date located on the other date's map with
+    /// no prior (R@1/R@5, refined error, rejections, NIS, latency per stage).
+    Fixes(eval_fixes::EvalFixesArgs),
 }
 
 #[derive(clap::Args)]
@@ -340,6 +348,7 @@ fn eval_traj(cmd: EvalCmd) -> Result<(), Box<dyn std::error::Error>> {
         EvalCmd::Ape(a) => (false, a),
         EvalCmd::Rpe(a) => (true, a),
         EvalCmd::Vo(a) => return eval_vo::run(a),
+        EvalCmd::Fixes(a) => return eval_fixes::run(a),
     };
     let read = |p: &PathBuf| match a.format {
         TrajFormat::Tum => Trajectory::read_tum(p),
@@ -779,7 +788,7 @@ fn main() -> ExitCode {
         Cmd::Fly(a) => finish("fly", fly(a)),
         Cmd::Sim(a) => finish("sim", sim(a)),
         Cmd::Train(c) => finish("train", train_cmd::run(c)),
-        Cmd::Index => not_yet("index", 6),
+        Cmd::Index(c) => finish("index", index_cmd::run(c)),
         Cmd::Eval(c) => finish("eval", eval_traj(c)),
         Cmd::Bench => not_yet("bench", 8),
         Cmd::Config(a) => finish(

@@ -2,6 +2,8 @@
 
 #[cfg(feature = "vision")]
 pub mod cross_date;
+#[cfg(all(feature = "vision", feature = "nn"))]
+pub mod fixes;
 #[cfg(feature = "vision")]
 pub mod flight;
 pub mod traj;

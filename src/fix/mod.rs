@@ -2,10 +2,16 @@
 //!
 //! - [`ncc`] (feature `vision`): normalised cross-correlation of gradient magnitude between the
 //!   frame and a window of the reference map rendered around a prior. Robust across dates.
-//! - retrieval (descriptors + kNN) and direct regression: issues 6 and 7.
+//! - [`index`]: the descriptor index of a reference map (memory-mapped, exact search).
+//! - [`retrieval`] (features `vision` and `nn`): place descriptors → kNN candidates → NCC
+//!   verification of each against the reference map → a refined fix, or a typed rejection.
+//! - direct regression: issue 7.
 
+pub mod index;
 #[cfg(feature = "vision")]
 pub mod ncc;
+#[cfg(all(feature = "vision", feature = "nn"))]
+pub mod retrieval;
 
 use thiserror::Error;
 
@@ -21,6 +27,11 @@ pub enum FixError {
     BadFrame { width: u32, height: u32, len: usize },
     #[error("the frame has too little texture to match: {fraction:.2} of it is textured, {needed:.2} needed")]
     LowTexture { fraction: f64, needed: f64 },
+    #[error("index {path}: {reason}")]
+    BadIndex { path: std::path::PathBuf, reason: String },
+    #[cfg(feature = "nn")]
+    #[error(transparent)]
+    Nn(#[from] crate::nn::NnError),
     #[error("{field} = {value} is invalid: {reason}")]
     BadConfig { field: &'static str, value: String, reason: &'static str },
 }

@@ -34,6 +34,11 @@ pub struct NccConfig {
     /// painted over both dates such pairs were confirmed 22 m off (tests/lost_track.rs).
     pub min_texture_fraction: f64,
     pub texture_threshold: f64,
+    /// Grey value for the parts of the search window beyond the map's data; `None` (the
+    /// default) makes such a window an error. Retrieval sets it: a candidate near the map's
+    /// edge is still searched where there is data.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fill: Option<u8>,
 }
 
 impl Default for NccConfig {
@@ -45,6 +50,7 @@ impl Default for NccConfig {
             peak_exclusion: 8,
             min_texture_fraction: 0.5,
             texture_threshold: 4.0,
+            fill: None,
         }
     }
 }
@@ -62,6 +68,11 @@ pub struct NccMatch {
     pub second_score: f64,
     /// Peak position in the score map, px (sub-pixel).
     pub peak_px: (f64, f64),
+    /// Curvature of the score at the peak along the frame's x and y, score per px²
+    /// (2·peak − left − right; 0 where the peak lies on the score map's border).
+    pub curvature: (f64, f64),
+    /// Whether the peak lies on the border of the score map (the true peak may be outside).
+    pub on_border: bool,
 }
 
 impl NccMatch {
@@ -117,8 +128,9 @@ pub fn match_frame(
     if textured < cfg.min_texture_fraction {
         return Err(FixError::LowTexture { fraction: textured, needed: cfg.min_texture_fraction });
     }
-    let req =
+    let mut req =
         RenderRequest::north_up(prior, cfg.search_width, cfg.search_height, mpp).with_rotation(rotation);
+    req.fill = cfg.fill;
     let reference = map.render(&req)?;
     let ref_mat = to_mat(&reference.data, reference.width, reference.height)?;
     let g_ref = gradient_magnitude(&ref_mat, cfg.blur_sigma)?;
@@ -130,16 +142,19 @@ pub fn match_frame(
     core::min_max_loc(&scores, None, Some(&mut max_val), None, Some(&mut max_loc), &core::no_array())?;
     let (cols, rows) = (scores.cols(), scores.rows());
     let at = |x: i32, y: i32| -> Result<f64, FixError> { Ok(*scores.at_2d::<f32>(y, x)? as f64) };
-    let sx = if max_loc.x > 0 && max_loc.x < cols - 1 {
-        parabolic(at(max_loc.x - 1, max_loc.y)?, max_val, at(max_loc.x + 1, max_loc.y)?)
+    let (sx, cx) = if max_loc.x > 0 && max_loc.x < cols - 1 {
+        let (l, r) = (at(max_loc.x - 1, max_loc.y)?, at(max_loc.x + 1, max_loc.y)?);
+        (parabolic(l, max_val, r), 2.0 * max_val - l - r)
     } else {
-        0.0
+        (0.0, 0.0)
     };
-    let sy = if max_loc.y > 0 && max_loc.y < rows - 1 {
-        parabolic(at(max_loc.x, max_loc.y - 1)?, max_val, at(max_loc.x, max_loc.y + 1)?)
+    let (sy, cy) = if max_loc.y > 0 && max_loc.y < rows - 1 {
+        let (u, d) = (at(max_loc.x, max_loc.y - 1)?, at(max_loc.x, max_loc.y + 1)?);
+        (parabolic(u, max_val, d), 2.0 * max_val - u - d)
     } else {
-        0.0
+        (0.0, 0.0)
     };
+    let on_border = max_loc.x == 0 || max_loc.y == 0 || max_loc.x == cols - 1 || max_loc.y == rows - 1;
 
     // Second peak: mask out the neighbourhood of the best one.
     let mut masked = scores.try_clone()?;
@@ -170,6 +185,8 @@ pub fn match_frame(
         score: max_val,
         second_score: second,
         peak_px: (px, py),
+        curvature: (cx, cy),
+        on_border,
     })
 }
 

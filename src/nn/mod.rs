@@ -1,16 +1,20 @@
 //! Neural networks (feature `nn`, tch/libtorch): the Siamese displacement network for visual
 //! odometry, the training pairs it learns from (sampled from real map tiles), and its training
-//! loop. The descriptor (issue 6) and regression (issue 7) networks will sit beside it.
+//! loop; the place descriptor network for retrieval fixes and its triplet training. The
+//! regression network (issue 7) will sit beside them.
 //!
 //! A model is two files: the weights, a tch `VarStore` in safetensors format (`*.safetensors`),
 //! and beside it a JSON card (`*.json`: the architecture, the input size, how it was trained and
 //! what it reached). Loading checks one against the other, so a file of another architecture is
 //! an error that names it, never a silent partial load.
 
+pub mod descriptor;
 pub mod pairs;
+pub mod retrieval;
 pub mod siamese;
 pub mod train;
 
+pub use descriptor::{DescriptorConfig, DescriptorNet};
 pub use pairs::{Pair, PairConfig, PairSampler, Region};
 pub use siamese::{SiameseConfig, SiameseDisplacementNet, SiameseOutput};
 
@@ -55,4 +59,34 @@ pub fn parse_device(s: &str) -> Result<tch::Device, NnError> {
             None => Err(bad("expected cpu, cuda, cuda:N or auto")),
         },
     }
+}
+
+/// Writes a model: the weights (`path`, safetensors) through a temporary name, then the JSON
+/// card beside them (`path` with extension `json`).
+pub(crate) fn save_model(
+    vs: &tch::nn::VarStore,
+    path: &std::path::Path,
+    card: &impl serde::Serialize,
+) -> Result<(), NnError> {
+    if path.extension().and_then(|e| e.to_str()) != Some("safetensors") {
+        return Err(NnError::File { path: path.into(), reason: "model files end in .safetensors".into() });
+    }
+    // tch picks the format from the extension: write NAME.tmp.safetensors, then rename, so
+    // that a crash never leaves a half-written model under the real name.
+    let tmp = path.with_extension("tmp.safetensors");
+    vs.save(&tmp).map_err(|e| NnError::File { path: tmp.clone(), reason: e.to_string() })?;
+    std::fs::rename(&tmp, path).map_err(|e| NnError::File { path: path.into(), reason: e.to_string() })?;
+    let cp = path.with_extension("json");
+    let text = serde_json::to_string_pretty(card).expect("a card serialises");
+    std::fs::write(&cp, text + "\n").map_err(|e| NnError::File { path: cp, reason: e.to_string() })
+}
+
+/// Reads the JSON card beside a weights file.
+pub(crate) fn read_card<T: serde::de::DeserializeOwned>(weights: &std::path::Path) -> Result<T, NnError> {
+    let cp = weights.with_extension("json");
+    let text = std::fs::read_to_string(&cp).map_err(|e| NnError::File {
+        path: cp.clone(),
+        reason: format!("cannot read the model card ({e}); a model is NAME.safetensors + NAME.json"),
+    })?;
+    serde_json::from_str(&text).map_err(|e| NnError::File { path: cp, reason: e.to_string() })
 }

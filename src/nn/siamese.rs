@@ -491,23 +491,11 @@ impl SiameseDisplacementNet {
 
     /// Writes the weights (`path`, safetensors) and the card (`path` with extension `json`).
     pub fn save(&self, path: &Path, training: serde_json::Value) -> Result<(), NnError> {
-        if path.extension().and_then(|e| e.to_str()) != Some("safetensors") {
-            return Err(NnError::File {
-                path: path.into(),
-                reason: "model files end in .safetensors".into(),
-            });
-        }
-        let card = ModelCard { kind: CARD_KIND.into(), config: self.config, training };
-        // tch picks the format from the extension: write NAME.tmp.safetensors, then rename, so
-        // that a crash never leaves a half-written model under the real name.
-        let tmp_st = path.with_extension("tmp.safetensors");
-        self.vs.save(&tmp_st).map_err(|e| NnError::File { path: tmp_st.clone(), reason: e.to_string() })?;
-        std::fs::rename(&tmp_st, path)
-            .map_err(|e| NnError::File { path: path.into(), reason: e.to_string() })?;
-        let cp = card_path(path);
-        let text = serde_json::to_string_pretty(&card).expect("a card serialises");
-        std::fs::write(&cp, text + "\n").map_err(|e| NnError::File { path: cp, reason: e.to_string() })?;
-        Ok(())
+        super::save_model(
+            &self.vs,
+            path,
+            &ModelCard { kind: CARD_KIND.into(), config: self.config, training },
+        )
     }
 
     /// Loads a model written by [`save`](Self::save): the card first (its kind and architecture),
@@ -527,12 +515,7 @@ pub fn card_path(weights: &Path) -> PathBuf {
 
 fn read_card(path: &Path) -> Result<ModelCard, NnError> {
     let cp = card_path(path);
-    let text = std::fs::read_to_string(&cp).map_err(|e| NnError::File {
-        path: cp.clone(),
-        reason: format!("cannot read the model card ({e}); a model is NAME.safetensors + NAME.json"),
-    })?;
-    let card: ModelCard =
-        serde_json::from_str(&text).map_err(|e| NnError::File { path: cp.clone(), reason: e.to_string() })?;
+    let card: ModelCard = super::read_card(path)?;
     if card.kind != CARD_KIND {
         return Err(NnError::File {
             path: cp,

@@ -1,6 +1,9 @@
 //! `pilotage train siamese`: trains the Siamese displacement network on pairs rendered from a
 //! map's training region and validates it on the held-out region after every epoch.
+//! `pilotage train retrieval`: trains the place descriptor network on camera views of one date
+//! and references of the other, validated by held-out R@1/R@5 after every epoch.
 
+use pilotage::nn::retrieval::{self, RetrievalEpoch, RetrievalProgress, RetrievalTrainConfig};
 use pilotage::nn::train::{self, EpochRecord, Progress, TrainConfig};
 use std::path::PathBuf;
 
@@ -8,6 +11,140 @@ use std::path::PathBuf;
 pub enum TrainCmd {
     /// The Siamese VO network (issue 5): (dx, dy, dθ) and their σ from two frames.
     Siamese(SiameseArgs),
+    /// The place descriptor network (issue 6): retrieval fixes, camera date against map date.
+    Retrieval(RetrievalArgs),
+}
+
+#[derive(clap::Args)]
+pub struct RetrievalArgs {
+    /// Tiles the camera views are rendered from (default: the WorldView-3 date).
+    #[arg(long)]
+    camera_map: Option<PathBuf>,
+    /// Tiles the references are rendered from (default: the WorldView-2 date).
+    #[arg(long)]
+    map: Option<PathBuf>,
+    /// The model to write (NAME.safetensors + NAME.json); the checkpoint goes beside it.
+    #[arg(long)]
+    out: PathBuf,
+    /// A TOML file of training settings (`[net]`, `[camera]` and the fields below); flags win.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    batches_per_epoch: Option<usize>,
+    #[arg(long)]
+    val_queries: Option<usize>,
+    #[arg(long)]
+    batch: Option<usize>,
+    #[arg(long)]
+    lr: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Descriptor size D: 64, 128, 256, 512, or 0 for no FC layer.
+    #[arg(long)]
+    dim: Option<u32>,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// libtorch threads (default: libtorch's choice).
+    #[arg(long)]
+    threads: Option<i32>,
+    /// Continue from the checkpoint beside --out (same network, camera and seed).
+    #[arg(long)]
+    resume: bool,
+    /// Print the effective training configuration as TOML and stop.
+    #[arg(long)]
+    print_config: bool,
+}
+
+impl RetrievalProgress for Bars {
+    fn retrieval_epoch_end(&mut self, r: &RetrievalEpoch) {
+        let line = format!(
+            "epoch {:>3}: train loss {:.3}, violated {:.1}%, lr {:.1e}, GeM p {:.2}, {:.0} s | held-out: R@1 {:.1}%, R@5 {:.1}%, R@10 {:.1}%, top-1 median {:.1} m",
+            r.epoch,
+            r.train_loss,
+            100.0 * r.train_violated,
+            r.lr,
+            r.gem_p,
+            r.seconds,
+            100.0 * r.val.r_at_1,
+            100.0 * r.val.r_at_5,
+            100.0 * r.val.r_at_10,
+            r.val.median_top1_m
+        );
+        if self.bar.is_hidden() { eprintln!("{line}") } else { self.bar.println(line) }
+    }
+}
+
+fn run_retrieval(a: RetrievalArgs) -> Result<(), Box<dyn std::error::Error>> {
+    let mut cfg: RetrievalTrainConfig = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?
+        }
+        None => RetrievalTrainConfig::default(),
+    };
+    macro_rules! set {
+        ($($f:ident => $dst:expr),*) => { $(if let Some(v) = a.$f { $dst = v; })* };
+    }
+    set!(epochs => cfg.epochs, batches_per_epoch => cfg.batches_per_epoch, val_queries => cfg.val_queries,
+         batch => cfg.batch, lr => cfg.lr, seed => cfg.seed, dim => cfg.net.fc_dim);
+    cfg.validate()?;
+    if a.print_config {
+        print!("{}", toml::to_string(&cfg)?);
+        return Ok(());
+    }
+    if let Some(n) = a.threads {
+        if n < 1 {
+            return Err(format!("--threads {n}: must be at least 1").into());
+        }
+        tch::set_num_threads(n);
+    }
+    let device = pilotage::nn::parse_device(&a.device)?;
+    let data = pilotage::data_dir();
+    let cam = pilotage::map::open(&a.camera_map.unwrap_or_else(|| data.join("tiles/wv3")))?;
+    let reference = pilotage::map::open(&a.map.unwrap_or_else(|| data.join("tiles/wv2")))?;
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    eprintln!(
+        "training on camera {} against references {} (west of {:.0}%), validating on the held-out east; {} epochs × {} batches of {}, D = {}, device {:?}, {} libtorch threads",
+        cam.name(),
+        reference.name(),
+        100.0 * (1.0 - cfg.held_out),
+        cfg.epochs,
+        cfg.batches_per_epoch,
+        cfg.batch,
+        cfg.net.dim(),
+        device,
+        tch::get_num_threads()
+    );
+    let t0 = std::time::Instant::now();
+    let mut bars = Bars::new(cfg.epochs, "triplet loss");
+    let st = retrieval::train(
+        cam.as_ref(),
+        reference.as_ref(),
+        &cfg,
+        device,
+        &a.out,
+        a.resume,
+        &command,
+        &mut bars,
+    )?;
+    bars.bar.finish_and_clear();
+    let best = &st.history.iter().find(|r| r.epoch == st.best_epoch).ok_or("no epoch was trained")?.val;
+    println!(
+        "wrote {} (epoch {} of {}, {:.0} s this run): held-out R@1 {:.1}%, R@5 {:.1}% at rel ≥ 0",
+        a.out.display(),
+        st.best_epoch,
+        st.epoch,
+        t0.elapsed().as_secs_f64(),
+        100.0 * best.r_at_1,
+        100.0 * best.r_at_5
+    );
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -51,9 +188,25 @@ pub struct SiameseArgs {
     print_config: bool,
 }
 
+/// The progress bar of both trainings: one line per epoch, the running loss as its message.
 struct Bars {
     bar: indicatif::ProgressBar,
     epochs: usize,
+    loss: &'static str,
+}
+
+impl Bars {
+    fn new(epochs: usize, loss: &'static str) -> Self {
+        let bar = indicatif::ProgressBar::new(0);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {pos}/{len} batches {msg} ({elapsed}, eta {eta})",
+            )
+            .expect("a valid template")
+            .progress_chars("=> "),
+        );
+        Self { bar, epochs, loss }
+    }
 }
 
 impl Progress for Bars {
@@ -64,7 +217,7 @@ impl Progress for Bars {
     }
     fn batch(&mut self, batch: usize, loss: f64) {
         self.bar.set_position(batch as u64 + 1);
-        self.bar.set_message(format!("nll {loss:.3}"));
+        self.bar.set_message(format!("{} {loss:.3}", self.loss));
     }
     fn epoch_end(&mut self, r: &EpochRecord) {
         let line = format!(
@@ -88,7 +241,10 @@ impl Progress for Bars {
 }
 
 pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
-    let TrainCmd::Siamese(a) = cmd;
+    let a = match cmd {
+        TrainCmd::Siamese(a) => a,
+        TrainCmd::Retrieval(a) => return run_retrieval(a),
+    };
     let mut cfg: TrainConfig = match &a.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
@@ -135,14 +291,6 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
         std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     }
     let command = std::env::args().collect::<Vec<_>>().join(" ");
-    let bar = indicatif::ProgressBar::new(0);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{prefix} [{bar:30}] {pos}/{len} batches {msg} ({elapsed}, eta {eta})",
-        )
-        .expect("a valid template")
-        .progress_chars("=> "),
-    );
     eprintln!(
         "training on {} (region west of {:.0}%), validating on the held-out east; {} epochs × {} pairs, batch {}, device {:?}, {} libtorch threads",
         map.name(),
@@ -154,7 +302,7 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
         tch::get_num_threads()
     );
     let t0 = std::time::Instant::now();
-    let mut bars = Bars { bar, epochs: cfg.epochs };
+    let mut bars = Bars::new(cfg.epochs, "nll");
     let st = train::train(map.as_ref(), &cfg, device, &a.out, a.resume, &command, &mut bars)?;
     bars.bar.finish_and_clear();
     let best = &st.history.iter().find(|r| r.epoch == st.best_epoch).ok_or("no epoch was trained")?.val;

@@ -1,0 +1,70 @@
+//! One whole retrieval fix on CPU, one core (libtorch and OpenCV limited to one thread):
+//! network + exact kNN search + NCC verification, and each stage alone.
+//! `cargo bench --bench retrieval` (figures in docs/retrieval.md). The index is built from the
+//! shipped model into target/ once (about 20 s). Queries: 32 held-out WorldView-3 views.
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use pilotage::eval::fixes::{FixEvalConfig, queries};
+use pilotage::fix::index::DescriptorIndex;
+use pilotage::fix::retrieval::{Retrieval, RetrievalConfig, build_index};
+use pilotage::nn::DescriptorNet;
+use std::hint::black_box;
+
+fn bench(c: &mut Criterion) {
+    tch::set_num_threads(1);
+    opencv::core::set_num_threads(1).unwrap();
+    let data = pilotage::data_dir();
+    let cam = pilotage::map::open(&data.join("tiles/wv3"))
+        .unwrap_or_else(|e| panic!("{e}: run scripts/setup first"));
+    let reference = pilotage::map::open(&data.join("tiles/wv2")).unwrap();
+    let model =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/retrieval.safetensors");
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench-retrieval-index");
+    let (net, _) = DescriptorNet::load(&model, tch::Device::Cpu).unwrap();
+    let index = match DescriptorIndex::open(&dir) {
+        Ok(i) if i.fingerprint() == net.fingerprint => i,
+        _ => build_index(&net, &model, reference.as_ref(), 15.0, &dir, "bench", &mut |_, _| {}).unwrap(),
+    };
+    let r = Retrieval::new(net, index, reference.as_ref(), RetrievalConfig::default()).unwrap();
+    let views = queries(
+        cam.as_ref(),
+        reference.as_ref(),
+        &FixEvalConfig { queries: 32, seed: 5, ..Default::default() },
+    )
+    .unwrap();
+    let descriptors: Vec<Vec<f32>> = views
+        .iter()
+        .map(|v| r.describe(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        .collect();
+    let mut g = c.benchmark_group("retrieval_fix_320x240");
+    let mut i = 0;
+    g.bench_function("whole fix", |b| {
+        b.iter(|| {
+            let v = &views[i % views.len()];
+            i += 1;
+            black_box(r.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        })
+    });
+    g.bench_function("network", |b| {
+        b.iter(|| {
+            let v = &views[i % views.len()];
+            i += 1;
+            black_box(r.describe(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        })
+    });
+    g.bench_function("search top 20", |b| {
+        b.iter(|| {
+            let q = &descriptors[i % descriptors.len()];
+            i += 1;
+            black_box(r.index.search(q, 20).unwrap())
+        })
+    });
+    g.finish();
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(20);
+    targets = bench
+}
+criterion_main!(benches);

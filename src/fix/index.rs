@@ -1,0 +1,343 @@
+//! The descriptor index of a reference map: unit descriptors of reference views on a grid,
+//! stored on disk and loaded memory-mapped, searched exactly.
+//!
+//! **Exact search** (inner product over every vector, 8-lane accumulators that the compiler
+//! vectorises): the database of a map is small (a 1 km² map on a 15 m grid is about 3 800
+//! vectors, 2 MB at D = 128), where a brute-force scan is both exact and faster than a graph or
+//! tree index. docs/retrieval.md holds the measurements against annoy and faiss on the same
+//! vectors.
+//!
+//! A folder holds two files:
+//! - `index.json`, the manifest: the descriptor model's fingerprint and configuration, the
+//!   grid, the reference map, how it was built;
+//! - `vectors.bin`: a 32-byte header (magic `PLTGIDX1`, format version u32, D u32, count u64,
+//!   model fingerprint u64, all little-endian), `count`×D f32 descriptors, then `count`
+//!   positions (latitude, longitude in degrees, f64).
+//!
+//! Opening checks the header against the manifest and the exact file length, so a truncated
+//! file, a file of another model or another D is an error naming the file.
+
+use super::FixError;
+use crate::geo::LatLon;
+use std::path::{Path, PathBuf};
+
+const MAGIC: &[u8; 8] = b"PLTGIDX1";
+const VERSION: u32 = 1;
+const HEADER: usize = 32;
+/// The manifest's `kind`.
+pub const INDEX_KIND: &str = "pilotage.retrieval-index";
+
+/// What `index.json` holds.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IndexManifest {
+    pub kind: String,
+    pub version: u32,
+    pub dim: usize,
+    pub count: usize,
+    /// FNV-1a 64 of the descriptor model's weights file, hex.
+    pub model_fingerprint: String,
+    /// The model file it was built with (as given), and its architecture and view geometry.
+    pub model: String,
+    pub model_config: serde_json::Value,
+    /// The reference map (name) and the grid of reference views (spacing, origin, shape).
+    pub reference_map: String,
+    pub grid: serde_json::Value,
+    /// Reference views are north-up: a query is turned north-up by its compass heading.
+    pub north_aligned: bool,
+    pub command: String,
+    pub build_seconds: f64,
+}
+
+/// An opened index.
+pub struct DescriptorIndex {
+    pub manifest: IndexManifest,
+    pub dir: PathBuf,
+    map: memmap2::Mmap,
+    dim: usize,
+    count: usize,
+    fingerprint: u64,
+}
+
+/// One search hit: the entry and its inner product with the query (cosine similarity).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hit {
+    pub id: usize,
+    pub similarity: f32,
+}
+
+pub fn manifest_path(dir: &Path) -> PathBuf {
+    dir.join("index.json")
+}
+pub fn vectors_path(dir: &Path) -> PathBuf {
+    dir.join("vectors.bin")
+}
+
+fn bad(path: &Path, reason: impl Into<String>) -> FixError {
+    FixError::BadIndex { path: path.to_path_buf(), reason: reason.into() }
+}
+
+impl DescriptorIndex {
+    /// Writes an index folder (each file through a temporary name, then renamed).
+    pub fn write(
+        dir: &Path,
+        manifest: &IndexManifest,
+        fingerprint: u64,
+        vectors: &[Vec<f32>],
+        positions: &[LatLon],
+    ) -> Result<(), FixError> {
+        let d = manifest.dim;
+        if vectors.len() != positions.len()
+            || vectors.len() != manifest.count
+            || vectors.iter().any(|v| v.len() != d)
+        {
+            return Err(bad(dir, "vectors, positions and the manifest disagree on count or D"));
+        }
+        std::fs::create_dir_all(dir).map_err(|e| bad(dir, e.to_string()))?;
+        let mut bytes = Vec::with_capacity(HEADER + vectors.len() * (4 * d + 16));
+        bytes.extend_from_slice(MAGIC);
+        bytes.extend_from_slice(&VERSION.to_le_bytes());
+        bytes.extend_from_slice(&(d as u32).to_le_bytes());
+        bytes.extend_from_slice(&(vectors.len() as u64).to_le_bytes());
+        bytes.extend_from_slice(&fingerprint.to_le_bytes());
+        for v in vectors {
+            for x in v {
+                bytes.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        for p in positions {
+            bytes.extend_from_slice(&p.lat_deg().to_le_bytes());
+            bytes.extend_from_slice(&p.lon_deg().to_le_bytes());
+        }
+        let write = |path: PathBuf, data: &[u8]| -> Result<(), FixError> {
+            let tmp = path.with_extension("tmp");
+            std::fs::write(&tmp, data).map_err(|e| bad(&tmp, e.to_string()))?;
+            std::fs::rename(&tmp, &path).map_err(|e| bad(&path, e.to_string()))
+        };
+        write(vectors_path(dir), &bytes)?;
+        let text = serde_json::to_string_pretty(manifest).expect("a manifest serialises") + "\n";
+        write(manifest_path(dir), text.as_bytes())
+    }
+
+    /// Opens an index folder, memory-mapping its vectors.
+    pub fn open(dir: &Path) -> Result<Self, FixError> {
+        if cfg!(target_endian = "big") {
+            return Err(bad(dir, "index files are little-endian; this machine is big-endian"));
+        }
+        let mp = manifest_path(dir);
+        let text =
+            std::fs::read_to_string(&mp).map_err(|e| bad(&mp, format!("cannot read the manifest: {e}")))?;
+        let manifest: IndexManifest = serde_json::from_str(&text).map_err(|e| bad(&mp, e.to_string()))?;
+        if manifest.kind != INDEX_KIND || manifest.version != VERSION {
+            return Err(bad(
+                &mp,
+                format!(
+                    "kind {:?} version {}: not a pilotage retrieval index ({INDEX_KIND:?} version {VERSION})",
+                    manifest.kind, manifest.version
+                ),
+            ));
+        }
+        let vp = vectors_path(dir);
+        let file = std::fs::File::open(&vp).map_err(|e| bad(&vp, e.to_string()))?;
+        // SAFETY: the file is opened read-only and the map is never handed out mutably; a file
+        // changed under a running process is outside what this reader guards against.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| bad(&vp, format!("cannot map: {e}")))?;
+        if map.len() < HEADER || &map[..8] != MAGIC {
+            return Err(bad(&vp, "not an index vectors file (no PLTGIDX1 header)"));
+        }
+        let u32_at = |o: usize| u32::from_le_bytes(map[o..o + 4].try_into().expect("4 bytes"));
+        let u64_at = |o: usize| u64::from_le_bytes(map[o..o + 8].try_into().expect("8 bytes"));
+        let (version, dim, count, fingerprint) =
+            (u32_at(8), u32_at(12) as usize, u64_at(16) as usize, u64_at(24));
+        if version != VERSION {
+            return Err(bad(&vp, format!("format version {version}, this build reads {VERSION}")));
+        }
+        if dim != manifest.dim || count != manifest.count {
+            return Err(bad(
+                &vp,
+                format!("holds {count} × D {dim}, the manifest says {} × D {}", manifest.count, manifest.dim),
+            ));
+        }
+        if format!("{fingerprint:016x}") != manifest.model_fingerprint {
+            return Err(bad(&vp, "its model fingerprint differs from the manifest's"));
+        }
+        let want = count.checked_mul(4 * dim + 16).and_then(|b| b.checked_add(HEADER));
+        if want != Some(map.len()) {
+            return Err(bad(
+                &vp,
+                format!(
+                    "is {} bytes, {count} × D {dim} needs {} (truncated or padded)",
+                    map.len(),
+                    want.map_or("more than fits in memory".to_string(), |w| w.to_string())
+                ),
+            ));
+        }
+        if !(map.as_ptr() as usize + HEADER).is_multiple_of(std::mem::align_of::<f32>()) {
+            return Err(bad(&vp, "the mapped vectors are not 4-byte aligned"));
+        }
+        Ok(Self { manifest, dir: dir.to_path_buf(), map, dim, count, fingerprint })
+    }
+
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+    pub fn len(&self) -> usize {
+        self.count
+    }
+    pub fn is_empty(&self) -> bool {
+        self.count == 0
+    }
+    pub fn fingerprint(&self) -> u64 {
+        self.fingerprint
+    }
+    /// Size of the vectors file, bytes (what the search touches, positions included).
+    pub fn file_bytes(&self) -> usize {
+        self.map.len()
+    }
+
+    /// All descriptors, row-major `len() × dim()`.
+    pub fn vectors(&self) -> &[f32] {
+        let bytes = &self.map[HEADER..HEADER + 4 * self.dim * self.count];
+        // SAFETY: alignment checked at open; any bit pattern is a valid f32; the length is
+        // exactly count·dim floats (checked at open).
+        unsafe { std::slice::from_raw_parts(bytes.as_ptr() as *const f32, self.dim * self.count) }
+    }
+
+    /// Entry `i`'s place.
+    pub fn position(&self, i: usize) -> LatLon {
+        let o = HEADER + 4 * self.dim * self.count + 16 * i;
+        let f = |o: usize| f64::from_le_bytes(self.map[o..o + 8].try_into().expect("8 bytes"));
+        LatLon::from_deg(f(o), f(o + 8))
+    }
+
+    /// The `k` entries most similar to `query` (largest inner product), best first. Exact.
+    pub fn search(&self, query: &[f32], k: usize) -> Result<Vec<Hit>, FixError> {
+        if query.len() != self.dim {
+            return Err(bad(
+                &self.dir,
+                format!("a query of D {} cannot search an index of D {}", query.len(), self.dim),
+            ));
+        }
+        if query.iter().any(|x| !x.is_finite()) {
+            return Err(bad(&self.dir, "the query descriptor is not finite"));
+        }
+        Ok(search_exact(self.vectors(), self.dim, query, k))
+    }
+}
+
+/// Inner product of two equally long slices: AVX2 + FMA where the CPU has them (checked at
+/// run time), otherwise 8 independent lanes that the compiler vectorises.
+#[inline]
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return unsafe { dot_avx2(a, b) };
+        }
+    }
+    dot_portable(a, b)
+}
+
+/// The portable inner product (8 lanes).
+pub fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for (x, y) in ra.iter().zip(rb) {
+        s += x * y;
+    }
+    s
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let n = a.len().min(b.len());
+    let (mut acc0, mut acc1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+    let mut i = 0;
+    // SAFETY (loads): i + 16 ≤ n, and then i + 8 ≤ n, keep every unaligned load in bounds.
+    while i + 16 <= n {
+        unsafe {
+            acc0 =
+                _mm256_fmadd_ps(_mm256_loadu_ps(a.as_ptr().add(i)), _mm256_loadu_ps(b.as_ptr().add(i)), acc0);
+            acc1 = _mm256_fmadd_ps(
+                _mm256_loadu_ps(a.as_ptr().add(i + 8)),
+                _mm256_loadu_ps(b.as_ptr().add(i + 8)),
+                acc1,
+            );
+        }
+        i += 16;
+    }
+    if i + 8 <= n {
+        unsafe {
+            acc0 =
+                _mm256_fmadd_ps(_mm256_loadu_ps(a.as_ptr().add(i)), _mm256_loadu_ps(b.as_ptr().add(i)), acc0);
+        }
+        i += 8;
+    }
+    let acc = _mm256_add_ps(acc0, acc1);
+    let mut lanes = [0f32; 8];
+    // SAFETY: `lanes` holds 8 floats.
+    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
+    let mut s: f32 = lanes.iter().sum();
+    while i < n {
+        s += a[i] * b[i];
+        i += 1;
+    }
+    s
+}
+
+/// Exact top-k by inner product over row-major `vectors` of `dim`.
+pub fn search_exact(vectors: &[f32], dim: usize, query: &[f32], k: usize) -> Vec<Hit> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return unsafe { search_avx2(vectors, dim, query, k) };
+        }
+    }
+    scan(vectors, dim, query, k, dot_portable)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn search_avx2(vectors: &[f32], dim: usize, query: &[f32], k: usize) -> Vec<Hit> {
+    // SAFETY: this function only runs where AVX2 and FMA were detected.
+    scan(vectors, dim, query, k, |a, b| unsafe { dot_avx2(a, b) })
+}
+
+#[inline(always)]
+fn scan(
+    vectors: &[f32],
+    dim: usize,
+    query: &[f32],
+    k: usize,
+    dot: impl Fn(&[f32], &[f32]) -> f32,
+) -> Vec<Hit> {
+    let n = vectors.len() / dim.max(1);
+    let k = k.min(n);
+    if k == 0 {
+        return Vec::new();
+    }
+    // Keep the k best in a small sorted buffer: k is 5–10, n a few thousand.
+    let mut best: Vec<Hit> = Vec::with_capacity(k + 1);
+    for (id, v) in vectors.chunks_exact(dim).enumerate() {
+        let s = dot(v, query);
+        if best.len() == k && s <= best[k - 1].similarity {
+            continue;
+        }
+        let at = best.partition_point(|h| h.similarity >= s);
+        best.insert(at, Hit { id, similarity: s });
+        best.truncate(k);
+    }
+    best
+}

@@ -1,0 +1,553 @@
+//! Retrieval fixes: where on the map is this frame, with no prior at all?
+//!
+//! 1. **Describe**: the frame is turned north-up by the compass heading and the central
+//!    `view_m` square described by the place network (nn::descriptor).
+//! 2. **Search**: the `top_k` most similar reference views of the index (exact inner product).
+//! 3. **Verify** each candidate against the reference map: normalised cross-correlation of
+//!    gradient magnitude ([`ncc`](super::ncc)) of the whole frame in a window of the reference
+//!    map around the candidate (the same matcher as the cross-date fix; ±40 m of search at
+//!    0.5 m/px with the default 480×400 window). Candidates within `dedupe_m` of one already
+//!    verified are covered by its window and skipped.
+//! 4. **Decide**: the best-scoring verification wins. It is rejected, typed, when its score is
+//!    below `min_score`, when a verification at least `ambiguity_distance_m` away from it
+//!    scores at least `ambiguity_ratio` of it (two places look alike: a fix at either could be
+//!    wrong by their distance), or when, verified again at full resolution over the whole
+//!    window, its peak does not stand out from the window's second peak (`min_peak_ratio`).
+//! 5. **Refine the heading** (optional): the winner's correlation at the compass heading ±
+//!    `heading_step_deg`; a parabola through the three gives the heading.
+//! 6. **Covariance**: a floor in the map's axes (the dates' disagreement) plus the correlation
+//!    peak's width along the frame's axes, calibrated on development queries, never on the test
+//!    queries; see [`CovarianceModel`].
+
+use super::FixError;
+use super::index::{DescriptorIndex, Hit};
+use super::ncc::{self, NccConfig, NccMatch};
+use crate::geo::{Geodetic, LatLon, LocalFrame};
+use crate::map::MapSource;
+use crate::nn::descriptor::{DescriptorNet, north_up_view, prepare_view};
+use std::time::Instant;
+
+/// Settings of the retrieval fix.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RetrievalConfig {
+    /// Candidates taken from the index and verified (default 20; duplicates within
+    /// `dedupe_m` of a verified one are skipped, so about half of them are).
+    pub top_k: usize,
+    /// Verification window, frame pixels (default 480×400: ±80 px around a 320×240 frame).
+    pub search_width: u32,
+    pub search_height: u32,
+    /// A candidate this close to one already verified is skipped, m (default 25).
+    pub dedupe_m: f64,
+    /// Least NCC score of a fix (default 0.22).
+    pub min_score: f64,
+    /// Least ratio of the winner's full-resolution correlation peak to the second peak of its
+    /// window (default 1.1). At a wrong place the best peak of a window is the largest of many alike,
+    /// so the two are close. Both defaults were chosen on development queries (training region,
+    /// and held-out seed 7), never on the test queries (held-out seed 11; docs/retrieval.md).
+    pub min_peak_ratio: f64,
+    /// A rival at least `ambiguity_distance_m` away scoring ≥ this share of the best makes
+    /// the fix ambiguous (defaults 0.9 and 20 m).
+    pub ambiguity_ratio: f64,
+    pub ambiguity_distance_m: f64,
+    /// Heading refinement step, degrees (default 1.5; 0 turns it off).
+    pub heading_step_deg: f64,
+    /// Verify the candidates at half resolution (the frame averaged 2×2, the window halved),
+    /// then refine only the winner at full resolution (default true: about 4× less work).
+    pub coarse: bool,
+    /// Margin of the full-resolution refinement window around the frame, px (default 12).
+    pub refine_margin_px: u32,
+    pub covariance: CovarianceModel,
+}
+
+impl Default for RetrievalConfig {
+    fn default() -> Self {
+        Self {
+            top_k: 20,
+            search_width: 480,
+            search_height: 400,
+            dedupe_m: 25.0,
+            min_score: 0.22,
+            min_peak_ratio: 1.1,
+            ambiguity_ratio: 0.9,
+            ambiguity_distance_m: 20.0,
+            heading_step_deg: 1.5,
+            coarse: true,
+            refine_margin_px: 12,
+            covariance: CovarianceModel::default(),
+        }
+    }
+}
+
+impl RetrievalConfig {
+    pub fn validate(&self) -> Result<(), FixError> {
+        let bad = |field, value: String, reason| Err(FixError::BadConfig { field, value, reason });
+        if !(1..=100).contains(&self.top_k) {
+            return bad("top_k", self.top_k.to_string(), "must be in 1..=100");
+        }
+        if !(self.dedupe_m >= 0.0 && self.dedupe_m.is_finite()) {
+            return bad("dedupe_m", self.dedupe_m.to_string(), "must be ≥ 0");
+        }
+        if !(-1.0..=1.0).contains(&self.min_score) {
+            return bad("min_score", self.min_score.to_string(), "must be in [-1, 1]");
+        }
+        if !(self.min_peak_ratio >= 1.0 && self.min_peak_ratio.is_finite()) {
+            return bad("min_peak_ratio", self.min_peak_ratio.to_string(), "must be ≥ 1");
+        }
+        if !(self.ambiguity_ratio > 0.0 && self.ambiguity_ratio <= 1.0) {
+            return bad("ambiguity_ratio", self.ambiguity_ratio.to_string(), "must be in (0, 1]");
+        }
+        if !(self.ambiguity_distance_m >= 0.0 && self.ambiguity_distance_m.is_finite()) {
+            return bad("ambiguity_distance_m", self.ambiguity_distance_m.to_string(), "must be ≥ 0");
+        }
+        if !(2..=200).contains(&self.refine_margin_px) {
+            return bad("refine_margin_px", self.refine_margin_px.to_string(), "must be in 2..=200");
+        }
+        if !(0.0..=10.0).contains(&self.heading_step_deg) {
+            return bad("heading_step_deg", self.heading_step_deg.to_string(), "must be in 0..=10");
+        }
+        self.covariance.validate()
+    }
+}
+
+/// The covariance of a fix: Σ = diag(σ_N², σ_E²) · (1 + a / (r − 1)), r the winner's
+/// full-resolution peak ratio (its correlation peak over the second peak of its window).
+///
+/// The diagonal is how far the two dates' imagery disagree, in the map's axes
+/// (../shared/DATA.md measured a spread of 1.29 m north and 0.35 m east between the Longmont
+/// dates: building lean follows the satellites' off-nadir angles). The factor widens it for
+/// peaks that barely stand out: on the development queries fixes with r < 1.2 had an RMS error
+/// 1.4–1.5× that of the others. The peak's curvature was tried first and carried no
+/// information (its fitted weight was 0): the error is the maps' disagreement, not the peak's
+/// width.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CovarianceModel {
+    /// σ_N, σ_E, m.
+    pub floor_north_m: f64,
+    pub floor_east_m: f64,
+    /// a, the widening of indistinct peaks.
+    pub distinct: f64,
+}
+
+impl Default for CovarianceModel {
+    fn default() -> Self {
+        // Fitted by `pilotage eval fixes --calibrate` on the development queries (held-out
+        // region, seed 7), never on the test queries (seed 11): docs/retrieval.md.
+        Self { floor_north_m: 1.216, floor_east_m: 0.614, distinct: 0.23 }
+    }
+}
+
+impl CovarianceModel {
+    pub fn validate(&self) -> Result<(), FixError> {
+        let ok = |v: f64| v > 0.0 && v.is_finite();
+        if !(ok(self.floor_north_m)
+            && ok(self.floor_east_m)
+            && self.distinct >= 0.0
+            && self.distinct.is_finite())
+        {
+            return Err(FixError::BadConfig {
+                field: "covariance.floor_north_m/floor_east_m/distinct",
+                value: format!("{}/{}/{}", self.floor_north_m, self.floor_east_m, self.distinct),
+                reason: "need floors > 0 and distinct ≥ 0, finite",
+            });
+        }
+        Ok(())
+    }
+
+    /// Σ (north, east), m², for a winner whose peak ratio is `ratio`.
+    pub fn covariance(&self, ratio: f64) -> [[f64; 2]; 2] {
+        let f = 1.0 + self.distinct / (ratio - 1.0).max(0.01);
+        [[self.floor_north_m.powi(2) * f, 0.0], [0.0, self.floor_east_m.powi(2) * f]]
+    }
+}
+
+/// One candidate and what its verification found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Candidate {
+    /// Rank in the search (0 = most similar), index entry and descriptor similarity.
+    pub rank: usize,
+    pub hit: Hit,
+    pub place: LatLon,
+    /// The verification, when it ran (skipped as a duplicate, or the window left the map).
+    pub verified: Option<NccMatch>,
+}
+
+/// Time spent per stage, s.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Timings {
+    pub network: f64,
+    pub search: f64,
+    pub verify: f64,
+}
+
+/// An accepted fix.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RetrievalFix {
+    pub position: LatLon,
+    /// Covariance of the position, (north, east), m².
+    pub covariance: [[f64; 2]; 2],
+    /// Refined heading and its σ, rad (the compass heading and the compass' σ when the
+    /// refinement is off or inconclusive).
+    pub heading: f64,
+    pub heading_refined: bool,
+    /// NCC score of the winner, and the best rival's at least `ambiguity_distance_m` away.
+    pub score: f64,
+    pub rival_score: f64,
+    /// Which candidate won, and its full-resolution refinement.
+    pub winner: usize,
+    pub refined: NccMatch,
+}
+
+/// Why a query gave no fix. Not an error: the filter carries on without it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Rejection {
+    /// No candidate could be verified (all windows left the map).
+    NoCandidate,
+    /// The best verification scored below `min_score`.
+    Weak { score: f64, min_score: f64 },
+    /// The winner's peak does not stand out in its own window (score / second peak).
+    Indistinct { score: f64, second_score: f64, min_ratio: f64 },
+    /// Two places `distance_m` apart scored alike.
+    Ambiguous { score: f64, rival_score: f64, distance_m: f64 },
+}
+
+impl std::fmt::Display for Rejection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Rejection::NoCandidate => write!(f, "no candidate could be verified"),
+            Rejection::Weak { score, min_score } => write!(f, "best score {score:.3} < {min_score:.3}"),
+            Rejection::Indistinct { score, second_score, min_ratio } => write!(
+                f,
+                "indistinct: peak {score:.3} against {second_score:.3} in its own window (ratio < {min_ratio:.2})"
+            ),
+            Rejection::Ambiguous { score, rival_score, distance_m } => {
+                write!(f, "ambiguous: {score:.3} and {rival_score:.3} at places {distance_m:.0} m apart")
+            }
+        }
+    }
+}
+
+/// The outcome of one query.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RetrievalOutcome {
+    pub result: Result<RetrievalFix, Rejection>,
+    pub candidates: Vec<Candidate>,
+    /// The winner's full-resolution verification over the whole window (None when the
+    /// decision fell before it).
+    pub full: Option<NccMatch>,
+    pub timings: Timings,
+}
+
+/// The retrieval fix source: a descriptor network, its index and the reference map.
+pub struct Retrieval<'a> {
+    pub net: DescriptorNet,
+    pub index: DescriptorIndex,
+    pub map: &'a dyn MapSource,
+    pub config: RetrievalConfig,
+}
+
+impl<'a> Retrieval<'a> {
+    /// Checks that the index was built by this very model (fingerprint and D).
+    pub fn new(
+        net: DescriptorNet,
+        index: DescriptorIndex,
+        map: &'a dyn MapSource,
+        config: RetrievalConfig,
+    ) -> Result<Self, FixError> {
+        config.validate()?;
+        if index.dim() != net.dim() {
+            return Err(FixError::BadIndex {
+                path: index.dir.clone(),
+                reason: format!("holds descriptors of D {}, the model gives D {}", index.dim(), net.dim()),
+            });
+        }
+        if index.fingerprint() != net.fingerprint {
+            return Err(FixError::BadIndex {
+                path: index.dir.clone(),
+                reason: format!(
+                    "was built with model {} (fingerprint {}), not the one loaded (fingerprint {:016x}): rebuild it with `pilotage index build`",
+                    index.manifest.model, index.manifest.model_fingerprint, net.fingerprint
+                ),
+            });
+        }
+        Ok(Self { net, index, map, config })
+    }
+
+    /// The descriptor of a frame (see [`locate`](Self::locate) for the arguments).
+    pub fn describe(
+        &self,
+        frame: &[u8],
+        width: u32,
+        height: u32,
+        mpp: f64,
+        heading: f64,
+    ) -> Result<Vec<f32>, FixError> {
+        let c = &self.net.config;
+        let view = north_up_view(frame, width, height, mpp, heading, c.view_m, c.sample_px())?;
+        let prepared = prepare_view(c, &view)?;
+        Ok(self.net.describe(&[prepared])?.remove(0))
+    }
+
+    /// Locates a nadir grey frame (`width`×`height` bytes, `mpp` ground metres per pixel from
+    /// the altimeter, image up `heading` radians clockwise from north from the compass)
+    /// anywhere on the map.
+    pub fn locate(
+        &self,
+        frame: &[u8],
+        width: u32,
+        height: u32,
+        mpp: f64,
+        heading: f64,
+    ) -> Result<RetrievalOutcome, FixError> {
+        let cfg = &self.config;
+        if cfg.search_width <= width || cfg.search_height <= height {
+            return Err(FixError::BadConfig {
+                field: "search_width/search_height",
+                value: format!("{}×{} for a {width}×{height} frame", cfg.search_width, cfg.search_height),
+                reason: "the verification window must be larger than the frame",
+            });
+        }
+        let mut timings = Timings::default();
+        let t = Instant::now();
+        let q = self.describe(frame, width, height, mpp, heading)?;
+        timings.network = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let hits = self.index.search(&q, cfg.top_k)?;
+        timings.search = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let ncc_full = NccConfig {
+            search_width: cfg.search_width,
+            search_height: cfg.search_height,
+            // Retrieval has no prior to protect: a weak frame is judged by its score.
+            min_texture_fraction: 0.0,
+            fill: Some(0),
+            ..NccConfig::default()
+        };
+        let half;
+        let (vf, vw, vh, vmpp, vcfg) = if cfg.coarse {
+            half = halve(frame, width, height);
+            let c = NccConfig {
+                search_width: cfg.search_width / 2,
+                search_height: cfg.search_height / 2,
+                blur_sigma: 0.5 * ncc_full.blur_sigma,
+                peak_exclusion: (ncc_full.peak_exclusion / 2).max(2),
+                ..ncc_full
+            };
+            (&half[..], width / 2, height / 2, 2.0 * mpp, c)
+        } else {
+            (frame, width, height, mpp, ncc_full)
+        };
+        let mut candidates: Vec<Candidate> = Vec::with_capacity(hits.len());
+        for (rank, hit) in hits.into_iter().enumerate() {
+            let place = self.index.position(hit.id);
+            let lf = LocalFrame::new(Geodetic::new(place.lat, place.lon, 0.0));
+            let duplicate = candidates
+                .iter()
+                .any(|c| c.verified.is_some() && lf.latlon_to_ned(c.place).horizontal_norm() < cfg.dedupe_m);
+            let verified = if duplicate {
+                None
+            } else {
+                match ncc::match_frame(vf, vw, vh, vmpp, heading, place, self.map, &vcfg) {
+                    Ok(m) => Some(m),
+                    Err(FixError::Map(crate::map::MapError::OutsideMap { .. })) => None,
+                    Err(e) => return Err(e),
+                }
+            };
+            candidates.push(Candidate { rank, hit, place, verified });
+        }
+        let m = cfg.refine_margin_px;
+        let fine = NccConfig { search_width: width + 2 * m, search_height: height + 2 * m, ..ncc_full };
+        let (result, full) =
+            self.decide(frame, width, height, mpp, heading, &candidates, &ncc_full, &fine)?;
+        timings.verify = t.elapsed().as_secs_f64();
+        Ok(RetrievalOutcome { result, candidates, full, timings })
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn decide(
+        &self,
+        frame: &[u8],
+        width: u32,
+        height: u32,
+        mpp: f64,
+        heading: f64,
+        candidates: &[Candidate],
+        full_cfg: &NccConfig,
+        ncc_cfg: &NccConfig,
+    ) -> Result<(Result<RetrievalFix, Rejection>, Option<NccMatch>), FixError> {
+        let cfg = &self.config;
+        let verified: Vec<(usize, &NccMatch)> =
+            candidates.iter().enumerate().filter_map(|(i, c)| c.verified.as_ref().map(|m| (i, m))).collect();
+        let Some(&(wi, best)) = verified.iter().max_by(|a, b| a.1.score.total_cmp(&b.1.score)) else {
+            return Ok((Err(Rejection::NoCandidate), None));
+        };
+        let lf = LocalFrame::new(Geodetic::new(best.position.lat, best.position.lon, 0.0));
+        let (mut rival, mut rival_d) = (f64::NEG_INFINITY, 0.0);
+        for &(_, m) in &verified {
+            let d = lf.latlon_to_ned(m.position).horizontal_norm();
+            if d >= cfg.ambiguity_distance_m && m.score > rival {
+                rival = m.score;
+                rival_d = d;
+            }
+        }
+        if best.score < cfg.min_score {
+            return Ok((Err(Rejection::Weak { score: best.score, min_score: cfg.min_score }), None));
+        }
+        if rival >= cfg.ambiguity_ratio * best.score {
+            return Ok((
+                Err(Rejection::Ambiguous { score: best.score, rival_score: rival, distance_m: rival_d }),
+                None,
+            ));
+        }
+        // The winner again at full resolution over the whole window: its peak must stand out
+        // from the window's second peak (at a wrong place the best of many alike does not).
+        let full =
+            match ncc::match_frame(frame, width, height, mpp, heading, best.position, self.map, full_cfg) {
+                Ok(f) => f,
+                Err(FixError::Map(crate::map::MapError::OutsideMap { .. })) => {
+                    return Ok((Err(Rejection::NoCandidate), None));
+                }
+                Err(e) => return Err(e),
+            };
+        if full.on_border || full.score < cfg.min_peak_ratio * full.second_score {
+            return Ok((
+                Err(Rejection::Indistinct {
+                    score: full.score,
+                    second_score: full.second_score,
+                    min_ratio: cfg.min_peak_ratio,
+                }),
+                Some(full),
+            ));
+        }
+        let mut fine = full;
+        let (mut h, mut refined) = (heading, false);
+        if cfg.heading_step_deg > 0.0 {
+            let step = cfg.heading_step_deg.to_radians();
+            let mut s = [0.0; 2];
+            for (k, sign) in [-1.0, 1.0].iter().enumerate() {
+                s[k] = ncc::match_frame(
+                    frame,
+                    width,
+                    height,
+                    mpp,
+                    heading + sign * step,
+                    fine.position,
+                    self.map,
+                    ncc_cfg,
+                )
+                .map(|m| m.score)
+                .unwrap_or(f64::NEG_INFINITY);
+            }
+            let den = s[0] - 2.0 * fine.score + s[1];
+            if s.iter().all(|v| v.is_finite()) && den < 0.0 {
+                h = heading + (0.5 * (s[0] - s[1]) / den).clamp(-1.0, 1.0) * step;
+                refined = true;
+                // The position again at the refined heading: a frame turned by the compass
+                // error misaligns its edges by up to W/2·sin(error) and pulls the peak.
+                if let Ok(f) =
+                    ncc::match_frame(frame, width, height, mpp, h, fine.position, self.map, ncc_cfg)
+                    && f.score >= fine.score
+                    && !f.on_border
+                {
+                    fine = f;
+                }
+            }
+        }
+        let covariance = cfg.covariance.covariance(full.peak_ratio());
+        Ok((
+            Ok(RetrievalFix {
+                position: fine.position,
+                covariance,
+                heading: crate::geo::wrap_pi(h),
+                heading_refined: refined,
+                score: best.score,
+                rival_score: if rival.is_finite() { rival } else { f64::NAN },
+                winner: wi,
+                refined: fine,
+            }),
+            Some(full),
+        ))
+    }
+}
+
+/// The frame averaged 2×2 (odd last rows and columns dropped).
+fn halve(frame: &[u8], width: u32, height: u32) -> Vec<u8> {
+    let (w, hw, hh) = (width as usize, width as usize / 2, height as usize / 2);
+    let mut out = Vec::with_capacity(hw * hh);
+    for y in 0..hh {
+        let (a, b) = (&frame[2 * y * w..], &frame[(2 * y + 1) * w..]);
+        for x in 0..hw {
+            let s = a[2 * x] as u32 + a[2 * x + 1] as u32 + b[2 * x] as u32 + b[2 * x + 1] as u32;
+            out.push(((s + 2) / 4) as u8);
+        }
+    }
+    out
+}
+
+/// Builds the index of a reference map: the grid of north-up reference views every
+/// `spacing_m` metres where the map has data, described by `net`, written to `out`.
+/// `progress(done, total)` is called as views are described.
+pub fn build_index(
+    net: &DescriptorNet,
+    model_path: &std::path::Path,
+    map: &dyn MapSource,
+    spacing_m: f64,
+    out: &std::path::Path,
+    command: &str,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<DescriptorIndex, FixError> {
+    use crate::nn::retrieval::{ReferenceGrid, reference_view};
+    let t0 = Instant::now();
+    if net.fingerprint == 0 {
+        return Err(FixError::BadConfig {
+            field: "model",
+            value: model_path.display().to_string(),
+            reason: "an index needs a model loaded from a file (its fingerprint is recorded)",
+        });
+    }
+    let grid = ReferenceGrid::over(map.bounds(), spacing_m, 0.5 * net.config.view_m)?;
+    let total = grid.len();
+    let (mut positions, mut vectors) = (Vec::new(), Vec::new());
+    let mut batch = Vec::with_capacity(64);
+    for i in 0..total {
+        let p = grid.node(i);
+        match reference_view(map, &net.config, p) {
+            Ok(v) => {
+                positions.push(p);
+                batch.push(v);
+            }
+            Err(crate::nn::NnError::Map(crate::map::MapError::OutsideMap { .. })) => {}
+            Err(e) => return Err(e.into()),
+        }
+        if batch.len() == 64 || (i + 1 == total && !batch.is_empty()) {
+            vectors.extend(net.describe(&batch)?);
+            batch.clear();
+            progress(i + 1, total);
+        }
+    }
+    if vectors.is_empty() {
+        return Err(FixError::BadConfig {
+            field: "map",
+            value: map.name(),
+            reason: "no reference view of the grid lies wholly on the map's data",
+        });
+    }
+    let manifest = super::index::IndexManifest {
+        kind: super::index::INDEX_KIND.into(),
+        version: 1,
+        dim: net.dim(),
+        count: vectors.len(),
+        model_fingerprint: format!("{:016x}", net.fingerprint),
+        model: model_path.display().to_string(),
+        model_config: serde_json::to_value(net.config).expect("a config serialises"),
+        reference_map: map.name(),
+        grid: serde_json::to_value(grid).expect("a grid serialises"),
+        north_aligned: true,
+        command: command.into(),
+        build_seconds: t0.elapsed().as_secs_f64(),
+    };
+    DescriptorIndex::write(out, &manifest, net.fingerprint, &vectors, &positions)?;
+    DescriptorIndex::open(out)
+}

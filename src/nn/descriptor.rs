@@ -1,0 +1,381 @@
+//! The place descriptor network for retrieval fixes (USVLoc's recipe, sized for a CPU).
+//!
+//! Architecture (sizes for the default 96×96 input and width c = 16):
+//! - a ResNet-18-style backbone: stem conv 5×5/2 → c (48×48), then four stages of two basic
+//!   residual blocks each (conv 3×3 + BN + ReLU, conv 3×3 + BN, identity or 1×1/2 projection
+//!   shortcut, ReLU) with c, 2c, 4c, 8c channels, the last three halving the size (→ 6×6×8c);
+//!   ResNet-18 proper is c = 64 on 224 px; the width and the input are configurable;
+//! - GeM pooling (generalised mean, (mean xᵖ)^(1/p)) with a learnable p (starts at 3);
+//! - an optional FC layer to D ∈ {64, 128, 256, 512} (without it D = 8c);
+//! - L2 normalisation: descriptors lie on the unit sphere, so the inner product orders
+//!   neighbours exactly like the Euclidean distance.
+//!
+//! **One branch with shared weights** serves the camera and the map. Both are nadir panchromatic
+//! ortho views at one scale and orientation (the query is turned north-up by the compass
+//! heading before it is described, see [`north_up_view`]); what differs between them (date,
+//! sensor, season, shadows, haze) is what the training pairs teach it to ignore. Two branches
+//! would double the weights to learn from the same few thousand places and let the two embed
+//! differently where no pair constrains them.
+//!
+//! Input views are **discs** `view_m` metres across, north-up, sampled at twice the input
+//! resolution and averaged 2×2 to the input, standardised (zero mean, unit variance) over the
+//! disc, zero outside it. A disc is what a frame covers at every heading: the largest north-up
+//! square inside a 320×240 frame turned 45° is 85 px on a side, the disc 240 px across, more
+//! than twice the ground.
+
+use super::NnError;
+use std::path::{Path, PathBuf};
+use tch::nn;
+use tch::{Device, Kind, Tensor};
+
+/// The card's `kind` for this network.
+pub const CARD_KIND: &str = "pilotage.place-descriptor";
+
+/// Architecture and view geometry. Part of the model card and of every index built with it.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DescriptorConfig {
+    /// Network input, px (square; default 80, a multiple of 16).
+    pub input: u32,
+    /// Channels of the stem and the first stage, c (default 16; ResNet-18 is 64).
+    pub base_channels: u32,
+    /// Output size of the FC layer: 64, 128, 256 or 512; 0 = no FC (D = 8c). Default 128.
+    pub fc_dim: u32,
+    /// Ground diameter of the (disc-shaped) view, m (default 112: the disc inside a 320×240
+    /// frame at 0.48 m/px or coarser, whatever the heading; 1.17 m per input pixel).
+    pub view_m: f64,
+}
+
+impl Default for DescriptorConfig {
+    fn default() -> Self {
+        Self { input: 96, base_channels: 16, fc_dim: 128, view_m: 112.0 }
+    }
+}
+
+impl DescriptorConfig {
+    pub fn validate(&self) -> Result<(), NnError> {
+        let bad = |field, value: String, reason| Err(NnError::BadConfig { field, value, reason });
+        if self.input < 32 || !self.input.is_multiple_of(16) || self.input > 512 {
+            return bad("input", self.input.to_string(), "must be a multiple of 16 in 32..=512");
+        }
+        if !(4..=128).contains(&self.base_channels) {
+            return bad("base_channels", self.base_channels.to_string(), "must be in 4..=128");
+        }
+        if ![0, 64, 128, 256, 512].contains(&self.fc_dim) {
+            return bad("fc_dim", self.fc_dim.to_string(), "must be 0 (no FC), 64, 128, 256 or 512");
+        }
+        if !(self.view_m.is_finite() && self.view_m >= 10.0 && self.view_m <= 2000.0) {
+            return bad("view_m", self.view_m.to_string(), "must be in 10..=2000 m");
+        }
+        Ok(())
+    }
+    /// Descriptor size D.
+    pub fn dim(&self) -> usize {
+        if self.fc_dim == 0 { 8 * self.base_channels as usize } else { self.fc_dim as usize }
+    }
+    /// Side of the sampled view before the area average, px (twice the input).
+    pub fn sample_px(&self) -> u32 {
+        2 * self.input
+    }
+}
+
+/// The JSON card beside the weights.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct DescriptorCard {
+    pub kind: String,
+    pub config: DescriptorConfig,
+    #[serde(default)]
+    pub training: serde_json::Value,
+}
+
+fn conv(p: nn::Path, i: i64, o: i64, k: i64, stride: i64) -> nn::Conv2D {
+    nn::conv2d(p, i, o, k, nn::ConvConfig { stride, padding: k / 2, bias: false, ..Default::default() })
+}
+
+struct BasicBlock {
+    c1: nn::Conv2D,
+    b1: nn::BatchNorm,
+    c2: nn::Conv2D,
+    b2: nn::BatchNorm,
+    down: Option<(nn::Conv2D, nn::BatchNorm)>,
+}
+
+impl BasicBlock {
+    fn new(p: &nn::Path, i: i64, o: i64, stride: i64) -> Self {
+        let down = (stride != 1 || i != o).then(|| {
+            (conv(p / "down", i, o, 1, stride), nn::batch_norm2d(p / "down_bn", o, Default::default()))
+        });
+        Self {
+            c1: conv(p / "c1", i, o, 3, stride),
+            b1: nn::batch_norm2d(p / "b1", o, Default::default()),
+            c2: conv(p / "c2", o, o, 3, 1),
+            b2: nn::batch_norm2d(p / "b2", o, Default::default()),
+            down,
+        }
+    }
+    fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let y = x.apply(&self.c1).apply_t(&self.b1, train).relu().apply(&self.c2).apply_t(&self.b2, train);
+        let s = match &self.down {
+            Some((c, b)) => x.apply(c).apply_t(b, train),
+            None => x.shallow_clone(),
+        };
+        (y + s).relu()
+    }
+}
+
+/// The descriptor network and its weights.
+pub struct DescriptorNet {
+    pub config: DescriptorConfig,
+    vs: nn::VarStore,
+    stem: nn::Conv2D,
+    stem_bn: nn::BatchNorm,
+    blocks: Vec<BasicBlock>,
+    gem_p: Tensor,
+    fc: Option<nn::Linear>,
+    /// FNV-1a 64 of the weights file it was loaded from (0 for a fresh network): an index
+    /// records it, so that an index built by another model is refused.
+    pub fingerprint: u64,
+}
+
+impl DescriptorNet {
+    /// A freshly initialised network (call `tch::manual_seed` first for a reproducible start).
+    pub fn new(config: DescriptorConfig, device: Device) -> Result<Self, NnError> {
+        config.validate()?;
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let c = config.base_channels as i64;
+        let stem = conv(&root / "stem", 1, c, 5, 2);
+        let stem_bn = nn::batch_norm2d(&root / "stem_bn", c, Default::default());
+        let mut blocks = Vec::new();
+        let mut ch = c;
+        for (s, mult) in [1i64, 2, 4, 8].iter().enumerate() {
+            let o = c * mult;
+            for b in 0..2 {
+                let stride = if s > 0 && b == 0 { 2 } else { 1 };
+                blocks.push(BasicBlock::new(&(&root / format!("s{}b{}", s + 1, b + 1)), ch, o, stride));
+                ch = o;
+            }
+        }
+        let gem_p = root.var("gem_p", &[1], nn::Init::Const(3.0));
+        let fc = (config.fc_dim > 0)
+            .then(|| nn::linear(&root / "fc", ch, config.fc_dim as i64, Default::default()));
+        Ok(Self { config, vs, stem, stem_bn, blocks, gem_p, fc, fingerprint: 0 })
+    }
+
+    pub fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+    pub fn dim(&self) -> usize {
+        self.config.dim()
+    }
+    /// The current GeM exponent p.
+    pub fn gem_p(&self) -> f64 {
+        self.gem_p.double_value(&[0])
+    }
+
+    /// Descriptors [N, D] (unit length) of prepared views [N, 1, S, S].
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let mut y = x.apply(&self.stem).apply_t(&self.stem_bn, train).relu();
+        for b in &self.blocks {
+            y = b.forward_t(&y, train);
+        }
+        // GeM: p ≥ 1 keeps it between the mean (p = 1) and the max (p → ∞).
+        let p = self.gem_p.clamp_min(1.0);
+        let pooled =
+            y.clamp_min(1e-6).pow(&p).mean_dim([2i64, 3].as_slice(), false, Kind::Float).pow(&p.reciprocal());
+        let d = match &self.fc {
+            Some(fc) => pooled.apply(fc),
+            None => pooled,
+        };
+        &d / (d.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12)
+    }
+
+    /// Descriptors of views prepared by [`prepare_view`], one row of D per view.
+    pub fn describe(&self, views: &[Vec<f32>]) -> Result<Vec<Vec<f32>>, NnError> {
+        if views.is_empty() {
+            return Ok(Vec::new());
+        }
+        let s = self.config.input as usize;
+        let mut flat = Vec::with_capacity(views.len() * s * s);
+        for v in views {
+            if v.len() != s * s {
+                return Err(NnError::BadInput {
+                    what: "prepared view length",
+                    got: v.len().to_string(),
+                    want: (s * s).to_string(),
+                });
+            }
+            flat.extend_from_slice(v);
+        }
+        let n = views.len() as i64;
+        let x = Tensor::from_slice(&flat).view([n, 1, s as i64, s as i64]).to_device(self.device());
+        let d = tch::no_grad(|| self.forward_t(&x, false));
+        let all = Vec::<f32>::try_from(d.to_device(Device::Cpu).flatten(0, -1))?;
+        Ok(all.chunks(self.dim()).map(|c| c.to_vec()).collect())
+    }
+
+    /// Writes the weights (`path`, safetensors, atomically) and the card beside them.
+    pub fn save(&self, path: &Path, training: serde_json::Value) -> Result<(), NnError> {
+        super::save_model(
+            &self.vs,
+            path,
+            &DescriptorCard { kind: CARD_KIND.into(), config: self.config, training },
+        )
+    }
+
+    /// Loads a model written by [`save`](Self::save), checking kind, architecture, names and
+    /// shapes; records the weights file's fingerprint.
+    pub fn load(path: &Path, device: Device) -> Result<(Self, DescriptorCard), NnError> {
+        let cp = card_path(path);
+        let card: DescriptorCard = super::read_card(path)?;
+        if card.kind != CARD_KIND {
+            return Err(NnError::File {
+                path: cp,
+                reason: format!("kind is {:?}, not a place descriptor model ({CARD_KIND:?})", card.kind),
+            });
+        }
+        card.config.validate().map_err(|e| NnError::File { path: cp, reason: e.to_string() })?;
+        let mut net = Self::new(card.config, device)?;
+        super::siamese::load_checked(&mut net.vs, path)?;
+        net.fingerprint = file_fingerprint(path)?;
+        Ok((net, card))
+    }
+}
+
+/// The card beside a weights file.
+pub fn card_path(weights: &Path) -> PathBuf {
+    weights.with_extension("json")
+}
+
+/// FNV-1a 64 of a file's bytes.
+pub fn file_fingerprint(path: &Path) -> Result<u64, NnError> {
+    let bytes =
+        std::fs::read(path).map_err(|e| NnError::File { path: path.into(), reason: e.to_string() })?;
+    Ok(fnv1a(&bytes))
+}
+
+pub fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+/// Samples the north-up descriptor view out of a camera frame.
+///
+/// `frame` is `width`×`height` grey bytes, row-major, of a nadir camera with square ground
+/// pixels of `mpp` metres whose image up points `heading` radians clockwise from north (the
+/// compass). The view is the `view_m`-metre square around the frame centre, north-up, at
+/// `out_px` pixels per side (bilinear); only its inscribed disc is used, and pixels outside the
+/// frame are taken from its edge. Fails, naming the sizes, when the frame does not cover the
+/// disc at this scale (fly higher or use a smaller `view_m`).
+pub fn north_up_view(
+    frame: &[u8],
+    width: u32,
+    height: u32,
+    mpp: f64,
+    heading: f64,
+    view_m: f64,
+    out_px: u32,
+) -> Result<Vec<u8>, NnError> {
+    let (w, h) = (width as usize, height as usize);
+    if w < 2 || h < 2 || frame.len() != w * h {
+        return Err(NnError::BadInput {
+            what: "frame",
+            got: format!("{} bytes for {width}×{height}", frame.len()),
+            want: "width·height bytes of grey, at least 2×2".into(),
+        });
+    }
+    if !(mpp.is_finite() && mpp > 0.0 && heading.is_finite()) {
+        return Err(NnError::BadInput {
+            what: "frame scale / heading",
+            got: format!("{mpp} m/px, {heading} rad"),
+            want: "a finite scale > 0 and a finite heading".into(),
+        });
+    }
+    let (s, c) = heading.sin_cos();
+    let (cx, cy) = (0.5 * (w as f64 - 1.0), 0.5 * (h as f64 - 1.0));
+    let step = view_m / out_px as f64;
+    let half = 0.5 * (out_px as f64 - 1.0);
+    // Output pixel (i, j) → ground (north, east) → frame pixel (u, v).
+    let to_frame = |i: f64, j: f64| {
+        let (e, n) = ((i - half) * step, -(j - half) * step);
+        let right = -n * s + e * c;
+        let down = -(n * c + e * s);
+        (cx + right / mpp, cy + down / mpp)
+    };
+    // The disc of the view must lie inside the frame (its radius in frame pixels, from the
+    // centre, against the distance to the nearest edge), whatever the heading.
+    let radius_px = 0.5 * view_m / mpp;
+    if radius_px > cx.min(cy) {
+        return Err(NnError::BadInput {
+            what: "frame footprint",
+            got: format!(
+                "{width}×{height} px at {mpp:.3} m/px ({:.0}×{:.0} m)",
+                w as f64 * mpp,
+                h as f64 * mpp
+            ),
+            want: format!(
+                "a frame whose shorter side covers the {view_m:.0} m view disc (at least {:.0} px at this scale)",
+                view_m / mpp + 1.0
+            ),
+        });
+    }
+    let px = |x: usize, y: usize| frame[y * w + x] as f64;
+    let mut out = vec![0u8; (out_px * out_px) as usize];
+    for j in 0..out_px as usize {
+        for i in 0..out_px as usize {
+            let (u, v) = to_frame(i as f64, j as f64);
+            let (u, v) = (u.clamp(0.0, w as f64 - 1.0), v.clamp(0.0, h as f64 - 1.0));
+            let (x0, y0) = ((u.floor() as usize).min(w - 2), (v.floor() as usize).min(h - 2));
+            let (ax, ay) = (u - x0 as f64, v - y0 as f64);
+            let top = px(x0, y0) + (px(x0 + 1, y0) - px(x0, y0)) * ax;
+            let bot = px(x0, y0 + 1) + (px(x0 + 1, y0 + 1) - px(x0, y0 + 1)) * ax;
+            out[j * out_px as usize + i] = (top + (bot - top) * ay + 0.5).clamp(0.0, 255.0) as u8;
+        }
+    }
+    Ok(out)
+}
+
+/// The network input of a sampled view (`sample_px` square, from [`north_up_view`] or a map
+/// render): 2×2 average to the input size, then standardised over the view disc (zero mean,
+/// unit variance; a flat view is scaled as if σ were 1 grey level), zero outside it.
+pub fn prepare_view(cfg: &DescriptorConfig, view: &[u8]) -> Result<Vec<f32>, NnError> {
+    let (s, n) = (cfg.sample_px() as usize, cfg.input as usize);
+    if view.len() != s * s {
+        return Err(NnError::BadInput {
+            what: "sampled view",
+            got: format!("{} bytes", view.len()),
+            want: format!("{s}×{s} = {} bytes", s * s),
+        });
+    }
+    let mut out = vec![0f32; n * n];
+    for y in 0..n {
+        for x in 0..n {
+            let (a, b) = (2 * y * s + 2 * x, (2 * y + 1) * s + 2 * x);
+            out[y * n + x] =
+                0.25 * (view[a] as f32 + view[a + 1] as f32 + view[b] as f32 + view[b + 1] as f32);
+        }
+    }
+    let mask = disc_mask(n);
+    let inside: Vec<f64> = out.iter().zip(&mask).filter(|(_, m)| **m).map(|(v, _)| *v as f64).collect();
+    let mean = inside.iter().sum::<f64>() / inside.len() as f64;
+    let var = inside.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / inside.len() as f64;
+    let inv = 1.0 / var.sqrt().max(1.0);
+    for (v, m) in out.iter_mut().zip(&mask) {
+        *v = if *m { ((*v as f64 - mean) * inv) as f32 } else { 0.0 };
+    }
+    Ok(out)
+}
+
+/// Which pixels of an `n`×`n` input lie in its inscribed disc.
+pub fn disc_mask(n: usize) -> Vec<bool> {
+    let c = 0.5 * (n as f64 - 1.0);
+    let r2 = (0.5 * n as f64).powi(2);
+    (0..n * n).map(|i| ((i % n) as f64 - c).powi(2) + ((i / n) as f64 - c).powi(2) <= r2).collect()
+}

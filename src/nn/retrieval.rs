@@ -1,0 +1,852 @@
+//! Training the place descriptor network (USVLoc's recipe) on views rendered from two dates.
+//!
+//! - The **reference grid**: views of the reference map, north-up, every `spacing_m` metres
+//!   ([`ReferenceGrid`]); the index (fix::index) is built on the same grid.
+//! - A **batch** holds `batch` camera views, each rendered from the camera date's map at a
+//!   random place, heading and altitude, with random photometric effects, then turned north-up
+//!   by a compass reading that is off by up to `max_heading_error_deg` and scaled by an
+//!   altimeter off by up to `max_scale_error` ([`north_up_view`](super::descriptor::north_up_view),
+//!   the very code a query goes through); and for each camera view one **positive**, a random
+//!   one of the `positives_k` grid references nearest to it, rendered from the reference date.
+//!   The camera places of a batch lie in one `cluster_m` square, at least `min_separation_m`
+//!   apart, so that the negatives are nearby, confusable places rather than easy far ones.
+//! - **Online mining of all triplets**: every other reference in the batch is a negative of
+//!   each camera view (B(B−1) = 240 triplets for B = 16), except references closer than
+//!   `negative_min_m` to it, which would be near-positives (rel ≥ 0 up to 20 m); those
+//!   triplets get weight 0, every other one weight 1.
+//! - **Loss**: the weighted soft-margin triplet loss ln(1 + exp(α (d_pos − d_neg))), α = 10,
+//!   with Euclidean distances between unit descriptors, averaged over the weighted triplets.
+//! - **Flips**: with probability ½ the whole batch (camera views and references) is mirrored
+//!   left–right at once. Mirroring one view alone would pair it with a place it does not show.
+//!   Rotations are not augmented: the database is north-aligned.
+//! - Validation after every epoch on the held-out east of the map (`held_out`, default 35%,
+//!   never trained on): a database of the grid references there and `val_queries` camera
+//!   views, R@1 / R@5 at rel ≥ 0 (rel = 1 − Δψ/12° − Δpos/20 m). The best epoch by R@1 is
+//!   kept; a checkpoint is written after every epoch; `resume` continues it.
+
+use super::NnError;
+use super::descriptor::{DescriptorConfig, DescriptorNet, north_up_view, prepare_view};
+use super::pairs::{Effects, draw_effects};
+use super::train::{Progress, pair_seed};
+use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
+use crate::map::{GeoBounds, MapError, MapSource, RenderRequest};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::{Path, PathBuf};
+use tch::nn::OptimizerConfig;
+use tch::{Device, Kind, Tensor};
+
+/// The paper's relevance score of a retrieved place: 1 − Δψ/12° − Δpos/20 m (≥ 0 counts as a
+/// correct retrieval).
+pub fn relevance(heading_error: f64, position_error_m: f64) -> f64 {
+    1.0 - heading_error.abs().to_degrees() / 12.0 - position_error_m / 20.0
+}
+
+/// A square grid of reference places over a map, in a local frame at the map's centre.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ReferenceGrid {
+    /// The local frame's origin (the map's centre).
+    pub origin_lat_deg: f64,
+    pub origin_lon_deg: f64,
+    /// Node (0, 0), m north and east of the origin, and the spacing, m.
+    pub north0: f64,
+    pub east0: f64,
+    pub spacing_m: f64,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl ReferenceGrid {
+    /// The grid with `spacing_m` over the part of `bounds` where a square of `margin_m` around
+    /// each node stays inside.
+    pub fn over(bounds: GeoBounds, spacing_m: f64, margin_m: f64) -> Result<Self, NnError> {
+        if !(spacing_m.is_finite() && spacing_m >= 1.0) {
+            return Err(NnError::BadConfig {
+                field: "grid spacing_m",
+                value: spacing_m.to_string(),
+                reason: "must be at least 1 m",
+            });
+        }
+        let c = bounds.centre();
+        let lf = LocalFrame::new(Geodetic::new(c.lat, c.lon, 0.0));
+        let sw = lf.latlon_to_ned(LatLon::new(bounds.south, bounds.west));
+        let ne = lf.latlon_to_ned(LatLon::new(bounds.north, bounds.east));
+        let (n_span, e_span) = (ne.n - sw.n - 2.0 * margin_m, ne.e - sw.e - 2.0 * margin_m);
+        if n_span < 0.0 || e_span < 0.0 {
+            return Err(NnError::BadConfig {
+                field: "map",
+                value: format!("{:.0}×{:.0} m", ne.e - sw.e, ne.n - sw.n),
+                reason: "too small for one reference view",
+            });
+        }
+        let rows = (n_span / spacing_m).floor() as usize + 1;
+        let cols = (e_span / spacing_m).floor() as usize + 1;
+        // Centre the nodes in the usable span.
+        let north0 = sw.n + margin_m + 0.5 * (n_span - (rows - 1) as f64 * spacing_m);
+        let east0 = sw.e + margin_m + 0.5 * (e_span - (cols - 1) as f64 * spacing_m);
+        Ok(Self {
+            origin_lat_deg: c.lat.to_degrees(),
+            origin_lon_deg: c.lon.to_degrees(),
+            north0,
+            east0,
+            spacing_m,
+            rows,
+            cols,
+        })
+    }
+
+    pub fn frame(&self) -> LocalFrame {
+        LocalFrame::new(Geodetic::from_deg(self.origin_lat_deg, self.origin_lon_deg, 0.0))
+    }
+    pub fn len(&self) -> usize {
+        self.rows * self.cols
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Node `i` (row-major, south-west first), m north and east of the origin.
+    pub fn node_ne(&self, i: usize) -> (f64, f64) {
+        let (r, c) = (i / self.cols, i % self.cols);
+        (self.north0 + r as f64 * self.spacing_m, self.east0 + c as f64 * self.spacing_m)
+    }
+    pub fn node(&self, i: usize) -> LatLon {
+        let (n, e) = self.node_ne(i);
+        self.frame().to_geodetic(Ned::new(n, e, 0.0)).latlon()
+    }
+}
+
+/// How the training and validation camera views are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraSampling {
+    /// Frame, px, and horizontal field of view (defaults 320×240, 60°: the flights').
+    pub width: u32,
+    pub height: u32,
+    pub hfov_deg: f64,
+    /// Altitude above ground, m, uniform (default 135–160: 0.49–0.58 m/px, where a 320×240
+    /// frame covers the 112 m view disc).
+    pub min_altitude: f64,
+    pub max_altitude: f64,
+    /// Compass error, degrees, uniform in ± this (default 3).
+    pub max_heading_error_deg: f64,
+    /// Altimeter scale error, uniform in ± this fraction (default 0.02).
+    pub max_scale_error: f64,
+    pub effects: Effects,
+}
+
+impl Default for CameraSampling {
+    fn default() -> Self {
+        Self {
+            width: 320,
+            height: 240,
+            hfov_deg: 60.0,
+            min_altitude: 135.0,
+            max_altitude: 160.0,
+            max_heading_error_deg: 3.0,
+            max_scale_error: 0.02,
+            effects: Effects::Mixed,
+        }
+    }
+}
+
+impl CameraSampling {
+    pub fn validate(&self) -> Result<(), NnError> {
+        let bad =
+            |field, value: f64, reason| Err(NnError::BadConfig { field, value: value.to_string(), reason });
+        if self.width < 32 || self.height < 32 {
+            return bad("camera.width/height", self.width.min(self.height) as f64, "must be at least 32 px");
+        }
+        if !(self.hfov_deg > 1.0 && self.hfov_deg < 150.0) {
+            return bad("camera.hfov_deg", self.hfov_deg, "must be in (1, 150)");
+        }
+        if !(self.min_altitude > 0.0
+            && self.max_altitude >= self.min_altitude
+            && self.max_altitude.is_finite())
+        {
+            return bad("camera.min_altitude/max_altitude", self.min_altitude, "need 0 < min ≤ max");
+        }
+        if !(0.0..=45.0).contains(&self.max_heading_error_deg) {
+            return bad("camera.max_heading_error_deg", self.max_heading_error_deg, "must be in 0..=45");
+        }
+        if !(0.0..0.5).contains(&self.max_scale_error) {
+            return bad("camera.max_scale_error", self.max_scale_error, "must be in [0, 0.5)");
+        }
+        Ok(())
+    }
+    /// Focal length, px.
+    pub fn fx(&self) -> f64 {
+        0.5 * self.width as f64 / (0.5 * self.hfov_deg.to_radians()).tan()
+    }
+}
+
+/// One rendered camera view and its truth.
+#[derive(Debug, Clone)]
+pub struct CameraView {
+    /// The full camera frame, `width`×`height` grey.
+    pub frame: Vec<u8>,
+    pub width: u32,
+    pub height: u32,
+    /// Ground metres per frame pixel (truth) and the one the altimeter gives.
+    pub mpp: f64,
+    pub mpp_measured: f64,
+    pub position: LatLon,
+    /// True heading and the compass reading, rad.
+    pub heading: f64,
+    pub heading_measured: f64,
+}
+
+/// Draws camera views from a region of the camera map.
+pub struct ViewSampler<'a> {
+    map: &'a dyn MapSource,
+    pub sampling: CameraSampling,
+    area: GeoBounds,
+}
+
+impl<'a> ViewSampler<'a> {
+    pub fn new(map: &'a dyn MapSource, sampling: CameraSampling, area: GeoBounds) -> Result<Self, NnError> {
+        sampling.validate()?;
+        Ok(Self { map, sampling, area })
+    }
+    pub fn area(&self) -> GeoBounds {
+        self.area
+    }
+
+    /// The view for `seed`, at a random place of `within` (default: the sampler's area) whose
+    /// whole frame lies in the sampler's area.
+    pub fn sample(&self, seed: u64, within: Option<GeoBounds>) -> Result<CameraView, NnError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let s = &self.sampling;
+        let box_ = within.unwrap_or(self.area);
+        for _ in 0..400 {
+            let altitude = rng.random_range(s.min_altitude..=s.max_altitude);
+            let mpp = altitude / s.fx();
+            let heading = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+            let p = LatLon::new(
+                rng.random_range(box_.south..=box_.north),
+                rng.random_range(box_.west..=box_.east),
+            );
+            let radius = 0.5 * mpp * (s.width as f64).hypot(s.height as f64);
+            if !inside(&self.area, p, radius) {
+                continue;
+            }
+            let req = RenderRequest::north_up(p, s.width, s.height, mpp).with_rotation(heading);
+            let mut frame = match self.map.render(&req) {
+                Ok(w) => w.data,
+                Err(MapError::OutsideMap { .. }) => continue,
+                Err(e) => return Err(e.into()),
+            };
+            let fx = draw_effects(s.effects, &mut rng);
+            fx.apply(&mut frame, s.width, s.height, rng.random());
+            let he = s.max_heading_error_deg.to_radians();
+            let heading_measured = heading + if he > 0.0 { rng.random_range(-he..=he) } else { 0.0 };
+            let se = s.max_scale_error;
+            let mpp_measured = mpp * (1.0 + if se > 0.0 { rng.random_range(-se..=se) } else { 0.0 });
+            return Ok(CameraView {
+                frame,
+                width: s.width,
+                height: s.height,
+                mpp,
+                mpp_measured,
+                position: p,
+                heading,
+                heading_measured,
+            });
+        }
+        Err(NnError::BadConfig {
+            field: "map",
+            value: self.map.name(),
+            reason: "400 draws in a row fell outside the region: the region is too small for the frame",
+        })
+    }
+}
+
+/// Whether the square of half-side `r` metres around `p` lies inside `area`.
+pub fn inside(area: &GeoBounds, p: LatLon, r: f64) -> bool {
+    let lf = LocalFrame::new(Geodetic::new(p.lat, p.lon, 0.0));
+    [(r, r), (-r, -r), (r, -r), (-r, r)]
+        .iter()
+        .all(|&(n, e)| area.contains(lf.to_geodetic(Ned::new(n, e, 0.0)).latlon()))
+}
+
+/// The training and held-out parts of a map: west and east of a meridian at `held_out` of its
+/// width from the east.
+pub fn split(bounds: GeoBounds, held_out: f64) -> (GeoBounds, GeoBounds) {
+    let m = bounds.west + (1.0 - held_out) * (bounds.east - bounds.west);
+    (GeoBounds { east: m, ..bounds }, GeoBounds { west: m, ..bounds })
+}
+
+/// The reference view of grid node `p`: north-up, `view_m` square, from the reference map,
+/// prepared for the network.
+pub fn reference_view(map: &dyn MapSource, cfg: &DescriptorConfig, p: LatLon) -> Result<Vec<f32>, NnError> {
+    let s = cfg.sample_px();
+    let w = map.render(&RenderRequest::north_up(p, s, s, cfg.view_m / s as f64))?;
+    prepare_view(cfg, &w.data)
+}
+
+/// The grid nodes whose reference view lies wholly on the map's data (a tile rectangle's
+/// bounds can reach beyond the imagery), with their prepared views.
+pub fn render_nodes(
+    map: &dyn MapSource,
+    cfg: &DescriptorConfig,
+    grid: &ReferenceGrid,
+) -> Result<(Vec<usize>, Vec<Vec<f32>>), NnError> {
+    let (mut ids, mut views) = (Vec::new(), Vec::new());
+    for i in 0..grid.len() {
+        match reference_view(map, cfg, grid.node(i)) {
+            Ok(v) => {
+                ids.push(i);
+                views.push(v);
+            }
+            Err(NnError::Map(MapError::OutsideMap { .. })) => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok((ids, views))
+}
+
+/// The query view of a camera frame, prepared for the network.
+pub fn query_view(cfg: &DescriptorConfig, v: &CameraView) -> Result<Vec<f32>, NnError> {
+    let view = north_up_view(
+        &v.frame,
+        v.width,
+        v.height,
+        v.mpp_measured,
+        v.heading_measured,
+        cfg.view_m,
+        cfg.sample_px(),
+    )?;
+    prepare_view(cfg, &view)
+}
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RetrievalTrainConfig {
+    pub epochs: usize,
+    /// Camera views (and positives) per batch (default 16: 240 triplets).
+    pub batch: usize,
+    pub batches_per_epoch: usize,
+    /// Held-out camera views validated after every epoch (default 256).
+    pub val_queries: usize,
+    /// Peak learning rate (default 1e-3), cosine-decayed to 5% of it.
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub clip_norm: f64,
+    /// α of the soft-margin triplet loss (default 10, the paper's).
+    pub alpha: f64,
+    /// The positive is a random one of the k nearest grid references (default 4).
+    pub positives_k: usize,
+    /// Side of the square the camera places of a batch are drawn in, m (default 300).
+    pub cluster_m: f64,
+    /// Least distance between the camera places of a batch, m (default 30).
+    pub min_separation_m: f64,
+    /// References closer than this to a camera view are not its negatives, m (default 25).
+    pub negative_min_m: f64,
+    /// Fraction of the map's east–west extent held out in the east (default 0.35).
+    pub held_out: f64,
+    /// Reference grid spacing, m (default 15, the paper's).
+    pub grid_spacing_m: f64,
+    /// Training references are rendered up to this far from their node, m (default 3).
+    pub reference_jitter_m: f64,
+    pub seed: u64,
+    pub net: DescriptorConfig,
+    pub camera: CameraSampling,
+}
+
+impl Default for RetrievalTrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 10,
+            batch: 16,
+            batches_per_epoch: 120,
+            val_queries: 256,
+            lr: 1e-3,
+            weight_decay: 1e-4,
+            clip_norm: 5.0,
+            alpha: 10.0,
+            positives_k: 4,
+            cluster_m: 300.0,
+            min_separation_m: 30.0,
+            negative_min_m: 25.0,
+            held_out: 0.35,
+            grid_spacing_m: 15.0,
+            reference_jitter_m: 3.0,
+            seed: 1,
+            net: DescriptorConfig::default(),
+            camera: CameraSampling::default(),
+        }
+    }
+}
+
+impl RetrievalTrainConfig {
+    pub fn validate(&self) -> Result<(), NnError> {
+        let bad = |field, value: String, reason| Err(NnError::BadConfig { field, value, reason });
+        if self.epochs == 0 {
+            return bad("epochs", "0".into(), "must be at least 1");
+        }
+        if !(4..=256).contains(&self.batch) {
+            return bad("batch", self.batch.to_string(), "must be in 4..=256");
+        }
+        if self.batches_per_epoch == 0 {
+            return bad("batches_per_epoch", "0".into(), "must be at least 1");
+        }
+        if self.val_queries == 0 {
+            return bad("val_queries", "0".into(), "must be at least 1");
+        }
+        if !(self.lr > 0.0 && self.lr < 1.0) {
+            return bad("lr", self.lr.to_string(), "must be in (0, 1)");
+        }
+        if !(self.weight_decay >= 0.0 && self.weight_decay.is_finite()) {
+            return bad("weight_decay", self.weight_decay.to_string(), "must be ≥ 0");
+        }
+        if !(self.clip_norm > 0.0 && self.clip_norm.is_finite()) {
+            return bad("clip_norm", self.clip_norm.to_string(), "must be > 0");
+        }
+        if !(self.alpha > 0.0 && self.alpha <= 100.0) {
+            return bad("alpha", self.alpha.to_string(), "must be in (0, 100]");
+        }
+        if !(1..=16).contains(&self.positives_k) {
+            return bad("positives_k", self.positives_k.to_string(), "must be in 1..=16");
+        }
+        if !(self.min_separation_m >= 0.0 && self.negative_min_m >= 0.0) {
+            return bad("min_separation_m/negative_min_m", self.min_separation_m.to_string(), "must be ≥ 0");
+        }
+        if !(self.cluster_m.is_finite()
+            && self.cluster_m >= self.min_separation_m * (self.batch as f64).sqrt())
+        {
+            return bad(
+                "cluster_m",
+                self.cluster_m.to_string(),
+                "too small to hold a batch at min_separation_m",
+            );
+        }
+        if !(self.held_out > 0.0 && self.held_out < 1.0) {
+            return bad("held_out", self.held_out.to_string(), "must be in (0, 1)");
+        }
+        if !(self.grid_spacing_m >= 1.0 && self.grid_spacing_m.is_finite()) {
+            return bad("grid_spacing_m", self.grid_spacing_m.to_string(), "must be at least 1 m");
+        }
+        if !(0.0..=20.0).contains(&self.reference_jitter_m) {
+            return bad("reference_jitter_m", self.reference_jitter_m.to_string(), "must be in 0..=20 m");
+        }
+        self.net.validate()?;
+        self.camera.validate()
+    }
+}
+
+/// Recall figures of a set of ranked retrievals.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RecallMetrics {
+    pub queries: usize,
+    /// Share of queries with a rel ≥ 0 place among the first 1, 5 and 10.
+    pub r_at_1: f64,
+    pub r_at_5: f64,
+    pub r_at_10: f64,
+    /// Median distance of the first-ranked place, m.
+    pub median_top1_m: f64,
+}
+
+impl RecallMetrics {
+    /// From the rel of each query's ranked places (best first).
+    pub fn of(ranked_rel: &[Vec<f64>], top1_dist: &[f64]) -> Self {
+        let n = ranked_rel.len().max(1) as f64;
+        let at =
+            |k: usize| ranked_rel.iter().filter(|r| r.iter().take(k).any(|&v| v >= 0.0)).count() as f64 / n;
+        let mut d = top1_dist.to_vec();
+        d.sort_by(f64::total_cmp);
+        Self {
+            queries: ranked_rel.len(),
+            r_at_1: at(1),
+            r_at_5: at(5),
+            r_at_10: at(10),
+            median_top1_m: d.get(d.len() / 2).copied().unwrap_or(f64::NAN),
+        }
+    }
+}
+
+/// Indices of the `k` largest values, best first.
+pub fn top_k(scores: &[f32], k: usize) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..scores.len()).collect();
+    let k = k.min(idx.len());
+    if k == 0 {
+        return Vec::new();
+    }
+    idx.select_nth_unstable_by(k - 1, |&a, &b| scores[b].total_cmp(&scores[a]));
+    idx.truncate(k);
+    idx.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+    idx
+}
+
+/// The held-out validation set: the grid references of the held-out region and camera views
+/// there, rendered once.
+pub struct ValidationSet {
+    pub nodes: Vec<LatLon>,
+    pub refs: Vec<Vec<f32>>,
+    pub queries: Vec<CameraView>,
+    pub prepared: Vec<Vec<f32>>,
+}
+
+impl ValidationSet {
+    pub fn build(
+        camera_map: &dyn MapSource,
+        reference_map: &dyn MapSource,
+        cfg: &RetrievalTrainConfig,
+    ) -> Result<Self, NnError> {
+        let bounds = common_bounds(camera_map, reference_map)?;
+        let (_, held) = split(bounds, cfg.held_out);
+        let half = 0.5 * cfg.net.view_m;
+        let grid = ReferenceGrid::over(held, cfg.grid_spacing_m, half)?;
+        let (ids, refs) = render_nodes(reference_map, &cfg.net, &grid)?;
+        let nodes: Vec<LatLon> = ids.iter().map(|&i| grid.node(i)).collect();
+        let sampler = ViewSampler::new(camera_map, cfg.camera, held)?;
+        let queries = (0..cfg.val_queries as u64)
+            .map(|i| sampler.sample(pair_seed(cfg.seed, u64::MAX, i), None))
+            .collect::<Result<Vec<_>, _>>()?;
+        let prepared = queries.iter().map(|q| query_view(&cfg.net, q)).collect::<Result<Vec<_>, _>>()?;
+        Ok(Self { nodes, refs, queries, prepared })
+    }
+
+    pub fn evaluate(&self, net: &DescriptorNet) -> Result<RecallMetrics, NnError> {
+        let db = describe_chunked(net, &self.refs)?;
+        let qd = describe_chunked(net, &self.prepared)?;
+        let mut ranked = Vec::with_capacity(qd.len());
+        let mut top1 = Vec::with_capacity(qd.len());
+        for (q, v) in qd.iter().zip(&self.queries) {
+            let scores: Vec<f32> = db.iter().map(|d| d.iter().zip(q).map(|(a, b)| a * b).sum()).collect();
+            let lf = LocalFrame::new(Geodetic::new(v.position.lat, v.position.lon, 0.0));
+            let he = crate::geo::wrap_pi(v.heading_measured - v.heading);
+            let rels: Vec<f64> = top_k(&scores, 10)
+                .iter()
+                .map(|&i| relevance(he, lf.latlon_to_ned(self.nodes[i]).horizontal_norm()))
+                .collect();
+            let best = top_k(&scores, 1)[0];
+            top1.push(lf.latlon_to_ned(self.nodes[best]).horizontal_norm());
+            ranked.push(rels);
+        }
+        Ok(RecallMetrics::of(&ranked, &top1))
+    }
+}
+
+/// Descriptors of many prepared views, 128 at a time.
+pub fn describe_chunked(net: &DescriptorNet, views: &[Vec<f32>]) -> Result<Vec<Vec<f32>>, NnError> {
+    let mut out = Vec::with_capacity(views.len());
+    for c in views.chunks(128) {
+        out.extend(net.describe(c)?);
+    }
+    Ok(out)
+}
+
+/// Where both maps hold data.
+pub fn common_bounds(a: &dyn MapSource, b: &dyn MapSource) -> Result<GeoBounds, NnError> {
+    let (x, y) = (a.bounds(), b.bounds());
+    let g = GeoBounds {
+        south: x.south.max(y.south),
+        west: x.west.max(y.west),
+        north: x.north.min(y.north),
+        east: x.east.min(y.east),
+    };
+    if g.south >= g.north || g.west >= g.east {
+        return Err(NnError::BadConfig {
+            field: "maps",
+            value: format!("{} and {}", a.name(), b.name()),
+            reason: "the camera and reference maps do not overlap",
+        });
+    }
+    Ok(g)
+}
+
+/// One training batch, ready for the network.
+struct Batch {
+    /// Camera views then references, [2B, 1, S, S].
+    x: Tensor,
+    /// Triplet weights [B, B] (0 on the diagonal and for near-positive negatives).
+    w: Tensor,
+}
+
+struct BatchMaker<'a> {
+    cfg: &'a RetrievalTrainConfig,
+    sampler: ViewSampler<'a>,
+    grid: ReferenceGrid,
+    /// The training grid nodes on the reference map's data.
+    nodes: Vec<usize>,
+    reference_map: &'a dyn MapSource,
+}
+
+impl BatchMaker<'_> {
+    fn make(&self, epoch: u64, k: u64) -> Result<Batch, NnError> {
+        let cfg = self.cfg;
+        let mut rng = ChaCha8Rng::seed_from_u64(pair_seed(cfg.seed ^ 0x5EED, epoch, k));
+        // The batch's cluster: a `cluster_m` box around a random node on the data.
+        let c = self.grid.node(self.nodes[rng.random_range(0..self.nodes.len())]);
+        let lf = LocalFrame::new(Geodetic::new(c.lat, c.lon, 0.0));
+        let h = 0.5 * cfg.cluster_m;
+        let sw = lf.to_geodetic(Ned::new(-h, -h, 0.0)).latlon();
+        let ne = lf.to_geodetic(Ned::new(h, h, 0.0)).latlon();
+        let cluster = GeoBounds { south: sw.lat, west: sw.lon, north: ne.lat, east: ne.lon };
+        let gf = self.grid.frame();
+        let mut views: Vec<CameraView> = Vec::with_capacity(cfg.batch);
+        let mut places: Vec<Ned> = Vec::with_capacity(cfg.batch);
+        let mut tries = 0u64;
+        while views.len() < cfg.batch {
+            tries += 1;
+            // A cluster near the region's edge may not hold a whole batch: fill the rest from
+            // the whole training region.
+            let within = (tries <= 20 * cfg.batch as u64).then_some(cluster);
+            if tries > 100 * cfg.batch as u64 {
+                return Err(NnError::BadConfig {
+                    field: "cluster_m/min_separation_m",
+                    value: format!("{}/{}", cfg.cluster_m, cfg.min_separation_m),
+                    reason: "cannot place a batch of separated views in the training region",
+                });
+            }
+            let v = self.sampler.sample(rng.random(), within)?;
+            let p = gf.latlon_to_ned(v.position);
+            if places.iter().any(|q| (q.n - p.n).hypot(q.e - p.e) < cfg.min_separation_m) {
+                continue;
+            }
+            places.push(p);
+            views.push(v);
+        }
+        // Positives: a random one of the k nearest training grid nodes (index into `nodes`).
+        let mut positives = Vec::with_capacity(cfg.batch);
+        for p in &places {
+            let mut near: Vec<(f64, usize)> = (0..self.nodes.len())
+                .map(|k| {
+                    let (n, e) = self.grid.node_ne(self.nodes[k]);
+                    ((n - p.n).hypot(e - p.e), k)
+                })
+                .collect();
+            let kk = cfg.positives_k.min(near.len());
+            near.select_nth_unstable_by(kk - 1, |x, y| x.0.total_cmp(&y.0));
+            positives.push(near[rng.random_range(0..kk)].1);
+        }
+        let s = cfg.net.input as i64;
+        let mut flat = Vec::with_capacity(2 * cfg.batch * (s * s) as usize);
+        for v in &views {
+            flat.extend(query_view(&cfg.net, v)?);
+        }
+        // References: rendered at their node moved by up to `reference_jitter_m` (the
+        // database nodes are exact, but this keeps the network from memorising pixels), with
+        // mild photometric changes (gain, gamma, noise) only.
+        let j = cfg.reference_jitter_m;
+        for &k in &positives {
+            let (n, e) = self.grid.node_ne(self.nodes[k]);
+            let (dn, de) =
+                if j > 0.0 { (rng.random_range(-j..=j), rng.random_range(-j..=j)) } else { (0.0, 0.0) };
+            let p = gf.to_geodetic(Ned::new(n + dn, e + de, 0.0)).latlon();
+            let sp = cfg.net.sample_px();
+            let req = RenderRequest::north_up(p, sp, sp, cfg.net.view_m / sp as f64);
+            let mut view = match self.reference_map.render(&req) {
+                Ok(w) => w.data,
+                // The jitter moved it off the data: take the node itself.
+                Err(MapError::OutsideMap { .. }) => {
+                    self.reference_map
+                        .render(&RenderRequest { centre: self.grid.node(self.nodes[k]), ..req })?
+                        .data
+                }
+                Err(e) => return Err(e.into()),
+            };
+            let fx = crate::sim::Photometric {
+                brightness: rng.random_range(-15.0..15.0),
+                contrast: rng.random_range(0.85..1.15),
+                gamma: rng.random_range(0.9..1.1),
+                noise_std: rng.random_range(0.0..2.0),
+                ..Default::default()
+            };
+            fx.apply(&mut view, sp, sp, rng.random());
+            flat.extend(prepare_view(&cfg.net, &view)?);
+        }
+        let b = cfg.batch;
+        let mut w = vec![0f32; b * b];
+        for i in 0..b {
+            for (j, &pj) in positives.iter().enumerate() {
+                let (n, e) = self.grid.node_ne(self.nodes[pj]);
+                if i != j && (n - places[i].n).hypot(e - places[i].e) >= cfg.negative_min_m {
+                    w[i * b + j] = 1.0;
+                }
+            }
+        }
+        let mut x = Tensor::from_slice(&flat).view([2 * b as i64, 1, s, s]);
+        if rng.random_bool(0.5) {
+            x = x.flip([3i64]);
+        }
+        Ok(Batch { x, w: Tensor::from_slice(&w).view([b as i64, b as i64]) })
+    }
+}
+
+/// The weighted soft-margin triplet loss over all (anchor, positive, negative) triplets of a
+/// batch: `q` and `r` [B, D] unit descriptors (row i of `r` is the positive of row i of `q`),
+/// `w` [B, B] triplet weights. Returns the weighted mean and the share of violated triplets
+/// (d_neg ≤ d_pos).
+pub fn triplet_loss(q: &Tensor, r: &Tensor, w: &Tensor, alpha: f64) -> (Tensor, Tensor) {
+    // Squared distances of unit vectors: 2 − 2 q·r; clamp before the root.
+    let d = (q.matmul(&r.transpose(0, 1)) * -2.0 + 2.0).clamp_min(1e-9).sqrt();
+    let pos = d.diagonal(0, 0, 1).unsqueeze(1);
+    let diff = (&pos - &d) * alpha;
+    let wsum = w.sum(Kind::Float) + 1e-9;
+    let loss = (diff.softplus() * w).sum(Kind::Float) / &wsum;
+    let violated = (diff.ge(0.0).to_kind(Kind::Float) * w).sum(Kind::Float) / &wsum;
+    (loss, violated)
+}
+
+/// One epoch's record.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct RetrievalEpoch {
+    pub epoch: usize,
+    pub train_loss: f64,
+    /// Share of training triplets violated (d_neg ≤ d_pos), mean over the epoch.
+    pub train_violated: f64,
+    pub lr: f64,
+    pub gem_p: f64,
+    pub seconds: f64,
+    pub val: RecallMetrics,
+}
+
+/// What a checkpoint's card holds besides the model's.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct RetrievalTrainState {
+    pub config: RetrievalTrainConfig,
+    pub camera_map: String,
+    pub reference_map: String,
+    pub epoch: usize,
+    pub history: Vec<RetrievalEpoch>,
+    pub best_epoch: usize,
+    pub best_r_at_1: f64,
+    pub device: String,
+    pub threads: i32,
+    pub command: String,
+}
+
+/// Progress of [`train`]: the same callbacks as the VO training.
+pub trait RetrievalProgress: Progress {
+    fn retrieval_epoch_end(&mut self, _rec: &RetrievalEpoch) {}
+}
+
+pub fn checkpoint_path(out: &Path) -> PathBuf {
+    out.with_extension("ckpt.safetensors")
+}
+
+/// Trains (or, with `resume`, continues from the checkpoint beside `out`) and writes the best
+/// model by held-out R@1 to `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    camera_map: &dyn MapSource,
+    reference_map: &dyn MapSource,
+    cfg: &RetrievalTrainConfig,
+    device: Device,
+    out: &Path,
+    resume: bool,
+    command: &str,
+    progress: &mut dyn RetrievalProgress,
+) -> Result<RetrievalTrainState, NnError> {
+    cfg.validate()?;
+    let ckpt = checkpoint_path(out);
+    tch::manual_seed(cfg.seed as i64);
+    let mut net = DescriptorNet::new(cfg.net, device)?;
+    let mut state = if resume {
+        let (loaded, card) = DescriptorNet::load(&ckpt, device)?;
+        let st: RetrievalTrainState =
+            serde_json::from_value(card.training.clone()).map_err(|e| NnError::File {
+                path: super::descriptor::card_path(&ckpt),
+                reason: format!("not a retrieval training checkpoint: {e}"),
+            })?;
+        if st.config.net != cfg.net || st.config.camera != cfg.camera || st.config.seed != cfg.seed {
+            return Err(NnError::File {
+                path: super::descriptor::card_path(&ckpt),
+                reason: "the checkpoint was trained with another network, camera or seed configuration"
+                    .into(),
+            });
+        }
+        net = loaded;
+        RetrievalTrainState { config: cfg.clone(), command: command.into(), ..st }
+    } else {
+        RetrievalTrainState {
+            config: cfg.clone(),
+            camera_map: camera_map.name(),
+            reference_map: reference_map.name(),
+            epoch: 0,
+            history: Vec::new(),
+            best_epoch: 0,
+            best_r_at_1: -1.0,
+            device: format!("{device:?}"),
+            threads: tch::get_num_threads(),
+            command: command.into(),
+        }
+    };
+    let bounds = common_bounds(camera_map, reference_map)?;
+    let (train_area, _) = split(bounds, cfg.held_out);
+    let grid = ReferenceGrid::over(train_area, cfg.grid_spacing_m, 0.5 * cfg.net.view_m)?;
+    let (nodes, _) = render_nodes(reference_map, &cfg.net, &grid)?;
+    if nodes.len() < cfg.batch {
+        return Err(NnError::BadConfig {
+            field: "map",
+            value: reference_map.name(),
+            reason: "fewer training grid nodes on the data than one batch",
+        });
+    }
+    let maker = BatchMaker {
+        cfg,
+        sampler: ViewSampler::new(camera_map, cfg.camera, train_area)?,
+        grid,
+        nodes,
+        reference_map,
+    };
+    let val = ValidationSet::build(camera_map, reference_map, cfg)?;
+    let mut opt = tch::nn::adamw(0.9, 0.999, cfg.weight_decay).build(net.var_store(), cfg.lr)?;
+    let batches = cfg.batches_per_epoch;
+    for epoch in state.epoch + 1..=cfg.epochs {
+        let t0 = std::time::Instant::now();
+        let frac = (epoch - 1) as f64 / cfg.epochs.max(2) as f64;
+        let lr = cfg.lr * (0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * frac).cos()));
+        opt.set_lr(lr);
+        progress.epoch_start(epoch, batches);
+        let (mut loss_sum, mut viol_sum) = (0.0, 0.0);
+        let mut next = Some(maker.make(epoch as u64, 0)?);
+        for k in 0..batches {
+            let batch = next.take().expect("a batch is ready");
+            let (l, v, rendered) = std::thread::scope(|s| {
+                let h = (k + 1 < batches).then(|| s.spawn(|| maker.make(epoch as u64, k as u64 + 1)));
+                let d = net.forward_t(&batch.x.to_device(device), true);
+                let b = cfg.batch as i64;
+                let (q, r) = (d.narrow(0, 0, b), d.narrow(0, b, b));
+                let (loss, viol) = triplet_loss(&q, &r, &batch.w.to_device(device), cfg.alpha);
+                opt.backward_step_clip_norm(&loss, cfg.clip_norm);
+                (
+                    loss.double_value(&[]),
+                    viol.double_value(&[]),
+                    h.map(|h| h.join().expect("the batch renderer panicked")),
+                )
+            });
+            if !l.is_finite() {
+                return Err(NnError::Diverged { epoch, batch: k, loss: l });
+            }
+            if let Some(r) = rendered {
+                next = Some(r?);
+            }
+            loss_sum += l;
+            viol_sum += v;
+            progress.batch(k, loss_sum / (k + 1) as f64);
+        }
+        let vm = val.evaluate(&net)?;
+        let rec = RetrievalEpoch {
+            epoch,
+            train_loss: loss_sum / batches as f64,
+            train_violated: viol_sum / batches as f64,
+            lr,
+            gem_p: net.gem_p(),
+            seconds: t0.elapsed().as_secs_f64(),
+            val: vm,
+        };
+        progress.retrieval_epoch_end(&rec);
+        state.history.push(rec);
+        state.epoch = epoch;
+        if vm.r_at_1 > state.best_r_at_1 {
+            state.best_r_at_1 = vm.r_at_1;
+            state.best_epoch = epoch;
+            net.save(out, serde_json::to_value(&state).expect("state serialises"))?;
+        }
+        net.save(&ckpt, serde_json::to_value(&state).expect("state serialises"))?;
+    }
+    Ok(state)
+}
+
+impl RetrievalProgress for () {}

@@ -1,0 +1,359 @@
+//! Retrieval fixes (issue 6): the descriptor view geometry, the on-disk index and its checks,
+//! the triplet loss, and the shipped model against the issue's bounds on held-out queries of
+//! the other date, with an index built by the CLI. The exact search is checked against faiss.
+#![cfg(all(feature = "vision", feature = "nn"))]
+
+mod common;
+
+use pilotage::fix::FixError;
+use pilotage::fix::index::{DescriptorIndex, IndexManifest, search_exact};
+use pilotage::fix::retrieval::{Retrieval, RetrievalConfig};
+use pilotage::geo::LatLon;
+use pilotage::map::{MapSource, RenderRequest};
+use pilotage::nn::DescriptorNet;
+use pilotage::nn::descriptor::{disc_mask, north_up_view, prepare_view};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+fn model_path() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/retrieval.safetensors")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("pilotage-retrieval-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The index of the reference date, built once per test run through `pilotage index build`.
+fn shipped_index() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let out = tmp("index");
+        let st = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+            .args(["index", "build", "--out"])
+            .arg(&out)
+            .env("PILOTAGE_DATA", common::data())
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&st.stdout);
+        assert!(st.status.success(), "index build failed: {stdout}\n{}", String::from_utf8_lossy(&st.stderr));
+        assert!(stdout.contains("reference views"), "{stdout}");
+        out
+    })
+}
+
+#[test]
+fn north_up_view_of_a_turned_frame_matches_a_north_up_render() {
+    // A frame turned 37° (what a camera yawed 37° sees), sampled north-up by the query code,
+    // against the map rendered north-up directly: both are bilinear samplings of the same
+    // tiles, so they differ only by one extra interpolation (correlation bound 0.95).
+    let map = common::wv3();
+    let p = map.bounds().centre();
+    let (mpp, heading) = (0.5, 37f64.to_radians());
+    let frame = map.render(&RenderRequest::north_up(p, 320, 240, mpp).with_rotation(heading)).unwrap();
+    let cfg = pilotage::nn::DescriptorConfig::default();
+    let s = cfg.sample_px();
+    let v = north_up_view(&frame.data, 320, 240, mpp, heading, cfg.view_m, s).unwrap();
+    let direct = map.render(&RenderRequest::north_up(p, s, s, cfg.view_m / s as f64)).unwrap();
+    let (a, b) = (prepare_view(&cfg, &v).unwrap(), prepare_view(&cfg, &direct.data).unwrap());
+    let mask = disc_mask(cfg.input as usize);
+    let n = mask.iter().filter(|m| **m).count() as f64;
+    let corr: f64 =
+        a.iter().zip(&b).zip(&mask).filter(|(_, m)| **m).map(|((x, y), _)| (*x * *y) as f64).sum::<f64>() / n;
+    assert!(corr > 0.95, "correlation {corr:.3}");
+    // Outside the disc the input is zero.
+    assert!(a.iter().zip(&mask).all(|(x, m)| *m || *x == 0.0));
+    // The same frame described with a compass 90° off does not match (the rotation is used).
+    let off = north_up_view(&frame.data, 320, 240, mpp, heading + 1.57, cfg.view_m, s).unwrap();
+    let c = prepare_view(&cfg, &off).unwrap();
+    let corr_off: f64 =
+        c.iter().zip(&b).zip(&mask).filter(|(_, m)| **m).map(|((x, y), _)| (*x * *y) as f64).sum::<f64>() / n;
+    assert!(corr_off < 0.5, "a 90° compass error still correlates {corr_off:.3}");
+}
+
+#[test]
+fn index_round_trip_and_exact_search() {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let (n, d) = (500, 64);
+    let vectors: Vec<Vec<f32>> = (0..n)
+        .map(|_| {
+            let v: Vec<f32> = (0..d).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            v.iter().map(|x| x / norm).collect()
+        })
+        .collect();
+    let positions: Vec<LatLon> =
+        (0..n).map(|i| LatLon::from_deg(40.1 + i as f64 * 1e-5, -105.1 - i as f64 * 1e-5)).collect();
+    let dir = tmp("roundtrip");
+    DescriptorIndex::write(&dir, &manifest(d, n, 0xABCD), 0xABCD, &vectors, &positions).unwrap();
+    let idx = DescriptorIndex::open(&dir).unwrap();
+    assert_eq!((idx.len(), idx.dim(), idx.fingerprint()), (n, d, 0xABCD));
+    for i in [0, 17, n - 1] {
+        let p = idx.position(i);
+        assert!((p.lat_deg() - positions[i].lat_deg()).abs() < 1e-12);
+        assert!((p.lon_deg() - positions[i].lon_deg()).abs() < 1e-12);
+    }
+    // Every entry finds itself first; the top 5 equal an f64 brute force.
+    for qi in [3usize, 250, 499] {
+        let q = &vectors[qi];
+        let hits = idx.search(q, 5).unwrap();
+        assert_eq!(hits[0].id, qi);
+        let mut exact: Vec<(f64, usize)> = vectors
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (v.iter().zip(q).map(|(a, b)| *a as f64 * *b as f64).sum(), i))
+            .collect();
+        exact.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let want: Vec<usize> = exact.iter().take(5).map(|e| e.1).collect();
+        assert_eq!(hits.iter().map(|h| h.id).collect::<Vec<_>>(), want);
+        let flat: Vec<f32> = vectors.concat();
+        assert_eq!(search_exact(&flat, d, q, 5), hits);
+    }
+    // A query of another D, or not finite, is an error.
+    assert!(idx.search(&vectors[0][..32], 5).is_err());
+    let mut nan = vectors[0].clone();
+    nan[3] = f32::NAN;
+    assert!(idx.search(&nan, 5).unwrap_err().to_string().contains("not finite"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn manifest(d: usize, n: usize, fp: u64) -> IndexManifest {
+    IndexManifest {
+        kind: pilotage::fix::index::INDEX_KIND.into(),
+        version: 1,
+        dim: d,
+        count: n,
+        model_fingerprint: format!("{fp:016x}"),
+        model: "test".into(),
+        model_config: serde_json::Value::Null,
+        reference_map: "test".into(),
+        grid: serde_json::Value::Null,
+        north_aligned: true,
+        command: "test".into(),
+        build_seconds: 0.0,
+    }
+}
+
+#[test]
+fn truncated_or_foreign_index_files_are_clear_errors() {
+    let src = shipped_index();
+    let dir = tmp("broken");
+    for f in ["index.json", "vectors.bin"] {
+        std::fs::copy(src.join(f), dir.join(f)).unwrap();
+    }
+    // Truncated by 10 bytes.
+    let vp = dir.join("vectors.bin");
+    let len = std::fs::metadata(&vp).unwrap().len();
+    std::fs::OpenOptions::new().write(true).open(&vp).unwrap().set_len(len - 10).unwrap();
+    let e = DescriptorIndex::open(&dir).err().expect("a truncated index opened");
+    let msg = e.to_string();
+    assert!(msg.contains("vectors.bin") && msg.contains("truncated"), "{msg}");
+    // Not an index at all.
+    std::fs::write(&vp, b"hello").unwrap();
+    let msg = DescriptorIndex::open(&dir).err().unwrap().to_string();
+    assert!(msg.contains("PLTGIDX1"), "{msg}");
+    // No manifest.
+    std::fs::remove_file(dir.join("index.json")).unwrap();
+    let msg = DescriptorIndex::open(&dir).err().unwrap().to_string();
+    assert!(msg.contains("index.json"), "{msg}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn an_index_of_another_model_or_descriptor_size_is_refused() {
+    let map = common::wv2();
+    let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
+    // Same D, another model (fingerprint).
+    let dir = tmp("other-model");
+    let v = vec![vec![0.5f32; net.dim()]; 3];
+    let p = vec![map.bounds().centre(); 3];
+    DescriptorIndex::write(&dir, &manifest(net.dim(), 3, 0x1234), 0x1234, &v, &p).unwrap();
+    let e = Retrieval::new(net, DescriptorIndex::open(&dir).unwrap(), &map, RetrievalConfig::default())
+        .err()
+        .expect("accepted another model's index");
+    let msg = e.to_string();
+    assert!(msg.contains("rebuild") && msg.contains("0000000000001234"), "{msg}");
+    // Another D.
+    let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
+    let dir64 = tmp("d64");
+    let fp = net.fingerprint;
+    DescriptorIndex::write(&dir64, &manifest(64, 3, fp), fp, &vec![vec![0.1f32; 64]; 3], &p).unwrap();
+    let e = Retrieval::new(net, DescriptorIndex::open(&dir64).unwrap(), &map, RetrievalConfig::default())
+        .err()
+        .expect("accepted an index of D 64");
+    assert!(e.to_string().contains("D 64"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::remove_dir_all(&dir64).ok();
+}
+
+#[test]
+fn a_frame_of_the_wrong_size_is_a_clear_error() {
+    let map = common::wv2();
+    let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
+    let r = Retrieval::new(
+        net,
+        DescriptorIndex::open(shipped_index()).unwrap(),
+        &map,
+        RetrievalConfig::default(),
+    )
+    .unwrap();
+    // Too small on the ground: 160×120 px at 0.5 m/px cannot hold the 112 m view disc.
+    let small = vec![128u8; 160 * 120];
+    let e = r.locate(&small, 160, 120, 0.5, 0.0).expect_err("a 160×120 frame was located");
+    assert!(matches!(e, FixError::Nn(_)), "{e:?}");
+    let msg = e.to_string();
+    assert!(msg.contains("160×120") && msg.contains("view disc"), "{msg}");
+    // Bytes that do not match the size.
+    let e = r.locate(&small, 320, 240, 0.5, 0.0).expect_err("a short buffer was located");
+    assert!(e.to_string().contains("19200 bytes for 320×240"), "{e}");
+    // A NaN scale.
+    let frame = vec![128u8; 320 * 240];
+    assert!(r.locate(&frame, 320, 240, f64::NAN, 0.0).is_err());
+}
+
+#[test]
+fn triplet_loss_matches_its_formula() {
+    use tch::Tensor;
+    // Two anchors, two positives: q0 = r0, q1 ⟂ r1; one valid triplet per anchor.
+    let q = Tensor::from_slice(&[1.0f32, 0.0, 0.0, 1.0]).view([2, 2]);
+    let r = Tensor::from_slice(&[1.0f32, 0.0, 1.0, 0.0]).view([2, 2]);
+    let w = Tensor::from_slice(&[0.0f32, 1.0, 1.0, 0.0]).view([2, 2]);
+    let (loss, violated) = pilotage::nn::retrieval::triplet_loss(&q, &r, &w, 10.0);
+    // Anchor 0: d_pos 0, d_neg |q0 − r1| = 0. Anchor 1: d_pos √2, d_neg |q1 − r0| = √2.
+    // Both differences are 0: ln(1 + e⁰) = ln 2 each, and both count as violated (d_neg ≤ d_pos).
+    let l = loss.double_value(&[]);
+    assert!((l - 2f64.ln()).abs() < 1e-4, "{l}");
+    assert!((violated.double_value(&[]) - 1.0).abs() < 1e-6);
+    // Pull q0 away from r1: anchor 0's triplet is now satisfied by a margin of √2.
+    let r2 = Tensor::from_slice(&[1.0f32, 0.0, -1.0, 0.0]).view([2, 2]);
+    let (loss, _) = pilotage::nn::retrieval::triplet_loss(&q, &r2, &w, 10.0);
+    // Anchor 0: d_pos 0, d_neg 2 → ln(1 + e^(−20)); anchor 1: d_pos √2, d_neg √2 → ln 2.
+    let want = 0.5 * ((1.0 + (-20f64).exp()).ln() + 2f64.ln());
+    assert!((loss.double_value(&[]) - want).abs() < 1e-4);
+}
+
+#[test]
+fn exact_search_agrees_with_faiss() {
+    // The peer: faiss-cpu's exact inner-product index (IndexFlatIP) on the same vectors. The
+    // queries are the index's own vectors, mixed pairwise, so that neighbours are close calls.
+    let idx = DescriptorIndex::open(shipped_index()).unwrap();
+    let (d, n) = (idx.dim(), idx.len());
+    let v = idx.vectors();
+    let queries: Vec<Vec<f32>> = (0..50)
+        .map(|i| {
+            let (a, b) = (&v[(i * 71 % n) * d..][..d], &v[(i * 53 % n) * d..][..d]);
+            let q: Vec<f32> = a.iter().zip(b).map(|(x, y)| 0.6 * x + 0.4 * y).collect();
+            let norm = q.iter().map(|x| x * x).sum::<f32>().sqrt();
+            q.iter().map(|x| x / norm).collect()
+        })
+        .collect();
+    let dir = tmp("faiss");
+    let qp = dir.join("q.f32");
+    std::fs::write(&qp, queries.iter().flatten().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
+    let script = r#"
+import sys, struct, numpy as np, faiss
+raw = open(sys.argv[1] + "/vectors.bin", "rb").read()
+_, _, d, n, _ = struct.unpack("<8sIIQQ", raw[:32])
+db = np.frombuffer(raw, dtype="<f4", count=n * d, offset=32).reshape(n, d).copy()
+q = np.fromfile(sys.argv[2], dtype="<f4").reshape(-1, d).copy()
+ix = faiss.IndexFlatIP(int(d)); ix.add(db)
+_, I = ix.search(q, 5)
+print("\n".join(" ".join(map(str, r)) for r in I))
+"#;
+    let o = std::process::Command::new(common::venv_bin("python"))
+        .arg("-c")
+        .arg(script)
+        .arg(shipped_index())
+        .arg(&qp)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let theirs: Vec<Vec<usize>> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| l.split_whitespace().map(|t| t.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(theirs.len(), queries.len());
+    let mut same = 0;
+    for (q, t) in queries.iter().zip(&theirs) {
+        let ours: Vec<usize> = idx.search(q, 5).unwrap().iter().map(|h| h.id).collect();
+        // Ties within float rounding may swap neighbours: compare as sets, and demand that
+        // at least 49 of 50 lists are identical in order.
+        let a: std::collections::HashSet<_> = ours.iter().collect();
+        let b: std::collections::HashSet<_> = t.iter().collect();
+        assert!(a.intersection(&b).count() >= 4, "ours {ours:?} faiss {t:?}");
+        same += usize::from(&ours == t);
+    }
+    assert!(same >= 49, "{same} of 50 top-5 lists identical to faiss");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn shipped_model_on_held_out_cross_date_queries() {
+    // The camera is the WorldView-3 date, the map the WorldView-2 date; the queries come from
+    // the held-out east of the map (never trained on), seed 11: the test set of
+    // docs/retrieval.md (seed 7 was the development set the thresholds and the covariance
+    // were chosen on). One libtorch thread, as the CLI: the figures are bit-for-bit those of
+    // `pilotage eval fixes --queries 200 --seed 11`.
+    use pilotage::eval::fixes::{self, FixEvalConfig};
+    tch::set_num_threads(1);
+    let (cam, reference) = (common::wv3(), common::wv2());
+    let (net, card) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
+    let held_out = card.training.pointer("/config/held_out").and_then(|v| v.as_f64()).unwrap();
+    let idx = DescriptorIndex::open(shipped_index()).unwrap();
+    let (entries, bytes) = (idx.len(), idx.file_bytes());
+    let r = Retrieval::new(net, idx, &reference, RetrievalConfig::default()).unwrap();
+    let cfg = FixEvalConfig { queries: 200, seed: 11, held_out, ..FixEvalConfig::default() };
+    let views = fixes::queries(&cam, &reference, &cfg).unwrap();
+    let records: Vec<_> = views.iter().map(|v| fixes::run_query(&r, v).unwrap().0).collect();
+    let rep = fixes::report(&records, entries, bytes);
+    eprintln!("{rep:#?}");
+    // The issue's bounds that are met (measured 2026-12-13: median 1.45 m, p95 3.84 m, 0.5%
+    // wrong, re-ranked R@1 91%):
+    assert!(rep.median_m <= 1.5, "median {:.2} m (issue: ≤ 1.5 m)", rep.median_m);
+    assert!(rep.p95_m <= 5.0, "p95 {:.2} m (issue: ≤ 5 m)", rep.p95_m);
+    assert!(rep.wrong_accepted <= 0.01, "{:.3} wrong fixes accepted (issue: ≤ 1%)", rep.wrong_accepted);
+    assert!(
+        rep.r_at_1_verified >= 0.80,
+        "R@1 after verification {:.3} (issue: R@1 ≥ 80%)",
+        rep.r_at_1_verified
+    );
+    // Not met yet (issue 6 stays open); bounds a little below what the shipped model measured,
+    // so that a regression fails: raw R@1 56.5% and R@5 74.5% (issue: 80% / 95%), R@5 after
+    // verification 92.5%, mean NIS 2.72 (issue: 2 ± 0.5; the tail of cross-date
+    // mis-registrations), accepted 76.5%.
+    assert!(rep.r_at_1 >= 0.50 && rep.r_at_5 >= 0.68, "raw R@1 {:.3}, R@5 {:.3}", rep.r_at_1, rep.r_at_5);
+    assert!(rep.r_at_5_verified >= 0.88, "R@5 after verification {:.3}", rep.r_at_5_verified);
+    assert!((1.5..=3.0).contains(&rep.mean_nis), "mean NIS {:.2}", rep.mean_nis);
+    assert!(rep.accepted >= 0.70, "accepted {:.3}", rep.accepted);
+    // Both beat the paper's figures (R@1 21%, R@5 46%) on an easier task: a nadir camera
+    // against a map of the same kind, where the paper matched a real boat camera against
+    // horizons rendered from elevation data.
+    assert!(rep.r_at_1 > 0.21 && rep.r_at_5 > 0.46);
+    assert_eq!(rep.index_entries, 3514, "the 15 m grid over the WorldView-2 tiles' data");
+
+    // The CLI prints the same report as JSON.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["eval", "fixes", "--queries", "5", "--seed", "11", "--json", "--index"])
+        .arg(shipped_index())
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["queries"], 5);
+    for key in [
+        "r_at_1",
+        "r_at_5",
+        "median_m",
+        "p95_m",
+        "rejected",
+        "index_mb",
+        "network_ms",
+        "search_ms",
+        "verify_ms",
+    ] {
+        assert!(v[key].is_number(), "{key} missing: {v}");
+    }
+}
