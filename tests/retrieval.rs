@@ -309,11 +309,12 @@ fn shipped_model_on_held_out_cross_date_queries() {
     let records: Vec<_> = views.iter().map(|v| fixes::run_query(&r, v).unwrap().0).collect();
     let rep = fixes::report(&records, entries, bytes);
     eprintln!("{rep:#?}");
-    // The issue's bounds that are met (measured 2026-12-13: median 1.45 m, p95 3.84 m, 0.5%
-    // wrong, re-ranked R@1 91%):
+    // The issue's bounds that are met (measured 2026-12-13: median 1.18 m, p95 3.05 m, 0.5%
+    // wrong, mean NIS 1.91, re-ranked R@1 91%):
     assert!(rep.median_m <= 1.5, "median {:.2} m (issue: ≤ 1.5 m)", rep.median_m);
     assert!(rep.p95_m <= 5.0, "p95 {:.2} m (issue: ≤ 5 m)", rep.p95_m);
     assert!(rep.wrong_accepted <= 0.01, "{:.3} wrong fixes accepted (issue: ≤ 1%)", rep.wrong_accepted);
+    assert!((1.5..=2.5).contains(&rep.mean_nis), "mean NIS {:.2} (issue: 2 ± 0.5)", rep.mean_nis);
     assert!(
         rep.r_at_1_verified >= 0.80,
         "R@1 after verification {:.3} (issue: R@1 ≥ 80%)",
@@ -321,11 +322,9 @@ fn shipped_model_on_held_out_cross_date_queries() {
     );
     // Not met yet (issue 6 stays open); bounds a little below what the shipped model measured,
     // so that a regression fails: raw R@1 56.5% and R@5 74.5% (issue: 80% / 95%), R@5 after
-    // verification 92.5%, mean NIS 2.72 (issue: 2 ± 0.5; the tail of cross-date
-    // mis-registrations), accepted 76.5%.
+    // verification 92.5%, accepted 76.5%.
     assert!(rep.r_at_1 >= 0.50 && rep.r_at_5 >= 0.68, "raw R@1 {:.3}, R@5 {:.3}", rep.r_at_1, rep.r_at_5);
     assert!(rep.r_at_5_verified >= 0.88, "R@5 after verification {:.3}", rep.r_at_5_verified);
-    assert!((1.5..=3.0).contains(&rep.mean_nis), "mean NIS {:.2}", rep.mean_nis);
     assert!(rep.accepted >= 0.70, "accepted {:.3}", rep.accepted);
     // Both beat the paper's figures (R@1 21%, R@5 46%) on an easier task: a nadir camera
     // against a map of the same kind, where the paper matched a real boat camera against

@@ -95,6 +95,7 @@ fn retrieval_training_checkpoints_resumes_and_refuses_another_run() {
         batch: 8,
         batches_per_epoch: 3,
         val_queries: 8,
+        batch_rotations: true,
         net: pilotage::nn::DescriptorConfig { base_channels: 8, ..Default::default() },
         ..RetrievalTrainConfig::default()
     };

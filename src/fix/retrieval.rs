@@ -14,10 +14,11 @@
 //!    wrong by their distance), or when, verified again at full resolution over the whole
 //!    window, its peak does not stand out from the window's second peak (`min_peak_ratio`).
 //! 5. **Refine the heading** (optional): the winner's correlation at the compass heading ±
-//!    `heading_step_deg`; a parabola through the three gives the heading.
-//! 6. **Covariance**: a floor in the map's axes (the dates' disagreement) plus the correlation
-//!    peak's width along the frame's axes, calibrated on development queries, never on the test
-//!    queries; see [`CovarianceModel`].
+//!    `heading_step_deg`, the centre walking up to two steps towards a higher side; a parabola
+//!    through the last three gives the heading, and the position is matched again at it.
+//! 6. **Covariance**: the dates' disagreement in the map's axes, widened for peaks that barely
+//!    stand out, calibrated on development queries, never on the test queries; see
+//!    [`CovarianceModel`].
 
 use super::FixError;
 use super::index::{DescriptorIndex, Hit};
@@ -134,7 +135,7 @@ impl Default for CovarianceModel {
     fn default() -> Self {
         // Fitted by `pilotage eval fixes --calibrate` on the development queries (held-out
         // region, seed 7), never on the test queries (seed 11): docs/retrieval.md.
-        Self { floor_north_m: 1.216, floor_east_m: 0.614, distinct: 0.23 }
+        Self { floor_north_m: 1.408, floor_east_m: 0.557, distinct: 0.0924 }
     }
 }
 
@@ -425,24 +426,29 @@ impl<'a> Retrieval<'a> {
         let (mut h, mut refined) = (heading, false);
         if cfg.heading_step_deg > 0.0 {
             let step = cfg.heading_step_deg.to_radians();
-            let mut s = [0.0; 2];
-            for (k, sign) in [-1.0, 1.0].iter().enumerate() {
-                s[k] = ncc::match_frame(
-                    frame,
-                    width,
-                    height,
-                    mpp,
-                    heading + sign * step,
-                    fine.position,
-                    self.map,
-                    ncc_cfg,
-                )
-                .map(|m| m.score)
-                .unwrap_or(f64::NEG_INFINITY);
+            let score_at = |hh: f64| {
+                ncc::match_frame(frame, width, height, mpp, hh, fine.position, self.map, ncc_cfg)
+                    .map(|m| m.score)
+                    .unwrap_or(f64::NEG_INFINITY)
+            };
+            // Scores at centre − step, centre, centre + step; the centre walks (at most two
+            // steps) towards a higher side before the parabola is fitted.
+            let mut c = 0i32;
+            let mut s = [score_at(heading - step), fine.score, score_at(heading + step)];
+            for _ in 0..2 {
+                if s[0] > s[1] && s[0] >= s[2] {
+                    c -= 1;
+                    s = [score_at(heading + (c - 1) as f64 * step), s[0], s[1]];
+                } else if s[2] > s[1] && s[2] > s[0] {
+                    c += 1;
+                    s = [s[1], s[2], score_at(heading + (c + 1) as f64 * step)];
+                } else {
+                    break;
+                }
             }
-            let den = s[0] - 2.0 * fine.score + s[1];
+            let den = s[0] - 2.0 * s[1] + s[2];
             if s.iter().all(|v| v.is_finite()) && den < 0.0 {
-                h = heading + (0.5 * (s[0] - s[1]) / den).clamp(-1.0, 1.0) * step;
+                h = heading + (c as f64 + (0.5 * (s[0] - s[2]) / den).clamp(-1.0, 1.0)) * step;
                 refined = true;
                 // The position again at the refined heading: a frame turned by the compass
                 // error misaligns its edges by up to W/2·sin(error) and pulls the peak.

@@ -18,7 +18,8 @@
 //!   with Euclidean distances between unit descriptors, averaged over the weighted triplets.
 //! - **Flips**: with probability ½ the whole batch (camera views and references) is mirrored
 //!   left–right at once. Mirroring one view alone would pair it with a place it does not show.
-//!   Rotations are not augmented: the database is north-aligned.
+//!   Optionally (`batch_rotations`) the whole batch is also turned by a multiple of 90°: the
+//!   database stays north-aligned, but the network sees its training ground as eight maps.
 //! - Validation after every epoch on the held-out east of the map (`held_out`, default 35%,
 //!   never trained on): a database of the grid references there and `val_queries` camera
 //!   views, R@1 / R@5 at rel ≥ 0 (rel = 1 − Δψ/12° − Δpos/20 m). The best epoch by R@1 is
@@ -347,6 +348,11 @@ pub struct RetrievalTrainConfig {
     pub grid_spacing_m: f64,
     /// Training references are rendered up to this far from their node, m (default 3).
     pub reference_jitter_m: f64,
+    /// Turn the whole batch (views and references alike) by a random multiple of 90° after
+    /// the flip (default false). Like the flip, it keeps every pair's geometry while showing
+    /// the network its few training places as eight different maps.
+    #[serde(default)]
+    pub batch_rotations: bool,
     pub seed: u64,
     pub net: DescriptorConfig,
     pub camera: CameraSampling,
@@ -370,6 +376,7 @@ impl Default for RetrievalTrainConfig {
             held_out: 0.35,
             grid_spacing_m: 15.0,
             reference_jitter_m: 3.0,
+            batch_rotations: false,
             seed: 1,
             net: DescriptorConfig::default(),
             camera: CameraSampling::default(),
@@ -668,6 +675,12 @@ impl BatchMaker<'_> {
         let mut x = Tensor::from_slice(&flat).view([2 * b as i64, 1, s, s]);
         if rng.random_bool(0.5) {
             x = x.flip([3i64]);
+        }
+        if cfg.batch_rotations {
+            let k = rng.random_range(0..4i64);
+            if k > 0 {
+                x = x.rot90(k, [2i64, 3]);
+            }
         }
         Ok(Batch { x, w: Tensor::from_slice(&w).view([b as i64, b as i64]) })
     }

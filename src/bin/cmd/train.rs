@@ -44,6 +44,9 @@ pub struct RetrievalArgs {
     /// Descriptor size D: 64, 128, 256, 512, or 0 for no FC layer.
     #[arg(long)]
     dim: Option<u32>,
+    /// Turn each batch as a whole by a random multiple of 90° (after the flip).
+    #[arg(long)]
+    batch_rotations: bool,
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -90,6 +93,7 @@ fn run_retrieval(a: RetrievalArgs) -> Result<(), Box<dyn std::error::Error>> {
     }
     set!(epochs => cfg.epochs, batches_per_epoch => cfg.batches_per_epoch, val_queries => cfg.val_queries,
          batch => cfg.batch, lr => cfg.lr, seed => cfg.seed, dim => cfg.net.fc_dim);
+    cfg.batch_rotations |= a.batch_rotations;
     cfg.validate()?;
     if a.print_config {
         print!("{}", toml::to_string(&cfg)?);
