@@ -49,9 +49,6 @@ pub struct QueryRecord {
     /// Accepted fix: error north/east, m, and its covariance; None when rejected.
     pub error_ne: Option<[f64; 2]>,
     pub covariance: Option<[[f64; 2]; 2]>,
-    /// Error along the frame's x and y, m, and the peak sharpness behind each (for calibration).
-    pub error_xy: Option<[f64; 2]>,
-    pub curvature_xy: Option<[f64; 2]>,
     pub score: Option<f64>,
     /// The best verification whatever the decision: its score, its error (m), and the best
     /// score at least 20 m away from it (for tuning the rejection).
@@ -65,9 +62,8 @@ pub struct QueryRecord {
     pub full_second: Option<f64>,
     pub mpp: f64,
     pub rejection: Option<String>,
-    /// Compass error and refined heading error, rad, and the fix's heading.
+    /// Compass error and refined heading error, rad.
     pub compass_error: f64,
-    pub fix_heading: Option<f64>,
     pub heading_error: Option<f64>,
     pub network_s: f64,
     pub search_s: f64,
@@ -173,8 +169,6 @@ pub fn run_query(r: &Retrieval, v: &CameraView) -> Result<(QueryRecord, Retrieva
         verified_rel: scored.into_iter().map(|s| s.1).collect(),
         error_ne: None,
         covariance: None,
-        error_xy: None,
-        curvature_xy: None,
         score: None,
         best_score: None,
         best_error_m: None,
@@ -185,7 +179,6 @@ pub fn run_query(r: &Retrieval, v: &CameraView) -> Result<(QueryRecord, Retrieva
         mpp: v.mpp_measured,
         rejection: None,
         compass_error,
-        fix_heading: None,
         heading_error: None,
         network_s: out.timings.network,
         search_s: out.timings.search,
@@ -209,13 +202,8 @@ pub fn run_query(r: &Retrieval, v: &CameraView) -> Result<(QueryRecord, Retrieva
             let e = lf.latlon_to_ned(fix.position);
             rec.error_ne = Some([e.n, e.e]);
             rec.covariance = Some(fix.covariance);
-            // Frame axes: x (right) = (−sin ψ, cos ψ), y (down) = (−cos ψ, −sin ψ) in (N, E).
-            let (s, c) = v.heading_measured.sin_cos();
-            rec.error_xy = Some([-s * e.n + c * e.e, -c * e.n - s * e.e]);
-            rec.curvature_xy = Some([fix.refined.curvature.0, fix.refined.curvature.1]);
             rec.score = Some(fix.score);
             rec.heading_error = Some(wrap_pi(fix.heading - v.heading));
-            rec.fix_heading = Some(fix.heading);
         }
         Err(rej) => rec.rejection = Some(rejection_kind(rej).into()),
     }

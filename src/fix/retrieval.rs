@@ -53,7 +53,7 @@ pub struct RetrievalConfig {
     pub ambiguity_distance_m: f64,
     /// Heading refinement step, degrees (default 1.5; 0 turns it off).
     pub heading_step_deg: f64,
-    /// Verify the candidates at half resolution (the frame averaged 2×2, the window halved),
+    /// Verify the candidates at half resolution (the frame area-averaged 2×2, the window halved),
     /// then refine only the winner at full resolution (default true: about 4× less work).
     pub coarse: bool,
     /// Margin of the full-resolution refinement window around the frame, px (default 12).
@@ -328,7 +328,11 @@ impl<'a> Retrieval<'a> {
         };
         let half;
         let (vf, vw, vh, vmpp, vcfg) = if cfg.coarse {
-            half = halve(frame, width, height);
+            half = crate::cv::downsample(frame, width, height, 2).ok_or(FixError::BadFrame {
+                width,
+                height,
+                len: frame.len(),
+            })??;
             let c = NccConfig {
                 search_width: cfg.search_width / 2,
                 search_height: cfg.search_height / 2,
@@ -336,7 +340,7 @@ impl<'a> Retrieval<'a> {
                 peak_exclusion: (ncc_full.peak_exclusion / 2).max(2),
                 ..ncc_full
             };
-            (&half[..], width / 2, height / 2, 2.0 * mpp, c)
+            (&half.0[..], half.1, half.2, 2.0 * mpp, c)
         } else {
             (frame, width, height, mpp, ncc_full)
         };
@@ -476,20 +480,6 @@ impl<'a> Retrieval<'a> {
             Some(full),
         ))
     }
-}
-
-/// The frame averaged 2×2 (odd last rows and columns dropped).
-fn halve(frame: &[u8], width: u32, height: u32) -> Vec<u8> {
-    let (w, hw, hh) = (width as usize, width as usize / 2, height as usize / 2);
-    let mut out = Vec::with_capacity(hw * hh);
-    for y in 0..hh {
-        let (a, b) = (&frame[2 * y * w..], &frame[(2 * y + 1) * w..]);
-        for x in 0..hw {
-            let s = a[2 * x] as u32 + a[2 * x + 1] as u32 + b[2 * x] as u32 + b[2 * x + 1] as u32;
-            out.push(((s + 2) / 4) as u8);
-        }
-    }
-    out
 }
 
 /// Builds the index of a reference map: the grid of north-up reference views every

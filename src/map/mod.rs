@@ -66,6 +66,16 @@ impl GeoBounds {
     pub fn centre(&self) -> LatLon {
         LatLon::new(0.5 * (self.south + self.north), 0.5 * (self.west + self.east))
     }
+    /// The box both cover, or `None` when they do not overlap.
+    pub fn intersection(&self, other: &GeoBounds) -> Option<GeoBounds> {
+        let g = GeoBounds {
+            south: self.south.max(other.south),
+            west: self.west.max(other.west),
+            north: self.north.min(other.north),
+            east: self.east.min(other.east),
+        };
+        (g.south < g.north && g.west < g.east).then_some(g)
+    }
 }
 
 /// A reference map that can render views of itself.

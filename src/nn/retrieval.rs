@@ -521,13 +521,12 @@ impl ValidationSet {
             let scores: Vec<f32> = db.iter().map(|d| d.iter().zip(q).map(|(a, b)| a * b).sum()).collect();
             let lf = LocalFrame::new(Geodetic::new(v.position.lat, v.position.lon, 0.0));
             let he = crate::geo::wrap_pi(v.heading_measured - v.heading);
-            let rels: Vec<f64> = top_k(&scores, 10)
+            let dist: Vec<f64> = top_k(&scores, 10)
                 .iter()
-                .map(|&i| relevance(he, lf.latlon_to_ned(self.nodes[i]).horizontal_norm()))
+                .map(|&i| lf.latlon_to_ned(self.nodes[i]).horizontal_norm())
                 .collect();
-            let best = top_k(&scores, 1)[0];
-            top1.push(lf.latlon_to_ned(self.nodes[best]).horizontal_norm());
-            ranked.push(rels);
+            top1.push(dist[0]);
+            ranked.push(dist.iter().map(|&d| relevance(he, d)).collect());
         }
         Ok(RecallMetrics::of(&ranked, &top1))
     }
@@ -544,21 +543,11 @@ pub fn describe_chunked(net: &DescriptorNet, views: &[Vec<f32>]) -> Result<Vec<V
 
 /// Where both maps hold data.
 pub fn common_bounds(a: &dyn MapSource, b: &dyn MapSource) -> Result<GeoBounds, NnError> {
-    let (x, y) = (a.bounds(), b.bounds());
-    let g = GeoBounds {
-        south: x.south.max(y.south),
-        west: x.west.max(y.west),
-        north: x.north.min(y.north),
-        east: x.east.min(y.east),
-    };
-    if g.south >= g.north || g.west >= g.east {
-        return Err(NnError::BadConfig {
-            field: "maps",
-            value: format!("{} and {}", a.name(), b.name()),
-            reason: "the camera and reference maps do not overlap",
-        });
-    }
-    Ok(g)
+    a.bounds().intersection(&b.bounds()).ok_or_else(|| NnError::BadConfig {
+        field: "maps",
+        value: format!("{} and {}", a.name(), b.name()),
+        reason: "the camera and reference maps do not overlap",
+    })
 }
 
 /// One training batch, ready for the network.

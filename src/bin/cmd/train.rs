@@ -81,13 +81,7 @@ impl RetrievalProgress for Bars {
 }
 
 fn run_retrieval(a: RetrievalArgs) -> Result<(), Box<dyn std::error::Error>> {
-    let mut cfg: RetrievalTrainConfig = match &a.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?
-        }
-        None => RetrievalTrainConfig::default(),
-    };
+    let mut cfg: RetrievalTrainConfig = read_config(a.config.as_deref())?;
     macro_rules! set {
         ($($f:ident => $dst:expr),*) => { $(if let Some(v) = a.$f { $dst = v; })* };
     }
@@ -99,19 +93,12 @@ fn run_retrieval(a: RetrievalArgs) -> Result<(), Box<dyn std::error::Error>> {
         print!("{}", toml::to_string(&cfg)?);
         return Ok(());
     }
-    if let Some(n) = a.threads {
-        if n < 1 {
-            return Err(format!("--threads {n}: must be at least 1").into());
-        }
-        tch::set_num_threads(n);
-    }
+    set_threads(a.threads)?;
     let device = pilotage::nn::parse_device(&a.device)?;
     let data = pilotage::data_dir();
     let cam = pilotage::map::open(&a.camera_map.unwrap_or_else(|| data.join("tiles/wv3")))?;
     let reference = pilotage::map::open(&a.map.unwrap_or_else(|| data.join("tiles/wv2")))?;
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    }
+    create_parent(&a.out)?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     eprintln!(
         "training on camera {} against references {} (west of {:.0}%), validating on the held-out east; {} epochs × {} batches of {}, D = {}, device {:?}, {} libtorch threads",
@@ -249,13 +236,7 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
         TrainCmd::Siamese(a) => a,
         TrainCmd::Retrieval(a) => return run_retrieval(a),
     };
-    let mut cfg: TrainConfig = match &a.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?
-        }
-        None => TrainConfig::default(),
-    };
+    let mut cfg: TrainConfig = read_config(a.config.as_deref())?;
     if let Some(v) = a.epochs {
         cfg.epochs = v;
     }
@@ -282,18 +263,11 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
         print!("{}", toml::to_string(&cfg)?);
         return Ok(());
     }
-    if let Some(n) = a.threads {
-        if n < 1 {
-            return Err(format!("--threads {n}: must be at least 1").into());
-        }
-        tch::set_num_threads(n);
-    }
+    set_threads(a.threads)?;
     let device = pilotage::nn::parse_device(&a.device)?;
     let map_path = a.map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
     let map = pilotage::map::open(&map_path)?;
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    }
+    create_parent(&a.out)?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     eprintln!(
         "training on {} (region west of {:.0}%), validating on the held-out east; {} epochs × {} pairs, batch {}, device {:?}, {} libtorch threads",
@@ -320,5 +294,33 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
         best.median_rotation_deg,
         100.0 * best.within_1sigma_all
     );
+    Ok(())
+}
+
+/// A training configuration from a TOML file (every field defaulted), or the defaults.
+fn read_config<T: Default + serde::de::DeserializeOwned>(
+    path: Option<&std::path::Path>,
+) -> Result<T, Box<dyn std::error::Error>> {
+    let Some(p) = path else { return Ok(T::default()) };
+    let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+    Ok(toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?)
+}
+
+/// `--threads N` for libtorch.
+fn set_threads(n: Option<i32>) -> Result<(), Box<dyn std::error::Error>> {
+    if let Some(n) = n {
+        if n < 1 {
+            return Err(format!("--threads {n}: must be at least 1").into());
+        }
+        tch::set_num_threads(n);
+    }
+    Ok(())
+}
+
+/// The folder a model file goes to.
+fn create_parent(out: &std::path::Path) -> Result<(), Box<dyn std::error::Error>> {
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
     Ok(())
 }
