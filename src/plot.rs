@@ -316,3 +316,70 @@ where
         .map_err(draw_err)?;
     Ok(())
 }
+
+#[cfg(feature = "nn")]
+/// A reliability diagram (`reliability.png` of `pilotage eval regress`): for each nominal
+/// probability p of the bivariate ellipse, the share of test views inside it, one curve per
+/// entry of `curves` (name, points (p, observed)), and the diagonal of perfect calibration.
+pub fn reliability_png(
+    path: &Path,
+    title: &str,
+    curves: &[(String, Vec<(f64, f64)>)],
+    width: u32,
+    height: u32,
+) -> Result<(), PlotError> {
+    ensure_font()?;
+    let mut buf = vec![255u8; (width * height * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 20))
+            .margin(14)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..1.0, 0.0..1.0)
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("nominal probability of the ellipse")
+            .y_desc("share of test views inside")
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(draw_err)?;
+        let grey = RGBColor(150, 150, 150);
+        chart
+            .draw_series(LineSeries::new([(0.0, 0.0), (1.0, 1.0)], grey.stroke_width(1)))
+            .map_err(draw_err)?
+            .label("perfect calibration")
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], grey.stroke_width(1)));
+        let colours =
+            [RGBColor(230, 120, 0), RGBColor(20, 80, 220), RGBColor(30, 150, 60), RGBColor(180, 30, 160)];
+        for (i, (name, pts)) in curves.iter().enumerate() {
+            let c = colours[i % colours.len()];
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
+                .map_err(draw_err)?
+                .label(name.as_str())
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
+            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(draw_err)?;
+        }
+        // The 1σ, 2σ, 3σ levels.
+        for p in crate::nn::regression::NOMINAL_COVERAGE {
+            chart
+                .draw_series(LineSeries::new([(p, 0.0), (p, 1.0)], grey.mix(0.5).stroke_width(1)))
+                .map_err(draw_err)?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .label_font(("sans-serif", 13))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()
+            .map_err(draw_err)?;
+        root.present().map_err(draw_err)?;
+    }
+    let img = image::RgbImage::from_raw(width, height, buf).ok_or(PlotError::Empty)?;
+    img.save(path).map_err(|source| PlotError::Write { path: path.to_path_buf(), source })
+}

@@ -130,3 +130,82 @@ fn retrieval_training_checkpoints_resumes_and_refuses_another_run() {
     assert!(e.to_string().contains("alpha"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `train regress` in both recipes: the frozen backbone (a head over the shipped descriptor,
+/// checkpoint, resume, refusal of another run) and end to end (a tiny direct head), with the
+/// loss finite and the card complete.
+#[test]
+fn regression_training_in_both_recipes() {
+    use pilotage::nn::regression::{
+        Head, Loss, RegressionConfig, RegressionNet, RegressionTrainConfig, checkpoint_path, train,
+    };
+    tch::set_num_threads(1);
+    let data = pilotage::data_dir();
+    let cam = pilotage::map::open(&data.join("tiles/wv3")).expect("run scripts/setup first");
+    let reference = pilotage::map::open(&data.join("tiles/wv2")).unwrap();
+    let dir = std::env::temp_dir().join(format!("pilotage-train-regress-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("head.safetensors");
+    let backbone =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/retrieval.safetensors");
+    let cfg = RegressionTrainConfig {
+        epochs: 2,
+        batch: 16,
+        bank_views: 64,
+        val_views: 12,
+        init_backbone: Some(backbone.clone()),
+        net: RegressionConfig { anchors: 32, ..Default::default() },
+        ..RegressionTrainConfig::default()
+    };
+    let st = train(reference.as_ref(), cam.as_ref(), &cfg, tch::Device::Cpu, &out, false, "test", &mut ())
+        .unwrap();
+    assert_eq!((st.epoch, st.history.len()), (2, 2));
+    for r in &st.history {
+        assert!(r.train_loss.is_finite() && r.val.views == 12 && r.val.mean_m.is_finite(), "{r:?}");
+    }
+    assert!(checkpoint_path(&out).exists());
+    let (_, card) = RegressionNet::load(&out, tch::Device::Cpu).unwrap();
+    assert!(card.calibration.is_some() && card.backbone.is_some());
+    // The head file holds no backbone: it is a fraction of the descriptor's size.
+    assert!(std::fs::metadata(&out).unwrap().len() * 4 < std::fs::metadata(&backbone).unwrap().len());
+    let more = RegressionTrainConfig { epochs: 3, ..cfg.clone() };
+    let st2 = train(reference.as_ref(), cam.as_ref(), &more, tch::Device::Cpu, &out, true, "resume", &mut ())
+        .unwrap();
+    assert_eq!(st2.history.len(), 3);
+    for (a, b) in st.history.iter().zip(&st2.history) {
+        assert_eq!(a.train_loss.to_bits(), b.train_loss.to_bits());
+    }
+    let other = RegressionTrainConfig { loss: Loss::Mse, epochs: 4, ..cfg.clone() };
+    let e = train(reference.as_ref(), cam.as_ref(), &other, tch::Device::Cpu, &out, true, "x", &mut ())
+        .expect_err("resumed another run");
+    assert!(e.to_string().contains("head.ckpt.json"), "{e}");
+    // Frozen without a backbone to freeze: the field is named.
+    let bad = RegressionTrainConfig { init_backbone: None, ..cfg.clone() };
+    let e = train(reference.as_ref(), cam.as_ref(), &bad, tch::Device::Cpu, &out, false, "x", &mut ())
+        .expect_err("trained without a backbone");
+    assert!(e.to_string().contains("frozen_backbone"), "{e}");
+    // End to end, a tiny network with the direct head.
+    let e2e = RegressionTrainConfig {
+        epochs: 1,
+        batch: 8,
+        batches_per_epoch: 2,
+        val_views: 10,
+        net: RegressionConfig {
+            input: 32,
+            base_channels: 4,
+            hidden: 16,
+            head: Head::Direct,
+            descriptor_dim: 0,
+            frozen_backbone: false,
+            ..Default::default()
+        },
+        ..RegressionTrainConfig::default()
+    };
+    let out2 = dir.join("e2e.safetensors");
+    let st = train(reference.as_ref(), cam.as_ref(), &e2e, tch::Device::Cpu, &out2, false, "e2e", &mut ())
+        .unwrap();
+    assert!(st.history[0].train_loss.is_finite());
+    let (_, card) = RegressionNet::load(&out2, tch::Device::Cpu).unwrap();
+    assert!(card.backbone.is_none());
+    std::fs::remove_dir_all(&dir).ok();
+}

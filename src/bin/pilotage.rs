@@ -10,6 +10,8 @@ use std::process::ExitCode;
 
 #[path = "cmd/eval_fixes.rs"]
 mod eval_fixes;
+#[path = "cmd/eval_regress.rs"]
+mod eval_regress;
 #[path = "cmd/eval_vo.rs"]
 mod eval_vo;
 #[path = "cmd/index.rs"]
@@ -115,6 +117,21 @@ struct FlyArgs {
     /// The Siamese model for --vo hybrid / siamese. Default: fixtures/models/siamese.safetensors.
     #[arg(long)]
     siamese_model: Option<PathBuf>,
+    /// Absolute fixes: `ncc` (the frame matched against the reference map around the estimate,
+    /// the default) or `regression` (the direct regression network alone, its calibrated
+    /// covariance; no map is read for fixes, and the frame must cover the model's view disc:
+    /// 130 m AGL and up for the shipped model).
+    #[arg(long, value_enum, default_value_t = FixKind::Ncc)]
+    fixes: FixKind,
+    /// The model for --fixes regression. Default: fixtures/models/regression.safetensors.
+    #[arg(long)]
+    regression_model: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum FixKind {
+    Ncc,
+    Regression,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -233,10 +250,27 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
     let vo_camera = dataset.as_ref().map_or(camera, |d| d.camera);
     let vo = odometry_source(a.vo, a.siamese_model.as_deref(), vo_camera)?;
     let vo_name = vo.as_ref().map_or("features", |v| v.name());
-    let log = match (dataset, route, &camera_map) {
-        (Some(d), _, _) => {
-            pilotage::nav::flight::fly_dataset(d, a.max_frames, cfg.nav, reference.as_ref(), vo, observe)?
+    let regression = match a.fixes {
+        FixKind::Ncc => None,
+        FixKind::Regression => {
+            let p = a.regression_model.clone().unwrap_or_else(|| {
+                PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/regression.safetensors")
+            });
+            let r = pilotage::fix::regression::Regression::load(&p, Default::default())
+                .map_err(|e| format!("--regression-model {}: {e}", p.display()))?;
+            Some(r)
         }
+    };
+    let plugins = pilotage::nav::Plugins { vo, regression: regression.as_ref() };
+    let log = match (dataset, route, &camera_map) {
+        (Some(d), _, _) => pilotage::nav::flight::fly_dataset(
+            d,
+            a.max_frames,
+            cfg.nav,
+            reference.as_ref(),
+            plugins,
+            observe,
+        )?,
         (None, Some(route), Some(cm)) => {
             let setup = FlightSetup {
                 route,
@@ -248,7 +282,7 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
                 seed: cfg.seed,
                 max_frames: a.max_frames,
             };
-            pilotage::nav::flight::fly_with(&setup, cm.as_ref(), reference.as_ref(), vo, observe)?
+            pilotage::nav::flight::fly_with(&setup, cm.as_ref(), reference.as_ref(), plugins, observe)?
         }
         _ => return Err("no frame source".into()),
     };
@@ -293,6 +327,9 @@ enum EvalCmd {
     /// Retrieval fixes: held-out camera views of one date located on the other date's map with
     /// no prior (R@1/R@5, refined error, rejections, NIS, latency per stage).
     Fixes(eval_fixes::EvalFixesArgs),
+    /// Direct regression fixes: test camera views of the date the network was not trained on
+    /// (errors in m and as fractions, calibration table, reliability plot, loss comparison).
+    Regress(eval_regress::EvalRegressArgs),
 }
 
 #[derive(clap::Args)]
@@ -349,6 +386,7 @@ fn eval_traj(cmd: EvalCmd) -> Result<(), Box<dyn std::error::Error>> {
         EvalCmd::Rpe(a) => (true, a),
         EvalCmd::Vo(a) => return eval_vo::run(a),
         EvalCmd::Fixes(a) => return eval_fixes::run(a),
+        EvalCmd::Regress(a) => return eval_regress::run(a),
     };
     let read = |p: &PathBuf| match a.format {
         TrajFormat::Tum => Trajectory::read_tum(p),

@@ -39,6 +39,12 @@ pub struct FixCounts {
     /// Median error of the fixes that the filter fused, m.
     pub fused_error_median: f64,
     pub fused_error_max: f64,
+    /// NIS of the fixes the filter's gate saw (accepted and rejected), their mean and count
+    /// (χ²₂: mean 2 when the fixes' covariances and the filter's are honest).
+    pub nis_mean: f64,
+    pub nis_count: usize,
+    /// Share of those NIS inside the 95% χ²₂ bound (5.991).
+    pub nis_within_95: f64,
 }
 
 /// Mean time per frame in each stage, ms.
@@ -149,7 +155,15 @@ impl Summary {
         .unwrap_or(f64::NAN);
         let mut fixes = FixCounts { requested: log.fixes.len(), ..FixCounts::default() };
         let mut fused_err = Vec::new();
+        let mut nis = Vec::new();
         for f in &log.fixes {
+            match f.outcome {
+                Some(FuseOutcome::Accepted { nis: v, .. }) => nis.push(v),
+                Some(FuseOutcome::Rejected { test_ratio }) => {
+                    nis.push(test_ratio * log.position_gate.powi(2))
+                }
+                _ => {}
+            }
             match (f.outcome, &f.skipped) {
                 (Some(o), _) if o.changed_state() => {
                     fixes.accepted += 1;
@@ -164,6 +178,13 @@ impl Summary {
             fixes.fused_error_median = st.median;
             fixes.fused_error_max = st.max;
         }
+        fixes.nis_count = nis.len();
+        fixes.nis_mean = if nis.is_empty() { f64::NAN } else { nis.iter().sum::<f64>() / nis.len() as f64 };
+        fixes.nis_within_95 = if nis.is_empty() {
+            f64::NAN
+        } else {
+            nis.iter().filter(|&&v| v <= 5.991).count() as f64 / nis.len() as f64
+        };
         let n = s.len() as f64;
         let fix_ms: f64 = s.iter().map(|s| s.times.fix).sum::<f64>() * 1e3;
         let speed = Speed {
@@ -265,6 +286,13 @@ impl Summary {
             f.fused_error_median,
             f.fused_error_max,
             self.resets
+        );
+        let _ = writeln!(
+            o,
+            "fix NIS: mean {:.2} over {} gated fixes (χ²₂: 2), {:.1}% inside the 95% bound",
+            f.nis_mean,
+            f.nis_count,
+            100.0 * f.nis_within_95
         );
         let _ = writeln!(o, "VO failures {}, lost-track frames {}", self.vo_failures, self.lost_frames);
         let p = &self.speed;

@@ -5,11 +5,15 @@
 //! - [`index`]: the descriptor index of a reference map (memory-mapped, exact search).
 //! - [`retrieval`] (features `vision` and `nn`): place descriptors → kNN candidates → NCC
 //!   verification of each against the reference map → a refined fix, or a typed rejection.
-//! - direct regression: issue 7.
+//! - [`regression`] (feature `nn`): a network trained over the area regresses the position and
+//!   its Gaussian from one north-up view, no map or database at run time; calibrated σ, typed
+//!   rejections.
 
 pub mod index;
 #[cfg(feature = "vision")]
 pub mod ncc;
+#[cfg(feature = "nn")]
+pub mod regression;
 #[cfg(all(feature = "vision", feature = "nn"))]
 pub mod retrieval;
 

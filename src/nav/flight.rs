@@ -6,7 +6,6 @@ use super::{NavConfig, Navigator, Step};
 use crate::camera::Camera;
 use crate::map::MapSource;
 use crate::sim::{Photometric, Route, RouteError, SensorConfig, Simulator, TrajectoryConfig};
-use crate::vo::OdometrySource;
 use std::time::Instant;
 
 /// Everything a flight needs besides the maps.
@@ -35,6 +34,8 @@ pub struct FlightLog {
     pub origin_lat_deg: f64,
     pub origin_lon_deg: f64,
     pub resets: u32,
+    /// The filter's position-fix gate, σ (NIS = test ratio · gate²).
+    pub position_gate: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -59,7 +60,7 @@ pub fn fly(
     reference: &dyn MapSource,
     observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
 ) -> Result<FlightLog, FlightError> {
-    fly_with(setup, camera_map, reference, None, observe)
+    fly_with(setup, camera_map, reference, super::Plugins::default(), observe)
 }
 
 /// As [`fly`], on another odometry source than the default ORB features (`None`: those).
@@ -67,7 +68,7 @@ pub fn fly_with<'a>(
     setup: &FlightSetup,
     camera_map: &dyn MapSource,
     reference: &'a dyn MapSource,
-    vo: Option<Box<dyn OdometrySource + 'a>>,
+    plugins: super::Plugins<'a>,
     observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
 ) -> Result<FlightLog, FlightError> {
     let sim = Simulator::new(
@@ -82,23 +83,23 @@ pub fn fly_with<'a>(
     let total = setup.max_frames.map_or(sim.remaining(), |m| m.min(sim.remaining()));
     let frames =
         sim.take(total).enumerate().map(|(index, f)| f.map_err(|source| FlightError::View { index, source }));
-    fly_frames_with(frames, total, setup.camera, setup.nav, reference, vo, observe)
+    fly_frames_with(frames, total, setup.camera, setup.nav, reference, plugins, observe)
 }
 
-/// Flies a recorded flight (`pilotage sim`'s format, [`crate::sim::Dataset`]), on `vo` (`None`:
-/// the default ORB features).
+/// Flies a recorded flight (`pilotage sim`'s format, [`crate::sim::Dataset`]), with `plugins`
+/// (default: ORB features, NCC map fixes).
 pub fn fly_dataset<'a>(
     mut dataset: crate::sim::Dataset,
     max_frames: Option<usize>,
     nav: NavConfig,
     reference: &'a dyn MapSource,
-    vo: Option<Box<dyn OdometrySource + 'a>>,
+    plugins: super::Plugins<'a>,
     observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
 ) -> Result<FlightLog, FlightError> {
     let total = max_frames.map_or(dataset.remaining(), |m| m.min(dataset.remaining()));
     let camera = dataset.camera;
     let frames = dataset.by_ref().take(total).map(|f| f.map_err(FlightError::from));
-    fly_frames_with(frames, total, camera, nav, reference, vo, observe)
+    fly_frames_with(frames, total, camera, nav, reference, plugins, observe)
 }
 
 /// Any frame source through the navigator. The time spent producing frames (rendering or
@@ -111,7 +112,7 @@ pub fn fly_frames(
     reference: &dyn MapSource,
     observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
 ) -> Result<FlightLog, FlightError> {
-    fly_frames_with(frames, total, camera, nav_cfg, reference, None, observe)
+    fly_frames_with(frames, total, camera, nav_cfg, reference, super::Plugins::default(), observe)
 }
 
 /// As [`fly_frames`], on another odometry source (`None`: the default ORB features).
@@ -121,11 +122,12 @@ pub fn fly_frames_with<'a>(
     camera: Camera,
     nav_cfg: NavConfig,
     reference: &'a dyn MapSource,
-    mut vo: Option<Box<dyn OdometrySource + 'a>>,
+    plugins: super::Plugins<'a>,
     mut observe: impl FnMut(&crate::sim::Frame, &Step, usize, usize),
 ) -> Result<FlightLog, FlightError> {
     let start = Instant::now();
     let mut nav: Option<Box<Navigator>> = None;
+    let mut plugins = Some(plugins);
     let mut steps = Vec::with_capacity(total);
     let mut render_s = 0.0;
     for i in 0..total {
@@ -148,8 +150,8 @@ pub fn fly_frames_with<'a>(
                 )
                 .map_err(FlightError::Filter)?,
             );
-            if let Some(v) = vo.take() {
-                n.set_odometry(v);
+            if let Some(p) = plugins.take() {
+                n.install(p);
             }
             nav = Some(n);
         }
@@ -170,5 +172,6 @@ pub fn fly_frames_with<'a>(
         origin_lat_deg: o.lat.to_degrees(),
         origin_lon_deg: o.lon.to_degrees(),
         resets: nav.filter().reset_counter(),
+        position_gate: nav_cfg.filter.position_gate,
     })
 }

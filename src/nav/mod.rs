@@ -145,6 +145,17 @@ impl Default for NavConfig {
     }
 }
 
+/// What a navigator flies on besides its defaults.
+#[derive(Default)]
+pub struct Plugins<'a> {
+    /// Frame-to-frame odometry (default: ORB features).
+    pub vo: Option<Box<dyn crate::vo::OdometrySource + 'a>>,
+    /// Take every absolute fix from direct regression (issue 7) instead of the NCC matcher:
+    /// no reference map is read for fixes, each fix carries its own calibrated covariance.
+    #[cfg(feature = "nn")]
+    pub regression: Option<&'a crate::fix::regression::Regression>,
+}
+
 /// Why a requested fix was not fused.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub enum FixSkip {
@@ -158,6 +169,8 @@ pub enum FixSkip {
     Pending,
     /// The next frame's match disagreed with the held one.
     Disagreed,
+    /// The regression fix source refused the frame (too uncertain, outside its area).
+    Refused(String),
 }
 
 /// One requested fix and what became of it.
@@ -170,11 +183,31 @@ pub struct FixRecord {
     pub peak_ratio: f64,
     /// Distance of the match from the truth, m (evaluation only).
     pub error: f64,
-    /// Search window side, px.
+    /// Search window side, px (0 for a regression fix).
     pub search_px: u32,
+    /// The fix's 1σ (major semi-axis), m: `fix_sigma` for a map match, the calibrated σ for
+    /// a regression fix.
+    pub sigma_m: f64,
     /// The filter's outcome, when it was fused.
     pub outcome: Option<FuseOutcome>,
     pub skipped: Option<FixSkip>,
+}
+
+impl FixRecord {
+    /// A fix requested at `t`, before the matcher has answered.
+    fn requested(t: f64, search_px: u32, sigma_m: f64) -> Self {
+        Self {
+            t,
+            position: None,
+            score: f64::NAN,
+            peak_ratio: f64::NAN,
+            error: f64::NAN,
+            search_px,
+            sigma_m,
+            outcome: None,
+            skipped: None,
+        }
+    }
 }
 
 /// Time spent in each stage for one step, s.
@@ -250,6 +283,8 @@ pub struct Navigator<'a> {
     pending: Option<Pending>,
     /// Every fix record so far (a pending one is updated when it is confirmed).
     fixes: Vec<FixRecord>,
+    #[cfg(feature = "nn")]
+    regression: Option<&'a crate::fix::regression::Regression>,
 }
 
 impl<'a> Navigator<'a> {
@@ -288,6 +323,8 @@ impl<'a> Navigator<'a> {
             fix_only: None,
             pending: None,
             fixes: Vec::new(),
+            #[cfg(feature = "nn")]
+            regression: None,
         })
     }
 
@@ -296,6 +333,23 @@ impl<'a> Navigator<'a> {
     /// a by-value builder: a navigator holds three filters and is large to move.)
     pub fn set_odometry(&mut self, vo: Box<dyn crate::vo::OdometrySource + 'a>) {
         self.vo = vo;
+    }
+
+    /// Takes every absolute fix from direct regression from now on.
+    #[cfg(feature = "nn")]
+    pub fn set_regression(&mut self, r: &'a crate::fix::regression::Regression) {
+        self.regression = Some(r);
+    }
+
+    /// Installs the plugins that are set.
+    pub fn install(&mut self, p: Plugins<'a>) {
+        if let Some(v) = p.vo {
+            self.vo = v;
+        }
+        #[cfg(feature = "nn")]
+        if let Some(r) = p.regression {
+            self.regression = Some(r);
+        }
     }
 
     /// The odometry source's name.
@@ -341,6 +395,40 @@ impl<'a> Navigator<'a> {
         self.ekf.fuse_position(&PositionFix { t, north: ne.n, east: ne.e, cov })
     }
 
+    /// One direct regression fix for `frame`, fused with its own covariance (the filter's gate
+    /// is the only check: the covariance already says how far to trust it).
+    #[cfg(feature = "nn")]
+    fn regression_fix(&mut self, r: &crate::fix::regression::Regression, frame: &Frame) -> FixRecord {
+        let t = frame.truth.t;
+        let k = self.vo.camera().intrinsics;
+        let mpp = frame.sensors.baro_alt / k.fx;
+        let truth_ne = self.origin.latlon_to_ned(frame.truth.position);
+        let mut rec = FixRecord::requested(t, 0, f64::NAN);
+        let yaw = self.ekf.state().yaw;
+        let o = match r.locate(&frame.image.data, k.width, k.height, mpp, yaw) {
+            Ok(o) => o,
+            Err(e) => {
+                rec.skipped = Some(FixSkip::NoMatch(e.to_string()));
+                return rec;
+            }
+        };
+        let fix = match o.result {
+            Ok(f) => f,
+            Err(why) => {
+                rec.skipped = Some(FixSkip::Refused(why.to_string()));
+                return rec;
+            }
+        };
+        let ne = self.origin.latlon_to_ned(fix.position);
+        rec.position = Some(fix.position);
+        rec.sigma_m = fix.sigma_major_m;
+        rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
+        self.fix_only = Some(ne);
+        rec.outcome =
+            Some(self.ekf.fuse_position(&PositionFix { t, north: ne.n, east: ne.e, cov: fix.covariance() }));
+        rec
+    }
+
     /// Requests, checks and (maybe) fuses one map fix for `frame`.
     fn fix(&mut self, frame: &Frame, lost: bool) -> FixRecord {
         let t = frame.truth.t;
@@ -372,16 +460,7 @@ impl<'a> Navigator<'a> {
             }
         }
         let truth_ne = self.origin.latlon_to_ned(frame.truth.position);
-        let mut rec = FixRecord {
-            t,
-            position: None,
-            score: f64::NAN,
-            peak_ratio: f64::NAN,
-            error: f64::NAN,
-            search_px: ncc.search_width,
-            outcome: None,
-            skipped: None,
-        };
+        let mut rec = FixRecord::requested(t, ncc.search_width, self.cfg.fix_sigma);
         let yaw = self.ekf.state().yaw;
         let mut result =
             match_frame(&frame.image.data, k.width, k.height, mpp, yaw, prior, self.reference, &ncc);
@@ -528,6 +607,12 @@ impl<'a> Navigator<'a> {
         let mut fix = None;
         if due {
             let c = Instant::now();
+            #[cfg(feature = "nn")]
+            let rec = match self.regression {
+                Some(r) => self.regression_fix(r, &frame),
+                None => self.fix(&frame, lost),
+            };
+            #[cfg(not(feature = "nn"))]
             let rec = self.fix(&frame, lost);
             times.fix = c.elapsed().as_secs_f64();
             self.fixes.push(rec.clone());

@@ -123,13 +123,56 @@ impl BasicBlock {
     }
 }
 
+/// The ResNet-18-style backbone shared by the descriptor and the regression networks: stem
+/// conv 5×5/2 → c, then four stages of two basic blocks with c, 2c, 4c, 8c channels (the last
+/// three halving the size). Its variables live directly under the given path (`stem`,
+/// `stem_bn`, `s1b1` … `s4b2`), so a backbone's weights are interchangeable between the two.
+pub(crate) struct Backbone {
+    stem: nn::Conv2D,
+    stem_bn: nn::BatchNorm,
+    blocks: Vec<BasicBlock>,
+    /// Channels of the output, 8c.
+    pub out_channels: i64,
+}
+
+impl Backbone {
+    pub(crate) fn new(root: &nn::Path, c: i64) -> Self {
+        let stem = conv(root / "stem", 1, c, 5, 2);
+        let stem_bn = nn::batch_norm2d(root / "stem_bn", c, Default::default());
+        let mut blocks = Vec::new();
+        let mut ch = c;
+        for (s, mult) in [1i64, 2, 4, 8].iter().enumerate() {
+            let o = c * mult;
+            for b in 0..2 {
+                let stride = if s > 0 && b == 0 { 2 } else { 1 };
+                blocks.push(BasicBlock::new(&(root / format!("s{}b{}", s + 1, b + 1)), ch, o, stride));
+                ch = o;
+            }
+        }
+        Self { stem, stem_bn, blocks, out_channels: ch }
+    }
+    /// Feature maps [N, 8c, S/16, S/16] of views [N, 1, S, S].
+    pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let mut y = x.apply(&self.stem).apply_t(&self.stem_bn, train).relu();
+        for b in &self.blocks {
+            y = b.forward_t(&y, train);
+        }
+        y
+    }
+}
+
+/// GeM pooling, (mean xᵖ)^(1/p) over the spatial axes, p clamped to ≥ 1 (between the mean at
+/// p = 1 and the max as p → ∞).
+pub(crate) fn gem(y: &Tensor, p: &Tensor) -> Tensor {
+    let p = p.clamp_min(1.0);
+    y.clamp_min(1e-6).pow(&p).mean_dim([2i64, 3].as_slice(), false, Kind::Float).pow(&p.reciprocal())
+}
+
 /// The descriptor network and its weights.
 pub struct DescriptorNet {
     pub config: DescriptorConfig,
     vs: nn::VarStore,
-    stem: nn::Conv2D,
-    stem_bn: nn::BatchNorm,
-    blocks: Vec<BasicBlock>,
+    backbone: Backbone,
     gem_p: Tensor,
     fc: Option<nn::Linear>,
     /// FNV-1a 64 of the weights file it was loaded from (0 for a fresh network): an index
@@ -143,23 +186,12 @@ impl DescriptorNet {
         config.validate()?;
         let vs = nn::VarStore::new(device);
         let root = vs.root();
-        let c = config.base_channels as i64;
-        let stem = conv(&root / "stem", 1, c, 5, 2);
-        let stem_bn = nn::batch_norm2d(&root / "stem_bn", c, Default::default());
-        let mut blocks = Vec::new();
-        let mut ch = c;
-        for (s, mult) in [1i64, 2, 4, 8].iter().enumerate() {
-            let o = c * mult;
-            for b in 0..2 {
-                let stride = if s > 0 && b == 0 { 2 } else { 1 };
-                blocks.push(BasicBlock::new(&(&root / format!("s{}b{}", s + 1, b + 1)), ch, o, stride));
-                ch = o;
-            }
-        }
+        let backbone = Backbone::new(&root, config.base_channels as i64);
+        let ch = backbone.out_channels;
         let gem_p = root.var("gem_p", &[1], nn::Init::Const(3.0));
         let fc = (config.fc_dim > 0)
             .then(|| nn::linear(&root / "fc", ch, config.fc_dim as i64, Default::default()));
-        Ok(Self { config, vs, stem, stem_bn, blocks, gem_p, fc, fingerprint: 0 })
+        Ok(Self { config, vs, backbone, gem_p, fc, fingerprint: 0 })
     }
 
     pub fn var_store(&self) -> &nn::VarStore {
@@ -178,14 +210,7 @@ impl DescriptorNet {
 
     /// Descriptors [N, D] (unit length) of prepared views [N, 1, S, S].
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
-        let mut y = x.apply(&self.stem).apply_t(&self.stem_bn, train).relu();
-        for b in &self.blocks {
-            y = b.forward_t(&y, train);
-        }
-        // GeM: p ≥ 1 keeps it between the mean (p = 1) and the max (p → ∞).
-        let p = self.gem_p.clamp_min(1.0);
-        let pooled =
-            y.clamp_min(1e-6).pow(&p).mean_dim([2i64, 3].as_slice(), false, Kind::Float).pow(&p.reciprocal());
+        let pooled = gem(&self.backbone.forward_t(x, train), &self.gem_p);
         let d = match &self.fc {
             Some(fc) => pooled.apply(fc),
             None => pooled,

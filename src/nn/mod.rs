@@ -1,7 +1,7 @@
 //! Neural networks (feature `nn`, tch/libtorch): the Siamese displacement network for visual
 //! odometry, the training pairs it learns from (sampled from real map tiles), and its training
 //! loop; the place descriptor network for retrieval fixes and its triplet training. The
-//! regression network (issue 7) will sit beside them.
+//! direct position regression network (issue 7) and its training.
 //!
 //! A model is two files: the weights, a tch `VarStore` in safetensors format (`*.safetensors`),
 //! and beside it a JSON card (`*.json`: the architecture, the input size, how it was trained and
@@ -10,6 +10,7 @@
 
 pub mod descriptor;
 pub mod pairs;
+pub mod regression;
 pub mod retrieval;
 pub mod siamese;
 pub mod train;

@@ -3,6 +3,7 @@
 //! `pilotage train retrieval`: trains the place descriptor network on camera views of one date
 //! and references of the other, validated by held-out R@1/R@5 after every epoch.
 
+use pilotage::nn::regression::{self, RegressionEpoch, RegressionProgress, RegressionTrainConfig};
 use pilotage::nn::retrieval::{self, RetrievalEpoch, RetrievalProgress, RetrievalTrainConfig};
 use pilotage::nn::train::{self, EpochRecord, Progress, TrainConfig};
 use std::path::PathBuf;
@@ -13,6 +14,164 @@ pub enum TrainCmd {
     Siamese(SiameseArgs),
     /// The place descriptor network (issue 6): retrieval fixes, camera date against map date.
     Retrieval(RetrievalArgs),
+    /// The position regression network (issue 7): a position and its Gaussian from one view.
+    Regress(RegressArgs),
+}
+
+#[derive(clap::Args)]
+pub struct RegressArgs {
+    /// Tiles the training views are rendered from: the map the vehicle carries (default: the
+    /// WorldView-2 date).
+    #[arg(long)]
+    map: Option<PathBuf>,
+    /// Tiles of the other date the validation camera views are rendered from (default: the
+    /// WorldView-3 date).
+    #[arg(long)]
+    camera_map: Option<PathBuf>,
+    /// The model to write (NAME.safetensors + NAME.json); the checkpoint goes beside it.
+    #[arg(long)]
+    out: PathBuf,
+    /// A TOML file of training settings (`[net]`, `[camera]` and the fields below); flags win.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// nll (Gaussian negative log-likelihood), mse or euclidean.
+    #[arg(long, value_enum)]
+    loss: Option<pilotage::nn::regression::Loss>,
+    /// independent (σx, σy) or bivariate (σx, σy, ρ).
+    #[arg(long, value_enum)]
+    uncertainty: Option<pilotage::nn::regression::Uncertainty>,
+    /// direct (five linear outputs) or grid (moments of a softmax over a grid of places).
+    #[arg(long, value_enum)]
+    head: Option<pilotage::nn::regression::Head>,
+    /// Share of each batch drawn from the camera date west of the held-out part.
+    #[arg(long)]
+    camera_share: Option<f64>,
+    /// Start the backbone from a place descriptor model of the same width and view (default
+    /// with the frozen backbone: fixtures/models/retrieval.safetensors).
+    #[arg(long)]
+    init_backbone: Option<PathBuf>,
+    /// Train the backbone too (end to end) instead of freezing the descriptor's.
+    #[arg(long)]
+    end_to_end: bool,
+    /// Network input, px (a multiple of 16).
+    #[arg(long)]
+    input: Option<u32>,
+    /// Ground diameter of the view disc, m.
+    #[arg(long)]
+    view_m: Option<f64>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    batches_per_epoch: Option<usize>,
+    #[arg(long)]
+    val_views: Option<usize>,
+    /// Training views rendered once for the frozen backbone's head.
+    #[arg(long)]
+    bank_views: Option<usize>,
+    #[arg(long)]
+    batch: Option<usize>,
+    #[arg(long)]
+    lr: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// libtorch threads (default: libtorch's choice).
+    #[arg(long)]
+    threads: Option<i32>,
+    /// Continue from the checkpoint beside --out (same network, loss and seed).
+    #[arg(long)]
+    resume: bool,
+    /// Print the effective training configuration as TOML and stop.
+    #[arg(long)]
+    print_config: bool,
+}
+
+impl RegressionProgress for Bars {
+    fn regression_epoch_end(&mut self, r: &RegressionEpoch) {
+        let v = &r.val;
+        let line = format!(
+            "epoch {:>3}: train loss {:.4}, lr {:.1e}, {:.0} s | other date: mean {:.1} m, median {:.1} m, p95 {:.1} m, raw coverage 1σ/2σ/3σ {:.0}/{:.0}/{:.0}%, nll {:.2} | same date: mean {:.1} m, median {:.1} m",
+            r.epoch,
+            r.train_loss,
+            r.lr,
+            r.seconds,
+            v.mean_m,
+            v.median_m,
+            v.p95_m,
+            100.0 * v.coverage[0],
+            100.0 * v.coverage[1],
+            100.0 * v.coverage[2],
+            v.nll,
+            r.val_same_date.mean_m,
+            r.val_same_date.median_m
+        );
+        if self.bar.is_hidden() { eprintln!("{line}") } else { self.bar.println(line) }
+    }
+}
+
+fn run_regress(a: RegressArgs) -> Result<(), Box<dyn std::error::Error>> {
+    let mut cfg: RegressionTrainConfig = read_config(a.config.as_deref())?;
+    macro_rules! set {
+        ($($f:ident => $dst:expr),*) => { $(if let Some(v) = a.$f { $dst = v; })* };
+    }
+    set!(epochs => cfg.epochs, batches_per_epoch => cfg.batches_per_epoch, val_views => cfg.val_views,
+         bank_views => cfg.bank_views,
+         batch => cfg.batch, lr => cfg.lr, seed => cfg.seed, loss => cfg.loss,
+         uncertainty => cfg.net.uncertainty, input => cfg.net.input, view_m => cfg.net.view_m,
+         head => cfg.net.head, camera_share => cfg.camera_share);
+    if let Some(p) = a.init_backbone {
+        cfg.init_backbone = Some(p);
+    }
+    if a.end_to_end {
+        cfg.net.frozen_backbone = false;
+    }
+    if cfg.net.frozen_backbone && cfg.init_backbone.is_none() {
+        cfg.init_backbone =
+            Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/retrieval.safetensors"));
+    }
+    cfg.validate()?;
+    if a.print_config {
+        print!("{}", toml::to_string(&cfg)?);
+        return Ok(());
+    }
+    set_threads(a.threads)?;
+    let device = pilotage::nn::parse_device(&a.device)?;
+    let data = pilotage::data_dir();
+    let map = pilotage::map::open(&a.map.unwrap_or_else(|| data.join("tiles/wv2")))?;
+    let cam = pilotage::map::open(&a.camera_map.unwrap_or_else(|| data.join("tiles/wv3")))?;
+    create_parent(&a.out)?;
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    eprintln!(
+        "training on {} views, validating on {} camera views; loss {}, {:?} head, {} epochs × {} batches of {}, device {:?}, {} libtorch threads",
+        map.name(),
+        cam.name(),
+        cfg.loss.name(),
+        cfg.net.uncertainty,
+        cfg.epochs,
+        cfg.batches_per_epoch,
+        cfg.batch,
+        device,
+        tch::get_num_threads()
+    );
+    let t0 = std::time::Instant::now();
+    let mut bars = Bars::new(cfg.epochs, "loss");
+    let st =
+        regression::train(map.as_ref(), cam.as_ref(), &cfg, device, &a.out, a.resume, &command, &mut bars)?;
+    bars.bar.finish_and_clear();
+    let best = &st.history.iter().find(|r| r.epoch == st.best_epoch).ok_or("no epoch was trained")?.val;
+    println!(
+        "wrote {} (epoch {} of {}, {:.0} s this run): other-date validation mean {:.1} m, median {:.1} m, p95 {:.1} m",
+        a.out.display(),
+        st.best_epoch,
+        st.epoch,
+        t0.elapsed().as_secs_f64(),
+        best.mean_m,
+        best.median_m,
+        best.p95_m
+    );
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -235,6 +394,7 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
     let a = match cmd {
         TrainCmd::Siamese(a) => a,
         TrainCmd::Retrieval(a) => return run_retrieval(a),
+        TrainCmd::Regress(a) => return run_regress(a),
     };
     let mut cfg: TrainConfig = read_config(a.config.as_deref())?;
     if let Some(v) = a.epochs {

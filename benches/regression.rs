@@ -1,0 +1,65 @@
+//! One direct regression fix on CPU, one libtorch thread: the north-up view of a 320×240
+//! frame, the network (frozen descriptor backbone + anchors head), and the whole fix.
+//! `cargo bench --bench regression` (figures in docs/regression.md). Frames: 32 test views of
+//! the camera date.
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use pilotage::eval::regress::{RegressEvalConfig, test_set};
+use pilotage::fix::regression::{Regression, RegressionFixConfig};
+use pilotage::nn::descriptor::{north_up_view, prepare_view};
+use std::hint::black_box;
+
+fn bench(c: &mut Criterion) {
+    tch::set_num_threads(1);
+    let data = pilotage::data_dir();
+    let cam = pilotage::map::open(&data.join("tiles/wv3"))
+        .unwrap_or_else(|e| panic!("{e}: run scripts/setup first"));
+    let model =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/regression.safetensors");
+    let r = Regression::load(&model, RegressionFixConfig::default()).unwrap();
+    let set =
+        test_set(cam.as_ref(), r.card(), &RegressEvalConfig { views: 32, seed: 5, ..Default::default() })
+            .unwrap();
+    let vc = r.config().view();
+    let mut g = c.benchmark_group("regression_fix_320x240");
+    let mut i = 0;
+    g.bench_function("whole fix", |b| {
+        b.iter(|| {
+            let v = &set.views[i % set.views.len()];
+            i += 1;
+            black_box(r.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        })
+    });
+    g.bench_function("north-up view", |b| {
+        b.iter(|| {
+            let v = &set.views[i % set.views.len()];
+            i += 1;
+            let view = north_up_view(
+                &v.frame,
+                v.width,
+                v.height,
+                v.mpp_measured,
+                v.heading_measured,
+                vc.view_m,
+                vc.sample_px(),
+            )
+            .unwrap();
+            black_box(prepare_view(&vc, &view).unwrap())
+        })
+    });
+    g.bench_function("network", |b| {
+        b.iter(|| {
+            let x = &set.inputs[i % set.inputs.len()];
+            i += 1;
+            black_box(r.net().predict(std::slice::from_ref(x)).unwrap())
+        })
+    });
+    g.finish();
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(40);
+    targets = bench
+}
+criterion_main!(benches);

@@ -1,0 +1,257 @@
+//! `pilotage eval regress`: direct regression fixes on test camera views of the other date,
+//! errors, calibration table, reliability plot, loss comparison.
+
+use pilotage::eval::regress::{self, ModelReport, RegressEvalConfig, RegressReport};
+use pilotage::fix::regression::RegressionFixConfig;
+use pilotage::nn::regression::RegressionNet;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct EvalRegressArgs {
+    /// Tiles the test camera views are rendered from (default: $PILOTAGE_DATA/tiles/wv3, the
+    /// date the network was not trained on).
+    #[arg(long)]
+    map: Option<PathBuf>,
+    /// The model (default: fixtures/models/regression.safetensors).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Other models scored on the same views, for the loss comparison (default: the shipped
+    /// regression-mse and regression-euclidean beside the default model, when present).
+    #[arg(long, num_args = 1..)]
+    compare: Vec<PathBuf>,
+    /// Score only --model.
+    #[arg(long)]
+    no_compare: bool,
+    #[arg(long, default_value_t = 500)]
+    views: usize,
+    #[arg(long, default_value_t = 11)]
+    seed: u64,
+    /// Largest calibrated 1σ of a fix, m.
+    #[arg(long)]
+    max_sigma: Option<f64>,
+    /// Where the reliability plot goes.
+    #[arg(long, default_value = "out/regress/reliability.png")]
+    png: PathBuf,
+    /// libtorch threads (default 1: latency on one core).
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
+    /// First refit --model's σ recalibration on its validation views (the south half of the
+    /// held-out east, the seeds it was trained with) and write it into its card.
+    #[arg(long)]
+    recalibrate: bool,
+    /// With --recalibrate: soften the spread only (the default), the whole posterior, or
+    /// pick the sharper of the two that meets the coverage (auto).
+    #[arg(long, value_enum, default_value_t = pilotage::nn::regression::CalibrationMode::Spread)]
+    calibration_mode: pilotage::nn::regression::CalibrationMode,
+    /// Write --model's per-view records (JSON lines) to this file.
+    #[arg(long)]
+    dump: Option<PathBuf>,
+    /// Print one JSON object instead of the tables.
+    #[arg(long)]
+    json: bool,
+}
+
+fn fixtures(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models").join(name)
+}
+
+pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
+    if a.views < 10 {
+        return Err(format!("--views {}: need at least 10", a.views).into());
+    }
+    if a.threads < 1 {
+        return Err(format!("--threads {}: must be at least 1", a.threads).into());
+    }
+    tch::set_num_threads(a.threads);
+    let cam_path = a.map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
+    let cam = pilotage::map::open(&cam_path)?;
+    let default_model = a.model.is_none();
+    let model = a.model.unwrap_or_else(|| fixtures("regression.safetensors"));
+    let mut compare = a.compare;
+    if compare.is_empty() && default_model && !a.no_compare {
+        compare = ["regression-mse.safetensors", "regression-euclidean.safetensors"]
+            .iter()
+            .map(|n| fixtures(n))
+            .filter(|p| p.exists())
+            .collect();
+    }
+    if a.no_compare {
+        compare.clear();
+    }
+    let mut fix = RegressionFixConfig::default();
+    if let Some(s) = a.max_sigma {
+        fix.max_sigma_m = s;
+    }
+    let cfg = RegressEvalConfig { views: a.views, seed: a.seed, camera: None, fix };
+    if a.recalibrate {
+        eprintln!("refitting the σ recalibration of {} on its validation views ...", model.display());
+        let c = pilotage::nn::regression::recalibrate(&model, cam.as_ref(), a.calibration_mode)?;
+        eprintln!(
+            "logit scale {:.1} ({}), temperature {:.3}, exponent {:.2}, familiarity gain {:.0}: validation coverage {:.1}/{:.1}/{:.1}% → {:.1}/{:.1}/{:.1}% ({} views)",
+            c.logit_scale,
+            if c.soften_mean { "mean and spread" } else { "spread only" },
+            c.temperature,
+            c.exponent,
+            c.familiarity_gain,
+            100.0 * c.coverage_before[0],
+            100.0 * c.coverage_before[1],
+            100.0 * c.coverage_before[2],
+            100.0 * c.coverage_after[0],
+            100.0 * c.coverage_after[1],
+            100.0 * c.coverage_after[2],
+            c.views
+        );
+    }
+    let (net, card) = RegressionNet::load(&model, tch::Device::Cpu)?;
+    eprintln!("rendering {} test views of {} ...", a.views, cam.name());
+    let set = regress::test_set(cam.as_ref(), &card, &cfg)?;
+    let test_region = pilotage::nn::regression::Regions::of(
+        &card.roi,
+        serde_json::from_value::<pilotage::nn::regression::RegressionTrainState>(card.training.clone())
+            .map_or(0.35, |t| t.config.held_out),
+        card.config.view_m,
+    )
+    .held_out;
+    let mut report = RegressReport {
+        camera_map: cam.name(),
+        views: set.views.len(),
+        seed: a.seed,
+        test_region,
+        roi_width_m: card.roi.width_m,
+        roi_height_m: card.roi.height_m,
+        view_m: card.config.view_m,
+        mean_footprint_m: regress::mean_footprint(&set),
+        models: Vec::new(),
+    };
+    if let Some(d) = &a.dump {
+        let scored = pilotage::nn::regression::score(&net, &set)?;
+        std::fs::write(d, regress::dump_lines(&scored, &net.roi))
+            .map_err(|e| format!("{}: {e}", d.display()))?;
+    }
+    let name =
+        |p: &PathBuf| p.file_stem().map_or_else(|| p.display().to_string(), |s| s.to_string_lossy().into());
+    report.models.push(regress::evaluate_model(&name(&model), net, card.clone(), &set, &cfg)?);
+    for p in &compare {
+        let (n, c) = RegressionNet::load(p, tch::Device::Cpu)?;
+        if c.roi != card.roi || c.config.view_m != card.config.view_m {
+            return Err(format!(
+                "{}: another area or view than {}; the test views would differ",
+                p.display(),
+                model.display()
+            )
+            .into());
+        }
+        report.models.push(regress::evaluate_model(&name(p), n, c, &set, &cfg)?);
+    }
+    let main = &report.models[0];
+    let mut curves = vec![(format!("{} raw", main.model), main.reliability_raw.clone())];
+    if let (Some(c), Some(k)) = (&main.reliability_calibrated, main.calibration) {
+        curves.push((
+            format!(
+                "{} calibrated (logit ×{:.1}, T {:.2}, exponent {:.2}, gain {:.0})",
+                main.model, k.logit_scale, k.temperature, k.exponent, k.familiarity_gain
+            ),
+            c.clone(),
+        ));
+    }
+    if let Some(dir) = a.png.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    pilotage::plot::reliability_png(
+        &a.png,
+        &format!("Reliability, {} test views of the other date", report.views),
+        &curves,
+        800,
+        640,
+    )?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    print_report(&report);
+    println!("reliability plot: {}", a.png.display());
+    Ok(())
+}
+
+fn pct(v: f64) -> String {
+    format!("{:.1}%", 100.0 * v)
+}
+
+fn cov3(c: &[f64; 3]) -> String {
+    format!("{} / {} / {}", pct(c[0]), pct(c[1]), pct(c[2]))
+}
+
+fn print_report(r: &RegressReport) {
+    println!(
+        "direct regression fixes: {} test views of {} (test squares of the held-out east), area {:.0}×{:.0} m, view disc {:.0} m, mean footprint {:.0} m wide",
+        r.views, r.camera_map, r.roi_width_m, r.roi_height_m, r.view_m, r.mean_footprint_m
+    );
+    println!();
+    println!(
+        "| model | loss | head | epochs | train s | mean | median | p95 | mean/footprint | mean/view | mean/area |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    for m in &r.models {
+        let e = &m.errors;
+        println!(
+            "| {} | {} | {} | {} | {:.0} | {:.1} m | {:.1} m | {:.1} m | {} | {} | {:.4} |",
+            m.model,
+            m.loss,
+            m.head,
+            m.epochs,
+            m.train_seconds,
+            e.mean_m,
+            e.median_m,
+            e.p95_m,
+            pct(e.mean_of_footprint),
+            pct(e.mean_of_view),
+            e.mean_of_roi
+        );
+    }
+    println!();
+    let n = regress::nominal();
+    println!("calibration (coverage of the 1σ / 2σ / 3σ ellipses; nominal {})", cov3(&n));
+    println!(
+        "| model | raw | calibrated | logit scale, temperature, exponent, familiarity gain | NLL raw | NLL calibrated | calibrated mean / median / p95 |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for m in r.models.iter().filter(|m| m.loss == "nll") {
+        println!(
+            "| {} | {} | {} | {} | {:.2} | {} | {} |",
+            m.model,
+            cov3(&m.coverage_raw),
+            m.coverage_calibrated.as_ref().map_or("-".into(), cov3),
+            m.calibration.map_or("-".into(), |k| format!(
+                "{:.1}{}, {:.3}, {:.2}, {:.0}",
+                k.logit_scale,
+                if k.soften_mean { " (mean too)" } else { "" },
+                k.temperature,
+                k.exponent,
+                k.familiarity_gain
+            )),
+            m.nll_raw,
+            m.nll_calibrated.map_or("-".into(), |v| format!("{v:.2}")),
+            m.errors_calibrated
+                .as_ref()
+                .map_or("-".into(), |e| format!("{:.1} / {:.1} / {:.1} m", e.mean_m, e.median_m, e.p95_m))
+        );
+    }
+    println!();
+    for m in r.models.iter().filter(|m: &&ModelReport| m.loss == "nll") {
+        println!(
+            "fix source ({}): {} returned as fixes, {} too uncertain, {} outside the area; accepted: {}; {:.2} ms per fix on one thread",
+            m.model,
+            pct(m.accepted),
+            m.rejected_too_uncertain,
+            m.rejected_outside,
+            m.accepted_errors.as_ref().map_or("-".into(), |e| format!(
+                "mean {:.1} m, median {:.1} m, p95 {:.1} m, coverage {}",
+                e.mean_m,
+                e.median_m,
+                e.p95_m,
+                m.accepted_coverage.as_ref().map_or("-".into(), cov3)
+            )),
+            m.latency_ms
+        );
+    }
+}

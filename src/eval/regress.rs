@@ -1,0 +1,285 @@
+//! `pilotage eval regress`: direct regression fixes of test camera views (the camera date, the
+//! held-out east, see below), error
+//! statistics in metres and as fractions of the footprint and of the area, the 1σ/2σ/3σ
+//! coverage before and after calibration, a reliability curve, the fix source's rejections
+//! and latency, and the same figures for other models (the loss comparison).
+//!
+//! Protocol: the network is trained on views of the carried map (one date) over the whole
+//! area; its σ recalibration is fitted on camera-date views of one colour of a 100 m
+//! checkerboard over the held-out east (where the frozen descriptor backbone never saw the
+//! camera date either); the test views are camera-date views of the other colour, from their
+//! own seed space.
+
+use crate::fix::regression::{Regression, RegressionFixConfig, RegressionRejection, major_sigma};
+use crate::map::{GeoBounds, MapSource};
+use crate::nn::NnError;
+use crate::nn::regression::{
+    Calibration, NOMINAL_COVERAGE, Part, Regions, RegressionCard, RegressionNet, RegressionTrainState,
+    Scored, ViewSet, coverage, quantile, score,
+};
+use crate::nn::retrieval::CameraSampling;
+
+/// The seed space of the test views.
+pub const TEST_SEED: u64 = 0x7E57_0F1C;
+
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct RegressEvalConfig {
+    pub views: usize,
+    pub seed: u64,
+    /// The test camera (default: the model's validation camera, from its card).
+    pub camera: Option<CameraSampling>,
+    pub fix: RegressionFixConfig,
+}
+
+impl Default for RegressEvalConfig {
+    fn default() -> Self {
+        Self { views: 500, seed: 11, camera: None, fix: RegressionFixConfig::default() }
+    }
+}
+
+/// Errors in metres and as fractions.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct RegressErrors {
+    pub mean_m: f64,
+    pub median_m: f64,
+    pub p95_m: f64,
+    /// Mean error over the camera footprint's width (each view's own).
+    pub mean_of_footprint: f64,
+    /// Mean error over the view disc's diameter.
+    pub mean_of_view: f64,
+    /// Mean error over the area's larger side (the paper's normalised error).
+    pub mean_of_roi: f64,
+}
+
+/// One model's row.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ModelReport {
+    pub model: String,
+    pub loss: String,
+    pub head: String,
+    /// Training: epochs, views per epoch and seconds, from the card.
+    pub epochs: usize,
+    pub train_seconds: f64,
+    /// Errors of the network as trained (logit scale 1), and of the calibrated predictions
+    /// (what the fix source returns; the logit scale moves the mean).
+    pub errors: RegressErrors,
+    pub errors_calibrated: Option<RegressErrors>,
+    /// Coverage of the 1σ/2σ/3σ ellipses, raw and with the card's temperature.
+    pub coverage_raw: [f64; 3],
+    pub coverage_calibrated: Option<[f64; 3]>,
+    /// The card's σ recalibration (temperature, exponent).
+    pub calibration: Option<Calibration>,
+    /// Mean NLL per view (m, with ln 2π), raw and calibrated.
+    pub nll_raw: f64,
+    pub nll_calibrated: Option<f64>,
+    /// The fix source: share returned as fixes, their errors, rejections by kind.
+    pub accepted: f64,
+    pub accepted_errors: Option<RegressErrors>,
+    pub accepted_coverage: Option<[f64; 3]>,
+    pub rejected_too_uncertain: usize,
+    pub rejected_outside: usize,
+    /// Whole fix (north-up view + network, one thread), mean over the test views, ms.
+    pub latency_ms: f64,
+    /// Reliability: (nominal p, observed share) raw and calibrated, p = 0.05 … 0.99.
+    pub reliability_raw: Vec<(f64, f64)>,
+    pub reliability_calibrated: Option<Vec<(f64, f64)>>,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RegressReport {
+    pub camera_map: String,
+    pub views: usize,
+    pub seed: u64,
+    pub test_region: GeoBounds,
+    pub roi_width_m: f64,
+    pub roi_height_m: f64,
+    pub view_m: f64,
+    pub mean_footprint_m: f64,
+    pub models: Vec<ModelReport>,
+}
+
+/// Nominal probabilities of the reliability curve.
+pub fn reliability_levels() -> Vec<f64> {
+    let mut v: Vec<f64> = (1..=19).map(|i| i as f64 * 0.05).collect();
+    v.push(0.99);
+    v
+}
+
+/// (p, share of d²/T² ≤ −2 ln(1 − p)) for the χ²₂ quantile of each level.
+pub fn reliability(d2: &[f64], temperature: f64) -> Vec<(f64, f64)> {
+    let n = d2.len().max(1) as f64;
+    let t2 = temperature * temperature;
+    reliability_levels()
+        .into_iter()
+        .map(|p| {
+            let q = -2.0 * (1.0 - p).ln();
+            (p, d2.iter().filter(|&&d| d / t2 <= q).count() as f64 / n)
+        })
+        .collect()
+}
+
+fn errors_of(scored: &[&Scored], footprints: &[f64], view_m: f64, extent_m: f64) -> RegressErrors {
+    let e: Vec<f64> = scored.iter().map(|s| s.error()).collect();
+    let n = e.len().max(1) as f64;
+    let mean = e.iter().sum::<f64>() / n;
+    RegressErrors {
+        mean_m: mean,
+        median_m: quantile(&e, 0.5),
+        p95_m: quantile(&e, 0.95),
+        mean_of_footprint: e.iter().zip(footprints).map(|(e, f)| e / f).sum::<f64>() / n,
+        mean_of_view: mean / view_m,
+        mean_of_roi: mean / extent_m,
+    }
+}
+
+fn nll_of(scored: &[Scored], roi: &crate::nn::regression::Roi, cal: &Calibration) -> f64 {
+    let n = scored.len().max(1) as f64;
+    scored
+        .iter()
+        .map(|s| {
+            let c = s.prediction.covariance_ne(roi, cal);
+            (2.0 * std::f64::consts::PI).ln()
+                + 0.5 * c.determinant().max(1e-300).ln()
+                + 0.5 * s.d2_calibrated(roi, cal)
+        })
+        .sum::<f64>()
+        / n
+}
+
+/// The test views for a model (its ROI, held-out split and view).
+pub fn test_set(
+    camera_map: &dyn MapSource,
+    card: &RegressionCard,
+    cfg: &RegressEvalConfig,
+) -> Result<ViewSet, NnError> {
+    let train: Option<RegressionTrainState> = serde_json::from_value(card.training.clone()).ok();
+    let held_out = train.as_ref().map_or(0.35, |t| t.config.held_out);
+    let camera = cfg.camera.or(train.as_ref().map(|t| t.config.camera)).unwrap_or_default();
+    let regions = Regions::of(&card.roi, held_out, card.config.view_m);
+    ViewSet::sample_part(
+        camera_map,
+        &regions,
+        Part::Test,
+        camera,
+        &card.config,
+        cfg.seed ^ TEST_SEED,
+        cfg.views,
+    )
+}
+
+/// Scores one model on a test set.
+pub fn evaluate_model(
+    name: &str,
+    net: RegressionNet,
+    card: RegressionCard,
+    set: &ViewSet,
+    cfg: &RegressEvalConfig,
+) -> Result<ModelReport, crate::fix::FixError> {
+    let mut net = net;
+    let scored = score(&net, set)?;
+    let roi = net.roi;
+    let view_m = net.config.view_m;
+    let footprints: Vec<f64> = set.views.iter().map(|v| v.mpp * v.width as f64).collect();
+    let all: Vec<&Scored> = scored.iter().collect();
+    let d2: Vec<f64> = scored.iter().map(|s| s.d2).collect();
+    let cal: Option<Calibration> = card.calibration;
+    // The calibrated predictions: the logit scale changes the posterior, hence the mean too.
+    let scored_cal: Option<Vec<Scored>> = match cal {
+        Some(c) => {
+            net.set_logit_scale(c.logit_scale, c.soften_mean);
+            let sc = score(&net, set)?;
+            net.set_logit_scale(1.0, false);
+            Some(sc)
+        }
+        None => None,
+    };
+    let d2c: Option<Vec<f64>> =
+        cal.zip(scored_cal.as_ref()).map(|(c, sc)| sc.iter().map(|s| s.d2_calibrated(&roi, &c)).collect());
+    let errors_calibrated = scored_cal
+        .as_ref()
+        .map(|sc| errors_of(&sc.iter().collect::<Vec<_>>(), &footprints, view_m, roi.extent_m()));
+    let train: Option<RegressionTrainState> = serde_json::from_value(card.training.clone()).ok();
+    let (epochs, train_seconds) =
+        train.as_ref().map_or((0, f64::NAN), |s| (s.epoch, s.history.iter().map(|h| h.seconds).sum()));
+    let loss = card.loss.name().to_string();
+    let head = format!("{:?}", card.config.head).to_lowercase();
+    let has_sigma = card.loss == crate::nn::regression::Loss::Nll;
+    // The fix source on the same views (calibrated when the card has it), timed per view.
+    let fixcfg = RegressionFixConfig { calibrated: cal.is_some(), ..cfg.fix };
+    let source = Regression::new(net, card, fixcfg)?;
+    let (mut acc, mut too, mut outside) = (Vec::new(), 0, 0);
+    let (mut acc_fp, mut acc_d2) = (Vec::new(), Vec::new());
+    let t0 = std::time::Instant::now();
+    let fix_scored = scored_cal.as_ref().unwrap_or(&scored);
+    for ((v, s), fp) in set.views.iter().zip(fix_scored).zip(&footprints) {
+        let o = source.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured)?;
+        match o.result {
+            Ok(_) => {
+                acc.push(s);
+                acc_fp.push(*fp);
+                acc_d2.push(s.d2_calibrated(&roi, source.calibration()));
+            }
+            Err(RegressionRejection::TooUncertain { .. }) => too += 1,
+            Err(RegressionRejection::OutsideArea { .. }) => outside += 1,
+        }
+    }
+    let latency_ms = 1e3 * t0.elapsed().as_secs_f64() / set.views.len().max(1) as f64;
+    Ok(ModelReport {
+        model: name.to_string(),
+        loss,
+        head,
+        epochs,
+        train_seconds,
+        errors: errors_of(&all, &footprints, view_m, roi.extent_m()),
+        coverage_raw: coverage(&d2, 1.0),
+        coverage_calibrated: d2c.as_ref().map(|d| coverage(d, 1.0)),
+        calibration: cal,
+        nll_raw: nll_of(&scored, &roi, &Calibration::IDENTITY),
+        nll_calibrated: cal.zip(scored_cal.as_ref()).map(|(c, sc)| nll_of(sc, &roi, &c)),
+        errors_calibrated,
+        accepted: acc.len() as f64 / scored.len().max(1) as f64,
+        accepted_errors: (!acc.is_empty() && has_sigma)
+            .then(|| errors_of(&acc, &acc_fp, view_m, roi.extent_m())),
+        accepted_coverage: (!acc.is_empty() && has_sigma).then(|| coverage(&acc_d2, 1.0)),
+        rejected_too_uncertain: too,
+        rejected_outside: outside,
+        latency_ms,
+        reliability_raw: reliability(&d2, 1.0),
+        reliability_calibrated: d2c.as_ref().map(|d| reliability(d, 1.0)),
+    })
+}
+
+/// One line per test view, for a closer look: error east/north (m), raw σx/σy (m), ρ,
+/// familiarity, raw d².
+pub fn dump_lines(scored: &[Scored], roi: &crate::nn::regression::Roi) -> String {
+    let mut out = String::new();
+    for s in scored {
+        let p = &s.prediction;
+        out += &format!(
+            "{{\"error_e\":{:.3},\"error_n\":{:.3},\"sigma_x_m\":{:.3},\"sigma_y_m\":{:.3},\"rho\":{:.4},\"familiarity\":{:.5},\"d2\":{:.4}}}\n",
+            s.error_e,
+            s.error_n,
+            p.sigma_x * roi.width_m,
+            p.sigma_y * roi.height_m,
+            p.rho,
+            p.familiarity,
+            s.d2
+        );
+    }
+    out
+}
+
+/// The test set's mean footprint width, m.
+pub fn mean_footprint(set: &ViewSet) -> f64 {
+    set.views.iter().map(|v| v.mpp * v.width as f64).sum::<f64>() / set.views.len().max(1) as f64
+}
+
+/// The calibrated 1σ major semi-axis of each scored view, m (for the fix threshold).
+pub fn sigmas_m(scored: &[Scored], roi: &crate::nn::regression::Roi, cal: &Calibration) -> Vec<f64> {
+    scored.iter().map(|s| major_sigma(&s.prediction.covariance_ne(roi, cal))).collect()
+}
+
+/// Nominal 1σ/2σ/3σ coverage, for the report.
+pub fn nominal() -> [f64; 3] {
+    NOMINAL_COVERAGE
+}

@@ -1,0 +1,212 @@
+//! Position fixes by direct regression (issue 7): one camera frame → the network's Gaussian
+//! over the area it was trained on → a fix with a 2×2 covariance, or a typed rejection when
+//! the uncertainty is too large to help or the mean falls outside the area.
+//!
+//! No map and no database is read at run time: the model file is all there is. The σ is the
+//! network's, recalibrated by the map fitted on validation views of another date
+//! ([`crate::nn::regression::Calibration`], stored in the model's card).
+
+use super::FixError;
+use crate::geo::LatLon;
+use crate::nn::regression::{Calibration, Prediction, RegressionCard, RegressionConfig, RegressionNet, Roi};
+use crate::nn::{NnError, descriptor::north_up_view, descriptor::prepare_view};
+use nalgebra::Matrix2;
+use std::path::Path;
+use std::time::Instant;
+
+/// When a regression fix is used.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RegressionFixConfig {
+    /// Largest calibrated 1σ (the ellipse's major semi-axis), m, of a fix that is returned
+    /// (default 60: beyond it the fix says little more than "somewhere in this part of the
+    /// area", and the retrieval or the NCC matcher does better with any prior).
+    pub max_sigma_m: f64,
+    /// How far outside the area, in ROI units, the mean may fall before the fix is refused
+    /// (default 0.02: 2% of the area's side).
+    pub outside_margin: f64,
+    /// Use the card's calibration (default true); false takes the network's raw σ.
+    pub calibrated: bool,
+}
+
+impl Default for RegressionFixConfig {
+    fn default() -> Self {
+        Self { max_sigma_m: 60.0, outside_margin: 0.02, calibrated: true }
+    }
+}
+
+impl RegressionFixConfig {
+    pub fn validate(&self) -> Result<(), FixError> {
+        if !(self.max_sigma_m.is_finite() && self.max_sigma_m > 0.0) {
+            return Err(FixError::BadConfig {
+                field: "max_sigma_m",
+                value: self.max_sigma_m.to_string(),
+                reason: "must be > 0",
+            });
+        }
+        if !(0.0..=1.0).contains(&self.outside_margin) {
+            return Err(FixError::BadConfig {
+                field: "outside_margin",
+                value: self.outside_margin.to_string(),
+                reason: "must be in 0..=1",
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A usable fix.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct RegressionFix {
+    pub position: LatLon,
+    /// Covariance (north, east), m², calibrated.
+    pub cov_ne: [[f64; 2]; 2],
+    /// Major semi-axis of the 1σ ellipse, m.
+    pub sigma_major_m: f64,
+}
+
+impl RegressionFix {
+    pub fn covariance(&self) -> Matrix2<f64> {
+        Matrix2::new(self.cov_ne[0][0], self.cov_ne[0][1], self.cov_ne[1][0], self.cov_ne[1][1])
+    }
+}
+
+/// Why a prediction was not returned as a fix.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub enum RegressionRejection {
+    /// The calibrated 1σ major semi-axis exceeds `max_sigma_m`.
+    TooUncertain { sigma_m: f64, max_m: f64 },
+    /// The mean lies outside the trained area (normalised x, y).
+    OutsideArea { x: f64, y: f64 },
+}
+
+impl std::fmt::Display for RegressionRejection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::TooUncertain { sigma_m, max_m } => {
+                write!(f, "too uncertain: 1σ {sigma_m:.1} m > {max_m:.1} m")
+            }
+            Self::OutsideArea { x, y } => write!(f, "mean outside the trained area (x {x:.3}, y {y:.3})"),
+        }
+    }
+}
+
+/// What one frame gave.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct RegressionOutcome {
+    pub result: Result<RegressionFix, RegressionRejection>,
+    /// The network's raw output (normalised units, uncalibrated).
+    #[serde(skip)]
+    pub prediction: Prediction,
+    /// Seconds: the north-up view, the network.
+    pub view_s: f64,
+    pub network_s: f64,
+}
+
+/// The direct regression fix source.
+pub struct Regression {
+    net: RegressionNet,
+    card: RegressionCard,
+    cfg: RegressionFixConfig,
+    calibration: Calibration,
+}
+
+impl Regression {
+    /// Loads a model (its card must hold a calibration unless `cfg.calibrated` is false).
+    pub fn load(path: &Path, cfg: RegressionFixConfig) -> Result<Self, FixError> {
+        let (net, card) = RegressionNet::load(path, tch::Device::Cpu)?;
+        Self::new(net, card, cfg)
+    }
+
+    pub fn new(
+        mut net: RegressionNet,
+        card: RegressionCard,
+        cfg: RegressionFixConfig,
+    ) -> Result<Self, FixError> {
+        cfg.validate()?;
+        let calibration = if cfg.calibrated {
+            card.calibration.ok_or_else(|| {
+                FixError::Nn(NnError::BadConfig {
+                    field: "calibration",
+                    value: "none".into(),
+                    reason: "the model card holds no calibration (a model trained with the MSE or Euclidean loss has no σ to calibrate); set calibrated = false to use the raw σ",
+                })
+            })?
+        } else {
+            Calibration::IDENTITY
+        };
+        net.set_logit_scale(calibration.logit_scale, calibration.soften_mean);
+        Ok(Self { net, card, cfg, calibration })
+    }
+
+    pub fn config(&self) -> &RegressionConfig {
+        &self.net.config
+    }
+    pub fn card(&self) -> &RegressionCard {
+        &self.card
+    }
+    pub fn roi(&self) -> &Roi {
+        &self.net.roi
+    }
+    /// The σ recalibration in use (identity when `calibrated` is false).
+    pub fn calibration(&self) -> &Calibration {
+        &self.calibration
+    }
+    pub fn net(&self) -> &RegressionNet {
+        &self.net
+    }
+
+    /// The fix for one frame: `frame` is `width`×`height` grey, `mpp` the ground metres per
+    /// pixel (altimeter), `heading` the compass heading (rad, image up from north, clockwise).
+    pub fn locate(
+        &self,
+        frame: &[u8],
+        width: u32,
+        height: u32,
+        mpp: f64,
+        heading: f64,
+    ) -> Result<RegressionOutcome, FixError> {
+        if frame.len() != (width as usize) * (height as usize) {
+            return Err(FixError::BadFrame { width, height, len: frame.len() });
+        }
+        let t0 = Instant::now();
+        let vc = self.net.config.view();
+        let view = north_up_view(frame, width, height, mpp, heading, vc.view_m, vc.sample_px())?;
+        let input = prepare_view(&vc, &view)?;
+        let t1 = Instant::now();
+        let p = self.net.predict(std::slice::from_ref(&input))?[0];
+        let t2 = Instant::now();
+        Ok(RegressionOutcome {
+            result: self.judge(&p),
+            prediction: p,
+            view_s: (t1 - t0).as_secs_f64(),
+            network_s: (t2 - t1).as_secs_f64(),
+        })
+    }
+
+    /// The fix (or rejection) a prediction makes.
+    pub fn judge(&self, p: &Prediction) -> Result<RegressionFix, RegressionRejection> {
+        let m = self.cfg.outside_margin;
+        if !(p.x >= -m && p.x <= 1.0 + m && p.y >= -m && p.y <= 1.0 + m) {
+            return Err(RegressionRejection::OutsideArea { x: p.x, y: p.y });
+        }
+        let cov = p.covariance_ne(&self.net.roi, &self.calibration);
+        let sigma = major_sigma(&cov);
+        if sigma.is_nan() || sigma > self.cfg.max_sigma_m {
+            return Err(RegressionRejection::TooUncertain { sigma_m: sigma, max_m: self.cfg.max_sigma_m });
+        }
+        Ok(RegressionFix {
+            position: self.net.roi.denormalise(p.x, p.y),
+            cov_ne: [[cov[(0, 0)], cov[(0, 1)]], [cov[(1, 0)], cov[(1, 1)]]],
+            sigma_major_m: sigma,
+        })
+    }
+}
+
+/// The major semi-axis of a 2×2 covariance's 1σ ellipse (square root of its larger
+/// eigenvalue).
+pub fn major_sigma(c: &Matrix2<f64>) -> f64 {
+    let (a, b, d) = (c[(0, 0)], 0.5 * (c[(0, 1)] + c[(1, 0)]), c[(1, 1)]);
+    let mid = 0.5 * (a + d);
+    (mid + (0.25 * (a - d).powi(2) + b * b).sqrt()).max(0.0).sqrt()
+}

@@ -1,0 +1,1806 @@
+//! Direct position regression (issue 7, after the direct aerial geolocalisation paper): a
+//! network that maps one north-up camera view to a position in the area it was trained on, with
+//! a bivariate Gaussian uncertainty, and no map or database read at run time.
+//!
+//! - **Network** ([`RegressionNet`]): the ResNet-18-style backbone of the place descriptor (the
+//!   same code and variable names, [`super::descriptor`]) → GeM pooling → optionally the
+//!   descriptor's FC layer and L2 norm → a head that outputs (μx, μy) in ROI-normalised
+//!   coordinates (min–max over the area: south-west (0, 0), north-east (1, 1)), log σx, log σy
+//!   and ρ (the independent variant fixes ρ = 0). Three heads ([`Head`]):
+//!   - `direct`: FC + ReLU + dropout, FC + ReLU + dropout, five linear outputs;
+//!   - `grid`: the same FC layers, then a softmax over a K×K grid of the area; (μ, Σ) are its
+//!     moments plus a learned within-cell spread;
+//!   - `anchors` (shipped): a softmax over M learned places (a unit prototype descriptor and a
+//!     position each, started from training views), logits = scale · cosine; (μ, Σ) its
+//!     moments plus a learned spread; dropout on the logits.
+//! - **Recipes**: end to end (everything trained, `frozen_backbone = false`), or the shipped one:
+//!   the retrieval model's backbone and FC frozen (descriptors trained to agree across dates,
+//!   issue 6), only the head trained, on a bank of training views rendered once. Measured
+//!   (docs/regression.md): end to end the network had not learnt the area after 2 400 batches
+//!   (same-date validation error 150–190 m, 25 min of CPU); an MLP over frozen features fits the
+//!   same date (32 m median) but maps the other date to the wrong places (110 m median); the
+//!   anchors head over frozen descriptors reaches 7 m same date and 25 m across dates.
+//! - **Inputs are north-aligned**: the heading comes from the compass and the view is turned
+//!   north-up before it is described ([`super::descriptor::north_up_view`]), exactly like a
+//!   retrieval query; training views are rotated only by the compass error (uniform ±3°) and
+//!   scaled by the altimeter error (±2%). A regressor of position has no use for rotation
+//!   invariance when the heading is known.
+//! - **Losses** ([`Loss`]): the Gaussian NLL (the paper's best), MSE and the Euclidean distance,
+//!   for the comparison at one training budget. Adam, gradients clipped to a global norm.
+//! - **Training data** ([`train`]): views of the map the vehicle carries (the WorldView-2
+//!   date) over the whole area; validation on camera views of the *other* date (WorldView-3)
+//!   through the camera path (full 320×240 frame, compass and altimeter errors, north-up), in
+//!   the held-out east, where the frozen backbone never saw that date either.
+//! - **Calibration** ([`Calibration`], [`fit_full_calibration`]): a temperature on the anchors
+//!   posterior's logits, then a power law on σ with a familiarity term, fitted on the
+//!   validation views so that the 1σ/2σ/3σ ellipses hold their nominal 39.3% / 86.5% / 98.9%,
+//!   the sharpest of the fits that do.
+
+use super::NnError;
+use super::descriptor::{Backbone, DescriptorConfig, gem, north_up_view, prepare_view};
+use super::pairs::{Effects, draw_effects};
+use super::retrieval::{CameraSampling, CameraView, ViewSampler, common_bounds};
+use super::train::{Progress, pair_seed};
+use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
+use crate::map::{GeoBounds, MapError, MapSource, RenderRequest};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::{Path, PathBuf};
+use tch::nn::{self, ModuleT, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+/// The card's `kind` for this network.
+pub const CARD_KIND: &str = "pilotage.position-regressor";
+
+/// Nominal coverage of the 1σ, 2σ, 3σ ellipses of a bivariate normal: 1 − exp(−k²/2).
+pub const NOMINAL_COVERAGE: [f64; 3] =
+    [0.393_469_340_287_366_6, 0.864_664_716_763_387_3, 0.988_891_003_461_758];
+
+/// The uncertainty the head outputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Uncertainty {
+    /// σx, σy, ρ = 0.
+    Independent,
+    /// σx, σy, ρ.
+    Bivariate,
+}
+
+/// How the head turns features into the Gaussian.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Head {
+    /// Five linear outputs: μx, μy, log σx, log σy, ρ (through tanh).
+    Direct,
+    /// A softmax over a `grid_cells`² grid of places covering the ROI; (μ, Σ) are the
+    /// moments of that distribution plus a learned within-cell spread (σ₀x, σ₀y): still a
+    /// bivariate normal out, still trained end to end by the loss on (μ, Σ), but each output is
+    /// a detector of one part of the area, which a network learns far faster than a
+    /// coordinate.
+    Grid,
+    /// A softmax over `anchors` learned places, each a unit prototype descriptor and a
+    /// position: logits = scale · cos(descriptor, prototype). (μ, Σ) are the moments plus a
+    /// learned spread, as for the grid. A nearest-prototype rule degrades like a nearest
+    /// neighbour when the date changes the descriptor, where an MLP extrapolates. Needs
+    /// `descriptor_dim` > 0; with a frozen backbone the prototypes start from training views.
+    Anchors,
+}
+
+/// The training loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Loss {
+    /// Gaussian negative log-likelihood of the position under the predicted normal.
+    Nll,
+    /// Mean squared error of (x, y); the σ outputs are not trained.
+    Mse,
+    /// Mean Euclidean distance; the σ outputs are not trained.
+    Euclidean,
+}
+
+impl Loss {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Loss::Nll => "nll",
+            Loss::Mse => "mse",
+            Loss::Euclidean => "euclidean",
+        }
+    }
+}
+
+/// Architecture and view geometry (part of the model card).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RegressionConfig {
+    /// Network input, px (square, a multiple of 16; default 96, the place descriptor's).
+    pub input: u32,
+    /// Channels of the backbone's first stage, c (default 16; output 8c).
+    pub base_channels: u32,
+    /// Width of the two hidden FC layers (default 512).
+    pub hidden: u32,
+    /// Dropout after each hidden layer (default 0.2).
+    pub dropout: f64,
+    /// Ground diameter of the north-up view disc, m (default 112, the place descriptor's: the
+    /// disc inside a 320×240 frame at 0.47 m/px or coarser, 130 m AGL and up with the 60°
+    /// camera).
+    pub view_m: f64,
+    pub uncertainty: Uncertainty,
+    pub head: Head,
+    /// Cells per side of the grid head (default 16).
+    pub grid_cells: u32,
+    /// Prototypes of the anchors head (default 2048).
+    pub anchors: u32,
+    /// The backbone (and GeM) are a place descriptor model's, frozen: only the FC layers and
+    /// the head are trained (default true; see [`RegressionTrainConfig::init_backbone`]).
+    pub frozen_backbone: bool,
+    /// Read the place descriptor (the backbone model's FC layer to D, L2-normalised: the
+    /// features trained to agree across dates) instead of the pooled backbone (default 128;
+    /// 0 = the pooled backbone).
+    pub descriptor_dim: u32,
+}
+
+impl Default for RegressionConfig {
+    fn default() -> Self {
+        Self {
+            input: 96,
+            base_channels: 16,
+            hidden: 512,
+            dropout: 0.2,
+            view_m: 112.0,
+            uncertainty: Uncertainty::Bivariate,
+            head: Head::Anchors,
+            grid_cells: 16,
+            anchors: 2048,
+            frozen_backbone: true,
+            descriptor_dim: 128,
+        }
+    }
+}
+
+impl RegressionConfig {
+    pub fn validate(&self) -> Result<(), NnError> {
+        let bad = |field, value: String, reason| Err(NnError::BadConfig { field, value, reason });
+        self.view().validate()?;
+        if !(8..=4096).contains(&self.hidden) {
+            return bad("hidden", self.hidden.to_string(), "must be in 8..=4096");
+        }
+        if !(2..=65536).contains(&self.anchors) {
+            return bad("anchors", self.anchors.to_string(), "must be in 2..=65536");
+        }
+        if self.head == Head::Anchors && self.descriptor_dim == 0 {
+            return bad("head", "anchors".into(), "needs descriptor_dim > 0 (unit descriptors)");
+        }
+        if !(2..=64).contains(&self.grid_cells) {
+            return bad("grid_cells", self.grid_cells.to_string(), "must be in 2..=64");
+        }
+        if !(0.0..0.9).contains(&self.dropout) {
+            return bad("dropout", self.dropout.to_string(), "must be in [0, 0.9)");
+        }
+        Ok(())
+    }
+    /// The view geometry in the descriptor's terms (the same view code serves both).
+    pub fn view(&self) -> DescriptorConfig {
+        DescriptorConfig {
+            input: self.input,
+            base_channels: self.base_channels,
+            fc_dim: 0,
+            view_m: self.view_m,
+        }
+    }
+}
+
+/// The region of interest: the box the normalised coordinates span.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Roi {
+    pub bounds: GeoBounds,
+    /// East–west and north–south extent, m (at the box's centre).
+    pub width_m: f64,
+    pub height_m: f64,
+}
+
+impl Roi {
+    pub fn new(bounds: GeoBounds) -> Self {
+        let c = bounds.centre();
+        let lf = LocalFrame::new(Geodetic::new(c.lat, c.lon, 0.0));
+        let w = lf.latlon_to_ned(LatLon::new(c.lat, bounds.east)).e
+            - lf.latlon_to_ned(LatLon::new(c.lat, bounds.west)).e;
+        let h = lf.latlon_to_ned(LatLon::new(bounds.north, c.lon)).n
+            - lf.latlon_to_ned(LatLon::new(bounds.south, c.lon)).n;
+        Self { bounds, width_m: w, height_m: h }
+    }
+    /// (x, y) of a position: 0 at the west/south edge, 1 at the east/north edge.
+    pub fn normalise(&self, p: LatLon) -> (f64, f64) {
+        let b = &self.bounds;
+        ((p.lon - b.west) / (b.east - b.west), (p.lat - b.south) / (b.north - b.south))
+    }
+    pub fn denormalise(&self, x: f64, y: f64) -> LatLon {
+        let b = &self.bounds;
+        LatLon::new(b.south + y * (b.north - b.south), b.west + x * (b.east - b.west))
+    }
+    /// The larger side, m (the paper's normalised error divides by the area's extent).
+    pub fn extent_m(&self) -> f64 {
+        self.width_m.max(self.height_m)
+    }
+}
+
+/// The reference σ of the power-law calibration, m.
+pub const SIGMA_REF_M: f64 = 10.0;
+/// The reference familiarity of the calibration (about the median of camera-date views).
+pub const FAMILIARITY_REF: f64 = 0.75;
+
+/// A recalibration of σ fitted on validation views: each axis's σ (in metres) becomes
+/// `temperature · σ_ref · (σ / σ_ref)^exponent`, σ_ref = 10 m, ρ kept. With exponent 1 it is
+/// a plain temperature. The second parameter is there because the network's errors are a
+/// mixture: views it recognises, whose σ it overstates, and views it mistakes for another
+/// place, where σ is large but not large enough: one factor cannot shrink the first and widen
+/// the second (measured: the best single temperature left the 1σ/2σ/3σ coverage 12, 9 and 12
+/// points off on the validation views; see docs/regression.md).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Calibration {
+    pub temperature: f64,
+    #[serde(default = "one")]
+    pub exponent: f64,
+    /// σ is also multiplied by exp(gain · (0.75 − familiarity)): views unlike any trained
+    /// place get wider ellipses (default 0).
+    #[serde(default)]
+    pub familiarity_gain: f64,
+    /// The anchors head's covariance is the second moment, about the trained posterior's mean,
+    /// of the posterior with its logits multiplied by this (default 1: the trained moments).
+    /// It is the classifier's temperature scaling, applied to the spread only: below 1 a view
+    /// that a distant place could also explain gets a σ reaching it, while the mean stays the
+    /// trained posterior's (softening the mean too pulled it towards the area's centre: test
+    /// mean error 94 → 148 m). The date change makes such views common; the same-date
+    /// training never showed them.
+    #[serde(default = "one")]
+    pub logit_scale: f64,
+    /// Soften the posterior for the mean as well (`true`), or only for the spread about the
+    /// trained mean (`false`, default). See [`fit_full_calibration`] for which is chosen.
+    #[serde(default)]
+    pub soften_mean: bool,
+    /// Views it was fitted on.
+    pub views: usize,
+    /// Coverage of the 1σ/2σ/3σ ellipses on those views before and after.
+    pub coverage_before: [f64; 3],
+    pub coverage_after: [f64; 3],
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+impl Calibration {
+    /// No change.
+    pub const IDENTITY: Calibration = Calibration {
+        temperature: 1.0,
+        exponent: 1.0,
+        familiarity_gain: 0.0,
+        logit_scale: 1.0,
+        soften_mean: false,
+        views: 0,
+        coverage_before: [0.0; 3],
+        coverage_after: [0.0; 3],
+    };
+    /// A calibrated σ, m, of a raw one of a view of this familiarity.
+    pub fn sigma(&self, sigma_m: f64, familiarity: f64) -> f64 {
+        let g = if self.familiarity_gain == 0.0 {
+            1.0
+        } else {
+            (self.familiarity_gain * (FAMILIARITY_REF - familiarity)).exp()
+        };
+        self.temperature * SIGMA_REF_M * (sigma_m / SIGMA_REF_M).powf(self.exponent) * g
+    }
+}
+
+/// Coverage of the 1σ/2σ/3σ ellipses: the share of squared Mahalanobis distances ≤ k².
+pub fn coverage(d2: &[f64], temperature: f64) -> [f64; 3] {
+    let n = d2.len().max(1) as f64;
+    let t2 = temperature * temperature;
+    let mut out = [0.0; 3];
+    for (k, o) in out.iter_mut().enumerate() {
+        let lim = ((k + 1) * (k + 1)) as f64;
+        *o = d2.iter().filter(|&&d| d / t2 <= lim).count() as f64 / n;
+    }
+    out
+}
+
+fn worst_gap(c: &[f64; 3]) -> f64 {
+    (0..3).map(|k| (c[k] - NOMINAL_COVERAGE[k]).abs()).fold(0.0, f64::max)
+}
+
+/// The temperature whose 1σ/2σ/3σ coverage is closest to the nominal (the least worst of the
+/// three absolute gaps, on a log grid from 0.05 to 50 with 0.5% steps): the issue's criterion
+/// itself, where the maximum-likelihood temperature (mean d² / 2) is dragged by a few gross
+/// errors into too wide 1σ ellipses. Exponent 1.
+pub fn fit_temperature(d2: &[f64]) -> Calibration {
+    let mut best = (f64::INFINITY, 1.0);
+    let mut t = 0.05;
+    while t <= 50.0 {
+        let g = worst_gap(&coverage(d2, t));
+        if g < best.0 - 1e-12 {
+            best = (g, t);
+        }
+        t *= 1.005;
+    }
+    Calibration {
+        temperature: best.1,
+        exponent: 1.0,
+        familiarity_gain: 0.0,
+        logit_scale: 1.0,
+        soften_mean: false,
+        views: d2.len(),
+        coverage_before: coverage(d2, 1.0),
+        coverage_after: coverage(d2, best.1),
+    }
+}
+
+/// Mean NLL (m, with ln 2π) of the truth under the recalibrated normals.
+pub fn calibrated_nll(scored: &[Scored], roi: &Roi, cal: &Calibration) -> f64 {
+    scored
+        .iter()
+        .map(|s| {
+            let m = s.prediction.covariance_ne(roi, cal);
+            (2.0 * std::f64::consts::PI).ln()
+                + 0.5 * m.determinant().max(1e-300).ln()
+                + 0.5 * s.d2_calibrated(roi, cal)
+        })
+        .sum::<f64>()
+        / scored.len().max(1) as f64
+}
+
+/// The (temperature, exponent, familiarity gain) of least NLL on `scored` (same grid as
+/// [`fit_calibration`]): a proper score, which rewards covering the gross errors and sharp
+/// ellipses around the good ones together.
+pub fn fit_calibration_nll(scored: &[Scored], roi: &Roi) -> Calibration {
+    let mut best = (f64::INFINITY, Calibration::IDENTITY);
+    for base in shapes(scored) {
+        let mut t = 0.05;
+        while t <= 50.0 {
+            let c = Calibration { temperature: t, ..base };
+            let nll = calibrated_nll(scored, roi, &c);
+            if nll < best.0 {
+                best = (nll, c);
+            }
+            t *= 1.03;
+        }
+    }
+    with_coverage(scored, roi, best.1)
+}
+
+/// `cal` with its view count and its coverage before and after on `scored`.
+fn with_coverage(scored: &[Scored], roi: &Roi, cal: Calibration) -> Calibration {
+    let raw: Vec<f64> = scored.iter().map(|s| s.d2).collect();
+    let after: Vec<f64> = scored.iter().map(|s| s.d2_calibrated(roi, &cal)).collect();
+    Calibration {
+        views: scored.len(),
+        coverage_before: coverage(&raw, 1.0),
+        coverage_after: coverage(&after, 1.0),
+        ..cal
+    }
+}
+
+/// The (familiarity gain, exponent) shapes of the calibration grids: gains 0–32 in steps of 4
+/// (anchors head only), exponents 0.5–4 in steps of 0.1.
+fn shapes(scored: &[Scored]) -> Vec<Calibration> {
+    let anchors = scored.iter().any(|s| s.prediction.familiarity != 1.0);
+    let gains: Vec<f64> = if anchors { (0..=8).map(|g| 4.0 * g as f64).collect() } else { vec![0.0] };
+    let mut out = Vec::new();
+    for &gain in &gains {
+        for bi in 0..=35 {
+            out.push(Calibration {
+                exponent: 0.5 + 0.1 * bi as f64,
+                familiarity_gain: gain,
+                ..Calibration::IDENTITY
+            });
+        }
+    }
+    out
+}
+
+/// The (temperature, exponent, familiarity gain) whose 1σ/2σ/3σ coverage on `scored` is
+/// closest to the nominal (least worst gap, then least summed gap): exponents 0.5–4 in steps
+/// of 0.1, gains 0–32 in steps of 4 (anchors head only), temperatures on a log grid 0.02–50 in
+/// 1% steps. The logit scale is the network's (see [`fit_full_calibration`]).
+pub fn fit_calibration(scored: &[Scored], roi: &Roi) -> Calibration {
+    let mut best = (f64::INFINITY, f64::INFINITY, Calibration::IDENTITY);
+    for base in shapes(scored) {
+        // d² under this shape and temperature 1; a temperature then divides it by T².
+        let d2: Vec<f64> = scored.iter().map(|s| s.d2_calibrated(roi, &base)).collect();
+        let mut t = 0.02;
+        while t <= 50.0 {
+            let c = coverage(&d2, t);
+            let (g, sum) = (worst_gap(&c), (0..3).map(|k| (c[k] - NOMINAL_COVERAGE[k]).abs()).sum::<f64>());
+            if g < best.0 - 1e-12 || (g < best.0 + 1e-12 && sum < best.1) {
+                best = (g, sum, Calibration { temperature: t, ..base });
+            }
+            t *= 1.01;
+        }
+    }
+    with_coverage(scored, roi, best.2)
+}
+
+/// Which logit softening a calibration may use.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum CalibrationMode {
+    /// The spread only, the mean staying the trained posterior's; the σ map and the logit scale
+    /// of least validation NLL (default: the better navigator, measured in docs/regression.md).
+    #[default]
+    Spread,
+    /// The whole posterior, mean included, by the coverage criterion (least NLL of the fits
+    /// within [`CALIBRATION_TOLERANCE`] at 1σ/2σ/3σ).
+    Posterior,
+    /// Both, by the coverage criterion: the least NLL within tolerance.
+    Auto,
+}
+
+/// Largest coverage gap (absolute, at 1σ, 2σ and 3σ) a calibration may leave on the validation
+/// views to be preferred for its sharpness: 3 points, inside the issue's ±5 with room for the
+/// difference between validation and test views.
+pub const CALIBRATION_TOLERANCE: f64 = 0.03;
+
+/// The full recalibration of a network on a view set: for each logit scale 0.1–1.5 (anchors
+/// head; 1 for the others), softening the spread only and then the mean too, the σ map of
+/// [`fit_calibration`] on the predictions at that scale; of those within
+/// [`CALIBRATION_TOLERANCE`], the one of least NLL (else the least worst gap). Leaves the
+/// network at logit scale 1.
+pub fn fit_full_calibration(
+    net: &mut RegressionNet,
+    set: &ViewSet,
+    mode: CalibrationMode,
+) -> Result<Calibration, NnError> {
+    let s = net.config.input as i64;
+    let x = views_tensor(set, s);
+    let f = bank_features(net, &x);
+    let raw = score_features(net, &f, set)?;
+    let scales: Vec<f64> =
+        if net.config.head == Head::Anchors { (1..=15).map(|k| 0.1 * k as f64).collect() } else { vec![1.0] };
+    // (worst gap, NLL, calibration) of each scale, softening the spread only, then the mean too.
+    let mut fits: Vec<(f64, f64, Calibration)> = Vec::new();
+    let modes: &[bool] = match mode {
+        CalibrationMode::Spread => &[false],
+        CalibrationMode::Posterior => &[true],
+        CalibrationMode::Auto => &[false, true],
+    };
+    for &soften_mean in modes {
+        for &k in &scales {
+            if soften_mean && k == 1.0 && mode == CalibrationMode::Auto {
+                continue;
+            }
+            net.set_logit_scale(k, soften_mean);
+            let sc = score_features(net, &f, set)?;
+            let inner = if mode == CalibrationMode::Spread {
+                fit_calibration_nll(&sc, &net.roi)
+            } else {
+                fit_calibration(&sc, &net.roi)
+            };
+            let c = Calibration { logit_scale: k, soften_mean, ..inner };
+            let g = worst_gap(&c.coverage_after);
+            let nll = calibrated_nll(&sc, &net.roi, &c);
+            if std::env::var_os("PILOTAGE_DEBUG_CALIBRATION").is_some() {
+                eprintln!(
+                    "logit scale {k:.1} (mean too: {soften_mean}): worst gap {g:.3}, NLL {nll:.2}, {c:?}"
+                );
+            }
+            fits.push((g, nll, c));
+        }
+    }
+    // The sharpest (least NLL) of the scales whose coverage is within CALIBRATION_TOLERANCE of
+    // the nominal at 1σ, 2σ and 3σ; when none is, the least worst gap. Coverage alone would
+    // pick a posterior so soft that every mean sits near the area's centre.
+    let within: Vec<&(f64, f64, Calibration)> =
+        fits.iter().filter(|f| f.0 <= CALIBRATION_TOLERANCE).collect();
+    let pick = if mode == CalibrationMode::Spread {
+        fits.iter().min_by(|a, b| a.1.total_cmp(&b.1))
+    } else if within.is_empty() {
+        fits.iter().min_by(|a, b| a.0.total_cmp(&b.0))
+    } else {
+        within.into_iter().min_by(|a, b| a.1.total_cmp(&b.1))
+    };
+    let best = pick.map(|p| (p.0, p.1, p.2));
+    net.set_logit_scale(1.0, false);
+    let raw_d2: Vec<f64> = raw.iter().map(|s| s.d2).collect();
+    let c = best.expect("at least one scale").2;
+    Ok(Calibration { coverage_before: coverage(&raw_d2, 1.0), ..c })
+}
+
+/// The JSON card beside the weights.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct RegressionCard {
+    pub kind: String,
+    pub config: RegressionConfig,
+    pub roi: Roi,
+    pub loss: Loss,
+    /// A frozen backbone is not stored again: the card names the place descriptor model it
+    /// comes from (a file name beside this model, or a path) and that file's fingerprint.
+    #[serde(default)]
+    pub backbone: Option<BackboneRef>,
+    #[serde(default)]
+    pub calibration: Option<Calibration>,
+    #[serde(default)]
+    pub training: serde_json::Value,
+}
+
+/// Where a frozen backbone's weights live.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct BackboneRef {
+    /// The descriptor model's weights: a path relative to this model's folder (or absolute).
+    pub file: String,
+    /// FNV-1a 64 of that file, checked on load.
+    pub fingerprint: u64,
+}
+
+/// Whether a variable belongs to the head (trained) rather than the backbone (shared with the
+/// place descriptor).
+fn is_head_var(name: &str) -> bool {
+    ["mlp", "head", "feat_bn", "anchors"].iter().any(|p| name.starts_with(p))
+}
+
+/// One prediction, in ROI-normalised units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prediction {
+    pub x: f64,
+    pub y: f64,
+    pub sigma_x: f64,
+    pub sigma_y: f64,
+    pub rho: f64,
+    /// How familiar the view looks: the anchors head's largest cosine between the descriptor
+    /// and a prototype (1 for the other heads). A view of another date or season that
+    /// resembles no trained place scores low, and its σ deserves less trust.
+    pub familiarity: f64,
+}
+
+impl Prediction {
+    /// Squared Mahalanobis distance of a normalised (x, y) from this prediction.
+    pub fn mahalanobis2(&self, x: f64, y: f64) -> f64 {
+        let (zx, zy) = ((x - self.x) / self.sigma_x, (y - self.y) / self.sigma_y);
+        let q = 1.0 - self.rho * self.rho;
+        (zx * zx - 2.0 * self.rho * zx * zy + zy * zy) / q
+    }
+    /// The covariance in metres, (north, east) order, σ recalibrated by `cal`.
+    pub fn covariance_ne(&self, roi: &Roi, cal: &Calibration) -> nalgebra::Matrix2<f64> {
+        let sn = cal.sigma(self.sigma_y * roi.height_m, self.familiarity);
+        let se = cal.sigma(self.sigma_x * roi.width_m, self.familiarity);
+        let c = self.rho * sn * se;
+        nalgebra::Matrix2::new(sn * sn, c, c, se * se)
+    }
+}
+
+/// Feature batch norm → FC + ReLU + dropout → FC + ReLU + dropout → linear outputs.
+struct Mlp {
+    feat_bn: nn::BatchNorm,
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+    head: nn::Linear,
+}
+
+/// The regression network and its weights.
+pub struct RegressionNet {
+    pub config: RegressionConfig,
+    pub roi: Roi,
+    vs: nn::VarStore,
+    backbone: Backbone,
+    gem_p: Tensor,
+    /// The place descriptor's FC layer (to D, then L2 norm), when `descriptor_dim` > 0.
+    desc_fc: Option<nn::Linear>,
+    /// The FC layers with dropout and the linear head (direct and grid heads).
+    mlp: Option<Mlp>,
+    /// Grid head: the cell centres' x and y [K²] (constants); anchors head: the learned
+    /// positions.
+    cells: Option<(Tensor, Tensor)>,
+    /// Anchors head: prototypes [M, D], log of the logit scale [1], log σ₀ [2].
+    anchors: Option<(Tensor, Tensor, Tensor)>,
+    /// FNV-1a 64 of the weights file it was loaded from (0 for a fresh network).
+    pub fingerprint: u64,
+    /// The descriptor model the backbone was copied from, and its fingerprint.
+    backbone_source: Option<(PathBuf, u64)>,
+    /// Multiplies the anchors head's logits (a calibration's `logit_scale`; 1 = raw), for the
+    /// spread only or for the mean too.
+    logit_scale: f64,
+    soften_mean: bool,
+}
+
+/// Bounds of log σ in normalised units: e^−9 of a 1 km area is 0.1 m, e^0 the whole area.
+const LOG_SIGMA_RANGE: (f64, f64) = (-9.0, 0.0);
+
+impl RegressionNet {
+    pub fn new(config: RegressionConfig, roi: Roi, device: Device) -> Result<Self, NnError> {
+        config.validate()?;
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let backbone = Backbone::new(&root, config.base_channels as i64);
+        let ch = backbone.out_channels;
+        let h = config.hidden as i64;
+        let gem_p = root.var("gem_p", &[1], nn::Init::Const(3.0));
+        let desc_fc = (config.descriptor_dim > 0)
+            .then(|| nn::linear(&root / "fc", ch, config.descriptor_dim as i64, Default::default()));
+        let fdim = if config.descriptor_dim > 0 { config.descriptor_dim as i64 } else { ch };
+        let k = config.grid_cells as i64;
+        let mut anchors = None;
+        let mut mlp = None;
+        let mut cells = None;
+        if config.head == Head::Anchors {
+            let m = config.anchors as i64;
+            let a = &root / "anchors";
+            let w = a.var("prototypes", &[m, fdim], nn::Init::Randn { mean: 0.0, stdev: 1.0 });
+            let px = a.var("x", &[m], nn::Init::Uniform { lo: 0.0, up: 1.0 });
+            let py = a.var("y", &[m], nn::Init::Uniform { lo: 0.0, up: 1.0 });
+            let scale = a.var("log_scale", &[1], nn::Init::Const(20f64.ln()));
+            let s0 = a.var("log_sigma0", &[2], nn::Init::Const(-4.0));
+            anchors = Some((w, scale, s0));
+            cells = Some((px, py));
+        } else {
+            let outs = if config.head == Head::Grid { k * k + 2 } else { 5 };
+            // The direct head starts near the centre of the area with σ ≈ 0.14 of it; the grid
+            // head uniform over the cells, σ₀ half a cell.
+            let head = nn::linear(
+                &root / "head",
+                h,
+                outs,
+                nn::LinearConfig {
+                    ws_init: nn::Init::Randn { mean: 0.0, stdev: 1e-3 },
+                    bs_init: Some(nn::Init::Const(0.0)),
+                    bias: true,
+                },
+            );
+            let bias = head.bs.as_ref().expect("the head has a bias");
+            if config.head == Head::Direct {
+                tch::no_grad(|| {
+                    let _ = bias.narrow(0, 2, 2).fill_(-2.0);
+                });
+            } else {
+                tch::no_grad(|| {
+                    let _ = bias.narrow(0, k * k, 2).fill_((0.5 / k as f64).ln());
+                });
+                let c: Vec<f32> = (0..k).map(|i| (i as f32 + 0.5) / k as f32).collect();
+                // Cell (row j, column i) at index j·K + i: x = c[i], y = c[j].
+                let xs: Vec<f32> = (0..k * k).map(|n| c[(n % k) as usize]).collect();
+                let ys: Vec<f32> = (0..k * k).map(|n| c[(n / k) as usize]).collect();
+                cells = Some((
+                    Tensor::from_slice(&xs).to_device(device),
+                    Tensor::from_slice(&ys).to_device(device),
+                ));
+            }
+            mlp = Some(Mlp {
+                feat_bn: nn::batch_norm1d(&root / "feat_bn", fdim, Default::default()),
+                fc1: nn::linear(&root / "mlp1", fdim, h, Default::default()),
+                fc2: nn::linear(&root / "mlp2", h, h, Default::default()),
+                head,
+            });
+        }
+        Ok(Self {
+            config,
+            roi,
+            vs,
+            backbone,
+            gem_p,
+            desc_fc,
+            mlp,
+            cells,
+            anchors,
+            fingerprint: 0,
+            backbone_source: None,
+            logit_scale: 1.0,
+            soften_mean: false,
+        })
+    }
+
+    pub fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+    /// Multiplies the anchors head's logits from now on (1 = the trained network): for the
+    /// covariance only, or with `soften_mean` for the mean too.
+    pub fn set_logit_scale(&mut self, k: f64, soften_mean: bool) {
+        self.logit_scale = k;
+        self.soften_mean = soften_mean;
+    }
+    pub fn logit_scale(&self) -> f64 {
+        self.logit_scale
+    }
+    pub fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.vs
+    }
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// Copies the backbone's and GeM's weights from another model's file (a place descriptor
+    /// model): every variable of this network whose name starts `stem`, `s1b1` … or is `gem_p`
+    /// must be in the file with the same shape.
+    pub fn init_backbone_from(&mut self, path: &Path) -> Result<(), NnError> {
+        let file_err = |reason: String| NnError::File { path: path.into(), reason };
+        let card: super::descriptor::DescriptorCard = super::read_card(path)?;
+        let v = self.config.view();
+        if card.config.input != v.input || card.config.view_m != v.view_m {
+            return Err(file_err(format!(
+                "its views are {} px over {} m, this network's {} px over {} m: the features would not match",
+                card.config.input, card.config.view_m, v.input, v.view_m
+            )));
+        }
+        let tensors =
+            Tensor::read_safetensors(path).map_err(|e| file_err(format!("not a readable model: {e}")))?;
+        let have: std::collections::HashMap<String, Tensor> = tensors.into_iter().collect();
+        let vars = self.vs.variables();
+        let mut copied = 0;
+        for (name, var) in &vars {
+            if is_head_var(name) {
+                continue;
+            }
+            let t = have.get(name).ok_or_else(|| file_err(format!("has no backbone tensor {name:?}")))?;
+            if t.size() != var.size() {
+                return Err(file_err(format!(
+                    "backbone tensor {name:?} is {:?}, this network needs {:?} (another width)",
+                    t.size(),
+                    var.size()
+                )));
+            }
+            tch::no_grad(|| var.shallow_clone().copy_(&t.to_device(var.device())));
+            copied += 1;
+        }
+        if copied == 0 {
+            return Err(file_err("no backbone tensor to copy".into()));
+        }
+        self.backbone_source = Some((path.to_path_buf(), super::descriptor::file_fingerprint(path)?));
+        Ok(())
+    }
+
+    /// Anchors head: the prototypes and positions start from a random subset of training
+    /// features and their targets (no-op for the other heads).
+    pub fn init_anchors(&mut self, features: &Tensor, targets: &Tensor, seed: u64) {
+        if let (Some((w, _, _)), Some((px, py))) = (&self.anchors, &self.cells) {
+            tch::manual_seed(seed as i64);
+            let n = features.size()[0];
+            let m = w.size()[0].min(n);
+            let idx = Tensor::randperm(n, (Kind::Int64, features.device())).narrow(0, 0, m);
+            tch::no_grad(|| {
+                w.shallow_clone().narrow(0, 0, m).copy_(&features.index_select(0, &idx));
+                let t = targets.index_select(0, &idx);
+                px.shallow_clone().narrow(0, 0, m).copy_(&t.select(1, 0));
+                py.shallow_clone().narrow(0, 0, m).copy_(&t.select(1, 1));
+            });
+        }
+    }
+
+    /// The head's outputs [N, 6]: μx, μy (normalised), log σx, log σy (clamped), ρ, and the
+    /// view's familiarity (see [`Prediction::familiarity`]).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let bn_train = train && !self.config.frozen_backbone;
+        self.head_t(&self.features_t(x, bn_train), train)
+    }
+
+    /// The features the head reads, of views [N, 1, S, S]: the pooled backbone [N, 8c] or,
+    /// with `descriptor_dim`, the unit place descriptor [N, D].
+    pub fn features_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let f = gem(&self.backbone.forward_t(x, train), &self.gem_p);
+        match &self.desc_fc {
+            Some(fc) => {
+                let d = f.apply(fc);
+                &d / (d.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12)
+            }
+            None => f,
+        }
+    }
+
+    /// The head's outputs from pooled features (see [`forward_t`](Self::forward_t)).
+    pub fn head_t(&self, f: &Tensor, train: bool) -> Tensor {
+        let (lo, hi) = LOG_SIGMA_RANGE;
+        // Moments of a softmax over places at (px, py), plus a spread σ₀² [N or 1, 2].
+        let moments = |p: &Tensor, px: &Tensor, py: &Tensor, s0: &Tensor| {
+            let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
+            let (mx, my) = (m(px), m(py));
+            let vx = (m(&px.square()) - mx.square()).clamp_min(0.0) + s0.narrow(1, 0, 1);
+            let vy = (m(&py.square()) - my.square()).clamp_min(0.0) + s0.narrow(1, 1, 1);
+            let cov = m(&(px * py)) - &mx * &my;
+            let rho = (cov / (&vx * &vy).sqrt()).clamp(-0.95, 0.95);
+            let ls = (Tensor::cat(&[vx, vy], 1).log() * 0.5).clamp(lo, hi);
+            (Tensor::cat(&[mx, my], 1), ls, rho)
+        };
+        let mut familiarity = None;
+        let (mu, ls, rho) = if let (Some((w, scale, s0)), Some((px, py))) = (&self.anchors, &self.cells) {
+            let wn = w / (w.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12);
+            let cos = f.matmul(&wn.transpose(0, 1));
+            familiarity = Some(cos.amax([1i64].as_slice(), true));
+            let logits = (cos * scale.exp()).dropout(self.config.dropout, train);
+            let p = if self.soften_mean { &logits * self.logit_scale } else { logits.shallow_clone() }
+                .softmax(1, Kind::Float);
+            let s0 = (s0.clamp(lo, hi) * 2.0).exp().unsqueeze(0);
+            let (px, py) = (px.clamp(0.0, 1.0), py.clamp(0.0, 1.0));
+            if self.logit_scale == 1.0 || self.soften_mean {
+                moments(&p, &px, &py, &s0)
+            } else {
+                // Calibrated: the mean from the trained posterior, the covariance the second
+                // moment of the softened posterior about that mean.
+                let ps = (&logits * self.logit_scale).softmax(1, Kind::Float);
+                let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
+                let (mx, my) = (m(&px), m(&py));
+                let (dx, dy) = (px.unsqueeze(0) - &mx, py.unsqueeze(0) - &my);
+                let sum = |t: Tensor| (&ps * t).sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
+                let vx = sum(dx.square()) + s0.narrow(1, 0, 1);
+                let vy = sum(dy.square()) + s0.narrow(1, 1, 1);
+                let cov = sum(&dx * &dy);
+                let rho = (cov / (&vx * &vy).sqrt()).clamp(-0.95, 0.95);
+                let ls = (Tensor::cat(&[vx, vy], 1).log() * 0.5).clamp(lo, hi);
+                (Tensor::cat(&[mx, my], 1), ls, rho)
+            }
+        } else {
+            let m = self.mlp.as_ref().expect("a direct or grid head has its MLP");
+            let p = self.config.dropout;
+            let h = f
+                .apply_t(&m.feat_bn, train)
+                .apply(&m.fc1)
+                .relu()
+                .dropout(p, train)
+                .apply(&m.fc2)
+                .relu()
+                .dropout(p, train);
+            let o = m.head.forward_t(&h, train);
+            match &self.cells {
+                None => (
+                    o.narrow(1, 0, 2) + 0.5,
+                    o.narrow(1, 2, 2).clamp(lo, hi),
+                    o.narrow(1, 4, 1).tanh() * 0.95,
+                ),
+                Some((px, py)) => {
+                    let kk = px.size()[0];
+                    let p = o.narrow(1, 0, kk).softmax(1, Kind::Float);
+                    let s0 = (o.narrow(1, kk, 2) * 2.0).clamp(2.0 * lo, 2.0 * hi).exp();
+                    moments(&p, px, py, &s0)
+                }
+            }
+        };
+        let rho = match self.config.uncertainty {
+            Uncertainty::Bivariate => rho,
+            Uncertainty::Independent => rho * 0.0,
+        };
+        let fam = familiarity.unwrap_or_else(|| mu.narrow(1, 0, 1).ones_like());
+        Tensor::cat(&[mu, ls, rho, fam], 1)
+    }
+
+    /// Predictions for prepared views (from [`prepare_view`] with [`RegressionConfig::view`]).
+    pub fn predict(&self, views: &[Vec<f32>]) -> Result<Vec<Prediction>, NnError> {
+        let s = self.config.input as usize;
+        let mut out = Vec::with_capacity(views.len());
+        for chunk in views.chunks(128) {
+            let mut flat = Vec::with_capacity(chunk.len() * s * s);
+            for v in chunk {
+                if v.len() != s * s {
+                    return Err(NnError::BadInput {
+                        what: "prepared view length",
+                        got: v.len().to_string(),
+                        want: (s * s).to_string(),
+                    });
+                }
+                flat.extend_from_slice(v);
+            }
+            let n = chunk.len() as i64;
+            let x = Tensor::from_slice(&flat).view([n, 1, s as i64, s as i64]).to_device(self.device());
+            let o = tch::no_grad(|| self.forward_t(&x, false));
+            let v = Vec::<f64>::try_from(o.to_kind(Kind::Double).to_device(Device::Cpu).flatten(0, -1))?;
+            out.extend(v.chunks(OUTPUTS).map(prediction_of));
+        }
+        Ok(out)
+    }
+
+    /// Writes the weights (atomically) and the card.
+    pub fn save(
+        &self,
+        path: &Path,
+        loss: Loss,
+        calibration: Option<Calibration>,
+        training: serde_json::Value,
+    ) -> Result<(), NnError> {
+        let shared = match (&self.backbone_source, self.config.frozen_backbone) {
+            (Some((p, fp)), true) => Some(BackboneRef { file: relative_to(p, path), fingerprint: *fp }),
+            _ => None,
+        };
+        let card = RegressionCard {
+            kind: CARD_KIND.into(),
+            config: self.config,
+            roi: self.roi,
+            loss,
+            backbone: shared.clone(),
+            calibration,
+            training,
+        };
+        if shared.is_none() {
+            return super::save_model(&self.vs, path, &card);
+        }
+        // Only the head's variables: the backbone is the descriptor model's file.
+        if path.extension().and_then(|e| e.to_str()) != Some("safetensors") {
+            return Err(NnError::File {
+                path: path.into(),
+                reason: "model files end in .safetensors".into(),
+            });
+        }
+        let mut vars: Vec<(String, Tensor)> =
+            self.vs.variables().into_iter().filter(|(n, _)| is_head_var(n)).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let tmp = path.with_extension("tmp.safetensors");
+        Tensor::write_safetensors(&vars, &tmp)
+            .map_err(|e| NnError::File { path: tmp.clone(), reason: e.to_string() })?;
+        std::fs::rename(&tmp, path)
+            .map_err(|e| NnError::File { path: path.into(), reason: e.to_string() })?;
+        let cp = path.with_extension("json");
+        let text = serde_json::to_string_pretty(&card).expect("a card serialises");
+        std::fs::write(&cp, text + "\n").map_err(|e| NnError::File { path: cp, reason: e.to_string() })
+    }
+
+    /// Loads a model written by [`save`](Self::save), checking its kind, architecture, names and
+    /// shapes (and, for a shared backbone, the descriptor file's fingerprint).
+    pub fn load(path: &Path, device: Device) -> Result<(Self, RegressionCard), NnError> {
+        let cp = path.with_extension("json");
+        // The kind first: another model's card would fail to parse with a less useful error.
+        let value: serde_json::Value = super::read_card(path)?;
+        let kind = value.get("kind").and_then(|k| k.as_str()).unwrap_or("(none)");
+        if kind != CARD_KIND {
+            return Err(NnError::File {
+                path: cp,
+                reason: format!("kind is {kind:?}, not a position regressor ({CARD_KIND:?})"),
+            });
+        }
+        let card: RegressionCard = serde_json::from_value(value)
+            .map_err(|e| NnError::File { path: cp.clone(), reason: e.to_string() })?;
+        card.config.validate().map_err(|e| NnError::File { path: cp.clone(), reason: e.to_string() })?;
+        if !(card.roi.width_m > 0.0 && card.roi.height_m > 0.0) {
+            return Err(NnError::File { path: cp, reason: "the ROI is empty".into() });
+        }
+        let mut net = Self::new(card.config, card.roi, device)?;
+        match &card.backbone {
+            None => super::siamese::load_checked(&mut net.vs, path)?,
+            Some(b) => {
+                let bp = path.parent().unwrap_or(Path::new(".")).join(&b.file);
+                let fp = super::descriptor::file_fingerprint(&bp)
+                    .map_err(|e| NnError::File { path: cp.clone(), reason: format!("its backbone: {e}") })?;
+                if fp != b.fingerprint {
+                    return Err(NnError::File {
+                        path: cp,
+                        reason: format!(
+                            "its backbone {} has changed (fingerprint {fp:016x}, the head was trained on {:016x}): retrain the head",
+                            bp.display(),
+                            b.fingerprint
+                        ),
+                    });
+                }
+                net.init_backbone_from(&bp)?;
+                load_subset(&net.vs, path)?;
+            }
+        }
+        net.fingerprint = super::descriptor::file_fingerprint(path)?;
+        Ok((net, card))
+    }
+}
+
+/// `target` as a path relative to the folder of `model` when they share it, else as given.
+fn relative_to(target: &Path, model: &Path) -> String {
+    let (t, m) =
+        (std::fs::canonicalize(target).ok(), model.parent().and_then(|d| std::fs::canonicalize(d).ok()));
+    match (t, m) {
+        (Some(t), Some(m)) => match t.strip_prefix(&m) {
+            Ok(rel) => rel.display().to_string(),
+            Err(_) => t.display().to_string(),
+        },
+        _ => target.display().to_string(),
+    }
+}
+
+/// Loads the head's variables from a head-only file: every head variable present with its
+/// shape, nothing else in the file.
+fn load_subset(vs: &nn::VarStore, path: &Path) -> Result<(), NnError> {
+    let file_err = |reason: String| NnError::File { path: path.into(), reason };
+    let tensors =
+        Tensor::read_safetensors(path).map_err(|e| file_err(format!("not a readable model: {e}")))?;
+    let have: std::collections::HashMap<String, Tensor> = tensors.into_iter().collect();
+    let want: std::collections::HashMap<String, Tensor> =
+        vs.variables().into_iter().filter(|(n, _)| is_head_var(n)).collect();
+    for (name, var) in &want {
+        let t = have.get(name).ok_or_else(|| file_err(format!("has no tensor {name:?}: another head")))?;
+        if t.size() != var.size() {
+            return Err(file_err(format!(
+                "tensor {name:?} is {:?}, this head needs {:?}",
+                t.size(),
+                var.size()
+            )));
+        }
+        tch::no_grad(|| var.shallow_clone().copy_(&t.to_device(var.device())));
+    }
+    if let Some(extra) = have.keys().find(|k| !want.contains_key(*k)) {
+        return Err(file_err(format!("holds a tensor {extra:?} this head does not have")));
+    }
+    Ok(())
+}
+
+/// The loss of a batch: `o` [N, 5] from [`RegressionNet::forward_t`], `y` [N, 2] normalised
+/// targets. The NLL is per view (both coordinates together), with ln 2π dropped.
+pub fn loss(o: &Tensor, y: &Tensor, kind: Loss) -> Tensor {
+    let d = y - o.narrow(1, 0, 2);
+    match kind {
+        Loss::Mse => d.square().sum_dim_intlist([1i64].as_slice(), false, Kind::Float).mean(Kind::Float),
+        Loss::Euclidean => (d.square().sum_dim_intlist([1i64].as_slice(), false, Kind::Float) + 1e-12)
+            .sqrt()
+            .mean(Kind::Float),
+        Loss::Nll => {
+            let ls = o.narrow(1, 2, 2);
+            let z = &d * (-&ls).exp();
+            let (zx, zy) = (z.narrow(1, 0, 1), z.narrow(1, 1, 1));
+            let rho = o.narrow(1, 4, 1);
+            let q = (-rho.square() + 1.0).clamp_min(1e-6);
+            let m = (zx.square() - &rho * &zx * &zy * 2.0 + zy.square()) / (&q * 2.0);
+            (ls.sum_dim_intlist([1i64].as_slice(), true, Kind::Float) + q.log() * 0.5 + m).mean(Kind::Float)
+        }
+    }
+}
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RegressionTrainConfig {
+    pub epochs: usize,
+    /// Views per batch (default 32).
+    pub batch: usize,
+    pub batches_per_epoch: usize,
+    /// Camera views of the other date validated after every epoch, and the temperature is
+    /// fitted on (default 400).
+    pub val_views: usize,
+    /// Peak learning rate (default 1e-3), cosine-decayed to 5% of it.
+    pub lr: f64,
+    /// Adam's L2 weight decay (default 0).
+    pub weight_decay: f64,
+    pub clip_norm: f64,
+    pub loss: Loss,
+    /// Compass error of the training views, degrees (uniform ±; default 3) and altimeter
+    /// scale error (±; default 0.02): the camera path's, so that the views look like queries.
+    pub max_heading_error_deg: f64,
+    pub max_scale_error: f64,
+    /// Photometric effects of the training views (default clean: the bank views stand for the
+    /// carried map, as the retrieval references do; with the frozen descriptor, views under the
+    /// VO mix made worse prototypes, measured in docs/regression.md).
+    pub effects: Effects,
+    /// Fraction of the area's east–west extent, in the east, where the camera date is never
+    /// trained on (default 0.35, the retrieval split): a checkerboard of 100 m squares there
+    /// splits it into the validation (and calibration) views and the test of `eval regress`.
+    pub held_out: f64,
+    /// Share of each batch drawn from the camera date west of the held-out part, through the
+    /// camera path (full frame, compass, altimeter, north-up); the rest are views of the
+    /// carried map anywhere (default 0: the carried map alone; with half the batch from the
+    /// camera date west of the split, the other date's held-out error doubled, 52 → 104 m
+    /// median: the head learnt to recognise the date before the place).
+    pub camera_share: f64,
+    pub seed: u64,
+    /// Start the backbone (and GeM p) from this model's (a place descriptor model with the same
+    /// width, e.g. `fixtures/models/retrieval.safetensors`); the FC layers and the head start
+    /// fresh. Default: none, everything from `seed`.
+    pub init_backbone: Option<PathBuf>,
+    /// With a frozen backbone: the training views rendered once, whose pooled features the
+    /// head trains on for `epochs` passes (default 24 576); `batches_per_epoch` is then unused.
+    pub bank_views: usize,
+    /// How the σ recalibration fitted at the end may soften the posterior (default spread).
+    pub calibration: CalibrationMode,
+    pub net: RegressionConfig,
+    /// The validation camera (default 320×240, 60°, 135–160 m AGL, retrieval's).
+    pub camera: CameraSampling,
+}
+
+impl Default for RegressionTrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 10,
+            batch: 64,
+            batches_per_epoch: 150,
+            val_views: 400,
+            lr: 1e-3,
+            weight_decay: 0.0,
+            clip_norm: 5.0,
+            loss: Loss::Nll,
+            max_heading_error_deg: 3.0,
+            max_scale_error: 0.02,
+            effects: Effects::Clean,
+            held_out: 0.35,
+            camera_share: 0.0,
+            seed: 1,
+            init_backbone: None,
+            net: RegressionConfig::default(),
+            bank_views: 24_576,
+            calibration: CalibrationMode::Spread,
+            camera: CameraSampling::default(),
+        }
+    }
+}
+
+impl RegressionTrainConfig {
+    pub fn validate(&self) -> Result<(), NnError> {
+        let bad = |field, value: String, reason| Err(NnError::BadConfig { field, value, reason });
+        if self.epochs == 0 {
+            return bad("epochs", "0".into(), "must be at least 1");
+        }
+        if !(2..=512).contains(&self.batch) {
+            return bad("batch", self.batch.to_string(), "must be in 2..=512 (batch norm needs 2)");
+        }
+        if self.batches_per_epoch == 0 {
+            return bad("batches_per_epoch", "0".into(), "must be at least 1");
+        }
+        if self.val_views < 10 {
+            return bad("val_views", self.val_views.to_string(), "must be at least 10");
+        }
+        if !(self.lr > 0.0 && self.lr < 1.0) {
+            return bad("lr", self.lr.to_string(), "must be in (0, 1)");
+        }
+        if !(self.weight_decay >= 0.0 && self.weight_decay.is_finite()) {
+            return bad("weight_decay", self.weight_decay.to_string(), "must be ≥ 0");
+        }
+        if !(self.clip_norm > 0.0 && self.clip_norm.is_finite()) {
+            return bad("clip_norm", self.clip_norm.to_string(), "must be > 0");
+        }
+        if !(0.0..=45.0).contains(&self.max_heading_error_deg) {
+            return bad("max_heading_error_deg", self.max_heading_error_deg.to_string(), "must be in 0..=45");
+        }
+        if !(0.0..0.5).contains(&self.max_scale_error) {
+            return bad("max_scale_error", self.max_scale_error.to_string(), "must be in [0, 0.5)");
+        }
+        if !(self.held_out > 0.0 && self.held_out < 1.0) {
+            return bad("held_out", self.held_out.to_string(), "must be in (0, 1)");
+        }
+        if self.net.frozen_backbone && self.init_backbone.is_none() {
+            return bad("net.frozen_backbone", "true".into(), "needs init_backbone (the model to freeze)");
+        }
+        if self.net.frozen_backbone && self.bank_views < self.batch {
+            return bad("bank_views", self.bank_views.to_string(), "must hold at least one batch");
+        }
+        if !(0.0..=1.0).contains(&self.camera_share) {
+            return bad("camera_share", self.camera_share.to_string(), "must be in [0, 1]");
+        }
+        self.net.validate()?;
+        self.camera.validate()
+    }
+}
+
+/// Where the views of each part are centred (their view discs lie inside the part).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Regions {
+    /// Camera-date training views: west of the held-out part.
+    pub train_camera: GeoBounds,
+    /// The held-out east, shrunk by the view radius: validation and test views are centred
+    /// here, in a checkerboard of `block_m` squares (validation on one colour, test on the
+    /// other), so that both sample the same kinds of ground.
+    pub held_out: GeoBounds,
+    pub block_m: f64,
+    roi: Roi,
+}
+
+/// The two colours of the held-out checkerboard.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub enum Part {
+    Validation,
+    Test,
+}
+
+/// Side of the held-out checkerboard's squares, m.
+pub const BLOCK_M: f64 = 100.0;
+
+/// `b` shrunk by `m` metres on every side (at its centre's scale).
+pub fn shrink(b: GeoBounds, m: f64) -> GeoBounds {
+    let c = b.centre();
+    let lf = LocalFrame::new(Geodetic::new(c.lat, c.lon, 0.0));
+    let d = lf.to_geodetic(Ned::new(m, m, 0.0)).latlon();
+    let (dlat, dlon) = (d.lat - c.lat, d.lon - c.lon);
+    GeoBounds { south: b.south + dlat, north: b.north - dlat, west: b.west + dlon, east: b.east - dlon }
+}
+
+impl Regions {
+    pub fn of(roi: &Roi, held_out: f64, view_m: f64) -> Self {
+        let b = roi.bounds;
+        let m = b.west + (1.0 - held_out) * (b.east - b.west);
+        let r = 0.5 * view_m;
+        Self {
+            train_camera: shrink(GeoBounds { east: m, ..b }, r),
+            held_out: shrink(GeoBounds { west: m, ..b }, r),
+            block_m: BLOCK_M,
+            roi: *roi,
+        }
+    }
+    /// Which colour of the checkerboard `p` lies on.
+    pub fn part(&self, p: LatLon) -> Part {
+        let (x, y) = self.roi.normalise(p);
+        let (i, j) =
+            ((x * self.roi.width_m / self.block_m).floor(), (y * self.roi.height_m / self.block_m).floor());
+        if (i + j).rem_euclid(2.0) < 0.5 { Part::Validation } else { Part::Test }
+    }
+}
+
+/// The network input of a camera view: turned north-up by the compass, scaled by the
+/// altimeter, the `view_m` disc, prepared.
+pub fn camera_input(cfg: &RegressionConfig, v: &CameraView) -> Result<Vec<f32>, NnError> {
+    let vc = cfg.view();
+    let view = north_up_view(
+        &v.frame,
+        v.width,
+        v.height,
+        v.mpp_measured,
+        v.heading_measured,
+        vc.view_m,
+        vc.sample_px(),
+    )?;
+    prepare_view(&vc, &view)
+}
+
+/// One training view rendered from the carried map: a random place whose view disc lies on the
+/// data, rotated by a compass error and scaled by an altimeter error, photometric effects.
+/// Returns the prepared input and the normalised target.
+pub fn training_view(
+    map: &dyn MapSource,
+    roi: &Roi,
+    cfg: &RegressionTrainConfig,
+    seed: u64,
+) -> Result<(Vec<f32>, [f32; 2]), NnError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let vc = cfg.net.view();
+    let sp = vc.sample_px();
+    let b = roi.bounds;
+    for _ in 0..400 {
+        let p = LatLon::new(rng.random_range(b.south..=b.north), rng.random_range(b.west..=b.east));
+        let he = cfg.max_heading_error_deg.to_radians();
+        let rot = if he > 0.0 { rng.random_range(-he..=he) } else { 0.0 };
+        let se = cfg.max_scale_error;
+        let scale = 1.0 + if se > 0.0 { rng.random_range(-se..=se) } else { 0.0 };
+        let req = RenderRequest::north_up(p, sp, sp, scale * vc.view_m / sp as f64).with_rotation(rot);
+        let mut view = match map.render(&req) {
+            Ok(w) => w.data,
+            Err(MapError::OutsideMap { .. }) => continue,
+            Err(e) => return Err(e.into()),
+        };
+        draw_effects(cfg.effects, &mut rng).apply(&mut view, sp, sp, rng.random());
+        let (x, y) = roi.normalise(p);
+        return Ok((prepare_view(&vc, &view)?, [x as f32, y as f32]));
+    }
+    Err(NnError::BadConfig {
+        field: "map",
+        value: map.name(),
+        reason: "400 draws in a row fell off the map's data: the area is too small for the view",
+    })
+}
+
+/// Camera views of a date at random places of the ROI, with their prepared inputs.
+pub struct ViewSet {
+    pub views: Vec<CameraView>,
+    pub inputs: Vec<Vec<f32>>,
+}
+
+impl ViewSet {
+    /// `n` views centred in `within` (frames anywhere on the camera map), from `seed`'s
+    /// sequence (view i from `pair_seed(seed, u64::MAX, i)`).
+    pub fn sample(
+        camera_map: &dyn MapSource,
+        within: GeoBounds,
+        sampling: CameraSampling,
+        net: &RegressionConfig,
+        seed: u64,
+        n: usize,
+    ) -> Result<Self, NnError> {
+        Self::sample_where(camera_map, within, |_| true, sampling, net, seed, n)
+    }
+
+    /// `n` views of one part of the held-out checkerboard.
+    pub fn sample_part(
+        camera_map: &dyn MapSource,
+        regions: &Regions,
+        part: Part,
+        sampling: CameraSampling,
+        net: &RegressionConfig,
+        seed: u64,
+        n: usize,
+    ) -> Result<Self, NnError> {
+        Self::sample_where(camera_map, regions.held_out, |p| regions.part(p) == part, sampling, net, seed, n)
+    }
+
+    /// `n` views centred in `within` where `keep` holds (draws that fail it are skipped).
+    pub fn sample_where(
+        camera_map: &dyn MapSource,
+        within: GeoBounds,
+        keep: impl Fn(LatLon) -> bool,
+        sampling: CameraSampling,
+        net: &RegressionConfig,
+        seed: u64,
+        n: usize,
+    ) -> Result<Self, NnError> {
+        let sampler = ViewSampler::new(camera_map, sampling, camera_map.bounds())?;
+        let mut views = Vec::with_capacity(n);
+        let mut i = 0u64;
+        while views.len() < n {
+            if i > 20 * n as u64 + 100 {
+                return Err(NnError::BadConfig {
+                    field: "held_out",
+                    value: format!("{n} views"),
+                    reason: "too few draws land in the requested part of the area",
+                });
+            }
+            let v = sampler.sample(pair_seed(seed, u64::MAX, i), Some(within))?;
+            i += 1;
+            if keep(v.position) {
+                views.push(v);
+            }
+        }
+        let inputs = views.iter().map(|v| camera_input(net, v)).collect::<Result<Vec<_>, _>>()?;
+        Ok(Self { views, inputs })
+    }
+}
+
+/// Errors and Mahalanobis distances of predictions against the truth.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RegressionMetrics {
+    pub views: usize,
+    pub mean_m: f64,
+    pub median_m: f64,
+    pub p95_m: f64,
+    /// Mean NLL per view of the raw (uncalibrated) normal, metres, with ln 2π.
+    pub nll: f64,
+    /// Coverage of the raw 1σ/2σ/3σ ellipses.
+    pub coverage: [f64; 3],
+}
+
+/// Per-view outcome of an evaluation.
+#[derive(Debug, Clone, Copy)]
+pub struct Scored {
+    pub prediction: Prediction,
+    /// Error east and north, m.
+    pub error_e: f64,
+    pub error_n: f64,
+    /// Squared Mahalanobis distance under the raw σ.
+    pub d2: f64,
+}
+
+impl Scored {
+    pub fn error(&self) -> f64 {
+        self.error_e.hypot(self.error_n)
+    }
+    /// Squared Mahalanobis distance of the truth under the recalibrated covariance.
+    pub fn d2_calibrated(&self, roi: &Roi, cal: &Calibration) -> f64 {
+        let c = self.prediction.covariance_ne(roi, cal);
+        let det = c[(0, 0)] * c[(1, 1)] - c[(0, 1)] * c[(1, 0)];
+        let (n, e) = (self.error_n, self.error_e);
+        (c[(1, 1)] * n * n - 2.0 * c[(0, 1)] * n * e + c[(0, 0)] * e * e) / det
+    }
+}
+
+/// Scores a network on a view set.
+pub fn score(net: &RegressionNet, set: &ViewSet) -> Result<Vec<Scored>, NnError> {
+    let preds = net.predict(&set.inputs)?;
+    Ok(preds.into_iter().zip(&set.views).map(|(p, v)| scored(net, p, v.position)).collect())
+}
+
+/// The `q` quantile (0..=1, nearest rank) of unsorted values.
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[((q * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)]
+}
+
+impl RegressionMetrics {
+    pub fn of(scored: &[Scored], roi: &Roi) -> Self {
+        let e: Vec<f64> = scored.iter().map(Scored::error).collect();
+        let d2: Vec<f64> = scored.iter().map(|s| s.d2).collect();
+        let n = scored.len().max(1) as f64;
+        let nll = scored
+            .iter()
+            .map(|s| {
+                let p = &s.prediction;
+                let (sx, sy) = (p.sigma_x * roi.width_m, p.sigma_y * roi.height_m);
+                (2.0 * std::f64::consts::PI * sx * sy * (1.0 - p.rho * p.rho).sqrt()).ln() + 0.5 * s.d2
+            })
+            .sum::<f64>()
+            / n;
+        Self {
+            views: scored.len(),
+            mean_m: e.iter().sum::<f64>() / n,
+            median_m: quantile(&e, 0.5),
+            p95_m: quantile(&e, 0.95),
+            nll,
+            coverage: coverage(&d2, 1.0),
+        }
+    }
+}
+
+/// One epoch's record.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct RegressionEpoch {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub lr: f64,
+    pub seconds: f64,
+    /// Camera views of the other date in the validation part (the model selection).
+    pub val: RegressionMetrics,
+    /// The same places' views of the carried map's date through the camera path: what the
+    /// network learnt of the area, without the change of date.
+    pub val_same_date: RegressionMetrics,
+}
+
+/// What a checkpoint's card holds besides the model's.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct RegressionTrainState {
+    pub config: RegressionTrainConfig,
+    pub map: String,
+    pub camera_map: String,
+    pub epoch: usize,
+    pub history: Vec<RegressionEpoch>,
+    /// Best validation mean error so far (m) and its epoch.
+    pub best_epoch: usize,
+    pub best_mean_m: f64,
+    pub device: String,
+    pub threads: i32,
+    pub command: String,
+}
+
+pub trait RegressionProgress: Progress {
+    fn regression_epoch_end(&mut self, _rec: &RegressionEpoch) {}
+}
+
+impl RegressionProgress for () {}
+
+pub fn checkpoint_path(out: &Path) -> PathBuf {
+    out.with_extension("ckpt.safetensors")
+}
+
+/// The seed space of the validation views (the test views of `eval regress` use another).
+pub const VAL_SEED: u64 = 0x7A11_DA7E;
+
+/// Trains on views of `map` (the carried reference), validates on camera views of
+/// `camera_map` after every epoch, keeps the best epoch (validation mean error) at `out` and,
+/// for the NLL loss, fits the σ temperature on the validation views into its card.
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    map: &dyn MapSource,
+    camera_map: &dyn MapSource,
+    cfg: &RegressionTrainConfig,
+    device: Device,
+    out: &Path,
+    resume: bool,
+    command: &str,
+    progress: &mut dyn RegressionProgress,
+) -> Result<RegressionTrainState, NnError> {
+    cfg.validate()?;
+    let ckpt = checkpoint_path(out);
+    let roi = Roi::new(common_bounds(map, camera_map)?);
+    tch::manual_seed(cfg.seed as i64);
+    let mut net = RegressionNet::new(cfg.net, roi, device)?;
+    let mut state = if resume {
+        let (loaded, card) = RegressionNet::load(&ckpt, device)?;
+        let st: RegressionTrainState =
+            serde_json::from_value(card.training.clone()).map_err(|e| NnError::File {
+                path: ckpt.with_extension("json"),
+                reason: format!("not a regression training checkpoint: {e}"),
+            })?;
+        if st.config.net != cfg.net || st.config.seed != cfg.seed || st.config.loss != cfg.loss {
+            return Err(NnError::File {
+                path: ckpt.with_extension("json"),
+                reason: "the checkpoint was trained with another network, loss or seed".into(),
+            });
+        }
+        net = loaded;
+        RegressionTrainState { config: cfg.clone(), command: command.into(), ..st }
+    } else {
+        if let Some(p) = &cfg.init_backbone {
+            net.init_backbone_from(p)?;
+        }
+        RegressionTrainState {
+            config: cfg.clone(),
+            map: map.name(),
+            camera_map: camera_map.name(),
+            epoch: 0,
+            history: Vec::new(),
+            best_epoch: 0,
+            best_mean_m: f64::INFINITY,
+            device: format!("{device:?}"),
+            threads: tch::get_num_threads(),
+            command: command.into(),
+        }
+    };
+    let regions = Regions::of(&roi, cfg.held_out, cfg.net.view_m);
+    let val = ViewSet::sample_part(
+        camera_map,
+        &regions,
+        Part::Validation,
+        cfg.camera,
+        &cfg.net,
+        cfg.seed ^ VAL_SEED,
+        cfg.val_views,
+    )?;
+    let val_same = ViewSet::sample_part(
+        map,
+        &regions,
+        Part::Validation,
+        cfg.camera,
+        &cfg.net,
+        cfg.seed ^ VAL_SEED ^ 0x5A3E,
+        cfg.val_views / 2,
+    )?;
+    let cam_sampler = ViewSampler::new(camera_map, cfg.camera, camera_map.bounds())?;
+    let mut opt = nn::adam(0.9, 0.999, cfg.weight_decay).build(net.var_store(), cfg.lr)?;
+    let s = cfg.net.input as i64;
+    let n_cam = (cfg.camera_share * cfg.batch as f64).round() as u64;
+    let make = |epoch: u64, k: u64| -> Result<(Tensor, Tensor), NnError> {
+        let mut xs = Vec::with_capacity(cfg.batch * (s * s) as usize);
+        let mut ys = Vec::with_capacity(cfg.batch * 2);
+        for i in 0..cfg.batch as u64 {
+            let seed = pair_seed(cfg.seed, epoch, k * 4096 + i);
+            if i < n_cam {
+                let v = cam_sampler.sample(seed, Some(regions.train_camera))?;
+                xs.extend(camera_input(&cfg.net, &v)?);
+                let (x, y) = roi.normalise(v.position);
+                ys.extend([x as f32, y as f32]);
+            } else {
+                let (v, y) = training_view(map, &roi, cfg, seed)?;
+                xs.extend(v);
+                ys.extend(y);
+            }
+        }
+        let b = cfg.batch as i64;
+        Ok((Tensor::from_slice(&xs).view([b, 1, s, s]), Tensor::from_slice(&ys).view([b, 2])))
+    };
+    if cfg.net.frozen_backbone {
+        return train_head(&mut net, &mut opt, &make, &val, &val_same, cfg, out, &ckpt, state, progress);
+    }
+    let batches = cfg.batches_per_epoch;
+    for epoch in state.epoch + 1..=cfg.epochs {
+        let t0 = std::time::Instant::now();
+        let frac = (epoch - 1) as f64 / cfg.epochs.max(2) as f64;
+        let lr = cfg.lr * (0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * frac).cos()));
+        opt.set_lr(lr);
+        progress.epoch_start(epoch, batches);
+        let mut loss_sum = 0.0;
+        let mut next = Some(make(epoch as u64, 0)?);
+        for k in 0..batches {
+            let (x, y) = next.take().expect("a batch is ready");
+            let (l, rendered) = std::thread::scope(|sc| {
+                let h = (k + 1 < batches).then(|| sc.spawn(|| make(epoch as u64, k as u64 + 1)));
+                let o = net.forward_t(&x.to_device(device), true);
+                let l = loss(&o, &y.to_device(device), cfg.loss);
+                opt.backward_step_clip_norm(&l, cfg.clip_norm);
+                (l.double_value(&[]), h.map(|h| h.join().expect("the batch renderer panicked")))
+            });
+            if !l.is_finite() {
+                return Err(NnError::Diverged { epoch, batch: k, loss: l });
+            }
+            if let Some(r) = rendered {
+                next = Some(r?);
+            }
+            loss_sum += l;
+            progress.batch(k, loss_sum / (k + 1) as f64);
+        }
+        let scored = score(&net, &val)?;
+        let rec = RegressionEpoch {
+            epoch,
+            train_loss: loss_sum / batches as f64,
+            lr,
+            seconds: t0.elapsed().as_secs_f64(),
+            val: RegressionMetrics::of(&scored, &roi),
+            val_same_date: RegressionMetrics::of(&score(&net, &val_same)?, &roi),
+        };
+        progress.regression_epoch_end(&rec);
+        let mean = rec.val.mean_m;
+        state.history.push(rec);
+        state.epoch = epoch;
+        if mean < state.best_mean_m {
+            state.best_mean_m = mean;
+            state.best_epoch = epoch;
+            let cal = if cfg.loss == Loss::Nll {
+                Some(fit_full_calibration(&mut net, &val, cfg.calibration)?)
+            } else {
+                None
+            };
+            net.save(out, cfg.loss, cal, serde_json::to_value(&state).expect("state serialises"))?;
+        }
+        net.save(&ckpt, cfg.loss, None, serde_json::to_value(&state).expect("state serialises"))?;
+    }
+    Ok(state)
+}
+
+/// Pooled backbone features of prepared views, 256 at a time, no gradient, batch norm in
+/// evaluation mode.
+fn bank_features(net: &RegressionNet, x: &Tensor) -> Tensor {
+    let n = x.size()[0];
+    let mut parts = Vec::new();
+    let mut i = 0;
+    while i < n {
+        let m = (n - i).min(256);
+        parts.push(tch::no_grad(|| net.features_t(&x.narrow(0, i, m).to_device(net.device()), false)));
+        i += m;
+    }
+    Tensor::cat(&parts, 0)
+}
+
+/// Scores the head on precomputed features of a view set.
+fn score_features(net: &RegressionNet, f: &Tensor, set: &ViewSet) -> Result<Vec<Scored>, NnError> {
+    let o = tch::no_grad(|| net.head_t(f, false));
+    let v = Vec::<f64>::try_from(o.to_kind(Kind::Double).to_device(Device::Cpu).flatten(0, -1))?;
+    Ok(v.chunks(OUTPUTS)
+        .zip(&set.views)
+        .map(|(r, view)| scored(net, prediction_of(r), view.position))
+        .collect())
+}
+
+fn prediction_of(r: &[f64]) -> Prediction {
+    Prediction { x: r[0], y: r[1], sigma_x: r[2].exp(), sigma_y: r[3].exp(), rho: r[4], familiarity: r[5] }
+}
+
+/// Columns of the network's output: μx, μy, log σx, log σy, ρ, familiarity.
+pub const OUTPUTS: usize = 6;
+
+fn scored(net: &RegressionNet, p: Prediction, truth: LatLon) -> Scored {
+    let (x, y) = net.roi.normalise(truth);
+    Scored {
+        prediction: p,
+        error_e: (p.x - x) * net.roi.width_m,
+        error_n: (p.y - y) * net.roi.height_m,
+        d2: p.mahalanobis2(x, y),
+    }
+}
+
+fn views_tensor(set: &ViewSet, s: i64) -> Tensor {
+    let flat: Vec<f32> = set.inputs.iter().flatten().copied().collect();
+    Tensor::from_slice(&flat).view([set.inputs.len() as i64, 1, s, s])
+}
+
+/// The frozen-backbone recipe: `bank_views` training views rendered once and described by the
+/// frozen backbone, then `epochs` shuffled passes of the FC layers and the head over them.
+#[allow(clippy::too_many_arguments)]
+fn train_head(
+    net: &mut RegressionNet,
+    opt: &mut nn::Optimizer,
+    make: &(dyn Fn(u64, u64) -> Result<(Tensor, Tensor), NnError> + Sync),
+    val: &ViewSet,
+    val_same: &ViewSet,
+    cfg: &RegressionTrainConfig,
+    out: &Path,
+    ckpt: &Path,
+    mut state: RegressionTrainState,
+    progress: &mut dyn RegressionProgress,
+) -> Result<RegressionTrainState, NnError> {
+    let t0 = std::time::Instant::now();
+    // The bank: rendered in chunks of one batch (seeds of "epoch 0"), two threads rendering
+    // while the backbone describes.
+    let chunks = cfg.bank_views.div_ceil(cfg.batch) as u64;
+    progress.epoch_start(0, chunks as usize);
+    let (mut fs, mut ys) = (Vec::new(), Vec::new());
+    let mut next = Some(make(0, 0)?);
+    for k in 0..chunks {
+        let (x, y) = next.take().expect("a chunk is ready");
+        let (f, rendered) = std::thread::scope(|sc| {
+            let h = (k + 1 < chunks).then(|| sc.spawn(|| make(0, k + 1)));
+            (bank_features(net, &x), h.map(|h| h.join().expect("the view renderer panicked")))
+        });
+        fs.push(f);
+        ys.push(y.to_device(net.device()));
+        if let Some(r) = rendered {
+            next = Some(r?);
+        }
+        progress.batch(k as usize, 0.0);
+    }
+    let (bank, targets) = (Tensor::cat(&fs, 0), Tensor::cat(&ys, 0));
+    if state.epoch == 0 {
+        // Prototypes from views of the carried map only (the first `n_cam` of each chunk are
+        // camera-date views): started from camera-date views, a query of that date would
+        // find its date before its place.
+        let n_cam = (cfg.camera_share * cfg.batch as f64).round() as i64;
+        let refs: Vec<i64> = (0..bank.size()[0]).filter(|r| r % cfg.batch as i64 >= n_cam).collect();
+        let refs = Tensor::from_slice(&refs).to_device(bank.device());
+        net.init_anchors(&bank.index_select(0, &refs), &targets.index_select(0, &refs), cfg.seed);
+    }
+    let s = cfg.net.input as i64;
+    let fv = bank_features(net, &views_tensor(val, s));
+    let fvs = bank_features(net, &views_tensor(val_same, s));
+    let bank_seconds = t0.elapsed().as_secs_f64();
+    let n = bank.size()[0];
+    let b = cfg.batch as i64;
+    let steps = n / b;
+    for epoch in state.epoch + 1..=cfg.epochs {
+        let t1 = std::time::Instant::now();
+        let frac = (epoch - 1) as f64 / cfg.epochs.max(2) as f64;
+        let lr = cfg.lr * (0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * frac).cos()));
+        opt.set_lr(lr);
+        progress.epoch_start(epoch, steps as usize);
+        tch::manual_seed(pair_seed(cfg.seed, epoch as u64, 0) as i64);
+        let perm = Tensor::randperm(n, (Kind::Int64, net.device()));
+        let mut loss_sum = 0.0;
+        for k in 0..steps {
+            let idx = perm.narrow(0, k * b, b);
+            let o = net.head_t(&bank.index_select(0, &idx), true);
+            let l = loss(&o, &targets.index_select(0, &idx), cfg.loss);
+            opt.backward_step_clip_norm(&l, cfg.clip_norm);
+            let l = l.double_value(&[]);
+            if !l.is_finite() {
+                return Err(NnError::Diverged { epoch, batch: k as usize, loss: l });
+            }
+            loss_sum += l;
+            progress.batch(k as usize, loss_sum / (k + 1) as f64);
+        }
+        let sc = score_features(net, &fv, val)?;
+        let rec = RegressionEpoch {
+            epoch,
+            train_loss: loss_sum / steps as f64,
+            lr,
+            seconds: t1.elapsed().as_secs_f64() + if epoch == 1 { bank_seconds } else { 0.0 },
+            val: RegressionMetrics::of(&sc, &net.roi),
+            val_same_date: RegressionMetrics::of(&score_features(net, &fvs, val_same)?, &net.roi),
+        };
+        progress.regression_epoch_end(&rec);
+        let mean = rec.val.mean_m;
+        state.history.push(rec);
+        state.epoch = epoch;
+        if mean < state.best_mean_m {
+            state.best_mean_m = mean;
+            state.best_epoch = epoch;
+            let cal = if cfg.loss == Loss::Nll {
+                Some(fit_full_calibration(net, val, cfg.calibration)?)
+            } else {
+                None
+            };
+            net.save(out, cfg.loss, cal, serde_json::to_value(&state).expect("state serialises"))?;
+        }
+    }
+    // The bank is not kept: a resumed frozen run renders it again (same seeds, same bank).
+    net.save(ckpt, cfg.loss, None, serde_json::to_value(&state).expect("state serialises"))?;
+    Ok(state)
+}
+
+/// The validation views a model was selected and calibrated on (rebuilt from its card: the
+/// same region, camera, seeds and count as in training).
+pub fn validation_set(camera_map: &dyn MapSource, card: &RegressionCard) -> Result<ViewSet, NnError> {
+    let st: RegressionTrainState =
+        serde_json::from_value(card.training.clone()).map_err(|e| NnError::BadConfig {
+            field: "training",
+            value: e.to_string(),
+            reason: "the card holds no training record to rebuild the validation views from",
+        })?;
+    let c = &st.config;
+    let regions = Regions::of(&card.roi, c.held_out, card.config.view_m);
+    ViewSet::sample_part(
+        camera_map,
+        &regions,
+        Part::Validation,
+        c.camera,
+        &card.config,
+        c.seed ^ VAL_SEED,
+        c.val_views,
+    )
+}
+
+/// Refits the σ recalibration of the model at `path` on its validation views and writes it
+/// into the card (the weights are not touched). Returns the new calibration.
+pub fn recalibrate(
+    path: &Path,
+    camera_map: &dyn MapSource,
+    mode: CalibrationMode,
+) -> Result<Calibration, NnError> {
+    let (net, mut card) = RegressionNet::load(path, Device::Cpu)?;
+    if card.loss != Loss::Nll {
+        return Err(NnError::File {
+            path: path.with_extension("json"),
+            reason: format!("trained with the {} loss: its σ outputs were never trained", card.loss.name()),
+        });
+    }
+    let val = validation_set(camera_map, &card)?;
+    let mut net = net;
+    let cal = fit_full_calibration(&mut net, &val, mode)?;
+    card.calibration = Some(cal);
+    let cp = path.with_extension("json");
+    let tmp = path.with_extension("tmp.json");
+    let text = serde_json::to_string_pretty(&card).expect("a card serialises");
+    std::fs::write(&tmp, text + "\n")
+        .map_err(|e| NnError::File { path: tmp.clone(), reason: e.to_string() })?;
+    std::fs::rename(&tmp, &cp).map_err(|e| NnError::File { path: cp, reason: e.to_string() })?;
+    Ok(cal)
+}
+
+/// The ROI's local frame (at its centre), for metres.
+pub fn roi_frame(roi: &Roi) -> LocalFrame {
+    let c = roi.bounds.centre();
+    LocalFrame::new(Geodetic::new(c.lat, c.lon, 0.0))
+}
+
+/// Metres between two positions (local flat frame at `a`).
+pub fn distance_m(a: LatLon, b: LatLon) -> f64 {
+    let lf = LocalFrame::new(Geodetic::new(a.lat, a.lon, 0.0));
+    let d: Ned = lf.latlon_to_ned(b);
+    d.horizontal_norm()
+}

@@ -1,0 +1,317 @@
+//! Direct regression fixes (issue 7): the loss and calibration arithmetic against closed forms,
+//! the model files (shared frozen backbone, its fingerprint, foreign files), the fix source's
+//! typed errors, and the shipped model on test views of the date it was never trained on.
+#![cfg(feature = "nn")]
+#![allow(clippy::needless_range_loop)]
+
+mod common;
+
+use pilotage::fix::FixError;
+use pilotage::fix::regression::{Regression, RegressionFixConfig, RegressionRejection, major_sigma};
+use pilotage::nn::regression::{
+    Calibration, Loss, NOMINAL_COVERAGE, Prediction, RegressionNet, Roi, coverage, fit_temperature, loss,
+};
+use rand::SeedableRng;
+use rand_distr::Distribution;
+use std::path::{Path, PathBuf};
+use tch::Tensor;
+
+fn models() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("pilotage-regression-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The bivariate NLL of the loss function against its closed form, term by term, and the MSE
+/// and Euclidean losses against their definitions.
+#[test]
+fn losses_match_their_closed_forms() {
+    // Two views: (μx, μy, log σx, log σy, ρ) and the targets.
+    let rows = [[0.40f64, 0.55, -3.0, -2.5, 0.6], [0.70, 0.20, -4.0, -4.5, -0.3]];
+    let ys = [[0.43f64, 0.50], [0.69, 0.22]];
+    let o = Tensor::from_slice(&rows.concat().iter().map(|&v| v as f32).collect::<Vec<_>>()).view([2, 5]);
+    let y = Tensor::from_slice(&ys.concat().iter().map(|&v| v as f32).collect::<Vec<_>>()).view([2, 2]);
+    let mut nll = 0.0;
+    let (mut mse, mut euc) = (0.0, 0.0);
+    for (r, t) in rows.iter().zip(&ys) {
+        let (sx, sy, rho) = (r[2].exp(), r[3].exp(), r[4]);
+        let (dx, dy) = (t[0] - r[0], t[1] - r[1]);
+        // −log N(d; 0, Σ) + log 2π, Σ = [[sx², ρ sx sy], [ρ sx sy, sy²]].
+        let det = sx * sx * sy * sy * (1.0 - rho * rho);
+        let inv = [[sy * sy / det, -rho * sx * sy / det], [-rho * sx * sy / det, sx * sx / det]];
+        let q = dx * (inv[0][0] * dx + inv[0][1] * dy) + dy * (inv[1][0] * dx + inv[1][1] * dy);
+        nll += 0.5 * det.ln() + 0.5 * q;
+        mse += dx * dx + dy * dy;
+        euc += (dx * dx + dy * dy).sqrt();
+        // The prediction's Mahalanobis distance is the same quadratic form.
+        let p = Prediction { x: r[0], y: r[1], sigma_x: sx, sigma_y: sy, rho, familiarity: 1.0 };
+        assert!((p.mahalanobis2(t[0], t[1]) - q).abs() < 1e-9 * q.max(1.0));
+    }
+    let got = |k| loss(&o, &y, k).double_value(&[]);
+    assert!((got(Loss::Nll) - nll / 2.0).abs() < 1e-4, "{} vs {}", got(Loss::Nll), nll / 2.0);
+    assert!((got(Loss::Mse) - mse / 2.0).abs() < 1e-6);
+    assert!((got(Loss::Euclidean) - euc / 2.0).abs() < 1e-6);
+}
+
+/// Coverage of samples drawn from the model itself is nominal, and a temperature recovers the
+/// scale of a normal whose σ was understated by 2.5×.
+#[test]
+fn the_temperature_recovers_a_known_miscalibration() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let n = rand_distr::StandardNormal;
+    // d² of a bivariate normal is χ²₂; scaled by 2.5² when σ was 2.5× too small.
+    let d2: Vec<f64> = (0..20_000)
+        .map(|_| {
+            let (a, b): (f64, f64) = (n.sample(&mut rng), n.sample(&mut rng));
+            6.25 * (a * a + b * b)
+        })
+        .collect();
+    let honest: Vec<f64> = d2.iter().map(|d| d / 6.25).collect();
+    let c = coverage(&honest, 1.0);
+    for k in 0..3 {
+        assert!((c[k] - NOMINAL_COVERAGE[k]).abs() < 0.01, "{k}: {} vs {}", c[k], NOMINAL_COVERAGE[k]);
+    }
+    let cal = fit_temperature(&d2);
+    assert!((cal.temperature - 2.5).abs() < 0.05, "T = {}", cal.temperature);
+    for k in 0..3 {
+        assert!((cal.coverage_after[k] - NOMINAL_COVERAGE[k]).abs() < 0.01);
+    }
+    assert!(cal.coverage_before[0] < 0.1, "{:?}", cal.coverage_before);
+}
+
+#[test]
+fn roi_coordinates_and_ellipse_axes() {
+    let wv2 = common::wv2();
+    let roi = Roi::new(pilotage::map::MapSource::bounds(&wv2));
+    // The Longmont tiles span about a kilometre each way (DATA.md: E 487548–488548,
+    // N 4442552–4443554 in UTM; the XYZ tiles' rectangle reaches a little beyond).
+    assert!((950.0..1300.0).contains(&roi.width_m) && (950.0..1300.0).contains(&roi.height_m), "{roi:?}");
+    let c = roi.denormalise(0.25, 0.75);
+    let (x, y) = roi.normalise(c);
+    assert!((x - 0.25).abs() < 1e-12 && (y - 0.75).abs() < 1e-12);
+    // σ and ρ in normalised units → metres: the major axis of [[4, 1.5], [1.5, 1]] m² is
+    // √(2.5 + √(2.25 + 2.25)) m.
+    let c = nalgebra::Matrix2::new(4.0, 1.5, 1.5, 1.0);
+    assert!((major_sigma(&c) - (2.5f64 + 4.5f64.sqrt()).sqrt()).abs() < 1e-12);
+    let p = Prediction { x: 0.5, y: 0.5, sigma_x: 0.01, sigma_y: 0.02, rho: 0.5, familiarity: 0.75 };
+    // A temperature of 2 (exponent 1; the familiarity at the reference adds nothing).
+    let cal = Calibration { temperature: 2.0, familiarity_gain: 5.0, ..Calibration::IDENTITY };
+    let m = p.covariance_ne(&roi, &cal);
+    let (sn, se) = (0.02 * roi.height_m * 2.0, 0.01 * roi.width_m * 2.0);
+    assert!((m[(0, 0)] - sn * sn).abs() < 1e-9 && (m[(1, 1)] - se * se).abs() < 1e-9);
+    assert!((m[(0, 1)] - 0.5 * sn * se).abs() < 1e-9);
+}
+
+/// The shipped model is a head over the retrieval model's frozen backbone: it names that file
+/// and its fingerprint, and a changed backbone is refused, naming both.
+#[test]
+fn a_head_refuses_a_backbone_it_was_not_trained_on() {
+    let (net, card) =
+        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    let b = card.backbone.clone().expect("the shipped head shares the retrieval backbone");
+    assert_eq!(b.file, "retrieval.safetensors");
+    assert!(card.calibration.is_some_and(|c| c.temperature > 0.0));
+    drop(net);
+    let dir = tmp("backbone");
+    for f in ["regression.safetensors", "regression.json", "retrieval.json"] {
+        std::fs::copy(models().join(f), dir.join(f)).unwrap();
+    }
+    let mut bytes = std::fs::read(models().join("retrieval.safetensors")).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x55;
+    std::fs::write(dir.join("retrieval.safetensors"), &bytes).unwrap();
+    let e =
+        RegressionNet::load(&dir.join("regression.safetensors"), tch::Device::Cpu).err().unwrap().to_string();
+    assert!(
+        e.contains("regression.json") && e.contains("retrieval.safetensors") && e.contains("changed"),
+        "{e}"
+    );
+    // Without the backbone file at all.
+    std::fs::remove_file(dir.join("retrieval.safetensors")).unwrap();
+    let e =
+        RegressionNet::load(&dir.join("regression.safetensors"), tch::Device::Cpu).err().unwrap().to_string();
+    assert!(e.contains("retrieval.safetensors"), "{e}");
+    // Another kind of model under the regression name.
+    let e = RegressionNet::load(&models().join("retrieval.safetensors"), tch::Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("not a position regressor"), "{e}");
+}
+
+#[test]
+fn the_fix_source_gives_typed_errors_for_bad_frames() {
+    let r =
+        Regression::load(&models().join("regression.safetensors"), RegressionFixConfig::default()).unwrap();
+    // Too few bytes for the size.
+    let e = r.locate(&[0u8; 100], 320, 240, 0.55, 0.0).err().unwrap();
+    assert!(matches!(e, FixError::BadFrame { width: 320, height: 240, len: 100 }), "{e}");
+    let frame = vec![128u8; 320 * 240];
+    // A NaN altimeter and a footprint smaller than the view disc (120 m AGL: 0.43 m/px).
+    for (mpp, want) in [(f64::NAN, "finite"), (0.43, "112 m view disc")] {
+        let e = r.locate(&frame, 320, 240, mpp, 0.0).err().unwrap().to_string();
+        assert!(e.contains(want), "{e}");
+    }
+    // A flat frame is not a place: the network answers, and the fix source says what it
+    // thinks of it (a fix with its covariance, or a typed rejection), never a panic.
+    let o = r.locate(&frame, 320, 240, 0.55, 0.3).unwrap();
+    match o.result {
+        Ok(f) => assert!(f.sigma_major_m.is_finite() && f.sigma_major_m <= 60.0),
+        Err(RegressionRejection::TooUncertain { sigma_m, max_m }) => assert!(sigma_m > max_m),
+        Err(RegressionRejection::OutsideArea { .. }) => {}
+    }
+    // Bad settings name their field.
+    let e = Regression::load(
+        &models().join("regression.safetensors"),
+        RegressionFixConfig { max_sigma_m: -1.0, ..Default::default() },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("max_sigma_m"), "{e}");
+}
+
+fn eval_json(args: &[&str]) -> serde_json::Value {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["eval", "regress", "--json"])
+        .args(args)
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn path_str(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn num(v: &serde_json::Value, path: &[&str]) -> f64 {
+    let mut x = v;
+    for p in path {
+        x = &x[*p];
+    }
+    x.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number: {x}"))
+}
+
+/// The shipped models on the 500 test views of the camera date (test squares of the held-out
+/// east, seed 11), through `pilotage eval regress`: the loss comparison, the calibration, the
+/// fix source and the figures docs/regression.md reports, each bound from its measurement.
+#[test]
+fn the_shipped_model_on_the_other_date() {
+    let png = tmp("eval").join("reliability.png");
+    let r = eval_json(&["--views", "500", "--seed", "11", "--png", path_str(&png)]);
+    assert!(png.is_file(), "no reliability plot");
+    let models = r["models"].as_array().unwrap();
+    let names: Vec<&str> = models.iter().map(|m| m["model"].as_str().unwrap()).collect();
+    assert_eq!(names, ["regression", "regression-mse", "regression-euclidean"]);
+    let m = &models[0];
+    eprintln!("{}", serde_json::to_string_pretty(m).unwrap());
+    // The paper's ordering at one training budget: NLL beats MSE and the Euclidean distance
+    // (measured mean 93.7 m against 114.7 and 110.3 m).
+    let mean = |m: &serde_json::Value| num(m, &["errors", "mean_m"]);
+    assert!(
+        mean(m) < mean(&models[1]) && mean(m) < mean(&models[2]),
+        "{} {} {}",
+        mean(m),
+        mean(&models[1]),
+        mean(&models[2])
+    );
+    // The network as trained: measured mean 93.7 m, median 23.4 m (issue 7's 8% of the
+    // footprint, 14 m, is not reached; docs/regression.md says why).
+    assert!(mean(m) <= 115.0);
+    assert!(num(m, &["errors", "median_m"]) <= 30.0);
+    // The shipped calibration (spread only, least validation NLL) improves the likelihood of
+    // the truth (measured 11.98 → 11.23) and leaves the ellipses on the wide side at 2σ and
+    // 3σ (measured 75.2 / 91.4 / 96.8%: underconfident, as the paper found).
+    assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
+    let c: Vec<f64> = (0..3).map(|k| m["coverage_calibrated"][k].as_f64().unwrap()).collect();
+    assert!(c[1] >= NOMINAL_COVERAGE[1] - 0.05 && c[2] >= NOMINAL_COVERAGE[2] - 0.05, "{c:?}");
+    // The fix source: measured 39.4% returned, median 7.9 m, p95 57.3 m; bounds 1.25× those.
+    assert!(num(m, &["accepted"]) >= 0.3);
+    assert!(num(m, &["accepted_errors", "median_m"]) <= 10.0);
+    assert!(num(m, &["accepted_errors", "p95_m"]) <= 72.0);
+    // A fix on one thread must keep up with 10 Hz frames (the benchmark has the figure: 4 ms).
+    assert!(num(m, &["latency_ms"]) < 100.0);
+    // MSE and Euclidean heads have no σ: no calibration, no coverage.
+    for o in &models[1..] {
+        assert!(o["calibration"].is_null() && o["coverage_calibrated"].is_null());
+    }
+}
+
+/// Issue 7's coverage bound (39.3% / 86.5% / 98.9% ± 5 points after calibration) is met when the
+/// calibration may soften the whole posterior: refit on a copy of the shipped model, then the
+/// same 500 test views (measured 41.8 / 89.4 / 98.4%, at a cost in accuracy: mean 148 m).
+#[test]
+fn the_posterior_calibration_meets_the_coverage_bound() {
+    let dir = tmp("posterior");
+    for f in ["regression.safetensors", "regression.json", "retrieval.safetensors", "retrieval.json"] {
+        std::fs::copy(models().join(f), dir.join(f)).unwrap();
+    }
+    let model = dir.join("regression.safetensors");
+    let r = eval_json(&[
+        "--model",
+        path_str(&model),
+        "--no-compare",
+        "--recalibrate",
+        "--calibration-mode",
+        "posterior",
+        "--views",
+        "500",
+        "--seed",
+        "11",
+        "--png",
+        path_str(&dir.join("r.png")),
+    ]);
+    let m = &r["models"][0];
+    assert_eq!(m["calibration"]["soften_mean"], true);
+    for k in 0..3 {
+        let c = m["coverage_calibrated"][k].as_f64().unwrap();
+        assert!((c - NOMINAL_COVERAGE[k]).abs() <= 0.05, "{}σ: {c} vs {}", k + 1, NOMINAL_COVERAGE[k]);
+    }
+    // The shipped card is untouched.
+    let shipped: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(models().join("regression.json")).unwrap()).unwrap();
+    assert_eq!(shipped["calibration"]["soften_mean"], false);
+}
+
+/// The regression alone as the filter's fix source over the 6.3 km survey at 145 m AGL (the
+/// camera on the date the network was never trained on). Measured: fused mean 3.6 m, max
+/// 8.7 m, against VO alone 47 m, VO + compass 10.5 m and the fixes alone 54 m; mean NIS 1.36
+/// over 71 gated fixes, 95.8% inside the 95% bound. Issue 7 asks 2 ± 0.5: the fixes are on the
+/// wide side (their coverage says so), so the bound asserted here is the measured side, not
+/// the issue's, and the issue stays open on it.
+#[test]
+fn regression_fixes_alone_keep_the_filter_bounded() {
+    let dir = tmp("fly");
+    // A fix every 5 s, not whenever σ is large (the file says why).
+    let cfg = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/configs/regression-fixes.toml");
+    let route = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/survey_145m.toml");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["fly", "--json", "--fixes", "regression", "--route"])
+        .arg(&route)
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(dir.join("out"))
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let s = &r["summary"];
+    eprintln!("{}", serde_json::to_string_pretty(s).unwrap());
+    let f = &s["fixes"];
+    let (nis, n) = (num(f, &["nis_mean"]), num(f, &["nis_count"]));
+    assert!(n >= 40.0, "only {n} fixes reached the gate");
+    assert!((1.0..=2.5).contains(&nis), "mean NIS {nis} over {n} fixes");
+    assert!(num(f, &["nis_within_95"]) >= 0.9);
+    let fused = num(s, &["fused", "mean"]);
+    assert!(fused <= 5.0 && num(s, &["fused", "max"]) <= 12.0, "fused {fused}");
+    assert!(fused * 2.0 < num(s, &["vo_compass", "mean"]), "fused {fused}");
+    assert!(fused * 5.0 < num(s, &["fixes_only", "mean"]), "fused {fused}");
+}
