@@ -141,6 +141,7 @@ fn a_head_refuses_a_backbone_it_was_not_trained_on() {
         .unwrap()
         .to_string();
     assert!(e.contains("not a position regressor"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -277,6 +278,7 @@ fn the_posterior_calibration_meets_the_coverage_bound() {
     let shipped: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(models().join("regression.json")).unwrap()).unwrap();
     assert_eq!(shipped["calibration"]["soften_mean"], false);
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// The regression alone as the filter's fix source over the 6.3 km survey at 145 m AGL (the
@@ -314,4 +316,5 @@ fn regression_fixes_alone_keep_the_filter_bounded() {
     assert!(fused <= 5.0 && num(s, &["fused", "max"]) <= 12.0, "fused {fused}");
     assert!(fused * 2.0 < num(s, &["vo_compass", "mean"]), "fused {fused}");
     assert!(fused * 5.0 < num(s, &["fixes_only", "mean"]), "fused {fused}");
+    std::fs::remove_dir_all(&dir).ok();
 }

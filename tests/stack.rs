@@ -57,11 +57,36 @@ fn locate_writes_a_recording_that_rerun_verifies() {
 
 #[cfg(all(feature = "vision", feature = "nn", feature = "rerun"))]
 #[test]
-fn unfinished_subcommands_name_their_issue_and_print_nothing_else() {
-    let (cmd, issue) = ("bench", 8);
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage")).arg(cmd).output().unwrap();
-    assert_eq!(o.status.code(), Some(2), "{cmd}");
-    assert!(o.stdout.is_empty(), "{cmd} printed to stdout");
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains(&format!("issue {issue}")), "{cmd}: {err}");
+fn bench_times_each_stage_and_writes_nothing() {
+    let _ = common::data();
+    let dir = std::env::temp_dir().join(format!("pilotage-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["bench", "--json", "--max-frames", "200"])
+        .current_dir(&dir)
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let b: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(b["frames"], 200);
+    let stages: Vec<&str> =
+        b["stages"].as_array().unwrap().iter().map(|s| s["stage"].as_str().unwrap()).collect();
+    assert_eq!(stages, ["VO", "filter", "fix request", "navigator step"]);
+    for s in b["stages"].as_array().unwrap() {
+        let (mean, max) = (s["mean_ms"].as_f64().unwrap(), s["max_ms"].as_f64().unwrap());
+        assert!(mean > 0.0 && mean <= max, "{s}");
+    }
+    // 200 frames at 10 Hz: 19.9 s of flight; fixes every 5 s at least.
+    assert!((b["duration_s"].as_f64().unwrap() - 19.9).abs() < 0.2);
+    assert!(b["stages"][2]["calls"].as_u64().unwrap() >= 3);
+    assert!(b["navigator_real_time_factor"].as_f64().unwrap() >= b["real_time_factor"].as_f64().unwrap());
+    // Nothing written: no out/ folder where it ran.
+    assert!(!dir.join("out").exists());
+    let e = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["bench", "--out", "x"])
+        .output()
+        .unwrap();
+    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("--out"));
+    std::fs::remove_dir_all(&dir).ok();
 }

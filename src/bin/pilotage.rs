@@ -44,19 +44,22 @@ enum Cmd {
     /// photometric effects), groundtruth.csv, groundtruth.tum (for evo), sensors.csv, run.toml.
     Sim(SimArgs),
     /// Train a network: `train siamese` (the VO network), `train retrieval` (the place
-    /// descriptors for retrieval fixes). The regression network comes with issue 7.
+    /// descriptors for retrieval fixes), `train regress` (direct position regression).
     #[command(subcommand)]
     Train(train_cmd::TrainCmd),
     /// Descriptor indexes of reference maps for retrieval fixes: `index build`.
     #[command(subcommand)]
     Index(index_cmd::IndexCmd),
     /// Evaluation: `eval ape` / `eval rpe` (trajectory metrics that match evo, on TUM or KITTI
-    /// files) and `eval vo` (the three VO methods on held-out pairs).
+    /// files), `eval vo` (the three VO methods on held-out pairs), `eval fixes` (retrieval) and
+    /// `eval regress` (direct regression).
     #[command(subcommand)]
     Eval(EvalCmd),
-    /// Per-stage timing of a flight (issue 8: not yet implemented; the criterion benchmarks are
-    /// `cargo bench`, see docs/benchmarks.md).
-    Bench,
+    /// Per-stage timing of a flight: the same flight as `fly` (same options), nothing recorded
+    /// or written, then the real-time factor and each stage's time per call (mean, median,
+    /// p95, max). Use a release build. The criterion benchmarks of single stages are
+    /// `cargo bench` (docs/benchmarks.md).
+    Bench(FlyArgs),
     /// Print the effective `pilotage fly` configuration as TOML: the defaults, or with
     /// --config FILE that file's values over them (a file for `fly --config`).
     Config(ConfigArgs),
@@ -180,6 +183,22 @@ impl Default for FlyConfig {
 }
 
 fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
+    fly_or_bench(a, false)
+}
+
+fn bench(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
+    if a.out.is_some() {
+        return Err("--out: bench writes nothing".into());
+    }
+    if cfg!(debug_assertions) {
+        eprintln!("pilotage bench: this is a debug build; time a release build (cargo build --release)");
+    }
+    fly_or_bench(a, true)
+}
+
+/// `fly`, or with `bench` the same flight with nothing recorded or written and the stage
+/// timing printed.
+fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::error::Error>> {
     use pilotage::camera::{Camera, Intrinsics};
     use pilotage::eval::flight::{self, Summary};
     use pilotage::nav::flight::FlightSetup;
@@ -215,7 +234,9 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
             std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
         PathBuf::from("out").join(format!("{name}-{secs}"))
     });
-    std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+    if !bench {
+        std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+    }
     if !a.json {
         match (&a.dataset, &route, &camera_map) {
             (Some(d), _, _) => {
@@ -236,13 +257,15 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     let fx = dataset.as_ref().map_or(camera.intrinsics.fx, |d| d.camera.intrinsics.fx);
-    let mut recorder = pilotage::viz::FlightRecorder::create(&out.join("run.rrd"), 1.0)?;
+    let mut recorder =
+        if bench { None } else { Some(pilotage::viz::FlightRecorder::create(&out.join("run.rrd"), 1.0)?) };
     let mut rec_err = None;
     let observe = |f: &pilotage::sim::Frame, s: &pilotage::nav::Step, i: usize, n: usize| {
         pb.set_length(n as u64);
         pb.set_position(i as u64);
-        if rec_err.is_none()
-            && let Err(e) = recorder.step(f, s, Some((reference.as_ref(), fx)))
+        if let Some(r) = recorder.as_mut()
+            && rec_err.is_none()
+            && let Err(e) = r.step(f, s, Some((reference.as_ref(), fx)))
         {
             rec_err = Some(e);
         }
@@ -290,7 +313,18 @@ fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
     if let Some(e) = rec_err {
         return Err(e.into());
     }
-    recorder.finish(&log)?;
+    if bench {
+        let b = flight::Breakdown::of(&log).ok_or("the flight produced no frames")?;
+        if a.json {
+            println!("{}", serde_json::to_string_pretty(&b)?);
+        } else {
+            println!("{}", b.table());
+        }
+        return Ok(());
+    }
+    if let Some(r) = recorder {
+        r.finish(&log)?;
+    }
     let summary = Summary::of(&log).ok_or("the flight produced no frames")?;
     flight::write_trajectories(&log, &out).map_err(|e| format!("{}: {e}", out.display()))?;
     let report = serde_json::json!({
@@ -803,11 +837,6 @@ fn locate(a: LocateArgs) -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
-fn not_yet(what: &str, issue: u32) -> ExitCode {
-    eprintln!("pilotage {what}: not implemented yet; issue {issue} will fill it. Nothing was run.");
-    ExitCode::from(2)
-}
-
 /// The exit status of a command: its error, if any, on stderr after the command's name.
 fn finish<T>(cmd: &str, r: Result<T, Box<dyn std::error::Error>>) -> ExitCode {
     match r {
@@ -828,7 +857,7 @@ fn main() -> ExitCode {
         Cmd::Train(c) => finish("train", train_cmd::run(c)),
         Cmd::Index(c) => finish("index", index_cmd::run(c)),
         Cmd::Eval(c) => finish("eval", eval_traj(c)),
-        Cmd::Bench => not_yet("bench", 8),
+        Cmd::Bench(a) => finish("bench", bench(a)),
         Cmd::Config(a) => finish(
             "config",
             load_fly_config(a.config.as_deref()).and_then(|c| {

@@ -365,3 +365,107 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
     }
     std::fs::write(dir.join("fixes.csv"), f)
 }
+
+/// One stage's time per call over a flight, ms.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct StageTime {
+    pub stage: &'static str,
+    /// Frames (or fix requests) the stage ran on.
+    pub calls: usize,
+    pub mean_ms: f64,
+    pub median_ms: f64,
+    pub p95_ms: f64,
+    pub max_ms: f64,
+}
+
+/// `pilotage bench`: a flight's time, stage by stage.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Breakdown {
+    pub frames: usize,
+    pub duration_s: f64,
+    pub wall_s: f64,
+    /// Flight duration / wall time, frames rendered by the simulator included.
+    pub real_time_factor: f64,
+    /// The same without the simulator's rendering: what a vehicle, whose camera gives the
+    /// frames, would see.
+    pub navigator_real_time_factor: f64,
+    /// Mean time per frame spent rendering the simulated camera, ms.
+    pub render_ms: f64,
+    /// VO, filter (odometry, prediction, compass), fix (per request), and the navigator's whole
+    /// step (VO + filter + fix) per frame.
+    pub stages: Vec<StageTime>,
+    /// Frames whose navigator step took longer than the frame interval.
+    pub over_frame_interval: usize,
+    pub frame_interval_ms: f64,
+}
+
+fn stage(name: &'static str, ms: Vec<f64>) -> StageTime {
+    let st = super::ErrorStats::of(&ms);
+    StageTime {
+        stage: name,
+        calls: ms.len(),
+        mean_ms: st.map_or(f64::NAN, |s| s.mean),
+        median_ms: st.map_or(f64::NAN, |s| s.median),
+        p95_ms: st.map_or(f64::NAN, |s| s.p95),
+        max_ms: st.map_or(f64::NAN, |s| s.max),
+    }
+}
+
+impl Breakdown {
+    pub fn of(log: &FlightLog) -> Option<Self> {
+        let s = &log.steps;
+        let (first, last) = (s.first()?, s.last()?);
+        let duration_s = last.t - first.t;
+        let interval = if s.len() > 1 { duration_s / (s.len() - 1) as f64 } else { f64::NAN };
+        let step_ms: Vec<f64> = s.iter().map(|s| 1e3 * (s.times.vo + s.times.filter + s.times.fix)).collect();
+        let nav_s: f64 = step_ms.iter().sum::<f64>() / 1e3;
+        Some(Self {
+            frames: s.len(),
+            duration_s,
+            wall_s: log.wall_s,
+            real_time_factor: duration_s / log.wall_s.max(1e-9),
+            navigator_real_time_factor: duration_s / nav_s.max(1e-9),
+            render_ms: 1e3 * log.render_s / s.len() as f64,
+            over_frame_interval: step_ms.iter().filter(|&&m| m > 1e3 * interval).count(),
+            frame_interval_ms: 1e3 * interval,
+            stages: vec![
+                stage("VO", s.iter().skip(1).map(|s| 1e3 * s.times.vo).collect()),
+                stage("filter", s.iter().map(|s| 1e3 * s.times.filter).collect()),
+                stage(
+                    "fix request",
+                    s.iter().filter(|s| s.fix.is_some()).map(|s| 1e3 * s.times.fix).collect(),
+                ),
+                stage("navigator step", step_ms),
+            ],
+        })
+    }
+
+    pub fn table(&self) -> String {
+        use std::fmt::Write;
+        let mut o = String::new();
+        let _ = writeln!(
+            o,
+            "{} frames, {:.1} s of flight in {:.1} s: real-time factor {:.1}× with the simulator's rendering ({:.2} ms a frame), {:.1}× for the navigator alone",
+            self.frames,
+            self.duration_s,
+            self.wall_s,
+            self.real_time_factor,
+            self.render_ms,
+            self.navigator_real_time_factor
+        );
+        let _ = writeln!(o, "stage                calls     mean   median      p95      max   (ms)");
+        for st in &self.stages {
+            let _ = writeln!(
+                o,
+                "{:<18} {:>7} {:>8.2} {:>8.2} {:>8.2} {:>8.2}",
+                st.stage, st.calls, st.mean_ms, st.median_ms, st.p95_ms, st.max_ms
+            );
+        }
+        let _ = write!(
+            o,
+            "navigator steps longer than the {:.0} ms frame interval: {}",
+            self.frame_interval_ms, self.over_frame_interval
+        );
+        o
+    }
+}
