@@ -6,7 +6,7 @@
 use criterion::{Criterion, criterion_group, criterion_main};
 use pilotage::eval::regress::{RegressEvalConfig, test_set};
 use pilotage::fix::regression::{Regression, RegressionFixConfig};
-use pilotage::nn::descriptor::{north_up_view, prepare_view};
+use pilotage::nn::regression::camera_input;
 use std::hint::black_box;
 
 fn bench(c: &mut Criterion) {
@@ -20,7 +20,6 @@ fn bench(c: &mut Criterion) {
     let set =
         test_set(cam.as_ref(), r.card(), &RegressEvalConfig { views: 32, seed: 5, ..Default::default() })
             .unwrap();
-    let vc = r.config().view();
     let mut g = c.benchmark_group("regression_fix_320x240");
     let mut i = 0;
     g.bench_function("whole fix", |b| {
@@ -34,17 +33,7 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             let v = &set.views[i % set.views.len()];
             i += 1;
-            let view = north_up_view(
-                &v.frame,
-                v.width,
-                v.height,
-                v.mpp_measured,
-                v.heading_measured,
-                vc.view_m,
-                vc.sample_px(),
-            )
-            .unwrap();
-            black_box(prepare_view(&vc, &view).unwrap())
+            black_box(camera_input(r.config(), v).unwrap())
         })
     });
     g.bench_function("network", |b| {

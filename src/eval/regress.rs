@@ -10,7 +10,7 @@
 //! camera date either); the test views are camera-date views of the other colour, from their
 //! own seed space.
 
-use crate::fix::regression::{Regression, RegressionFixConfig, RegressionRejection, major_sigma};
+use crate::fix::regression::{Regression, RegressionFixConfig, RegressionRejection};
 use crate::map::{GeoBounds, MapSource};
 use crate::nn::NnError;
 use crate::nn::regression::{
@@ -272,11 +272,6 @@ pub fn dump_lines(scored: &[Scored], roi: &crate::nn::regression::Roi) -> String
 /// The test set's mean footprint width, m.
 pub fn mean_footprint(set: &ViewSet) -> f64 {
     set.views.iter().map(|v| v.mpp * v.width as f64).sum::<f64>() / set.views.len().max(1) as f64
-}
-
-/// The calibrated 1σ major semi-axis of each scored view, m (for the fix threshold).
-pub fn sigmas_m(scored: &[Scored], roi: &crate::nn::regression::Roi, cal: &Calibration) -> Vec<f64> {
-    scored.iter().map(|s| major_sigma(&s.prediction.covariance_ne(roi, cal))).collect()
 }
 
 /// Nominal 1σ/2σ/3σ coverage, for the report.

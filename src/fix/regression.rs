@@ -8,8 +8,9 @@
 
 use super::FixError;
 use crate::geo::LatLon;
+use crate::nn::NnError;
+use crate::nn::regression::frame_input;
 use crate::nn::regression::{Calibration, Prediction, RegressionCard, RegressionConfig, RegressionNet, Roi};
-use crate::nn::{NnError, descriptor::north_up_view, descriptor::prepare_view};
 use nalgebra::Matrix2;
 use std::path::Path;
 use std::time::Instant;
@@ -170,9 +171,7 @@ impl Regression {
             return Err(FixError::BadFrame { width, height, len: frame.len() });
         }
         let t0 = Instant::now();
-        let vc = self.net.config.view();
-        let view = north_up_view(frame, width, height, mpp, heading, vc.view_m, vc.sample_px())?;
-        let input = prepare_view(&vc, &view)?;
+        let input = frame_input(&self.net.config, frame, width, height, mpp, heading)?;
         let t1 = Instant::now();
         let p = self.net.predict(std::slice::from_ref(&input))?[0];
         let t2 = Instant::now();

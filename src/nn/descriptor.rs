@@ -223,20 +223,7 @@ impl DescriptorNet {
         if views.is_empty() {
             return Ok(Vec::new());
         }
-        let s = self.config.input as usize;
-        let mut flat = Vec::with_capacity(views.len() * s * s);
-        for v in views {
-            if v.len() != s * s {
-                return Err(NnError::BadInput {
-                    what: "prepared view length",
-                    got: v.len().to_string(),
-                    want: (s * s).to_string(),
-                });
-            }
-            flat.extend_from_slice(v);
-        }
-        let n = views.len() as i64;
-        let x = Tensor::from_slice(&flat).view([n, 1, s as i64, s as i64]).to_device(self.device());
+        let x = views_batch(views, self.config.input)?.to_device(self.device());
         let d = tch::no_grad(|| self.forward_t(&x, false));
         let all = Vec::<f32>::try_from(d.to_device(Device::Cpu).flatten(0, -1))?;
         Ok(all.chunks(self.dim()).map(|c| c.to_vec()).collect())
@@ -268,6 +255,24 @@ impl DescriptorNet {
         net.fingerprint = file_fingerprint(path)?;
         Ok((net, card))
     }
+}
+
+/// Prepared views (each `input`² values, from [`prepare_view`]) as one batch [N, 1, S, S];
+/// a view of another length is an error that says so.
+pub fn views_batch(views: &[Vec<f32>], input: u32) -> Result<Tensor, NnError> {
+    let s = input as usize;
+    let mut flat = Vec::with_capacity(views.len() * s * s);
+    for v in views {
+        if v.len() != s * s {
+            return Err(NnError::BadInput {
+                what: "prepared view length",
+                got: v.len().to_string(),
+                want: (s * s).to_string(),
+            });
+        }
+        flat.extend_from_slice(v);
+    }
+    Ok(Tensor::from_slice(&flat).view([views.len() as i64, 1, s as i64, s as i64]))
 }
 
 /// The card beside a weights file.

@@ -37,7 +37,7 @@
 //!   the sharpest of the fits that do.
 
 use super::NnError;
-use super::descriptor::{Backbone, DescriptorConfig, gem, north_up_view, prepare_view};
+use super::descriptor::{Backbone, DescriptorConfig, gem, north_up_view, prepare_view, views_batch};
 use super::pairs::{Effects, draw_effects};
 use super::retrieval::{CameraSampling, CameraView, ViewSampler, common_bounds};
 use super::train::{Progress, pair_seed};
@@ -450,9 +450,7 @@ pub fn fit_full_calibration(
     set: &ViewSet,
     mode: CalibrationMode,
 ) -> Result<Calibration, NnError> {
-    let s = net.config.input as i64;
-    let x = views_tensor(set, s);
-    let f = bank_features(net, &x);
+    let f = bank_features(net, &views_batch(&set.inputs, net.config.input)?);
     let raw = score_features(net, &f, set)?;
     let scales: Vec<f64> =
         if net.config.head == Head::Anchors { (1..=15).map(|k| 0.1 * k as f64).collect() } else { vec![1.0] };
@@ -695,12 +693,6 @@ impl RegressionNet {
         self.logit_scale = k;
         self.soften_mean = soften_mean;
     }
-    pub fn logit_scale(&self) -> f64 {
-        self.logit_scale
-    }
-    pub fn var_store_mut(&mut self) -> &mut nn::VarStore {
-        &mut self.vs
-    }
     pub fn device(&self) -> Device {
         self.vs.device()
     }
@@ -718,26 +710,7 @@ impl RegressionNet {
                 card.config.input, card.config.view_m, v.input, v.view_m
             )));
         }
-        let tensors =
-            Tensor::read_safetensors(path).map_err(|e| file_err(format!("not a readable model: {e}")))?;
-        let have: std::collections::HashMap<String, Tensor> = tensors.into_iter().collect();
-        let vars = self.vs.variables();
-        let mut copied = 0;
-        for (name, var) in &vars {
-            if is_head_var(name) {
-                continue;
-            }
-            let t = have.get(name).ok_or_else(|| file_err(format!("has no backbone tensor {name:?}")))?;
-            if t.size() != var.size() {
-                return Err(file_err(format!(
-                    "backbone tensor {name:?} is {:?}, this network needs {:?} (another width)",
-                    t.size(),
-                    var.size()
-                )));
-            }
-            tch::no_grad(|| var.shallow_clone().copy_(&t.to_device(var.device())));
-            copied += 1;
-        }
+        let copied = copy_tensors(&self.vs, path, |n| !is_head_var(n), false)?;
         if copied == 0 {
             return Err(file_err("no backbone tensor to copy".into()));
         }
@@ -859,22 +832,9 @@ impl RegressionNet {
 
     /// Predictions for prepared views (from [`prepare_view`] with [`RegressionConfig::view`]).
     pub fn predict(&self, views: &[Vec<f32>]) -> Result<Vec<Prediction>, NnError> {
-        let s = self.config.input as usize;
         let mut out = Vec::with_capacity(views.len());
         for chunk in views.chunks(128) {
-            let mut flat = Vec::with_capacity(chunk.len() * s * s);
-            for v in chunk {
-                if v.len() != s * s {
-                    return Err(NnError::BadInput {
-                        what: "prepared view length",
-                        got: v.len().to_string(),
-                        want: (s * s).to_string(),
-                    });
-                }
-                flat.extend_from_slice(v);
-            }
-            let n = chunk.len() as i64;
-            let x = Tensor::from_slice(&flat).view([n, 1, s as i64, s as i64]).to_device(self.device());
+            let x = views_batch(chunk, self.config.input)?.to_device(self.device());
             let o = tch::no_grad(|| self.forward_t(&x, false));
             let v = Vec::<f64>::try_from(o.to_kind(Kind::Double).to_device(Device::Cpu).flatten(0, -1))?;
             out.extend(v.chunks(OUTPUTS).map(prediction_of));
@@ -963,7 +923,7 @@ impl RegressionNet {
                     });
                 }
                 net.init_backbone_from(&bp)?;
-                load_subset(&net.vs, path)?;
+                copy_tensors(&net.vs, path, is_head_var, true)?;
             }
         }
         net.fingerprint = super::descriptor::file_fingerprint(path)?;
@@ -984,30 +944,38 @@ fn relative_to(target: &Path, model: &Path) -> String {
     }
 }
 
-/// Loads the head's variables from a head-only file: every head variable present with its
-/// shape, nothing else in the file.
-fn load_subset(vs: &nn::VarStore, path: &Path) -> Result<(), NnError> {
+/// Copies the variables of `vs` that `pick` names from the safetensors file at `path`: each
+/// must be there with its shape; with `exact`, the file may hold nothing else. Returns how
+/// many were copied.
+fn copy_tensors(
+    vs: &nn::VarStore,
+    path: &Path,
+    pick: impl Fn(&str) -> bool,
+    exact: bool,
+) -> Result<usize, NnError> {
     let file_err = |reason: String| NnError::File { path: path.into(), reason };
     let tensors =
         Tensor::read_safetensors(path).map_err(|e| file_err(format!("not a readable model: {e}")))?;
     let have: std::collections::HashMap<String, Tensor> = tensors.into_iter().collect();
     let want: std::collections::HashMap<String, Tensor> =
-        vs.variables().into_iter().filter(|(n, _)| is_head_var(n)).collect();
+        vs.variables().into_iter().filter(|(n, _)| pick(n)).collect();
     for (name, var) in &want {
-        let t = have.get(name).ok_or_else(|| file_err(format!("has no tensor {name:?}: another head")))?;
+        let t = have
+            .get(name)
+            .ok_or_else(|| file_err(format!("has no tensor {name:?}: another architecture")))?;
         if t.size() != var.size() {
             return Err(file_err(format!(
-                "tensor {name:?} is {:?}, this head needs {:?}",
+                "tensor {name:?} is {:?}, this network needs {:?} (another width or head)",
                 t.size(),
                 var.size()
             )));
         }
         tch::no_grad(|| var.shallow_clone().copy_(&t.to_device(var.device())));
     }
-    if let Some(extra) = have.keys().find(|k| !want.contains_key(*k)) {
+    if exact && let Some(extra) = have.keys().find(|k| !want.contains_key(*k)) {
         return Err(file_err(format!("holds a tensor {extra:?} this head does not have")));
     }
-    Ok(())
+    Ok(want.len())
 }
 
 /// The loss of a batch: `o` [N, 5] from [`RegressionNet::forward_t`], `y` [N, 2] normalised
@@ -1209,16 +1177,21 @@ impl Regions {
 /// The network input of a camera view: turned north-up by the compass, scaled by the
 /// altimeter, the `view_m` disc, prepared.
 pub fn camera_input(cfg: &RegressionConfig, v: &CameraView) -> Result<Vec<f32>, NnError> {
+    frame_input(cfg, &v.frame, v.width, v.height, v.mpp_measured, v.heading_measured)
+}
+
+/// The network input of a grey frame of `mpp` m/px whose image up points `heading` rad from
+/// north (see [`north_up_view`]).
+pub fn frame_input(
+    cfg: &RegressionConfig,
+    frame: &[u8],
+    width: u32,
+    height: u32,
+    mpp: f64,
+    heading: f64,
+) -> Result<Vec<f32>, NnError> {
     let vc = cfg.view();
-    let view = north_up_view(
-        &v.frame,
-        v.width,
-        v.height,
-        v.mpp_measured,
-        v.heading_measured,
-        vc.view_m,
-        vc.sample_px(),
-    )?;
+    let view = north_up_view(frame, width, height, mpp, heading, vc.view_m, vc.sample_px())?;
     prepare_view(&vc, &view)
 }
 
@@ -1636,11 +1609,6 @@ fn scored(net: &RegressionNet, p: Prediction, truth: LatLon) -> Scored {
     }
 }
 
-fn views_tensor(set: &ViewSet, s: i64) -> Tensor {
-    let flat: Vec<f32> = set.inputs.iter().flatten().copied().collect();
-    Tensor::from_slice(&flat).view([set.inputs.len() as i64, 1, s, s])
-}
-
 /// The frozen-backbone recipe: `bank_views` training views rendered once and described by the
 /// frozen backbone, then `epochs` shuffled passes of the FC layers and the head over them.
 #[allow(clippy::too_many_arguments)]
@@ -1686,9 +1654,8 @@ fn train_head(
         let refs = Tensor::from_slice(&refs).to_device(bank.device());
         net.init_anchors(&bank.index_select(0, &refs), &targets.index_select(0, &refs), cfg.seed);
     }
-    let s = cfg.net.input as i64;
-    let fv = bank_features(net, &views_tensor(val, s));
-    let fvs = bank_features(net, &views_tensor(val_same, s));
+    let fv = bank_features(net, &views_batch(&val.inputs, cfg.net.input)?);
+    let fvs = bank_features(net, &views_batch(&val_same.inputs, cfg.net.input)?);
     let bank_seconds = t0.elapsed().as_secs_f64();
     let n = bank.size()[0];
     let b = cfg.batch as i64;
@@ -1790,17 +1757,4 @@ pub fn recalibrate(
         .map_err(|e| NnError::File { path: tmp.clone(), reason: e.to_string() })?;
     std::fs::rename(&tmp, &cp).map_err(|e| NnError::File { path: cp, reason: e.to_string() })?;
     Ok(cal)
-}
-
-/// The ROI's local frame (at its centre), for metres.
-pub fn roi_frame(roi: &Roi) -> LocalFrame {
-    let c = roi.bounds.centre();
-    LocalFrame::new(Geodetic::new(c.lat, c.lon, 0.0))
-}
-
-/// Metres between two positions (local flat frame at `a`).
-pub fn distance_m(a: LatLon, b: LatLon) -> f64 {
-    let lf = LocalFrame::new(Geodetic::new(a.lat, a.lon, 0.0));
-    let d: Ned = lf.latlon_to_ned(b);
-    d.horizontal_norm()
 }
