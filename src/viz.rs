@@ -61,9 +61,13 @@ pub fn record_match(
 /// Timeline `flight_time` (s). Entities: `camera/frame` (JPEG, every `frame_every` s),
 /// `world/{truth,fused,vo_only}` (2D, east/north metres, points per step and the whole path at
 /// the end), `world/fused/ellipse` (2σ), `map/{truth,fused}` (GeoPoints and GeoLineStrings for
-/// rerun's map view), `metrics/...` (error, σ, NIS as time series), `log/fixes` (text), and at
-/// every fix that found a peak `fix/frame` with `fix/reference` (the reference map's crop
-/// around the match, in the frame's scale and orientation, the match and the truth marked).
+/// rerun's map view), `metrics/...` (error, σ, NIS as time series), `log/fixes` (text, when a
+/// fix's answer reaches the filter, with its source and latency), `camera/frame/{matches,flow}`
+/// (the odometry's inlier features and their motion from the previous frame), for retrieval
+/// fixes `map/candidates` and `world/candidates` (the retrieved places, coloured by their
+/// verification), and at every fix that found a peak `fix/frame` with `fix/reference` (the
+/// reference map's crop around the match, in the frame's scale and orientation, the match and
+/// the truth marked).
 #[cfg(feature = "vision")]
 pub struct FlightRecorder {
     rec: rerun::RecordingStream,
@@ -71,6 +75,8 @@ pub struct FlightRecorder {
     frame_every: f64,
     next_frame_t: f64,
     next_fix_t: f64,
+    /// The navigator's local frame (from the first step) and that step's north/east in it.
+    origin: Option<(crate::geo::LocalFrame, (f64, f64))>,
 }
 
 #[cfg(feature = "vision")]
@@ -80,7 +86,14 @@ impl FlightRecorder {
         let rec = rerun::RecordingStreamBuilder::new("pilotage_fly")
             .save(path)
             .map_err(|e| VizError::Recording { path: p.clone(), reason: e.to_string() })?;
-        Ok(Self { rec, path: p, frame_every, next_frame_t: f64::NEG_INFINITY, next_fix_t: f64::NEG_INFINITY })
+        Ok(Self {
+            rec,
+            path: p,
+            frame_every,
+            next_frame_t: f64::NEG_INFINITY,
+            next_fix_t: f64::NEG_INFINITY,
+            origin: None,
+        })
     }
 
     /// A grey image as a JPEG (quality 80) for the recording: 10× smaller than raw pixels.
@@ -142,11 +155,31 @@ impl FlightRecorder {
                 .map_err(|e| self.err(e))?;
             }
         }
+        if self.origin.is_none() {
+            // The navigator's local frame starts at the first frame's position.
+            let lf = crate::geo::LocalFrame::new(crate::geo::Geodetic::new(s.truth.lat, s.truth.lon, 0.0));
+            self.origin = Some((lf, s.truth_ne));
+        }
         if s.t + 1e-9 >= self.next_frame_t {
             self.next_frame_t = s.t + self.frame_every;
             r.log(
                 "camera/frame",
                 &self.jpeg(frame.image.data.clone(), frame.image.width, frame.image.height)?,
+            )
+            .map_err(|e| self.err(e))?;
+            // The odometry's inliers against the previous frame: where each is now, and the
+            // flow from where it was.
+            r.log(
+                "camera/frame/matches",
+                &rerun::Points2D::new(s.vo_matches.iter().map(|m| [m[2], m[3]]))
+                    .with_radii([rerun::Radius::new_ui_points(2.0)])
+                    .with_colors([rerun::Color::from_rgb(40, 200, 60)]),
+            )
+            .map_err(|e| self.err(e))?;
+            r.log(
+                "camera/frame/flow",
+                &rerun::LineStrips2D::new(s.vo_matches.iter().map(|m| [[m[0], m[1]], [m[2], m[3]]]))
+                    .with_colors([rerun::Color::from_rgb(230, 200, 40)]),
             )
             .map_err(|e| self.err(e))?;
             let ell = crate::plot::ellipse_en(s, 2.0);
@@ -197,7 +230,10 @@ impl FlightRecorder {
         if let Some(crate::filters::FuseOutcome::Accepted { nis, .. }) = s.odometry {
             r.log("metrics/nis/odometry", &rerun::Scalars::new([nis])).map_err(|e| self.err(e))?;
         }
-        if let Some(f) = &s.fix {
+        // Fixes are logged when their answer reaches the filter (fused at their own frame's
+        // time), and at the request when nothing will be fused.
+        let refused = s.fix.as_ref().filter(|f| f.skipped.is_some() && f.delivered_t.is_none());
+        for f in s.delivered.iter().chain(refused) {
             if let Some(crate::filters::FuseOutcome::Accepted { nis, .. }) = f.outcome {
                 r.log("metrics/nis/fix", &rerun::Scalars::new([nis])).map_err(|e| self.err(e))?;
             }
@@ -207,19 +243,86 @@ impl FlightRecorder {
                 (None, None) => String::new(),
             };
             let level = if f.outcome.is_some_and(|o| o.changed_state()) { "INFO" } else { "WARN" };
+            let search = match f.source {
+                crate::nav::FixSource::Ncc => format!("window {} px", f.search_px),
+                crate::nav::FixSource::Retrieval if f.search_m.is_finite() => {
+                    format!("{} candidates within {:.0} m", f.candidates.len(), f.search_m)
+                }
+                crate::nav::FixSource::Retrieval => format!("{} candidates, whole map", f.candidates.len()),
+                crate::nav::FixSource::Regression => format!("σ {:.1} m", f.sigma_m),
+            };
             r.log(
                 "log/fixes",
                 &rerun::TextLog::new(format!(
-                    "fix at {:.1} s: {what}; score {:.3}, peak ratio {:.2}, error {:.2} m, window {} px",
-                    f.t, f.score, f.peak_ratio, f.error, f.search_px
+                    "{:?} fix of the frame at {:.1} s, fused after {:.0} ms: {what}; score {:.3}, peak ratio {:.2}, error {:.2} m, {search}",
+                    f.source,
+                    f.t,
+                    1e3 * f.latency_s,
+                    f.score,
+                    f.peak_ratio,
+                    f.error
                 ))
                 .with_level(level),
             )
             .map_err(|e| self.err(e))?;
         }
+        if let Some(f) = &s.fix
+            && !f.candidates.is_empty()
+        {
+            self.log_candidates(f)?;
+        }
         if s.vo_failed {
             r.log("log/vo", &rerun::TextLog::new(format!("VO failed at {:.1} s", s.t)).with_level("WARN"))
                 .map_err(|e| self.err(e))?;
+        }
+        Ok(())
+    }
+
+    /// A retrieval request's candidates: on the map view and in the 2D world view, labelled
+    /// with their rank and verification score (grey: not verified).
+    fn log_candidates(&self, f: &crate::nav::FixRecord) -> Result<(), VizError> {
+        let r = &self.rec;
+        let colour = |c: &crate::nav::FixCandidate| match c.score {
+            Some(v) if v >= 0.22 => rerun::Color::from_rgb(0, 170, 80),
+            Some(_) => rerun::Color::from_rgb(220, 60, 40),
+            None => rerun::Color::from_rgb(150, 150, 150),
+        };
+        let labels: Vec<String> = f
+            .candidates
+            .iter()
+            .enumerate()
+            .map(|(i, c)| match c.score {
+                Some(v) => format!("#{i} ncc {v:.2}"),
+                None => format!("#{i}"),
+            })
+            .collect();
+        let colours: Vec<_> = f.candidates.iter().map(colour).collect();
+        r.log(
+            "map/candidates",
+            &rerun::GeoPoints::from_lat_lon(
+                f.candidates.iter().map(|c| [c.position.lat.to_degrees(), c.position.lon.to_degrees()]),
+            )
+            .with_radii([rerun::Radius::new_ui_points(4.0)])
+            .with_colors(colours.clone()),
+        )
+        .map_err(|e| self.err(e))?;
+        if let Some((lf, o)) = &self.origin {
+            let pts: Vec<[f32; 2]> = f
+                .candidates
+                .iter()
+                .map(|c| {
+                    let d = lf.latlon_to_ned(c.position);
+                    [(d.e + o.1) as f32, (d.n + o.0) as f32]
+                })
+                .collect();
+            r.log(
+                "world/candidates",
+                &rerun::Points2D::new(pts)
+                    .with_radii([rerun::Radius::new_ui_points(4.0)])
+                    .with_colors(colours)
+                    .with_labels(labels),
+            )
+            .map_err(|e| self.err(e))?;
         }
         Ok(())
     }

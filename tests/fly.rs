@@ -96,6 +96,8 @@ fn the_default_flight_stays_bounded_and_writes_its_files() {
     let listing = String::from_utf8_lossy(&p.stdout);
     for e in [
         "/camera/frame",
+        "/camera/frame/matches",
+        "/camera/frame/flow",
         "/fix/reference",
         "/fix/frame",
         "/world/fused/ellipse",
@@ -145,9 +147,14 @@ fn a_recorded_flight_flies_like_the_simulated_one() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // A fixed fix latency: a measured one differs from run to run (the two flights must match).
+    let fixed = dir.join("fixed-latency.toml");
+    std::fs::write(&fixed, "[nav]\nfix_latency = \"fixed\"\nfix_latency_s = 0.05\n").unwrap();
     let o = std::process::Command::new(bin)
         .args(["fly", "--json", "--dataset"])
         .arg(&dir)
+        .arg("--config")
+        .arg(&fixed)
         .arg("--out")
         .arg(dir.join("fly"))
         .output()
@@ -162,7 +169,7 @@ fn a_recorded_flight_flies_like_the_simulated_one() {
         .arg("--config")
         .arg({
             let c = dir.join("seed3.toml");
-            std::fs::write(&c, "seed = 3\n").unwrap();
+            std::fs::write(&c, "seed = 3\n[nav]\nfix_latency = \"fixed\"\nfix_latency_s = 0.05\n").unwrap();
             c
         })
         .output()
@@ -263,5 +270,64 @@ fn hybrid_odometry_flies_where_features_fail() {
     assert!(h_lost <= 0.25 * f_lost.max(4.0), "lost-track frames {h_lost} (features {f_lost})");
     // And it does not cost accuracy: fused ATE within 20% (or 0.5 m) of the features'.
     assert!(h_ate <= (1.2 * f_ate).max(f_ate + 0.5), "fused ATE {h_ate} m (features {f_ate} m)");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Retrieval fixes (issue 6's source) in the navigator, on the 145 m survey (the height where a
+/// frame holds the descriptor's 112 m view disc): the index searched within the filter's
+/// uncertainty, widened when track is lost, each answer fused at its frame's time after its
+/// measured latency. Measured over the whole survey (release): fused mean 1.42 m, max 4.08 m;
+/// 111 of 196 requests fused, none rejected by the filter's gate, fused fixes' error max
+/// 2.8 m, their mean NIS 0.37. The first 2 500 frames here (both VO outages of the survey).
+#[test]
+fn retrieval_fixes_fly_the_145m_survey() {
+    let bin = env!("CARGO_BIN_EXE_pilotage");
+    let dir = std::env::temp_dir().join(format!("pilotage-fly-retrieval-{}", std::process::id()));
+    let route = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/survey_145m.toml");
+    let o = std::process::Command::new(bin)
+        .args(["fly", "--json", "--fixes", "retrieval", "--max-frames", "2500", "--route"])
+        .arg(&route)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let s = &r["summary"];
+    eprintln!("{}", serde_json::to_string_pretty(s).unwrap());
+    // Issue 8's fused bounds hold with retrieval as the only fix source.
+    let (mean, max) = (num(s, &["fused", "mean"]), num(s, &["fused", "max"]));
+    assert!(mean <= 3.0 && max <= 10.0, "fused mean {mean} m, max {max} m");
+    assert!(mean * 5.0 < num(s, &["vo_only", "mean"]));
+    // What was fused was right: issue 6's wrong-fix bound is 20 m; the verified fixes' p95 is
+    // 3.15 m on its test queries.
+    let f = &s["fixes"];
+    assert!(num(f, &["fused_error_max"]) <= 6.0, "{f}");
+    assert!(num(f, &["accepted"]) >= 0.4 * num(f, &["requested"]), "{f}");
+    assert!(num(f, &["rejected"]) <= 1.0, "{f}");
+    // fixes.csv: every row is a retrieval request; fused ones arrived after their latency.
+    let csv = std::fs::read_to_string(dir.join("fixes.csv")).unwrap();
+    let mut fused = 0;
+    for line in csv.lines().skip(1) {
+        let c: Vec<&str> = line.split(',').collect();
+        assert_eq!(c[1], "Retrieval", "{line}");
+        let (t, latency): (f64, f64) = (c[0].parse().unwrap(), c[11].parse().unwrap());
+        assert!(latency > 0.0, "{line}");
+        if let Ok(at) = c[12].parse::<f64>() {
+            assert!(at >= t + latency - 1e-3, "{line}");
+            fused += 1;
+        }
+    }
+    assert!(fused as f64 >= num(f, &["accepted"]), "{fused} rows fused");
+    // The recording shows the retrieved candidates.
+    let p = std::process::Command::new(common::venv_bin("rerun"))
+        .args(["rrd", "print"])
+        .arg(dir.join("run.rrd"))
+        .output()
+        .unwrap();
+    let listing = String::from_utf8_lossy(&p.stdout);
+    for e in ["/map/candidates", "/world/candidates", "/log/fixes"] {
+        assert!(listing.contains(e), "{e} is not in run.rrd");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -68,8 +68,12 @@ fn dead_reckoning_over_water_then_recovery() {
     let recovered = log
         .fixes
         .iter()
-        .filter(|f| f.t > last_dr && f.outcome.is_some_and(|o| o.changed_state()))
-        .map(|f| f.t)
+        // The first fix fused after the last DeadReckoning step (it may come from that very
+        // frame: an answer reaches the filter after its latency, fused at its frame's time).
+        .filter(|f| {
+            f.delivered_t.is_some_and(|d| d > last_dr) && f.outcome.is_some_and(|o| o.changed_state())
+        })
+        .filter_map(|f| f.delivered_t)
         .next();
     // After the recovery fix (and 3 s to settle): back at the cross-date matcher's accuracy.
     let tail: Vec<f64> =

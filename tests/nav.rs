@@ -75,3 +75,66 @@ fn a_cross_date_flight_stays_within_a_few_metres() {
     assert!(head.to_degrees() <= 1.0, "{}", head.to_degrees());
     assert!(accepted as f64 >= 0.8 * fixes as f64, "{accepted}/{fixes}");
 }
+
+/// The loop's first 600 frames with `nav`; returns the steps and the fix records.
+fn fly_loop(nav: NavConfig) -> (Vec<pilotage::nav::Step>, Vec<pilotage::nav::FixRecord>) {
+    let (wv3, wv2) = (common::wv3(), common::wv2());
+    let route =
+        Route::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml"))
+            .unwrap();
+    let setup = pilotage::nav::flight::FlightSetup {
+        route,
+        camera: Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians()).unwrap()),
+        trajectory: TrajectoryConfig::default(),
+        sensors: SensorConfig::default(),
+        photometric: Photometric::default(),
+        nav,
+        seed: 3,
+        max_frames: Some(600),
+    };
+    let log = pilotage::nav::flight::fly(&setup, &wv3, &wv2, |_, _, _, _| {}).unwrap();
+    (log.steps, log.fixes)
+}
+
+#[test]
+fn a_late_fix_is_fused_at_its_own_frame_time() {
+    use pilotage::nav::FixLatency;
+    let immediate = NavConfig { fix_latency: FixLatency::Immediate, ..NavConfig::default() };
+    // 0.5 s: five frames, 6 m of flight at 12 m/s. Fused at the time it arrives instead of the
+    // time of its frame, every fix would pull the estimate 6 m back along the track.
+    let late = NavConfig { fix_latency: FixLatency::Fixed, fix_latency_s: 0.5, ..NavConfig::default() };
+    let (s0, f0) = fly_loop(immediate);
+    let (s1, f1) = fly_loop(late);
+    let mean = |s: &[pilotage::nav::Step]| s.iter().map(|s| s.error).sum::<f64>() / s.len() as f64;
+    let accepted = |f: &[pilotage::nav::FixRecord]| {
+        f.iter().filter(|f| matches!(f.outcome, Some(FuseOutcome::Accepted { .. }))).count()
+    };
+    let (m0, m1) = (mean(&s0), mean(&s1));
+    eprintln!(
+        "immediate: mean {m0:.2} m, {}/{} fixes accepted; 0.5 s late: mean {m1:.2} m, {}/{} accepted",
+        accepted(&f0),
+        f0.len(),
+        accepted(&f1),
+        f1.len()
+    );
+    // Every late answer reached the filter at the first frame at least 0.5 s after the request
+    // that released it (its own, or for a fix held for confirmation the confirming one), and
+    // each frame's step reported the records delivered in it.
+    let mut delivered = 0;
+    for f in f1.iter().filter(|f| f.outcome.is_some()) {
+        let d = f.delivered_t.expect("a fused fix records when it arrived");
+        assert!(f.latency_s == 0.5 && d >= f.t + 0.5 - 1e-9, "{f:?}");
+        assert!(f1.iter().any(|g| g.t >= f.t && d >= g.t + 0.5 - 1e-9 && d < g.t + 0.6 - 1e-6), "{f:?}");
+        delivered += 1;
+    }
+    assert_eq!(delivered, s1.iter().map(|s| s.delivered.len()).sum::<usize>());
+    // Immediate: fused in the step of the request that released it.
+    assert!(f0.iter().all(|f| f.latency_s == 0.0
+        && f.outcome.is_none_or(|_| f0.iter().any(|g| g.t >= f.t && f.delivered_t == Some(g.t)))));
+    // Fused at their own time, late fixes cost little: the estimate lags by nothing, only
+    // the last half second before each fix is flown on odometry alone. Bound: within 25% (and
+    // 0.3 m) of the immediate flight, and still issue 8's 3 m. Measured: 1.65 m immediate,
+    // 1.76 m late; with the late fixes stamped at their arrival instead, 5.60 m.
+    assert!(accepted(&f1) as f64 >= 0.8 * accepted(&f0) as f64);
+    assert!(m1 <= 1.25 * m0 + 0.3 && m1 <= 3.0, "late {m1} m vs immediate {m0} m");
+}

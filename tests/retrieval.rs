@@ -111,6 +111,27 @@ fn index_round_trip_and_exact_search() {
         let flat: Vec<f32> = vectors.concat();
         assert_eq!(search_exact(&flat, d, q, 5), hits);
     }
+    // Searched near a place (the navigator's estimate and radius): the top 5 among the entries
+    // within the radius only, as a brute force over those (geographiclib-free: positions step
+    // 1e-5° in both, ~1.4 m apart along the diagonal, so 100 m holds about 140 of them).
+    let centre = positions[250];
+    let lf = pilotage::geo::LocalFrame::new(pilotage::geo::Geodetic::new(centre.lat, centre.lon, 0.0));
+    let q = &vectors[10];
+    let near = idx.search_near(q, 5, centre, 100.0).unwrap();
+    let inside: Vec<usize> =
+        (0..n).filter(|&i| lf.latlon_to_ned(positions[i]).horizontal_norm() <= 100.0).collect();
+    assert!((130..160).contains(&inside.len()), "{} inside", inside.len());
+    let mut exact: Vec<(f64, usize)> = inside
+        .iter()
+        .map(|&i| (vectors[i].iter().zip(q).map(|(a, b)| *a as f64 * *b as f64).sum(), i))
+        .collect();
+    exact.sort_by(|a, b| b.0.total_cmp(&a.0));
+    assert_eq!(
+        near.iter().map(|h| h.id).collect::<Vec<_>>(),
+        exact.iter().take(5).map(|e| e.1).collect::<Vec<_>>()
+    );
+    assert!(!near.iter().any(|h| h.id == 10), "entry 10 is ~340 m away");
+    assert!(idx.search_near(q, 5, centre, f64::NAN).is_err());
     // A query of another D, or not finite, is an error.
     assert!(idx.search(&vectors[0][..32], 5).is_err());
     let mut nan = vectors[0].clone();

@@ -76,7 +76,9 @@ fn load_fly_config(path: Option<&std::path::Path>) -> Result<FlyConfig, Box<dyn 
     Ok(match path {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?
+            let c: FlyConfig = toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+            c.nav.validate().map_err(|e| format!("{}: {e}", p.display()))?;
+            c
         }
         None => FlyConfig::default(),
     })
@@ -121,20 +123,33 @@ struct FlyArgs {
     #[arg(long)]
     siamese_model: Option<PathBuf>,
     /// Absolute fixes: `ncc` (the frame matched against the reference map around the estimate,
-    /// the default) or `regression` (the direct regression network alone, its calibrated
-    /// covariance; no map is read for fixes, and the frame must cover the model's view disc:
-    /// 130 m AGL and up for the shipped model).
+    /// the default), `retrieval` (descriptor retrieval within the filter's uncertainty, the
+    /// whole map when lost, verified against the reference map), `regression` (the direct
+    /// regression network alone, its calibrated covariance; no map is read for fixes) or
+    /// `both` (retrieval, and the regression for the frames retrieval refuses). The networks
+    /// need the frame to cover their 112 m view disc: 130 m AGL and up for the shipped models
+    /// (fixtures/routes/survey_145m.toml).
     #[arg(long, value_enum, default_value_t = FixKind::Ncc)]
     fixes: FixKind,
-    /// The model for --fixes regression. Default: fixtures/models/regression.safetensors.
+    /// The model for --fixes regression/both. Default: fixtures/models/regression.safetensors.
     #[arg(long)]
     regression_model: Option<PathBuf>,
+    /// The descriptor model for --fixes retrieval/both. Default:
+    /// fixtures/models/retrieval.safetensors.
+    #[arg(long)]
+    retrieval_model: Option<PathBuf>,
+    /// The index for --fixes retrieval/both (`pilotage index build`). Default: the one kept in
+    /// $PILOTAGE_DATA/index/ for this map and model, built the first time (about 10 s).
+    #[arg(long)]
+    index: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum FixKind {
     Ncc,
+    Retrieval,
     Regression,
+    Both,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -274,8 +289,8 @@ fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::error::Error
     let vo = odometry_source(a.vo, a.siamese_model.as_deref(), vo_camera)?;
     let vo_name = vo.as_ref().map_or("features", |v| v.name());
     let regression = match a.fixes {
-        FixKind::Ncc => None,
-        FixKind::Regression => {
+        FixKind::Ncc | FixKind::Retrieval => None,
+        FixKind::Regression | FixKind::Both => {
             let p = a.regression_model.clone().unwrap_or_else(|| {
                 PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/regression.safetensors")
             });
@@ -284,7 +299,18 @@ fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::error::Error
             Some(r)
         }
     };
-    let plugins = pilotage::nav::Plugins { vo, regression: regression.as_ref() };
+    let retrieval = match a.fixes {
+        FixKind::Retrieval | FixKind::Both => Some(index_cmd::retrieval_source(
+            reference.as_ref(),
+            &map_path,
+            a.retrieval_model.as_deref(),
+            a.index.as_deref(),
+            a.json,
+        )?),
+        FixKind::Ncc | FixKind::Regression => None,
+    };
+    let plugins =
+        pilotage::nav::Plugins { vo, regression: regression.as_ref(), retrieval: retrieval.as_ref() };
     let log = match (dataset, route, &camera_map) {
         (Some(d), _, _) => pilotage::nav::flight::fly_dataset(
             d,

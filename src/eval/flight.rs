@@ -344,7 +344,9 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
         );
     }
     std::fs::write(dir.join("trajectory.csv"), c)?;
-    let mut f = String::from("t,lat_deg,lon_deg,error_m,score,peak_ratio,search_px,outcome\n");
+    let mut f = String::from(
+        "t,source,lat_deg,lon_deg,error_m,sigma_m,score,peak_ratio,search_px,search_m,candidates,latency_s,fused_at,outcome\n",
+    );
     for r in &log.fixes {
         let (la, lo) = r.position.map_or((f64::NAN, f64::NAN), |p| (p.lat.to_degrees(), p.lon.to_degrees()));
         let what = match (&r.outcome, &r.skipped) {
@@ -354,12 +356,18 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
         };
         let _ = writeln!(
             f,
-            "{:.3},{la:.9},{lo:.9},{:.3},{:.4},{:.4},{},\"{}\"",
+            "{:.3},{:?},{la:.9},{lo:.9},{:.3},{:.3},{:.4},{:.4},{},{:.1},{},{:.4},{},\"{}\"",
             r.t,
+            r.source,
             r.error,
+            r.sigma_m,
             r.score,
             r.peak_ratio,
             r.search_px,
+            r.search_m,
+            r.candidates.len(),
+            r.latency_s,
+            r.delivered_t.map_or(String::new(), |t| format!("{t:.3}")),
             what.replace('"', "'")
         );
     }

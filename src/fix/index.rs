@@ -212,6 +212,32 @@ impl DescriptorIndex {
 
     /// The `k` entries most similar to `query` (largest inner product), best first. Exact.
     pub fn search(&self, query: &[f32], k: usize) -> Result<Vec<Hit>, FixError> {
+        self.check_query(query)?;
+        Ok(search_exact(self.vectors(), self.dim, query, k))
+    }
+
+    /// As [`search`](Self::search), among the entries whose place lies within `radius_m` of
+    /// `centre` (the navigator's estimate and its uncertainty).
+    pub fn search_near(
+        &self,
+        query: &[f32],
+        k: usize,
+        centre: LatLon,
+        radius_m: f64,
+    ) -> Result<Vec<Hit>, FixError> {
+        self.check_query(query)?;
+        if radius_m.is_nan() || radius_m < 0.0 || centre.lat.is_nan() || centre.lon.is_nan() {
+            return Err(bad(
+                &self.dir,
+                format!("search radius {radius_m} m around {centre:?} is not usable"),
+            ));
+        }
+        let lf = crate::geo::LocalFrame::new(crate::geo::Geodetic::new(centre.lat, centre.lon, 0.0));
+        let keep = |i: usize| lf.latlon_to_ned(self.position(i)).horizontal_norm() <= radius_m;
+        Ok(scan_where(self.vectors(), self.dim, query, k, keep))
+    }
+
+    fn check_query(&self, query: &[f32]) -> Result<(), FixError> {
         if query.len() != self.dim {
             return Err(bad(
                 &self.dir,
@@ -221,7 +247,7 @@ impl DescriptorIndex {
         if query.iter().any(|x| !x.is_finite()) {
             return Err(bad(&self.dir, "the query descriptor is not finite"));
         }
-        Ok(search_exact(self.vectors(), self.dim, query, k))
+        Ok(())
     }
 }
 
@@ -305,14 +331,25 @@ pub fn search_exact(vectors: &[f32], dim: usize, query: &[f32], k: usize) -> Vec
             return unsafe { search_avx2(vectors, dim, query, k) };
         }
     }
-    scan(vectors, dim, query, k, dot_portable)
+    scan(vectors, dim, query, k, dot_portable, |_| true)
+}
+
+/// Exact top-k by inner product among the rows `i` for which `keep(i)` holds.
+pub fn scan_where(
+    vectors: &[f32],
+    dim: usize,
+    query: &[f32],
+    k: usize,
+    keep: impl Fn(usize) -> bool,
+) -> Vec<Hit> {
+    scan(vectors, dim, query, k, dot, keep)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn search_avx2(vectors: &[f32], dim: usize, query: &[f32], k: usize) -> Vec<Hit> {
     // SAFETY: this function only runs where AVX2 and FMA were detected.
-    scan(vectors, dim, query, k, |a, b| unsafe { dot_avx2(a, b) })
+    scan(vectors, dim, query, k, |a, b| unsafe { dot_avx2(a, b) }, |_| true)
 }
 
 #[inline(always)]
@@ -322,6 +359,7 @@ fn scan(
     query: &[f32],
     k: usize,
     dot: impl Fn(&[f32], &[f32]) -> f32,
+    keep: impl Fn(usize) -> bool,
 ) -> Vec<Hit> {
     let n = vectors.len() / dim.max(1);
     let k = k.min(n);
@@ -331,6 +369,9 @@ fn scan(
     // Keep the k best in a small sorted buffer: k is 5–10, n a few thousand.
     let mut best: Vec<Hit> = Vec::with_capacity(k + 1);
     for (id, v) in vectors.chunks_exact(dim).enumerate() {
+        if !keep(id) {
+            continue;
+        }
         let s = dot(v, query);
         if best.len() == k && s <= best[k - 1].similarity {
             continue;

@@ -301,6 +301,20 @@ impl<'a> Retrieval<'a> {
         mpp: f64,
         heading: f64,
     ) -> Result<RetrievalOutcome, FixError> {
+        self.locate_within(frame, width, height, mpp, heading, None)
+    }
+
+    /// As [`locate`](Self::locate), the candidates taken only from index entries within
+    /// `area = (centre, radius m)` when given (a navigator's estimate and its uncertainty).
+    pub fn locate_within(
+        &self,
+        frame: &[u8],
+        width: u32,
+        height: u32,
+        mpp: f64,
+        heading: f64,
+        area: Option<(LatLon, f64)>,
+    ) -> Result<RetrievalOutcome, FixError> {
         let cfg = &self.config;
         if cfg.search_width <= width || cfg.search_height <= height {
             return Err(FixError::BadConfig {
@@ -314,7 +328,10 @@ impl<'a> Retrieval<'a> {
         let q = self.describe(frame, width, height, mpp, heading)?;
         timings.network = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let hits = self.index.search(&q, cfg.top_k)?;
+        let hits = match area {
+            Some((c, r)) => self.index.search_near(&q, cfg.top_k, c, r)?,
+            None => self.index.search(&q, cfg.top_k)?,
+        };
         timings.search = t.elapsed().as_secs_f64();
 
         let t = Instant::now();

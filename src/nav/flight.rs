@@ -156,10 +156,12 @@ pub fn fly_frames_with<'a>(
             nav = Some(n);
         }
         let n = nav.as_mut().expect("set above");
-        let step = n.step(f);
+        let mut step = n.step(f);
         if let Some(f) = n.last_frame() {
             observe(f, &step, i + 1, total);
         }
+        // The inlier lists are for the observer (rerun); a whole flight of them is megabytes.
+        step.vo_matches = Vec::new();
         steps.push(step);
     }
     let nav = nav.ok_or(FlightError::Empty)?;

@@ -1,6 +1,12 @@
-//! The navigator: camera frames → feature VO → the EKF, with absolute fixes from cross-date
-//! map matching on a schedule and whenever the position uncertainty grows past a threshold.
-//! Each fix is fused at the time of the frame it came from.
+//! The navigator: camera frames → VO → the EKF, with absolute fixes on a schedule and whenever
+//! the position uncertainty grows past a threshold. The fixes come from one of: cross-date map
+//! matching around the estimate (NCC, the default), descriptor retrieval verified against the
+//! map (within the filter's uncertainty, widened when lost), direct regression, or retrieval
+//! with the regression answering what retrieval refuses ([`Plugins`]).
+//!
+//! Latency: a fix's answer reaches the filter after the time it took ([`FixLatency`]: measured,
+//! fixed or none) and is fused at the time of the frame it came from, the filter replaying the
+//! odometry since then (its delay horizon). One request is in flight at a time.
 //!
 //! Beside the fused estimate it keeps the two baselines that issue 8 compares against: VO-only
 //! dead reckoning (a second filter fed the same odometry and nothing else) and fixes-only (the
@@ -81,6 +87,22 @@ pub struct NavConfig {
     /// filter does not average the noise down to a false precision.
     pub compass_every: f64,
     pub compass_sigma_deg: f64,
+    /// When a fix's answer reaches the filter (default `measured`): see [`FixLatency`]. Either
+    /// way it is fused at the time of the frame it came from, through the filter's delay
+    /// horizon (`filter.delay_horizon`, 2 s), with the odometry since then replayed over it.
+    pub fix_latency: FixLatency,
+    /// The latency of `fix_latency = "fixed"`, s (default 0.25).
+    pub fix_latency_s: f64,
+    /// Retrieval fixes search the index within max(`retrieval_radius_min_m`,
+    /// `retrieval_radius_sigmas` · σ) of the estimate (defaults 60 m and 4): a far place that
+    /// looks alike cannot win when the filter knows roughly where it is. Lost track widens the
+    /// search to at least `retrieval_lost_radius_m` (default 400 m; `inf`: the whole map), as
+    /// σ alone may not yet say that the track is lost. Measured on the 145 m survey with the
+    /// whole map searched when lost: two fixes 302 m off (the filter's gate caught them) and
+    /// 86 of 196 requests refused as ambiguous between places ~480 m apart.
+    pub retrieval_radius_sigmas: f64,
+    pub retrieval_radius_min_m: f64,
+    pub retrieval_lost_radius_m: f64,
     pub ncc: NccConfig,
     /// A `[nav.filter]` table in a file sets only the fields it names; the others keep the
     /// navigator's defaults below (not the filter crate's own, which differ).
@@ -128,6 +150,11 @@ impl Default for NavConfig {
             vo_yaw_rate_slack_deg_s: 3.0,
             compass_every: 1.0,
             compass_sigma_deg: 3.0,
+            fix_latency: FixLatency::Measured,
+            fix_latency_s: 0.25,
+            retrieval_radius_sigmas: 4.0,
+            retrieval_radius_min_m: 60.0,
+            retrieval_lost_radius_m: 400.0,
             ncc: NccConfig::default(),
             // The velocity lives in the body frame (pilotage-filters EQUATIONS.md §2b), so the
             // predicted motion turns with the heading that VO's dθ drives. Noise tuned on the
@@ -145,6 +172,70 @@ impl Default for NavConfig {
     }
 }
 
+/// When the answer of a fix request reaches the filter.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FixLatency {
+    /// In the same step (the fix took no time).
+    Immediate,
+    /// After the time the fix took to compute, measured on this machine (a fix worker running
+    /// beside the odometry: the answer is fused at the first frame at or after request time +
+    /// compute time, stamped with the request's frame time). No new fix is requested while
+    /// one is in flight.
+    Measured,
+    /// After `fix_latency_s` seconds (reproducible anywhere; for a slower flight computer).
+    Fixed,
+}
+
+impl NavConfig {
+    /// Checks the fields the filter's own validation does not cover.
+    pub fn validate(&self) -> Result<(), NavConfigError> {
+        let bad = |field: &'static str, value: f64, reason: &'static str| {
+            Err(NavConfigError { field, value: value.to_string(), reason })
+        };
+        let finite_nonneg = |v: f64| v.is_finite() && v >= 0.0;
+        if !finite_nonneg(self.fix_latency_s) {
+            return bad("fix_latency_s", self.fix_latency_s, "must be finite and ≥ 0");
+        }
+        if self.fix_latency == FixLatency::Fixed && self.fix_latency_s > self.filter.delay_horizon {
+            return bad(
+                "fix_latency_s",
+                self.fix_latency_s,
+                "exceeds filter.delay_horizon: every fix would arrive too late to be fused",
+            );
+        }
+        if !(self.retrieval_radius_sigmas.is_finite() && self.retrieval_radius_sigmas > 0.0) {
+            return bad("retrieval_radius_sigmas", self.retrieval_radius_sigmas, "must be finite and > 0");
+        }
+        if !finite_nonneg(self.retrieval_radius_min_m) {
+            return bad("retrieval_radius_min_m", self.retrieval_radius_min_m, "must be finite and ≥ 0");
+        }
+        if self.retrieval_lost_radius_m.is_nan() || self.retrieval_lost_radius_m < 0.0 {
+            return bad(
+                "retrieval_lost_radius_m",
+                self.retrieval_lost_radius_m,
+                "must be ≥ 0 (inf: whole map)",
+            );
+        }
+        if !(self.fix_every.is_finite() && self.fix_every > 0.0) {
+            return bad("fix_every", self.fix_every, "must be finite and > 0");
+        }
+        if self.fix_sigma.is_nan() || self.fix_sigma <= 0.0 {
+            return bad("fix_sigma", self.fix_sigma, "must be > 0");
+        }
+        Ok(())
+    }
+}
+
+/// A navigator setting out of range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("nav.{field} = {value}: {reason}")]
+pub struct NavConfigError {
+    pub field: &'static str,
+    pub value: String,
+    pub reason: &'static str,
+}
+
 /// What a navigator flies on besides its defaults.
 #[derive(Default)]
 pub struct Plugins<'a> {
@@ -154,6 +245,33 @@ pub struct Plugins<'a> {
     /// no reference map is read for fixes, each fix carries its own calibrated covariance.
     #[cfg(feature = "nn")]
     pub regression: Option<&'a crate::fix::regression::Regression>,
+    /// Take every absolute fix from retrieval (issue 6): the descriptor index searched around
+    /// the estimate (the whole map when lost), the candidates verified against the reference
+    /// map. With `regression` set too, a frame that retrieval refuses asks the regression.
+    #[cfg(feature = "nn")]
+    pub retrieval: Option<&'a crate::fix::retrieval::Retrieval<'a>>,
+}
+
+/// Which fix source answered a request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FixSource {
+    /// The frame correlated with the reference map around the estimate (`fix::ncc`).
+    Ncc,
+    /// Descriptor retrieval, then verification against the map (`fix::retrieval`).
+    Retrieval,
+    /// Direct regression of the position (`fix::regression`).
+    Regression,
+}
+
+/// A retrieval candidate, for the record and the rerun view.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct FixCandidate {
+    pub position: LatLon,
+    /// Descriptor similarity (inner product of unit vectors).
+    pub similarity: f32,
+    /// The verification's NCC score, when it ran.
+    pub score: Option<f64>,
 }
 
 /// Why a requested fix was not fused.
@@ -169,22 +287,33 @@ pub enum FixSkip {
     Pending,
     /// The next frame's match disagreed with the held one.
     Disagreed,
-    /// The regression fix source refused the frame (too uncertain, outside its area).
+    /// The regression or retrieval fix source refused the frame (too uncertain, outside its
+    /// area; weak, indistinct or ambiguous).
     Refused(String),
 }
 
 /// One requested fix and what became of it.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct FixRecord {
+    /// The time of the frame the fix came from (and at which it is fused).
     pub t: f64,
+    pub source: FixSource,
     /// The match's position (when the matcher answered).
     pub position: Option<LatLon>,
     pub score: f64,
     pub peak_ratio: f64,
     /// Distance of the match from the truth, m (evaluation only).
     pub error: f64,
-    /// Search window side, px (0 for a regression fix).
+    /// Search window side, px (0 for a regression or retrieval fix).
     pub search_px: u32,
+    /// Retrieval: the radius searched around the estimate, m (infinite: the whole map).
+    pub search_m: f64,
+    /// Retrieval: the candidates and their verification.
+    pub candidates: Vec<FixCandidate>,
+    /// Seconds from the request to the answer reaching the filter (see [`FixLatency`]).
+    pub latency_s: f64,
+    /// When the answer reached the filter (the step's time; `None` when nothing was fused).
+    pub delivered_t: Option<f64>,
     /// The fix's 1σ (major semi-axis), m: `fix_sigma` for a map match, the calibrated σ for
     /// a regression fix.
     pub sigma_m: f64,
@@ -195,14 +324,19 @@ pub struct FixRecord {
 
 impl FixRecord {
     /// A fix requested at `t`, before the matcher has answered.
-    fn requested(t: f64, search_px: u32, sigma_m: f64) -> Self {
+    fn requested(t: f64, source: FixSource, search_px: u32, sigma_m: f64) -> Self {
         Self {
             t,
+            source,
             position: None,
             score: f64::NAN,
             peak_ratio: f64::NAN,
             error: f64::NAN,
             search_px,
+            search_m: f64::NAN,
+            candidates: Vec::new(),
+            latency_s: 0.0,
+            delivered_t: None,
             sigma_m,
             outcome: None,
             skipped: None,
@@ -250,11 +384,40 @@ pub struct Step {
     /// Fixes-only baseline: the last usable fix, held; `None` before the first.
     pub fix_only_ne: Option<(f64, f64)>,
     pub fix_only_error: Option<f64>,
-    /// The fix requested at this frame, if any.
+    /// The fix requested at this frame, if any, as it stood when requested (its filter
+    /// outcome is set here only when it was fused in the same step).
     pub fix: Option<FixRecord>,
+    /// Fix records whose answer reached the filter in this step (outcomes set).
+    pub delivered: Vec<FixRecord>,
+    /// The odometry's inlier correspondences (previous frame x, y → this frame x, y, px), when
+    /// the source reports them; `fly` keeps them only until the step is observed.
+    pub vo_matches: Vec<[f32; 4]>,
     pub health: Health,
     pub lost: bool,
     pub times: StageTimes,
+}
+
+/// A fix answer on its way to the filter.
+struct InFlight {
+    /// When it is available (request time + latency).
+    due: f64,
+    /// What to fuse, by fix-record index.
+    fusions: Vec<(usize, PositionFix)>,
+    /// The fixes-only baseline's new position.
+    fix_only: Option<Ned>,
+}
+
+/// What one request decided: its record, what to fuse, the fixes-only baseline's new position.
+struct Decision {
+    rec: FixRecord,
+    fusions: Vec<(usize, PositionFix)>,
+    fix_only: Option<Ned>,
+}
+
+impl Decision {
+    fn none(rec: FixRecord) -> Self {
+        Self { rec, fusions: Vec::new(), fix_only: None }
+    }
 }
 
 struct Pending {
@@ -283,8 +446,11 @@ pub struct Navigator<'a> {
     pending: Option<Pending>,
     /// Every fix record so far (a pending one is updated when it is confirmed).
     fixes: Vec<FixRecord>,
+    in_flight: Option<InFlight>,
     #[cfg(feature = "nn")]
     regression: Option<&'a crate::fix::regression::Regression>,
+    #[cfg(feature = "nn")]
+    retrieval: Option<&'a crate::fix::retrieval::Retrieval<'a>>,
 }
 
 impl<'a> Navigator<'a> {
@@ -323,8 +489,11 @@ impl<'a> Navigator<'a> {
             fix_only: None,
             pending: None,
             fixes: Vec::new(),
+            in_flight: None,
             #[cfg(feature = "nn")]
             regression: None,
+            #[cfg(feature = "nn")]
+            retrieval: None,
         })
     }
 
@@ -341,6 +510,13 @@ impl<'a> Navigator<'a> {
         self.regression = Some(r);
     }
 
+    /// Takes every absolute fix from retrieval from now on (with a regression set too, it
+    /// answers the frames that retrieval refuses).
+    #[cfg(feature = "nn")]
+    pub fn set_retrieval(&mut self, r: &'a crate::fix::retrieval::Retrieval<'a>) {
+        self.retrieval = Some(r);
+    }
+
     /// Installs the plugins that are set.
     pub fn install(&mut self, p: Plugins<'a>) {
         if let Some(v) = p.vo {
@@ -349,6 +525,10 @@ impl<'a> Navigator<'a> {
         #[cfg(feature = "nn")]
         if let Some(r) = p.regression {
             self.regression = Some(r);
+        }
+        #[cfg(feature = "nn")]
+        if let Some(r) = p.retrieval {
+            self.retrieval = Some(r);
         }
     }
 
@@ -390,47 +570,110 @@ impl<'a> Navigator<'a> {
             || matches!(self.ekf.health(), Health::DeadReckoning)
     }
 
-    fn fuse_fix(&mut self, t: f64, ne: Ned) -> FuseOutcome {
+    /// A map fix at `t`, `ne`, with the configured σ.
+    fn map_fix(&self, t: f64, ne: Ned) -> PositionFix {
         let cov = Matrix2::identity() * self.cfg.fix_sigma.powi(2);
-        self.ekf.fuse_position(&PositionFix { t, north: ne.n, east: ne.e, cov })
+        PositionFix { t, north: ne.n, east: ne.e, cov }
     }
 
-    /// One direct regression fix for `frame`, fused with its own covariance (the filter's gate
-    /// is the only check: the covariance already says how far to trust it).
+    /// One direct regression fix for `frame`, to be fused with its own covariance (the
+    /// filter's gate is the only check: the covariance already says how far to trust it).
+    /// `idx` is the index its record will have.
     #[cfg(feature = "nn")]
-    fn regression_fix(&mut self, r: &crate::fix::regression::Regression, frame: &Frame) -> FixRecord {
+    fn regression_fix(&self, r: &crate::fix::regression::Regression, frame: &Frame, idx: usize) -> Decision {
         let t = frame.truth.t;
         let k = self.vo.camera().intrinsics;
         let mpp = frame.sensors.baro_alt / k.fx;
         let truth_ne = self.origin.latlon_to_ned(frame.truth.position);
-        let mut rec = FixRecord::requested(t, 0, f64::NAN);
+        let mut rec = FixRecord::requested(t, FixSource::Regression, 0, f64::NAN);
         let yaw = self.ekf.state().yaw;
         let o = match r.locate(&frame.image.data, k.width, k.height, mpp, yaw) {
             Ok(o) => o,
             Err(e) => {
                 rec.skipped = Some(FixSkip::NoMatch(e.to_string()));
-                return rec;
+                return Decision::none(rec);
             }
         };
         let fix = match o.result {
             Ok(f) => f,
             Err(why) => {
                 rec.skipped = Some(FixSkip::Refused(why.to_string()));
-                return rec;
+                return Decision::none(rec);
             }
         };
-        let ne = self.origin.latlon_to_ned(fix.position);
-        rec.position = Some(fix.position);
-        rec.sigma_m = fix.sigma_major_m;
-        rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
-        self.fix_only = Some(ne);
-        rec.outcome =
-            Some(self.ekf.fuse_position(&PositionFix { t, north: ne.n, east: ne.e, cov: fix.covariance() }));
-        rec
+        self.answer(rec, fix.position, fix.covariance(), truth_ne, idx)
     }
 
-    /// Requests, checks and (maybe) fuses one map fix for `frame`.
-    fn fix(&mut self, frame: &Frame, lost: bool) -> FixRecord {
+    /// A fix source's answer at `position` with covariance `cov` (north, east, m²), to be fused
+    /// at its frame's time; `truth_ne` for the record's error only.
+    fn answer(
+        &self,
+        mut rec: FixRecord,
+        position: LatLon,
+        cov: Matrix2<f64>,
+        truth_ne: Ned,
+        idx: usize,
+    ) -> Decision {
+        let ne = self.origin.latlon_to_ned(position);
+        rec.position = Some(position);
+        rec.sigma_m = cov.symmetric_eigenvalues().max().max(0.0).sqrt();
+        rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
+        let pf = PositionFix { t: rec.t, north: ne.n, east: ne.e, cov };
+        Decision { rec, fusions: vec![(idx, pf)], fix_only: Some(ne) }
+    }
+
+    /// One retrieval fix for `frame`: the index searched within the radius that the filter's
+    /// σ allows (the whole map when `lost`), fused with the verification's covariance.
+    #[cfg(feature = "nn")]
+    fn retrieval_fix(
+        &self,
+        r: &crate::fix::retrieval::Retrieval,
+        frame: &Frame,
+        lost: bool,
+        idx: usize,
+    ) -> Decision {
+        let t = frame.truth.t;
+        let k = self.vo.camera().intrinsics;
+        let mpp = frame.sensors.baro_alt / k.fx;
+        let truth_ne = self.origin.latlon_to_ned(frame.truth.position);
+        let mut rec = FixRecord::requested(t, FixSource::Retrieval, 0, f64::NAN);
+        let floor = if lost { self.cfg.retrieval_lost_radius_m } else { self.cfg.retrieval_radius_min_m };
+        let radius = (self.cfg.retrieval_radius_sigmas * self.ekf.position_std()).max(floor);
+        rec.search_m = radius;
+        let near = self.origin.to_geodetic(self.estimate_ne()).latlon();
+        let area = radius.is_finite().then_some((near, radius));
+        let yaw = self.ekf.state().yaw;
+        let o = match r.locate_within(&frame.image.data, k.width, k.height, mpp, yaw, area) {
+            Ok(o) => o,
+            Err(e) => {
+                rec.skipped = Some(FixSkip::NoMatch(e.to_string()));
+                return Decision::none(rec);
+            }
+        };
+        rec.candidates = o
+            .candidates
+            .iter()
+            .map(|c| FixCandidate {
+                position: c.place,
+                similarity: c.hit.similarity,
+                score: c.verified.as_ref().map(|m| m.score),
+            })
+            .collect();
+        let fix = match o.result {
+            Ok(f) => f,
+            Err(why) => {
+                rec.skipped = Some(FixSkip::Refused(why.to_string()));
+                return Decision::none(rec);
+            }
+        };
+        rec.score = fix.score;
+        rec.peak_ratio = fix.refined.peak_ratio();
+        let c = fix.covariance;
+        self.answer(rec, fix.position, Matrix2::new(c[0][0], c[0][1], c[1][0], c[1][1]), truth_ne, idx)
+    }
+
+    /// Requests and checks one map fix for `frame` (`idx`: the index its record will have).
+    fn fix(&mut self, frame: &Frame, lost: bool, idx: usize) -> Decision {
         let t = frame.truth.t;
         let k = self.vo.camera().intrinsics;
         let mpp = frame.sensors.baro_alt / k.fx;
@@ -460,7 +703,7 @@ impl<'a> Navigator<'a> {
             }
         }
         let truth_ne = self.origin.latlon_to_ned(frame.truth.position);
-        let mut rec = FixRecord::requested(t, ncc.search_width, self.cfg.fix_sigma);
+        let mut rec = FixRecord::requested(t, FixSource::Ncc, ncc.search_width, self.cfg.fix_sigma);
         let yaw = self.ekf.state().yaw;
         let mut result =
             match_frame(&frame.image.data, k.width, k.height, mpp, yaw, prior, self.reference, &ncc);
@@ -477,7 +720,7 @@ impl<'a> Navigator<'a> {
             Ok(m) => m,
             Err(e) => {
                 rec.skipped = Some(FixSkip::NoMatch(e.to_string()));
-                return rec;
+                return Decision::none(rec);
             }
         };
         let ne = self.origin.latlon_to_ned(m.position);
@@ -487,13 +730,13 @@ impl<'a> Navigator<'a> {
         rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
         if m.score < self.cfg.min_fix_score {
             rec.skipped = Some(FixSkip::WeakPeak);
-            return rec;
+            return Decision::none(rec);
         }
         if m.peak_ratio() < self.cfg.min_peak_ratio {
             rec.skipped = Some(FixSkip::Ambiguous);
-            return rec;
+            return Decision::none(rec);
         }
-        self.fix_only = Some(ne);
+        let mut fusions = Vec::new();
         let est = self.estimate_ne();
         if self.ekf.position_std() > self.cfg.confirm_above_std {
             match self.pending.take() {
@@ -502,28 +745,65 @@ impl<'a> Navigator<'a> {
                     let d = ((ne.n - p.fix_ne.n) - (est.n - p.est_ne.n))
                         .hypot((ne.e - p.fix_ne.e) - (est.e - p.est_ne.e));
                     if d <= self.cfg.confirm_tolerance && t - p.t < 2.0 {
-                        let first = self.fuse_fix(p.t, p.fix_ne);
-                        self.fixes[p.record_index].outcome = Some(first);
+                        fusions.push((p.record_index, self.map_fix(p.t, p.fix_ne)));
                         self.fixes[p.record_index].skipped = None;
-                        rec.outcome = Some(self.fuse_fix(t, ne));
+                        fusions.push((idx, self.map_fix(t, ne)));
                     } else {
                         self.fixes[p.record_index].skipped = Some(FixSkip::Disagreed);
-                        self.pending =
-                            Some(Pending { t, fix_ne: ne, est_ne: est, record_index: self.fixes.len() });
+                        self.pending = Some(Pending { t, fix_ne: ne, est_ne: est, record_index: idx });
                         rec.skipped = Some(FixSkip::Pending);
                     }
                 }
                 None => {
-                    self.pending =
-                        Some(Pending { t, fix_ne: ne, est_ne: est, record_index: self.fixes.len() });
+                    self.pending = Some(Pending { t, fix_ne: ne, est_ne: est, record_index: idx });
                     rec.skipped = Some(FixSkip::Pending);
                 }
             }
         } else {
             self.pending = None;
-            rec.outcome = Some(self.fuse_fix(t, ne));
+            fusions.push((idx, self.map_fix(t, ne)));
         }
-        rec
+        Decision { rec, fusions, fix_only: Some(ne) }
+    }
+
+    /// Fuses an answer that has reached the filter at `now`; the records it touched are
+    /// appended to `delivered`.
+    fn deliver(&mut self, f: InFlight, now: f64, delivered: &mut Vec<FixRecord>) {
+        for (i, pf) in f.fusions {
+            let o = self.ekf.fuse_position(&pf);
+            let r = &mut self.fixes[i];
+            r.outcome = Some(o);
+            r.delivered_t = Some(now);
+            delivered.push(r.clone());
+        }
+        if f.fix_only.is_some() {
+            self.fix_only = f.fix_only;
+        }
+    }
+
+    /// Asks the configured fix source: retrieval (then regression for what it refuses),
+    /// regression, or the NCC map matcher.
+    fn request_fix(&mut self, frame: &Frame, lost: bool, idx: usize) -> Decision {
+        #[cfg(feature = "nn")]
+        {
+            if let Some(r) = self.retrieval {
+                let d = self.retrieval_fix(r, frame, lost, idx);
+                return match (d.fusions.is_empty(), self.regression) {
+                    (true, Some(g)) => {
+                        let mut e = self.regression_fix(g, frame, idx);
+                        // Keep what retrieval saw: the candidates and why it refused.
+                        e.rec.candidates = d.rec.candidates;
+                        e.rec.search_m = d.rec.search_m;
+                        e
+                    }
+                    _ => d,
+                };
+            }
+            if let Some(g) = self.regression {
+                return self.regression_fix(g, frame, idx);
+            }
+        }
+        self.fix(frame, lost, idx)
     }
 
     /// Processes one frame: odometry from the previous frame, then a fix when due.
@@ -533,9 +813,12 @@ impl<'a> Navigator<'a> {
         let t = frame.truth.t;
         let mut odometry = None;
         let mut vo_failed = false;
+        let mut vo_matches = Vec::new();
         if let Some(prev) = &self.last {
             let c = Instant::now();
-            let m = self.vo.odometry(&prev.image.data, prev.truth.t, &frame.image.data, t, alt);
+            let (m, matches) =
+                self.vo.odometry_with_matches(&prev.image.data, prev.truth.t, &frame.image.data, t, alt);
+            vo_matches = matches;
             times.vo = c.elapsed().as_secs_f64();
             let c = Instant::now();
             let m = m.and_then(|m| {
@@ -597,26 +880,44 @@ impl<'a> Navigator<'a> {
             self.ekf.fuse_heading(&h);
             self.vo_compass.fuse_heading(&h);
         }
+        // A fix answer that has arrived by now is fused at its own frame's time.
+        let mut delivered = Vec::new();
+        if let Some(f) = self.in_flight.take_if(|f| f.due <= t + 1e-9) {
+            self.deliver(f, t, &mut delivered);
+        }
         times.filter += c.elapsed().as_secs_f64();
 
         let lost = self.lost();
-        let due = t - self.last_fix_t >= self.cfg.fix_every
-            || self.ekf.position_std() > self.cfg.fix_when_std_above
-            || self.pending.is_some()
-            || lost;
+        // One fix worker: no request while an answer is on its way.
+        let due = self.in_flight.is_none()
+            && (t - self.last_fix_t >= self.cfg.fix_every
+                || self.ekf.position_std() > self.cfg.fix_when_std_above
+                || self.pending.is_some()
+                || lost);
         let mut fix = None;
         if due {
             let c = Instant::now();
-            #[cfg(feature = "nn")]
-            let rec = match self.regression {
-                Some(r) => self.regression_fix(r, &frame),
-                None => self.fix(&frame, lost),
+            let idx = self.fixes.len();
+            let d = self.request_fix(&frame, lost, idx);
+            let took = c.elapsed().as_secs_f64();
+            times.fix = took;
+            let latency = match self.cfg.fix_latency {
+                FixLatency::Immediate => 0.0,
+                FixLatency::Measured => took,
+                FixLatency::Fixed => self.cfg.fix_latency_s,
             };
-            #[cfg(not(feature = "nn"))]
-            let rec = self.fix(&frame, lost);
-            times.fix = c.elapsed().as_secs_f64();
-            self.fixes.push(rec.clone());
-            fix = Some(rec);
+            let mut rec = d.rec;
+            rec.latency_s = latency;
+            self.fixes.push(rec);
+            let flight = InFlight { due: t + latency, fusions: d.fusions, fix_only: d.fix_only };
+            if latency <= 0.0 {
+                let c = Instant::now();
+                self.deliver(flight, t, &mut delivered);
+                times.filter += c.elapsed().as_secs_f64();
+            } else {
+                self.in_flight = Some(flight);
+            }
+            fix = Some(self.fixes[idx].clone());
             self.last_fix_t = t;
         }
 
@@ -650,6 +951,8 @@ impl<'a> Navigator<'a> {
             fix_only_ne: self.fix_only.map(|f| (f.n, f.e)),
             fix_only_error: self.fix_only.map(|f| (f.n - g.n).hypot(f.e - g.e)),
             fix,
+            delivered,
+            vo_matches,
             health: self.ekf.health(),
             lost,
             times,

@@ -156,21 +156,32 @@ pub fn estimate_homography_with_prior(
     cfg: &OrbConfig,
     prior: Option<(&Matrix3<f64>, f64)>,
 ) -> Result<HomographyEstimate, FeatureError> {
+    estimate_homography_into(f1, f2, width, height, cfg, prior, None)
+}
+
+/// As [`estimate_homography_with_prior`]; with `inliers`, the RANSAC inliers are appended to
+/// it as (frame 1 x, y, frame 2 x, y) px.
+pub fn estimate_homography_into(
+    f1: &[u8],
+    f2: &[u8],
+    width: u32,
+    height: u32,
+    cfg: &OrbConfig,
+    prior: Option<(&Matrix3<f64>, f64)>,
+    inliers: Option<&mut Vec<[f32; 4]>>,
+) -> Result<HomographyEstimate, FeatureError> {
     let (m1, m2) = (to_mat(f1, width, height)?, to_mat(f2, width, height)?);
     let (mut k1, mut k2) = (Vector::<KeyPoint>::new(), Vector::<KeyPoint>::new());
     let (mut d1, mut d2) = (Mat::default(), Mat::default());
-    let norm = if cfg.sift {
-        let mut sift = features2d::SIFT::create(cfg.features, 3, 0.04, 10.0, 1.6)?;
-        sift.detect_and_compute_def(&m1, &core::no_array(), &mut k1, &mut d1)?;
-        sift.detect_and_compute_def(&m2, &core::no_array(), &mut k2, &mut d2)?;
-        core::NORM_L2
+    let (mut detector, norm): (core::Ptr<features2d::Feature2D>, i32) = if cfg.sift {
+        (features2d::SIFT::create(cfg.features, 3, 0.04, 10.0, 1.6)?.into(), core::NORM_L2)
     } else {
         let mut orb = features2d::ORB::create_def()?;
         orb.set_max_features(cfg.features)?;
-        orb.detect_and_compute_def(&m1, &core::no_array(), &mut k1, &mut d1)?;
-        orb.detect_and_compute_def(&m2, &core::no_array(), &mut k2, &mut d2)?;
-        core::NORM_HAMMING
+        (orb.into(), core::NORM_HAMMING)
     };
+    detector.detect_and_compute_def(&m1, &core::no_array(), &mut k1, &mut d1)?;
+    detector.detect_and_compute_def(&m2, &core::no_array(), &mut k2, &mut d2)?;
     let mut knn = Vector::<Vector<DMatch>>::new();
     let k = if prior.is_some() { 8 } else { 2 };
     if !d1.empty() && !d2.empty() {
@@ -235,10 +246,14 @@ pub fn estimate_homography_with_prior(
             q2.push(p2.get(i)?);
         }
     }
-    let inliers = q1.len();
-    if inliers < cfg.min_inliers {
-        return Err(FeatureError::TooFewInliers { inliers, matches, needed: cfg.min_inliers });
+    let count = q1.len();
+    if count < cfg.min_inliers {
+        return Err(FeatureError::TooFewInliers { inliers: count, matches, needed: cfg.min_inliers });
     }
+    if let Some(out) = inliers {
+        out.extend(q1.iter().zip(q2.iter()).map(|(a, b)| [a.x, a.y, b.x, b.y]));
+    }
+    let inliers = count;
     // Refit on the inliers alone, in the chosen model.
     let refit = fit_model(cfg.model, &q1, &q2, &mut Mat::default(), false, 3.0)?;
     let h = if refit.empty() { to_matrix3(&h)? } else { to_matrix3(&refit)? };
@@ -450,6 +465,20 @@ impl FeatureOdometry {
         t1: f64,
         altitude_agl: f64,
     ) -> Result<(pilotage_filters::Odometry, HomographyEstimate), FeatureError> {
+        self.measure_into(f1, t0, f2, t1, altitude_agl, None)
+    }
+
+    /// As [`measure_with_support`](Self::measure_with_support); with `inliers`, the ORB
+    /// homography's inlier correspondences are appended to it (frame 1 x, y → frame 2 x, y, px).
+    pub fn measure_into(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+        inliers: Option<&mut Vec<[f32; 4]>>,
+    ) -> Result<(pilotage_filters::Odometry, HomographyEstimate), FeatureError> {
         let k = self.camera.intrinsics;
         let (w, h) = (k.width, k.height);
         if self.min_texture_fraction > 0.0 {
@@ -468,7 +497,7 @@ impl FeatureOdometry {
                 }
             }
         }
-        let orb = estimate_homography(f1, f2, w, h, &self.orb)?;
+        let orb = estimate_homography_into(f1, f2, w, h, &self.orb, None, inliers)?;
         let est = refine_homography(f1, f2, w, h, &orb.h, &self.refine)?;
         Ok((self.odometry_from_homography(&est, t0, t1, altitude_agl)?, est))
     }

@@ -17,7 +17,7 @@
 //!    support), and failing those the network's answer, with its own σ.
 
 use super::feature::{
-    FeatureError, FeatureOdometry, HomographyEstimate, estimate_homography_with_prior, refine_homography,
+    FeatureError, FeatureOdometry, HomographyEstimate, estimate_homography_into, refine_homography,
 };
 use super::siamese::{SiameseError, SiameseOdometry};
 use crate::nn::SiameseOutput;
@@ -91,6 +91,9 @@ pub struct HybridMeasurement {
     pub rejected: Vec<String>,
 }
 
+/// Where the plain and the windowed feature stages append their inliers.
+type InlierSinks<'a> = Option<(&'a mut Vec<[f32; 4]>, &'a mut Vec<[f32; 4]>)>;
+
 pub struct HybridOdometry {
     pub features: FeatureOdometry,
     pub network: SiameseOdometry,
@@ -141,6 +144,54 @@ impl HybridOdometry {
         t1: f64,
         altitude_agl: f64,
     ) -> Result<HybridMeasurement, HybridError> {
+        self.measure_into(f1, t0, f2, t1, altitude_agl, None)
+    }
+
+    /// As [`measure`](Self::measure); with `inliers`, the ORB inlier correspondences of the
+    /// feature stage that gave the answer are appended to it (none for a seeded or network
+    /// answer), as (frame 1 x, y, frame 2 x, y) px.
+    pub fn measure_into(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+        inliers: Option<&mut Vec<[f32; 4]>>,
+    ) -> Result<HybridMeasurement, HybridError> {
+        let (mut plain, mut windowed) = (Vec::new(), Vec::new());
+        let want = inliers.is_some();
+        let m = self.measure_collecting(
+            f1,
+            t0,
+            f2,
+            t1,
+            altitude_agl,
+            want.then_some((&mut plain, &mut windowed)),
+        )?;
+        if let Some(out) = inliers {
+            match m.source {
+                HybridSource::Features => out.extend(plain),
+                HybridSource::Windowed => out.extend(windowed),
+                HybridSource::Seeded | HybridSource::Network => {}
+            }
+        }
+        Ok(m)
+    }
+
+    fn measure_collecting(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+        inliers: InlierSinks,
+    ) -> Result<HybridMeasurement, HybridError> {
+        let (plain_in, windowed_in) = match inliers {
+            Some((a, b)) => (Some(a), Some(b)),
+            None => (None, None),
+        };
         let o = self.network.predict(f1, f2)?;
         if !(altitude_agl.is_finite() && altitude_agl > 0.0) {
             return Err(SiameseError::BadInput {
@@ -162,7 +213,7 @@ impl HybridOdometry {
         let k = fo.camera.intrinsics;
         let (w, h) = (k.width, k.height);
         // 3. plain features (their texture check included: a low-texture pair goes to the network).
-        match fo.measure_with_support(f1, t0, f2, t1, altitude_agl) {
+        match fo.measure_into(f1, t0, f2, t1, altitude_agl, plain_in) {
             // Kept when the network agrees, or on its own with many sub-pixel patch inliers:
             // where features work the hybrid is never worse than them.
             Ok((m, est)) => match self.agrees(&m, &net) {
@@ -187,7 +238,7 @@ impl HybridOdometry {
         let sigma_px = o.sigma[0].max(o.sigma[1]) * w as f64 + o.sigma[2] * 0.5 * (w as f64).hypot(h as f64);
         let radius =
             (self.config.window_sigma * sigma_px).clamp(self.config.min_window_px, self.config.max_window_px);
-        let windowed = estimate_homography_with_prior(f1, f2, w, h, &fo.orb, Some((&h0, radius)))
+        let windowed = estimate_homography_into(f1, f2, w, h, &fo.orb, Some((&h0, radius)), windowed_in)
             .and_then(|e| refine_homography(f1, f2, w, h, &e.h, &fo.refine))
             .and_then(|e| fo.odometry_from_homography(&e, t0, t1, altitude_agl));
         match windowed {

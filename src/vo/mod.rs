@@ -20,6 +20,18 @@ pub trait OdometrySource {
     fn camera(&self) -> &Camera;
     fn odometry(&self, f1: &[u8], t0: f64, f2: &[u8], t1: f64, altitude_agl: f64)
     -> Result<Odometry, String>;
+    /// As [`odometry`](Self::odometry), with the inlier correspondences behind it (frame 1
+    /// x, y → frame 2 x, y, px) for the rerun view; sources without any return none.
+    fn odometry_with_matches(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+    ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
+        (self.odometry(f1, t0, f2, t1, altitude_agl), Vec::new())
+    }
 }
 
 #[cfg(feature = "vision")]
@@ -39,6 +51,21 @@ impl OdometrySource for feature::FeatureOdometry {
         altitude_agl: f64,
     ) -> Result<Odometry, String> {
         self.measure(f1, t0, f2, t1, altitude_agl).map_err(|e| e.to_string())
+    }
+    fn odometry_with_matches(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+    ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
+        let mut matches = Vec::new();
+        match self.measure_into(f1, t0, f2, t1, altitude_agl, Some(&mut matches)) {
+            Ok((o, _)) => (Ok(o), matches),
+            // The ORB fit may have passed before the refinement or the shape check failed.
+            Err(e) => (Err(e.to_string()), Vec::new()),
+        }
     }
 }
 
@@ -79,5 +106,17 @@ impl OdometrySource for hybrid::HybridOdometry {
         altitude_agl: f64,
     ) -> Result<Odometry, String> {
         self.measure(f1, t0, f2, t1, altitude_agl).map(|m| m.odometry).map_err(|e| e.to_string())
+    }
+    fn odometry_with_matches(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+    ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
+        let mut matches = Vec::new();
+        let o = self.measure_into(f1, t0, f2, t1, altitude_agl, Some(&mut matches)).map(|m| m.odometry);
+        (o.map_err(|e| e.to_string()), matches)
     }
 }

@@ -114,6 +114,54 @@ pub fn default_model() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/retrieval.safetensors")
 }
 
+/// The retrieval fix source of `pilotage fly --fixes retrieval`: `model` (default: the shipped
+/// one) with the index in `index` or, when none is named, the one kept for this map and model
+/// in `$PILOTAGE_DATA/index/<map>-<model fingerprint>`, built there the first time.
+pub fn retrieval_source<'a>(
+    map: &'a dyn pilotage::map::MapSource,
+    map_path: &std::path::Path,
+    model: Option<&std::path::Path>,
+    index: Option<&std::path::Path>,
+    quiet: bool,
+) -> Result<pilotage::fix::retrieval::Retrieval<'a>, Box<dyn std::error::Error>> {
+    let model = model.map(PathBuf::from).unwrap_or_else(default_model);
+    let (net, _) = pilotage::nn::DescriptorNet::load(&model, tch::Device::Cpu)
+        .map_err(|e| format!("--retrieval-model {}: {e}", model.display()))?;
+    let dir = match index {
+        Some(d) => d.to_path_buf(),
+        None => {
+            let stem = map_path.file_name().map_or("map".into(), |s| s.to_string_lossy().into_owned());
+            let d = pilotage::data_dir().join("index").join(format!("{stem}-{:016x}", net.fingerprint));
+            if !pilotage::fix::index::manifest_path(&d).is_file() {
+                if !quiet {
+                    eprintln!("building the retrieval index of {} in {} (once)", map.name(), d.display());
+                }
+                let command =
+                    format!("pilotage fly (index of {} for {})", map_path.display(), model.display());
+                // Built beside and renamed into place: two flights starting at once, or one
+                // stopped halfway, never leave a half-written index there.
+                let tmp = d.with_extension(format!("partial-{}", std::process::id()));
+                pilotage::fix::retrieval::build_index(
+                    &net,
+                    &model,
+                    map,
+                    15.0,
+                    &tmp,
+                    &command,
+                    &mut |_, _| {},
+                )?;
+                if std::fs::rename(&tmp, &d).is_err() {
+                    // Another flight finished first: use its index.
+                    std::fs::remove_dir_all(&tmp).ok();
+                }
+            }
+            d
+        }
+    };
+    let idx = pilotage::fix::index::DescriptorIndex::open(&dir)?;
+    Ok(pilotage::fix::retrieval::Retrieval::new(net, idx, map, Default::default())?)
+}
+
 pub fn run(cmd: IndexCmd) -> Result<(), Box<dyn std::error::Error>> {
     let a = match cmd {
         IndexCmd::Build(a) => a,
