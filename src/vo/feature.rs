@@ -44,6 +44,12 @@ pub struct OrbConfig {
     /// RANSAC reprojection threshold, px.
     pub ransac_px: f64,
     pub min_inliers: usize,
+    /// Affine simulation (ASIFT; OpenCV's `AffineFeature` around the ORB or SIFT detector):
+    /// features are also detected on each frame warped through tilts √2^1 … √2^n and the
+    /// rotations that go with each, so that views tens of degrees apart in obliquity still
+    /// match. n = `affine_tilts` (0: off, the default; 5 in the ASIFT paper). About 40
+    /// simulated views per frame at n = 5: for real oblique photographs, not 10 Hz VO.
+    pub affine_tilts: i32,
 }
 
 /// The transform RANSAC fits between the matched features.
@@ -65,6 +71,7 @@ impl Default for OrbConfig {
             model: MotionModel::Homography,
             ransac_px: 2.0,
             min_inliers: 15,
+            affine_tilts: 0,
         }
     }
 }
@@ -133,6 +140,10 @@ fn fit_model(
     })
 }
 
+/// Two frame-2 features of an affine-simulated detection closer than this are copies of one
+/// (px): the ratio test skips them.
+const DUPLICATE_PX: f32 = 3.0;
+
 /// Estimates the homography from frame 1 to frame 2.
 pub fn estimate_homography(
     f1: &[u8],
@@ -180,10 +191,24 @@ pub fn estimate_homography_into(
         orb.set_max_features(cfg.features)?;
         (orb.into(), core::NORM_HAMMING)
     };
+    if cfg.affine_tilts > 0 {
+        detector = features2d::AffineFeature::create(
+            &detector,
+            cfg.affine_tilts,
+            0,
+            std::f32::consts::SQRT_2,
+            72.0,
+        )?
+        .into();
+    }
     detector.detect_and_compute_def(&m1, &core::no_array(), &mut k1, &mut d1)?;
     detector.detect_and_compute_def(&m2, &core::no_array(), &mut k2, &mut d2)?;
     let mut knn = Vector::<Vector<DMatch>>::new();
-    let k = if prior.is_some() { 8 } else { 2 };
+    // With affine simulation the same physical feature is detected in several simulated views:
+    // its copies sit within a pixel or two of each other, and the ratio test must compare the
+    // best with the best *elsewhere*, so more neighbours are fetched.
+    let simulated = cfg.affine_tilts > 0;
+    let k = if prior.is_some() || simulated { 8 } else { 2 };
     if !d1.empty() && !d2.empty() {
         let matcher = features2d::BFMatcher::new(norm, false)?;
         matcher.knn_train_match_def(&d1, &d2, &mut knn, k)?;
@@ -202,12 +227,18 @@ pub fn estimate_homography_into(
     let (mut p1, mut p2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
     for m in knn.iter() {
         // Candidates in order of descriptor distance; with a prior, only those in the window.
-        let mut cands = Vec::with_capacity(2);
+        let mut cands: Vec<DMatch> = Vec::with_capacity(2);
         for c in m.iter() {
             if let Some((h0, r)) = prior {
                 let (a, b) = (k1.get(c.query_idx as usize)?.pt(), k2.get(c.train_idx as usize)?.pt());
                 let q = h0 * nalgebra::Vector3::new(a.x as f64, a.y as f64, 1.0);
                 if ((q.x / q.z - b.x as f64).powi(2) + (q.y / q.z - b.y as f64).powi(2)).sqrt() > r {
+                    continue;
+                }
+            }
+            if simulated && let Some(first) = cands.first() {
+                let (a, b) = (k2.get(first.train_idx as usize)?.pt(), k2.get(c.train_idx as usize)?.pt());
+                if (a.x - b.x).hypot(a.y - b.y) < DUPLICATE_PX {
                     continue;
                 }
             }
@@ -218,8 +249,9 @@ pub fn estimate_homography_into(
         }
         let keep = match cands.as_slice() {
             [a, b] => a.distance < cfg.ratio * b.distance,
-            // A single candidate passes only inside a prior's window.
-            [_] => prior.is_some(),
+            // A single candidate passes only inside a prior's window, or when every other of the
+            // nearest is a copy of it (affine simulation).
+            [_] => prior.is_some() || simulated,
             _ => false,
         };
         let keep = keep
