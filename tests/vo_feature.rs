@@ -150,3 +150,54 @@ fn cross_check_and_affine_or_similarity_models() {
         assert!(px.last().is_some_and(|&w| w <= 2.0), "{:?}: worst {:?} px", v.orb, px.last());
     }
 }
+
+/// The covariance from the inlier geometry (`geometry_gain` κ = 3, fitted on development pairs,
+/// seed 3: the pooled 68th percentile of |error| / (r/√n) over the clean, mixed, blur and haze
+/// sets). On the evaluation pairs (held-out east, seed 7) the geometric σ alone covers
+/// 84.5 / 63.1 / 57.6 / 77.7% of the translation errors within 1σ (clean / mixed / blur / haze,
+/// 2026-12-13), and it ranks the pairs: those it calls uncertain are the ones that are off.
+#[cfg(feature = "nn")]
+#[test]
+fn the_covariance_follows_the_inlier_geometry() {
+    use pilotage::eval::vo::{answer, set_pairs, standard_sets};
+    let map = common::wv3();
+    let base = pilotage::nn::PairConfig::default();
+    let mut geometric = FeatureOdometry::new(base.camera().unwrap());
+    assert_eq!(geometric.geometry_gain, 3.0);
+    geometric.sigma_px = 0.0; // the geometry alone, no floor
+    let (mut z, mut by_sigma) = (Vec::new(), Vec::new());
+    for set in standard_sets().into_iter().filter(|s| ["clean", "mixed"].contains(&s.name)) {
+        for p in set_pairs(&map, base, &set, 80, 7).unwrap() {
+            let Ok(o) = geometric.measure(&p.f1, 0.0, &p.f2, 0.1, p.altitude) else { continue };
+            let a = answer(&p, &o);
+            z.extend([a.z[0], a.z[1]]);
+            by_sigma.push((o.cov[(0, 0)].sqrt(), a.err_m));
+        }
+    }
+    let within = z.iter().filter(|z| **z <= 1.0).count() as f64 / z.len() as f64;
+    by_sigma.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let half = by_sigma.len() / 2;
+    let median = |v: &[(f64, f64)]| {
+        let mut e: Vec<f64> = v.iter().map(|x| x.1).collect();
+        e.sort_by(|a, b| a.total_cmp(b));
+        e[e.len() / 2]
+    };
+    let (low, high) = (median(&by_sigma[..half]), median(&by_sigma[half..]));
+    eprintln!(
+        "{} answers: {:.1}% of the errors within the geometric 1σ; median error {:.4} m where σ is in the lower half, {:.4} m in the upper",
+        by_sigma.len(),
+        100.0 * within,
+        low,
+        high
+    );
+    // Calibrated to within the band the issue asks of the network (60–76%), widened by 6 points
+    // for the fit on other pairs; the upper half of σ holds the larger errors.
+    assert!((0.54..=0.82).contains(&within), "{within}");
+    assert!(high > 1.5 * low, "median error {high} (uncertain half) vs {low}");
+    // With the default floor (0.15 px) nothing is tighter than the floor.
+    let floored = FeatureOdometry::new(base.camera().unwrap());
+    let p = &set_pairs(&map, base, &standard_sets()[0], 1, 7).unwrap()[0];
+    let o = floored.measure(&p.f1, 0.0, &p.f2, 0.1, p.altitude).unwrap();
+    let gsd = p.footprint / p.width as f64;
+    assert!(o.cov[(0, 0)].sqrt() >= 0.15 * gsd - 1e-12);
+}

@@ -82,6 +82,26 @@ pub struct HomographyEstimate {
     pub h: Matrix3<f64>,
     pub matches: usize,
     pub inliers: usize,
+    /// RMS reprojection residual of the inliers under `h`, px.
+    pub rms_px: f64,
+    /// RMS distance of the inliers (frame 1) from their centroid, px: how far apart the
+    /// support is, which sets how well the turn is determined.
+    pub spread_px: f64,
+}
+
+/// The inliers' RMS residual under `h` and their RMS spread about their centroid (frame 1), px.
+fn support_geometry(h: &Matrix3<f64>, q1: &Vector<Point2f>, q2: &Vector<Point2f>) -> (f64, f64) {
+    let n = q1.len().max(1) as f64;
+    let (mut r2, mut cx, mut cy) = (0.0, 0.0, 0.0);
+    for (a, b) in q1.iter().zip(q2.iter()) {
+        let p = h * nalgebra::Vector3::new(a.x as f64, a.y as f64, 1.0);
+        r2 += (p.x / p.z - b.x as f64).powi(2) + (p.y / p.z - b.y as f64).powi(2);
+        cx += a.x as f64;
+        cy += a.y as f64;
+    }
+    let (cx, cy) = (cx / n, cy / n);
+    let s2: f64 = q1.iter().map(|a| (a.x as f64 - cx).powi(2) + (a.y as f64 - cy).powi(2)).sum();
+    ((r2 / n).sqrt(), (s2 / n).sqrt())
 }
 
 fn to_mat(data: &[u8], width: u32, height: u32) -> Result<Mat, FeatureError> {
@@ -289,7 +309,8 @@ pub fn estimate_homography_into(
     // Refit on the inliers alone, in the chosen model.
     let refit = fit_model(cfg.model, &q1, &q2, &mut Mat::default(), false, 3.0)?;
     let h = if refit.empty() { to_matrix3(&h)? } else { to_matrix3(&refit)? };
-    Ok(HomographyEstimate { h, matches, inliers })
+    let (rms_px, spread_px) = support_geometry(&h, &q1, &q2);
+    Ok(HomographyEstimate { h, matches, inliers, rms_px, spread_px })
 }
 
 /// Settings of the sub-pixel refinement.
@@ -391,7 +412,9 @@ pub fn refine_homography(
     }
     let mut none = Mat::default();
     let hm = calib3d::find_homography(&q1, &q2, &mut none, 0, 3.0)?;
-    Ok(HomographyEstimate { h: to_matrix3(&hm)?, matches: n, inliers: q1.len() })
+    let h = to_matrix3(&hm)?;
+    let (rms_px, spread_px) = support_geometry(&h, &q1, &q2);
+    Ok(HomographyEstimate { h, matches: n, inliers: q1.len(), rms_px, spread_px })
 }
 
 /// Visual odometry from ORB features and a refined homography, for a level nadir camera over flat
@@ -406,6 +429,12 @@ pub struct FeatureOdometry {
     /// 0.15). tests/vo_feature.rs measures 0.023 px mean, 0.047 px max on rendered same-date
     /// frames; the margin is for real cameras (blur, noise, parallax, rolling shutter).
     pub sigma_px: f64,
+    /// κ of the covariance from the inlier geometry: the refined homography's inliers (n of
+    /// them, RMS residual r px, RMS spread s px about their centroid) give σ = κ·r/√n px per
+    /// axis at the frame centre and κ·r/(√n·s) rad for the turn; the reported σ is the larger
+    /// of that and the `sigma_px` floor (default κ = 0: the floor alone). See `geometry_gain`'s
+    /// fit in docs/results.md.
+    pub geometry_gain: f64,
     /// Largest scale change between two frames, as |s − 1| (default 0.15: a 15% altitude change
     /// in one frame interval is far beyond any drone's climb rate).
     pub max_scale_change: f64,
@@ -428,6 +457,7 @@ impl FeatureOdometry {
             orb: OrbConfig::default(),
             refine: RefineConfig::default(),
             sigma_px: 0.15,
+            geometry_gain: 3.0,
             max_scale_change: 0.15,
             max_anisotropy: 0.1,
             min_texture_fraction: 0.5,
@@ -565,8 +595,14 @@ impl FeatureOdometry {
         let dx = (k.cy - v1) * gsd;
         let dy = (u1 - k.cx) * gsd;
         let dtheta = (ua - u1).atan2(-(va - v1));
-        let var_xy = (self.sigma_px * gsd).powi(2);
-        let var_th = (self.sigma_px * std::f64::consts::SQRT_2 / lever).powi(2);
+        let (mut s_xy, mut s_th) = (self.sigma_px, self.sigma_px * std::f64::consts::SQRT_2 / lever);
+        if self.geometry_gain > 0.0 && est.inliers > 0 {
+            let per = self.geometry_gain * est.rms_px / (est.inliers as f64).sqrt();
+            s_xy = s_xy.max(per);
+            s_th = s_th.max(per / est.spread_px.max(1.0));
+        }
+        let var_xy = (s_xy * gsd).powi(2);
+        let var_th = s_th.powi(2);
         let cov = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(var_xy, var_xy, var_th));
         Ok(pilotage_filters::Odometry { t0, t1, dx, dy, dtheta, cov })
     }
