@@ -138,3 +138,51 @@ fn a_late_fix_is_fused_at_its_own_frame_time() {
     assert!(accepted(&f1) as f64 >= 0.8 * accepted(&f0) as f64);
     assert!(m1 <= 1.25 * m0 + 0.3 && m1 <= 3.0, "late {m1} m vs immediate {m0} m");
 }
+
+/// A camera fixed to a swaying body (roll and pitch oscillating 3° at 0.3 Hz; an AHRS whose
+/// frame-to-frame error is 0.005°, as a gyro-integrated attitude: a MEMS gyro's angle random
+/// walk of 0.3°/√h gives 0.0016° per 0.1 s): the sway moves the image by up to 6 m on the ground at 120 m,
+/// 11 m/s of false motion at its fastest, which the VO consistency gate refuses and the filter
+/// cannot explain. With `level_with_attitude` the odometry takes each frame's roll and pitch out
+/// of the homography first (through the camera model), and the flight is as good as a level one.
+#[test]
+fn a_swaying_camera_flies_level_with_the_ahrs() {
+    let (wv3, wv2) = (common::wv3(), common::wv2());
+    let route =
+        Route::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml"))
+            .unwrap();
+    let fly = |level: bool, sway_deg: f64| {
+        let setup = pilotage::nav::flight::FlightSetup {
+            route: route.clone(),
+            camera: Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians()).unwrap()),
+            trajectory: TrajectoryConfig { oscillation_deg: sway_deg, ..TrajectoryConfig::default() },
+            sensors: SensorConfig { attitude_std_deg: 0.005, ..SensorConfig::default() },
+            photometric: Photometric::default(),
+            nav: NavConfig { level_with_attitude: level, ..NavConfig::default() },
+            seed: 3,
+            max_frames: Some(600),
+        };
+        pilotage::nav::flight::fly(&setup, &wv3, &wv2, |_, _, _, _| {}).unwrap()
+    };
+    let summary = |log: &pilotage::nav::flight::FlightLog| {
+        let s = &log.steps;
+        let n = s.len() as f64;
+        let mean = s.iter().map(|s| s.error).sum::<f64>() / n;
+        let vo_only = s.iter().map(|s| s.vo_only_error).sum::<f64>() / n;
+        let failed = s.iter().filter(|s| s.vo_failed).count();
+        (mean, vo_only, failed)
+    };
+    let (m0, v0, f0) = summary(&fly(false, 3.0));
+    let (m1, v1, f1) = summary(&fly(true, 3.0));
+    let (ml, vl, fl) = summary(&fly(false, 0.0));
+    eprintln!(
+        "swaying 3°: as if level: fused mean {m0:.2} m, VO-only mean {v0:.2} m, VO failures {f0}; \
+         levelled: fused {m1:.2} m, VO-only {v1:.2} m, VO failures {f1}; a level flight: fused {ml:.2} m, VO-only {vl:.2} m, VO failures {fl}"
+    );
+    // Unlevelled, the sway breaks the flight; levelled, issue 8's fused bound holds, and VO
+    // fails little more often than on a level flight over the same ground.
+    assert!(m0 > 10.0, "unlevelled fused mean {m0} m");
+    assert!(m1 <= 3.0, "levelled fused mean {m1} m");
+    assert!(v1 < 0.2 * v0, "VO-only {v1} m levelled vs {v0} m");
+    assert!(f1 as f64 <= 1.3 * fl as f64 + 20.0, "VO failures {f1} levelled vs {fl} level");
+}

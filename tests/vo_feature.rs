@@ -201,3 +201,51 @@ fn the_covariance_follows_the_inlier_geometry() {
     let gsd = p.footprint / p.width as f64;
     assert!(o.cov[(0, 0)].sqrt() >= 0.15 * gsd - 1e-12);
 }
+
+/// Levelling by the attitude: frames rendered through the camera model at one place and one
+/// heading but different roll and pitch look shifted by h·tan(tilt); the levelled odometry
+/// (`measure_into` with each frame's attitude) finds no motion, the raw one the shift.
+#[test]
+fn roll_and_pitch_are_taken_out_of_the_motion() {
+    use pilotage::camera::Pose;
+    use pilotage::vo::Attitude;
+    let map = common::wv3();
+    let cam = Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians()).unwrap());
+    let vo = FeatureOdometry::new(cam);
+    let at = |roll_deg: f64, pitch_deg: f64, north_m: f64| {
+        let lf = pilotage::geo::LocalFrame::new(pilotage::geo::Geodetic::new(
+            40.1385f64.to_radians(),
+            (-105.1405f64).to_radians(),
+            0.0,
+        ));
+        let pose = Pose {
+            position: lf.to_geodetic(pilotage::geo::Ned::new(north_m, 0.0, 0.0)).latlon(),
+            altitude_agl: 120.0,
+            roll: roll_deg.to_radians(),
+            pitch: pitch_deg.to_radians(),
+            yaw: 0.3,
+        };
+        let w = pilotage::sim::view::render_view(&map, &cam, &pose, Some(0)).unwrap();
+        (w.data, Attitude { roll: pose.roll, pitch: pose.pitch })
+    };
+    for (r1, p1, r2, p2, moved) in
+        [(0.0, 0.0, 2.0, 0.0, 0.0), (0.0, 0.0, 0.0, -2.0, 0.0), (1.0, -1.0, -1.5, 2.0, 1.2)]
+    {
+        let ((f1, a1), (f2, a2)) = (at(r1, p1, 0.0), at(r2, p2, moved));
+        let raw = vo.measure_into(&f1, 0.0, &f2, 0.1, 120.0, None, None).unwrap().0;
+        let lev = vo.measure_into(&f1, 0.0, &f2, 0.1, 120.0, Some([a1, a2]), None).unwrap().0;
+        // The true motion in the body frame at yaw 0.3: `moved` metres north.
+        let (tx, ty) = (moved * 0.3f64.cos(), -moved * 0.3f64.sin());
+        let err = |o: &pilotage::filters::Odometry| (o.dx - tx).hypot(o.dy - ty);
+        let tilt_shift = 120.0 * (r2 - r1).abs().max((p2 - p1).abs()).to_radians().tan();
+        eprintln!(
+            "roll {r1}→{r2}°, pitch {p1}→{p2}°, moved {moved} m: raw error {:.3} m, levelled {:.3} m (dθ {:.4}°); tilt shift ~{tilt_shift:.2} m",
+            err(&raw),
+            err(&lev),
+            lev.dtheta.to_degrees()
+        );
+        assert!(err(&lev) < 0.05, "levelled error {} m", err(&lev));
+        assert!(err(&raw) > 0.5 * tilt_shift, "raw error {} m", err(&raw));
+        assert!(lev.dtheta.abs() < 0.05f64.to_radians());
+    }
+}

@@ -93,6 +93,15 @@ pub struct NavConfig {
     pub fix_latency: FixLatency,
     /// The latency of `fix_latency = "fixed"`, s (default 0.25).
     pub fix_latency_s: f64,
+    /// Give the odometry each frame's roll and pitch (the AHRS) so that it takes the camera's
+    /// tilt out of the motion (default false). For a camera fixed to the body, no gimbal: a
+    /// 3° sway at 120 m moves the image by 6 m. Only where the AHRS's frame-to-frame error is
+    /// small: the simulator's default AHRS has independent 0.2° errors per sample, which would
+    /// add ~0.6 m of false motion to every frame. Measured on 600 frames of the loop swaying 3°
+    /// at 0.3 Hz (tests/nav.rs): unlevelled the flight diverges (270 m); levelled with a
+    /// 0.005° AHRS, fused 2.67 m, no VO failure (level flight: 1.66 m); with 0.02°, 288 of 600
+    /// steps fail the VO consistency gate (0.06 m of false motion per frame and axis).
+    pub level_with_attitude: bool,
     /// Retrieval fixes search the index within max(`retrieval_radius_min_m`,
     /// `retrieval_radius_sigmas` · σ) of the estimate (defaults 60 m and 4): a far place that
     /// looks alike cannot win when the filter knows roughly where it is. Lost track widens the
@@ -152,6 +161,7 @@ impl Default for NavConfig {
             compass_sigma_deg: 3.0,
             fix_latency: FixLatency::Measured,
             fix_latency_s: 0.25,
+            level_with_attitude: false,
             retrieval_radius_sigmas: 4.0,
             retrieval_radius_min_m: 60.0,
             retrieval_lost_radius_m: 400.0,
@@ -816,8 +826,13 @@ impl<'a> Navigator<'a> {
         let mut vo_matches = Vec::new();
         if let Some(prev) = &self.last {
             let c = Instant::now();
-            let (m, matches) =
-                self.vo.odometry_with_matches(&prev.image.data, prev.truth.t, &frame.image.data, t, alt);
+            let att = |f: &Frame| crate::vo::Attitude { roll: f.sensors.roll, pitch: f.sensors.pitch };
+            let (m, matches) = if self.cfg.level_with_attitude {
+                let a = [att(prev), att(&frame)];
+                self.vo.odometry_levelled(&prev.image.data, prev.truth.t, &frame.image.data, t, alt, a)
+            } else {
+                self.vo.odometry_with_matches(&prev.image.data, prev.truth.t, &frame.image.data, t, alt)
+            };
             vo_matches = matches;
             times.vo = c.elapsed().as_secs_f64();
             let c = Instant::now();

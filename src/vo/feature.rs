@@ -435,6 +435,9 @@ pub struct FeatureOdometry {
     /// of that and the `sigma_px` floor (default κ = 0: the floor alone). See `geometry_gain`'s
     /// fit in docs/results.md.
     pub geometry_gain: f64,
+    /// Take the camera's roll and pitch (from the AHRS, when the caller gives them) out of the
+    /// frame-to-frame homography before it becomes motion (default true).
+    pub level_with_attitude: bool,
     /// Largest scale change between two frames, as |s − 1| (default 0.15: a 15% altitude change
     /// in one frame interval is far beyond any drone's climb rate).
     pub max_scale_change: f64,
@@ -458,6 +461,7 @@ impl FeatureOdometry {
             refine: RefineConfig::default(),
             sigma_px: 0.15,
             geometry_gain: 3.0,
+            level_with_attitude: true,
             max_scale_change: 0.15,
             max_anisotropy: 0.1,
             min_texture_fraction: 0.5,
@@ -527,11 +531,16 @@ impl FeatureOdometry {
         t1: f64,
         altitude_agl: f64,
     ) -> Result<(pilotage_filters::Odometry, HomographyEstimate), FeatureError> {
-        self.measure_into(f1, t0, f2, t1, altitude_agl, None)
+        self.measure_into(f1, t0, f2, t1, altitude_agl, None, None)
     }
 
-    /// As [`measure_with_support`](Self::measure_with_support); with `inliers`, the ORB
-    /// homography's inlier correspondences are appended to it (frame 1 x, y → frame 2 x, y, px).
+    /// As [`measure_with_support`](Self::measure_with_support). With `attitude` (each frame's
+    /// roll and pitch, when `level_with_attitude` is on) the homography is first turned into
+    /// the one a level nadir camera at the same places would have seen: a tilt of the body
+    /// shifts the whole image by about h·tan(tilt) on the ground (6 m for 3° at 120 m), which
+    /// is not motion. With `inliers`, the ORB homography's inlier correspondences are appended
+    /// to it (frame 1 x, y → frame 2 x, y, px).
+    #[allow(clippy::too_many_arguments)]
     pub fn measure_into(
         &self,
         f1: &[u8],
@@ -539,6 +548,7 @@ impl FeatureOdometry {
         f2: &[u8],
         t1: f64,
         altitude_agl: f64,
+        attitude: Option<[super::Attitude; 2]>,
         inliers: Option<&mut Vec<[f32; 4]>>,
     ) -> Result<(pilotage_filters::Odometry, HomographyEstimate), FeatureError> {
         let k = self.camera.intrinsics;
@@ -560,8 +570,69 @@ impl FeatureOdometry {
             }
         }
         let orb = estimate_homography_into(f1, f2, w, h, &self.orb, None, inliers)?;
-        let est = refine_homography(f1, f2, w, h, &orb.h, &self.refine)?;
+        let mut est = refine_homography(f1, f2, w, h, &orb.h, &self.refine)?;
+        if let Some([a1, a2]) = attitude
+            && self.level_with_attitude
+        {
+            est.h = self.levelled(&est.h, a1, a2, altitude_agl)?;
+        }
         Ok((self.odometry_from_homography(&est, t0, t1, altitude_agl)?, est))
+    }
+
+    /// The odometry and the ORB inliers behind it (none when it failed: the ORB fit may have
+    /// passed before the refinement or the shape check failed), errors as text: the
+    /// navigator's [`OdometrySource`](super::OdometrySource) call.
+    pub fn measure_with_matches(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+        attitude: Option<[super::Attitude; 2]>,
+    ) -> (Result<pilotage_filters::Odometry, String>, Vec<[f32; 4]>) {
+        let mut matches = Vec::new();
+        match self.measure_into(f1, t0, f2, t1, altitude_agl, attitude, Some(&mut matches)) {
+            Ok((o, _)) => (Ok(o), matches),
+            Err(e) => (Err(e.to_string()), Vec::new()),
+        }
+    }
+
+    /// The frame-1 → frame-2 homography `h` of frames taken at attitudes `a1`, `a2` as a level
+    /// nadir camera at the same places would have seen it: L₂ · h · L₁⁻¹, Lᵢ taking frame i's
+    /// pixels to the level camera's (through the ground plane `altitude_agl` below; a pure
+    /// rotation about the camera centre, so the altitude cancels; the mount's tilt goes too).
+    pub fn levelled(
+        &self,
+        h: &Matrix3<f64>,
+        a1: super::Attitude,
+        a2: super::Attitude,
+        altitude_agl: f64,
+    ) -> Result<Matrix3<f64>, FeatureError> {
+        let pose = |a: super::Attitude| crate::camera::Pose {
+            position: crate::geo::LatLon::from_deg(0.0, 0.0),
+            altitude_agl,
+            roll: a.roll,
+            pitch: a.pitch,
+            yaw: 0.0,
+        };
+        let level =
+            crate::camera::Camera::nadir(self.camera.intrinsics).ground_to_image(&pose(Default::default()));
+        let bad = |a: super::Attitude| FeatureError::Degenerate {
+            what: "attitude (roll)",
+            value: a.roll,
+            limit: 0.0,
+        };
+        let to_level = |a: super::Attitude| -> Result<Matrix3<f64>, FeatureError> {
+            if !(a.roll.is_finite() && a.pitch.is_finite() && altitude_agl > 0.0) {
+                return Err(bad(a));
+            }
+            let g = self.camera.image_to_ground(&pose(a)).ok_or_else(|| bad(a))?;
+            Ok(level * g)
+        };
+        let l1_inv = to_level(a1)?.try_inverse().ok_or_else(|| bad(a1))?;
+        let m = to_level(a2)? * h * l1_inv;
+        Ok(m / m[(2, 2)])
     }
 
     /// Checks a frame-1 → frame-2 homography (a level camera over flat ground must give a

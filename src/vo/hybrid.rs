@@ -213,7 +213,7 @@ impl HybridOdometry {
         let k = fo.camera.intrinsics;
         let (w, h) = (k.width, k.height);
         // 3. plain features (their texture check included: a low-texture pair goes to the network).
-        match fo.measure_into(f1, t0, f2, t1, altitude_agl, plain_in) {
+        match fo.measure_into(f1, t0, f2, t1, altitude_agl, None, plain_in) {
             // Kept when the network agrees, or on its own with many sub-pixel patch inliers:
             // where features work the hybrid is never worse than them.
             Ok((m, est)) => match self.agrees(&m, &net) {

@@ -12,6 +12,14 @@ pub mod siamese;
 use crate::camera::Camera;
 use pilotage_filters::Odometry;
 
+/// Roll and pitch of the body when a frame was taken (the AHRS), radians; the convention of
+/// [`crate::camera::Pose`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Attitude {
+    pub roll: f64,
+    pub pitch: f64,
+}
+
 /// A frame-to-frame odometry source: two grey frames of the camera (row-major, the camera's
 /// size) and the altitude above ground in, the filter's measurement or why not out.
 pub trait OdometrySource {
@@ -31,6 +39,21 @@ pub trait OdometrySource {
         altitude_agl: f64,
     ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
         (self.odometry(f1, t0, f2, t1, altitude_agl), Vec::new())
+    }
+    /// As [`odometry_with_matches`](Self::odometry_with_matches), with each frame's roll and
+    /// pitch, for sources that take the camera's attitude out of the motion (the default
+    /// ignores it).
+    fn odometry_levelled(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+        attitude: [Attitude; 2],
+    ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
+        let _ = attitude;
+        self.odometry_with_matches(f1, t0, f2, t1, altitude_agl)
     }
 }
 
@@ -60,12 +83,18 @@ impl OdometrySource for feature::FeatureOdometry {
         t1: f64,
         altitude_agl: f64,
     ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
-        let mut matches = Vec::new();
-        match self.measure_into(f1, t0, f2, t1, altitude_agl, Some(&mut matches)) {
-            Ok((o, _)) => (Ok(o), matches),
-            // The ORB fit may have passed before the refinement or the shape check failed.
-            Err(e) => (Err(e.to_string()), Vec::new()),
-        }
+        self.measure_with_matches(f1, t0, f2, t1, altitude_agl, None)
+    }
+    fn odometry_levelled(
+        &self,
+        f1: &[u8],
+        t0: f64,
+        f2: &[u8],
+        t1: f64,
+        altitude_agl: f64,
+        attitude: [Attitude; 2],
+    ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
+        self.measure_with_matches(f1, t0, f2, t1, altitude_agl, Some(attitude))
     }
 }
 
