@@ -168,20 +168,25 @@ impl FlightRecorder {
             )
             .map_err(|e| self.err(e))?;
             // The odometry's inliers against the previous frame: where each is now, and the
-            // flow from where it was.
-            r.log(
-                "camera/frame/matches",
-                &rerun::Points2D::new(s.vo_matches.iter().map(|m| [m[2], m[3]]))
-                    .with_radii([rerun::Radius::new_ui_points(2.0)])
-                    .with_colors([rerun::Color::from_rgb(40, 200, 60)]),
-            )
-            .map_err(|e| self.err(e))?;
-            r.log(
-                "camera/frame/flow",
-                &rerun::LineStrips2D::new(s.vo_matches.iter().map(|m| [[m[0], m[1]], [m[2], m[3]]]))
-                    .with_colors([rerun::Color::from_rgb(230, 200, 40)]),
-            )
-            .map_err(|e| self.err(e))?;
+            // flow from where it was (cleared on frames without them).
+            if s.vo_matches.is_empty() {
+                r.log("camera/frame/matches", &rerun::Clear::flat()).map_err(|e| self.err(e))?;
+                r.log("camera/frame/flow", &rerun::Clear::flat()).map_err(|e| self.err(e))?;
+            } else {
+                r.log(
+                    "camera/frame/matches",
+                    &rerun::Points2D::new(s.vo_matches.iter().map(|m| [m[2], m[3]]))
+                        .with_radii([rerun::Radius::new_ui_points(2.0)])
+                        .with_colors([rerun::Color::from_rgb(40, 200, 60)]),
+                )
+                .map_err(|e| self.err(e))?;
+                r.log(
+                    "camera/frame/flow",
+                    &rerun::LineStrips2D::new(s.vo_matches.iter().map(|m| [[m[0], m[1]], [m[2], m[3]]]))
+                        .with_colors([rerun::Color::from_rgb(230, 200, 40)]),
+                )
+                .map_err(|e| self.err(e))?;
+            }
             let ell = crate::plot::ellipse_en(s, 2.0);
             r.log(
                 "world/fused/ellipse",

@@ -245,7 +245,27 @@ fn roll_and_pitch_are_taken_out_of_the_motion() {
             lev.dtheta.to_degrees()
         );
         assert!(err(&lev) < 0.05, "levelled error {} m", err(&lev));
+        // The inliers the rerun view shows: frame 1 → frame 2 positions inside the 2 px RANSAC
+        // threshold of the ORB model, which the sub-pixel refinement then moves by up to a
+        // pixel or so (keypoints of coarse pyramid levels are coarse): within twice the
+        // threshold of the refined homography; at least `min_inliers`; the same through the trait.
+        let mut matches = Vec::new();
+        let (_, est) = vo.measure_into(&f1, 0.0, &f2, 0.1, 120.0, None, Some(&mut matches)).unwrap();
+        assert!(matches.len() >= vo.orb.min_inliers, "{} inliers", matches.len());
+        for m in &matches {
+            let q = est.h * nalgebra::Vector3::new(m[0] as f64, m[1] as f64, 1.0);
+            let e = (q.x / q.z - m[2] as f64).hypot(q.y / q.z - m[3] as f64);
+            assert!(e < 2.0 * vo.orb.ransac_px, "inlier {m:?} off by {e} px");
+        }
+        let (o, through_trait) =
+            pilotage::vo::OdometrySource::odometry_detailed(&vo, &f1, 0.0, &f2, 0.1, 120.0, Some([a1, a2]));
+        assert!(o.is_ok() && through_trait == matches);
         assert!(err(&raw) > 0.5 * tilt_shift, "raw error {} m", err(&raw));
         assert!(lev.dtheta.abs() < 0.05f64.to_radians());
     }
+    // A non-finite attitude is a typed error that names it, not a wrong answer.
+    let ((f1, _), (f2, _)) = (at(0.0, 0.0, 0.0), at(0.0, 0.0, 1.0));
+    let nan = Attitude { roll: f64::NAN, pitch: 0.0 };
+    let e = vo.measure_into(&f1, 0.0, &f2, 0.1, 120.0, Some([nan, Attitude::default()]), None).unwrap_err();
+    assert!(e.to_string().contains("attitude roll NaN"), "{e}");
 }

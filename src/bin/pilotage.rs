@@ -299,6 +299,17 @@ fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::error::Error
             Some(r)
         }
     };
+    if !matches!(a.fixes, FixKind::Retrieval | FixKind::Both)
+        && let Some(flag) =
+            [("--index", a.index.is_some()), ("--retrieval-model", a.retrieval_model.is_some())]
+                .into_iter()
+                .find_map(|(f, given)| given.then_some(f))
+    {
+        return Err(format!("{flag} is for --fixes retrieval or both").into());
+    }
+    if !matches!(a.fixes, FixKind::Regression | FixKind::Both) && a.regression_model.is_some() {
+        return Err("--regression-model is for --fixes regression or both".into());
+    }
     let retrieval = match a.fixes {
         FixKind::Retrieval | FixKind::Both => Some(index_cmd::retrieval_source(
             reference.as_ref(),

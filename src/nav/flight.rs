@@ -46,8 +46,8 @@ pub enum FlightError {
     View { index: usize, source: crate::sim::view::ViewError },
     #[error(transparent)]
     Dataset(#[from] crate::sim::dataset::DatasetError),
-    #[error("filter configuration: {0:?}")]
-    Filter(crate::filters::ConfigError),
+    #[error(transparent)]
+    Nav(#[from] super::NavError),
     #[error("the route gave no frames")]
     Empty,
 }
@@ -139,17 +139,14 @@ pub fn fly_frames_with<'a>(
             // Start where the vehicle is (the last GNSS position before the outage), heading
             // from the compass. Boxed: the navigator holds three filters, too large for a
             // debug build's test-thread stack when kept inline in this frame.
-            let mut n = Box::new(
-                Navigator::new(
-                    nav_cfg,
-                    camera,
-                    reference,
-                    f.truth.position,
-                    f.sensors.compass_heading,
-                    f.truth.t,
-                )
-                .map_err(FlightError::Filter)?,
-            );
+            let mut n = Box::new(Navigator::new(
+                nav_cfg,
+                camera,
+                reference,
+                f.truth.position,
+                f.sensors.compass_heading,
+                f.truth.t,
+            )?);
             if let Some(p) = plugins.take() {
                 n.install(p);
             }

@@ -237,6 +237,21 @@ impl NavConfig {
     }
 }
 
+/// Why a navigator could not start.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum NavError {
+    #[error(transparent)]
+    Config(#[from] NavConfigError),
+    #[error("nav.filter: {0:?}")]
+    Filter(crate::filters::ConfigError),
+}
+
+impl From<crate::filters::ConfigError> for NavError {
+    fn from(e: crate::filters::ConfigError) -> Self {
+        NavError::Filter(e)
+    }
+}
+
 /// A navigator setting out of range.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("nav.{field} = {value}: {reason}")]
@@ -407,26 +422,30 @@ pub struct Step {
     pub times: StageTimes,
 }
 
-/// A fix answer on its way to the filter.
-struct InFlight {
-    /// When it is available (request time + latency).
-    due: f64,
+/// What a fix request's answer does once it reaches the filter.
+#[derive(Default)]
+struct Plan {
     /// What to fuse, by fix-record index.
     fusions: Vec<(usize, PositionFix)>,
     /// The fixes-only baseline's new position.
     fix_only: Option<Ned>,
 }
 
-/// What one request decided: its record, what to fuse, the fixes-only baseline's new position.
+/// A fix answer on its way to the filter, available at `due` (request time + latency).
+struct InFlight {
+    due: f64,
+    plan: Plan,
+}
+
+/// What one request decided: its record and its plan.
 struct Decision {
     rec: FixRecord,
-    fusions: Vec<(usize, PositionFix)>,
-    fix_only: Option<Ned>,
+    plan: Plan,
 }
 
 impl Decision {
     fn none(rec: FixRecord) -> Self {
-        Self { rec, fusions: Vec::new(), fix_only: None }
+        Self { rec, plan: Plan::default() }
     }
 }
 
@@ -473,7 +492,8 @@ impl<'a> Navigator<'a> {
         start: LatLon,
         yaw: f64,
         t0: f64,
-    ) -> Result<Self, crate::filters::ConfigError> {
+    ) -> Result<Self, NavError> {
+        cfg.validate()?;
         let origin = LocalFrame::new(Geodetic::new(start.lat, start.lon, 0.0));
         // The speed is unknown at the start: a wide velocity σ lets the first odometry set it.
         let init = InitialState {
@@ -629,7 +649,7 @@ impl<'a> Navigator<'a> {
         rec.sigma_m = cov.symmetric_eigenvalues().max().max(0.0).sqrt();
         rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
         let pf = PositionFix { t: rec.t, north: ne.n, east: ne.e, cov };
-        Decision { rec, fusions: vec![(idx, pf)], fix_only: Some(ne) }
+        Decision { rec, plan: Plan { fusions: vec![(idx, pf)], fix_only: Some(ne) } }
     }
 
     /// One retrieval fix for `frame`: the index searched within the radius that the filter's
@@ -773,12 +793,12 @@ impl<'a> Navigator<'a> {
             self.pending = None;
             fusions.push((idx, self.map_fix(t, ne)));
         }
-        Decision { rec, fusions, fix_only: Some(ne) }
+        Decision { rec, plan: Plan { fusions, fix_only: Some(ne) } }
     }
 
     /// Fuses an answer that has reached the filter at `now`; the records it touched are
     /// appended to `delivered`.
-    fn deliver(&mut self, f: InFlight, now: f64, delivered: &mut Vec<FixRecord>) {
+    fn deliver(&mut self, f: Plan, now: f64, delivered: &mut Vec<FixRecord>) {
         for (i, pf) in f.fusions {
             let o = self.ekf.fuse_position(&pf);
             let r = &mut self.fixes[i];
@@ -798,10 +818,10 @@ impl<'a> Navigator<'a> {
         {
             if let Some(r) = self.retrieval {
                 let d = self.retrieval_fix(r, frame, lost, idx);
-                return match (d.fusions.is_empty(), self.regression) {
+                return match (d.plan.fusions.is_empty(), self.regression) {
                     (true, Some(g)) => {
                         let mut e = self.regression_fix(g, frame, idx);
-                        // Keep what retrieval saw: the candidates and why it refused.
+                        // Keep what retrieval saw: its candidates and the radius it searched.
                         e.rec.candidates = d.rec.candidates;
                         e.rec.search_m = d.rec.search_m;
                         e
@@ -827,12 +847,15 @@ impl<'a> Navigator<'a> {
         if let Some(prev) = &self.last {
             let c = Instant::now();
             let att = |f: &Frame| crate::vo::Attitude { roll: f.sensors.roll, pitch: f.sensors.pitch };
-            let (m, matches) = if self.cfg.level_with_attitude {
-                let a = [att(prev), att(&frame)];
-                self.vo.odometry_levelled(&prev.image.data, prev.truth.t, &frame.image.data, t, alt, a)
-            } else {
-                self.vo.odometry_with_matches(&prev.image.data, prev.truth.t, &frame.image.data, t, alt)
-            };
+            let attitude = self.cfg.level_with_attitude.then(|| [att(prev), att(&frame)]);
+            let (m, matches) = self.vo.odometry_detailed(
+                &prev.image.data,
+                prev.truth.t,
+                &frame.image.data,
+                t,
+                alt,
+                attitude,
+            );
             vo_matches = matches;
             times.vo = c.elapsed().as_secs_f64();
             let c = Instant::now();
@@ -898,7 +921,7 @@ impl<'a> Navigator<'a> {
         // A fix answer that has arrived by now is fused at its own frame's time.
         let mut delivered = Vec::new();
         if let Some(f) = self.in_flight.take_if(|f| f.due <= t + 1e-9) {
-            self.deliver(f, t, &mut delivered);
+            self.deliver(f.plan, t, &mut delivered);
         }
         times.filter += c.elapsed().as_secs_f64();
 
@@ -924,13 +947,12 @@ impl<'a> Navigator<'a> {
             let mut rec = d.rec;
             rec.latency_s = latency;
             self.fixes.push(rec);
-            let flight = InFlight { due: t + latency, fusions: d.fusions, fix_only: d.fix_only };
             if latency <= 0.0 {
                 let c = Instant::now();
-                self.deliver(flight, t, &mut delivered);
+                self.deliver(d.plan, t, &mut delivered);
                 times.filter += c.elapsed().as_secs_f64();
             } else {
-                self.in_flight = Some(flight);
+                self.in_flight = Some(InFlight { due: t + latency, plan: d.plan });
             }
             fix = Some(self.fixes[idx].clone());
             self.last_fix_t = t;

@@ -23,6 +23,10 @@ pub enum FeatureError {
     LowTexture { which: u8, fraction: f64, needed: f64 },
     #[error("degenerate homography: {what} = {value:.4} (allowed {limit})")]
     Degenerate { what: &'static str, value: f64, limit: f64 },
+    #[error(
+        "attitude roll {roll_deg}°, pitch {pitch_deg}° at {altitude_agl} m AGL: cannot level the frame (not finite, or the ground is out of view)"
+    )]
+    BadAttitude { roll_deg: f64, pitch_deg: f64, altitude_agl: f64 },
 }
 
 /// Settings (defaults from ../shared/DATA.md's measurement: 2000 ORB features, ratio 0.8).
@@ -432,12 +436,9 @@ pub struct FeatureOdometry {
     /// κ of the covariance from the inlier geometry: the refined homography's inliers (n of
     /// them, RMS residual r px, RMS spread s px about their centroid) give σ = κ·r/√n px per
     /// axis at the frame centre and κ·r/(√n·s) rad for the turn; the reported σ is the larger
-    /// of that and the `sigma_px` floor (default κ = 0: the floor alone). See `geometry_gain`'s
-    /// fit in docs/results.md.
+    /// of that and the `sigma_px` floor (default κ = 3, fitted as docs/results.md says; 0: the
+    /// floor alone).
     pub geometry_gain: f64,
-    /// Take the camera's roll and pitch (from the AHRS, when the caller gives them) out of the
-    /// frame-to-frame homography before it becomes motion (default true).
-    pub level_with_attitude: bool,
     /// Largest scale change between two frames, as |s − 1| (default 0.15: a 15% altitude change
     /// in one frame interval is far beyond any drone's climb rate).
     pub max_scale_change: f64,
@@ -461,7 +462,6 @@ impl FeatureOdometry {
             refine: RefineConfig::default(),
             sigma_px: 0.15,
             geometry_gain: 3.0,
-            level_with_attitude: true,
             max_scale_change: 0.15,
             max_anisotropy: 0.1,
             min_texture_fraction: 0.5,
@@ -535,7 +535,7 @@ impl FeatureOdometry {
     }
 
     /// As [`measure_with_support`](Self::measure_with_support). With `attitude` (each frame's
-    /// roll and pitch, when `level_with_attitude` is on) the homography is first turned into
+    /// roll and pitch) the homography is first turned into
     /// the one a level nadir camera at the same places would have seen: a tilt of the body
     /// shifts the whole image by about h·tan(tilt) on the ground (6 m for 3° at 120 m), which
     /// is not motion. With `inliers`, the ORB homography's inlier correspondences are appended
@@ -571,31 +571,10 @@ impl FeatureOdometry {
         }
         let orb = estimate_homography_into(f1, f2, w, h, &self.orb, None, inliers)?;
         let mut est = refine_homography(f1, f2, w, h, &orb.h, &self.refine)?;
-        if let Some([a1, a2]) = attitude
-            && self.level_with_attitude
-        {
+        if let Some([a1, a2]) = attitude {
             est.h = self.levelled(&est.h, a1, a2, altitude_agl)?;
         }
         Ok((self.odometry_from_homography(&est, t0, t1, altitude_agl)?, est))
-    }
-
-    /// The odometry and the ORB inliers behind it (none when it failed: the ORB fit may have
-    /// passed before the refinement or the shape check failed), errors as text: the
-    /// navigator's [`OdometrySource`](super::OdometrySource) call.
-    pub fn measure_with_matches(
-        &self,
-        f1: &[u8],
-        t0: f64,
-        f2: &[u8],
-        t1: f64,
-        altitude_agl: f64,
-        attitude: Option<[super::Attitude; 2]>,
-    ) -> (Result<pilotage_filters::Odometry, String>, Vec<[f32; 4]>) {
-        let mut matches = Vec::new();
-        match self.measure_into(f1, t0, f2, t1, altitude_agl, attitude, Some(&mut matches)) {
-            Ok((o, _)) => (Ok(o), matches),
-            Err(e) => (Err(e.to_string()), Vec::new()),
-        }
     }
 
     /// The frame-1 → frame-2 homography `h` of frames taken at attitudes `a1`, `a2` as a level
@@ -618,10 +597,10 @@ impl FeatureOdometry {
         };
         let level =
             crate::camera::Camera::nadir(self.camera.intrinsics).ground_to_image(&pose(Default::default()));
-        let bad = |a: super::Attitude| FeatureError::Degenerate {
-            what: "attitude (roll)",
-            value: a.roll,
-            limit: 0.0,
+        let bad = |a: super::Attitude| FeatureError::BadAttitude {
+            roll_deg: a.roll.to_degrees(),
+            pitch_deg: a.pitch.to_degrees(),
+            altitude_agl,
         };
         let to_level = |a: super::Attitude| -> Result<Matrix3<f64>, FeatureError> {
             if !(a.roll.is_finite() && a.pitch.is_finite() && altitude_agl > 0.0) {

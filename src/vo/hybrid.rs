@@ -91,8 +91,12 @@ pub struct HybridMeasurement {
     pub rejected: Vec<String>,
 }
 
-/// Where the plain and the windowed feature stages append their inliers.
-type InlierSinks<'a> = Option<(&'a mut Vec<[f32; 4]>, &'a mut Vec<[f32; 4]>)>;
+/// The ORB inliers of the plain and the windowed feature stages.
+#[derive(Default)]
+struct StageInliers {
+    plain: Vec<[f32; 4]>,
+    windowed: Vec<[f32; 4]>,
+}
 
 pub struct HybridOdometry {
     pub features: FeatureOdometry,
@@ -159,20 +163,13 @@ impl HybridOdometry {
         altitude_agl: f64,
         inliers: Option<&mut Vec<[f32; 4]>>,
     ) -> Result<HybridMeasurement, HybridError> {
-        let (mut plain, mut windowed) = (Vec::new(), Vec::new());
-        let want = inliers.is_some();
-        let m = self.measure_collecting(
-            f1,
-            t0,
-            f2,
-            t1,
-            altitude_agl,
-            want.then_some((&mut plain, &mut windowed)),
-        )?;
+        // Collected always (a few hundred points): the stage that answers is known only at the end.
+        let mut stages = StageInliers::default();
+        let m = self.measure_collecting(f1, t0, f2, t1, altitude_agl, &mut stages)?;
         if let Some(out) = inliers {
             match m.source {
-                HybridSource::Features => out.extend(plain),
-                HybridSource::Windowed => out.extend(windowed),
+                HybridSource::Features => out.extend(stages.plain),
+                HybridSource::Windowed => out.extend(stages.windowed),
                 HybridSource::Seeded | HybridSource::Network => {}
             }
         }
@@ -186,12 +183,8 @@ impl HybridOdometry {
         f2: &[u8],
         t1: f64,
         altitude_agl: f64,
-        inliers: InlierSinks,
+        stages: &mut StageInliers,
     ) -> Result<HybridMeasurement, HybridError> {
-        let (plain_in, windowed_in) = match inliers {
-            Some((a, b)) => (Some(a), Some(b)),
-            None => (None, None),
-        };
         let o = self.network.predict(f1, f2)?;
         if !(altitude_agl.is_finite() && altitude_agl > 0.0) {
             return Err(SiameseError::BadInput {
@@ -213,7 +206,7 @@ impl HybridOdometry {
         let k = fo.camera.intrinsics;
         let (w, h) = (k.width, k.height);
         // 3. plain features (their texture check included: a low-texture pair goes to the network).
-        match fo.measure_into(f1, t0, f2, t1, altitude_agl, None, plain_in) {
+        match fo.measure_into(f1, t0, f2, t1, altitude_agl, None, Some(&mut stages.plain)) {
             // Kept when the network agrees, or on its own with many sub-pixel patch inliers:
             // where features work the hybrid is never worse than them.
             Ok((m, est)) => match self.agrees(&m, &net) {
@@ -238,9 +231,10 @@ impl HybridOdometry {
         let sigma_px = o.sigma[0].max(o.sigma[1]) * w as f64 + o.sigma[2] * 0.5 * (w as f64).hypot(h as f64);
         let radius =
             (self.config.window_sigma * sigma_px).clamp(self.config.min_window_px, self.config.max_window_px);
-        let windowed = estimate_homography_into(f1, f2, w, h, &fo.orb, Some((&h0, radius)), windowed_in)
-            .and_then(|e| refine_homography(f1, f2, w, h, &e.h, &fo.refine))
-            .and_then(|e| fo.odometry_from_homography(&e, t0, t1, altitude_agl));
+        let windowed =
+            estimate_homography_into(f1, f2, w, h, &fo.orb, Some((&h0, radius)), Some(&mut stages.windowed))
+                .and_then(|e| refine_homography(f1, f2, w, h, &e.h, &fo.refine))
+                .and_then(|e| fo.odometry_from_homography(&e, t0, t1, altitude_agl));
         match windowed {
             Ok(m) => match self.agrees(&m, &net) {
                 Ok(()) => return answer(m, HybridSource::Windowed, rejected),

@@ -28,32 +28,21 @@ pub trait OdometrySource {
     fn camera(&self) -> &Camera;
     fn odometry(&self, f1: &[u8], t0: f64, f2: &[u8], t1: f64, altitude_agl: f64)
     -> Result<Odometry, String>;
-    /// As [`odometry`](Self::odometry), with the inlier correspondences behind it (frame 1
-    /// x, y → frame 2 x, y, px) for the rerun view; sources without any return none.
-    fn odometry_with_matches(
+    /// As [`odometry`](Self::odometry), with each frame's roll and pitch when the caller wants
+    /// the camera's tilt taken out of the motion (sources that cannot ignore it), and the inlier
+    /// correspondences behind the answer (frame 1 x, y → frame 2 x, y, px; none from sources
+    /// without any) for the rerun view.
+    fn odometry_detailed(
         &self,
         f1: &[u8],
         t0: f64,
         f2: &[u8],
         t1: f64,
         altitude_agl: f64,
-    ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
-        (self.odometry(f1, t0, f2, t1, altitude_agl), Vec::new())
-    }
-    /// As [`odometry_with_matches`](Self::odometry_with_matches), with each frame's roll and
-    /// pitch, for sources that take the camera's attitude out of the motion (the default
-    /// ignores it).
-    fn odometry_levelled(
-        &self,
-        f1: &[u8],
-        t0: f64,
-        f2: &[u8],
-        t1: f64,
-        altitude_agl: f64,
-        attitude: [Attitude; 2],
+        attitude: Option<[Attitude; 2]>,
     ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
         let _ = attitude;
-        self.odometry_with_matches(f1, t0, f2, t1, altitude_agl)
+        (self.odometry(f1, t0, f2, t1, altitude_agl), Vec::new())
     }
 }
 
@@ -75,26 +64,21 @@ impl OdometrySource for feature::FeatureOdometry {
     ) -> Result<Odometry, String> {
         self.measure(f1, t0, f2, t1, altitude_agl).map_err(|e| e.to_string())
     }
-    fn odometry_with_matches(
+    fn odometry_detailed(
         &self,
         f1: &[u8],
         t0: f64,
         f2: &[u8],
         t1: f64,
         altitude_agl: f64,
+        attitude: Option<[Attitude; 2]>,
     ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
-        self.measure_with_matches(f1, t0, f2, t1, altitude_agl, None)
-    }
-    fn odometry_levelled(
-        &self,
-        f1: &[u8],
-        t0: f64,
-        f2: &[u8],
-        t1: f64,
-        altitude_agl: f64,
-        attitude: [Attitude; 2],
-    ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
-        self.measure_with_matches(f1, t0, f2, t1, altitude_agl, Some(attitude))
+        let mut matches = Vec::new();
+        match self.measure_into(f1, t0, f2, t1, altitude_agl, attitude, Some(&mut matches)) {
+            Ok((o, _)) => (Ok(o), matches),
+            // The ORB fit may have passed before the refinement or the shape check failed.
+            Err(e) => (Err(e.to_string()), Vec::new()),
+        }
     }
 }
 
@@ -136,13 +120,15 @@ impl OdometrySource for hybrid::HybridOdometry {
     ) -> Result<Odometry, String> {
         self.measure(f1, t0, f2, t1, altitude_agl).map(|m| m.odometry).map_err(|e| e.to_string())
     }
-    fn odometry_with_matches(
+    /// The network was trained on level pairs: the attitude is not used (yet).
+    fn odometry_detailed(
         &self,
         f1: &[u8],
         t0: f64,
         f2: &[u8],
         t1: f64,
         altitude_agl: f64,
+        _attitude: Option<[Attitude; 2]>,
     ) -> (Result<Odometry, String>, Vec<[f32; 4]>) {
         let mut matches = Vec::new();
         let o = self.measure_into(f1, t0, f2, t1, altitude_agl, Some(&mut matches)).map(|m| m.odometry);
