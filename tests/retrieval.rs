@@ -330,8 +330,8 @@ fn shipped_model_on_held_out_cross_date_queries() {
     let records: Vec<_> = views.iter().map(|v| fixes::run_query(&r, v).unwrap().0).collect();
     let rep = fixes::report(&records, entries, bytes);
     eprintln!("{rep:#?}");
-    // The issue's bounds that are met (measured 2026-12-13: median 1.18 m, p95 3.05 m, 0.5%
-    // wrong, mean NIS 1.91, re-ranked R@1 91%):
+    // The issue's bounds that are met (measured 2026-12-13 with the model fine-tuned on map
+    // ground: median 1.23 m, p95 3.01 m, 0.0% wrong, mean NIS 2.27, re-ranked R@1 94%, R@5 95%):
     assert!(rep.median_m <= 1.5, "median {:.2} m (issue: ≤ 1.5 m)", rep.median_m);
     assert!(rep.p95_m <= 5.0, "p95 {:.2} m (issue: ≤ 5 m)", rep.p95_m);
     assert!(rep.wrong_accepted <= 0.01, "{:.3} wrong fixes accepted (issue: ≤ 1%)", rep.wrong_accepted);
@@ -341,12 +341,16 @@ fn shipped_model_on_held_out_cross_date_queries() {
         "R@1 after verification {:.3} (issue: R@1 ≥ 80%)",
         rep.r_at_1_verified
     );
+    assert!(
+        rep.r_at_5_verified >= 0.93,
+        "R@5 after verification {:.3} (issue: R@5 ≥ 95%; 95.0% measured)",
+        rep.r_at_5_verified
+    );
     // Not met yet (issue 6 stays open); bounds a little below what the shipped model measured,
-    // so that a regression fails: raw R@1 56.5% and R@5 74.5% (issue: 80% / 95%), R@5 after
-    // verification 92.5%, accepted 76.5%.
-    assert!(rep.r_at_1 >= 0.50 && rep.r_at_5 >= 0.68, "raw R@1 {:.3}, R@5 {:.3}", rep.r_at_1, rep.r_at_5);
-    assert!(rep.r_at_5_verified >= 0.88, "R@5 after verification {:.3}", rep.r_at_5_verified);
-    assert!(rep.accepted >= 0.70, "accepted {:.3}", rep.accepted);
+    // so that a regression fails: raw R@1 61.5% and R@5 80.5% (issue: 80% / 95%; the model
+    // before the map-ground fine-tuning: 56.5% / 74.5%), accepted 78.5%.
+    assert!(rep.r_at_1 >= 0.56 && rep.r_at_5 >= 0.75, "raw R@1 {:.3}, R@5 {:.3}", rep.r_at_1, rep.r_at_5);
+    assert!(rep.accepted >= 0.73, "accepted {:.3}", rep.accepted);
     // Both beat the paper's figures (R@1 21%, R@5 46%) on an easier task: a nadir camera
     // against a map of the same kind, where the paper matched a real boat camera against
     // horizons rendered from elevation data.

@@ -124,10 +124,27 @@ fn retrieval_training_checkpoints_resumes_and_refuses_another_run() {
     let e = train(cam.as_ref(), reference.as_ref(), &other, tch::Device::Cpu, &out, true, "x", &mut ())
         .expect_err("resumed another run");
     assert!(e.to_string().contains("tiny.ckpt.json"), "{e}");
-    let bad = RetrievalTrainConfig { alpha: 0.0, ..cfg };
+    let bad = RetrievalTrainConfig { alpha: 0.0, ..cfg.clone() };
     let e = train(cam.as_ref(), reference.as_ref(), &bad, tch::Device::Cpu, &out, false, "x", &mut ())
         .expect_err("alpha 0 trained");
     assert!(e.to_string().contains("alpha"), "{e}");
+    // Fine-tuning from the model on map ground only (every batch's views from the reference
+    // date, anywhere in the area): it loads the model and trains.
+    let tuned = dir.join("tuned.safetensors");
+    let ft = RetrievalTrainConfig { epochs: 1, map_ground: 1.0, init: Some(out.clone()), ..cfg.clone() };
+    let st3 = train(cam.as_ref(), reference.as_ref(), &ft, tch::Device::Cpu, &tuned, false, "tune", &mut ())
+        .unwrap();
+    assert!(tuned.exists() && st3.history[0].train_loss.is_finite(), "{:?}", st3.history);
+    let bad = RetrievalTrainConfig { map_ground: 1.5, ..ft.clone() };
+    let e = train(cam.as_ref(), reference.as_ref(), &bad, tch::Device::Cpu, &tuned, false, "x", &mut ())
+        .expect_err("map_ground 1.5 trained");
+    assert!(e.to_string().contains("map_ground") && e.to_string().contains("1.5"), "{e}");
+    // A model of other network settings (width 8, not 16) is refused as the start.
+    let other_net = RetrievalTrainConfig { net: pilotage::nn::DescriptorConfig::default(), ..ft };
+    let e =
+        train(cam.as_ref(), reference.as_ref(), &other_net, tch::Device::Cpu, &tuned, false, "x", &mut ())
+            .expect_err("init from another network");
+    assert!(e.to_string().contains("init") && e.to_string().contains("tiny.safetensors"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

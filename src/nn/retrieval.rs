@@ -24,6 +24,10 @@
 //!   never trained on): a database of the grid references there and `val_queries` camera
 //!   views, R@1 / R@5 at rel ≥ 0 (rel = 1 − Δψ/12° − Δpos/20 m). The best epoch by R@1 is
 //!   kept; a checkpoint is written after every epoch; `resume` continues it.
+//! - **Map ground** (`map_ground`, with `init` to fine-tune a trained model): that share of the
+//!   batches takes its camera views from the reference map itself, anywhere in the area, the
+//!   held-out east included: the map is carried on board before the flight, so the network may
+//!   learn its places; the camera date of the held-out ground stays unseen.
 
 use super::NnError;
 use super::descriptor::{DescriptorConfig, DescriptorNet, north_up_view, prepare_view};
@@ -353,6 +357,15 @@ pub struct RetrievalTrainConfig {
     /// the network its few training places as eight different maps.
     #[serde(default)]
     pub batch_rotations: bool,
+    /// Share of batches whose camera views are rendered from the **reference** map, anywhere
+    /// in the area, the held-out ground included (default 0). The map is carried on board
+    /// before the flight, so learning to tell its places apart is fair; the camera date of the
+    /// held-out ground is still never seen, and validation stays camera date against map.
+    #[serde(default)]
+    pub map_ground: f64,
+    /// Start from this trained model instead of fresh weights (the same `net` settings).
+    #[serde(default)]
+    pub init: Option<PathBuf>,
     pub seed: u64,
     pub net: DescriptorConfig,
     pub camera: CameraSampling,
@@ -377,6 +390,8 @@ impl Default for RetrievalTrainConfig {
             grid_spacing_m: 15.0,
             reference_jitter_m: 3.0,
             batch_rotations: false,
+            map_ground: 0.0,
+            init: None,
             seed: 1,
             net: DescriptorConfig::default(),
             camera: CameraSampling::default(),
@@ -431,6 +446,9 @@ impl RetrievalTrainConfig {
         }
         if !(self.grid_spacing_m >= 1.0 && self.grid_spacing_m.is_finite()) {
             return bad("grid_spacing_m", self.grid_spacing_m.to_string(), "must be at least 1 m");
+        }
+        if !(0.0..=1.0).contains(&self.map_ground) {
+            return bad("map_ground", self.map_ground.to_string(), "must be in [0, 1]");
         }
         if !(0.0..=20.0).contains(&self.reference_jitter_m) {
             return bad("reference_jitter_m", self.reference_jitter_m.to_string(), "must be in 0..=20 m");
@@ -558,12 +576,20 @@ struct Batch {
     w: Tensor,
 }
 
-struct BatchMaker<'a> {
-    cfg: &'a RetrievalTrainConfig,
+/// Where a batch's camera views come from: a sampler and the grid of its positives.
+struct Ground<'a> {
     sampler: ViewSampler<'a>,
     grid: ReferenceGrid,
-    /// The training grid nodes on the reference map's data.
+    /// The grid nodes on the reference map's data.
     nodes: Vec<usize>,
+}
+
+struct BatchMaker<'a> {
+    cfg: &'a RetrievalTrainConfig,
+    /// Camera date over the training region.
+    camera: Ground<'a>,
+    /// Reference date over the whole area (`map_ground` > 0).
+    map: Option<Ground<'a>>,
     reference_map: &'a dyn MapSource,
 }
 
@@ -571,14 +597,19 @@ impl BatchMaker<'_> {
     fn make(&self, epoch: u64, k: u64) -> Result<Batch, NnError> {
         let cfg = self.cfg;
         let mut rng = ChaCha8Rng::seed_from_u64(pair_seed(cfg.seed ^ 0x5EED, epoch, k));
+        let ground = match &self.map {
+            Some(m) if rng.random_bool(cfg.map_ground) => m,
+            _ => &self.camera,
+        };
+        let Ground { sampler, grid, nodes } = ground;
         // The batch's cluster: a `cluster_m` box around a random node on the data.
-        let c = self.grid.node(self.nodes[rng.random_range(0..self.nodes.len())]);
+        let c = grid.node(nodes[rng.random_range(0..nodes.len())]);
         let lf = LocalFrame::new(Geodetic::new(c.lat, c.lon, 0.0));
         let h = 0.5 * cfg.cluster_m;
         let sw = lf.to_geodetic(Ned::new(-h, -h, 0.0)).latlon();
         let ne = lf.to_geodetic(Ned::new(h, h, 0.0)).latlon();
         let cluster = GeoBounds { south: sw.lat, west: sw.lon, north: ne.lat, east: ne.lon };
-        let gf = self.grid.frame();
+        let gf = grid.frame();
         let mut views: Vec<CameraView> = Vec::with_capacity(cfg.batch);
         let mut places: Vec<Ned> = Vec::with_capacity(cfg.batch);
         let mut tries = 0u64;
@@ -594,7 +625,7 @@ impl BatchMaker<'_> {
                     reason: "cannot place a batch of separated views in the training region",
                 });
             }
-            let v = self.sampler.sample(rng.random(), within)?;
+            let v = sampler.sample(rng.random(), within)?;
             let p = gf.latlon_to_ned(v.position);
             if places.iter().any(|q| (q.n - p.n).hypot(q.e - p.e) < cfg.min_separation_m) {
                 continue;
@@ -605,9 +636,9 @@ impl BatchMaker<'_> {
         // Positives: a random one of the k nearest training grid nodes (index into `nodes`).
         let mut positives = Vec::with_capacity(cfg.batch);
         for p in &places {
-            let mut near: Vec<(f64, usize)> = (0..self.nodes.len())
+            let mut near: Vec<(f64, usize)> = (0..nodes.len())
                 .map(|k| {
-                    let (n, e) = self.grid.node_ne(self.nodes[k]);
+                    let (n, e) = grid.node_ne(nodes[k]);
                     ((n - p.n).hypot(e - p.e), k)
                 })
                 .collect();
@@ -625,7 +656,7 @@ impl BatchMaker<'_> {
         // mild photometric changes (gain, gamma, noise) only.
         let j = cfg.reference_jitter_m;
         for &k in &positives {
-            let (n, e) = self.grid.node_ne(self.nodes[k]);
+            let (n, e) = grid.node_ne(nodes[k]);
             let (dn, de) =
                 if j > 0.0 { (rng.random_range(-j..=j), rng.random_range(-j..=j)) } else { (0.0, 0.0) };
             let p = gf.to_geodetic(Ned::new(n + dn, e + de, 0.0)).latlon();
@@ -635,9 +666,7 @@ impl BatchMaker<'_> {
                 Ok(w) => w.data,
                 // The jitter moved it off the data: take the node itself.
                 Err(MapError::OutsideMap { .. }) => {
-                    self.reference_map
-                        .render(&RenderRequest { centre: self.grid.node(self.nodes[k]), ..req })?
-                        .data
+                    self.reference_map.render(&RenderRequest { centre: grid.node(nodes[k]), ..req })?.data
                 }
                 Err(e) => return Err(e.into()),
             };
@@ -655,7 +684,7 @@ impl BatchMaker<'_> {
         let mut w = vec![0f32; b * b];
         for i in 0..b {
             for (j, &pj) in positives.iter().enumerate() {
-                let (n, e) = self.grid.node_ne(self.nodes[pj]);
+                let (n, e) = grid.node_ne(nodes[pj]);
                 if i != j && (n - places[i].n).hypot(e - places[i].e) >= cfg.negative_min_m {
                     w[i * b + j] = 1.0;
                 }
@@ -744,6 +773,16 @@ pub fn train(
     let ckpt = checkpoint_path(out);
     tch::manual_seed(cfg.seed as i64);
     let mut net = DescriptorNet::new(cfg.net, device)?;
+    if let (Some(p), false) = (&cfg.init, resume) {
+        let (loaded, _) = DescriptorNet::load(p, device)?;
+        if loaded.config != cfg.net {
+            return Err(NnError::File {
+                path: p.clone(),
+                reason: "init: the model was trained with other network settings ([net])".into(),
+            });
+        }
+        net = loaded;
+    }
     let mut state = if resume {
         let (loaded, card) = DescriptorNet::load(&ckpt, device)?;
         let st: RetrievalTrainState =
@@ -785,11 +824,17 @@ pub fn train(
             reason: "fewer training grid nodes on the data than one batch",
         });
     }
+    let map = if cfg.map_ground > 0.0 {
+        let grid = ReferenceGrid::over(bounds, cfg.grid_spacing_m, 0.5 * cfg.net.view_m)?;
+        let (nodes, _) = render_nodes(reference_map, &cfg.net, &grid)?;
+        Some(Ground { sampler: ViewSampler::new(reference_map, cfg.camera, bounds)?, grid, nodes })
+    } else {
+        None
+    };
     let maker = BatchMaker {
         cfg,
-        sampler: ViewSampler::new(camera_map, cfg.camera, train_area)?,
-        grid,
-        nodes,
+        camera: Ground { sampler: ViewSampler::new(camera_map, cfg.camera, train_area)?, grid, nodes },
+        map,
         reference_map,
     };
     let val = ValidationSet::build(camera_map, reference_map, cfg)?;

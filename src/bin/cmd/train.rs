@@ -206,6 +206,13 @@ pub struct RetrievalArgs {
     /// Turn each batch as a whole by a random multiple of 90° (after the flip).
     #[arg(long)]
     batch_rotations: bool,
+    /// Share of batches whose camera views are rendered from the reference map anywhere in
+    /// the area, held-out ground included (the map is carried; its camera date stays unseen).
+    #[arg(long)]
+    map_ground: Option<f64>,
+    /// Start from this trained model (same network settings) instead of fresh weights.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -247,6 +254,10 @@ fn run_retrieval(a: RetrievalArgs) -> Result<(), Box<dyn std::error::Error>> {
     set!(epochs => cfg.epochs, batches_per_epoch => cfg.batches_per_epoch, val_queries => cfg.val_queries,
          batch => cfg.batch, lr => cfg.lr, seed => cfg.seed, dim => cfg.net.fc_dim);
     cfg.batch_rotations |= a.batch_rotations;
+    set!(map_ground => cfg.map_ground);
+    if let Some(p) = a.init {
+        cfg.init = Some(p);
+    }
     cfg.validate()?;
     if a.print_config {
         print!("{}", toml::to_string(&cfg)?);
