@@ -7,17 +7,19 @@ use pilotage::camera::{Camera, Intrinsics};
 use pilotage::sim::{Photometric, Route, SensorConfig, Simulator, TrajectoryConfig};
 use pilotage::vo::feature::FeatureOdometry;
 
-#[test]
-fn feature_odometry_matches_the_true_motion_frame_to_frame() {
-    let map = common::wv3();
+/// `take` frames of the simulated survey from frame `skip` on, and the camera; frames 540–600
+/// run from the end of the first line through the first turn (both straight and turning).
+fn survey_frames(
+    map: &pilotage::map::XyzTiles,
+    skip: usize,
+    take: usize,
+) -> (Camera, Vec<pilotage::sim::Frame>) {
     let route =
         Route::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/survey.toml"))
             .unwrap();
     let cam = Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians()).unwrap());
-    let vo = FeatureOdometry::new(cam);
-    // Frames from the end of the first line through the first turn (both straight and turning).
-    let frames: Vec<_> = Simulator::new(
-        &map,
+    let frames = Simulator::new(
+        map,
         cam,
         &route,
         &TrajectoryConfig::default(),
@@ -26,10 +28,18 @@ fn feature_odometry_matches_the_true_motion_frame_to_frame() {
         1,
     )
     .unwrap()
-    .skip(540)
-    .take(60)
+    .skip(skip)
+    .take(take)
     .map(|f| f.unwrap())
     .collect();
+    (cam, frames)
+}
+
+#[test]
+fn feature_odometry_matches_the_true_motion_frame_to_frame() {
+    let map = common::wv3();
+    let (cam, frames) = survey_frames(&map, 540, 60);
+    let vo = FeatureOdometry::new(cam);
     let (mut worst_d, mut worst_th, mut sum_d) = (0.0f64, 0.0f64, 0.0);
     let mut max_turn = 0.0f64;
     for w in frames.windows(2) {
@@ -123,7 +133,7 @@ fn cross_check_and_affine_or_similarity_models() {
         (false, MotionModel::Similarity),
         (true, MotionModel::Similarity),
     ] {
-        let mut v = default;
+        let mut v = default.clone();
         v.orb.cross_check = cross_check;
         v.orb.model = model;
         variants.push(v);
@@ -268,4 +278,51 @@ fn roll_and_pitch_are_taken_out_of_the_motion() {
     let nan = Attitude { roll: f64::NAN, pitch: 0.0 };
     let e = vo.measure_into(&f1, 0.0, &f2, 0.1, 120.0, Some([nan, Attitude::default()]), None).unwrap_err();
     assert!(e.to_string().contains("attitude roll NaN"), "{e}");
+}
+
+/// The frame cache: a stream measured through one `FeatureOdometry` (each frame detected once)
+/// answers bit for bit what fresh odometries answer pair by pair; a buffer reused for another
+/// image is measured again, not taken from the cache; features detected with other settings
+/// are refused by the matcher with both settings named.
+#[test]
+fn the_frame_cache_changes_no_answer() {
+    use pilotage::vo::feature::{OrbConfig, detect_features, match_features};
+    let map = common::wv3();
+    let (cam, frames) = survey_frames(&map, 540, 12);
+    let streamed = FeatureOdometry::new(cam);
+    for w in frames.windows(2) {
+        let (a, b) = (&w[0], &w[1]);
+        let alt = a.truth.alt_agl;
+        let s = streamed.measure(&a.image.data, a.truth.t, &b.image.data, b.truth.t, alt).unwrap();
+        let f = FeatureOdometry::new(cam)
+            .measure(&a.image.data, a.truth.t, &b.image.data, b.truth.t, alt)
+            .unwrap();
+        assert_eq!(
+            (s.dx.to_bits(), s.dy.to_bits(), s.dtheta.to_bits()),
+            (f.dx.to_bits(), f.dy.to_bits(), f.dtheta.to_bits())
+        );
+        assert_eq!(s.cov, f.cov);
+    }
+    // One buffer, rewritten with another frame between two calls.
+    let (a, b, c) = (&frames[0], &frames[1], &frames[6]);
+    let mut buf = b.image.data.clone();
+    let alt = a.truth.alt_agl;
+    let first = streamed.measure(&a.image.data, 0.0, &buf, 0.1, alt).unwrap();
+    buf.copy_from_slice(&c.image.data);
+    let second = streamed.measure(&a.image.data, 0.0, &buf, 0.1, alt).unwrap();
+    let want = FeatureOdometry::new(cam).measure(&a.image.data, 0.0, &c.image.data, 0.1, alt).unwrap();
+    assert_eq!(second.dx.to_bits(), want.dx.to_bits());
+    assert!(
+        (second.dx - first.dx).abs() > 0.5,
+        "{} then {}: the cache answered for the old image",
+        first.dx,
+        second.dx
+    );
+    // Features of one detector cannot be matched under another's settings.
+    let orb = OrbConfig::default();
+    let d1 = detect_features(&a.image.data, 320, 240, &orb).unwrap();
+    let d2 = detect_features(&b.image.data, 320, 240, &OrbConfig { features: 500, ..orb }).unwrap();
+    let e = match_features(&d1, &d2, &orb, None, None).expect_err("mixed settings matched").to_string();
+    assert!(e.contains("features 500") && e.contains("features 2000"), "{e}");
+    assert!(d1.len() > 100 && !d2.is_empty());
 }

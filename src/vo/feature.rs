@@ -27,6 +27,8 @@ pub enum FeatureError {
         "attitude roll {roll_deg}°, pitch {pitch_deg}° at {altitude_agl} m AGL: cannot level the frame (not finite, or the ground is out of view)"
     )]
     BadAttitude { roll_deg: f64, pitch_deg: f64, altitude_agl: f64 },
+    #[error("features detected with {detected}, matched with settings {wanted}")]
+    MixedFeatures { detected: String, wanted: String },
 }
 
 /// Settings (defaults from ../shared/DATA.md's measurement: 2000 ORB features, ratio 0.8).
@@ -205,15 +207,48 @@ pub fn estimate_homography_into(
     prior: Option<(&Matrix3<f64>, f64)>,
     inliers: Option<&mut Vec<[f32; 4]>>,
 ) -> Result<HomographyEstimate, FeatureError> {
-    let (m1, m2) = (to_mat(f1, width, height)?, to_mat(f2, width, height)?);
-    let (mut k1, mut k2) = (Vector::<KeyPoint>::new(), Vector::<KeyPoint>::new());
-    let (mut d1, mut d2) = (Mat::default(), Mat::default());
-    let (mut detector, norm): (core::Ptr<features2d::Feature2D>, i32) = if cfg.sift {
-        (features2d::SIFT::create(cfg.features, 3, 0.04, 10.0, 1.6)?.into(), core::NORM_L2)
+    let a = detect_features(f1, width, height, cfg)?;
+    let b = detect_features(f2, width, height, cfg)?;
+    match_features(&a, &b, cfg, prior, inliers)
+}
+
+/// The keypoints and descriptors of one frame ([`detect_features`]), for matching against
+/// several others: in a frame sequence each frame is frame 2 of one pair and frame 1 of the
+/// next, so [`FeatureOdometry`] detects once per frame.
+pub struct FrameFeatures {
+    points: Vec<Point2f>,
+    descriptors: Mat,
+    /// ORB's 256-bit descriptors packed for [`hamming_knn`] (empty for SIFT).
+    packed: Vec<[u64; 4]>,
+    /// The settings it was detected with (matching refuses a mix of detectors).
+    sift: bool,
+    affine_tilts: i32,
+    features: i32,
+}
+
+impl FrameFeatures {
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+}
+
+/// Detects and describes a grey `width`×`height` frame's features with `cfg`'s detector.
+pub fn detect_features(
+    frame: &[u8],
+    width: u32,
+    height: u32,
+    cfg: &OrbConfig,
+) -> Result<FrameFeatures, FeatureError> {
+    let m = to_mat(frame, width, height)?;
+    let mut detector: core::Ptr<features2d::Feature2D> = if cfg.sift {
+        features2d::SIFT::create(cfg.features, 3, 0.04, 10.0, 1.6)?.into()
     } else {
         let mut orb = features2d::ORB::create_def()?;
         orb.set_max_features(cfg.features)?;
-        (orb.into(), core::NORM_HAMMING)
+        orb.into()
     };
     if cfg.affine_tilts > 0 {
         detector = features2d::AffineFeature::create(
@@ -225,43 +260,128 @@ pub fn estimate_homography_into(
         )?
         .into();
     }
-    detector.detect_and_compute_def(&m1, &core::no_array(), &mut k1, &mut d1)?;
-    detector.detect_and_compute_def(&m2, &core::no_array(), &mut k2, &mut d2)?;
-    let mut knn = Vector::<Vector<DMatch>>::new();
+    let (mut keypoints, mut descriptors) = (Vector::<KeyPoint>::new(), Mat::default());
+    detector.detect_and_compute_def(&m, &core::no_array(), &mut keypoints, &mut descriptors)?;
+    let packed = if cfg.sift || descriptors.empty() {
+        Vec::new()
+    } else {
+        if descriptors.cols() != 32 || descriptors.typ() != core::CV_8U {
+            return Err(FeatureError::OpenCv(opencv::Error::new(
+                core::StsBadArg,
+                format!(
+                    "ORB descriptors of {} bytes, type {}: expected 32 bytes",
+                    descriptors.cols(),
+                    descriptors.typ()
+                ),
+            )));
+        }
+        let bytes = descriptors.data_bytes()?;
+        bytes
+            .chunks_exact(32)
+            .map(|r| {
+                std::array::from_fn(|i| u64::from_le_bytes(r[8 * i..8 * i + 8].try_into().expect("8 bytes")))
+            })
+            .collect()
+    };
+    Ok(FrameFeatures {
+        points: keypoints.iter().map(|k| k.pt()).collect(),
+        descriptors,
+        packed,
+        sift: cfg.sift,
+        affine_tilts: cfg.affine_tilts,
+        features: cfg.features,
+    })
+}
+
+/// The homography x₂ ~ H x₁ from the features of frame 1 (`a`) to those of frame 2 (`b`), as
+/// [`estimate_homography_into`].
+pub fn match_features(
+    a: &FrameFeatures,
+    b: &FrameFeatures,
+    cfg: &OrbConfig,
+    prior: Option<(&Matrix3<f64>, f64)>,
+    inliers: Option<&mut Vec<[f32; 4]>>,
+) -> Result<HomographyEstimate, FeatureError> {
+    for f in [a, b] {
+        if (f.sift, f.affine_tilts, f.features) != (cfg.sift, cfg.affine_tilts, cfg.features) {
+            return Err(FeatureError::MixedFeatures {
+                detected: format!(
+                    "sift {}, affine_tilts {}, features {}",
+                    f.sift, f.affine_tilts, f.features
+                ),
+                wanted: format!(
+                    "sift {}, affine_tilts {}, features {}",
+                    cfg.sift, cfg.affine_tilts, cfg.features
+                ),
+            });
+        }
+    }
+    let norm = if cfg.sift { core::NORM_L2 } else { core::NORM_HAMMING };
+    let (k1, k2, d1, d2) = (&a.points, &b.points, &a.descriptors, &b.descriptors);
+    let pt = |k: &[Point2f], i: i32| {
+        k.get(i as usize).copied().ok_or_else(|| {
+            FeatureError::OpenCv(opencv::Error::new(
+                core::StsOutOfRange,
+                format!("match index {i} of {}", k.len()),
+            ))
+        })
+    };
     // With affine simulation the same physical feature is detected in several simulated views:
     // its copies sit within a pixel or two of each other, and the ratio test must compare the
     // best with the best *elsewhere*, so more neighbours are fetched.
     let simulated = cfg.affine_tilts > 0;
     let k = if prior.is_some() || simulated { 8 } else { 2 };
-    if !d1.empty() && !d2.empty() {
-        let matcher = features2d::BFMatcher::new(norm, false)?;
-        matcher.knn_train_match_def(&d1, &d2, &mut knn, k)?;
-    }
-    // Cross-check: the best frame-1 feature for every frame-2 feature.
-    let mut back = Vector::<DMatch>::new();
-    if cfg.cross_check && !d1.empty() && !d2.empty() {
-        features2d::BFMatcher::new(norm, false)?.train_match_def(&d2, &d1, &mut back)?;
-    }
-    let mut reverse = vec![-1i32; k2.len()];
-    for m in back.iter() {
-        if let Some(r) = reverse.get_mut(m.query_idx as usize) {
-            *r = m.train_idx;
+    // Each frame-1 feature's k nearest frame-2 features (train index, distance), nearest first;
+    // and, for the cross-check, each frame-2 feature's nearest frame-1 feature.
+    let (knn, reverse): (Vec<Vec<(i32, f32)>>, Vec<i32>) = if d1.empty() || d2.empty() {
+        (Vec::new(), vec![-1; k2.len()])
+    } else if !cfg.sift {
+        // ORB: exact Hamming search in Rust (hardware popcount), 4× OpenCV's BFMatcher here.
+        let knn = hamming_knn(&a.packed, &b.packed, k);
+        let reverse = if cfg.cross_check {
+            hamming_knn(&b.packed, &a.packed, 1).iter().map(|m| m.first().map_or(-1, |x| x.0)).collect()
+        } else {
+            vec![-1; k2.len()]
+        };
+        (knn, reverse)
+    } else {
+        let mut m = Vector::<Vector<DMatch>>::new();
+        features2d::BFMatcher::new(norm, false)?.knn_train_match_def(d1, d2, &mut m, k as i32)?;
+        let mut knn = vec![Vec::new(); k1.len()];
+        for row in m.iter() {
+            for c in row.iter() {
+                if let Some(r) = knn.get_mut(c.query_idx as usize) {
+                    r.push((c.train_idx, c.distance));
+                }
+            }
         }
-    }
+        let mut reverse = vec![-1i32; k2.len()];
+        if cfg.cross_check {
+            let mut back = Vector::<DMatch>::new();
+            features2d::BFMatcher::new(norm, false)?.train_match_def(d2, d1, &mut back)?;
+            for m in back.iter() {
+                if let Some(r) = reverse.get_mut(m.query_idx as usize) {
+                    *r = m.train_idx;
+                }
+            }
+        }
+        (knn, reverse)
+    };
     let (mut p1, mut p2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
-    for m in knn.iter() {
+    for (query, m) in knn.iter().enumerate() {
+        let query = query as i32;
         // Candidates in order of descriptor distance; with a prior, only those in the window.
-        let mut cands: Vec<DMatch> = Vec::with_capacity(2);
-        for c in m.iter() {
+        let mut cands: Vec<(i32, f32)> = Vec::with_capacity(2);
+        for &c in m {
             if let Some((h0, r)) = prior {
-                let (a, b) = (k1.get(c.query_idx as usize)?.pt(), k2.get(c.train_idx as usize)?.pt());
+                let (a, b) = (pt(k1, query)?, pt(k2, c.0)?);
                 let q = h0 * nalgebra::Vector3::new(a.x as f64, a.y as f64, 1.0);
                 if ((q.x / q.z - b.x as f64).powi(2) + (q.y / q.z - b.y as f64).powi(2)).sqrt() > r {
                     continue;
                 }
             }
             if simulated && let Some(first) = cands.first() {
-                let (a, b) = (k2.get(first.train_idx as usize)?.pt(), k2.get(c.train_idx as usize)?.pt());
+                let (a, b) = (pt(k2, first.0)?, pt(k2, c.0)?);
                 if (a.x - b.x).hypot(a.y - b.y) < DUPLICATE_PX {
                     continue;
                 }
@@ -272,18 +392,16 @@ pub fn estimate_homography_into(
             }
         }
         let keep = match cands.as_slice() {
-            [a, b] => a.distance < cfg.ratio * b.distance,
+            [a, b] => a.1 < cfg.ratio * b.1,
             // A single candidate passes only inside a prior's window, or when every other of the
             // nearest is a copy of it (affine simulation).
             [_] => prior.is_some() || simulated,
             _ => false,
         };
-        let keep = keep
-            && (!cfg.cross_check || reverse.get(cands[0].train_idx as usize) == Some(&cands[0].query_idx));
+        let keep = keep && (!cfg.cross_check || reverse.get(cands[0].0 as usize) == Some(&query));
         if keep {
-            let a = cands[0];
-            p1.push(k1.get(a.query_idx as usize)?.pt());
-            p2.push(k2.get(a.train_idx as usize)?.pt());
+            p1.push(pt(k1, query)?);
+            p2.push(pt(k2, cands[0].0)?);
         }
     }
     let matches = p1.len();
@@ -317,6 +435,126 @@ pub fn estimate_homography_into(
     Ok(HomographyEstimate { h, matches, inliers, rms_px, spread_px })
 }
 
+/// For each descriptor of `a`, its `k` nearest of `b` by Hamming distance (index, distance),
+/// nearest first, ties to the lower index: exact brute force, as OpenCV's `BFMatcher` with
+/// `NORM_HAMMING`, but with the CPU's popcount (about 1.5 ns per pair of 256-bit
+/// descriptors here against OpenCV's 5.9 ns).
+pub fn hamming_knn(a: &[[u64; 4]], b: &[[u64; 4]], k: usize) -> Vec<Vec<(i32, f32)>> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { hamming_knn_avx2(a, b, k) };
+        }
+        if std::arch::is_x86_feature_detected!("popcnt") {
+            // SAFETY: the CPU has popcnt (checked just above).
+            return unsafe { hamming_knn_popcnt(a, b, k) };
+        }
+    }
+    hamming_knn_generic(a, b, k)
+}
+
+/// Hamming distance of two 256-bit descriptors.
+#[inline(always)]
+fn hamming(q: &[u64; 4], d: &[u64; 4]) -> u32 {
+    (q[0] ^ d[0]).count_ones()
+        + (q[1] ^ d[1]).count_ones()
+        + (q[2] ^ d[2]).count_ones()
+        + (q[3] ^ d[3]).count_ones()
+}
+
+/// The k-best list of [`hamming_knn`]: sorted by distance, ties keep the earlier index.
+#[inline(always)]
+fn keep_best(best: &mut [(u32, u32); 16], k: usize, dist: u32, j: u32) {
+    if dist < best[k - 1].0 {
+        let mut i = k - 1;
+        while i > 0 && best[i - 1].0 > dist {
+            best[i] = best[i - 1];
+            i -= 1;
+        }
+        best[i] = (dist, j);
+    }
+}
+
+/// [`hamming_knn`] with AVX2: four train descriptors at a time, popcount by nibble lookup
+/// (`vpshufb`) and byte sums by `vpsadbw`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn hamming_knn_avx2(a: &[[u64; 4]], b: &[[u64; 4]], k: usize) -> Vec<Vec<(i32, f32)>> {
+    use std::arch::x86_64::*;
+    let k = k.clamp(1, 16).min(b.len());
+    if k == 0 {
+        return vec![Vec::new(); a.len()];
+    }
+    let lut = _mm256_setr_epi8(
+        0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4, 0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4,
+    );
+    let low = _mm256_set1_epi8(0x0f);
+    let zero = _mm256_setzero_si256();
+    // SAFETY (all loads below): [u64; 4] is 32 bytes; loadu has no alignment requirement.
+    let load = |d: &[u64; 4]| unsafe { _mm256_loadu_si256(d.as_ptr() as *const __m256i) };
+    let count = |x: __m256i| {
+        let lo = _mm256_and_si256(x, low);
+        let hi = _mm256_and_si256(_mm256_srli_epi16(x, 4), low);
+        let c = _mm256_add_epi8(_mm256_shuffle_epi8(lut, lo), _mm256_shuffle_epi8(lut, hi));
+        _mm256_sad_epu8(c, zero)
+    };
+    let quads = b.len() / 4;
+    a.iter()
+        .map(|q| {
+            let qv = load(q);
+            let mut best: [(u32, u32); 16] = [(u32::MAX, u32::MAX); 16];
+            for g in 0..quads {
+                let j = 4 * g;
+                let s0 = count(_mm256_xor_si256(qv, load(&b[j])));
+                let s1 = count(_mm256_xor_si256(qv, load(&b[j + 1])));
+                let s2 = count(_mm256_xor_si256(qv, load(&b[j + 2])));
+                let s3 = count(_mm256_xor_si256(qv, load(&b[j + 3])));
+                let t01 = _mm256_add_epi64(_mm256_unpacklo_epi64(s0, s1), _mm256_unpackhi_epi64(s0, s1));
+                let t23 = _mm256_add_epi64(_mm256_unpacklo_epi64(s2, s3), _mm256_unpackhi_epi64(s2, s3));
+                let d = _mm256_add_epi64(
+                    _mm256_permute2x128_si256(t01, t23, 0x20),
+                    _mm256_permute2x128_si256(t01, t23, 0x31),
+                );
+                let mut out = [0u64; 4];
+                // SAFETY: out is 32 bytes; storeu has no alignment requirement.
+                unsafe { _mm256_storeu_si256(out.as_mut_ptr() as *mut __m256i, d) };
+                for (i, &dist) in out.iter().enumerate() {
+                    keep_best(&mut best, k, dist as u32, (j + i) as u32);
+                }
+            }
+            for (j, d) in b.iter().enumerate().skip(4 * quads) {
+                keep_best(&mut best, k, hamming(q, d), j as u32);
+            }
+            best[..k].iter().map(|&(d, j)| (j as i32, d as f32)).collect()
+        })
+        .collect()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "popcnt")]
+unsafe fn hamming_knn_popcnt(a: &[[u64; 4]], b: &[[u64; 4]], k: usize) -> Vec<Vec<(i32, f32)>> {
+    hamming_knn_generic(a, b, k)
+}
+
+#[inline(always)]
+fn hamming_knn_generic(a: &[[u64; 4]], b: &[[u64; 4]], k: usize) -> Vec<Vec<(i32, f32)>> {
+    let k = k.clamp(1, 16).min(b.len());
+    if k == 0 {
+        return vec![Vec::new(); a.len()];
+    }
+    a.iter()
+        .map(|q| {
+            // The k best so far, sorted by distance (a tiny insertion list).
+            let mut best: [(u32, u32); 16] = [(u32::MAX, u32::MAX); 16];
+            for (j, d) in b.iter().enumerate() {
+                keep_best(&mut best, k, hamming(q, d), j as u32);
+            }
+            best[..k].iter().map(|&(d, j)| (j as i32, d as f32)).collect()
+        })
+        .collect()
+}
+
 /// Settings of the sub-pixel refinement.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
@@ -339,6 +577,87 @@ impl Default for RefineConfig {
     }
 }
 
+/// OpenCV's `TM_CCOEFF_NORMED` of the `p`×`p` patch of `a` at `ta` (top-left) against every
+/// shift of it inside the `(p+n−1)`² window of `b` at `wb`, n×n scores row-major into `out`;
+/// exact integer sums (both images are `stride` wide u8), 0 where either side is flat. Both
+/// rectangles must lie inside the images (the caller checks).
+#[allow(clippy::too_many_arguments)]
+fn ncc_scores(
+    a: &[u8],
+    stride: usize,
+    b: &[u8],
+    ta: (i32, i32),
+    wb: (i32, i32),
+    p: i32,
+    n: i32,
+    out: &mut Vec<f64>,
+) {
+    let (p, n) = (p as usize, n as usize);
+    let w = p + n - 1;
+    // Rows padded with zeros to a multiple of 16 lanes (template) and to reach the last shift's
+    // padded row (window), so that every dot product is whole 16-lane blocks (SIMD).
+    let pp = p.div_ceil(16) * 16;
+    let ww = n - 1 + pp;
+    let mut tpl = vec![0i16; p * pp];
+    for r in 0..p {
+        let o = (ta.1 as usize + r) * stride + ta.0 as usize;
+        for (d, &v) in tpl[r * pp..r * pp + p].iter_mut().zip(&a[o..o + p]) {
+            *d = v as i16;
+        }
+    }
+    let mut win = vec![0i16; w * ww];
+    for r in 0..w {
+        let o = (wb.1 as usize + r) * stride + wb.0 as usize;
+        for (d, &v) in win[r * ww..r * ww + w].iter_mut().zip(&b[o..o + w]) {
+            *d = v as i16;
+        }
+    }
+    let cnt = (p * p) as f64;
+    let st: u64 = tpl.iter().map(|&v| v as u64).sum();
+    let stt: u64 = tpl.iter().map(|&v| (v as i64 * v as i64) as u64).sum();
+    let vt = stt as f64 - (st as f64) * (st as f64) / cnt;
+    // Integral images of the window and of its square, (w+1)².
+    let w1 = w + 1;
+    let (mut ii, mut ii2) = (vec![0u64; w1 * w1], vec![0u64; w1 * w1]);
+    for y in 0..w {
+        let (mut row, mut row2) = (0u64, 0u64);
+        for x in 0..w {
+            let v = win[y * ww + x] as u64;
+            row += v;
+            row2 += v * v;
+            ii[(y + 1) * w1 + x + 1] = ii[y * w1 + x + 1] + row;
+            ii2[(y + 1) * w1 + x + 1] = ii2[y * w1 + x + 1] + row2;
+        }
+    }
+    out.clear();
+    for dy in 0..n {
+        for dx in 0..n {
+            let mut sti: i32 = 0;
+            for r in 0..p {
+                let t = &tpl[r * pp..(r + 1) * pp];
+                let o = (dy + r) * ww + dx;
+                sti += dot16(t, &win[o..o + pp]);
+            }
+            let rect = |m: &[u64]| {
+                m[(dy + p) * w1 + dx + p] + m[dy * w1 + dx] - m[dy * w1 + dx + p] - m[(dy + p) * w1 + dx]
+            };
+            let (si, sii) = (rect(&ii) as f64, rect(&ii2) as f64);
+            let vi = sii - si * si / cnt;
+            let den = (vt * vi).sqrt();
+            out.push(if den > 1e-9 * cnt { (sti as f64 - st as f64 * si / cnt) / den } else { 0.0 });
+        }
+    }
+}
+
+/// Σ a·b over whole 16-lane blocks (values 0–255: no overflow below 2³¹ / 65 025 lanes).
+#[inline(always)]
+fn dot16(a: &[i16], b: &[i16]) -> i32 {
+    a.chunks_exact(16)
+        .zip(b.chunks_exact(16))
+        .map(|(x, y)| x.iter().zip(y).map(|(&u, &v)| u as i32 * v as i32).sum::<i32>())
+        .sum()
+}
+
 fn parabolic(l: f64, c: f64, r: f64) -> f64 {
     let den = l - 2.0 * c + r;
     if den.abs() < 1e-12 { 0.0 } else { (0.5 * (l - r) / den).clamp(-0.5, 0.5) }
@@ -357,8 +676,16 @@ pub fn refine_homography(
     h0: &Matrix3<f64>,
     cfg: &RefineConfig,
 ) -> Result<HomographyEstimate, FeatureError> {
-    let (m1, m2) = (to_mat(f1, width, height)?, to_mat(f2, width, height)?);
+    let m2 = to_mat(f2, width, height)?;
+    if f1.len() != f2.len() {
+        return Err(FeatureError::BadFrame { width, height, len: f1.len() });
+    }
     let warped = crate::cv::warp_inverse(&m2, h0)?;
+    let wdata = warped.data_bytes()?.to_vec();
+    if wdata.len() != f1.len() {
+        return Err(FeatureError::BadFrame { width, height, len: wdata.len() });
+    }
+    let mut sc = Vec::new();
     let half = cfg.patch / 2;
     let (gx, gy) = cfg.grid;
     let (mut p1, mut p2) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
@@ -373,18 +700,28 @@ pub fn refine_homography(
             if x - r < 0 || y - r < 0 || x + r >= width as i32 || y + r >= height as i32 {
                 continue;
             }
-            let tpl = Mat::roi(&m1, core::Rect::new(x - half, y - half, cfg.patch, cfg.patch))?;
-            let win = Mat::roi(&warped, core::Rect::new(x - r, y - r, 2 * r + 1, 2 * r + 1))?;
-            let mut sc = Mat::default();
-            opencv::imgproc::match_template_def(&win, &tpl, &mut sc, opencv::imgproc::TM_CCOEFF_NORMED)?;
-            let mut best = 0.0;
-            let mut loc = core::Point::default();
-            core::min_max_loc(&sc, None, Some(&mut best), None, Some(&mut loc), &core::no_array())?;
-            let n = sc.cols();
+            let n = 2 * cfg.search + 1;
+            ncc_scores(
+                f1,
+                width as usize,
+                &wdata,
+                (x - half, y - half),
+                (x - r, y - r),
+                cfg.patch,
+                n,
+                &mut sc,
+            );
+            let (mut best, mut loc) = (f64::NEG_INFINITY, (0, 0));
+            for (i, &v) in sc.iter().enumerate() {
+                if v > best {
+                    (best, loc) = (v, ((i as i32) % n, (i as i32) / n));
+                }
+            }
+            let loc = core::Point::new(loc.0, loc.1);
             if best < cfg.min_score || loc.x <= 0 || loc.y <= 0 || loc.x >= n - 1 || loc.y >= n - 1 {
                 continue;
             }
-            let at = |xx: i32, yy: i32| -> Result<f64, FeatureError> { Ok(*sc.at_2d::<f32>(yy, xx)? as f64) };
+            let at = |xx: i32, yy: i32| -> Result<f64, FeatureError> { Ok(sc[(yy * n + xx) as usize]) };
             let sx = parabolic(at(loc.x - 1, loc.y)?, best, at(loc.x + 1, loc.y)?);
             let sy = parabolic(at(loc.x, loc.y - 1)?, best, at(loc.x, loc.y + 1)?);
             // The patch of frame 1 at (x, y) sits at (x, y) + δ in the warped frame 2, that is at
@@ -421,10 +758,73 @@ pub fn refine_homography(
     Ok(HomographyEstimate { h, matches: n, inliers: q1.len(), rms_px, spread_px })
 }
 
+/// What [`FeatureOdometry`] keeps of the last frames it saw (their texture fraction and
+/// features), so that a frame sequence, where each frame is frame 2 of one pair and frame 1 of
+/// the next, measures each frame once. A frame is recognised by its bytes (compared in full),
+/// so a caller that reuses a buffer for a new image gets no stale answer. A clone starts empty.
+#[derive(Default)]
+pub struct FrameCache(std::sync::Mutex<Vec<CachedFrame>>);
+
+struct CachedFrame {
+    frame: Vec<u8>,
+    width: u32,
+    /// Texture fraction at the threshold it was measured with.
+    texture: Option<(f64, f64)>,
+    features: Option<(OrbConfig, std::sync::Arc<FrameFeatures>)>,
+}
+
+/// Frames kept: the two of the last pair.
+const CACHED_FRAMES: usize = 2;
+
+impl FrameCache {
+    fn with<T>(&self, frame: &[u8], width: u32, f: impl FnOnce(&CachedFrame) -> Option<T>) -> Option<T> {
+        let cache = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        cache.iter().find(|c| c.width == width && c.frame == frame).and_then(f)
+    }
+    fn update(&self, frame: &[u8], width: u32, f: impl FnOnce(&mut CachedFrame)) {
+        let mut cache = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let i = match cache.iter().position(|c| c.width == width && c.frame == frame) {
+            Some(i) => i,
+            None => {
+                if cache.len() >= CACHED_FRAMES {
+                    cache.remove(0);
+                }
+                cache.push(CachedFrame { frame: frame.to_vec(), width, texture: None, features: None });
+                cache.len() - 1
+            }
+        };
+        f(&mut cache[i]);
+    }
+    /// Forgets every frame.
+    pub fn clear(&self) {
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).clear();
+    }
+}
+
+impl Clone for FrameCache {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl PartialEq for FrameCache {
+    /// A cache is not part of the odometry's settings.
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for FrameCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let n = self.0.lock().map(|c| c.len()).unwrap_or(0);
+        write!(f, "FrameCache({n} frames)")
+    }
+}
+
 /// Visual odometry from ORB features and a refined homography, for a level nadir camera over flat
 /// ground: the body-frame displacement (x forward, y right) and heading change between two
 /// frames, as the filter's [`pilotage_filters::Odometry`] measurement.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct FeatureOdometry {
     pub camera: crate::camera::Camera,
     pub orb: OrbConfig,
@@ -452,6 +852,8 @@ pub struct FeatureOdometry {
     /// a quarter textured gave 1.2 m steps with 3–5° heading errors.
     pub min_texture_fraction: f64,
     pub texture_threshold: f64,
+    /// The last pair's frames, measured (see [`FrameCache`]).
+    pub cache: FrameCache,
 }
 
 impl FeatureOdometry {
@@ -466,7 +868,33 @@ impl FeatureOdometry {
             max_anisotropy: 0.1,
             min_texture_fraction: 0.5,
             texture_threshold: 4.0,
+            cache: FrameCache::default(),
         }
+    }
+
+    /// The share of textured blocks of a frame (cached).
+    fn texture(&self, frame: &[u8], w: u32, h: u32) -> Result<f64, FeatureError> {
+        let t = self.texture_threshold;
+        if let Some(v) = self.cache.with(frame, w, |c| c.texture.filter(|x| x.0 == t).map(|x| x.1)) {
+            return Ok(v);
+        }
+        let m = to_mat(frame, w, h)?;
+        let v = crate::cv::texture_fraction(&crate::cv::gradient_magnitude(&m, 1.0)?, t)?;
+        self.cache.update(frame, w, |c| c.texture = Some((t, v)));
+        Ok(v)
+    }
+
+    /// A frame's features (cached).
+    fn features(&self, frame: &[u8], w: u32, h: u32) -> Result<std::sync::Arc<FrameFeatures>, FeatureError> {
+        let orb = self.orb;
+        if let Some(v) =
+            self.cache.with(frame, w, |c| c.features.as_ref().filter(|x| x.0 == orb).map(|x| x.1.clone()))
+        {
+            return Ok(v);
+        }
+        let v = std::sync::Arc::new(detect_features(frame, w, h, &orb)?);
+        self.cache.update(frame, w, |c| c.features = Some((orb, v.clone())));
+        Ok(v)
     }
 
     /// Rejects a homography that a level camera over flat ground cannot produce.
@@ -555,11 +983,7 @@ impl FeatureOdometry {
         let (w, h) = (k.width, k.height);
         if self.min_texture_fraction > 0.0 {
             for (which, f) in [(1u8, f1), (2, f2)] {
-                let m = to_mat(f, w, h)?;
-                let fraction = crate::cv::texture_fraction(
-                    &crate::cv::gradient_magnitude(&m, 1.0)?,
-                    self.texture_threshold,
-                )?;
+                let fraction = self.texture(f, w, h)?;
                 if fraction < self.min_texture_fraction {
                     return Err(FeatureError::LowTexture {
                         which,
@@ -569,7 +993,8 @@ impl FeatureOdometry {
                 }
             }
         }
-        let orb = estimate_homography_into(f1, f2, w, h, &self.orb, None, inliers)?;
+        let (a, b) = (self.features(f1, w, h)?, self.features(f2, w, h)?);
+        let orb = match_features(&a, &b, &self.orb, None, inliers)?;
         let mut est = refine_homography(f1, f2, w, h, &orb.h, &self.refine)?;
         if let Some([a1, a2]) = attitude {
             est.h = self.levelled(&est.h, a1, a2, altitude_agl)?;
@@ -655,5 +1080,45 @@ impl FeatureOdometry {
         let var_th = s_th.powi(2);
         let cov = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(var_xy, var_xy, var_th));
         Ok(pilotage_filters::Odometry { t0, t1, dx, dy, dtheta, cov })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Every path of `hamming_knn` (AVX2, popcnt, generic) against a sort of all distances, on
+    /// random descriptors with many ties (only 16 distinct bits set), and lengths that leave
+    /// remainders of the four-at-a-time loop.
+    #[test]
+    fn hamming_knn_is_exact() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for (na, nb, k) in [(37usize, 101usize, 2usize), (5, 3, 8), (64, 64, 1), (10, 0, 2), (1, 7, 16)] {
+            let draw = |rng: &mut rand_chacha::ChaCha8Rng, n: usize| -> Vec<[u64; 4]> {
+                (0..n)
+                    .map(|_| std::array::from_fn(|i| if i == 0 { rng.random::<u64>() & 0xFFFF } else { 0 }))
+                    .collect()
+            };
+            let (a, b) = (draw(&mut rng, na), draw(&mut rng, nb));
+            let want: Vec<Vec<(i32, f32)>> = a
+                .iter()
+                .map(|q| {
+                    let mut all: Vec<(u32, usize)> = b
+                        .iter()
+                        .enumerate()
+                        .map(|(j, d)| ((0..4).map(|i| (q[i] ^ d[i]).count_ones()).sum::<u32>(), j))
+                        .collect();
+                    all.sort();
+                    all.iter().take(k.min(b.len())).map(|&(d, j)| (j as i32, d as f32)).collect()
+                })
+                .collect();
+            assert_eq!(hamming_knn(&a, &b, k), want, "{na}×{nb}, k {k}");
+            assert_eq!(hamming_knn_generic(&a, &b, k), want);
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("popcnt") {
+                assert_eq!(unsafe { hamming_knn_popcnt(&a, &b, k) }, want);
+            }
+        }
     }
 }
