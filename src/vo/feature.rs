@@ -681,7 +681,7 @@ pub fn refine_homography(
         return Err(FeatureError::BadFrame { width, height, len: f1.len() });
     }
     let warped = crate::cv::warp_inverse(&m2, h0)?;
-    let wdata = warped.data_bytes()?.to_vec();
+    let wdata = warped.data_bytes()?;
     if wdata.len() != f1.len() {
         return Err(FeatureError::BadFrame { width, height, len: wdata.len() });
     }
@@ -704,31 +704,31 @@ pub fn refine_homography(
             ncc_scores(
                 f1,
                 width as usize,
-                &wdata,
+                wdata,
                 (x - half, y - half),
                 (x - r, y - r),
                 cfg.patch,
                 n,
                 &mut sc,
             );
-            let (mut best, mut loc) = (f64::NEG_INFINITY, (0, 0));
+            // The first maximum in row-major order (as OpenCV's minMaxLoc), off the border.
+            let (mut best, mut lx, mut ly) = (f64::NEG_INFINITY, 0, 0);
             for (i, &v) in sc.iter().enumerate() {
                 if v > best {
-                    (best, loc) = (v, ((i as i32) % n, (i as i32) / n));
+                    (best, lx, ly) = (v, i as i32 % n, i as i32 / n);
                 }
             }
-            let loc = core::Point::new(loc.0, loc.1);
-            if best < cfg.min_score || loc.x <= 0 || loc.y <= 0 || loc.x >= n - 1 || loc.y >= n - 1 {
+            if best < cfg.min_score || lx <= 0 || ly <= 0 || lx >= n - 1 || ly >= n - 1 {
                 continue;
             }
-            let at = |xx: i32, yy: i32| -> Result<f64, FeatureError> { Ok(sc[(yy * n + xx) as usize]) };
-            let sx = parabolic(at(loc.x - 1, loc.y)?, best, at(loc.x + 1, loc.y)?);
-            let sy = parabolic(at(loc.x, loc.y - 1)?, best, at(loc.x, loc.y + 1)?);
+            let at = |xx: i32, yy: i32| sc[(yy * n + xx) as usize];
+            let sx = parabolic(at(lx - 1, ly), best, at(lx + 1, ly));
+            let sy = parabolic(at(lx, ly - 1), best, at(lx, ly + 1));
             // The patch of frame 1 at (x, y) sits at (x, y) + δ in the warped frame 2, that is at
             // H0 ((x, y) + δ) in frame 2.
             let (qx, qy) = (
-                x as f64 + loc.x as f64 + sx - cfg.search as f64,
-                y as f64 + loc.y as f64 + sy - cfg.search as f64,
+                x as f64 + lx as f64 + sx - cfg.search as f64,
+                y as f64 + ly as f64 + sy - cfg.search as f64,
             );
             let q = h0 * nalgebra::Vector3::new(qx, qy, 1.0);
             p1.push(Point2f::new(x as f32, y as f32));
@@ -884,6 +884,21 @@ impl FeatureOdometry {
         Ok(v)
     }
 
+    /// The ORB homography between two of the camera's frames, as [`estimate_homography_into`],
+    /// each frame's features detected once ([`FrameCache`]): the hybrid's windowed stage matches
+    /// the frames the plain stage has just detected.
+    pub fn match_frames(
+        &self,
+        f1: &[u8],
+        f2: &[u8],
+        prior: Option<(&Matrix3<f64>, f64)>,
+        inliers: Option<&mut Vec<[f32; 4]>>,
+    ) -> Result<HomographyEstimate, FeatureError> {
+        let k = self.camera.intrinsics;
+        let (a, b) = (self.features(f1, k.width, k.height)?, self.features(f2, k.width, k.height)?);
+        match_features(&a, &b, &self.orb, prior, inliers)
+    }
+
     /// A frame's features (cached).
     fn features(&self, frame: &[u8], w: u32, h: u32) -> Result<std::sync::Arc<FrameFeatures>, FeatureError> {
         let orb = self.orb;
@@ -993,8 +1008,7 @@ impl FeatureOdometry {
                 }
             }
         }
-        let (a, b) = (self.features(f1, w, h)?, self.features(f2, w, h)?);
-        let orb = match_features(&a, &b, &self.orb, None, inliers)?;
+        let orb = self.match_frames(f1, f2, None, inliers)?;
         let mut est = refine_homography(f1, f2, w, h, &orb.h, &self.refine)?;
         if let Some([a1, a2]) = attitude {
             est.h = self.levelled(&est.h, a1, a2, altitude_agl)?;

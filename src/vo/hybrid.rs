@@ -16,9 +16,7 @@
 //! 6. otherwise an unconfirmed feature answer from step 3 (or a seeded one with some patch
 //!    support), and failing those the network's answer, with its own σ.
 
-use super::feature::{
-    FeatureError, FeatureOdometry, HomographyEstimate, estimate_homography_into, refine_homography,
-};
+use super::feature::{FeatureError, FeatureOdometry, HomographyEstimate, refine_homography};
 use super::siamese::{SiameseError, SiameseOdometry};
 use crate::nn::SiameseOutput;
 use nalgebra::{Matrix3, Vector3};
@@ -231,10 +229,10 @@ impl HybridOdometry {
         let sigma_px = o.sigma[0].max(o.sigma[1]) * w as f64 + o.sigma[2] * 0.5 * (w as f64).hypot(h as f64);
         let radius =
             (self.config.window_sigma * sigma_px).clamp(self.config.min_window_px, self.config.max_window_px);
-        let windowed =
-            estimate_homography_into(f1, f2, w, h, &fo.orb, Some((&h0, radius)), Some(&mut stages.windowed))
-                .and_then(|e| refine_homography(f1, f2, w, h, &e.h, &fo.refine))
-                .and_then(|e| fo.odometry_from_homography(&e, t0, t1, altitude_agl));
+        let windowed = fo
+            .match_frames(f1, f2, Some((&h0, radius)), Some(&mut stages.windowed))
+            .and_then(|e| refine_homography(f1, f2, w, h, &e.h, &fo.refine))
+            .and_then(|e| fo.odometry_from_homography(&e, t0, t1, altitude_agl));
         match windowed {
             Ok(m) => match self.agrees(&m, &net) {
                 Ok(()) => return answer(m, HybridSource::Windowed, rejected),
