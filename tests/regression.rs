@@ -8,8 +8,10 @@ mod common;
 
 use pilotage::fix::FixError;
 use pilotage::fix::regression::{Regression, RegressionFixConfig, RegressionRejection, major_sigma};
+use pilotage::nn::pairs::Effects;
 use pilotage::nn::regression::{
-    Calibration, Loss, NOMINAL_COVERAGE, Prediction, RegressionNet, Roi, coverage, fit_temperature, loss,
+    Calibration, DeployedFit, Loss, NOMINAL_COVERAGE, Prediction, RegressionNet, Roi, coverage,
+    fit_deployed_scale, fit_temperature, loss,
 };
 use rand::SeedableRng;
 use rand_distr::Distribution;
@@ -81,6 +83,36 @@ fn the_temperature_recovers_a_known_miscalibration() {
         assert!((cal.coverage_after[k] - NOMINAL_COVERAGE[k]).abs() < 0.01);
     }
     assert!(cal.coverage_before[0] < 0.1, "{:?}", cal.coverage_before);
+}
+
+/// The deployed stage's fixed point on a known case: σ overstated 2× (d² = χ²₂ / 4), σ of
+/// 20–100 m against a 60 m limit. The fit must find 0.5, let the views whose σ shrinks under the
+/// limit in, and give the kept ones a mean d² of 2; with nothing under the limit it fits nothing.
+#[test]
+fn the_deployed_scale_recovers_a_known_overstatement() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    let n = rand_distr::StandardNormal;
+    let (mut major, mut d2) = (Vec::new(), Vec::new());
+    for i in 0..20_000 {
+        let (a, b): (f64, f64) = (n.sample(&mut rng), n.sample(&mut rng));
+        major.push(20.0 + 80.0 * (i as f64 / 20_000.0));
+        d2.push((a * a + b * b) / 4.0);
+    }
+    let d = fit_deployed_scale(&major, &d2, 60.0, 5.0, Effects::Clean).unwrap();
+    assert!((d.scale - 0.5).abs() < 0.01, "{d:?}");
+    assert!((d.mean_d2_after - 2.0).abs() < 0.02 && (d.mean_d2_before - 0.5).abs() < 0.02, "{d:?}");
+    // At scale 1 half the views pass 60 m (σ 20–60 of 20–100); at 0.5 all of them do (≤ 50 m).
+    assert!(d.kept + d.gated == 20_000 && d.gated < 10, "{d:?}");
+    for k in 0..3 {
+        assert!((d.coverage_after[k] - NOMINAL_COVERAGE[k]).abs() < 0.015, "{d:?}");
+    }
+    assert!(fit_deployed_scale(&[100.0; 10], &[1.0; 10], 60.0, 5.0, Effects::Clean).is_none());
+    assert!(fit_deployed_scale(&[], &[], 60.0, 5.0, Effects::Clean).is_none());
+    // Training fits it for the fix source's and the filter's defaults.
+    let f = DeployedFit::default();
+    assert_eq!(f.max_sigma_m, RegressionFixConfig::default().max_sigma_m);
+    assert_eq!(f.gate_sigma, pilotage::filters::Config::default().position_gate);
+    assert_eq!(f.effects, Effects::Clean);
 }
 
 #[test]
@@ -174,6 +206,25 @@ fn the_fix_source_gives_typed_errors_for_bad_frames() {
     .unwrap()
     .to_string();
     assert!(e.contains("max_sigma_m"), "{e}");
+    // The card's deployed stage multiplies the calibrated σ; `deployed_scale = false` keeps the
+    // validation camera's σ, and an uncalibrated source uses neither.
+    let s = r.card().deployed.expect("the shipped card has a deployed stage").scale;
+    assert!((0.3..1.0).contains(&s) && r.sigma_scale() == s, "{s}");
+    let plain = Regression::load(
+        &models().join("regression.safetensors"),
+        RegressionFixConfig { deployed_scale: false, ..Default::default() },
+    )
+    .unwrap();
+    assert_eq!(plain.sigma_scale(), 1.0);
+    let p = o.prediction;
+    let (a, b) = (r.covariance(&p), plain.covariance(&p));
+    assert!(((a[(0, 0)] / b[(0, 0)]) - s * s).abs() < 1e-9 && ((a[(1, 0)] / b[(1, 0)]) - s * s).abs() < 1e-9);
+    let raw = Regression::load(
+        &models().join("regression.safetensors"),
+        RegressionFixConfig { calibrated: false, ..Default::default() },
+    )
+    .unwrap();
+    assert_eq!(raw.sigma_scale(), 1.0);
 }
 
 fn eval_json(args: &[&str]) -> serde_json::Value {
@@ -232,16 +283,58 @@ fn the_shipped_model_on_the_other_date() {
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
     let c: Vec<f64> = (0..3).map(|k| m["coverage_calibrated"][k].as_f64().unwrap()).collect();
     assert!(c[1] >= NOMINAL_COVERAGE[1] - 0.05 && c[2] >= NOMINAL_COVERAGE[2] - 0.05, "{c:?}");
-    // The fix source: measured 47.4% returned, median 9.1 m, p95 36.0 m; bounds 1.25× those.
-    assert!(num(m, &["accepted"]) >= 0.38);
-    assert!(num(m, &["accepted_errors", "median_m"]) <= 11.4);
-    assert!(num(m, &["accepted_errors", "p95_m"]) <= 45.0);
+    // The fix source, with the clean camera's stage on these views of the photometric mix
+    // (σ × 0.607, so more pass the 60 m limit): measured 62.6% returned, median 10.4 m, p95
+    // 86.3 m (47.4%, 9.1 m, 36.0 m without the stage); bounds 1.25× those.
+    assert!(num(m, &["fix_sigma_scale"]) < 1.0);
+    assert!(num(m, &["accepted"]) >= 0.50);
+    assert!(num(m, &["accepted_errors", "median_m"]) <= 13.0);
+    assert!(num(m, &["accepted_errors", "p95_m"]) <= 108.0);
     // A fix on one thread must keep up with 10 Hz frames (the benchmark has the figure: 4 ms).
     assert!(num(m, &["latency_ms"]) < 100.0);
     // MSE and Euclidean heads have no σ: no calibration, no coverage.
     for o in &models[1..] {
         assert!(o["calibration"].is_null() && o["coverage_calibrated"].is_null());
     }
+}
+
+/// The fix source's deployed stage (fitted on clean validation views: σ × 0.607) on the 500
+/// clean test views: the fixes it returns have the mean squared Mahalanobis distance a filter's
+/// NIS test expects, issue 7's 2 ± 0.5 (χ²₂'s mean). Measured 1.66 inside the filter's 5σ gate
+/// (2 of 343 outside it; 2.36 with them), 68.6% returned, median 9.7 m (without the stage:
+/// 54.2% returned, 83% inside the 1σ ellipse against the nominal 39%).
+#[test]
+fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
+    // A photometric setting that does not exist is named.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["eval", "regress", "--effects", "foggy"])
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("--effects") && e.contains("foggy"), "{e}");
+    let png = tmp("clean").join("reliability.png");
+    let r = eval_json(&[
+        "--no-compare",
+        "--effects",
+        "clean",
+        "--views",
+        "500",
+        "--seed",
+        "11",
+        "--png",
+        path_str(&png),
+    ]);
+    let m = &r["models"][0];
+    eprintln!("{}", serde_json::to_string_pretty(m).unwrap());
+    assert_eq!(m["deployed"]["effects"], "clean");
+    let d2 = num(m, &["accepted_mean_d2_gated"]);
+    assert!((1.5..=2.5).contains(&d2), "mean d² {d2}");
+    assert!(num(m, &["accepted_mean_d2"]) <= 3.0);
+    assert!(num(m, &["accepted_outside_gate"]) <= 0.02 * 500.0);
+    assert!(num(m, &["accepted"]) >= 0.55);
+    assert!(num(m, &["accepted_errors", "median_m"]) <= 12.0);
+    std::fs::remove_dir_all(png.parent().unwrap()).ok();
 }
 
 /// Issue 7's coverage bound (39.3% / 86.5% / 98.9% ± 5 points after calibration) is met when the
@@ -278,16 +371,30 @@ fn the_posterior_calibration_meets_the_coverage_bound() {
     let shipped: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(models().join("regression.json")).unwrap()).unwrap();
     assert_eq!(shipped["calibration"]["soften_mean"], false);
+    // A deployed stage that no view can pass is refused, naming the limit, and the copy's card
+    // is left as it was.
+    let before = std::fs::read_to_string(dir.join("regression.json")).unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["eval", "regress", "--no-compare", "--recalibrate", "--max-sigma", "0.001", "--model"])
+        .arg(&model)
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("max_sigma_m = 0.001"), "{e}");
+    assert_eq!(std::fs::read_to_string(dir.join("regression.json")).unwrap(), before);
     std::fs::remove_dir_all(&dir).ok();
 }
 
 /// The regression alone as the filter's fix source over the 6.3 km survey at 145 m AGL (the
-/// camera on the date the network was never trained on). Measured: fused mean 3.8 m, max
-/// 8.6 m, against VO alone 47 m, VO + compass 10.5 m and the fixes alone 56 m; mean NIS 0.57
-/// over 72 gated fixes, 98.6% inside the 95% bound (1.36 over 71 with the descriptor before
-/// its map-ground fine-tuning, whose calibration came out narrower). Issue 7 asks 2 ± 0.5: the
-/// fixes are on the wide side (their coverage says so), so the bound asserted here is the
-/// measured side, not the issue's, and the issue stays open on it.
+/// camera on the date the network was never trained on), with the card's clean-camera stage.
+/// Measured: fused mean 3.9 m, max 12.1 m, against VO alone 47 m, VO + compass 10.5 m and the
+/// fixes alone 51 m; 100 fixes reached the gate, 3 of them rejected (NIS 38–121: fixes of
+/// another place, the heavy tail no Gaussian carries); mean NIS 1.21 over the 97 accepted,
+/// 3.30 with the rejected, 94% inside the 95% bound. Without the stage: 72 fixes, none
+/// rejected, mean NIS 0.57, fused max 8.6 m. Issue 7 asks 2 ± 0.5; the clean test views meet
+/// it (the test above), the flight's fixes are better than those views and the issue stays
+/// open on it, so the bounds here are the measured ones (1.25×).
 #[test]
 fn regression_fixes_alone_keep_the_filter_bounded() {
     let dir = tmp("fly");
@@ -310,11 +417,12 @@ fn regression_fixes_alone_keep_the_filter_bounded() {
     eprintln!("{}", serde_json::to_string_pretty(s).unwrap());
     let f = &s["fixes"];
     let (nis, n) = (num(f, &["nis_mean"]), num(f, &["nis_count"]));
-    assert!(n >= 40.0, "only {n} fixes reached the gate");
-    assert!((0.4..=2.5).contains(&nis), "mean NIS {nis} over {n} fixes");
+    assert!(n >= 70.0, "only {n} fixes reached the gate");
+    let acc = num(f, &["nis_mean_accepted"]);
+    assert!((0.8..=2.5).contains(&acc) && nis <= 4.2, "mean NIS {acc} accepted, {nis} over {n} fixes");
     assert!(num(f, &["nis_within_95"]) >= 0.9);
     let fused = num(s, &["fused", "mean"]);
-    assert!(fused <= 5.0 && num(s, &["fused", "max"]) <= 12.0, "fused {fused}");
+    assert!(fused <= 5.0 && num(s, &["fused", "max"]) <= 15.0, "fused {fused}");
     assert!(fused * 2.0 < num(s, &["vo_compass", "mean"]), "fused {fused}");
     assert!(fused * 5.0 < num(s, &["fixes_only", "mean"]), "fused {fused}");
     std::fs::remove_dir_all(&dir).ok();

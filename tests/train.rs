@@ -183,6 +183,10 @@ fn regression_training_in_both_recipes() {
     assert!(checkpoint_path(&out).exists());
     let (_, card) = RegressionNet::load(&out, tch::Device::Cpu).unwrap();
     assert!(card.calibration.is_some() && card.backbone.is_some());
+    // The deployed camera's stage, when any of the 12 clean views passes the 60 m limit.
+    if let Some(d) = card.deployed {
+        assert!(d.scale.is_finite() && d.scale > 0.0 && d.views == 12 && d.kept > 0, "{d:?}");
+    }
     // The head file holds no backbone: it is a fraction of the descriptor's size.
     assert!(std::fs::metadata(&out).unwrap().len() * 4 < std::fs::metadata(&backbone).unwrap().len());
     let more = RegressionTrainConfig { epochs: 3, ..cfg.clone() };

@@ -43,6 +43,9 @@ pub struct FixCounts {
     /// (χ²₂: mean 2 when the fixes' covariances and the filter's are honest).
     pub nis_mean: f64,
     pub nis_count: usize,
+    /// Mean NIS of the accepted ones only (the gate's rejections left out: with a heavy-tailed
+    /// fix source the two differ by the few far-off fixes the gate catches).
+    pub nis_mean_accepted: f64,
     /// Share of those NIS inside the 95% χ²₂ bound (5.991).
     pub nis_within_95: f64,
 }
@@ -156,9 +159,13 @@ impl Summary {
         let mut fixes = FixCounts { requested: log.fixes.len(), ..FixCounts::default() };
         let mut fused_err = Vec::new();
         let mut nis = Vec::new();
+        let mut nis_acc = Vec::new();
         for f in &log.fixes {
             match f.outcome {
-                Some(FuseOutcome::Accepted { nis: v, .. }) => nis.push(v),
+                Some(FuseOutcome::Accepted { nis: v, .. }) => {
+                    nis.push(v);
+                    nis_acc.push(v);
+                }
                 Some(FuseOutcome::Rejected { test_ratio }) => {
                     nis.push(test_ratio * log.position_gate.powi(2))
                 }
@@ -179,6 +186,8 @@ impl Summary {
             fixes.fused_error_max = st.max;
         }
         fixes.nis_count = nis.len();
+        fixes.nis_mean_accepted =
+            if nis_acc.is_empty() { f64::NAN } else { nis_acc.iter().sum::<f64>() / nis_acc.len() as f64 };
         fixes.nis_mean = if nis.is_empty() { f64::NAN } else { nis.iter().sum::<f64>() / nis.len() as f64 };
         fixes.nis_within_95 = if nis.is_empty() {
             f64::NAN
@@ -289,9 +298,10 @@ impl Summary {
         );
         let _ = writeln!(
             o,
-            "fix NIS: mean {:.2} over {} gated fixes (χ²₂: 2), {:.1}% inside the 95% bound",
+            "fix NIS: mean {:.2} over {} gated fixes (χ²₂: 2; {:.2} over the accepted), {:.1}% inside the 95% bound",
             f.nis_mean,
             f.nis_count,
+            f.nis_mean_accepted,
             100.0 * f.nis_within_95
         );
         let _ = writeln!(o, "VO failures {}, lost-track frames {}", self.vo_failures, self.lost_frames);

@@ -14,8 +14,8 @@ use crate::fix::regression::{Regression, RegressionFixConfig, RegressionRejectio
 use crate::map::{GeoBounds, MapSource};
 use crate::nn::NnError;
 use crate::nn::regression::{
-    Calibration, NOMINAL_COVERAGE, Part, Regions, RegressionCard, RegressionNet, RegressionTrainState,
-    Scored, ViewSet, coverage, quantile, score,
+    Calibration, DeployedScale, NOMINAL_COVERAGE, Part, Regions, RegressionCard, RegressionNet,
+    RegressionTrainState, Scored, ViewSet, coverage, quantile, score,
 };
 use crate::nn::retrieval::CameraSampling;
 
@@ -72,10 +72,19 @@ pub struct ModelReport {
     /// Mean NLL per view (m, with ln 2π), raw and calibrated.
     pub nll_raw: f64,
     pub nll_calibrated: Option<f64>,
+    /// The card's deployed-camera stage, and the factor on σ the fix source used.
+    pub deployed: Option<DeployedScale>,
+    pub fix_sigma_scale: f64,
     /// The fix source: share returned as fixes, their errors, rejections by kind.
     pub accepted: f64,
     pub accepted_errors: Option<RegressErrors>,
     pub accepted_coverage: Option<[f64; 3]>,
+    /// Mean squared Mahalanobis distance of the returned fixes under the covariance the source
+    /// gives them: those inside the filter's default position gate (what its NIS test would
+    /// average), how many fall outside it, and the mean over all of them.
+    pub accepted_mean_d2_gated: Option<f64>,
+    pub accepted_outside_gate: usize,
+    pub accepted_mean_d2: Option<f64>,
     pub rejected_too_uncertain: usize,
     pub rejected_outside: usize,
     /// Whole fix (north-up view + network, one thread), mean over the test views, ms.
@@ -147,6 +156,14 @@ fn nll_of(scored: &[Scored], roi: &crate::nn::regression::Roi, cal: &Calibration
 }
 
 /// The test views for a model (its ROI, held-out split and view).
+/// The camera the model was validated with (from its card's training record; the default
+/// camera when the card has none).
+pub fn card_camera(card: &RegressionCard) -> CameraSampling {
+    serde_json::from_value::<RegressionTrainState>(card.training.clone())
+        .map(|t| t.config.camera)
+        .unwrap_or_default()
+}
+
 pub fn test_set(
     camera_map: &dyn MapSource,
     card: &RegressionCard,
@@ -206,6 +223,7 @@ pub fn evaluate_model(
     let has_sigma = card.loss == crate::nn::regression::Loss::Nll;
     // The fix source on the same views (calibrated when the card has it), timed per view.
     let fixcfg = RegressionFixConfig { calibrated: cal.is_some(), ..cfg.fix };
+    let deployed = card.deployed;
     let source = Regression::new(net, card, fixcfg)?;
     let (mut acc, mut too, mut outside) = (Vec::new(), 0, 0);
     let (mut acc_fp, mut acc_d2) = (Vec::new(), Vec::new());
@@ -217,13 +235,18 @@ pub fn evaluate_model(
             Ok(_) => {
                 acc.push(s);
                 acc_fp.push(*fp);
-                acc_d2.push(s.d2_calibrated(&roi, source.calibration()));
+                acc_d2.push(s.d2_calibrated(&roi, source.calibration()) / source.sigma_scale().powi(2));
             }
             Err(RegressionRejection::TooUncertain { .. }) => too += 1,
             Err(RegressionRejection::OutsideArea { .. }) => outside += 1,
         }
     }
     let latency_ms = 1e3 * t0.elapsed().as_secs_f64() / set.views.len().max(1) as f64;
+    let gate2 = pilotage_filters::Config::default().position_gate.powi(2);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let inside: Option<Vec<f64>> = (has_sigma && !acc_d2.is_empty())
+        .then(|| acc_d2.iter().copied().filter(|d| *d <= gate2).collect::<Vec<_>>())
+        .filter(|v| !v.is_empty());
     Ok(ModelReport {
         model: name.to_string(),
         loss,
@@ -237,10 +260,15 @@ pub fn evaluate_model(
         nll_raw: nll_of(&scored, &roi, &Calibration::IDENTITY),
         nll_calibrated: cal.zip(scored_cal.as_ref()).map(|(c, sc)| nll_of(sc, &roi, &c)),
         errors_calibrated,
+        deployed,
+        fix_sigma_scale: source.sigma_scale(),
         accepted: acc.len() as f64 / scored.len().max(1) as f64,
         accepted_errors: (!acc.is_empty() && has_sigma)
             .then(|| errors_of(&acc, &acc_fp, view_m, roi.extent_m())),
         accepted_coverage: (!acc.is_empty() && has_sigma).then(|| coverage(&acc_d2, 1.0)),
+        accepted_mean_d2_gated: inside.as_ref().map(|v| mean(v)),
+        accepted_outside_gate: acc_d2.len() - inside.as_ref().map_or(0, |v| v.len()),
+        accepted_mean_d2: (!acc_d2.is_empty() && has_sigma).then(|| mean(&acc_d2)),
         rejected_too_uncertain: too,
         rejected_outside: outside,
         latency_ms,

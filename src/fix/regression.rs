@@ -28,11 +28,16 @@ pub struct RegressionFixConfig {
     pub outside_margin: f64,
     /// Use the card's calibration (default true); false takes the network's raw σ.
     pub calibrated: bool,
+    /// With `calibrated`, also the card's deployed-camera stage when it has one (default true;
+    /// [`crate::nn::regression::DeployedScale`]: one factor on σ fitted on validation views
+    /// rendered like the deployed camera). False keeps the σ of the validation camera's
+    /// photometric mix.
+    pub deployed_scale: bool,
 }
 
 impl Default for RegressionFixConfig {
     fn default() -> Self {
-        Self { max_sigma_m: 60.0, outside_margin: 0.02, calibrated: true }
+        Self { max_sigma_m: 60.0, outside_margin: 0.02, calibrated: true, deployed_scale: true }
     }
 }
 
@@ -110,6 +115,8 @@ pub struct Regression {
     card: RegressionCard,
     cfg: RegressionFixConfig,
     calibration: Calibration,
+    /// The deployed stage's factor on σ (1 without one).
+    sigma_scale: f64,
 }
 
 impl Regression {
@@ -137,7 +144,11 @@ impl Regression {
             Calibration::IDENTITY
         };
         net.set_logit_scale(calibration.logit_scale, calibration.soften_mean);
-        Ok(Self { net, card, cfg, calibration })
+        let sigma_scale = match card.deployed {
+            Some(d) if cfg.calibrated && cfg.deployed_scale => d.scale,
+            _ => 1.0,
+        };
+        Ok(Self { net, card, cfg, calibration, sigma_scale })
     }
 
     pub fn config(&self) -> &RegressionConfig {
@@ -155,6 +166,14 @@ impl Regression {
     }
     pub fn net(&self) -> &RegressionNet {
         &self.net
+    }
+    /// The factor on the calibrated σ in use (the card's deployed stage, or 1).
+    pub fn sigma_scale(&self) -> f64 {
+        self.sigma_scale
+    }
+    /// The covariance (north, east), m², this source gives a prediction.
+    pub fn covariance(&self, p: &Prediction) -> Matrix2<f64> {
+        p.covariance_ne(&self.net.roi, &self.calibration) * (self.sigma_scale * self.sigma_scale)
     }
 
     /// The fix for one frame: `frame` is `width`×`height` grey, `mpp` the ground metres per
@@ -189,7 +208,7 @@ impl Regression {
         if !(p.x >= -m && p.x <= 1.0 + m && p.y >= -m && p.y <= 1.0 + m) {
             return Err(RegressionRejection::OutsideArea { x: p.x, y: p.y });
         }
-        let cov = p.covariance_ne(&self.net.roi, &self.calibration);
+        let cov = self.covariance(p);
         let sigma = major_sigma(&cov);
         if sigma.is_nan() || sigma > self.cfg.max_sigma_m {
             return Err(RegressionRejection::TooUncertain { sigma_m: sigma, max_m: self.cfg.max_sigma_m });
@@ -202,10 +221,4 @@ impl Regression {
     }
 }
 
-/// The major semi-axis of a 2×2 covariance's 1σ ellipse (square root of its larger
-/// eigenvalue).
-pub fn major_sigma(c: &Matrix2<f64>) -> f64 {
-    let (a, b, d) = (c[(0, 0)], 0.5 * (c[(0, 1)] + c[(1, 0)]), c[(1, 1)]);
-    let mid = 0.5 * (a + d);
-    (mid + (0.25 * (a - d).powi(2) + b * b).sqrt()).max(0.0).sqrt()
-}
+pub use crate::nn::regression::major_sigma;

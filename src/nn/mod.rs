@@ -38,6 +38,10 @@ pub enum NnError {
     View(#[from] crate::sim::view::ViewError),
     #[error("training diverged at epoch {epoch}, batch {batch}: loss {loss}")]
     Diverged { epoch: usize, batch: usize, loss: f64 },
+    #[error(
+        "none of the {views} validation views of the deployed camera passes max_sigma_m = {max_sigma_m} m: nothing to fit the fix source's scale on"
+    )]
+    NothingToFit { views: usize, max_sigma_m: f64 },
 }
 
 /// Parses a device name: `cpu`, `cuda` (the first GPU) or `cuda:N`; `auto` takes CUDA when

@@ -503,6 +503,115 @@ pub fn fit_full_calibration(
     Ok(Calibration { coverage_before: coverage(&raw_d2, 1.0), ..c })
 }
 
+/// The major semi-axis of a 2×2 covariance's 1σ ellipse (square root of its larger
+/// eigenvalue).
+pub fn major_sigma(c: &nalgebra::Matrix2<f64>) -> f64 {
+    let (a, b, d) = (c[(0, 0)], 0.5 * (c[(0, 1)] + c[(1, 0)]), c[(1, 1)]);
+    let mid = 0.5 * (a + d);
+    (mid + (0.25 * (a - d).powi(2) + b * b).sqrt()).max(0.0).sqrt()
+}
+
+/// A second calibration stage, for the fix source only: one factor on the calibrated σ,
+/// fitted on validation views rendered like the deployed camera (`effects`), so that the
+/// fixes the source returns and a filter would take (σ within `max_sigma_m`, inside a
+/// `gate_sigma` innovation gate) have a mean squared Mahalanobis distance of 2, the χ²(2)
+/// mean a filter's NIS test expects.
+///
+/// Why a second stage: the card's [`Calibration`] is fitted on the validation camera's
+/// photometric mix (blur, haze, clouds) over all views, where the population of errors has a
+/// heavy tail; a clean camera's returned fixes are much better than their σ says (measured on
+/// the shipped model: 83% inside the 1σ ellipse against the nominal 39%, and a flight's mean
+/// NIS of 0.57).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeployedScale {
+    /// Multiplies the calibrated σ of every fix.
+    pub scale: f64,
+    /// The photometric effects of the views it was fitted on.
+    pub effects: crate::nn::pairs::Effects,
+    /// The fix source's limit and the filter's gate it was fitted for.
+    pub max_sigma_m: f64,
+    pub gate_sigma: f64,
+    /// Validation views, how many of them the fit kept (returned and inside the gate), and how
+    /// many were returned but fell outside the gate (a filter would reject them).
+    pub views: usize,
+    pub kept: usize,
+    pub gated: usize,
+    /// Mean squared Mahalanobis distance of all returned fixes after, gated ones included
+    /// (the heavy tail a Gaussian cannot carry: views mistaken for another place).
+    pub mean_d2_returned: f64,
+    /// Mean squared Mahalanobis distance of the kept fixes before (scale 1, the views the
+    /// source returns at scale 1) and after.
+    pub mean_d2_before: f64,
+    pub mean_d2_after: f64,
+    /// Coverage of the 1σ/2σ/3σ ellipses of the kept fixes after.
+    pub coverage_after: [f64; 3],
+}
+
+/// Fits [`DeployedScale::scale`] on scored views: `major` is each view's calibrated 1σ major
+/// semi-axis (m) and `d2` its squared Mahalanobis distance under the calibrated covariance.
+/// The kept set depends on the scale (a smaller σ lets more views pass `max_sigma_m`, and
+/// moves the gate), so the fit is a fixed point: s ← s·√(mean d²(s) / 2), from s = 1.
+/// Returns None when no view is kept.
+pub fn fit_deployed_scale(
+    major: &[f64],
+    d2: &[f64],
+    max_sigma_m: f64,
+    gate_sigma: f64,
+    effects: crate::nn::pairs::Effects,
+) -> Option<DeployedScale> {
+    let kept = |s: f64| -> Vec<f64> {
+        major
+            .iter()
+            .zip(d2)
+            .filter(|(m, d)| m.is_finite() && d.is_finite() && **m * s <= max_sigma_m)
+            .map(|(_, d)| d / (s * s))
+            .filter(|d| *d <= gate_sigma * gate_sigma)
+            .collect()
+    };
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let before = kept(1.0);
+    if before.is_empty() {
+        return None;
+    }
+    let mut s = 1.0f64;
+    for _ in 0..200 {
+        let k = kept(s);
+        if k.is_empty() {
+            return None;
+        }
+        let next = s * (mean(&k) / 2.0).sqrt();
+        if (next / s - 1.0).abs() < 1e-6 {
+            s = next;
+            break;
+        }
+        s = next;
+    }
+    let k = kept(s);
+    if k.is_empty() {
+        return None;
+    }
+    let returned: Vec<f64> = major
+        .iter()
+        .zip(d2)
+        .filter(|(m, d)| m.is_finite() && d.is_finite() && **m * s <= max_sigma_m)
+        .map(|(_, d)| d / (s * s))
+        .collect();
+    Some(DeployedScale {
+        scale: s,
+        effects,
+        max_sigma_m,
+        gate_sigma,
+        views: major.len(),
+        kept: k.len(),
+        gated: returned.len() - k.len(),
+        mean_d2_returned: mean(&returned),
+        mean_d2_before: mean(&before),
+        mean_d2_after: mean(&k),
+        coverage_after: coverage(&k, 1.0),
+    })
+}
+
 /// The JSON card beside the weights.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct RegressionCard {
@@ -516,6 +625,9 @@ pub struct RegressionCard {
     pub backbone: Option<BackboneRef>,
     #[serde(default)]
     pub calibration: Option<Calibration>,
+    /// The fix source's second calibration stage, for the deployed camera (absent: 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deployed: Option<DeployedScale>,
     #[serde(default)]
     pub training: serde_json::Value,
 }
@@ -861,6 +973,7 @@ impl RegressionNet {
             loss,
             backbone: shared.clone(),
             calibration,
+            deployed: None,
             training,
         };
         if shared.is_none() {
@@ -1043,6 +1156,10 @@ pub struct RegressionTrainConfig {
     pub bank_views: usize,
     /// How the σ recalibration fitted at the end may soften the posterior (default spread).
     pub calibration: CalibrationMode,
+    /// The fix source's deployed-camera stage fitted at the end ([`DeployedScale`]; default
+    /// the clean camera of the simulated flights, the fix source's 60 m limit and the
+    /// filter's 5σ gate); none leaves the card without one.
+    pub deployed: Option<DeployedFit>,
     pub net: RegressionConfig,
     /// The validation camera (default 320×240, 60°, 135–160 m AGL, retrieval's).
     pub camera: CameraSampling,
@@ -1069,6 +1186,7 @@ impl Default for RegressionTrainConfig {
             net: RegressionConfig::default(),
             bank_views: 24_576,
             calibration: CalibrationMode::Spread,
+            deployed: Some(DeployedFit::default()),
             camera: CameraSampling::default(),
         }
     }
@@ -1419,7 +1537,8 @@ pub const VAL_SEED: u64 = 0x7A11_DA7E;
 
 /// Trains on views of `map` (the carried reference), validates on camera views of
 /// `camera_map` after every epoch, keeps the best epoch (validation mean error) at `out` and,
-/// for the NLL loss, fits the σ temperature on the validation views into its card.
+/// for the NLL loss, fits the σ recalibration on the validation views into its card, then the
+/// fix source's deployed-camera stage (`cfg.deployed`, [`DeployedScale`]).
 #[allow(clippy::too_many_arguments)]
 pub fn train(
     map: &dyn MapSource,
@@ -1511,7 +1630,8 @@ pub fn train(
         Ok((Tensor::from_slice(&xs).view([b, 1, s, s]), Tensor::from_slice(&ys).view([b, 2])))
     };
     if cfg.net.frozen_backbone {
-        return train_head(&mut net, &mut opt, &make, &val, &val_same, cfg, out, &ckpt, state, progress);
+        let state = train_head(&mut net, &mut opt, &make, &val, &val_same, cfg, out, &ckpt, state, progress)?;
+        return finish(out, camera_map, cfg, state);
     }
     let batches = cfg.batches_per_epoch;
     for epoch in state.epoch + 1..=cfg.epochs {
@@ -1564,6 +1684,24 @@ pub fn train(
             net.save(out, cfg.loss, cal, serde_json::to_value(&state).expect("state serialises"))?;
         }
         net.save(&ckpt, cfg.loss, None, serde_json::to_value(&state).expect("state serialises"))?;
+    }
+    finish(out, camera_map, cfg, state)
+}
+
+/// The end of a training run: the kept model's fix-source stage for the deployed camera, on its
+/// validation places. A head so poor that no view passes the fix source's limit keeps none (the
+/// fix source then uses the calibrated σ as it is), which the card shows.
+fn finish(
+    out: &Path,
+    camera_map: &dyn MapSource,
+    cfg: &RegressionTrainConfig,
+    state: RegressionTrainState,
+) -> Result<RegressionTrainState, NnError> {
+    if let (Loss::Nll, Some(d), true) = (cfg.loss, cfg.deployed, state.best_epoch > 0) {
+        match fit_deployed(out, camera_map, d) {
+            Ok(_) | Err(NnError::NothingToFit { .. }) => {}
+            Err(e) => return Err(e),
+        }
     }
     Ok(state)
 }
@@ -1710,9 +1848,14 @@ fn train_head(
     Ok(state)
 }
 
-/// The validation views a model was selected and calibrated on (rebuilt from its card: the
-/// same region, camera, seeds and count as in training).
-pub fn validation_set(camera_map: &dyn MapSource, card: &RegressionCard) -> Result<ViewSet, NnError> {
+/// The validation views a model was selected and calibrated on, rebuilt from its card (the
+/// same region, camera, seeds and count as in training), or the same draws rendered with other
+/// photometric `effects`.
+pub fn validation_set(
+    camera_map: &dyn MapSource,
+    card: &RegressionCard,
+    effects: Option<crate::nn::pairs::Effects>,
+) -> Result<ViewSet, NnError> {
     let st: RegressionTrainState =
         serde_json::from_value(card.training.clone()).map_err(|e| NnError::BadConfig {
             field: "training",
@@ -1721,24 +1864,95 @@ pub fn validation_set(camera_map: &dyn MapSource, card: &RegressionCard) -> Resu
         })?;
     let c = &st.config;
     let regions = Regions::of(&card.roi, c.held_out, card.config.view_m);
+    let camera = CameraSampling { effects: effects.unwrap_or(c.camera.effects), ..c.camera };
     ViewSet::sample_part(
         camera_map,
         &regions,
         Part::Validation,
-        c.camera,
+        camera,
         &card.config,
         c.seed ^ VAL_SEED,
         c.val_views,
     )
 }
 
+/// What the deployed stage ([`DeployedScale`]) is fitted for.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DeployedFit {
+    /// The deployed camera's photometric effects (default clean: the simulated flights').
+    pub effects: crate::nn::pairs::Effects,
+    /// The fix source's σ limit, m (default 60, `fix::regression::RegressionFixConfig`'s).
+    pub max_sigma_m: f64,
+    /// The filter's position gate, σ (default 5, `pilotage_filters::Config`'s).
+    pub gate_sigma: f64,
+}
+
+impl Default for DeployedFit {
+    fn default() -> Self {
+        Self { effects: crate::nn::pairs::Effects::Clean, max_sigma_m: 60.0, gate_sigma: 5.0 }
+    }
+}
+
+/// Fits the deployed stage of a calibrated network on the validation places of its card,
+/// rendered with the deployed camera's effects.
+fn deployed_stage(
+    net: &mut RegressionNet,
+    card: &RegressionCard,
+    camera_map: &dyn MapSource,
+    d: DeployedFit,
+) -> Result<DeployedScale, NnError> {
+    let cal = card.calibration.ok_or(NnError::BadConfig {
+        field: "calibration",
+        value: "none".into(),
+        reason: "the deployed stage scales the calibrated σ: calibrate first",
+    })?;
+    let val = validation_set(camera_map, card, Some(d.effects))?;
+    net.set_logit_scale(cal.logit_scale, cal.soften_mean);
+    let sc = score(net, &val);
+    net.set_logit_scale(1.0, false);
+    let sc = sc?;
+    let major: Vec<f64> =
+        sc.iter().map(|s| major_sigma(&s.prediction.covariance_ne(&net.roi, &cal))).collect();
+    let d2: Vec<f64> = sc.iter().map(|s| s.d2_calibrated(&net.roi, &cal)).collect();
+    fit_deployed_scale(&major, &d2, d.max_sigma_m, d.gate_sigma, d.effects)
+        .ok_or(NnError::NothingToFit { views: major.len(), max_sigma_m: d.max_sigma_m })
+}
+
+/// Writes a card beside `path`'s weights, atomically.
+fn write_card(path: &Path, card: &RegressionCard) -> Result<(), NnError> {
+    let cp = path.with_extension("json");
+    let tmp = path.with_extension("tmp.json");
+    let text = serde_json::to_string_pretty(card).expect("a card serialises");
+    std::fs::write(&tmp, text + "\n")
+        .map_err(|e| NnError::File { path: tmp.clone(), reason: e.to_string() })?;
+    std::fs::rename(&tmp, &cp).map_err(|e| NnError::File { path: cp, reason: e.to_string() })
+}
+
+/// Fits the deployed stage of the calibrated model at `path` and writes it into its card.
+pub fn fit_deployed(
+    path: &Path,
+    camera_map: &dyn MapSource,
+    d: DeployedFit,
+) -> Result<DeployedScale, NnError> {
+    let (mut net, mut card) = RegressionNet::load(path, Device::Cpu)?;
+    let stage = deployed_stage(&mut net, &card, camera_map, d)?;
+    card.deployed = Some(stage);
+    write_card(path, &card)?;
+    Ok(stage)
+}
+
 /// Refits the σ recalibration of the model at `path` on its validation views and writes it
-/// into the card (the weights are not touched). Returns the new calibration.
+/// into the card (the weights are not touched). With `deployed`, also fits the fix source's
+/// second stage ([`DeployedScale`]) on the same validation places rendered with the deployed
+/// camera's effects (else the card's stage is dropped: it was fitted over the old
+/// calibration). Returns the new calibration and the deployed stage.
 pub fn recalibrate(
     path: &Path,
     camera_map: &dyn MapSource,
     mode: CalibrationMode,
-) -> Result<Calibration, NnError> {
+    deployed: Option<DeployedFit>,
+) -> Result<(Calibration, Option<DeployedScale>), NnError> {
     let (net, mut card) = RegressionNet::load(path, Device::Cpu)?;
     if card.loss != Loss::Nll {
         return Err(NnError::File {
@@ -1746,15 +1960,14 @@ pub fn recalibrate(
             reason: format!("trained with the {} loss: its σ outputs were never trained", card.loss.name()),
         });
     }
-    let val = validation_set(camera_map, &card)?;
+    let val = validation_set(camera_map, &card, None)?;
     let mut net = net;
     let cal = fit_full_calibration(&mut net, &val, mode)?;
     card.calibration = Some(cal);
-    let cp = path.with_extension("json");
-    let tmp = path.with_extension("tmp.json");
-    let text = serde_json::to_string_pretty(&card).expect("a card serialises");
-    std::fs::write(&tmp, text + "\n")
-        .map_err(|e| NnError::File { path: tmp.clone(), reason: e.to_string() })?;
-    std::fs::rename(&tmp, &cp).map_err(|e| NnError::File { path: cp, reason: e.to_string() })?;
-    Ok(cal)
+    card.deployed = None;
+    if let Some(d) = deployed {
+        card.deployed = Some(deployed_stage(&mut net, &card, camera_map, d)?);
+    }
+    write_card(path, &card)?;
+    Ok((cal, card.deployed))
 }

@@ -43,9 +43,20 @@ pub struct EvalRegressArgs {
     /// pick the sharper of the two that meets the coverage (auto).
     #[arg(long, value_enum, default_value_t = pilotage::nn::regression::CalibrationMode::Spread)]
     calibration_mode: pilotage::nn::regression::CalibrationMode,
+    /// With --recalibrate: the deployed camera's photometric effects (default clean, the
+    /// simulated flights'), on which the fix source's second stage is fitted: one factor on σ
+    /// that gives the fixes it returns a mean squared Mahalanobis distance of 2 inside the
+    /// filter's default gate; `none` fits no second stage.
+    #[arg(long, default_value = "clean")]
+    deployed_effects: String,
     /// Write --model's per-view records (JSON lines) to this file.
     #[arg(long)]
     dump: Option<PathBuf>,
+    /// Photometric effects of the test views (clean, mixed, blur, haze, low-contrast; default:
+    /// the model's validation camera, mixed): `clean` stands for a camera like the simulated
+    /// flights'.
+    #[arg(long)]
+    effects: Option<String>,
     /// Print one JSON object instead of the tables.
     #[arg(long)]
     json: bool,
@@ -82,10 +93,25 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     if let Some(s) = a.max_sigma {
         fix.max_sigma_m = s;
     }
-    let cfg = RegressEvalConfig { views: a.views, seed: a.seed, camera: None, fix };
+    let parse_effects = |e: &str| {
+        serde_json::from_value::<pilotage::nn::pairs::Effects>(serde_json::Value::String(e.into()))
+            .map_err(|_| format!("{e:?}: not one of clean, mixed, blur, haze, low-contrast"))
+    };
+    let deployed = match a.deployed_effects.as_str() {
+        "none" => None,
+        e => Some(pilotage::nn::regression::DeployedFit {
+            effects: parse_effects(e).map_err(|m| format!("--deployed-effects {m}"))?,
+            max_sigma_m: fix.max_sigma_m,
+            ..Default::default()
+        }),
+    };
+    let effects =
+        a.effects.as_deref().map(|e| parse_effects(e).map_err(|m| format!("--effects {m}"))).transpose()?;
+    let mut cfg = RegressEvalConfig { views: a.views, seed: a.seed, camera: None, fix };
     if a.recalibrate {
         eprintln!("refitting the σ recalibration of {} on its validation views ...", model.display());
-        let c = pilotage::nn::regression::recalibrate(&model, cam.as_ref(), a.calibration_mode)?;
+        let (c, dep) =
+            pilotage::nn::regression::recalibrate(&model, cam.as_ref(), a.calibration_mode, deployed)?;
         eprintln!(
             "logit scale {:.1} ({}), temperature {:.3}, exponent {:.2}, familiarity gain {:.0}: validation coverage {:.1}/{:.1}/{:.1}% → {:.1}/{:.1}/{:.1}% ({} views)",
             c.logit_scale,
@@ -101,8 +127,31 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
             100.0 * c.coverage_after[2],
             c.views
         );
+        if let Some(d) = dep {
+            eprintln!(
+                "deployed camera ({:?} views): fix σ × {:.3}; {} of {} validation views kept (σ ≤ {:.0} m, inside the {:.0}σ gate; {} more outside it), mean d² {:.2} → {:.2} ({:.2} with those outside the gate), coverage {:.1}/{:.1}/{:.1}%",
+                d.effects,
+                d.scale,
+                d.kept,
+                d.views,
+                d.max_sigma_m,
+                d.gate_sigma,
+                d.gated,
+                d.mean_d2_before,
+                d.mean_d2_after,
+                d.mean_d2_returned,
+                100.0 * d.coverage_after[0],
+                100.0 * d.coverage_after[1],
+                100.0 * d.coverage_after[2]
+            );
+        }
     }
     let (net, card) = RegressionNet::load(&model, tch::Device::Cpu)?;
+    if let Some(e) = effects {
+        let mut cam = regress::card_camera(&card);
+        cam.effects = e;
+        cfg.camera = Some(cam);
+    }
     eprintln!("rendering {} test views of {} ...", a.views, cam.name());
     let set = regress::test_set(cam.as_ref(), &card, &cfg)?;
     let test_region = pilotage::nn::regression::Regions::of(
@@ -239,17 +288,22 @@ fn print_report(r: &RegressReport) {
     println!();
     for m in r.models.iter().filter(|m: &&ModelReport| m.loss == "nll") {
         println!(
-            "fix source ({}): {} returned as fixes, {} too uncertain, {} outside the area; accepted: {}; {:.2} ms per fix on one thread",
+            "fix source ({}, σ × {:.3}{}): {} returned as fixes, {} too uncertain, {} outside the area; accepted: {}; {:.2} ms per fix on one thread",
             m.model,
+            m.fix_sigma_scale,
+            m.deployed.map_or(String::new(), |d| format!(", the {:?} camera's stage", d.effects).to_lowercase()),
             pct(m.accepted),
             m.rejected_too_uncertain,
             m.rejected_outside,
             m.accepted_errors.as_ref().map_or("-".into(), |e| format!(
-                "mean {:.1} m, median {:.1} m, p95 {:.1} m, coverage {}",
+                "mean {:.1} m, median {:.1} m, p95 {:.1} m, coverage {}, mean d² {} inside the filter's gate ({} outside; {} with them)",
                 e.mean_m,
                 e.median_m,
                 e.p95_m,
-                m.accepted_coverage.as_ref().map_or("-".into(), cov3)
+                m.accepted_coverage.as_ref().map_or("-".into(), cov3),
+                m.accepted_mean_d2_gated.map_or("-".into(), |v| format!("{v:.2}")),
+                m.accepted_outside_gate,
+                m.accepted_mean_d2.map_or("-".into(), |v| format!("{v:.2}"))
             )),
             m.latency_ms
         );
