@@ -1,5 +1,6 @@
 //! One whole retrieval fix on CPU, one core (libtorch and OpenCV limited to one thread):
-//! network + exact kNN search + NCC verification, and each stage alone.
+//! network + exact kNN search + NCC verification (default, and without the deeper verification
+//! of weak answers), and each stage alone.
 //! `cargo bench --bench retrieval` (figures in docs/retrieval.md). The index is built from the
 //! shipped model into target/ once (about 20 s). Queries: 32 held-out WorldView-3 views.
 
@@ -26,6 +27,10 @@ fn bench(c: &mut Criterion) {
         _ => build_index(&net, &model, reference.as_ref(), 15.0, &dir, "bench", &mut |_, _| {}).unwrap(),
     };
     let r = Retrieval::new(net, index, reference.as_ref(), RetrievalConfig::default()).unwrap();
+    // The same fix without the deeper verification of weak answers (top 20 for every query).
+    let (net20, _) = DescriptorNet::load(&model, tch::Device::Cpu).unwrap();
+    let top20 = RetrievalConfig { extend_top_k: 20, ..RetrievalConfig::default() };
+    let r20 = Retrieval::new(net20, DescriptorIndex::open(&dir).unwrap(), reference.as_ref(), top20).unwrap();
     let views = queries(
         cam.as_ref(),
         reference.as_ref(),
@@ -43,6 +48,13 @@ fn bench(c: &mut Criterion) {
             let v = &views[i % views.len()];
             i += 1;
             black_box(r.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        })
+    });
+    g.bench_function("whole fix, top 20 only", |b| {
+        b.iter(|| {
+            let v = &views[i % views.len()];
+            i += 1;
+            black_box(r20.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
         })
     });
     g.bench_function("network", |b| {

@@ -232,6 +232,34 @@ fn a_frame_of_the_wrong_size_is_a_clear_error() {
     // A NaN scale.
     let frame = vec![128u8; 320 * 240];
     assert!(r.locate(&frame, 320, 240, f64::NAN, 0.0).is_err());
+    // Settings out of range name their field and value.
+    for (cfg, field) in [
+        (RetrievalConfig { extend_top_k: 0, ..Default::default() }, "extend_top_k = 0"),
+        (RetrievalConfig { extend_below_score: f64::NAN, ..Default::default() }, "extend_below_score = NaN"),
+        (RetrievalConfig { top_k: 101, ..Default::default() }, "top_k = 101"),
+    ] {
+        let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
+        let e = Retrieval::new(net, DescriptorIndex::open(shipped_index()).unwrap(), &map, cfg)
+            .err()
+            .expect("a bad setting was taken")
+            .to_string();
+        assert!(e.contains(field), "{e}");
+    }
+    // Noise is no place: it verifies weakly everywhere, so the deeper verification runs
+    // (candidates down to extend_top_k), and without it the top_k only.
+    let mut state = 12345u32;
+    let frame: Vec<u8> = (0..320 * 240)
+        .map(|_| {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 24) as u8
+        })
+        .collect();
+    let o = r.locate(&frame, 320, 240, 0.5, 0.0).unwrap();
+    assert_eq!(o.candidates.len(), 40);
+    let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
+    let top20 = RetrievalConfig { extend_top_k: 20, ..Default::default() };
+    let r20 = Retrieval::new(net, DescriptorIndex::open(shipped_index()).unwrap(), &map, top20).unwrap();
+    assert_eq!(r20.locate(&frame, 320, 240, 0.5, 0.0).unwrap().candidates.len(), 20);
 }
 
 #[test]
@@ -331,7 +359,8 @@ fn shipped_model_on_held_out_cross_date_queries() {
     let rep = fixes::report(&records, entries, bytes);
     eprintln!("{rep:#?}");
     // The issue's bounds that are met (measured 2026-12-13 with the model fine-tuned on map
-    // ground: median 1.23 m, p95 3.01 m, 0.0% wrong, mean NIS 2.27, re-ranked R@1 94%, R@5 95%):
+    // ground and the deeper verification of weak answers: median 1.24 m, p95 3.21 m, 0.5%
+    // wrong, mean NIS 2.25, re-ranked R@1 96.5%, R@5 97.0%):
     assert!(rep.median_m <= 1.5, "median {:.2} m (issue: ≤ 1.5 m)", rep.median_m);
     assert!(rep.p95_m <= 5.0, "p95 {:.2} m (issue: ≤ 5 m)", rep.p95_m);
     assert!(rep.wrong_accepted <= 0.01, "{:.3} wrong fixes accepted (issue: ≤ 1%)", rep.wrong_accepted);
@@ -342,15 +371,15 @@ fn shipped_model_on_held_out_cross_date_queries() {
         rep.r_at_1_verified
     );
     assert!(
-        rep.r_at_5_verified >= 0.93,
-        "R@5 after verification {:.3} (issue: R@5 ≥ 95%; 95.0% measured)",
+        rep.r_at_5_verified >= 0.95,
+        "R@5 after verification {:.3} (issue: R@5 ≥ 95%; 97.0% measured, 95.0% verifying the top 20 only)",
         rep.r_at_5_verified
     );
     // Not met yet (issue 6 stays open); bounds a little below what the shipped model measured,
     // so that a regression fails: raw R@1 61.5% and R@5 80.5% (issue: 80% / 95%; the model
-    // before the map-ground fine-tuning: 56.5% / 74.5%), accepted 78.5%.
+    // before the map-ground fine-tuning: 56.5% / 74.5%), accepted 81.0%.
     assert!(rep.r_at_1 >= 0.56 && rep.r_at_5 >= 0.75, "raw R@1 {:.3}, R@5 {:.3}", rep.r_at_1, rep.r_at_5);
-    assert!(rep.accepted >= 0.73, "accepted {:.3}", rep.accepted);
+    assert!(rep.accepted >= 0.75, "accepted {:.3}", rep.accepted);
     // Both beat the paper's figures (R@1 21%, R@5 46%) on an easier task: a nadir camera
     // against a map of the same kind, where the paper matched a real boat camera against
     // horizons rendered from elevation data.

@@ -46,6 +46,9 @@ pub struct QueryRecord {
     /// rel of the verified candidates' matched places, best NCC score first (the list
     /// re-ranked by verification).
     pub verified_rel: Vec<f64>,
+    /// The same candidates' NCC scores and their ranks in the index's answer.
+    pub verified_score: Vec<f64>,
+    pub verified_rank: Vec<usize>,
     /// Accepted fix: error north/east, m, and its covariance; None when rejected.
     pub error_ne: Option<[f64; 2]>,
     pub covariance: Option<[[f64; 2]; 2]>,
@@ -157,16 +160,18 @@ pub fn run_query(r: &Retrieval, v: &CameraView) -> Result<(QueryRecord, Retrieva
         .iter()
         .map(|c| relevance(compass_error, lf.latlon_to_ned(c.place).horizontal_norm()))
         .collect();
-    let mut scored: Vec<(f64, f64)> = out
+    let mut scored: Vec<(f64, f64, usize)> = out
         .candidates
         .iter()
-        .filter_map(|c| c.verified.as_ref())
-        .map(|m| (m.score, relevance(compass_error, lf.latlon_to_ned(m.position).horizontal_norm())))
+        .filter_map(|c| c.verified.as_ref().map(|m| (m, c.rank)))
+        .map(|(m, k)| (m.score, relevance(compass_error, lf.latlon_to_ned(m.position).horizontal_norm()), k))
         .collect();
     scored.sort_by(|a, b| b.0.total_cmp(&a.0));
     let mut rec = QueryRecord {
         rel,
-        verified_rel: scored.into_iter().map(|s| s.1).collect(),
+        verified_rel: scored.iter().map(|s| s.1).collect(),
+        verified_score: scored.iter().map(|s| s.0).collect(),
+        verified_rank: scored.iter().map(|s| s.2).collect(),
         error_ne: None,
         covariance: None,
         score: None,

@@ -35,6 +35,14 @@ pub struct RetrievalConfig {
     /// Candidates taken from the index and verified (default 20; duplicates within
     /// `dedupe_m` of a verified one are skipped, so about half of them are).
     pub top_k: usize,
+    /// When the best of those scores below `extend_below_score` (a weak answer: the place is
+    /// likely further down the index's list), the candidates down to `extend_top_k` are
+    /// verified too (defaults 40 and 0.30; `extend_top_k ≤ top_k` turns it off). Chosen on the
+    /// development queries (held-out seeds 7 and 3): it recovers all that verifying the top 40
+    /// for every query gains (re-ranked R@5 96.5 → 98.0% and 95.0 → 96.5%) while extending
+    /// 12% of the queries, ~1 more verification per fix on average instead of ~7.
+    pub extend_top_k: usize,
+    pub extend_below_score: f64,
     /// Verification window, frame pixels (default 480×400: ±80 px around a 320×240 frame).
     pub search_width: u32,
     pub search_height: u32,
@@ -65,6 +73,8 @@ impl Default for RetrievalConfig {
     fn default() -> Self {
         Self {
             top_k: 20,
+            extend_top_k: 40,
+            extend_below_score: 0.30,
             search_width: 480,
             search_height: 400,
             dedupe_m: 25.0,
@@ -85,6 +95,12 @@ impl RetrievalConfig {
         let bad = |field, value: String, reason| Err(FixError::BadConfig { field, value, reason });
         if !(1..=100).contains(&self.top_k) {
             return bad("top_k", self.top_k.to_string(), "must be in 1..=100");
+        }
+        if !(1..=100).contains(&self.extend_top_k) {
+            return bad("extend_top_k", self.extend_top_k.to_string(), "must be in 1..=100");
+        }
+        if !(-1.0..=1.0).contains(&self.extend_below_score) {
+            return bad("extend_below_score", self.extend_below_score.to_string(), "must be in [-1, 1]");
         }
         if !(self.dedupe_m >= 0.0 && self.dedupe_m.is_finite()) {
             return bad("dedupe_m", self.dedupe_m.to_string(), "must be ≥ 0");
@@ -328,9 +344,10 @@ impl<'a> Retrieval<'a> {
         let q = self.describe(frame, width, height, mpp, heading)?;
         timings.network = t.elapsed().as_secs_f64();
         let t = Instant::now();
+        let k = cfg.extend_top_k.max(cfg.top_k);
         let hits = match area {
-            Some((c, r)) => self.index.search_near(&q, cfg.top_k, c, r)?,
-            None => self.index.search(&q, cfg.top_k)?,
+            Some((c, r)) => self.index.search_near(&q, k, c, r)?,
+            None => self.index.search(&q, k)?,
         };
         timings.search = t.elapsed().as_secs_f64();
 
@@ -363,6 +380,12 @@ impl<'a> Retrieval<'a> {
         };
         let mut candidates: Vec<Candidate> = Vec::with_capacity(hits.len());
         for (rank, hit) in hits.into_iter().enumerate() {
+            if rank == cfg.top_k {
+                let best = candidates.iter().filter_map(|c| c.verified.as_ref()).map(|m| m.score);
+                if best.fold(f64::NEG_INFINITY, f64::max) >= cfg.extend_below_score {
+                    break;
+                }
+            }
             let place = self.index.position(hit.id);
             let lf = LocalFrame::new(Geodetic::new(place.lat, place.lon, 0.0));
             let duplicate = candidates

@@ -27,6 +27,10 @@ pub struct EvalFixesArgs {
     /// Candidates verified per query.
     #[arg(long)]
     top_k: Option<usize>,
+    /// Verify down to this rank when none of the top-k scores `extend_below_score` (default
+    /// 40; the --top-k value or less turns it off).
+    #[arg(long)]
+    extend_top_k: Option<usize>,
     /// Fit the covariance model on these queries and print it.
     #[arg(long)]
     calibrate: bool,
@@ -64,6 +68,9 @@ pub fn run(a: EvalFixesArgs) -> Result<(), Box<dyn std::error::Error>> {
     let model = a.model.unwrap_or_else(|| PathBuf::from(&index.manifest.model));
     let (net, card) = pilotage::nn::DescriptorNet::load(&model, tch::Device::Cpu)?;
     let mut cfg = RetrievalConfig::default();
+    if let Some(k) = a.extend_top_k {
+        cfg.extend_top_k = k;
+    }
     if let Some(k) = a.top_k {
         cfg.top_k = k;
     }
@@ -126,10 +133,15 @@ pub fn run(a: EvalFixesArgs) -> Result<(), Box<dyn std::error::Error>> {
         100.0 * rep.r_at_5
     );
     println!(
-        "  re-ranked by NCC        R@1 {:.1}%  R@5 {:.1}%   (the top {} verified, best score first)",
+        "  re-ranked by NCC        R@1 {:.1}%  R@5 {:.1}%   (the top {} verified{}, best score first)",
         100.0 * rep.r_at_1_verified,
         100.0 * rep.r_at_5_verified,
-        r.config.top_k
+        r.config.top_k,
+        if r.config.extend_top_k > r.config.top_k {
+            format!(", the top {} when none scores {:.2}", r.config.extend_top_k, r.config.extend_below_score)
+        } else {
+            String::new()
+        }
     );
     println!(
         "accepted fixes           {:.1}%: median {:.2} m, p90 {:.2} m, p95 {:.2} m, max {:.1} m",
