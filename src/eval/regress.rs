@@ -26,14 +26,17 @@ pub const TEST_SEED: u64 = 0x7E57_0F1C;
 pub struct RegressEvalConfig {
     pub views: usize,
     pub seed: u64,
-    /// The test camera (default: the model's validation camera, from its card).
+    /// The test camera (default: the model's validation camera, from its card), and other
+    /// photometric effects for it (default: its own; `Clean` stands for a camera like the
+    /// simulated flights').
     pub camera: Option<CameraSampling>,
+    pub effects: Option<crate::nn::pairs::Effects>,
     pub fix: RegressionFixConfig,
 }
 
 impl Default for RegressEvalConfig {
     fn default() -> Self {
-        Self { views: 500, seed: 11, camera: None, fix: RegressionFixConfig::default() }
+        Self { views: 500, seed: 11, camera: None, effects: None, fix: RegressionFixConfig::default() }
     }
 }
 
@@ -156,14 +159,6 @@ fn nll_of(scored: &[Scored], roi: &crate::nn::regression::Roi, cal: &Calibration
 }
 
 /// The test views for a model (its ROI, held-out split and view).
-/// The camera the model was validated with (from its card's training record; the default
-/// camera when the card has none).
-pub fn card_camera(card: &RegressionCard) -> CameraSampling {
-    serde_json::from_value::<RegressionTrainState>(card.training.clone())
-        .map(|t| t.config.camera)
-        .unwrap_or_default()
-}
-
 pub fn test_set(
     camera_map: &dyn MapSource,
     card: &RegressionCard,
@@ -171,7 +166,10 @@ pub fn test_set(
 ) -> Result<ViewSet, NnError> {
     let train: Option<RegressionTrainState> = serde_json::from_value(card.training.clone()).ok();
     let held_out = train.as_ref().map_or(0.35, |t| t.config.held_out);
-    let camera = cfg.camera.or(train.as_ref().map(|t| t.config.camera)).unwrap_or_default();
+    let mut camera = cfg.camera.or(train.as_ref().map(|t| t.config.camera)).unwrap_or_default();
+    if let Some(e) = cfg.effects {
+        camera.effects = e;
+    }
     let regions = Regions::of(&card.roi, held_out, card.config.view_m);
     ViewSet::sample_part(
         camera_map,

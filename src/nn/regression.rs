@@ -560,43 +560,38 @@ pub fn fit_deployed_scale(
     gate_sigma: f64,
     effects: crate::nn::pairs::Effects,
 ) -> Option<DeployedScale> {
-    let kept = |s: f64| -> Vec<f64> {
+    // d² at scale s of the fixes the source returns (σ within the limit), and of those the
+    // filter's gate keeps.
+    let returned = |s: f64| -> Vec<f64> {
         major
             .iter()
             .zip(d2)
             .filter(|(m, d)| m.is_finite() && d.is_finite() && **m * s <= max_sigma_m)
             .map(|(_, d)| d / (s * s))
-            .filter(|d| *d <= gate_sigma * gate_sigma)
             .collect()
     };
+    let kept =
+        |s: f64| -> Vec<f64> { returned(s).into_iter().filter(|d| *d <= gate_sigma * gate_sigma).collect() };
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let before = kept(1.0);
-    if before.is_empty() {
-        return None;
-    }
     let mut s = 1.0f64;
+    let mut k = before.clone();
     for _ in 0..200 {
-        let k = kept(s);
         if k.is_empty() {
             return None;
         }
         let next = s * (mean(&k) / 2.0).sqrt();
-        if (next / s - 1.0).abs() < 1e-6 {
-            s = next;
+        let done = (next / s - 1.0).abs() < 1e-6;
+        s = next;
+        k = kept(s);
+        if done {
             break;
         }
-        s = next;
     }
-    let k = kept(s);
     if k.is_empty() {
         return None;
     }
-    let returned: Vec<f64> = major
-        .iter()
-        .zip(d2)
-        .filter(|(m, d)| m.is_finite() && d.is_finite() && **m * s <= max_sigma_m)
-        .map(|(_, d)| d / (s * s))
-        .collect();
+    let returned = returned(s);
     Some(DeployedScale {
         scale: s,
         effects,

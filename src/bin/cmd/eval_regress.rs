@@ -107,7 +107,7 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     };
     let effects =
         a.effects.as_deref().map(|e| parse_effects(e).map_err(|m| format!("--effects {m}"))).transpose()?;
-    let mut cfg = RegressEvalConfig { views: a.views, seed: a.seed, camera: None, fix };
+    let cfg = RegressEvalConfig { views: a.views, seed: a.seed, camera: None, effects, fix };
     if a.recalibrate {
         eprintln!("refitting the σ recalibration of {} on its validation views ...", model.display());
         let (c, dep) =
@@ -147,11 +147,6 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     let (net, card) = RegressionNet::load(&model, tch::Device::Cpu)?;
-    if let Some(e) = effects {
-        let mut cam = regress::card_camera(&card);
-        cam.effects = e;
-        cfg.camera = Some(cam);
-    }
     eprintln!("rendering {} test views of {} ...", a.views, cam.name());
     let set = regress::test_set(cam.as_ref(), &card, &cfg)?;
     let test_region = pilotage::nn::regression::Regions::of(
