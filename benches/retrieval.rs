@@ -24,7 +24,8 @@ fn bench(c: &mut Criterion) {
     let (net, _) = DescriptorNet::load(&model, tch::Device::Cpu).unwrap();
     let index = match DescriptorIndex::open(&dir) {
         Ok(i) if i.fingerprint() == net.fingerprint => i,
-        _ => build_index(&net, &model, reference.as_ref(), 15.0, &dir, "bench", &mut |_, _| {}).unwrap(),
+        _ => build_index(&net, &model, reference.as_ref(), Default::default(), &dir, "bench", &mut |_, _| {})
+            .unwrap(),
     };
     let r = Retrieval::new(net, index, reference.as_ref(), RetrievalConfig::default()).unwrap();
     // The same fix without the deeper verification of weak answers (top 20 for every query).

@@ -20,7 +20,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dir = Path::new("out/index");
     let index = match DescriptorIndex::open(dir) {
         Ok(i) if i.fingerprint() == net.fingerprint => i,
-        _ => build_index(&net, &model, &reference, 15.0, dir, "example", &mut |_, _| {})?,
+        _ => build_index(&net, &model, &reference, Default::default(), dir, "example", &mut |_, _| {})?,
     };
     let retrieval = Retrieval::new(net, index, &reference, RetrievalConfig::default())?;
 

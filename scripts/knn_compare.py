@@ -1,8 +1,10 @@
 #!/usr/bin/env python3
 """kNN libraries side by side on the vectors of a pilotage retrieval index.
 
-Reads INDEX/vectors.bin (the header of src/fix/index.rs, then count x D float32) and a file of
-query descriptors (N x D float32, from `pilotage eval fixes --dump-descriptors`), and measures
+Reads INDEX/vectors.bin (the header of src/fix/index.rs, then count x D float32, the positions
+and, for a whitened index, the whitening's mean and matrix) and a file of query descriptors
+(N x D float32, from `pilotage eval fixes --dump-descriptors`), whitens the queries as the index
+does, and measures
 annoy (the USVLoc paper's library) and faiss-cpu on them, one query at a time on one thread,
 the way a fix searches: recall@k against an exact float64 brute force, mean and p95 latency
 per query, and the memory of the index (its serialised size). `pilotage index bench` gives the
@@ -25,11 +27,24 @@ import numpy as np
 
 
 def read_index(d):
+    """The stored vectors [count, D] and a function that projects query descriptors like them."""
     raw = open(os.path.join(d, "vectors.bin"), "rb").read()
     magic, version, dim, count, _fp = struct.unpack("<8sIIQQ", raw[:32])
     assert magic == b"PLTGIDX1", "not a pilotage index"
+    assert version == 2, f"index format {version}; this script reads 2 (rebuild the index)"
     v = np.frombuffer(raw, dtype="<f4", count=count * dim, offset=32).reshape(count, dim)
-    return np.ascontiguousarray(v, dtype=np.float32)
+    manifest = json.load(open(os.path.join(d, "index.json")))
+    project = lambda q: q
+    if manifest.get("whitening"):
+        o = 32 + count * (4 * dim + 16)
+        w = np.frombuffer(raw, dtype="<f4", count=dim * (dim + 1), offset=o)
+        mean, mat = w[:dim].astype(np.float64), w[dim:].reshape(dim, dim).astype(np.float64)
+
+        def project(q):
+            y = (q.astype(np.float64) - mean) @ mat.T
+            return (y / np.linalg.norm(y, axis=1, keepdims=True)).astype(np.float32)
+
+    return np.ascontiguousarray(v, dtype=np.float32), project
 
 
 def exact_topk(db, q, k):
@@ -112,8 +127,8 @@ def main():
     ap.add_argument("--scale", type=int, default=0)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
-    db = read_index(a.index)
-    q = np.fromfile(a.queries, dtype="<f4").reshape(-1, db.shape[1]).astype(np.float32)
+    db, project = read_index(a.index)
+    q = project(np.fromfile(a.queries, dtype="<f4").reshape(-1, db.shape[1]).astype(np.float32))
     rows = run(db, q, a.k, a.repeat)
     if a.scale > db.shape[0]:
         rng = np.random.default_rng(1)

@@ -87,7 +87,7 @@ fn index_round_trip_and_exact_search() {
     let positions: Vec<LatLon> =
         (0..n).map(|i| LatLon::from_deg(40.1 + i as f64 * 1e-5, -105.1 - i as f64 * 1e-5)).collect();
     let dir = tmp("roundtrip");
-    DescriptorIndex::write(&dir, &manifest(d, n, 0xABCD), 0xABCD, &vectors, &positions).unwrap();
+    DescriptorIndex::write(&dir, &manifest(d, n, 0xABCD), 0xABCD, &vectors, &positions, None).unwrap();
     let idx = DescriptorIndex::open(&dir).unwrap();
     assert_eq!((idx.len(), idx.dim(), idx.fingerprint()), (n, d, 0xABCD));
     for i in [0, 17, n - 1] {
@@ -140,10 +140,120 @@ fn index_round_trip_and_exact_search() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+#[test]
+fn whitening_agrees_with_numpy_and_survives_a_round_trip() {
+    // Descriptors whose variance falls off over the dimensions (like a network's: a few
+    // directions carry most of it), normalised. The whitening must equal numpy's
+    // eigen-decomposition of the same covariance, travel with the index, and turn every query
+    // the way it turned the stored vectors.
+    use pilotage::fix::index::{Whitening, WhiteningInfo};
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let (n, d, s) = (400, 16, 0.04);
+    let vectors: Vec<Vec<f32>> = (0..n)
+        .map(|_| {
+            let v: Vec<f32> =
+                (0..d).map(|k| rng.random_range(-1.0f32..1.0) * 0.7f32.powi(k as i32) + 0.3).collect();
+            let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            v.iter().map(|x| x / norm).collect()
+        })
+        .collect();
+    let w = Whitening::fit(&vectors, s).unwrap();
+    assert_eq!(w.info, WhiteningInfo { shrinkage: s, fitted_on: n });
+    let dir = tmp("whitening");
+    let raw = dir.join("raw.f32");
+    std::fs::write(&raw, vectors.iter().flatten().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>())
+        .unwrap();
+    let script = r#"
+import sys, numpy as np
+x = np.fromfile(sys.argv[1], dtype="<f4").reshape(-1, int(sys.argv[2])).astype(np.float64)
+s = float(sys.argv[3])
+mu = x.mean(0)
+lam, v = np.linalg.eigh(np.cov((x - mu).T, bias=True))
+lam = np.maximum(lam, 0)
+w = v @ np.diag((lam + s * lam.mean()) ** -0.5) @ v.T
+print(" ".join("%.17g" % v for v in np.concatenate([mu, w.ravel()])))
+"#;
+    let o = std::process::Command::new(common::venv_bin("python"))
+        .arg("-c")
+        .arg(script)
+        .arg(&raw)
+        .arg(d.to_string())
+        .arg(s.to_string())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let theirs: Vec<f64> =
+        String::from_utf8_lossy(&o.stdout).split_whitespace().map(|t| t.parse().unwrap()).collect();
+    assert_eq!(theirs.len(), d * (d + 1));
+    let ours: Vec<f64> = w.mean.iter().chain(&w.matrix).map(|x| *x as f64).collect();
+    let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0, f64::max);
+    assert!(worst < 1e-4, "whitening differs from numpy's by {worst:.2e} (relative)");
+
+    // Round trip through the index files.
+    let positions: Vec<LatLon> = (0..n).map(|i| LatLon::from_deg(40.1 + i as f64 * 1e-5, -105.1)).collect();
+    let mut m = manifest(d, n, 0xBEEF);
+    m.whitening = Some(w.info);
+    // The manifest must name the whitening it is written with.
+    assert!(
+        DescriptorIndex::write(&dir, &manifest(d, n, 0xBEEF), 0xBEEF, &vectors, &positions, Some(&w))
+            .is_err()
+    );
+    DescriptorIndex::write(&dir, &m, 0xBEEF, &vectors, &positions, Some(&w)).unwrap();
+    let idx = DescriptorIndex::open(&dir).unwrap();
+    assert_eq!(idx.whitening(), Some(&w));
+    for i in [0usize, 123, n - 1] {
+        let p = idx.project(&vectors[i]).unwrap();
+        let stored = &idx.vectors()[i * d..][..d];
+        assert!(p.iter().zip(stored).all(|(a, b)| (a - b).abs() < 1e-6), "entry {i}: projection ≠ stored");
+        assert!((p.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-5, "unit length");
+        let hits = idx.search(&vectors[i], 5).unwrap();
+        assert_eq!(hits[0].id, i);
+        assert!((hits[0].similarity - 1.0).abs() < 1e-5);
+        assert_eq!(hits, idx.search_projected(&p, 5).unwrap());
+    }
+    // The whitening spreads the descriptors: the mean similarity of two stored vectors falls.
+    let mean_cos = |v: &dyn Fn(usize) -> Vec<f32>| {
+        (0..100).map(|i| v(i).iter().zip(v(i + 100)).map(|(a, b)| a * b).sum::<f32>()).sum::<f32>() / 100.0
+    };
+    let (before, after) =
+        (mean_cos(&|i| vectors[i].clone()), mean_cos(&|i| idx.vectors()[i * d..][..d].to_vec()));
+    assert!(before > 0.5 && after.abs() < 0.2, "mean cosine {before:.2} raw, {after:.2} whitened");
+
+    // A truncated whitening and a whitening that is not finite are clear errors.
+    let vp = dir.join("vectors.bin");
+    let good = std::fs::read(&vp).unwrap();
+    std::fs::write(&vp, &good[..good.len() - 4]).unwrap();
+    let msg = DescriptorIndex::open(&dir).err().unwrap().to_string();
+    assert!(msg.contains("vectors.bin") && msg.contains("whitening") && msg.contains("truncated"), "{msg}");
+    let mut nan = good.clone();
+    let at = good.len() - 8;
+    nan[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(&vp, &nan).unwrap();
+    let msg = DescriptorIndex::open(&dir).err().unwrap().to_string();
+    assert!(msg.contains("whitening") && msg.contains("not finite"), "{msg}");
+    // An index of the previous format asks to be rebuilt.
+    std::fs::write(&vp, &good).unwrap();
+    let mp = dir.join("index.json");
+    let text = std::fs::read_to_string(&mp).unwrap().replace("\"version\": 2", "\"version\": 1");
+    std::fs::write(&mp, text).unwrap();
+    let msg = DescriptorIndex::open(&dir).err().unwrap().to_string();
+    assert!(msg.contains("version 1") && msg.contains("rebuild"), "{msg}");
+
+    // Bad shrinkage and too few views are errors naming the field and the value.
+    for bad in [0.0, -1.0, f64::NAN] {
+        let e = Whitening::fit(&vectors, bad).unwrap_err().to_string();
+        assert!(e.contains("whitening shrinkage") && e.contains(&format!("{bad}")), "{e}");
+    }
+    let e = Whitening::fit(&vectors[..d], s).unwrap_err().to_string();
+    assert!(e.contains("more reference views than D"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 fn manifest(d: usize, n: usize, fp: u64) -> IndexManifest {
     IndexManifest {
         kind: pilotage::fix::index::INDEX_KIND.into(),
-        version: 1,
+        version: pilotage::fix::index::VERSION,
         dim: d,
         count: n,
         model_fingerprint: format!("{fp:016x}"),
@@ -154,6 +264,7 @@ fn manifest(d: usize, n: usize, fp: u64) -> IndexManifest {
         north_aligned: true,
         command: "test".into(),
         build_seconds: 0.0,
+        whitening: None,
     }
 }
 
@@ -190,7 +301,7 @@ fn an_index_of_another_model_or_descriptor_size_is_refused() {
     let dir = tmp("other-model");
     let v = vec![vec![0.5f32; net.dim()]; 3];
     let p = vec![map.bounds().centre(); 3];
-    DescriptorIndex::write(&dir, &manifest(net.dim(), 3, 0x1234), 0x1234, &v, &p).unwrap();
+    DescriptorIndex::write(&dir, &manifest(net.dim(), 3, 0x1234), 0x1234, &v, &p, None).unwrap();
     let e = Retrieval::new(net, DescriptorIndex::open(&dir).unwrap(), &map, RetrievalConfig::default())
         .err()
         .expect("accepted another model's index");
@@ -200,7 +311,7 @@ fn an_index_of_another_model_or_descriptor_size_is_refused() {
     let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
     let dir64 = tmp("d64");
     let fp = net.fingerprint;
-    DescriptorIndex::write(&dir64, &manifest(64, 3, fp), fp, &vec![vec![0.1f32; 64]; 3], &p).unwrap();
+    DescriptorIndex::write(&dir64, &manifest(64, 3, fp), fp, &vec![vec![0.1f32; 64]; 3], &p, None).unwrap();
     let e = Retrieval::new(net, DescriptorIndex::open(&dir64).unwrap(), &map, RetrievalConfig::default())
         .err()
         .expect("accepted an index of D 64");
@@ -326,7 +437,8 @@ print("\n".join(" ".join(map(str, r)) for r in I))
     assert_eq!(theirs.len(), queries.len());
     let mut same = 0;
     for (q, t) in queries.iter().zip(&theirs) {
-        let ours: Vec<usize> = idx.search(q, 5).unwrap().iter().map(|h| h.id).collect();
+        // The queries are mixtures of stored (whitened) vectors: already in the stored space.
+        let ours: Vec<usize> = idx.search_projected(q, 5).unwrap().iter().map(|h| h.id).collect();
         // Ties within float rounding may swap neighbours: compare as sets, and demand that
         // at least 49 of 50 lists are identical in order.
         let a: std::collections::HashSet<_> = ours.iter().collect();
@@ -359,8 +471,8 @@ fn shipped_model_on_held_out_cross_date_queries() {
     let rep = fixes::report(&records, entries, bytes);
     eprintln!("{rep:#?}");
     // The issue's bounds that are met (measured 2026-12-13 with the model fine-tuned on map
-    // ground and the deeper verification of weak answers: median 1.24 m, p95 3.21 m, 0.5%
-    // wrong, mean NIS 2.25, re-ranked R@1 96.5%, R@5 97.0%):
+    // ground, the deeper verification of weak answers and the whitened index: median 1.23 m,
+    // p95 3.21 m, 0.5% wrong, mean NIS 2.26, re-ranked R@1 96.5%, R@5 97.5%):
     assert!(rep.median_m <= 1.5, "median {:.2} m (issue: ≤ 1.5 m)", rep.median_m);
     assert!(rep.p95_m <= 5.0, "p95 {:.2} m (issue: ≤ 5 m)", rep.p95_m);
     assert!(rep.wrong_accepted <= 0.01, "{:.3} wrong fixes accepted (issue: ≤ 1%)", rep.wrong_accepted);
@@ -372,13 +484,14 @@ fn shipped_model_on_held_out_cross_date_queries() {
     );
     assert!(
         rep.r_at_5_verified >= 0.95,
-        "R@5 after verification {:.3} (issue: R@5 ≥ 95%; 97.0% measured, 95.0% verifying the top 20 only)",
+        "R@5 after verification {:.3} (issue: R@5 ≥ 95%; 97.5% measured, 95.0% verifying the top 20 only before whitening)",
         rep.r_at_5_verified
     );
     // Not met yet (issue 6 stays open); bounds a little below what the shipped model measured,
-    // so that a regression fails: raw R@1 61.5% and R@5 80.5% (issue: 80% / 95%; the model
-    // before the map-ground fine-tuning: 56.5% / 74.5%), accepted 81.0%.
-    assert!(rep.r_at_1 >= 0.56 && rep.r_at_5 >= 0.75, "raw R@1 {:.3}, R@5 {:.3}", rep.r_at_1, rep.r_at_5);
+    // so that a regression fails: raw R@1 74.5% and R@5 87.5% with the index's whitening
+    // (issue: 80% / 95%; 61.5% / 80.5% with raw descriptors; the model before the map-ground
+    // fine-tuning: 56.5% / 74.5%), accepted 81.0%.
+    assert!(rep.r_at_1 >= 0.70 && rep.r_at_5 >= 0.84, "raw R@1 {:.3}, R@5 {:.3}", rep.r_at_1, rep.r_at_5);
     assert!(rep.accepted >= 0.75, "accepted {:.3}", rep.accepted);
     // Both beat the paper's figures (R@1 21%, R@5 46%) on an easier task: a nadir camera
     // against a map of the same kind, where the paper matched a real boat camera against

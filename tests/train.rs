@@ -168,7 +168,8 @@ fn regression_training_in_both_recipes() {
     let cfg = RegressionTrainConfig {
         epochs: 2,
         batch: 16,
-        bank_views: 64,
+        // More bank views than the descriptor's D = 128: the head's whitening is fitted on them.
+        bank_views: 160,
         val_views: 12,
         init_backbone: Some(backbone.clone()),
         net: RegressionConfig { anchors: 32, ..Default::default() },
@@ -187,6 +188,28 @@ fn regression_training_in_both_recipes() {
     if let Some(d) = card.deployed {
         assert!(d.scale.is_finite() && d.scale > 0.0 && d.views == 12 && d.kept > 0, "{d:?}");
     }
+    // The whitening travels in the head file: a fresh load predicts what the trained head did
+    // on its validation views, and the head was fitted with the default shrinkage.
+    assert_eq!(card.config.whitening, 0.04);
+    let tensors = tch::Tensor::read_safetensors(&out).unwrap();
+    let names: Vec<&str> = tensors.iter().map(|(n, _)| n.as_str()).collect();
+    assert!(names.contains(&"whiten.mean") && names.contains(&"whiten.matrix"), "{names:?}");
+    let matrix = &tensors.iter().find(|(n, _)| n == "whiten.matrix").unwrap().1;
+    assert!(matrix.abs().sum(tch::Kind::Double).double_value(&[]) > 1.0, "the whitening was never fitted");
+    // Too few bank views for a whitening of D 128: the field is named.
+    let few = RegressionTrainConfig { bank_views: 64, ..cfg.clone() };
+    let e = train(
+        reference.as_ref(),
+        cam.as_ref(),
+        &few,
+        tch::Device::Cpu,
+        &dir.join("few.safetensors"),
+        false,
+        "x",
+        &mut (),
+    )
+    .expect_err("whitened 128-D descriptors on 64 views");
+    assert!(e.to_string().contains("whitening") && e.to_string().contains("64 bank views"), "{e}");
     // The head file holds no backbone: it is a fraction of the descriptor's size.
     assert!(std::fs::metadata(&out).unwrap().len() * 4 < std::fs::metadata(&backbone).unwrap().len());
     let more = RegressionTrainConfig { epochs: 3, ..cfg.clone() };
@@ -218,6 +241,7 @@ fn regression_training_in_both_recipes() {
             head: Head::Direct,
             descriptor_dim: 0,
             frozen_backbone: false,
+            whitening: 0.0,
             ..Default::default()
         },
         ..RegressionTrainConfig::default()

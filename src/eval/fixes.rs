@@ -41,6 +41,8 @@ impl Default for FixEvalConfig {
 /// One query's record.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct QueryRecord {
+    /// Where the camera truly was (latitude, longitude, degrees).
+    pub truth: [f64; 2],
     /// rel of the retrieved places, best first.
     pub rel: Vec<f64>,
     /// rel of the verified candidates' matched places, best NCC score first (the list
@@ -168,6 +170,7 @@ pub fn run_query(r: &Retrieval, v: &CameraView) -> Result<(QueryRecord, Retrieva
         .collect();
     scored.sort_by(|a, b| b.0.total_cmp(&a.0));
     let mut rec = QueryRecord {
+        truth: [v.position.lat.to_degrees(), v.position.lon.to_degrees()],
         rel,
         verified_rel: scored.iter().map(|s| s.1).collect(),
         verified_score: scored.iter().map(|s| s.0).collect(),

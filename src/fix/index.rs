@@ -12,7 +12,16 @@
 //!   grid, the reference map, how it was built;
 //! - `vectors.bin`: a 32-byte header (magic `PLTGIDX1`, format version u32, D u32, count u64,
 //!   model fingerprint u64, all little-endian), `count`×D f32 descriptors, then `count`
-//!   positions (latitude, longitude in degrees, f64).
+//!   positions (latitude, longitude in degrees, f64), then, when the manifest names a
+//!   whitening, its mean (D f32) and matrix (D×D f32, row-major).
+//!
+//! **Whitening** ([`Whitening`]): the descriptors of one map are not spread evenly over the unit
+//! sphere: a few directions carry most of their variance (what every view of this ground shares)
+//! and the fine directions that tell places apart are small. A PCA whitening fitted on the
+//! index's own reference views (the map's statistics: no query and no training data) evens them
+//! out; the stored descriptors are whitened and every query is whitened the same way before the
+//! search. On the held-out development queries (docs/retrieval.md) it raised the cross-date
+//! R@1 from 64.0% to 72.8% and R@5 from 84.0% to 89.2%.
 //!
 //! Opening checks the header against the manifest and the exact file length, so a truncated
 //! file, a file of another model or another D is an error naming the file.
@@ -22,7 +31,8 @@ use crate::geo::LatLon;
 use std::path::{Path, PathBuf};
 
 const MAGIC: &[u8; 8] = b"PLTGIDX1";
-const VERSION: u32 = 1;
+/// Format 2 added the whitening; format 1 indexes must be rebuilt (`pilotage index build`).
+pub const VERSION: u32 = 2;
 const HEADER: usize = 32;
 /// The manifest's `kind`.
 pub const INDEX_KIND: &str = "pilotage.retrieval-index";
@@ -47,6 +57,101 @@ pub struct IndexManifest {
     pub north_aligned: bool,
     pub command: String,
     pub build_seconds: f64,
+    /// The whitening the stored descriptors went through (None: raw descriptors).
+    pub whitening: Option<WhiteningInfo>,
+}
+
+/// How an index's whitening was fitted (its numbers live in `vectors.bin`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WhiteningInfo {
+    /// Shrinkage s: the covariance's eigenvalues λ are whitened as (λ + s·mean λ)^(−1/2).
+    pub shrinkage: f64,
+    /// Reference views it was fitted on.
+    pub fitted_on: usize,
+}
+
+/// A PCA whitening of descriptors: x ↦ W (x − μ), scaled to unit length, with
+/// W = V diag((λ + s·λ̄)^(−1/2)) Vᵀ from the eigen-decomposition C = V diag(λ) Vᵀ of the
+/// reference descriptors' covariance. The shrinkage s keeps the near-empty directions of C (a
+/// unit descriptor has at least one) from being blown up into noise.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Whitening {
+    pub dim: usize,
+    pub mean: Vec<f32>,
+    /// Row-major D×D.
+    pub matrix: Vec<f32>,
+    pub info: WhiteningInfo,
+}
+
+/// Shrinkage of the shipped indexes, chosen on the development queries (docs/retrieval.md).
+pub const DEFAULT_SHRINKAGE: f64 = 0.04;
+
+impl Whitening {
+    /// Fits the whitening of `vectors` (equal lengths, finite) with shrinkage `shrinkage`.
+    pub fn fit(vectors: &[Vec<f32>], shrinkage: f64) -> Result<Self, FixError> {
+        let bad_cfg = |value: String, reason: &'static str| FixError::BadConfig {
+            field: "whitening shrinkage",
+            value,
+            reason,
+        };
+        if !(shrinkage.is_finite() && shrinkage > 0.0) {
+            return Err(bad_cfg(
+                format!("{shrinkage}"),
+                "must be a positive number (0 would blow up the empty directions)",
+            ));
+        }
+        let n = vectors.len();
+        let d = vectors.first().map_or(0, |v| v.len());
+        if d == 0 || n <= d {
+            return Err(bad_cfg(
+                format!("{shrinkage} with {n} reference views of D {d}"),
+                "a whitening needs more reference views than D (build without whitening)",
+            ));
+        }
+        if vectors.iter().any(|v| v.len() != d || v.iter().any(|x| !x.is_finite())) {
+            return Err(bad_cfg(format!("{shrinkage}"), "the descriptors are not all finite and of one D"));
+        }
+        let mut mean = vec![0f64; d];
+        for v in vectors {
+            for (m, x) in mean.iter_mut().zip(v) {
+                *m += *x as f64;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n as f64);
+        let mut c = nalgebra::DMatrix::<f64>::zeros(d, d);
+        let mut centred = nalgebra::DVector::<f64>::zeros(d);
+        for v in vectors {
+            for i in 0..d {
+                centred[i] = v[i] as f64 - mean[i];
+            }
+            c.syger(1.0, &centred, &centred, 1.0);
+        }
+        c /= n as f64;
+        let eig = nalgebra::SymmetricEigen::new(c);
+        let lambda_mean = eig.eigenvalues.iter().map(|l| l.max(0.0)).sum::<f64>() / d as f64;
+        if !(lambda_mean.is_finite() && lambda_mean > 0.0) {
+            return Err(bad_cfg(format!("{shrinkage}"), "the reference descriptors do not vary"));
+        }
+        let scale = eig.eigenvalues.map(|l| (l.max(0.0) + shrinkage * lambda_mean).powf(-0.5));
+        let v = &eig.eigenvectors;
+        let w = v * nalgebra::DMatrix::from_diagonal(&scale) * v.transpose();
+        let matrix = (0..d * d).map(|k| w[(k / d, k % d)] as f32).collect();
+        Ok(Self {
+            dim: d,
+            mean: mean.iter().map(|m| *m as f32).collect(),
+            matrix,
+            info: WhiteningInfo { shrinkage, fitted_on: n },
+        })
+    }
+
+    /// The whitened unit descriptor of `x` (length D, finite); None if it whitens to nothing.
+    pub fn apply(&self, x: &[f32]) -> Option<Vec<f32>> {
+        let c: Vec<f32> = x.iter().zip(&self.mean).map(|(a, m)| a - m).collect();
+        let y: Vec<f32> = self.matrix.chunks_exact(self.dim).map(|row| dot_portable(row, &c)).collect();
+        let norm = y.iter().map(|v| v * v).sum::<f32>().sqrt();
+        (norm.is_finite() && norm > 0.0).then(|| y.iter().map(|v| v / norm).collect())
+    }
 }
 
 /// An opened index.
@@ -57,9 +162,11 @@ pub struct DescriptorIndex {
     dim: usize,
     count: usize,
     fingerprint: u64,
+    whitening: Option<Whitening>,
 }
 
-/// One search hit: the entry and its inner product with the query (cosine similarity).
+/// One search hit: the entry and its inner product with the query in the stored space (the
+/// cosine similarity of the whitened descriptors when the index is whitened).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Hit {
     pub id: usize,
@@ -78,13 +185,16 @@ fn bad(path: &Path, reason: impl Into<String>) -> FixError {
 }
 
 impl DescriptorIndex {
-    /// Writes an index folder (each file through a temporary name, then renamed).
+    /// Writes an index folder (each file through a temporary name, then renamed): the
+    /// descriptors `vectors` as they are, or whitened by `whitening` (which the manifest must
+    /// name), with their places.
     pub fn write(
         dir: &Path,
         manifest: &IndexManifest,
         fingerprint: u64,
         vectors: &[Vec<f32>],
         positions: &[LatLon],
+        whitening: Option<&Whitening>,
     ) -> Result<(), FixError> {
         let d = manifest.dim;
         if vectors.len() != positions.len()
@@ -93,6 +203,17 @@ impl DescriptorIndex {
         {
             return Err(bad(dir, "vectors, positions and the manifest disagree on count or D"));
         }
+        if manifest.whitening != whitening.map(|w| w.info) || whitening.is_some_and(|w| w.dim != d) {
+            return Err(bad(dir, "the whitening and the manifest's record of it disagree"));
+        }
+        let stored: Vec<Vec<f32>> = match whitening {
+            Some(w) => vectors
+                .iter()
+                .map(|v| w.apply(v).ok_or_else(|| bad(dir, "a reference descriptor whitens to nothing")))
+                .collect::<Result<_, _>>()?,
+            None => vectors.to_vec(),
+        };
+        let vectors = &stored;
         std::fs::create_dir_all(dir).map_err(|e| bad(dir, e.to_string()))?;
         let mut bytes = Vec::with_capacity(HEADER + vectors.len() * (4 * d + 16));
         bytes.extend_from_slice(MAGIC);
@@ -108,6 +229,11 @@ impl DescriptorIndex {
         for p in positions {
             bytes.extend_from_slice(&p.lat_deg().to_le_bytes());
             bytes.extend_from_slice(&p.lon_deg().to_le_bytes());
+        }
+        if let Some(w) = whitening {
+            for x in w.mean.iter().chain(&w.matrix) {
+                bytes.extend_from_slice(&x.to_le_bytes());
+            }
         }
         let write = |path: PathBuf, data: &[u8]| -> Result<(), FixError> {
             let tmp = path.with_extension("tmp");
@@ -128,7 +254,16 @@ impl DescriptorIndex {
         let text =
             std::fs::read_to_string(&mp).map_err(|e| bad(&mp, format!("cannot read the manifest: {e}")))?;
         let manifest: IndexManifest = serde_json::from_str(&text).map_err(|e| bad(&mp, e.to_string()))?;
-        if manifest.kind != INDEX_KIND || manifest.version != VERSION {
+        if manifest.kind == INDEX_KIND && manifest.version != VERSION {
+            return Err(bad(
+                &mp,
+                format!(
+                    "index format version {}, this build reads version {VERSION}: rebuild it (`pilotage index build`)",
+                    manifest.version
+                ),
+            ));
+        }
+        if manifest.kind != INDEX_KIND {
             return Err(bad(
                 &mp,
                 format!(
@@ -161,13 +296,15 @@ impl DescriptorIndex {
         if format!("{fingerprint:016x}") != manifest.model_fingerprint {
             return Err(bad(&vp, "its model fingerprint differs from the manifest's"));
         }
-        let want = count.checked_mul(4 * dim + 16).and_then(|b| b.checked_add(HEADER));
+        let extra = if manifest.whitening.is_some() { 4 * dim * (dim + 1) } else { 0 };
+        let want = count.checked_mul(4 * dim + 16).and_then(|b| b.checked_add(HEADER + extra));
         if want != Some(map.len()) {
             return Err(bad(
                 &vp,
                 format!(
-                    "is {} bytes, {count} × D {dim} needs {} (truncated or padded)",
+                    "is {} bytes, {count} × D {dim}{} needs {} (truncated or padded)",
                     map.len(),
+                    if extra > 0 { " and its whitening" } else { "" },
                     want.map_or("more than fits in memory".to_string(), |w| w.to_string())
                 ),
             ));
@@ -175,7 +312,38 @@ impl DescriptorIndex {
         if !(map.as_ptr() as usize + HEADER).is_multiple_of(std::mem::align_of::<f32>()) {
             return Err(bad(&vp, "the mapped vectors are not 4-byte aligned"));
         }
-        Ok(Self { manifest, dir: dir.to_path_buf(), map, dim, count, fingerprint })
+        let whitening = match manifest.whitening {
+            None => None,
+            Some(info) => {
+                let o = HEADER + count * (4 * dim + 16);
+                let f: Vec<f32> = map[o..o + extra]
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                    .collect();
+                if f.iter().any(|x| !x.is_finite()) {
+                    return Err(bad(&vp, "its whitening holds a value that is not finite"));
+                }
+                let (mean, matrix) = f.split_at(dim);
+                Some(Whitening { dim, mean: mean.to_vec(), matrix: matrix.to_vec(), info })
+            }
+        };
+        Ok(Self { manifest, dir: dir.to_path_buf(), map, dim, count, fingerprint, whitening })
+    }
+
+    /// The whitening queries go through before the search (None: raw descriptors).
+    pub fn whitening(&self) -> Option<&Whitening> {
+        self.whitening.as_ref()
+    }
+
+    /// A query descriptor as the index stores its own: whitened when the index is.
+    pub fn project(&self, query: &[f32]) -> Result<Vec<f32>, FixError> {
+        self.check_query(query)?;
+        match &self.whitening {
+            None => Ok(query.to_vec()),
+            Some(w) => {
+                w.apply(query).ok_or_else(|| bad(&self.dir, "the query descriptor whitens to nothing"))
+            }
+        }
     }
 
     pub fn dim(&self) -> usize {
@@ -190,12 +358,12 @@ impl DescriptorIndex {
     pub fn fingerprint(&self) -> u64 {
         self.fingerprint
     }
-    /// Size of the vectors file, bytes (what the search touches, positions included).
+    /// Size of the vectors file, bytes (what the search touches, positions and whitening included).
     pub fn file_bytes(&self) -> usize {
         self.map.len()
     }
 
-    /// All descriptors, row-major `len() × dim()`.
+    /// All stored descriptors (whitened when the index is), row-major `len() × dim()`.
     pub fn vectors(&self) -> &[f32] {
         let bytes = &self.map[HEADER..HEADER + 4 * self.dim * self.count];
         // SAFETY: alignment checked at open; any bit pattern is a valid f32; the length is
@@ -210,8 +378,15 @@ impl DescriptorIndex {
         LatLon::from_deg(f(o), f(o + 8))
     }
 
-    /// The `k` entries most similar to `query` (largest inner product), best first. Exact.
+    /// The `k` entries most similar to the descriptor `query` (largest inner product after
+    /// [`project`](Self::project)), best first. Exact.
     pub fn search(&self, query: &[f32], k: usize) -> Result<Vec<Hit>, FixError> {
+        let q = self.project(query)?;
+        Ok(search_exact(self.vectors(), self.dim, &q, k))
+    }
+
+    /// As [`search`](Self::search) for a query already in the stored space ([`project`](Self::project)ed).
+    pub fn search_projected(&self, query: &[f32], k: usize) -> Result<Vec<Hit>, FixError> {
         self.check_query(query)?;
         Ok(search_exact(self.vectors(), self.dim, query, k))
     }
@@ -225,7 +400,7 @@ impl DescriptorIndex {
         centre: LatLon,
         radius_m: f64,
     ) -> Result<Vec<Hit>, FixError> {
-        self.check_query(query)?;
+        let query = &self.project(query)?[..];
         if radius_m.is_nan() || radius_m < 0.0 || centre.lat.is_nan() || centre.lon.is_nan() {
             return Err(bad(
                 &self.dir,

@@ -522,14 +522,31 @@ impl<'a> Retrieval<'a> {
     }
 }
 
+/// How [`build_index`] lays out and stores an index.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IndexOptions {
+    /// Grid spacing, m (15, the USVLoc paper's).
+    pub spacing_m: f64,
+    /// Whiten the descriptors with this shrinkage ([`super::index::Whitening`]); None stores
+    /// them raw.
+    pub whitening: Option<f64>,
+}
+
+impl Default for IndexOptions {
+    fn default() -> Self {
+        Self { spacing_m: 15.0, whitening: Some(super::index::DEFAULT_SHRINKAGE) }
+    }
+}
+
 /// Builds the index of a reference map: the grid of north-up reference views every
-/// `spacing_m` metres where the map has data, described by `net`, written to `out`.
+/// `options.spacing_m` metres where the map has data, described by `net`, whitened on their
+/// own statistics unless `options.whitening` is None, written to `out`.
 /// `progress(done, total)` is called as views are described.
 pub fn build_index(
     net: &DescriptorNet,
     model_path: &std::path::Path,
     map: &dyn MapSource,
-    spacing_m: f64,
+    options: IndexOptions,
     out: &std::path::Path,
     command: &str,
     progress: &mut dyn FnMut(usize, usize),
@@ -543,6 +560,16 @@ pub fn build_index(
             reason: "an index needs a model loaded from a file (its fingerprint is recorded)",
         });
     }
+    if let Some(s) = options.whitening
+        && !(s.is_finite() && s > 0.0)
+    {
+        return Err(FixError::BadConfig {
+            field: "whitening shrinkage",
+            value: format!("{s}"),
+            reason: "must be a positive number (0 would blow up the empty directions)",
+        });
+    }
+    let spacing_m = options.spacing_m;
     let grid = ReferenceGrid::over(map.bounds(), spacing_m, 0.5 * net.config.view_m)?;
     let total = grid.len();
     let (mut positions, mut vectors) = (Vec::new(), Vec::new());
@@ -570,9 +597,10 @@ pub fn build_index(
             reason: "no reference view of the grid lies wholly on the map's data",
         });
     }
+    let whitening = options.whitening.map(|s| super::index::Whitening::fit(&vectors, s)).transpose()?;
     let manifest = super::index::IndexManifest {
         kind: super::index::INDEX_KIND.into(),
-        version: 1,
+        version: super::index::VERSION,
         dim: net.dim(),
         count: vectors.len(),
         model_fingerprint: format!("{:016x}", net.fingerprint),
@@ -583,7 +611,8 @@ pub fn build_index(
         north_aligned: true,
         command: command.into(),
         build_seconds: t0.elapsed().as_secs_f64(),
+        whitening: whitening.as_ref().map(|w| w.info),
     };
-    DescriptorIndex::write(out, &manifest, net.fingerprint, &vectors, &positions)?;
+    DescriptorIndex::write(out, &manifest, net.fingerprint, &vectors, &positions, whitening.as_ref())?;
     DescriptorIndex::open(out)
 }

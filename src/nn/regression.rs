@@ -137,6 +137,16 @@ pub struct RegressionConfig {
     /// features trained to agree across dates) instead of the pooled backbone (default 128;
     /// 0 = the pooled backbone).
     pub descriptor_dim: u32,
+    /// Whiten the descriptor before the head with this shrinkage: a PCA whitening fitted on the
+    /// bank's views of the carried map, as the retrieval index whitens on its reference views
+    /// (`fix::index::Whitening`; default 0.04 for new heads; 0 = none, which is what a card
+    /// written before the option holds).
+    #[serde(default = "no_whitening")]
+    pub whitening: f64,
+}
+
+fn no_whitening() -> f64 {
+    0.0
 }
 
 impl Default for RegressionConfig {
@@ -153,6 +163,7 @@ impl Default for RegressionConfig {
             anchors: 2048,
             frozen_backbone: true,
             descriptor_dim: 128,
+            whitening: 0.04,
         }
     }
 }
@@ -175,6 +186,16 @@ impl RegressionConfig {
         }
         if !(0.0..0.9).contains(&self.dropout) {
             return bad("dropout", self.dropout.to_string(), "must be in [0, 0.9)");
+        }
+        if !(self.whitening.is_finite() && self.whitening >= 0.0) {
+            return bad("whitening", self.whitening.to_string(), "must be 0 (none) or a positive shrinkage");
+        }
+        if self.whitening > 0.0 && (self.descriptor_dim == 0 || !self.frozen_backbone) {
+            return bad(
+                "whitening",
+                self.whitening.to_string(),
+                "whitens a frozen place descriptor only (descriptor_dim > 0, frozen_backbone)",
+            );
         }
         Ok(())
     }
@@ -639,7 +660,7 @@ pub struct BackboneRef {
 /// Whether a variable belongs to the head (trained) rather than the backbone (shared with the
 /// place descriptor).
 fn is_head_var(name: &str) -> bool {
-    ["mlp", "head", "feat_bn", "anchors"].iter().any(|p| name.starts_with(p))
+    ["mlp", "head", "feat_bn", "anchors", "whiten"].iter().any(|p| name.starts_with(p))
 }
 
 /// One prediction, in ROI-normalised units.
@@ -696,6 +717,9 @@ pub struct RegressionNet {
     cells: Option<(Tensor, Tensor)>,
     /// Anchors head: prototypes [M, D], log of the logit scale [1], log σ₀ [2].
     anchors: Option<(Tensor, Tensor, Tensor)>,
+    /// The descriptor's whitening, mean [D] and matrix [D, D] (not trained: fitted on the bank),
+    /// when `config.whitening` > 0.
+    whiten: Option<(Tensor, Tensor)>,
     /// FNV-1a 64 of the weights file it was loaded from (0 for a fresh network).
     pub fingerprint: u64,
     /// The descriptor model the backbone was copied from, and its fingerprint.
@@ -721,6 +745,10 @@ impl RegressionNet {
         let desc_fc = (config.descriptor_dim > 0)
             .then(|| nn::linear(&root / "fc", ch, config.descriptor_dim as i64, Default::default()));
         let fdim = if config.descriptor_dim > 0 { config.descriptor_dim as i64 } else { ch };
+        let whiten = (config.whitening > 0.0).then(|| {
+            let w = &root / "whiten";
+            (w.zeros_no_train("mean", &[fdim]), w.zeros_no_train("matrix", &[fdim, fdim]))
+        });
         let k = config.grid_cells as i64;
         let mut anchors = None;
         let mut mlp = None;
@@ -784,6 +812,7 @@ impl RegressionNet {
             mlp,
             cells,
             anchors,
+            whiten,
             fingerprint: 0,
             backbone_source: None,
             logit_scale: 1.0,
@@ -850,8 +879,13 @@ impl RegressionNet {
     }
 
     /// The features the head reads, of views [N, 1, S, S]: the pooled backbone [N, 8c] or,
-    /// with `descriptor_dim`, the unit place descriptor [N, D].
+    /// with `descriptor_dim`, the unit place descriptor [N, D], whitened when the config says so.
     pub fn features_t(&self, x: &Tensor, train: bool) -> Tensor {
+        self.whiten_t(&self.raw_features_t(x, train))
+    }
+
+    /// [`features_t`](Self::features_t) before the whitening.
+    fn raw_features_t(&self, x: &Tensor, train: bool) -> Tensor {
         let f = gem(&self.backbone.forward_t(x, train), &self.gem_p);
         match &self.desc_fc {
             Some(fc) => {
@@ -860,6 +894,52 @@ impl RegressionNet {
             }
             None => f,
         }
+    }
+
+    /// Whitened unit descriptors of unit descriptors `f` [N, D] (`f` itself without whitening).
+    fn whiten_t(&self, f: &Tensor) -> Tensor {
+        match &self.whiten {
+            Some((mean, matrix)) => {
+                let y = (f - mean).matmul(&matrix.transpose(0, 1));
+                &y / (y.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12)
+            }
+            None => f.shallow_clone(),
+        }
+    }
+
+    /// Fits the whitening on unwhitened descriptors `f` [N, D] (the bank's views of the carried
+    /// map): W = V diag((λ + s·λ̄)^(−1/2)) Vᵀ of their covariance, as the retrieval index does.
+    fn fit_whitening(&mut self, f: &Tensor) -> Result<(), NnError> {
+        let Some((mean, matrix)) = &mut self.whiten else { return Ok(()) };
+        let s = self.config.whitening;
+        let (n, d) = (f.size()[0], f.size()[1]);
+        if n <= d {
+            return Err(NnError::BadConfig {
+                field: "whitening",
+                value: format!("{s} with {n} bank views of D {d}"),
+                reason: "a whitening needs more views than D",
+            });
+        }
+        tch::no_grad(|| -> Result<(), NnError> {
+            let x = f.to_kind(Kind::Double);
+            let mu = x.mean_dim([0i64].as_slice(), false, Kind::Double);
+            let c = (&x - &mu).transpose(0, 1).matmul(&(&x - &mu)) / n as f64;
+            let (lambda, v) = c.linalg_eigh("L");
+            let lambda = lambda.clamp_min(0.0);
+            let lbar = lambda.mean(Kind::Double).double_value(&[]);
+            if !(lbar.is_finite() && lbar > 0.0) {
+                return Err(NnError::BadConfig {
+                    field: "whitening",
+                    value: format!("{s}"),
+                    reason: "the bank's descriptors do not vary",
+                });
+            }
+            let scale = (lambda + s * lbar).pow_tensor_scalar(-0.5);
+            let w = (&v * scale.unsqueeze(0)).matmul(&v.transpose(0, 1));
+            mean.copy_(&mu.to_kind(Kind::Float));
+            matrix.copy_(&w.to_kind(Kind::Float));
+            Ok(())
+        })
     }
 
     /// The head's outputs from pooled features (see [`forward_t`](Self::forward_t)).
@@ -1701,15 +1781,25 @@ fn finish(
     Ok(state)
 }
 
+/// [`bank_features`] before the whitening.
+fn bank_raw_features(net: &RegressionNet, x: &Tensor) -> Tensor {
+    in_chunks(x, |c| net.raw_features_t(&c.to_device(net.device()), false))
+}
+
 /// Pooled backbone features of prepared views, 256 at a time, no gradient, batch norm in
 /// evaluation mode.
 fn bank_features(net: &RegressionNet, x: &Tensor) -> Tensor {
+    in_chunks(x, |c| net.features_t(&c.to_device(net.device()), false))
+}
+
+/// `f` over `x` [N, …] 256 rows at a time, without gradient, the results concatenated.
+fn in_chunks(x: &Tensor, f: impl Fn(&Tensor) -> Tensor) -> Tensor {
     let n = x.size()[0];
     let mut parts = Vec::new();
     let mut i = 0;
     while i < n {
         let m = (n - i).min(256);
-        parts.push(tch::no_grad(|| net.features_t(&x.narrow(0, i, m).to_device(net.device()), false)));
+        parts.push(tch::no_grad(|| f(&x.narrow(0, i, m))));
         i += m;
     }
     Tensor::cat(&parts, 0)
@@ -1768,7 +1858,7 @@ fn train_head(
         let (x, y) = next.take().expect("a chunk is ready");
         let (f, rendered) = std::thread::scope(|sc| {
             let h = (k + 1 < chunks).then(|| sc.spawn(|| make(0, k + 1)));
-            (bank_features(net, &x), h.map(|h| h.join().expect("the view renderer panicked")))
+            (bank_raw_features(net, &x), h.map(|h| h.join().expect("the view renderer panicked")))
         });
         fs.push(f);
         ys.push(y.to_device(net.device()));
@@ -1778,13 +1868,18 @@ fn train_head(
         progress.batch(k as usize, 0.0);
     }
     let (bank, targets) = (Tensor::cat(&fs, 0), Tensor::cat(&ys, 0));
+    // Views of the carried map only (the first `n_cam` of each chunk are camera-date views).
+    let n_cam = (cfg.camera_share * cfg.batch as f64).round() as i64;
+    let refs: Vec<i64> = (0..bank.size()[0]).filter(|r| r % cfg.batch as i64 >= n_cam).collect();
+    let refs = Tensor::from_slice(&refs).to_device(bank.device());
     if state.epoch == 0 {
-        // Prototypes from views of the carried map only (the first `n_cam` of each chunk are
-        // camera-date views): started from camera-date views, a query of that date would
-        // find its date before its place.
-        let n_cam = (cfg.camera_share * cfg.batch as f64).round() as i64;
-        let refs: Vec<i64> = (0..bank.size()[0]).filter(|r| r % cfg.batch as i64 >= n_cam).collect();
-        let refs = Tensor::from_slice(&refs).to_device(bank.device());
+        // The whitening, like the retrieval index's, from the carried map's statistics.
+        net.fit_whitening(&bank.index_select(0, &refs))?;
+    }
+    let bank = net.whiten_t(&bank);
+    if state.epoch == 0 {
+        // Prototypes from views of the carried map only: started from camera-date views, a
+        // query of that date would find its date before its place.
         net.init_anchors(&bank.index_select(0, &refs), &targets.index_select(0, &refs), cfg.seed);
     }
     let fv = bank_features(net, &views_batch(&val.inputs, cfg.net.input)?);

@@ -46,10 +46,12 @@ fn bench(a: BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
     let v = idx.vectors();
     let mut hits_ok = 0usize;
     for qi in q.chunks_exact(d) {
+        // The truth in the stored space: the query whitened as the search whitens it.
+        let pq = idx.project(qi)?;
         let mut exact: Vec<(f64, usize)> = v
             .chunks_exact(d)
             .enumerate()
-            .map(|(i, r)| (r.iter().zip(qi).map(|(x, y)| *x as f64 * *y as f64).sum::<f64>(), i))
+            .map(|(i, r)| (r.iter().zip(&pq).map(|(x, y)| *x as f64 * *y as f64).sum::<f64>(), i))
             .collect();
         exact.sort_by(|x, y| y.0.total_cmp(&x.0));
         let truth: std::collections::HashSet<usize> = exact.iter().take(a.k).map(|e| e.1).collect();
@@ -105,6 +107,12 @@ pub struct BuildArgs {
     /// Grid spacing, m (default 15, the USVLoc paper's).
     #[arg(long, default_value_t = 15.0)]
     spacing: f64,
+    /// Shrinkage of the whitening fitted on the reference views (docs/retrieval.md).
+    #[arg(long, default_value_t = pilotage::fix::index::DEFAULT_SHRINKAGE)]
+    whitening_shrinkage: f64,
+    /// Store the raw descriptors (no whitening).
+    #[arg(long)]
+    no_whitening: bool,
     /// libtorch threads (default: libtorch's choice).
     #[arg(long)]
     threads: Option<i32>,
@@ -116,7 +124,8 @@ pub fn default_model() -> PathBuf {
 
 /// The retrieval fix source of `pilotage fly --fixes retrieval`: `model` (default: the shipped
 /// one) with the index in `index` or, when none is named, the one kept for this map and model
-/// in `$PILOTAGE_DATA/index/<map>-<model fingerprint>`, built there the first time.
+/// in `$PILOTAGE_DATA/index/<map>-<model fingerprint>-v<index format>`, built there the first
+/// time with the default options.
 pub fn retrieval_source<'a>(
     map: &'a dyn pilotage::map::MapSource,
     map_path: &std::path::Path,
@@ -131,7 +140,11 @@ pub fn retrieval_source<'a>(
         Some(d) => d.to_path_buf(),
         None => {
             let stem = map_path.file_name().map_or("map".into(), |s| s.to_string_lossy().into_owned());
-            let d = pilotage::data_dir().join("index").join(format!("{stem}-{:016x}", net.fingerprint));
+            let d = pilotage::data_dir().join("index").join(format!(
+                "{stem}-{:016x}-v{}",
+                net.fingerprint,
+                pilotage::fix::index::VERSION
+            ));
             if !pilotage::fix::index::manifest_path(&d).is_file() {
                 if !quiet {
                     eprintln!("building the retrieval index of {} in {} (once)", map.name(), d.display());
@@ -145,7 +158,7 @@ pub fn retrieval_source<'a>(
                     &net,
                     &model,
                     map,
-                    15.0,
+                    Default::default(),
                     &tmp,
                     &command,
                     &mut |_, _| {},
@@ -190,7 +203,10 @@ pub fn run(cmd: IndexCmd) -> Result<(), Box<dyn std::error::Error>> {
         &net,
         &model,
         map.as_ref(),
-        a.spacing,
+        pilotage::fix::retrieval::IndexOptions {
+            spacing_m: a.spacing,
+            whitening: (!a.no_whitening).then_some(a.whitening_shrinkage),
+        },
         &a.out,
         &command,
         &mut |d, t| {
@@ -200,12 +216,16 @@ pub fn run(cmd: IndexCmd) -> Result<(), Box<dyn std::error::Error>> {
     )?;
     bar.finish_and_clear();
     println!(
-        "wrote {}: {} reference views of {} every {} m, D {}, {:.2} MB, {:.1} s",
+        "wrote {}: {} reference views of {} every {} m, D {}{}, {:.2} MB, {:.1} s",
         a.out.display(),
         idx.len(),
         map.name(),
         a.spacing,
         idx.dim(),
+        idx.whitening().map_or(", raw descriptors".to_string(), |w| format!(
+            ", whitened (shrinkage {})",
+            w.info.shrinkage
+        )),
         idx.file_bytes() as f64 / 1e6,
         t0.elapsed().as_secs_f64()
     );

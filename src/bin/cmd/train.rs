@@ -50,9 +50,14 @@ pub struct RegressArgs {
     /// with the frozen backbone: fixtures/models/retrieval.safetensors).
     #[arg(long)]
     init_backbone: Option<PathBuf>,
-    /// Train the backbone too (end to end) instead of freezing the descriptor's.
+    /// Train the backbone too (end to end) instead of freezing the descriptor's (no whitening
+    /// then).
     #[arg(long)]
     end_to_end: bool,
+    /// Shrinkage of the descriptor's whitening, fitted on the bank's views of the carried map
+    /// (default 0.04; 0 = none).
+    #[arg(long)]
+    whitening: Option<f64>,
     /// Network input, px (a multiple of 16).
     #[arg(long)]
     input: Option<u32>,
@@ -126,6 +131,10 @@ fn run_regress(a: RegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     }
     if a.end_to_end {
         cfg.net.frozen_backbone = false;
+        cfg.net.whitening = 0.0;
+    }
+    if let Some(w) = a.whitening {
+        cfg.net.whitening = w;
     }
     if cfg.net.frozen_backbone && cfg.init_backbone.is_none() {
         cfg.init_backbone =
