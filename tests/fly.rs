@@ -276,9 +276,10 @@ fn hybrid_odometry_flies_where_features_fail() {
 /// Retrieval fixes (issue 6's source) in the navigator, on the 145 m survey (the height where a
 /// frame holds the descriptor's 112 m view disc): the index searched within the filter's
 /// uncertainty, widened when track is lost, each answer fused at its frame's time after its
-/// measured latency. Measured over the whole survey (release): fused mean 1.42 m, max 4.08 m;
-/// 111 of 196 requests fused, none rejected by the filter's gate, fused fixes' error max
-/// 2.8 m, their mean NIS 0.37. The first 2 500 frames here (both VO outages of the survey).
+/// measured latency. Measured over the whole survey (release, whitened index): fused mean
+/// 1.42 m, max 4.06 m; 109 of 145 requests fused, none rejected by the filter's gate, fused
+/// fixes' error max 2.8 m, their mean NIS 0.37. The first 2 500 frames here (both VO outages
+/// of the survey).
 #[test]
 fn retrieval_fixes_fly_the_145m_survey() {
     let bin = env!("CARGO_BIN_EXE_pilotage");
