@@ -88,19 +88,26 @@ pub struct Whitening {
 pub const DEFAULT_SHRINKAGE: f64 = 0.04;
 
 impl Whitening {
+    /// A shrinkage a whitening can be fitted with: finite and positive.
+    pub fn check_shrinkage(shrinkage: f64) -> Result<(), FixError> {
+        if shrinkage.is_finite() && shrinkage > 0.0 {
+            return Ok(());
+        }
+        Err(FixError::BadConfig {
+            field: "whitening shrinkage",
+            value: format!("{shrinkage}"),
+            reason: "must be a positive number (0 would blow up the empty directions)",
+        })
+    }
+
     /// Fits the whitening of `vectors` (equal lengths, finite) with shrinkage `shrinkage`.
     pub fn fit(vectors: &[Vec<f32>], shrinkage: f64) -> Result<Self, FixError> {
+        Self::check_shrinkage(shrinkage)?;
         let bad_cfg = |value: String, reason: &'static str| FixError::BadConfig {
             field: "whitening shrinkage",
             value,
             reason,
         };
-        if !(shrinkage.is_finite() && shrinkage > 0.0) {
-            return Err(bad_cfg(
-                format!("{shrinkage}"),
-                "must be a positive number (0 would blow up the empty directions)",
-            ));
-        }
         let n = vectors.len();
         let d = vectors.first().map_or(0, |v| v.len());
         if d == 0 || n <= d {

@@ -560,14 +560,9 @@ pub fn build_index(
             reason: "an index needs a model loaded from a file (its fingerprint is recorded)",
         });
     }
-    if let Some(s) = options.whitening
-        && !(s.is_finite() && s > 0.0)
-    {
-        return Err(FixError::BadConfig {
-            field: "whitening shrinkage",
-            value: format!("{s}"),
-            reason: "must be a positive number (0 would blow up the empty directions)",
-        });
+    // Checked before any view is rendered.
+    if let Some(s) = options.whitening {
+        super::index::Whitening::check_shrinkage(s)?;
     }
     let spacing_m = options.spacing_m;
     let grid = ReferenceGrid::over(map.bounds(), spacing_m, 0.5 * net.config.view_m)?;
