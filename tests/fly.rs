@@ -241,8 +241,8 @@ fn pilotage_config_prints_a_file_that_fly_accepts() {
 
 /// `pilotage fly --vo hybrid` (issue 5's hybrid in the navigator) over the first 1500 frames
 /// of the survey, beside the default features on the same frames: it keeps the odometry alive
-/// where ORB fails over the fields (measured 11 VO failures against 133, 1 lost-track frame
-/// against 112) at the same fused accuracy (1.97 m against 1.91 m ATE).
+/// where ORB fails over the fields (measured 7 VO failures against 133, 1 lost-track frame
+/// against 112) at the same fused accuracy (2.00 m against 1.92 m ATE).
 #[test]
 fn hybrid_odometry_flies_where_features_fail() {
     let bin = env!("CARGO_BIN_EXE_pilotage");

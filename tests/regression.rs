@@ -393,10 +393,10 @@ fn the_posterior_calibration_meets_the_coverage_bound() {
 
 /// The regression alone as the filter's fix source over the 6.3 km survey at 145 m AGL (the
 /// camera on the date the network was never trained on), with the card's clean-camera stage.
-/// Measured with the whitened head: fused mean 2.92 m, max 7.51 m, against VO alone 47 m, VO +
-/// compass 10.5 m and the fixes alone 48 m; 89 fixes reached the gate, 1 of them rejected; mean
-/// NIS 0.99 over the 88 accepted, 1.49 with the rejected one (issue 7: 2 ± 0.5, at its lower
-/// edge), 98.9% inside the 95% bound. Before the whitening: fused mean 3.88 m, max 12.07 m, NIS
+/// Measured with the whitened head (release, 2026-12-13 evening): fused mean 2.88 m, max 7.46 m,
+/// against VO alone 47 m, VO + compass 10.5 m and the fixes alone 46 m; 95 fixes reached the
+/// gate, 1 of them rejected; mean NIS 1.00 over the 94 accepted, 1.62 with the rejected one
+/// (issue 7: 2 ± 0.5), 96.8% inside the 95% bound. Before the whitening: fused mean 3.88 m, max 12.07 m, NIS
 /// 1.21 accepted and 3.30 with 3 rejected. Bounds: the measured ones (1.25×).
 #[test]
 fn regression_fixes_alone_keep_the_filter_bounded() {

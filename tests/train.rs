@@ -20,7 +20,7 @@ fn checkpoints_resume_and_refuse_another_run() {
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("tiny.safetensors");
     let cfg =
-        TrainConfig { epochs: 2, batch: 8, pairs_per_epoch: 64, val_pairs: 16, ..TrainConfig::default() };
+        TrainConfig { epochs: 2, batch: 8, pairs_per_epoch: 64, val_pairs: 48, ..TrainConfig::default() };
     let st = train(map.as_ref(), &cfg, tch::Device::Cpu, &out, false, "test", &mut ()).unwrap();
     assert_eq!(st.epoch, 2);
     assert_eq!(st.history.len(), 2);
@@ -29,7 +29,7 @@ fn checkpoints_resume_and_refuse_another_run() {
     let first = card(&ckpt);
     assert_eq!(first.epoch, 2);
     for r in &first.history {
-        assert!(r.train_nll.is_finite() && r.val.pairs == 16, "{r:?}");
+        assert!(r.train_nll.is_finite() && r.val.pairs == 48, "{r:?}");
     }
     // Resume to 3 epochs: the first two records are kept as they were, one more is added.
     let more = TrainConfig { epochs: 3, ..cfg.clone() };
@@ -40,9 +40,15 @@ fn checkpoints_resume_and_refuse_another_run() {
         assert_eq!((a.epoch, a.train_nll.to_bits()), (b.epoch, b.train_nll.to_bits()));
     }
     assert_eq!(card(&ckpt).epoch, 3);
-    // The best model loads and answers.
+    // The best model loads, with the read-out gate fitted on the 48 validation pairs after the
+    // last epoch (the checkpoint has none: it is what training resumes from).
     let (net, _) = SiameseDisplacementNet::load(&out, tch::Device::Cpu).unwrap();
     assert_eq!(net.config, cfg.net);
+    let g = net.readout_gate.expect("a read-out gate");
+    assert_eq!((g.pairs, g.seed), (48, cfg.seed));
+    assert!(g.max_fit_rms >= 0.0 && g.sigma_scale.iter().all(|k| k.is_finite() && *k > 0.0), "{g:?}");
+    assert!(g.median_rotation_gated_deg <= g.median_rotation_head_deg, "{g:?}");
+    assert!(SiameseDisplacementNet::load(&ckpt, tch::Device::Cpu).unwrap().0.readout_gate.is_none());
     // Resuming with another seed is refused, naming the checkpoint's card.
     let other = TrainConfig { epochs: 4, seed: 2, ..cfg.clone() };
     let e = train(map.as_ref(), &other, tch::Device::Cpu, &out, true, "x", &mut ())
@@ -53,6 +59,11 @@ fn checkpoints_resume_and_refuse_another_run() {
     let e =
         train(map.as_ref(), &bad, tch::Device::Cpu, &out, false, "x", &mut ()).expect_err("batch 1 trained");
     assert!(e.to_string().contains("batch"), "{e}");
+    // Too few validation pairs for the gate: refused before any training, naming the field.
+    let few = TrainConfig { val_pairs: 16, ..more };
+    let e =
+        train(map.as_ref(), &few, tch::Device::Cpu, &out, false, "x", &mut ()).expect_err("gate on 16 pairs");
+    assert!(e.to_string().contains("val_pairs = 16") && e.to_string().contains("readout_gate"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -68,11 +68,11 @@ use pilotage::nn::train::evaluate;
 use pilotage::nn::{NnError, PairConfig, SiameseDisplacementNet};
 use std::path::{Path, PathBuf};
 
-/// (median translation % of the footprint, median rotation °, 1σ coverage low, high).
-/// Translation ≤ 5% and coverage 60–76% are issue 5's. Its rotation target is 2°; the shipped
-/// model reaches 1.9–2.6° on three held-out samples (validation 2.59°, `eval vo` mixed set
-/// 1.91°, this test's 2.51°), so the bound here is 3° and the 2° goal stays open (issue 5).
-const SIAMESE_BOUNDS: (f64, f64, f64, f64) = (5.0, 3.0, 0.60, 0.76);
+/// (median translation % of the footprint, median rotation °, 1σ coverage low, high): issue
+/// 5's bounds (≤ 5%, ≤ 2°, 60–76%). The shipped model with its read-out gate measured
+/// 0.87% of the footprint, 1.02° and 64% within 1σ on this test's pairs (release build; the head
+/// alone, without the gate: 1.64%, 2.47°, 68%).
+const SIAMESE_BOUNDS: (f64, f64, f64, f64) = (5.0, 2.0, 0.60, 0.76);
 
 fn model_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/siamese.safetensors")
@@ -141,6 +141,82 @@ fn bad_model_files_and_frames_are_clear_errors() {
     std::fs::write(&n, &weights).unwrap();
     let e = SiameseDisplacementNet::load(&n, tch::Device::Cpu).err().expect("a model without its card loads");
     assert!(e.to_string().contains("nocard.json"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The read-out gate (fitted after training on the validation pairs, kept in the card): where
+/// the trained fit's residual is small the prediction is the refined read-out's own motion
+/// with the head's σ scaled, elsewhere the head's. `train siamese --fit-readout-gate` on a
+/// copy reproduces the shipped card's gate without touching the weights, and a bad gate in a
+/// card is an error that names the field and the card.
+#[test]
+fn the_readout_gate_is_reproducible_and_checked() {
+    let (net, card) = SiameseDisplacementNet::load(&model_path(), tch::Device::Cpu).unwrap();
+    let shipped = card.readout_gate.expect("the shipped card has a read-out gate");
+    assert_eq!(net.readout_gate, Some(shipped));
+    let map = wv3();
+    let mixed = standard_sets().into_iter().find(|s| s.name == "mixed").unwrap();
+    let pairs = set_pairs(map.as_ref(), PairConfig::default(), &mixed, 64, 5).unwrap();
+    let prepared: Vec<_> = pairs
+        .iter()
+        .map(|p| (net.prepare(&p.f1, 320, 240).unwrap(), net.prepare(&p.f2, 320, 240).unwrap()))
+        .collect();
+    let reads = net.readout_prepared(&prepared).unwrap();
+    let gated = net.predict_prepared(&prepared).unwrap();
+    let mut taken = 0;
+    for (r, g) in reads.iter().zip(&gated) {
+        if r.fit_rms <= shipped.max_fit_rms {
+            taken += 1;
+            assert_eq!((g.dx, g.dy, g.dtheta), (r.fit.dx, r.fit.dy, r.fit.dtheta));
+            for ((s, k), h) in g.sigma.iter().zip(shipped.sigma_scale).zip(r.head.sigma) {
+                assert!((s - k * h).abs() <= 1e-12 * s.max(1.0), "{r:?}");
+            }
+        } else {
+            assert_eq!(*g, r.head, "{r:?}");
+        }
+    }
+    assert!((32..64).contains(&taken), "the read-out answered {taken} of 64");
+    // Without the gate the network answers with its head.
+    let mut bare = net;
+    bare.readout_gate = None;
+    let heads = bare.predict_prepared(&prepared).unwrap();
+    assert!(heads.iter().zip(&reads).all(|(h, r)| *h == r.head));
+
+    let dir = std::env::temp_dir().join(format!("pilotage-siamese-gate-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let copy = dir.join("copy.safetensors");
+    std::fs::copy(model_path(), &copy).unwrap();
+    let text = std::fs::read_to_string(model_path().with_extension("json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v.as_object_mut().unwrap().remove("readout_gate");
+    std::fs::write(copy.with_extension("json"), serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    assert!(SiameseDisplacementNet::load(&copy, tch::Device::Cpu).unwrap().0.readout_gate.is_none());
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["train", "siamese", "--fit-readout-gate", "--threads", "2", "--out"])
+        .arg(&copy)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(&copy).unwrap(), std::fs::read(model_path()).unwrap(), "weights rewritten");
+    let refit = SiameseDisplacementNet::load(&copy, tch::Device::Cpu).unwrap().0.readout_gate.unwrap();
+    assert_eq!(refit.pairs, shipped.pairs);
+    assert!((refit.max_fit_rms / shipped.max_fit_rms - 1.0).abs() < 1e-3, "{refit:?} vs {shipped:?}");
+    for i in 0..3 {
+        assert!((refit.sigma_scale[i] / shipped.sigma_scale[i] - 1.0).abs() < 1e-3, "{refit:?}");
+    }
+    // A bad gate in a card: the field, the value and the card's path.
+    for (field, value) in
+        [("max_fit_rms", serde_json::json!(-0.1)), ("sigma_scale", serde_json::json!([1.0, 0.0, 1.0]))]
+    {
+        let mut bad = serde_json::from_str::<serde_json::Value>(&text).unwrap();
+        bad["readout_gate"][field] = value;
+        std::fs::write(copy.with_extension("json"), serde_json::to_string_pretty(&bad).unwrap()).unwrap();
+        let e = SiameseDisplacementNet::load(&copy, tch::Device::Cpu)
+            .err()
+            .expect("a bad gate loads")
+            .to_string();
+        assert!(e.contains(&format!("readout_gate.{field}")) && e.contains("copy.json"), "{e}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 

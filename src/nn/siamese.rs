@@ -92,6 +92,83 @@ pub struct ModelCard {
     /// How it was trained and what it reached (free-form; written by nn::train).
     #[serde(default)]
     pub training: serde_json::Value,
+    /// Where the predictions are the read-out's own (absent: always the head's; see
+    /// [`ReadoutGate`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub readout_gate: Option<ReadoutGate>,
+}
+
+/// Where the prediction reports the geometric read-out's own motion instead of the head's.
+///
+/// The head corrects the read-out's rigid fit of the cell correspondences from the correlation
+/// volume. Refined by a few robust re-weightings, the fit alone is the better answer where the
+/// frames overlap well (on 400 held-out pairs of the training mix: median turn error 0.95°
+/// against the head's 2.50°, translation 0.87% of the footprint against 1.68%), and the worse
+/// one where they barely overlap (at 30–50% overlap 8–12° against 7–8°: the head has learned
+/// what a weak fit means). The trained fit's residual tells them apart. Fitted after training
+/// on the validation pairs ([`crate::nn::train::fit_readout_gate`]), with its own σ scale:
+/// where the read-out answers, σ is the head's times `sigma_scale`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReadoutGate {
+    /// The read-out answers where the trained fit's RMS residual is at most this, footprint
+    /// widths (0: never).
+    pub max_fit_rms: f64,
+    /// Factors on the head's σ of (dx, dy, dθ) where the read-out answers: the 68.3% quantile
+    /// of |error| / σ over those pairs.
+    pub sigma_scale: [f64; 3],
+    /// What it was fitted on (the validation pairs of the training: seed, count), the share the
+    /// read-out answers there, and their median (p90) rotation error, head alone and gated, °.
+    pub pairs: usize,
+    pub seed: u64,
+    pub readout_share: f64,
+    pub median_rotation_head_deg: f64,
+    pub median_rotation_gated_deg: f64,
+    pub p90_rotation_head_deg: f64,
+    pub p90_rotation_gated_deg: f64,
+}
+
+impl ReadoutGate {
+    pub fn validate(&self) -> Result<(), NnError> {
+        if !(self.max_fit_rms.is_finite() && self.max_fit_rms >= 0.0) {
+            return Err(NnError::BadConfig {
+                field: "readout_gate.max_fit_rms",
+                value: self.max_fit_rms.to_string(),
+                reason: "must be a finite number ≥ 0 (footprint widths)",
+            });
+        }
+        if let Some(v) = self.sigma_scale.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+            return Err(NnError::BadConfig {
+                field: "readout_gate.sigma_scale",
+                value: v.to_string(),
+                reason: "must be finite and > 0",
+            });
+        }
+        Ok(())
+    }
+}
+
+/// One pair's raw read-outs: the head's prediction (no gate), the geometric read-out's own
+/// motion (σ: the head's) and the trained fit's RMS residual (footprint widths).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Readout {
+    pub head: SiameseOutput,
+    pub fit: SiameseOutput,
+    pub fit_rms: f64,
+}
+
+impl Readout {
+    /// The prediction under `gate`.
+    pub fn gated(&self, gate: Option<&ReadoutGate>) -> SiameseOutput {
+        match gate {
+            Some(g) if self.fit_rms <= g.max_fit_rms => {
+                let k = g.sigma_scale;
+                let s = self.fit.sigma;
+                SiameseOutput { sigma: [s[0] * k[0], s[1] * k[1], s[2] * k[2]], ..self.fit }
+            }
+            _ => self.head,
+        }
+    }
 }
 
 /// One prediction, in the network's normalised units (see the module docs).
@@ -125,6 +202,13 @@ fn motion_to_positions(p: &Tensor, geo: &Tensor, width: f64) -> (Tensor, Tensor)
 
 /// Scale of the robust re-weighting of the correspondences, input px (one cell).
 const ROBUST_PX: f64 = 8.0;
+
+/// The refinement of the read-out's own answer ([`Readout::fit`]): this many more robust
+/// re-weightings at this scale (input px). Chosen on 600 pairs of the training region (median
+/// turn error of the read-out 1.81° with none, 1.04° with 2 at 8 px, 1.04° with 3 at 4 px,
+/// 0.98° with 3 at 6 px, 1.06° with 5 at 3 px).
+const REFINE_ITERATIONS: usize = 3;
+const REFINE_ROBUST_PX: f64 = 6.0;
 
 /// Squared distance [n, cells] of each correspondence from where the motion `geo` [n, 3]
 /// (normalised) puts it: the inverse of [`procrustes_motion`].
@@ -214,6 +298,10 @@ pub struct Forward {
     /// Scores of the turn hypotheses [N, K], and the one taken [N] (int64).
     pub hyp_logits: Tensor,
     pub chosen: Tensor,
+    /// The geometric read-out's own motion [N, 3] (normalised, refined, without the head's
+    /// correction) and the trained fit's weighted RMS residual [N] (footprint widths).
+    pub fit: Tensor,
+    pub fit_rms: Tensor,
 }
 
 /// The network and its weights.
@@ -232,6 +320,9 @@ pub struct SiameseDisplacementNet {
     log_sel: Tensor,
     /// Cell centres, input px from the image centre (x right, y down), [cells, 2].
     cells: Tensor,
+    /// Where [`predict`](Self::predict) answers with the read-out's own motion (from the card;
+    /// `None`: always the head's).
+    pub readout_gate: Option<ReadoutGate>,
 }
 
 impl SiameseDisplacementNet {
@@ -279,7 +370,7 @@ impl SiameseDisplacementNet {
             }
         }
         let cells = Tensor::from_slice(&xy).view([cw * ch, 2]).to_device(device);
-        Ok(Self { config, vs, branch, head, fc1, fc2, valid, log_beta, log_sel, cells })
+        Ok(Self { config, vs, branch, head, fc1, fc2, valid, log_beta, log_sel, cells, readout_gate: None })
     }
 
     pub fn var_store(&self) -> &nn::VarStore {
@@ -387,8 +478,19 @@ impl SiameseDisplacementNet {
         let (geo0, _, _) = procrustes_motion(&self.cells, &q, &w, iw);
         // One robust re-weighting: cells far (≫ one cell) from the first fit are outliers.
         let r2 = fit_residual2(&self.cells, &q, &geo0.detach(), iw);
+        let w0 = w.shallow_clone();
         let w = &w * (r2 / (-2.0 * ROBUST_PX * ROBUST_PX)).exp() + 1e-6;
         let (geo, wsum, rms) = procrustes_motion(&self.cells, &q, &w, iw);
+        // The read-out's own answer, refined: more robust re-weightings, from the trained fit,
+        // of the first weights (the head's input stays the one-pass fit it was trained on).
+        // (Not while training: nothing learns from it.)
+        let mut refined = geo.detach();
+        let (qd, w0) = (q.detach(), w0.detach());
+        for _ in 0..if train { 0 } else { REFINE_ITERATIONS } {
+            let r2 = fit_residual2(&self.cells, &qd, &refined, iw);
+            let wr = &w0 * (r2 / (-2.0 * REFINE_ROBUST_PX * REFINE_ROBUST_PX)).exp() + 1e-6;
+            refined = procrustes_motion(&self.cells, &qd, &wr, iw).0;
+        }
         // The hypothesis whose correspondences carry the most weight.
         let hyp_logits = (wsum.view([n, kk]) / hw as f64) * self.log_sel.exp();
         let chosen = match force {
@@ -422,9 +524,19 @@ impl SiameseDisplacementNet {
             1,
         );
         let x = Tensor::cat(&[x.flatten(1, -1), extra], 1).apply(&self.fc1).relu().apply(&self.fc2);
+        let fit = refined.index_select(0, &pick)
+            - Tensor::stack(
+                &[
+                    Tensor::zeros_like(&chosen).to_kind(Kind::Float),
+                    Tensor::zeros_like(&chosen).to_kind(Kind::Float),
+                    alpha.index_select(0, &chosen),
+                ],
+                1,
+            );
         let mean = geo_c + x.narrow(1, 0, 3);
         let logvar = x.narrow(1, 3, 3).clamp(LOGVAR_RANGE.0, LOGVAR_RANGE.1);
-        Forward { mean, logvar, prob: prob.index_select(0, &pick), hyp_logits, chosen }
+        let fit_rms = rms_c.detach();
+        Forward { mean, logvar, prob: prob.index_select(0, &pick), hyp_logits, chosen, fit, fit_rms }
     }
 
     /// The hypothesis nearest the true turn (normalised `y` [N, 3]): the one that leaves the
@@ -449,8 +561,14 @@ impl SiameseDisplacementNet {
         Ok(self.predict_prepared(&[(a, b)])?[0])
     }
 
-    /// Predicts a batch of prepared pairs.
+    /// Predicts a batch of prepared pairs (under [`readout_gate`](Self::readout_gate)).
     pub fn predict_prepared(&self, pairs: &[(Vec<f32>, Vec<f32>)]) -> Result<Vec<SiameseOutput>, NnError> {
+        Ok(self.readout_prepared(pairs)?.iter().map(|r| r.gated(self.readout_gate.as_ref())).collect())
+    }
+
+    /// The raw read-outs of a batch of prepared pairs: the head's prediction and the geometric
+    /// read-out's own, before any [`ReadoutGate`].
+    pub fn readout_prepared(&self, pairs: &[(Vec<f32>, Vec<f32>)]) -> Result<Vec<Readout>, NnError> {
         if pairs.is_empty() {
             return Ok(Vec::new());
         }
@@ -472,18 +590,20 @@ impl SiameseDisplacementNet {
         let dev = self.device();
         let ta = Tensor::from_slice(&av).view([n, 1, h, w]).to_device(dev);
         let tb = Tensor::from_slice(&bv).view([n, 1, h, w]).to_device(dev);
-        let (mean, logvar) = tch::no_grad(|| self.forward_t(&ta, &tb, false));
-        let mean = Vec::<f32>::try_from(mean.to_device(Device::Cpu).flatten(0, -1))?;
-        let logvar = Vec::<f32>::try_from(logvar.to_device(Device::Cpu).flatten(0, -1))?;
+        let f = tch::no_grad(|| self.forward_full(&ta, &tb, false, None));
+        let flat =
+            |t: &Tensor| Vec::<f32>::try_from(t.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1));
+        let (mean, logvar, fit, rms) = (flat(&f.mean)?, flat(&f.logvar)?, flat(&f.fit)?, flat(&f.fit_rms)?);
         Ok((0..pairs.len())
             .map(|i| {
                 let m = |k: usize| mean[3 * i + k] as f64;
+                let g = |k: usize| fit[3 * i + k] as f64;
                 let s = |k: usize| (0.5 * logvar[3 * i + k] as f64).exp();
-                SiameseOutput {
-                    dx: m(0),
-                    dy: m(1),
-                    dtheta: m(2) * THETA_SCALE,
-                    sigma: [s(0), s(1), s(2) * THETA_SCALE],
+                let sigma = [s(0), s(1), s(2) * THETA_SCALE];
+                Readout {
+                    head: SiameseOutput { dx: m(0), dy: m(1), dtheta: m(2) * THETA_SCALE, sigma },
+                    fit: SiameseOutput { dx: g(0), dy: g(1), dtheta: g(2) * THETA_SCALE, sigma },
+                    fit_rms: rms[i] as f64,
                 }
             })
             .collect())
@@ -494,8 +614,26 @@ impl SiameseDisplacementNet {
         super::save_model(
             &self.vs,
             path,
-            &ModelCard { kind: CARD_KIND.into(), config: self.config, training },
+            &ModelCard {
+                kind: CARD_KIND.into(),
+                config: self.config,
+                training,
+                readout_gate: self.readout_gate,
+            },
         )
+    }
+
+    /// Rewrites only the card of the model at `path` with this network's
+    /// [`readout_gate`](Self::readout_gate), keeping its training record; the weights file is
+    /// not touched.
+    pub fn write_readout_gate(&self, path: &Path) -> Result<(), NnError> {
+        let mut card = read_card(path)?;
+        card.readout_gate = self.readout_gate;
+        let cp = card_path(path);
+        let tmp = path.with_extension("tmp.json");
+        let text = serde_json::to_string_pretty(&card).expect("a card serialises") + "\n";
+        std::fs::write(&tmp, text).map_err(|e| NnError::File { path: tmp.clone(), reason: e.to_string() })?;
+        std::fs::rename(&tmp, &cp).map_err(|e| NnError::File { path: cp, reason: e.to_string() })
     }
 
     /// Loads a model written by [`save`](Self::save): the card first (its kind and architecture),
@@ -504,6 +642,7 @@ impl SiameseDisplacementNet {
         let card = read_card(path)?;
         let mut net = Self::new(card.config, device)?;
         load_checked(&mut net.vs, path)?;
+        net.readout_gate = card.readout_gate;
         Ok((net, card))
     }
 }
@@ -522,7 +661,10 @@ fn read_card(path: &Path) -> Result<ModelCard, NnError> {
             reason: format!("kind is {:?}, not a Siamese displacement model ({CARD_KIND:?})", card.kind),
         });
     }
-    card.config.validate().map_err(|e| NnError::File { path: cp, reason: e.to_string() })?;
+    card.config.validate().map_err(|e| NnError::File { path: cp.clone(), reason: e.to_string() })?;
+    if let Some(g) = &card.readout_gate {
+        g.validate().map_err(|e| NnError::File { path: cp, reason: e.to_string() })?;
+    }
     Ok(card)
 }
 

@@ -9,7 +9,7 @@
 
 use super::NnError;
 use super::pairs::{Pair, PairConfig, PairSampler, Region};
-use super::siamese::{SiameseConfig, SiameseDisplacementNet, THETA_SCALE};
+use super::siamese::{Readout, ReadoutGate, SiameseConfig, SiameseDisplacementNet, THETA_SCALE};
 use crate::map::MapSource;
 use std::path::{Path, PathBuf};
 use tch::nn::OptimizerConfig;
@@ -38,6 +38,9 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Threads that render pairs beside the training thread (default 1).
     pub render_threads: usize,
+    /// Fit a [`ReadoutGate`] on the validation pairs after the last epoch (default true; false:
+    /// the model always answers with its head).
+    pub readout_gate: bool,
     pub net: SiameseConfig,
     pub pairs: PairConfig,
 }
@@ -56,6 +59,7 @@ impl Default for TrainConfig {
             match_weight: 0.2,
             seed: 1,
             render_threads: 1,
+            readout_gate: true,
             net: SiameseConfig::default(),
             pairs: PairConfig::default(),
         }
@@ -76,6 +80,13 @@ impl TrainConfig {
         }
         if self.val_pairs == 0 {
             return bad("val_pairs", "0".into(), "must be at least 1");
+        }
+        if self.readout_gate && self.val_pairs < READOUT_GATE_MIN_PAIRS {
+            return bad(
+                "val_pairs",
+                self.val_pairs.to_string(),
+                "the read-out gate is fitted on the validation pairs: at least 40 (or readout_gate = false)",
+            );
         }
         if !(self.lr > 0.0 && self.lr < 1.0) {
             return bad("lr", self.lr.to_string(), "must be in (0, 1)");
@@ -371,10 +382,8 @@ pub fn train(
         }
     };
     let train_sampler = PairSampler::new(map, cfg.pairs, Region::Train)?;
-    let val_sampler = PairSampler::new(map, cfg.pairs, Region::HeldOut)?;
-    // Validation pairs: their own seed space (epoch u64::MAX), rendered once.
-    let val =
-        render_pairs(&val_sampler, cfg.seed, u64::MAX, 0..cfg.val_pairs as u64, cfg.render_threads.max(2))?;
+    // Validation pairs: their own seed space, rendered once.
+    let val = validation_pairs(map, cfg)?;
     let mut opt = tch::nn::adamw(0.9, 0.999, cfg.weight_decay).build(net.var_store(), cfg.lr)?;
     let batches = cfg.pairs_per_epoch / cfg.batch;
     for epoch in state.epoch + 1..=cfg.epochs {
@@ -440,5 +449,99 @@ pub fn train(
         }
         net.save(&ckpt, serde_json::to_value(&state).expect("state serialises"))?;
     }
+    if cfg.readout_gate && state.best_epoch > 0 {
+        let (mut best, _) = SiameseDisplacementNet::load(out, device)?;
+        best.readout_gate = Some(fit_readout_gate(&best, &val, cfg.seed)?);
+        best.write_readout_gate(out)?;
+    }
     Ok(state)
+}
+
+/// Fewest pairs a [`ReadoutGate`] is fitted on.
+pub const READOUT_GATE_MIN_PAIRS: usize = 40;
+
+/// The validation pairs of a training configuration (held-out region, the validation's own
+/// seed space: the pairs `train` validates on and fits the [`ReadoutGate`] on).
+pub fn validation_pairs(map: &dyn MapSource, cfg: &TrainConfig) -> Result<Vec<Pair>, NnError> {
+    let sampler = PairSampler::new(map, cfg.pairs, Region::HeldOut)?;
+    render_pairs(&sampler, cfg.seed, u64::MAX, 0..cfg.val_pairs as u64, cfg.render_threads.max(2))
+}
+
+/// Fits a [`ReadoutGate`] on `pairs` (the validation pairs: post-hoc, like a calibration; the
+/// evaluations draw other pairs). The threshold on the trained fit's residual is, among 0
+/// (never the read-out), the 2.5%, 5%, … 97.5% quantiles of the residuals and ∞ (always), the
+/// one of least median rotation error whose 90th-percentile rotation error is no worse than
+/// the head's alone (the read-out's answers have the heavier tail). The σ scale then makes 68.3%
+/// of the read-out's answers fall inside 1σ, per output.
+pub fn fit_readout_gate(
+    net: &SiameseDisplacementNet,
+    pairs: &[Pair],
+    seed: u64,
+) -> Result<ReadoutGate, NnError> {
+    if pairs.len() < READOUT_GATE_MIN_PAIRS {
+        return Err(NnError::BadConfig {
+            field: "val_pairs",
+            value: pairs.len().to_string(),
+            reason: "the read-out gate needs at least 40 pairs",
+        });
+    }
+    let mut reads = Vec::with_capacity(pairs.len());
+    for chunk in pairs.chunks(64) {
+        let prepared = chunk
+            .iter()
+            .map(|p| Ok((net.prepare(&p.f1, p.width, p.height)?, net.prepare(&p.f2, p.width, p.height)?)))
+            .collect::<Result<Vec<_>, NnError>>()?;
+        reads.extend(net.readout_prepared(&prepared)?);
+    }
+    let rotation = |gate: Option<&ReadoutGate>| {
+        let mut e: Vec<f64> = pairs
+            .iter()
+            .zip(&reads)
+            .map(|(p, r)| crate::geo::wrap_pi(r.gated(gate).dtheta - p.dtheta).abs().to_degrees())
+            .collect();
+        (percentile(&mut e, 0.5), percentile(&mut e, 0.9))
+    };
+    let mut rms: Vec<f64> = reads.iter().map(|r| r.fit_rms).filter(|v| v.is_finite()).collect();
+    let mut candidates = vec![0.0];
+    candidates.extend((1..40).map(|k| percentile(&mut rms, k as f64 / 40.0)));
+    candidates.push(f64::MAX);
+    let (med_h, p90_h) = rotation(None);
+    let mut gate = ReadoutGate {
+        max_fit_rms: 0.0,
+        sigma_scale: [1.0; 3],
+        pairs: pairs.len(),
+        seed,
+        readout_share: 0.0,
+        median_rotation_head_deg: med_h,
+        median_rotation_gated_deg: med_h,
+        p90_rotation_head_deg: p90_h,
+        p90_rotation_gated_deg: p90_h,
+    };
+    for c in candidates {
+        let g = ReadoutGate { max_fit_rms: c, ..gate };
+        let (med, p90) = rotation(Some(&g));
+        if med < gate.median_rotation_gated_deg && p90 <= p90_h {
+            gate = ReadoutGate { median_rotation_gated_deg: med, p90_rotation_gated_deg: p90, ..g };
+        }
+    }
+    // σ of the read-out's answers.
+    let taken: Vec<(&Pair, &Readout)> =
+        pairs.iter().zip(&reads).filter(|(_, r)| r.fit_rms <= gate.max_fit_rms).collect();
+    gate.readout_share = taken.len() as f64 / pairs.len() as f64;
+    if taken.len() >= 20 {
+        for k in 0..3 {
+            let mut z: Vec<f64> = taken
+                .iter()
+                .map(|(p, r)| {
+                    let e = pair_error(p, &r.fit);
+                    e.z[k]
+                })
+                .collect();
+            let q = percentile(&mut z, 0.6827);
+            if q.is_finite() && q > 0.0 {
+                gate.sigma_scale[k] = q;
+            }
+        }
+    }
+    Ok(gate)
 }

@@ -356,6 +356,13 @@ pub struct SiameseArgs {
     /// Print the effective training configuration as TOML and stop.
     #[arg(long)]
     print_config: bool,
+    /// Do not train: fit the read-out gate of the model at --out on its validation pairs (its
+    /// card's pair settings and seed) and rewrite its card; the weights are not touched.
+    #[arg(long)]
+    fit_readout_gate: bool,
+    /// Do not fit the read-out gate after training (the model then always answers with its head).
+    #[arg(long)]
+    no_readout_gate: bool,
 }
 
 /// The progress bar of both trainings: one line per epoch, the running loss as its message.
@@ -438,7 +445,13 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
     if let Some(v) = a.render_threads {
         cfg.render_threads = v;
     }
+    if a.no_readout_gate {
+        cfg.readout_gate = false;
+    }
     cfg.validate()?;
+    if a.fit_readout_gate {
+        return fit_readout_gate(&a, cfg);
+    }
     if a.print_config {
         print!("{}", toml::to_string(&cfg)?);
         return Ok(());
@@ -473,6 +486,41 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
         best.median_translation_pct,
         best.median_rotation_deg,
         100.0 * best.within_1sigma_all
+    );
+    Ok(())
+}
+
+/// `train siamese --fit-readout-gate`: the gate of an existing model, its weights untouched.
+fn fit_readout_gate(a: &SiameseArgs, flags: TrainConfig) -> Result<(), Box<dyn std::error::Error>> {
+    set_threads(a.threads)?;
+    let device = pilotage::nn::parse_device(&a.device)?;
+    let (mut net, card) = pilotage::nn::SiameseDisplacementNet::load(&a.out, device)?;
+    // The validation pairs the model was trained with (its card), else the flags' settings.
+    let mut cfg = match serde_json::from_value::<train::TrainState>(card.training.clone()) {
+        Ok(st) => st.config,
+        Err(_) => flags.clone(),
+    };
+    cfg.render_threads = flags.render_threads;
+    cfg.validate()?;
+    let map_path = a.map.clone().unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
+    let map = pilotage::map::open(&map_path)?;
+    let val = train::validation_pairs(map.as_ref(), &cfg)?;
+    let g = train::fit_readout_gate(&net, &val, cfg.seed)?;
+    net.readout_gate = Some(g);
+    net.write_readout_gate(&a.out)?;
+    println!(
+        "wrote the read-out gate of {}: the read-out answers where its fit residual is ≤ {:.4} footprint widths ({:.0}% of {} validation pairs), σ × {:.3} / {:.3} / {:.3}; median rotation error {:.2}° (head alone {:.2}°), p90 {:.2}° ({:.2}°)",
+        pilotage::nn::siamese::card_path(&a.out).display(),
+        g.max_fit_rms,
+        100.0 * g.readout_share,
+        g.pairs,
+        g.sigma_scale[0],
+        g.sigma_scale[1],
+        g.sigma_scale[2],
+        g.median_rotation_gated_deg,
+        g.median_rotation_head_deg,
+        g.p90_rotation_gated_deg,
+        g.p90_rotation_head_deg
     );
     Ok(())
 }
