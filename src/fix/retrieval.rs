@@ -4,7 +4,7 @@
 //!    `view_m` square described by the place network (nn::descriptor).
 //! 2. **Search**: the `top_k` most similar reference views of the index (exact inner product).
 //! 3. **Verify** each candidate against the reference map: normalised cross-correlation of
-//!    gradient magnitude ([`ncc`](super::ncc)) of the whole frame in a window of the reference
+//!    gradient magnitude ([`ncc`]) of the whole frame in a window of the reference
 //!    map around the candidate (the same matcher as the cross-date fix; ±40 m of search at
 //!    0.5 m/px with the default 480×400 window). Candidates within `dedupe_m` of one already
 //!    verified are covered by its window and skipped.

@@ -5,7 +5,7 @@
 //! - A **batch** holds `batch` camera views, each rendered from the camera date's map at a
 //!   random place, heading and altitude, with random photometric effects, then turned north-up
 //!   by a compass reading that is off by up to `max_heading_error_deg` and scaled by an
-//!   altimeter off by up to `max_scale_error` ([`north_up_view`](super::descriptor::north_up_view),
+//!   altimeter off by up to `max_scale_error` ([`north_up_view`],
 //!   the very code a query goes through); and for each camera view one **positive**, a random
 //!   one of the `positives_k` grid references nearest to it, rendered from the reference date.
 //!   The camera places of a batch lie in one `cluster_m` square, at least `min_separation_m`

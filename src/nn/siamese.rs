@@ -18,7 +18,12 @@
 //!   the convolutions only have to learn features that match;
 //! - a conv + fully connected head (conv 3×3/2 → h, conv 3×3/2 → 2h, flatten, with the
 //!   geometric estimate, its total weight and its fit residual appended; FC 256, FC 6) that
-//!   adds a learned correction to the geometric estimate and predicts the three log-variances.
+//!   adds a learned correction to the geometric estimate and predicts the three log-variances;
+//! - at inference, a **read-out gate** ([`ReadoutGate`], fitted after training and kept in the
+//!   card): where the geometric fit is good (small residual) the answer is that fit refined by
+//!   a few more robust re-weightings, with the head's σ rescaled; elsewhere the head's. The
+//!   refined fit is the more precise answer wherever the frames overlap well; the head's
+//!   correction pays only where they barely do.
 //!
 //! Outputs are normalised: dx (forward) and dy (right), body frame of frame 1, in units of the
 //! frame's ground footprint width; dθ (frame 2's heading minus frame 1's) in units of
@@ -226,8 +231,8 @@ const GEO_FEATURES: i64 = 5;
 /// `p` [cells, 2] are frame 1's cell centres and `q` [n, cells, 2] where they lie in frame 2
 /// (input px from the image centre, x right, y down); `w` [n, cells] their weights. Returns
 /// (dx, dy, dθ) in normalised units [n, 3] (dx forward and dy right in footprint widths = `width`
-/// px; dθ in [`THETA_SCALE`]), the total weight [n], and the weighted RMS residual in footprint
-/// widths [n].
+/// px; dθ in [`THETA_SCALE`]), the total weight \[n\], and the weighted RMS residual in footprint
+/// widths \[n\].
 ///
 /// Geometry (image y down): the scene turning by φ in the image means the camera turned by
 /// dθ = −φ; frame 2's centre lies at p* = R(φ)ᵀ(−t) in frame 1, so the camera moved forward by
@@ -295,11 +300,11 @@ pub struct Forward {
     /// For each cell of frame 1, the probability of each cell of the chosen hypothesis' frame 2
     /// [N, cells, cells].
     pub prob: Tensor,
-    /// Scores of the turn hypotheses [N, K], and the one taken [N] (int64).
+    /// Scores of the turn hypotheses [N, K], and the one taken \[N\] (int64).
     pub hyp_logits: Tensor,
     pub chosen: Tensor,
     /// The geometric read-out's own motion [N, 3] (normalised, refined, without the head's
-    /// correction) and the trained fit's weighted RMS residual [N] (footprint widths).
+    /// correction) and the trained fit's weighted RMS residual \[N\] (footprint widths).
     pub fit: Tensor,
     pub fit_rms: Tensor,
 }
