@@ -21,6 +21,7 @@ pub mod nn;
 pub mod plot;
 pub mod sim;
 pub mod vo;
+pub mod whiten;
 
 /// The data folder: `$PILOTAGE_DATA`, or `data/` under the current directory.
 pub fn data_dir() -> std::path::PathBuf {

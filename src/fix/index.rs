@@ -71,10 +71,8 @@ pub struct WhiteningInfo {
     pub fitted_on: usize,
 }
 
-/// A PCA whitening of descriptors: x ↦ W (x − μ), scaled to unit length, with
-/// W = V diag((λ + s·λ̄)^(−1/2)) Vᵀ from the eigen-decomposition C = V diag(λ) Vᵀ of the
-/// reference descriptors' covariance. The shrinkage s keeps the near-empty directions of C (a
-/// unit descriptor has at least one) from being blown up into noise.
+/// A PCA whitening of the index's descriptors ([`crate::whiten`]): x ↦ W (x − μ), scaled to
+/// unit length, fitted on the reference descriptors.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Whitening {
     pub dim: usize,
@@ -90,66 +88,40 @@ pub const DEFAULT_SHRINKAGE: f64 = 0.04;
 impl Whitening {
     /// A shrinkage a whitening can be fitted with: finite and positive.
     pub fn check_shrinkage(shrinkage: f64) -> Result<(), FixError> {
-        if shrinkage.is_finite() && shrinkage > 0.0 {
-            return Ok(());
+        crate::whiten::check_shrinkage(shrinkage).map_err(|e| Self::error(shrinkage, e))
+    }
+
+    /// Fits the whitening of `vectors` (equal lengths, finite) with shrinkage `shrinkage`
+    /// ([`crate::whiten::fit`]).
+    pub fn fit(vectors: &[Vec<f32>], shrinkage: f64) -> Result<Self, FixError> {
+        let d = vectors.first().map_or(0, |v| v.len());
+        if vectors.iter().any(|v| v.len() != d) {
+            return Err(Self::error(shrinkage, crate::whiten::WhitenError::BadRows));
         }
-        Err(FixError::BadConfig {
-            field: "whitening shrinkage",
-            value: format!("{shrinkage}"),
-            reason: "must be a positive number (0 would blow up the empty directions)",
+        let f = crate::whiten::fit(&vectors.concat(), d, shrinkage).map_err(|e| Self::error(shrinkage, e))?;
+        Ok(Self {
+            dim: f.dim,
+            mean: f.mean,
+            matrix: f.matrix,
+            info: WhiteningInfo { shrinkage, fitted_on: vectors.len() },
         })
     }
 
-    /// Fits the whitening of `vectors` (equal lengths, finite) with shrinkage `shrinkage`.
-    pub fn fit(vectors: &[Vec<f32>], shrinkage: f64) -> Result<Self, FixError> {
-        Self::check_shrinkage(shrinkage)?;
-        let bad_cfg = |value: String, reason: &'static str| FixError::BadConfig {
-            field: "whitening shrinkage",
-            value,
-            reason,
-        };
-        let n = vectors.len();
-        let d = vectors.first().map_or(0, |v| v.len());
-        if d == 0 || n <= d {
-            return Err(bad_cfg(
-                format!("{shrinkage} with {n} reference views of D {d}"),
+    /// The index's error for a whitening that cannot be fitted: the field, the value, the reason.
+    fn error(shrinkage: f64, e: crate::whiten::WhitenError) -> FixError {
+        use crate::whiten::WhitenError as W;
+        let (value, reason) = match e {
+            W::Shrinkage => {
+                (format!("{shrinkage}"), "must be a positive number (0 would blow up the empty directions)")
+            }
+            W::TooFewRows { rows, dim } => (
+                format!("{shrinkage} with {rows} reference views of D {dim}"),
                 "a whitening needs more reference views than D (build without whitening)",
-            ));
-        }
-        if vectors.iter().any(|v| v.len() != d || v.iter().any(|x| !x.is_finite())) {
-            return Err(bad_cfg(format!("{shrinkage}"), "the descriptors are not all finite and of one D"));
-        }
-        let mut mean = vec![0f64; d];
-        for v in vectors {
-            for (m, x) in mean.iter_mut().zip(v) {
-                *m += *x as f64;
-            }
-        }
-        mean.iter_mut().for_each(|m| *m /= n as f64);
-        let mut c = nalgebra::DMatrix::<f64>::zeros(d, d);
-        let mut centred = nalgebra::DVector::<f64>::zeros(d);
-        for v in vectors {
-            for i in 0..d {
-                centred[i] = v[i] as f64 - mean[i];
-            }
-            c.syger(1.0, &centred, &centred, 1.0);
-        }
-        c /= n as f64;
-        let eig = nalgebra::SymmetricEigen::new(c);
-        let lambda_mean = eig.eigenvalues.iter().map(|l| l.max(0.0)).sum::<f64>() / d as f64;
-        if !(lambda_mean.is_finite() && lambda_mean > 0.0) {
-            return Err(bad_cfg(format!("{shrinkage}"), "the reference descriptors do not vary"));
-        }
-        let scale = eig.eigenvalues.map(|l| (l.max(0.0) + shrinkage * lambda_mean).powf(-0.5));
-        let v = &eig.eigenvectors;
-        let w = v * nalgebra::DMatrix::from_diagonal(&scale) * v.transpose();
-        let matrix = (0..d * d).map(|k| w[(k / d, k % d)] as f32).collect();
-        Ok(Self {
-            dim: d,
-            mean: mean.iter().map(|m| *m as f32).collect(),
-            matrix,
-            info: WhiteningInfo { shrinkage, fitted_on: n },
-        })
+            ),
+            W::BadRows => (format!("{shrinkage}"), "the descriptors are not all finite and of one D"),
+            W::NoVariance => (format!("{shrinkage}"), "the reference descriptors do not vary"),
+        };
+        FixError::BadConfig { field: "whitening shrinkage", value, reason }
     }
 
     /// The whitened unit descriptor of `x` (length D, finite); None if it whitens to nothing.

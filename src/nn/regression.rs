@@ -139,7 +139,7 @@ pub struct RegressionConfig {
     pub descriptor_dim: u32,
     /// Whiten the descriptor before the head with this shrinkage: a PCA whitening fitted on the
     /// bank's views of the carried map, as the retrieval index whitens on its reference views
-    /// (`fix::index::Whitening`; default 0.04 for new heads; 0 = none, which is what a card
+    /// (the same fit, [`crate::whiten::fit`]; default 0.04 for new heads; 0 = none, which is what a card
     /// written before the option holds).
     #[serde(default = "no_whitening")]
     pub whitening: f64,
@@ -908,38 +908,33 @@ impl RegressionNet {
     }
 
     /// Fits the whitening on unwhitened descriptors `f` [N, D] (the bank's views of the carried
-    /// map): W = V diag((λ + s·λ̄)^(−1/2)) Vᵀ of their covariance, as the retrieval index does.
+    /// map) with the retrieval index's fit ([`crate::whiten::fit`]).
     fn fit_whitening(&mut self, f: &Tensor) -> Result<(), NnError> {
         let Some((mean, matrix)) = &mut self.whiten else { return Ok(()) };
         let s = self.config.whitening;
         let (n, d) = (f.size()[0], f.size()[1]);
-        if n <= d {
-            return Err(NnError::BadConfig {
-                field: "whitening",
-                value: format!("{s} with {n} bank views of D {d}"),
-                reason: "a whitening needs more views than D",
-            });
-        }
-        tch::no_grad(|| -> Result<(), NnError> {
-            let x = f.to_kind(Kind::Double);
-            let mu = x.mean_dim([0i64].as_slice(), false, Kind::Double);
-            let c = (&x - &mu).transpose(0, 1).matmul(&(&x - &mu)) / n as f64;
-            let (lambda, v) = c.linalg_eigh("L");
-            let lambda = lambda.clamp_min(0.0);
-            let lbar = lambda.mean(Kind::Double).double_value(&[]);
-            if !(lbar.is_finite() && lbar > 0.0) {
-                return Err(NnError::BadConfig {
-                    field: "whitening",
-                    value: format!("{s}"),
-                    reason: "the bank's descriptors do not vary",
-                });
-            }
-            let scale = (lambda + s * lbar).pow_tensor_scalar(-0.5);
-            let w = (&v * scale.unsqueeze(0)).matmul(&v.transpose(0, 1));
-            mean.copy_(&mu.to_kind(Kind::Float));
-            matrix.copy_(&w.to_kind(Kind::Float));
-            Ok(())
-        })
+        let rows = Vec::<f32>::try_from(f.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1))?;
+        let w = crate::whiten::fit(&rows, d as usize, s).map_err(|e| {
+            let (value, reason) = match e {
+                crate::whiten::WhitenError::TooFewRows { .. } => {
+                    (format!("{s} with {n} bank views of D {d}"), "a whitening needs more views than D")
+                }
+                crate::whiten::WhitenError::NoVariance => {
+                    (format!("{s}"), "the bank's descriptors do not vary")
+                }
+                _ => (
+                    format!("{s}"),
+                    "the bank's descriptors are not finite, or the shrinkage is not positive",
+                ),
+            };
+            NnError::BadConfig { field: "whitening", value, reason }
+        })?;
+        let dev = mean.device();
+        tch::no_grad(|| {
+            mean.copy_(&Tensor::from_slice(&w.mean).to_device(dev));
+            matrix.copy_(&Tensor::from_slice(&w.matrix).view([d, d]).to_device(dev));
+        });
+        Ok(())
     }
 
     /// The head's outputs from pooled features (see [`forward_t`](Self::forward_t)).

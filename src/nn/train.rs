@@ -277,22 +277,16 @@ pub fn evaluate(
 ) -> Result<(SiameseMetrics, Vec<PairError>), NnError> {
     let mut errors = Vec::with_capacity(pairs.len());
     let mut nll_sum = 0.0;
-    for chunk in pairs.chunks(64) {
-        let prepared = chunk
-            .iter()
-            .map(|p| Ok((net.prepare(&p.f1, p.width, p.height)?, net.prepare(&p.f2, p.width, p.height)?)))
-            .collect::<Result<Vec<_>, NnError>>()?;
-        let out = net.predict_prepared(&prepared)?;
-        for (p, o) in chunk.iter().zip(&out) {
-            let t = target(p);
-            let m = [o.dx, o.dy, o.dtheta / THETA_SCALE];
-            let s = [o.sigma[0], o.sigma[1], o.sigma[2] / THETA_SCALE];
-            for k in 0..3 {
-                let lv = 2.0 * s[k].ln();
-                nll_sum += 0.5 * ((t[k] as f64 - m[k]).powi(2) / (s[k] * s[k]) + lv);
-            }
-            errors.push(pair_error(p, o));
+    for (p, r) in pairs.iter().zip(readouts(net, pairs)?) {
+        let o = r.gated(net.readout_gate.as_ref());
+        let t = target(p);
+        let m = [o.dx, o.dy, o.dtheta / THETA_SCALE];
+        let s = [o.sigma[0], o.sigma[1], o.sigma[2] / THETA_SCALE];
+        for k in 0..3 {
+            let lv = 2.0 * s[k].ln();
+            nll_sum += 0.5 * ((t[k] as f64 - m[k]).powi(2) / (s[k] * s[k]) + lv);
         }
+        errors.push(pair_error(p, &o));
     }
     let nll = nll_sum / (3.0 * pairs.len().max(1) as f64);
     Ok((SiameseMetrics::of(&errors, nll), errors))
@@ -457,6 +451,19 @@ pub fn train(
     Ok(state)
 }
 
+/// The network's raw read-outs of `pairs`, prepared and run 64 at a time.
+fn readouts(net: &SiameseDisplacementNet, pairs: &[Pair]) -> Result<Vec<Readout>, NnError> {
+    let mut reads = Vec::with_capacity(pairs.len());
+    for chunk in pairs.chunks(64) {
+        let prepared = chunk
+            .iter()
+            .map(|p| Ok((net.prepare(&p.f1, p.width, p.height)?, net.prepare(&p.f2, p.width, p.height)?)))
+            .collect::<Result<Vec<_>, NnError>>()?;
+        reads.extend(net.readout_prepared(&prepared)?);
+    }
+    Ok(reads)
+}
+
 /// Fewest pairs a [`ReadoutGate`] is fitted on.
 pub const READOUT_GATE_MIN_PAIRS: usize = 40;
 
@@ -472,7 +479,8 @@ pub fn validation_pairs(map: &dyn MapSource, cfg: &TrainConfig) -> Result<Vec<Pa
 /// (never the read-out), the 2.5%, 5%, … 97.5% quantiles of the residuals and ∞ (always), the
 /// one of least median rotation error whose 90th-percentile rotation error is no worse than
 /// the head's alone (the read-out's answers have the heavier tail). The σ scale then makes 68.3%
-/// of the read-out's answers fall inside 1σ, per output.
+/// of the read-out's answers fall inside 1σ, per output; with fewer than 20 such answers there
+/// is nothing to scale it on and the gate never opens.
 pub fn fit_readout_gate(
     net: &SiameseDisplacementNet,
     pairs: &[Pair],
@@ -485,14 +493,7 @@ pub fn fit_readout_gate(
             reason: "the read-out gate needs at least 40 pairs",
         });
     }
-    let mut reads = Vec::with_capacity(pairs.len());
-    for chunk in pairs.chunks(64) {
-        let prepared = chunk
-            .iter()
-            .map(|p| Ok((net.prepare(&p.f1, p.width, p.height)?, net.prepare(&p.f2, p.width, p.height)?)))
-            .collect::<Result<Vec<_>, NnError>>()?;
-        reads.extend(net.readout_prepared(&prepared)?);
-    }
+    let reads = readouts(net, pairs)?;
     let rotation = |gate: Option<&ReadoutGate>| {
         let mut e: Vec<f64> = pairs
             .iter()
@@ -527,20 +528,21 @@ pub fn fit_readout_gate(
     // σ of the read-out's answers.
     let taken: Vec<(&Pair, &Readout)> =
         pairs.iter().zip(&reads).filter(|(_, r)| r.fit_rms <= gate.max_fit_rms).collect();
+    if taken.len() < 20 {
+        // Too few answers to scale σ on: no gate.
+        return Ok(ReadoutGate {
+            max_fit_rms: 0.0,
+            median_rotation_gated_deg: med_h,
+            p90_rotation_gated_deg: p90_h,
+            ..gate
+        });
+    }
     gate.readout_share = taken.len() as f64 / pairs.len() as f64;
-    if taken.len() >= 20 {
-        for k in 0..3 {
-            let mut z: Vec<f64> = taken
-                .iter()
-                .map(|(p, r)| {
-                    let e = pair_error(p, &r.fit);
-                    e.z[k]
-                })
-                .collect();
-            let q = percentile(&mut z, 0.6827);
-            if q.is_finite() && q > 0.0 {
-                gate.sigma_scale[k] = q;
-            }
+    for k in 0..3 {
+        let mut z: Vec<f64> = taken.iter().map(|(p, r)| pair_error(p, &r.fit).z[k]).collect();
+        let q = percentile(&mut z, 0.6827);
+        if q.is_finite() && q > 0.0 {
+            gate.sigma_scale[k] = q;
         }
     }
     Ok(gate)
