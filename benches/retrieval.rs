@@ -1,12 +1,13 @@
 //! One whole retrieval fix on CPU, one core (libtorch and OpenCV limited to one thread):
-//! network + exact kNN search + NCC verification (default, and without the deeper verification
-//! of weak answers), and each stage alone.
+//! network + exact kNN search + NCC verification (default; without the deeper verification
+//! of weak answers; the fix before the side discs; side discs with the old list depth), and
+//! each stage alone.
 //! `cargo bench --bench retrieval` (figures in docs/retrieval.md). The index is built from the
 //! shipped model into target/ once (about 20 s). Queries: 32 held-out WorldView-3 views.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use pilotage::eval::fixes::{FixEvalConfig, queries};
-use pilotage::fix::index::DescriptorIndex;
+use pilotage::fix::index::{DescriptorIndex, DiscQuery};
 use pilotage::fix::retrieval::{Retrieval, RetrievalConfig, build_index};
 use pilotage::nn::DescriptorNet;
 use std::hint::black_box;
@@ -28,10 +29,24 @@ fn bench(c: &mut Criterion) {
             .unwrap(),
     };
     let r = Retrieval::new(net, index, reference.as_ref(), RetrievalConfig::default()).unwrap();
-    // The same fix without the deeper verification of weak answers (top 20 for every query).
-    let (net20, _) = DescriptorNet::load(&model, tch::Device::Cpu).unwrap();
-    let top20 = RetrievalConfig { extend_top_k: 20, ..RetrievalConfig::default() };
-    let r20 = Retrieval::new(net20, DescriptorIndex::open(&dir).unwrap(), reference.as_ref(), top20).unwrap();
+    let with = |cfg: RetrievalConfig| {
+        let (net, _) = DescriptorNet::load(&model, tch::Device::Cpu).unwrap();
+        Retrieval::new(net, DescriptorIndex::open(&dir).unwrap(), reference.as_ref(), cfg).unwrap()
+    };
+    // The same fix without the deeper verification of weak answers (the top 10 for every query).
+    let r10 = with(RetrievalConfig { extend_top_k: 10, ..RetrievalConfig::default() });
+    // The fix before the side discs (2026-12-13): the centre disc only, the top 20 (40 for
+    // weak answers) in score order, no separation.
+    let before = RetrievalConfig {
+        side_discs: false,
+        top_k: 20,
+        extend_top_k: 40,
+        candidate_separation_m: 0.0,
+        ..RetrievalConfig::default()
+    };
+    let r_before = with(before);
+    // Side discs, with the list and verification depth of before.
+    let r_sides = with(RetrievalConfig { side_discs: true, ..before });
     let views = queries(
         cam.as_ref(),
         reference.as_ref(),
@@ -51,18 +66,45 @@ fn bench(c: &mut Criterion) {
             black_box(r.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
         })
     });
-    g.bench_function("whole fix, top 20 only", |b| {
+    for (name, rr) in [
+        ("whole fix, top 10 only", &r10),
+        ("whole fix, centre disc, top 20/40 (before)", &r_before),
+        ("whole fix, side discs, top 20/40, no separation", &r_sides),
+    ] {
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                let v = &views[i % views.len()];
+                i += 1;
+                black_box(rr.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+            })
+        });
+    }
+    g.bench_function("network, three discs", |b| {
         b.iter(|| {
             let v = &views[i % views.len()];
             i += 1;
-            black_box(r20.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+            black_box(
+                r.describe_discs(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap(),
+            )
         })
     });
-    g.bench_function("network", |b| {
+    g.bench_function("network, centre disc", |b| {
         b.iter(|| {
             let v = &views[i % views.len()];
             i += 1;
             black_box(r.describe(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        })
+    });
+    let discs: Vec<Vec<pilotage::fix::retrieval::DiscDescriptor>> = views
+        .iter()
+        .map(|v| r.describe_discs(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        .collect();
+    g.bench_function("search, three discs, top 20 separated", |b| {
+        b.iter(|| {
+            let d = &discs[i % discs.len()];
+            i += 1;
+            let q: Vec<DiscQuery> = d.iter().map(|x| x.query()).collect();
+            black_box(r.index.search_discs(&q, 7.0, 20, None, 20.0).unwrap())
         })
     });
     g.bench_function("search top 20", |b| {

@@ -20,7 +20,7 @@ pub enum WhitenError {
     NoVariance,
 }
 
-/// A fitted whitening: mean [D] and matrix [D×D], row-major, f32.
+/// A fitted whitening: mean (D) and matrix (D×D), row-major, f32.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WhiteningFit {
     pub dim: usize,

@@ -70,6 +70,151 @@ fn north_up_view_of_a_turned_frame_matches_a_north_up_render() {
     let corr_off: f64 =
         c.iter().zip(&b).zip(&mask).filter(|(_, m)| **m).map(|((x, y), _)| (*x * *y) as f64).sum::<f64>() / n;
     assert!(corr_off < 0.5, "a 90° compass error still correlates {corr_off:.3}");
+
+    // The side discs of a multi-disc query: the disc shifted along the frame's long axis as
+    // far as it stays inside (46 px here), against the map rendered north-up at the ground
+    // point `frame_shift_ne` names. The same bound; the opposite side must not match.
+    use pilotage::nn::descriptor::{frame_shift_ne, north_up_view_shifted, side_disc_shift_px};
+    let m = side_disc_shift_px(320, 240, mpp, cfg.view_m).unwrap();
+    assert_eq!(m, 46.0);
+    let lf = pilotage::geo::LocalFrame::new(pilotage::geo::Geodetic::new(p.lat, p.lon, 0.0));
+    let at = |o: [f64; 2]| lf.to_geodetic(pilotage::geo::Ned::new(o[0], o[1], 0.0)).latlon();
+    for shift in [-m, m] {
+        let v = north_up_view_shifted(&frame.data, 320, 240, mpp, heading, cfg.view_m, s, shift).unwrap();
+        let o = frame_shift_ne(shift, mpp, heading);
+        assert!((o[0].hypot(o[1]) - 23.0).abs() < 1e-9);
+        let corr_at = |place| {
+            let d = map.render(&RenderRequest::north_up(place, s, s, cfg.view_m / s as f64)).unwrap();
+            let (a, b) = (prepare_view(&cfg, &v).unwrap(), prepare_view(&cfg, &d.data).unwrap());
+            a.iter().zip(&b).zip(&mask).filter(|(_, m)| **m).map(|((x, y), _)| (*x * *y) as f64).sum::<f64>()
+                / n
+        };
+        let (right, wrong) = (corr_at(at(o)), corr_at(at([-o[0], -o[1]])));
+        assert!(
+            right > 0.95 && wrong < 0.7,
+            "shift {shift}: correlation {right:.3}, opposite side {wrong:.3}"
+        );
+    }
+    // One more pixel and the disc leaves the frame: refused, naming the footprint.
+    let e = north_up_view_shifted(&frame.data, 320, 240, mpp, heading, cfg.view_m, s, m + 2.0).unwrap_err();
+    assert!(e.to_string().contains("view disc"), "{e}");
+    // A frame whose long side barely holds the disc has no side discs.
+    assert_eq!(side_disc_shift_px(230, 240, mpp, cfg.view_m), None);
+}
+
+#[test]
+fn multi_disc_search_matches_a_brute_force() {
+    // A 21×21 grid of 15 m with some nodes missing (as where the map has no data), random
+    // unit descriptors; three discs at ±(23.4 N, −11.2 E) m and zero. Every entry's score must
+    // be the mean over the discs of the Gaussian-kernel (σ 7 m, cut at 3σ) average of the
+    // similarities around its shifted point, computed here in f64 from the positions alone.
+    use pilotage::fix::index::DiscQuery;
+    use pilotage::nn::retrieval::ReferenceGrid;
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    let grid = ReferenceGrid {
+        origin_lat_deg: 40.138,
+        origin_lon_deg: -105.14,
+        north0: -150.0,
+        east0: -150.0,
+        spacing_m: 15.0,
+        rows: 21,
+        cols: 21,
+    };
+    let d = 16;
+    let nodes: Vec<usize> = (0..grid.len()).filter(|i| i % 7 != 3).collect();
+    let ne: Vec<(f64, f64)> = nodes.iter().map(|&i| grid.node_ne(i)).collect();
+    let positions: Vec<LatLon> = nodes.iter().map(|&i| grid.node(i)).collect();
+    let unit = |rng: &mut rand_chacha::ChaCha8Rng| {
+        let v: Vec<f32> = (0..d).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        v.iter().map(|x| x / norm).collect::<Vec<f32>>()
+    };
+    let vectors: Vec<Vec<f32>> = (0..nodes.len()).map(|_| unit(&mut rng)).collect();
+    let mut m = manifest(d, nodes.len(), 0xD15C);
+    m.grid = serde_json::to_value(grid).unwrap();
+    let dir = tmp("discs");
+    DescriptorIndex::write(&dir, &m, 0xD15C, &vectors, &positions, None).unwrap();
+    let idx = DescriptorIndex::open(&dir).unwrap();
+    let q: Vec<Vec<f32>> = (0..3).map(|_| unit(&mut rng)).collect();
+    let offsets = [[0.0, 0.0], [23.4, -11.2], [-23.4, 11.2]];
+    let discs: Vec<DiscQuery> =
+        q.iter().zip(offsets).map(|(x, o)| DiscQuery { descriptor: x, offset_ne: o }).collect();
+    let sim = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum::<f64>();
+    let sigma = 7.0;
+    let brute: Vec<f64> = (0..nodes.len())
+        .map(|g| {
+            let (mut sum, mut n) = (0.0, 0);
+            for (x, o) in q.iter().zip(offsets) {
+                if o == [0.0, 0.0] {
+                    sum += sim(x, &vectors[g]);
+                    n += 1;
+                    continue;
+                }
+                let p = (ne[g].0 + o[0], ne[g].1 + o[1]);
+                let (mut ws, mut s) = (0.0, 0.0);
+                for (j, v) in vectors.iter().enumerate() {
+                    let r = (ne[j].0 - p.0).hypot(ne[j].1 - p.1);
+                    if r <= 3.0 * sigma {
+                        let w = (-0.5 * (r / sigma).powi(2)).exp();
+                        ws += w;
+                        s += w * sim(x, v);
+                    }
+                }
+                if ws > 0.0 {
+                    sum += s / ws;
+                    n += 1;
+                }
+            }
+            sum / n as f64
+        })
+        .collect();
+    let mut order: Vec<usize> = (0..nodes.len()).collect();
+    order.sort_by(|a, b| brute[*b].total_cmp(&brute[*a]));
+    let hits = idx.search_discs(&discs, sigma, 10, None, 0.0).unwrap();
+    assert_eq!(hits.iter().map(|h| h.id).collect::<Vec<_>>(), order[..10].to_vec());
+    for h in &hits {
+        assert!(
+            (h.similarity as f64 - brute[h.id]).abs() < 1e-5,
+            "entry {}: {} vs {}",
+            h.id,
+            h.similarity,
+            brute[h.id]
+        );
+    }
+    // Separated: the greedy list of the brute force, every pair at least 40 m apart.
+    let sep = idx.search_discs(&discs, sigma, 8, None, 40.0).unwrap();
+    let mut want: Vec<usize> = Vec::new();
+    for &g in &order {
+        if want.len() < 8 && want.iter().all(|&t| (ne[t].0 - ne[g].0).hypot(ne[t].1 - ne[g].1) >= 40.0) {
+            want.push(g);
+        }
+    }
+    assert_eq!(sep.iter().map(|h| h.id).collect::<Vec<_>>(), want);
+    // Within an area: only entries there.
+    let centre = positions[200];
+    let near = idx.search_discs(&discs, sigma, 5, Some((centre, 50.0)), 0.0).unwrap();
+    let lf = pilotage::geo::LocalFrame::new(pilotage::geo::Geodetic::new(centre.lat, centre.lon, 0.0));
+    assert_eq!(near.len(), 5);
+    assert!(near.iter().all(|h| lf.latlon_to_ned(positions[h.id]).horizontal_norm() <= 50.0));
+    // One disc at zero offset is the plain search.
+    let one = [DiscQuery { descriptor: &q[0], offset_ne: [0.0, 0.0] }];
+    assert_eq!(idx.search_discs(&one, sigma, 5, None, 0.0).unwrap(), idx.search(&q[0], 5).unwrap());
+    // What it cannot do is a clear error.
+    let bad = |r: Result<Vec<pilotage::fix::index::Hit>, FixError>| r.unwrap_err().to_string();
+    assert!(bad(idx.search_discs(&discs, 0.0, 5, None, 0.0)).contains("kernel 0 m"));
+    assert!(bad(idx.search_discs(&discs, sigma, 5, None, -1.0)).contains("separation -1 m"));
+    let nan = [DiscQuery { descriptor: &q[1], offset_ne: [f64::NAN, 0.0] }];
+    assert!(bad(idx.search_discs(&nan, sigma, 5, None, 0.0)).contains("not finite"));
+    assert!(bad(idx.search_discs(&[], sigma, 5, None, 0.0)).contains("at least one disc"));
+    // An index whose manifest has no grid (written by hand) cannot interpolate.
+    let off_grid = tmp("discs-nogrid");
+    DescriptorIndex::write(&off_grid, &manifest(d, nodes.len(), 0xD15C), 0xD15C, &vectors, &positions, None)
+        .unwrap();
+    let e = bad(DescriptorIndex::open(&off_grid).unwrap().search_discs(&discs, sigma, 5, None, 0.0));
+    assert!(e.contains("grid") && e.contains("rebuild"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::remove_dir_all(&off_grid).ok();
 }
 
 #[test]
@@ -348,6 +493,11 @@ fn a_frame_of_the_wrong_size_is_a_clear_error() {
         (RetrievalConfig { extend_top_k: 0, ..Default::default() }, "extend_top_k = 0"),
         (RetrievalConfig { extend_below_score: f64::NAN, ..Default::default() }, "extend_below_score = NaN"),
         (RetrievalConfig { top_k: 101, ..Default::default() }, "top_k = 101"),
+        (RetrievalConfig { disc_kernel_m: 0.0, ..Default::default() }, "disc_kernel_m = 0"),
+        (
+            RetrievalConfig { candidate_separation_m: -1.0, ..Default::default() },
+            "candidate_separation_m = -1",
+        ),
     ] {
         let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
         let e = Retrieval::new(net, DescriptorIndex::open(shipped_index()).unwrap(), &map, cfg)
@@ -366,11 +516,18 @@ fn a_frame_of_the_wrong_size_is_a_clear_error() {
         })
         .collect();
     let o = r.locate(&frame, 320, 240, 0.5, 0.0).unwrap();
-    assert_eq!(o.candidates.len(), 40);
+    assert_eq!(o.candidates.len(), 20);
+    // The candidates are distinct places (candidate_separation_m, 20 m).
+    for (i, a) in o.candidates.iter().enumerate() {
+        let lf = pilotage::geo::LocalFrame::new(pilotage::geo::Geodetic::new(a.place.lat, a.place.lon, 0.0));
+        for b in &o.candidates[i + 1..] {
+            assert!(lf.latlon_to_ned(b.place).horizontal_norm() >= 19.99, "two candidates closer than 20 m");
+        }
+    }
     let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
-    let top20 = RetrievalConfig { extend_top_k: 20, ..Default::default() };
-    let r20 = Retrieval::new(net, DescriptorIndex::open(shipped_index()).unwrap(), &map, top20).unwrap();
-    assert_eq!(r20.locate(&frame, 320, 240, 0.5, 0.0).unwrap().candidates.len(), 20);
+    let top10 = RetrievalConfig { extend_top_k: 10, ..Default::default() };
+    let r10 = Retrieval::new(net, DescriptorIndex::open(shipped_index()).unwrap(), &map, top10).unwrap();
+    assert_eq!(r10.locate(&frame, 320, 240, 0.5, 0.0).unwrap().candidates.len(), 10);
 }
 
 #[test]
@@ -456,8 +613,9 @@ fn shipped_model_on_held_out_cross_date_queries() {
     // the held-out east of the map (never trained on), seed 11: the test set of
     // docs/retrieval.md (seed 7 was the development set the thresholds and the covariance
     // were chosen on). One libtorch thread, as the CLI: the figures are bit-for-bit those of
-    // `pilotage eval fixes --queries 200 --seed 11`.
+    // `pilotage eval fixes --queries 500 --seed 11`.
     use pilotage::eval::fixes::{self, FixEvalConfig};
+    use pilotage::fix::index::DiscQuery;
     tch::set_num_threads(1);
     let (cam, reference) = (common::wv3(), common::wv2());
     let (net, card) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
@@ -465,34 +623,66 @@ fn shipped_model_on_held_out_cross_date_queries() {
     let idx = DescriptorIndex::open(shipped_index()).unwrap();
     let (entries, bytes) = (idx.len(), idx.file_bytes());
     let r = Retrieval::new(net, idx, &reference, RetrievalConfig::default()).unwrap();
-    let cfg = FixEvalConfig { queries: 200, seed: 11, held_out, ..FixEvalConfig::default() };
+    let cfg = FixEvalConfig { queries: 500, seed: 11, held_out, ..FixEvalConfig::default() };
     let views = fixes::queries(&cam, &reference, &cfg).unwrap();
     let records: Vec<_> = views.iter().map(|v| fixes::run_query(&r, v).unwrap().0).collect();
     let rep = fixes::report(&records, entries, bytes);
     eprintln!("{rep:#?}");
-    // The issue's bounds that are met (measured 2026-12-13 with the model fine-tuned on map
-    // ground, the deeper verification of weak answers and the whitened index: median 1.23 m,
-    // p95 3.21 m, 0.5% wrong, mean NIS 2.26, re-ranked R@1 96.5%, R@5 97.5%):
+    // The issue's bounds, measured 2026-12-14 with the side discs (docs/retrieval.md): median
+    // 1.30 m, p95 3.19 m, 0.6% wrong, mean NIS 2.10, re-ranked R@1 94.8%, R@5 96.8%, raw R@1
+    // 88.6% (bound 80%):
     assert!(rep.median_m <= 1.5, "median {:.2} m (issue: ≤ 1.5 m)", rep.median_m);
     assert!(rep.p95_m <= 5.0, "p95 {:.2} m (issue: ≤ 5 m)", rep.p95_m);
     assert!(rep.wrong_accepted <= 0.01, "{:.3} wrong fixes accepted (issue: ≤ 1%)", rep.wrong_accepted);
     assert!((1.5..=2.5).contains(&rep.mean_nis), "mean NIS {:.2} (issue: 2 ± 0.5)", rep.mean_nis);
+    assert!(rep.r_at_1 >= 0.80, "raw R@1 {:.3} (issue: ≥ 80%)", rep.r_at_1);
     assert!(
-        rep.r_at_1_verified >= 0.80,
-        "R@1 after verification {:.3} (issue: R@1 ≥ 80%)",
-        rep.r_at_1_verified
-    );
-    assert!(
-        rep.r_at_5_verified >= 0.95,
-        "R@5 after verification {:.3} (issue: R@5 ≥ 95%; 97.5% measured, 95.0% verifying the top 20 only before whitening)",
+        rep.r_at_1_verified >= 0.80 && rep.r_at_5_verified >= 0.95,
+        "R@1 / R@5 after verification {:.3} / {:.3} (issue: 80% / 95%)",
+        rep.r_at_1_verified,
         rep.r_at_5_verified
     );
-    // Not met yet (issue 6 stays open); bounds a little below what the shipped model measured,
-    // so that a regression fails: raw R@1 74.5% and R@5 87.5% with the index's whitening
-    // (issue: 80% / 95%; 61.5% / 80.5% with raw descriptors; the model before the map-ground
-    // fine-tuning: 56.5% / 74.5%), accepted 81.0%.
-    assert!(rep.r_at_1 >= 0.70 && rep.r_at_5 >= 0.84, "raw R@1 {:.3}, R@5 {:.3}", rep.r_at_1, rep.r_at_5);
+    // Not met (issue 6 stays open on it): the raw R@5, 94.8% against 95%; the bound sits a
+    // little below it so that a regression fails (87.8% with the centre disc alone, 82.2%
+    // without the whitening, 71.2% before the map-ground fine-tuning). Accepted 79.4%.
+    assert!(rep.r_at_5 >= 0.93, "raw R@5 {:.3}", rep.r_at_5);
     assert!(rep.accepted >= 0.75, "accepted {:.3}", rep.accepted);
+    // The side discs are what lifts the raw recall: the same views ranked by the centre disc
+    // alone (same index, same separation) measured R@1 74.2%, R@5 88.6% (371 / 443 of 500).
+    let (mut centre, mut all) = ([0usize; 2], [0usize; 2]);
+    for v in &views {
+        let discs =
+            r.describe_discs(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap();
+        assert_eq!(discs.len(), 3, "a 320×240 frame at 135–160 m holds both side discs");
+        let q: Vec<DiscQuery> = discs.iter().map(|x| x.query()).collect();
+        let lf =
+            pilotage::geo::LocalFrame::new(pilotage::geo::Geodetic::new(v.position.lat, v.position.lon, 0.0));
+        let compass = pilotage::geo::wrap_pi(v.heading_measured - v.heading);
+        for (tally, q) in [(&mut centre, &q[..1]), (&mut all, &q[..])] {
+            let hits = r.index.search_discs(q, 7.0, 5, None, 20.0).unwrap();
+            let rel: Vec<f64> = hits
+                .iter()
+                .map(|h| {
+                    pilotage::nn::retrieval::relevance(
+                        compass,
+                        lf.latlon_to_ned(r.index.position(h.id)).horizontal_norm(),
+                    )
+                })
+                .collect();
+            tally[0] += usize::from(rel[0] >= 0.0);
+            tally[1] += usize::from(rel.iter().any(|x| *x >= 0.0));
+        }
+    }
+    eprintln!("raw R@1 / R@5 of 500: side discs {all:?}, centre disc alone {centre:?}");
+    assert_eq!(all[0], (rep.r_at_1 * 500.0).round() as usize, "the fix's own ranking");
+    assert!(
+        all[0] >= centre[0] + 50 && all[1] >= centre[1] + 25,
+        "side discs R@1 / R@5 {} / {} of 500, centre disc alone {} / {}",
+        all[0],
+        all[1],
+        centre[0],
+        centre[1]
+    );
     // Both beat the paper's figures (R@1 21%, R@5 46%) on an easier task: a nadir camera
     // against a map of the same kind, where the paper matched a real boat camera against
     // horizons rendered from elevation data.

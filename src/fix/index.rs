@@ -142,6 +142,80 @@ pub struct DescriptorIndex {
     count: usize,
     fingerprint: u64,
     whitening: Option<Whitening>,
+    /// Each entry's grid node, when the entries lie on the manifest's grid (every index that
+    /// `build_index` writes): what a multi-disc search interpolates on.
+    lattice: Option<Lattice>,
+}
+
+/// Where the entries lie on the index's grid.
+#[derive(Debug, Clone)]
+struct Lattice {
+    spacing_m: f64,
+    rows: usize,
+    cols: usize,
+    /// Entry at node `r·cols + c`, or `u32::MAX`.
+    entry_at: Vec<u32>,
+    /// Node (row, col) of each entry.
+    node_of: Vec<(u32, u32)>,
+}
+
+impl Lattice {
+    fn of(grid: &serde_json::Value, count: usize, position: impl Fn(usize) -> LatLon) -> Option<Self> {
+        // The manifest's grid (`nn::retrieval::ReferenceGrid`, read here field by field so that
+        // the index needs no network code).
+        #[derive(serde::Deserialize)]
+        struct Grid {
+            origin_lat_deg: f64,
+            origin_lon_deg: f64,
+            north0: f64,
+            east0: f64,
+            spacing_m: f64,
+            rows: usize,
+            cols: usize,
+        }
+        let g: Grid = serde_json::from_value(grid.clone()).ok()?;
+        if g.spacing_m.is_nan()
+            || g.spacing_m <= 0.0
+            || g.rows == 0
+            || g.cols == 0
+            || g.rows.checked_mul(g.cols)? > 1 << 26
+        {
+            return None;
+        }
+        let frame = crate::geo::LocalFrame::new(crate::geo::Geodetic::from_deg(
+            g.origin_lat_deg,
+            g.origin_lon_deg,
+            0.0,
+        ));
+        let mut entry_at = vec![u32::MAX; g.rows * g.cols];
+        let mut node_of = Vec::with_capacity(count);
+        for i in 0..count {
+            let p = frame.latlon_to_ned(position(i));
+            let (fr, fc) = ((p.n - g.north0) / g.spacing_m, (p.e - g.east0) / g.spacing_m);
+            let (r, c) = (fr.round(), fc.round());
+            // An entry off its node (by more than 1% of the spacing) or outside the grid: this
+            // index was not written on its grid, and a multi-disc search is refused.
+            if !((fr - r).abs() < 0.01 && (fc - c).abs() < 0.01 && r >= 0.0 && c >= 0.0) {
+                return None;
+            }
+            let (r, c) = (r as usize, c as usize);
+            if r >= g.rows || c >= g.cols || entry_at[r * g.cols + c] != u32::MAX {
+                return None;
+            }
+            entry_at[r * g.cols + c] = i as u32;
+            node_of.push((r as u32, c as u32));
+        }
+        Some(Self { spacing_m: g.spacing_m, rows: g.rows, cols: g.cols, entry_at, node_of })
+    }
+}
+
+/// One disc of a multi-disc query ([`DescriptorIndex::search_discs`]): its descriptor (as
+/// the model gives it; the index whitens it) and where its ground centre lies from the
+/// camera's, m north and m east.
+#[derive(Debug, Clone, Copy)]
+pub struct DiscQuery<'a> {
+    pub descriptor: &'a [f32],
+    pub offset_ne: [f64; 2],
 }
 
 /// One search hit: the entry and its inner product with the query in the stored space (the
@@ -306,7 +380,10 @@ impl DescriptorIndex {
                 Some(Whitening { dim, mean: mean.to_vec(), matrix: matrix.to_vec(), info })
             }
         };
-        Ok(Self { manifest, dir: dir.to_path_buf(), map, dim, count, fingerprint, whitening })
+        let mut index =
+            Self { manifest, dir: dir.to_path_buf(), map, dim, count, fingerprint, whitening, lattice: None };
+        index.lattice = Lattice::of(&index.manifest.grid, count, |i| index.position(i));
+        Ok(index)
     }
 
     /// The whitening queries go through before the search (None: raw descriptors).
@@ -389,6 +466,143 @@ impl DescriptorIndex {
         let lf = crate::geo::LocalFrame::new(crate::geo::Geodetic::new(centre.lat, centre.lon, 0.0));
         let keep = |i: usize| lf.latlon_to_ned(self.position(i)).horizontal_norm() <= radius_m;
         Ok(scan_where(self.vectors(), self.dim, query, k, keep))
+    }
+
+    /// The `k` entries that best explain a multi-disc query, best first: several view discs of
+    /// one camera frame (the centre disc and discs shifted along the frame,
+    /// `nn::descriptor::north_up_view_shifted`), each at a known ground offset from the camera.
+    /// Entry g (a camera place hypothesis) scores the mean over the discs of each disc's
+    /// similarity at g + its offset, read off the grid by a Gaussian kernel of `kernel_m`
+    /// (cut at 3σ; an offset of zero reads g itself); a disc whose point falls off the
+    /// indexed ground does not count. `area` keeps only entries within (centre, radius m).
+    /// Hit similarities are these mean scores. With one disc at offset zero this is
+    /// [`search`](Self::search) (or [`search_near`](Self::search_near)).
+    pub fn search_discs(
+        &self,
+        discs: &[DiscQuery],
+        kernel_m: f64,
+        k: usize,
+        area: Option<(LatLon, f64)>,
+        separation_m: f64,
+    ) -> Result<Vec<Hit>, FixError> {
+        if discs.is_empty() {
+            return Err(bad(&self.dir, "a multi-disc search needs at least one disc"));
+        }
+        if !(separation_m.is_finite() && separation_m >= 0.0) {
+            return Err(bad(&self.dir, format!("hit separation {separation_m} m: must be finite and ≥ 0")));
+        }
+        if let [only] = discs
+            && only.offset_ne == [0.0, 0.0]
+            && separation_m == 0.0
+        {
+            return match area {
+                Some((c, r)) => self.search_near(only.descriptor, k, c, r),
+                None => self.search(only.descriptor, k),
+            };
+        }
+        if !(kernel_m.is_finite() && kernel_m > 0.0) {
+            return Err(bad(&self.dir, format!("multi-disc kernel {kernel_m} m: must be a finite σ > 0")));
+        }
+        if discs.iter().any(|d| !(d.offset_ne[0].is_finite() && d.offset_ne[1].is_finite())) {
+            return Err(bad(&self.dir, "a disc's ground offset is not finite"));
+        }
+        let Some(lat) = &self.lattice else {
+            return Err(bad(
+                &self.dir,
+                "its entries do not lie on its manifest's grid, so a multi-disc query cannot be interpolated: rebuild it with `pilotage index build`",
+            ));
+        };
+        let keep: Box<dyn Fn(usize) -> bool> = match area {
+            None => Box::new(|_| true),
+            Some((centre, radius_m)) => {
+                if radius_m.is_nan() || radius_m < 0.0 || centre.lat.is_nan() || centre.lon.is_nan() {
+                    return Err(bad(
+                        &self.dir,
+                        format!("search radius {radius_m} m around {centre:?} is not usable"),
+                    ));
+                }
+                let lf = crate::geo::LocalFrame::new(crate::geo::Geodetic::new(centre.lat, centre.lon, 0.0));
+                Box::new(move |i| lf.latlon_to_ned(self.position(i)).horizontal_norm() <= radius_m)
+            }
+        };
+        let vectors = self.vectors();
+        let (n, dim) = (self.count, self.dim);
+        let mut sum = vec![0f64; n];
+        let mut counted = vec![0u32; n];
+        for d in discs {
+            let q = self.project(d.descriptor)?;
+            let sims: Vec<f32> = vectors.chunks_exact(dim).map(|v| dot(v, &q)).collect();
+            // The offset in grid steps; every entry sits on a node, so one stencil of node
+            // offsets and weights serves them all.
+            let (fr, fc) = (d.offset_ne[0] / lat.spacing_m, d.offset_ne[1] / lat.spacing_m);
+            let stencil: Vec<(i64, i64, f64)> = if d.offset_ne == [0.0, 0.0] {
+                vec![(0, 0, 1.0)]
+            } else {
+                let reach = (3.0 * kernel_m / lat.spacing_m).ceil() as i64 + 1;
+                let (br, bc) = (fr.round() as i64, fc.round() as i64);
+                let mut st = Vec::new();
+                for dr in br - reach..=br + reach {
+                    for dc in bc - reach..=bc + reach {
+                        let dist = lat.spacing_m * (dr as f64 - fr).hypot(dc as f64 - fc);
+                        if dist <= 3.0 * kernel_m {
+                            st.push((dr, dc, (-0.5 * (dist / kernel_m).powi(2)).exp()));
+                        }
+                    }
+                }
+                st
+            };
+            for (g, &(r, c)) in lat.node_of.iter().enumerate() {
+                let (mut ws, mut s) = (0.0, 0.0);
+                for &(dr, dc, w) in &stencil {
+                    let (rr, cc) = (r as i64 + dr, c as i64 + dc);
+                    if rr < 0 || cc < 0 || rr as usize >= lat.rows || cc as usize >= lat.cols {
+                        continue;
+                    }
+                    let e = lat.entry_at[rr as usize * lat.cols + cc as usize];
+                    if e != u32::MAX {
+                        ws += w;
+                        s += w * sims[e as usize] as f64;
+                    }
+                }
+                if ws > 1e-9 {
+                    sum[g] += s / ws;
+                    counted[g] += 1;
+                }
+            }
+        }
+        let mut hits: Vec<Hit> = (0..n)
+            .filter(|&g| counted[g] > 0 && keep(g))
+            .map(|g| Hit { id: g, similarity: (sum[g] / counted[g] as f64) as f32 })
+            .collect();
+        let order = |a: &Hit, b: &Hit| b.similarity.total_cmp(&a.similarity).then(a.id.cmp(&b.id));
+        if separation_m > 0.0 {
+            // Greedy: best first, each hit at least `separation_m` from those taken.
+            hits.sort_by(order);
+            let min2 = (separation_m / lat.spacing_m).powi(2);
+            let mut taken: Vec<Hit> = Vec::with_capacity(k);
+            for h in hits {
+                if taken.len() == k {
+                    break;
+                }
+                let (r, c) = lat.node_of[h.id];
+                let far = taken.iter().all(|t| {
+                    let (tr, tc) = lat.node_of[t.id];
+                    (r as f64 - tr as f64).powi(2) + (c as f64 - tc as f64).powi(2) >= min2
+                });
+                if far {
+                    taken.push(h);
+                }
+            }
+            return Ok(taken);
+        }
+        let k = k.min(hits.len());
+        if k == 0 {
+            return Ok(Vec::new());
+        }
+        hits.select_nth_unstable_by(k - 1, order);
+        hits.truncate(k);
+        hits.sort_by(order);
+        Ok(hits)
     }
 
     fn check_query(&self, query: &[f32]) -> Result<(), FixError> {

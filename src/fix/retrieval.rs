@@ -2,7 +2,10 @@
 //!
 //! 1. **Describe**: the frame is turned north-up by the compass heading and the central
 //!    `view_m` square described by the place network (nn::descriptor).
-//! 2. **Search**: the `top_k` most similar reference views of the index (exact inner product).
+//! 2. **Search**: the `top_k` reference places that best explain the frame's view discs: the
+//!    centre disc and, where the frame is wide enough, two discs shifted along it, each
+//!    compared with the reference view at its own ground offset
+//!    ([`DescriptorIndex::search_discs`], exact inner products).
 //! 3. **Verify** each candidate against the reference map: normalised cross-correlation of
 //!    gradient magnitude ([`ncc`]) of the whole frame in a window of the reference
 //!    map around the candidate (the same matcher as the cross-date fix; ±40 m of search at
@@ -21,11 +24,11 @@
 //!    [`CovarianceModel`].
 
 use super::FixError;
-use super::index::{DescriptorIndex, Hit};
+use super::index::{DescriptorIndex, DiscQuery, Hit};
 use super::ncc::{self, NccConfig, NccMatch};
 use crate::geo::{Geodetic, LatLon, LocalFrame};
 use crate::map::MapSource;
-use crate::nn::descriptor::{DescriptorNet, north_up_view, prepare_view};
+use crate::nn::descriptor::{DescriptorNet, frame_discs, north_up_view, prepare_view};
 use std::time::Instant;
 
 /// Settings of the retrieval fix.
@@ -66,14 +69,27 @@ pub struct RetrievalConfig {
     pub coarse: bool,
     /// Margin of the full-resolution refinement window around the frame, px (default 12).
     pub refine_margin_px: u32,
+    /// Describe two more view discs, shifted along the frame's long axis as far as the frame
+    /// allows, and rank the places by all three ([`DescriptorIndex::search_discs`]; default
+    /// true). A 320×240 frame at 135–160 m holds the 112 m disc with 21–36 m to spare on
+    /// either side: the side discs see ground the centre disc does not, and a wrong place
+    /// rarely matches all three. Development queries (held-out seeds 7 and 3): raw R@1 65.5 →
+    /// 83.0% and 80.0 → 90.5%, R@5 87.0 → 93.0% and 91.5 → 95.0% (docs/retrieval.md).
+    pub side_discs: bool,
+    /// σ of the Gaussian kernel that reads a side disc's similarity between grid nodes, m
+    /// (default 7, about half the 15 m grid; 5 and 10 measured the same within a point).
+    pub disc_kernel_m: f64,
+    /// Candidates are distinct places at least this far apart, m (default 0: every entry in
+    /// score order).
+    pub candidate_separation_m: f64,
     pub covariance: CovarianceModel,
 }
 
 impl Default for RetrievalConfig {
     fn default() -> Self {
         Self {
-            top_k: 20,
-            extend_top_k: 40,
+            top_k: 10,
+            extend_top_k: 20,
             extend_below_score: 0.30,
             search_width: 480,
             search_height: 400,
@@ -85,6 +101,9 @@ impl Default for RetrievalConfig {
             heading_step_deg: 1.5,
             coarse: true,
             refine_margin_px: 12,
+            side_discs: true,
+            disc_kernel_m: 7.0,
+            candidate_separation_m: 20.0,
             covariance: CovarianceModel::default(),
         }
     }
@@ -119,6 +138,17 @@ impl RetrievalConfig {
         }
         if !(2..=200).contains(&self.refine_margin_px) {
             return bad("refine_margin_px", self.refine_margin_px.to_string(), "must be in 2..=200");
+        }
+        if !(self.disc_kernel_m.is_finite() && (0.5..=100.0).contains(&self.disc_kernel_m)) {
+            return bad("disc_kernel_m", self.disc_kernel_m.to_string(), "must be in 0.5..=100 m");
+        }
+        if !(self.candidate_separation_m.is_finite() && (0.0..=1000.0).contains(&self.candidate_separation_m))
+        {
+            return bad(
+                "candidate_separation_m",
+                self.candidate_separation_m.to_string(),
+                "must be in 0..=1000 m",
+            );
         }
         if !(0.0..=10.0).contains(&self.heading_step_deg) {
             return bad("heading_step_deg", self.heading_step_deg.to_string(), "must be in 0..=10");
@@ -257,6 +287,21 @@ pub struct RetrievalOutcome {
 }
 
 /// The retrieval fix source: a descriptor network, its index and the reference map.
+/// One view disc of a frame, described: its descriptor and its ground centre's offset from
+/// the camera's, m north and m east ([`Retrieval::describe_discs`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DiscDescriptor {
+    pub descriptor: Vec<f32>,
+    pub offset_ne: [f64; 2],
+}
+
+impl DiscDescriptor {
+    /// As a query of [`DescriptorIndex::search_discs`].
+    pub fn query(&self) -> DiscQuery<'_> {
+        DiscQuery { descriptor: &self.descriptor, offset_ne: self.offset_ne }
+    }
+}
+
 pub struct Retrieval<'a> {
     pub net: DescriptorNet,
     pub index: DescriptorIndex,
@@ -306,6 +351,30 @@ impl<'a> Retrieval<'a> {
         Ok(self.net.describe(&[prepared])?.remove(0))
     }
 
+    /// The descriptors of a frame's view discs with their ground offsets from the camera (m
+    /// north, m east): the centre disc first, then, with `side_discs` and a frame wide enough,
+    /// the discs shifted left and right along the frame
+    /// ([`side_disc_shift_px`](crate::nn::descriptor::side_disc_shift_px)), all
+    /// described in one batch.
+    pub fn describe_discs(
+        &self,
+        frame: &[u8],
+        width: u32,
+        height: u32,
+        mpp: f64,
+        heading: f64,
+    ) -> Result<Vec<DiscDescriptor>, FixError> {
+        let discs =
+            frame_discs(&self.net.config, frame, width, height, mpp, heading, self.config.side_discs)?;
+        let inputs: Vec<Vec<f32>> = discs.iter().map(|d| d.input.clone()).collect();
+        let descriptors = self.net.describe(&inputs)?;
+        Ok(descriptors
+            .into_iter()
+            .zip(discs)
+            .map(|(descriptor, d)| DiscDescriptor { descriptor, offset_ne: d.offset_ne })
+            .collect())
+    }
+
     /// Locates a nadir grey frame (`width`×`height` bytes, `mpp` ground metres per pixel from
     /// the altimeter, image up `heading` radians clockwise from north from the compass)
     /// anywhere on the map.
@@ -341,14 +410,13 @@ impl<'a> Retrieval<'a> {
         }
         let mut timings = Timings::default();
         let t = Instant::now();
-        let q = self.describe(frame, width, height, mpp, heading)?;
+        let discs = self.describe_discs(frame, width, height, mpp, heading)?;
         timings.network = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let k = cfg.extend_top_k.max(cfg.top_k);
-        let hits = match area {
-            Some((c, r)) => self.index.search_near(&q, k, c, r)?,
-            None => self.index.search(&q, k)?,
-        };
+        let queries: Vec<DiscQuery> = discs.iter().map(DiscDescriptor::query).collect();
+        let hits =
+            self.index.search_discs(&queries, cfg.disc_kernel_m, k, area, cfg.candidate_separation_m)?;
         timings.search = t.elapsed().as_secs_f64();
 
         let t = Instant::now();

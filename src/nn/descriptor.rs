@@ -313,6 +313,77 @@ pub fn north_up_view(
     view_m: f64,
     out_px: u32,
 ) -> Result<Vec<u8>, NnError> {
+    north_up_view_shifted(frame, width, height, mpp, heading, view_m, out_px, 0.0)
+}
+
+/// How far, in frame pixels along the image's right axis, a view disc can move from the frame
+/// centre and stay inside the frame (one pixel of margin): the side discs of a multi-disc
+/// query ([`north_up_view_shifted`] at ± this). None when that is under 4 px (the frame's long
+/// side barely covers the disc: a side disc would add nothing).
+pub fn side_disc_shift_px(width: u32, height: u32, mpp: f64, view_m: f64) -> Option<f64> {
+    let (cx, cy) = (0.5 * (width as f64 - 1.0), 0.5 * (height as f64 - 1.0));
+    let radius_px = 0.5 * view_m / mpp;
+    let shift = (cx - radius_px - 1.0).floor();
+    (mpp.is_finite() && mpp > 0.0 && radius_px <= cy && shift >= 4.0).then_some(shift)
+}
+
+/// The ground offset (m north, m east) of a point `shift_px` frame pixels right of the frame
+/// centre, for a camera of `mpp` m/px whose image up points `heading` (rad from north).
+pub fn frame_shift_ne(shift_px: f64, mpp: f64, heading: f64) -> [f64; 2] {
+    let (s, c) = heading.sin_cos();
+    [-s * shift_px * mpp, c * shift_px * mpp]
+}
+
+/// One view disc of a camera frame, prepared for a network ([`frame_discs`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewDisc {
+    /// The network input ([`prepare_view`]).
+    pub input: Vec<f32>,
+    /// Where the disc's ground centre lies from the camera's, m north and m east.
+    pub offset_ne: [f64; 2],
+}
+
+/// The view discs of a frame (arguments as [`north_up_view`]): the centre disc first, then,
+/// with `side_discs` and a frame wide enough ([`side_disc_shift_px`]), the discs shifted left
+/// and right along the frame's long axis, each with its ground offset.
+#[allow(clippy::too_many_arguments)]
+pub fn frame_discs(
+    cfg: &DescriptorConfig,
+    frame: &[u8],
+    width: u32,
+    height: u32,
+    mpp: f64,
+    heading: f64,
+    side_discs: bool,
+) -> Result<Vec<ViewDisc>, NnError> {
+    let mut shifts = vec![0.0];
+    if side_discs && let Some(m) = side_disc_shift_px(width, height, mpp, cfg.view_m) {
+        shifts.extend([-m, m]);
+    }
+    shifts
+        .into_iter()
+        .map(|m| {
+            let view =
+                north_up_view_shifted(frame, width, height, mpp, heading, cfg.view_m, cfg.sample_px(), m)?;
+            Ok(ViewDisc { input: prepare_view(cfg, &view)?, offset_ne: frame_shift_ne(m, mpp, heading) })
+        })
+        .collect()
+}
+
+/// As [`north_up_view`], the view centred `shift_px` frame pixels right of the frame centre
+/// (negative: left), on the image's horizontal axis; its ground centre lies
+/// [`frame_shift_ne`] from the camera's. The disc must lie inside the frame.
+#[allow(clippy::too_many_arguments)]
+pub fn north_up_view_shifted(
+    frame: &[u8],
+    width: u32,
+    height: u32,
+    mpp: f64,
+    heading: f64,
+    view_m: f64,
+    out_px: u32,
+    shift_px: f64,
+) -> Result<Vec<u8>, NnError> {
     let (w, h) = (width as usize, height as usize);
     if w < 2 || h < 2 || frame.len() != w * h {
         return Err(NnError::BadInput {
@@ -321,15 +392,16 @@ pub fn north_up_view(
             want: "width·height bytes of grey, at least 2×2".into(),
         });
     }
-    if !(mpp.is_finite() && mpp > 0.0 && heading.is_finite()) {
+    if !(mpp.is_finite() && mpp > 0.0 && heading.is_finite() && shift_px.is_finite()) {
         return Err(NnError::BadInput {
-            what: "frame scale / heading",
-            got: format!("{mpp} m/px, {heading} rad"),
-            want: "a finite scale > 0 and a finite heading".into(),
+            what: "frame scale / heading / disc shift",
+            got: format!("{mpp} m/px, {heading} rad, {shift_px} px"),
+            want: "a finite scale > 0, a finite heading and a finite shift".into(),
         });
     }
     let (s, c) = heading.sin_cos();
-    let (cx, cy) = (0.5 * (w as f64 - 1.0), 0.5 * (h as f64 - 1.0));
+    let (fcx, cy) = (0.5 * (w as f64 - 1.0), 0.5 * (h as f64 - 1.0));
+    let cx = fcx + shift_px;
     let step = view_m / out_px as f64;
     let half = 0.5 * (out_px as f64 - 1.0);
     // Output pixel (i, j) → ground (north, east) → frame pixel (u, v).
@@ -342,7 +414,7 @@ pub fn north_up_view(
     // The disc of the view must lie inside the frame (its radius in frame pixels, from the
     // centre, against the distance to the nearest edge), whatever the heading.
     let radius_px = 0.5 * view_m / mpp;
-    if radius_px > cx.min(cy) {
+    if radius_px > (fcx - shift_px.abs()).min(cy) {
         return Err(NnError::BadInput {
             what: "frame footprint",
             got: format!(

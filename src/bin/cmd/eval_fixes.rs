@@ -31,6 +31,13 @@ pub struct EvalFixesArgs {
     /// 40; the --top-k value or less turns it off).
     #[arg(long)]
     extend_top_k: Option<usize>,
+    /// Describe the centre view disc only (no side discs; the ranking before 2026-12-14).
+    #[arg(long)]
+    no_side_discs: bool,
+    /// Least distance between two candidates, m (default 20; 0 keeps every entry in score
+    /// order).
+    #[arg(long)]
+    candidate_separation: Option<f64>,
     /// Fit the covariance model on these queries and print it.
     #[arg(long)]
     calibrate: bool,
@@ -73,6 +80,10 @@ pub fn run(a: EvalFixesArgs) -> Result<(), Box<dyn std::error::Error>> {
     }
     if let Some(k) = a.top_k {
         cfg.top_k = k;
+    }
+    cfg.side_discs = !a.no_side_discs;
+    if let Some(m) = a.candidate_separation {
+        cfg.candidate_separation_m = m;
     }
     let held_out = card.training.pointer("/config/held_out").and_then(|v| v.as_f64()).unwrap_or(0.35);
     let ecfg = FixEvalConfig {
