@@ -1,5 +1,7 @@
 //! One direct regression fix on CPU, one libtorch thread: the north-up view of a 320×240
-//! frame, the network (frozen descriptor backbone + anchors head), and the whole fix.
+//! frame, the network (frozen descriptor backbone + anchors head), and the whole fix; with the
+//! shipped card's side discs (three discs, their logits combined on the anchors) and with
+//! the centre disc alone.
 //! `cargo bench --bench regression` (figures in docs/regression.md). Frames: 32 test views of
 //! the camera date.
 
@@ -20,6 +22,13 @@ fn bench(c: &mut Criterion) {
     let set =
         test_set(cam.as_ref(), r.card(), &RegressEvalConfig { views: 32, seed: 5, ..Default::default() })
             .unwrap();
+    // The same head reading the centre disc alone (the fix before 2026-12-14).
+    let (mut net, mut card) =
+        pilotage::nn::regression::RegressionNet::load(&model, tch::Device::Cpu).unwrap();
+    net.config.side_discs = false;
+    card.config.side_discs = false;
+    let centre = Regression::new(net, card, RegressionFixConfig::default()).unwrap();
+    let discs = set.discs.clone().expect("the shipped card reads side discs");
     let mut g = c.benchmark_group("regression_fix_320x240");
     let mut i = 0;
     g.bench_function("whole fix", |b| {
@@ -29,6 +38,27 @@ fn bench(c: &mut Criterion) {
             black_box(r.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
         })
     });
+    g.bench_function("whole fix, centre disc", |b| {
+        b.iter(|| {
+            let v = &set.views[i % set.views.len()];
+            i += 1;
+            black_box(centre.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        })
+    });
+    g.bench_function("three discs' views", |b| {
+        b.iter(|| {
+            let v = &set.views[i % set.views.len()];
+            i += 1;
+            black_box(pilotage::nn::regression::camera_discs(r.config(), v).unwrap())
+        })
+    });
+    g.bench_function("network and combination, three discs", |b| {
+        b.iter(|| {
+            let d = &discs[i % discs.len()];
+            i += 1;
+            black_box(r.net().predict_discs(std::slice::from_ref(d)).unwrap())
+        })
+    });
     g.bench_function("north-up view", |b| {
         b.iter(|| {
             let v = &set.views[i % set.views.len()];
@@ -36,7 +66,7 @@ fn bench(c: &mut Criterion) {
             black_box(camera_input(r.config(), v).unwrap())
         })
     });
-    g.bench_function("network", |b| {
+    g.bench_function("network, centre disc", |b| {
         b.iter(|| {
             let x = &set.inputs[i % set.inputs.len()];
             i += 1;

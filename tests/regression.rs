@@ -264,7 +264,8 @@ fn the_shipped_model_on_the_other_date() {
     let m = &models[0];
     eprintln!("{}", serde_json::to_string_pretty(m).unwrap());
     // The paper's ordering at one training budget: NLL beats MSE and the Euclidean distance
-    // (measured mean 76.3 m against 88.2 and 94.3 m, over the map-ground descriptor, whitened).
+    // (measured mean 37.6 m against 42.4 and 42.4 m, all three reading the side discs; 76.3
+    // against 88.2 and 94.3 m with the centre disc alone).
     let mean = |m: &serde_json::Value| num(m, &["errors", "mean_m"]);
     assert!(
         mean(m) < mean(&models[1]) && mean(m) < mean(&models[2]),
@@ -273,24 +274,24 @@ fn the_shipped_model_on_the_other_date() {
         mean(&models[1]),
         mean(&models[2])
     );
-    // The network as trained: measured mean 76.3 m, median 16.6 m (86.0 / 18.0 m before the
-    // whitening; issue 7's 8% of the footprint, 14 m, is not reached; docs/regression.md says
-    // why); bounds 1.25× those.
-    assert!(mean(m) <= 95.5);
-    assert!(num(m, &["errors", "median_m"]) <= 21.0);
+    // The network as trained, reading the side discs: measured mean 37.6 m, median 8.9 m
+    // (centre disc alone 76.3 / 16.6 m; issue 7's 8% of the footprint, 14 m, is not reached:
+    // 22.2%; docs/regression.md says why); bounds 1.25× those.
+    assert!(mean(m) <= 47.0);
+    assert!(num(m, &["errors", "median_m"]) <= 11.1);
     // The shipped calibration (spread only, least validation NLL) improves the likelihood of
-    // the truth (measured 9.89 → 9.65) and leaves the ellipses on the wide side at 1σ and 2σ
-    // (measured 62.0 / 89.2 / 95.4%: underconfident, as the paper found).
+    // the truth (measured 14.92 → 8.71) and leaves the ellipses on the wide side at 1σ and 2σ
+    // (measured 51.6 / 89.6 / 96.6%: underconfident, as the paper found).
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
     let c: Vec<f64> = (0..3).map(|k| m["coverage_calibrated"][k].as_f64().unwrap()).collect();
     assert!(c[1] >= NOMINAL_COVERAGE[1] - 0.05 && c[2] >= NOMINAL_COVERAGE[2] - 0.05, "{c:?}");
     // The fix source, with the clean camera's stage on these views of the photometric mix
-    // (σ × 0.868, so more pass the 60 m limit): measured 63.8% returned, median 8.8 m, p95
-    // 41.7 m (62.6%, 10.4 m, 86.3 m before the whitening); bounds 1.25× those.
+    // (σ × 0.900): measured 83.0% returned, median 7.8 m, p95 20.1 m (centre disc alone:
+    // 63.8%, 8.8 m, 41.7 m); bounds 1.25× those.
     assert!(num(m, &["fix_sigma_scale"]) < 1.0);
-    assert!(num(m, &["accepted"]) >= 0.51);
-    assert!(num(m, &["accepted_errors", "median_m"]) <= 11.0);
-    assert!(num(m, &["accepted_errors", "p95_m"]) <= 52.0);
+    assert!(num(m, &["accepted"]) >= 0.66);
+    assert!(num(m, &["accepted_errors", "median_m"]) <= 9.8);
+    assert!(num(m, &["accepted_errors", "p95_m"]) <= 25.0);
     // A fix on one thread must keep up with 10 Hz frames (the benchmark has the figure: 4 ms).
     assert!(num(m, &["latency_ms"]) < 100.0);
     // MSE and Euclidean heads have no σ: no calibration, no coverage.
@@ -299,11 +300,12 @@ fn the_shipped_model_on_the_other_date() {
     }
 }
 
-/// The fix source's deployed stage (fitted on clean validation views: σ × 0.868) on the 500
+/// The fix source's deployed stage (fitted on clean validation views: σ × 0.900) on the 500
 /// clean test views: the fixes it returns have the mean squared Mahalanobis distance a filter's
-/// NIS test expects, issue 7's 2 ± 0.5 (χ²₂'s mean). Measured 1.93 inside the filter's 5σ gate
-/// (1 of 354 outside it; 2.34 with them), 70.8% returned, median 8.0 m (before the whitening:
-/// 1.66, 68.6%, 9.7 m).
+/// NIS test expects, issue 7's 2 ± 0.5 (χ²₂'s mean). Measured with the side discs 1.84 inside
+/// the filter's 5σ gate (none outside it), 90.6% returned, median 7.7 m; the network's mean
+/// error on these clean views 15.9 m, 9.4% of the footprint (centre disc alone: 1.93, 1 of 354
+/// outside, 70.8%, 8.0 m).
 #[test]
 fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     // A photometric setting that does not exist is named.
@@ -333,20 +335,22 @@ fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     assert!((1.5..=2.5).contains(&d2), "mean d² {d2}");
     assert!(num(m, &["accepted_mean_d2"]) <= 3.0);
     assert!(num(m, &["accepted_outside_gate"]) <= 0.02 * 500.0);
-    assert!(num(m, &["accepted"]) >= 0.57);
-    assert!(num(m, &["accepted_errors", "median_m"]) <= 10.0);
+    assert!(num(m, &["accepted"]) >= 0.72);
+    assert!(num(m, &["accepted_errors", "median_m"]) <= 9.6);
+    assert!(num(m, &["errors", "mean_m"]) <= 19.9);
     std::fs::remove_dir_all(png.parent().unwrap()).ok();
 }
 
-/// Issue 7's coverage bound (39.3% / 86.5% / 98.9% ± 5 points after calibration) is nearly met
-/// when the calibration may soften the whole posterior: refit on a copy of the shipped model,
-/// then the same 500 test views. Measured 44.6 / 85.0 / 97.0%, at a cost in accuracy (mean
-/// 103.7 m): 2σ and 3σ within the bound, 1σ 0.3 points outside it (the head before the
-/// whitening measured 43.4 / 88.6 / 96.8% at a mean of 118 m). The bounds: the issue's at 2σ
-/// and 3σ, 6 points at 1σ, so that a worse calibration fails.
+/// Issue 7's coverage bound (39.3% / 86.5% / 98.9% ± 5 points after calibration), refit on a
+/// copy of the shipped model with the calibration fitted for coverage (spread only, the mean
+/// stays the network's), then the same 500 test views. Measured 44.2 / 81.2 / 94.6%: 1σ and
+/// 3σ within the bound, 2σ 0.3 points outside it (the shipped calibration, fitted for the
+/// likelihood, measures 51.6 / 89.6 / 96.6%; softening the whole posterior 48.6 / 87.2 /
+/// 98.8% at a mean error of 129.6 m). The bounds: the issue's at 1σ and 3σ, 6 points at 2σ,
+/// so that a worse calibration fails.
 #[test]
-fn the_posterior_calibration_meets_the_coverage_bound() {
-    let dir = tmp("posterior");
+fn the_coverage_calibration_nearly_meets_the_coverage_bound() {
+    let dir = tmp("coverage");
     for f in ["regression.safetensors", "regression.json", "retrieval.safetensors", "retrieval.json"] {
         std::fs::copy(models().join(f), dir.join(f)).unwrap();
     }
@@ -357,7 +361,7 @@ fn the_posterior_calibration_meets_the_coverage_bound() {
         "--no-compare",
         "--recalibrate",
         "--calibration-mode",
-        "posterior",
+        "coverage",
         "--views",
         "500",
         "--seed",
@@ -366,16 +370,18 @@ fn the_posterior_calibration_meets_the_coverage_bound() {
         path_str(&dir.join("r.png")),
     ]);
     let m = &r["models"][0];
-    assert_eq!(m["calibration"]["soften_mean"], true);
+    assert_eq!(m["calibration"]["soften_mean"], false);
+    assert_eq!(num(m, &["errors_calibrated", "mean_m"]), num(m, &["errors", "mean_m"]));
     for k in 0..3 {
         let c = m["coverage_calibrated"][k].as_f64().unwrap();
-        let tolerance = if k == 0 { 0.06 } else { 0.05 };
+        let tolerance = if k == 1 { 0.06 } else { 0.05 };
         assert!((c - NOMINAL_COVERAGE[k]).abs() <= tolerance, "{}σ: {c} vs {}", k + 1, NOMINAL_COVERAGE[k]);
     }
-    // The shipped card is untouched.
+    // The shipped card is untouched (fitted for the likelihood, at logit scale 0.6).
     let shipped: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(models().join("regression.json")).unwrap()).unwrap();
     assert_eq!(shipped["calibration"]["soften_mean"], false);
+    assert!((num(&shipped, &["calibration", "logit_scale"]) - 0.6).abs() < 1e-9, "{shipped}");
     // A deployed stage that no view can pass is refused, naming the limit, and the copy's card
     // is left as it was.
     let before = std::fs::read_to_string(dir.join("regression.json")).unwrap();
@@ -393,10 +399,11 @@ fn the_posterior_calibration_meets_the_coverage_bound() {
 
 /// The regression alone as the filter's fix source over the 6.3 km survey at 145 m AGL (the
 /// camera on the date the network was never trained on), with the card's clean-camera stage.
-/// Measured with the whitened head (release, 2026-12-13 evening): fused mean 2.88 m, max 7.46 m,
-/// against VO alone 47 m, VO + compass 10.5 m and the fixes alone 46 m; 95 fixes reached the
-/// gate, 1 of them rejected; mean NIS 1.00 over the 94 accepted, 1.62 with the rejected one
-/// (issue 7: 2 ± 0.5), 96.8% inside the 95% bound. Before the whitening: fused mean 3.88 m, max 12.07 m, NIS
+/// Measured with the side discs (release, 2026-12-14): fused mean 2.88 m, max 7.33 m, against
+/// VO alone 47 m, VO + compass 10.5 m and the fixes alone 35 m; 130 fixes reached the gate, 1
+/// of them rejected; mean NIS 1.33 over the 129 accepted, 1.84 with the rejected one (issue 7:
+/// 2 ± 0.5), 98.5% inside the 95% bound. With the centre disc alone (whitened head): 2.88 /
+/// 7.46 m, 95 gated, NIS 1.00 accepted, 1.62 all. Before the whitening: fused mean 3.88 m, max 12.07 m, NIS
 /// 1.21 accepted and 3.30 with 3 rejected. Bounds: the measured ones (1.25×).
 #[test]
 fn regression_fixes_alone_keep_the_filter_bounded() {
@@ -420,13 +427,50 @@ fn regression_fixes_alone_keep_the_filter_bounded() {
     eprintln!("{}", serde_json::to_string_pretty(s).unwrap());
     let f = &s["fixes"];
     let (nis, n) = (num(f, &["nis_mean"]), num(f, &["nis_count"]));
-    assert!(n >= 70.0, "only {n} fixes reached the gate");
+    assert!(n >= 104.0, "only {n} fixes reached the gate");
     let acc = num(f, &["nis_mean_accepted"]);
-    assert!((0.8..=2.5).contains(&acc) && nis <= 1.9, "mean NIS {acc} accepted, {nis} over {n} fixes");
+    assert!(
+        (1.0..=2.5).contains(&acc) && (1.5..=2.5).contains(&nis),
+        "mean NIS {acc} accepted, {nis} over {n} fixes"
+    );
     assert!(num(f, &["nis_within_95"]) >= 0.9);
     let fused = num(s, &["fused", "mean"]);
-    assert!(fused <= 3.7 && num(s, &["fused", "max"]) <= 9.5, "fused {fused}");
+    assert!(fused <= 3.6 && num(s, &["fused", "max"]) <= 9.2, "fused {fused}");
     assert!(fused * 2.0 < num(s, &["vo_compass", "mean"]), "fused {fused}");
     assert!(fused * 5.0 < num(s, &["fixes_only", "mean"]), "fused {fused}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The side discs (`RegressionConfig::side_discs`, the shipped card's): the same network placed
+/// where the centre disc and the two discs shifted along the frame agree. On the first 200
+/// test views (photometric mix) against the centre disc alone; measured on all 500: mean
+/// 37.6 against 76.3 m, median 8.9 against 16.6 m. A view of one disc is the plain head.
+#[test]
+fn side_discs_halve_the_regression_error() {
+    use pilotage::eval::regress::{RegressEvalConfig, test_set};
+    use pilotage::nn::regression::{RegressionNet, score};
+    let (mut net, card) =
+        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    assert!(card.config.side_discs && net.uses_side_discs());
+    let set =
+        test_set(&common::wv3(), &card, &RegressEvalConfig { views: 200, ..Default::default() }).unwrap();
+    let discs = set.discs.as_ref().unwrap();
+    assert!(discs.iter().all(|d| d.len() == 3));
+    let mean =
+        |v: &[pilotage::nn::regression::Scored]| v.iter().map(|s| s.error()).sum::<f64>() / v.len() as f64;
+    let both = mean(&score(&net, &set).unwrap());
+    net.config.side_discs = false;
+    let centre = mean(&score(&net, &set).unwrap());
+    eprintln!("mean error: side discs {both:.1} m, centre disc {centre:.1} m");
+    assert!(both < 0.7 * centre, "side discs {both:.1} m, centre disc {centre:.1} m");
+    // One disc: the combined logits are the centre disc's own.
+    net.config.side_discs = true;
+    let one: Vec<Vec<_>> = discs.iter().take(20).map(|d| vec![d[0].clone()]).collect();
+    let a = net.predict_discs(&one).unwrap();
+    let b = net.predict(&set.inputs[..20]).unwrap();
+    for (p, q) in a.iter().zip(&b) {
+        assert!((p.x - q.x).abs() < 1e-6 && (p.y - q.y).abs() < 1e-6 && (p.sigma_x - q.sigma_x).abs() < 1e-6);
+    }
+    // No disc at all is an error, not a panic.
+    assert!(net.predict_discs(&[vec![]]).unwrap_err().to_string().contains("centre disc"));
 }

@@ -37,7 +37,9 @@
 //!   the sharpest of the fits that do.
 
 use super::NnError;
-use super::descriptor::{Backbone, DescriptorConfig, gem, north_up_view, prepare_view, views_batch};
+use super::descriptor::{
+    Backbone, DescriptorConfig, ViewDisc, frame_discs, gem, north_up_view, prepare_view, views_batch,
+};
 use super::pairs::{Effects, draw_effects};
 use super::retrieval::{CameraSampling, CameraView, ViewSampler, common_bounds};
 use super::train::{Progress, pair_seed};
@@ -143,7 +145,22 @@ pub struct RegressionConfig {
     /// written before the option holds).
     #[serde(default = "no_whitening")]
     pub whitening: f64,
+    /// Read three view discs of a camera frame, the centre one and two shifted along the
+    /// frame (`nn::descriptor::frame_discs`), and place the camera where all three agree:
+    /// each side disc's logits are read off the anchors at its own ground offset by a
+    /// Gaussian kernel of [`DISC_KERNEL_M`], and the three are summed (their likelihoods
+    /// multiplied) before the softmax. Training is unchanged (one disc per bank view); the
+    /// calibration is fitted on what the head then predicts. Default true for new heads;
+    /// false, the centre disc alone, for a card written before the option.
+    #[serde(default)]
+    pub side_discs: bool,
 }
+
+/// σ of the Gaussian kernel (cut at 3σ) that reads a side disc's logits between anchors, m:
+/// the anchors lie about 24 m apart. Chosen on the validation views (400, the calibration's):
+/// mean error 85.0 m with the centre disc alone, 54.4 / 36.2 / 35.0 m at σ 6 / 10 / 14 m, logits
+/// summed; averaged instead of summed 53.1–59.7 m.
+pub const DISC_KERNEL_M: f64 = 10.0;
 
 fn no_whitening() -> f64 {
     0.0
@@ -164,6 +181,7 @@ impl Default for RegressionConfig {
             frozen_backbone: true,
             descriptor_dim: 128,
             whitening: 0.04,
+            side_discs: true,
         }
     }
 }
@@ -454,6 +472,10 @@ pub enum CalibrationMode {
     Posterior,
     /// Both, by the coverage criterion: the least NLL within tolerance.
     Auto,
+    /// The spread only, by the coverage criterion: the σ map fitted to the 1σ/2σ/3σ coverage
+    /// at each logit scale, the least NLL within tolerance, else the least worst gap. The mean
+    /// stays the trained posterior's.
+    Coverage,
 }
 
 /// Largest coverage gap (absolute, at 1σ, 2σ and 3σ) a calibration may leave on the validation
@@ -471,14 +493,14 @@ pub fn fit_full_calibration(
     set: &ViewSet,
     mode: CalibrationMode,
 ) -> Result<Calibration, NnError> {
-    let f = bank_features(net, &views_batch(&set.inputs, net.config.input)?);
-    let raw = score_features(net, &f, set)?;
+    let input = head_input(net, set)?;
+    let raw = score_input(net, &input, set)?;
     let scales: Vec<f64> =
         if net.config.head == Head::Anchors { (1..=15).map(|k| 0.1 * k as f64).collect() } else { vec![1.0] };
     // (worst gap, NLL, calibration) of each scale, softening the spread only, then the mean too.
     let mut fits: Vec<(f64, f64, Calibration)> = Vec::new();
     let modes: &[bool] = match mode {
-        CalibrationMode::Spread => &[false],
+        CalibrationMode::Spread | CalibrationMode::Coverage => &[false],
         CalibrationMode::Posterior => &[true],
         CalibrationMode::Auto => &[false, true],
     };
@@ -488,7 +510,7 @@ pub fn fit_full_calibration(
                 continue;
             }
             net.set_logit_scale(k, soften_mean);
-            let sc = score_features(net, &f, set)?;
+            let sc = score_input(net, &input, set)?;
             let inner = if mode == CalibrationMode::Spread {
                 fit_calibration_nll(&sc, &net.roi)
             } else {
@@ -733,6 +755,20 @@ pub struct RegressionNet {
 /// Bounds of log σ in normalised units: e^−9 of a 1 km area is 0.1 m, e^0 the whole area.
 const LOG_SIGMA_RANGE: (f64, f64) = (-9.0, 0.0);
 
+/// (μ, log σ, ρ) of a softmax `p` [N, K] over places at (px, py) [K], plus a spread σ₀²
+/// [N or 1, 2].
+fn moments(p: &Tensor, px: &Tensor, py: &Tensor, s0: &Tensor) -> (Tensor, Tensor, Tensor) {
+    let (lo, hi) = LOG_SIGMA_RANGE;
+    let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
+    let (mx, my) = (m(px), m(py));
+    let vx = (m(&px.square()) - mx.square()).clamp_min(0.0) + s0.narrow(1, 0, 1);
+    let vy = (m(&py.square()) - my.square()).clamp_min(0.0) + s0.narrow(1, 1, 1);
+    let cov = m(&(px * py)) - &mx * &my;
+    let rho = (cov / (&vx * &vy).sqrt()).clamp(-0.95, 0.95);
+    let ls = (Tensor::cat(&[vx, vy], 1).log() * 0.5).clamp(lo, hi);
+    (Tensor::cat(&[mx, my], 1), ls, rho)
+}
+
 impl RegressionNet {
     pub fn new(config: RegressionConfig, roi: Roi, device: Device) -> Result<Self, NnError> {
         config.validate()?;
@@ -940,44 +976,13 @@ impl RegressionNet {
     /// The head's outputs from pooled features (see [`forward_t`](Self::forward_t)).
     pub fn head_t(&self, f: &Tensor, train: bool) -> Tensor {
         let (lo, hi) = LOG_SIGMA_RANGE;
-        // Moments of a softmax over places at (px, py), plus a spread σ₀² [N or 1, 2].
-        let moments = |p: &Tensor, px: &Tensor, py: &Tensor, s0: &Tensor| {
-            let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
-            let (mx, my) = (m(px), m(py));
-            let vx = (m(&px.square()) - mx.square()).clamp_min(0.0) + s0.narrow(1, 0, 1);
-            let vy = (m(&py.square()) - my.square()).clamp_min(0.0) + s0.narrow(1, 1, 1);
-            let cov = m(&(px * py)) - &mx * &my;
-            let rho = (cov / (&vx * &vy).sqrt()).clamp(-0.95, 0.95);
-            let ls = (Tensor::cat(&[vx, vy], 1).log() * 0.5).clamp(lo, hi);
-            (Tensor::cat(&[mx, my], 1), ls, rho)
-        };
         let mut familiarity = None;
-        let (mu, ls, rho) = if let (Some((w, scale, s0)), Some((px, py))) = (&self.anchors, &self.cells) {
+        let (mu, ls, rho) = if let (Some((w, scale, _)), Some(_)) = (&self.anchors, &self.cells) {
             let wn = w / (w.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12);
             let cos = f.matmul(&wn.transpose(0, 1));
             familiarity = Some(cos.amax([1i64].as_slice(), true));
             let logits = (cos * scale.exp()).dropout(self.config.dropout, train);
-            let p = if self.soften_mean { &logits * self.logit_scale } else { logits.shallow_clone() }
-                .softmax(1, Kind::Float);
-            let s0 = (s0.clamp(lo, hi) * 2.0).exp().unsqueeze(0);
-            let (px, py) = (px.clamp(0.0, 1.0), py.clamp(0.0, 1.0));
-            if self.logit_scale == 1.0 || self.soften_mean {
-                moments(&p, &px, &py, &s0)
-            } else {
-                // Calibrated: the mean from the trained posterior, the covariance the second
-                // moment of the softened posterior about that mean.
-                let ps = (&logits * self.logit_scale).softmax(1, Kind::Float);
-                let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
-                let (mx, my) = (m(&px), m(&py));
-                let (dx, dy) = (px.unsqueeze(0) - &mx, py.unsqueeze(0) - &my);
-                let sum = |t: Tensor| (&ps * t).sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
-                let vx = sum(dx.square()) + s0.narrow(1, 0, 1);
-                let vy = sum(dy.square()) + s0.narrow(1, 1, 1);
-                let cov = sum(&dx * &dy);
-                let rho = (cov / (&vx * &vy).sqrt()).clamp(-0.95, 0.95);
-                let ls = (Tensor::cat(&[vx, vy], 1).log() * 0.5).clamp(lo, hi);
-                (Tensor::cat(&[mx, my], 1), ls, rho)
-            }
+            self.anchors_posterior_t(&logits)
         } else {
             let m = self.mlp.as_ref().expect("a direct or grid head has its MLP");
             let p = self.config.dropout;
@@ -1004,12 +1009,170 @@ impl RegressionNet {
                 }
             }
         };
+        let fam = familiarity.unwrap_or_else(|| mu.narrow(1, 0, 1).ones_like());
+        self.outputs_t(mu, ls, rho, fam)
+    }
+
+    /// The network's output columns ([`OUTPUTS`]) of a posterior's (μ, log σ, ρ) and the
+    /// views' familiarity.
+    fn outputs_t(&self, mu: Tensor, ls: Tensor, rho: Tensor, fam: Tensor) -> Tensor {
         let rho = match self.config.uncertainty {
             Uncertainty::Bivariate => rho,
             Uncertainty::Independent => rho * 0.0,
         };
-        let fam = familiarity.unwrap_or_else(|| mu.narrow(1, 0, 1).ones_like());
         Tensor::cat(&[mu, ls, rho, fam], 1)
+    }
+
+    /// The anchors head's (μ, log σ, ρ) of logits over its places [N, M]: the moments of
+    /// their softmax (at the calibration's logit scale) plus the learned spread σ₀².
+    fn anchors_posterior_t(&self, logits: &Tensor) -> (Tensor, Tensor, Tensor) {
+        let (lo, hi) = LOG_SIGMA_RANGE;
+        let (Some((_, _, s0)), Some((px, py))) = (&self.anchors, &self.cells) else {
+            unreachable!("called for the anchors head only")
+        };
+        let p = if self.soften_mean { logits * self.logit_scale } else { logits.shallow_clone() }
+            .softmax(1, Kind::Float);
+        let s0 = (s0.clamp(lo, hi) * 2.0).exp().unsqueeze(0);
+        let (px, py) = (px.clamp(0.0, 1.0), py.clamp(0.0, 1.0));
+        if self.logit_scale == 1.0 || self.soften_mean {
+            moments(&p, &px, &py, &s0)
+        } else {
+            // Calibrated: the mean from the trained posterior, the covariance the second
+            // moment of the softened posterior about that mean.
+            let ps = (logits * self.logit_scale).softmax(1, Kind::Float);
+            let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
+            let (mx, my) = (m(&px), m(&py));
+            let (dx, dy) = (px.unsqueeze(0) - &mx, py.unsqueeze(0) - &my);
+            let sum = |t: Tensor| (&ps * t).sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
+            let vx = sum(dx.square()) + s0.narrow(1, 0, 1);
+            let vy = sum(dy.square()) + s0.narrow(1, 1, 1);
+            let cov = sum(&dx * &dy);
+            let rho = (cov / (&vx * &vy).sqrt()).clamp(-0.95, 0.95);
+            let ls = (Tensor::cat(&[vx, vy], 1).log() * 0.5).clamp(lo, hi);
+            (Tensor::cat(&[mx, my], 1), ls, rho)
+        }
+    }
+
+    /// The anchors head's output ([`OUTPUTS`] columns) for logits it did not compute itself
+    /// (the combined logits of [`disc_logits`](Self::disc_logits)) and the views'
+    /// familiarity [N, 1]. No dropout.
+    pub fn head_from_logits_t(&self, logits: &Tensor, familiarity: &Tensor) -> Tensor {
+        let (mu, ls, rho) = self.anchors_posterior_t(logits);
+        self.outputs_t(mu, ls, rho, familiarity.shallow_clone())
+    }
+
+    /// Whether predictions read the side discs ([`RegressionConfig::side_discs`], anchors head).
+    pub fn uses_side_discs(&self) -> bool {
+        self.config.side_discs && self.anchors.is_some()
+    }
+
+    /// The combined logits of multi-disc views [N, M] and their familiarity [N, 1] (the
+    /// centre disc's largest cosine to a prototype), for [`head_from_logits_t`](Self::head_from_logits_t).
+    /// Anchor a's logit is the sum over the view's discs of each disc's logit at a's place plus
+    /// the disc's offset: the centre disc's own logit at a, a side disc's read off the anchors
+    /// around that point by a Gaussian kernel of [`DISC_KERNEL_M`] (cut at 3σ); a disc with no
+    /// anchor there is left out, the others scaled up to the view's count of discs. A view
+    /// of one disc gets the centre disc's logits. Anchors head only.
+    pub fn disc_logits(&self, views: &[Vec<ViewDisc>]) -> Result<(Tensor, Tensor), NnError> {
+        let (Some((w, scale, _)), Some((px, py))) = (&self.anchors, &self.cells) else {
+            return Err(NnError::BadConfig {
+                field: "side_discs",
+                value: format!("{:?} head", self.config.head),
+                reason: "only the anchors head reads several discs",
+            });
+        };
+        if let Some(i) = views.iter().position(|v| v.is_empty()) {
+            return Err(NnError::BadInput {
+                what: "view discs",
+                got: format!("view {i} has none"),
+                want: "the centre disc at least".into(),
+            });
+        }
+        let inputs: Vec<Vec<f32>> = views.iter().flatten().map(|d| d.input.clone()).collect();
+        let x = views_batch(&inputs, self.config.input)?.to_device(self.device());
+        let (logits, cos_max) = tch::no_grad(|| {
+            let f = self.features_t(&x, false);
+            let wn = w / (w.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12);
+            let cos = f.matmul(&wn.transpose(0, 1));
+            let fam = cos.amax([1i64].as_slice(), true);
+            (cos * scale.exp(), fam)
+        });
+        let m = logits.size()[1] as usize;
+        let flat = Vec::<f32>::try_from(logits.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1))?;
+        let fam_all =
+            Vec::<f32>::try_from(cos_max.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1))?;
+        let cpu =
+            |t: &Tensor| Vec::<f64>::try_from(t.clamp(0.0, 1.0).to_kind(Kind::Double).to_device(Device::Cpu));
+        // Anchor places, m north and east of the ROI's south-west corner, hashed by 3σ cells.
+        let (ax, ay) = (cpu(px)?, cpu(py)?);
+        let pos: Vec<(f64, f64)> =
+            ax.iter().zip(&ay).map(|(x, y)| (y * self.roi.height_m, x * self.roi.width_m)).collect();
+        let (sigma, reach) = (DISC_KERNEL_M, 3.0 * DISC_KERNEL_M);
+        let cell_of = |p: (f64, f64)| ((p.0 / reach).floor() as i64, (p.1 / reach).floor() as i64);
+        let mut cells: std::collections::HashMap<(i64, i64), Vec<usize>> = Default::default();
+        for (b, p) in pos.iter().enumerate() {
+            cells.entry(cell_of(*p)).or_default().push(b);
+        }
+        let mut out = Vec::with_capacity(views.len() * m);
+        let mut fam = Vec::with_capacity(views.len());
+        let mut row = 0;
+        for v in views {
+            let disc_logits = |k: usize| &flat[(row + k) * m..(row + k + 1) * m];
+            fam.push(fam_all[row]);
+            let (mut sum, mut count) = (vec![0f64; m], vec![0u32; m]);
+            for (k, d) in v.iter().enumerate() {
+                let l = disc_logits(k);
+                if d.offset_ne == [0.0, 0.0] {
+                    for a in 0..m {
+                        sum[a] += l[a] as f64;
+                        count[a] += 1;
+                    }
+                    continue;
+                }
+                for a in 0..m {
+                    let q = (pos[a].0 + d.offset_ne[0], pos[a].1 + d.offset_ne[1]);
+                    let (ci, cj) = cell_of(q);
+                    let (mut ws, mut acc) = (0.0, 0.0);
+                    for di in -1..=1 {
+                        for dj in -1..=1 {
+                            for &b in cells.get(&(ci + di, cj + dj)).map_or(&[][..], |c| &c[..]) {
+                                let r = (pos[b].0 - q.0).hypot(pos[b].1 - q.1);
+                                if r <= reach {
+                                    let wgt = (-0.5 * (r / sigma).powi(2)).exp();
+                                    ws += wgt;
+                                    acc += wgt * l[b] as f64;
+                                }
+                            }
+                        }
+                    }
+                    if ws > 1e-12 {
+                        sum[a] += acc / ws;
+                        count[a] += 1;
+                    }
+                }
+            }
+            let n = v.len() as f64;
+            out.extend(
+                sum.iter().zip(&count).map(|(s, c)| if *c > 0 { (n * s / *c as f64) as f32 } else { 0.0 }),
+            );
+            row += v.len();
+        }
+        let nv = views.len() as i64;
+        let logits = Tensor::from_slice(&out).view([nv, m as i64]).to_device(self.device());
+        let fam = Tensor::from_slice(&fam).view([nv, 1]).to_device(self.device());
+        Ok((logits, fam))
+    }
+
+    /// Predictions for multi-disc views ([`disc_logits`](Self::disc_logits)).
+    pub fn predict_discs(&self, views: &[Vec<ViewDisc>]) -> Result<Vec<Prediction>, NnError> {
+        let mut out = Vec::with_capacity(views.len());
+        for chunk in views.chunks(64) {
+            let (l, fam) = self.disc_logits(chunk)?;
+            let o = tch::no_grad(|| self.head_from_logits_t(&l, &fam));
+            let v = Vec::<f64>::try_from(o.to_kind(Kind::Double).to_device(Device::Cpu).flatten(0, -1))?;
+            out.extend(v.chunks(OUTPUTS).map(prediction_of));
+        }
+        Ok(out)
     }
 
     /// Predictions for prepared views (from [`prepare_view`] with [`RegressionConfig::view`]).
@@ -1368,6 +1531,11 @@ pub fn camera_input(cfg: &RegressionConfig, v: &CameraView) -> Result<Vec<f32>, 
     frame_input(cfg, &v.frame, v.width, v.height, v.mpp_measured, v.heading_measured)
 }
 
+/// A camera view's discs: the centre one and the two side discs ([`frame_discs`]).
+pub fn camera_discs(cfg: &RegressionConfig, v: &CameraView) -> Result<Vec<ViewDisc>, NnError> {
+    frame_discs(&cfg.view(), &v.frame, v.width, v.height, v.mpp_measured, v.heading_measured, true)
+}
+
 /// The network input of a grey frame of `mpp` m/px whose image up points `heading` rad from
 /// north (see [`north_up_view`]).
 pub fn frame_input(
@@ -1423,6 +1591,8 @@ pub fn training_view(
 pub struct ViewSet {
     pub views: Vec<CameraView>,
     pub inputs: Vec<Vec<f32>>,
+    /// Each view's discs ([`camera_discs`]) when the network reads side discs.
+    pub discs: Option<Vec<Vec<ViewDisc>>>,
 }
 
 impl ViewSet {
@@ -1480,7 +1650,10 @@ impl ViewSet {
             }
         }
         let inputs = views.iter().map(|v| camera_input(net, v)).collect::<Result<Vec<_>, _>>()?;
-        Ok(Self { views, inputs })
+        let discs = (net.side_discs && net.head == Head::Anchors)
+            .then(|| views.iter().map(|v| camera_discs(net, v)).collect::<Result<Vec<_>, _>>())
+            .transpose()?;
+        Ok(Self { views, inputs, discs })
     }
 }
 
@@ -1523,7 +1696,10 @@ impl Scored {
 
 /// Scores a network on a view set.
 pub fn score(net: &RegressionNet, set: &ViewSet) -> Result<Vec<Scored>, NnError> {
-    let preds = net.predict(&set.inputs)?;
+    let preds = match &set.discs {
+        Some(d) if net.uses_side_discs() => net.predict_discs(d)?,
+        _ => net.predict(&set.inputs)?,
+    };
     Ok(preds.into_iter().zip(&set.views).map(|(p, v)| scored(net, p, v.position)).collect())
 }
 
@@ -1800,9 +1976,40 @@ fn in_chunks(x: &Tensor, f: impl Fn(&Tensor) -> Tensor) -> Tensor {
     Tensor::cat(&parts, 0)
 }
 
+/// What the head reads of a view set, computed once for the calibration's many scales: the
+/// features of its views, or with side discs their combined logits and familiarity.
+enum HeadInput {
+    Features(Tensor),
+    Logits(Tensor, Tensor),
+}
+
+fn head_input(net: &RegressionNet, set: &ViewSet) -> Result<HeadInput, NnError> {
+    Ok(match &set.discs {
+        Some(d) if net.uses_side_discs() => {
+            let (l, fam) = net.disc_logits(d)?;
+            HeadInput::Logits(l, fam)
+        }
+        _ => HeadInput::Features(bank_features(net, &views_batch(&set.inputs, net.config.input)?)),
+    })
+}
+
+fn score_input(net: &RegressionNet, input: &HeadInput, set: &ViewSet) -> Result<Vec<Scored>, NnError> {
+    match input {
+        HeadInput::Features(f) => score_features(net, f, set),
+        HeadInput::Logits(l, fam) => {
+            let o = tch::no_grad(|| net.head_from_logits_t(l, fam));
+            scored_outputs(net, &o, set)
+        }
+    }
+}
+
 /// Scores the head on precomputed features of a view set.
 fn score_features(net: &RegressionNet, f: &Tensor, set: &ViewSet) -> Result<Vec<Scored>, NnError> {
     let o = tch::no_grad(|| net.head_t(f, false));
+    scored_outputs(net, &o, set)
+}
+
+fn scored_outputs(net: &RegressionNet, o: &Tensor, set: &ViewSet) -> Result<Vec<Scored>, NnError> {
     let v = Vec::<f64>::try_from(o.to_kind(Kind::Double).to_device(Device::Cpu).flatten(0, -1))?;
     Ok(v.chunks(OUTPUTS)
         .zip(&set.views)
@@ -2031,14 +2238,20 @@ pub fn fit_deployed(
 /// into the card (the weights are not touched). With `deployed`, also fits the fix source's
 /// second stage ([`DeployedScale`]) on the same validation places rendered with the deployed
 /// camera's effects (else the card's stage is dropped: it was fitted over the old
-/// calibration). Returns the new calibration and the deployed stage.
+/// calibration). `side_discs` Some(b) first switches the card's side discs
+/// ([`RegressionConfig::side_discs`]) to b. Returns the new calibration and the deployed stage.
 pub fn recalibrate(
     path: &Path,
     camera_map: &dyn MapSource,
     mode: CalibrationMode,
     deployed: Option<DeployedFit>,
+    side_discs: Option<bool>,
 ) -> Result<(Calibration, Option<DeployedScale>), NnError> {
-    let (net, mut card) = RegressionNet::load(path, Device::Cpu)?;
+    let (mut net, mut card) = RegressionNet::load(path, Device::Cpu)?;
+    if let Some(b) = side_discs {
+        card.config.side_discs = b;
+        net.config.side_discs = b;
+    }
     if card.loss != Loss::Nll {
         return Err(NnError::File {
             path: path.with_extension("json"),
@@ -2046,7 +2259,6 @@ pub fn recalibrate(
         });
     }
     let val = validation_set(camera_map, &card, None)?;
-    let mut net = net;
     let cal = fit_full_calibration(&mut net, &val, mode)?;
     card.calibration = Some(cal);
     card.deployed = None;

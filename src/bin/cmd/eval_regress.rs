@@ -49,6 +49,10 @@ pub struct EvalRegressArgs {
     /// filter's default gate; `none` fits no second stage.
     #[arg(long, default_value = "clean")]
     deployed_effects: String,
+    /// With --recalibrate: read the side discs (`true`) or the centre disc alone (`false`)
+    /// from now on, written into the card (default: as the card says).
+    #[arg(long)]
+    side_discs: Option<bool>,
     /// Write --model's per-view records (JSON lines) to this file.
     #[arg(long)]
     dump: Option<PathBuf>,
@@ -108,10 +112,21 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     let effects =
         a.effects.as_deref().map(|e| parse_effects(e).map_err(|m| format!("--effects {m}"))).transpose()?;
     let cfg = RegressEvalConfig { views: a.views, seed: a.seed, camera: None, effects, fix };
+    if a.side_discs.is_some() && !a.recalibrate {
+        return Err(
+            "--side-discs changes what the card's calibration was fitted on: give it with --recalibrate"
+                .into(),
+        );
+    }
     if a.recalibrate {
         eprintln!("refitting the σ recalibration of {} on its validation views ...", model.display());
-        let (c, dep) =
-            pilotage::nn::regression::recalibrate(&model, cam.as_ref(), a.calibration_mode, deployed)?;
+        let (c, dep) = pilotage::nn::regression::recalibrate(
+            &model,
+            cam.as_ref(),
+            a.calibration_mode,
+            deployed,
+            a.side_discs,
+        )?;
         eprintln!(
             "logit scale {:.1} ({}), temperature {:.3}, exponent {:.2}, familiarity gain {:.0}: validation coverage {:.1}/{:.1}/{:.1}% → {:.1}/{:.1}/{:.1}% ({} views)",
             c.logit_scale,
@@ -176,7 +191,11 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         |p: &PathBuf| p.file_stem().map_or_else(|| p.display().to_string(), |s| s.to_string_lossy().into());
     report.models.push(regress::evaluate_model(&name(&model), net, card.clone(), &set, &cfg)?);
     for p in &compare {
-        let (n, c) = RegressionNet::load(p, tch::Device::Cpu)?;
+        let (mut n, mut c) = RegressionNet::load(p, tch::Device::Cpu)?;
+        // The other losses' heads read the views as --model does (its side discs or its
+        // centre disc), so that the comparison is of the losses alone.
+        n.config.side_discs = card.config.side_discs;
+        c.config.side_discs = card.config.side_discs;
         if c.roi != card.roi || c.config.view_m != card.config.view_m {
             return Err(format!(
                 "{}: another area or view than {}; the test views would differ",
