@@ -457,6 +457,12 @@ impl DescriptorIndex {
         radius_m: f64,
     ) -> Result<Vec<Hit>, FixError> {
         let query = &self.project(query)?[..];
+        let keep = self.within(centre, radius_m)?;
+        Ok(scan_where(self.vectors(), self.dim, query, k, keep))
+    }
+
+    /// Whether entry i lies within `radius_m` of `centre` (a search area), checked usable.
+    fn within(&self, centre: LatLon, radius_m: f64) -> Result<impl Fn(usize) -> bool + '_, FixError> {
         if radius_m.is_nan() || radius_m < 0.0 || centre.lat.is_nan() || centre.lon.is_nan() {
             return Err(bad(
                 &self.dir,
@@ -464,8 +470,7 @@ impl DescriptorIndex {
             ));
         }
         let lf = crate::geo::LocalFrame::new(crate::geo::Geodetic::new(centre.lat, centre.lon, 0.0));
-        let keep = |i: usize| lf.latlon_to_ned(self.position(i)).horizontal_norm() <= radius_m;
-        Ok(scan_where(self.vectors(), self.dim, query, k, keep))
+        Ok(move |i: usize| lf.latlon_to_ned(self.position(i)).horizontal_norm() <= radius_m)
     }
 
     /// The `k` entries that best explain a multi-disc query, best first: several view discs of
@@ -512,18 +517,9 @@ impl DescriptorIndex {
                 "its entries do not lie on its manifest's grid, so a multi-disc query cannot be interpolated: rebuild it with `pilotage index build`",
             ));
         };
-        let keep: Box<dyn Fn(usize) -> bool> = match area {
+        let keep: Box<dyn Fn(usize) -> bool + '_> = match area {
             None => Box::new(|_| true),
-            Some((centre, radius_m)) => {
-                if radius_m.is_nan() || radius_m < 0.0 || centre.lat.is_nan() || centre.lon.is_nan() {
-                    return Err(bad(
-                        &self.dir,
-                        format!("search radius {radius_m} m around {centre:?} is not usable"),
-                    ));
-                }
-                let lf = crate::geo::LocalFrame::new(crate::geo::Geodetic::new(centre.lat, centre.lon, 0.0));
-                Box::new(move |i| lf.latlon_to_ned(self.position(i)).horizontal_norm() <= radius_m)
-            }
+            Some((centre, radius_m)) => Box::new(self.within(centre, radius_m)?),
         };
         let vectors = self.vectors();
         let (n, dim) = (self.count, self.dim);

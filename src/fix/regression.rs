@@ -193,17 +193,13 @@ impl Regression {
         let t0 = Instant::now();
         // The centre disc alone, or with the side discs when the head reads them (a frame too
         // narrow for side discs is read by its centre disc).
-        let p = if self.net.uses_side_discs() {
+        let (t1, p) = if self.net.uses_side_discs() {
             let discs = frame_discs(&self.net.config.view(), frame, width, height, mpp, heading, true)?;
-            let t1 = Instant::now();
-            let p = self.net.predict_discs(std::slice::from_ref(&discs))?[0];
-            (t1, p)
+            (Instant::now(), self.net.predict_discs(std::slice::from_ref(&discs))?[0])
         } else {
             let input = frame_input(&self.net.config, frame, width, height, mpp, heading)?;
-            let t1 = Instant::now();
-            (t1, self.net.predict(std::slice::from_ref(&input))?[0])
+            (Instant::now(), self.net.predict(std::slice::from_ref(&input))?[0])
         };
-        let (t1, p) = p;
         let t2 = Instant::now();
         Ok(RegressionOutcome {
             result: self.judge(&p),

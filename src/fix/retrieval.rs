@@ -28,7 +28,7 @@ use super::index::{DescriptorIndex, DiscQuery, Hit};
 use super::ncc::{self, NccConfig, NccMatch};
 use crate::geo::{Geodetic, LatLon, LocalFrame};
 use crate::map::MapSource;
-use crate::nn::descriptor::{DescriptorNet, frame_discs, north_up_view, prepare_view};
+use crate::nn::descriptor::{DescriptorNet, frame_discs};
 use std::time::Instant;
 
 /// Settings of the retrieval fix.
@@ -79,8 +79,8 @@ pub struct RetrievalConfig {
     /// σ of the Gaussian kernel that reads a side disc's similarity between grid nodes, m
     /// (default 7, about half the 15 m grid; 5 and 10 measured the same within a point).
     pub disc_kernel_m: f64,
-    /// Candidates are distinct places at least this far apart, m (default 0: every entry in
-    /// score order).
+    /// Candidates are distinct places at least this far apart, m (default 20; 0 keeps every
+    /// entry in score order). With it the top 10 cover what the top 20 in score order did.
     pub candidate_separation_m: f64,
     pub covariance: CovarianceModel,
 }
@@ -286,7 +286,6 @@ pub struct RetrievalOutcome {
     pub timings: Timings,
 }
 
-/// The retrieval fix source: a descriptor network, its index and the reference map.
 /// One view disc of a frame, described: its descriptor and its ground centre's offset from
 /// the camera's, m north and m east ([`Retrieval::describe_discs`]).
 #[derive(Debug, Clone, PartialEq)]
@@ -302,6 +301,7 @@ impl DiscDescriptor {
     }
 }
 
+/// The retrieval fix source: a descriptor network, its index and the reference map.
 pub struct Retrieval<'a> {
     pub net: DescriptorNet,
     pub index: DescriptorIndex,
@@ -345,10 +345,9 @@ impl<'a> Retrieval<'a> {
         mpp: f64,
         heading: f64,
     ) -> Result<Vec<f32>, FixError> {
-        let c = &self.net.config;
-        let view = north_up_view(frame, width, height, mpp, heading, c.view_m, c.sample_px())?;
-        let prepared = prepare_view(c, &view)?;
-        Ok(self.net.describe(&[prepared])?.remove(0))
+        let centre = frame_discs(&self.net.config, frame, width, height, mpp, heading, false)?;
+        let inputs: Vec<Vec<f32>> = centre.into_iter().map(|d| d.input).collect();
+        Ok(self.net.describe(&inputs)?.remove(0))
     }
 
     /// The descriptors of a frame's view discs with their ground offsets from the camera (m
@@ -366,12 +365,13 @@ impl<'a> Retrieval<'a> {
     ) -> Result<Vec<DiscDescriptor>, FixError> {
         let discs =
             frame_discs(&self.net.config, frame, width, height, mpp, heading, self.config.side_discs)?;
-        let inputs: Vec<Vec<f32>> = discs.iter().map(|d| d.input.clone()).collect();
+        let (inputs, offsets): (Vec<Vec<f32>>, Vec<[f64; 2]>) =
+            discs.into_iter().map(|d| (d.input, d.offset_ne)).unzip();
         let descriptors = self.net.describe(&inputs)?;
         Ok(descriptors
             .into_iter()
-            .zip(discs)
-            .map(|(descriptor, d)| DiscDescriptor { descriptor, offset_ne: d.offset_ne })
+            .zip(offsets)
+            .map(|(descriptor, offset_ne)| DiscDescriptor { descriptor, offset_ne })
             .collect())
     }
 
