@@ -410,6 +410,51 @@ fn manifest(d: usize, n: usize, fp: u64) -> IndexManifest {
         command: "test".into(),
         build_seconds: 0.0,
         whitening: None,
+        reference_offset_m: 0.0,
+    }
+}
+
+#[test]
+fn reference_descriptors_are_the_mean_of_five_views() {
+    // The CLI's index (default options) against descriptors computed here: a node's stored
+    // vector is the whitened unit mean of its own view and the views 6 m N, S, E and W of it
+    // (those on the map's data). Tolerance 1e-4: the same network on batches of another size.
+    use pilotage::geo::{Geodetic, LocalFrame, Ned};
+    use pilotage::nn::retrieval::reference_view;
+    let idx = DescriptorIndex::open(shipped_index()).unwrap();
+    assert_eq!(idx.manifest.reference_offset_m, 6.0);
+    let map = common::wv2();
+    let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
+    let w = idx.whitening().expect("whitened by default");
+    let d = idx.dim();
+    let mut checked_edge = false;
+    for i in [0, 1, idx.len() / 3, idx.len() / 2, idx.len() - 1] {
+        let p = idx.position(i);
+        let lf = LocalFrame::new(Geodetic::new(p.lat, p.lon, 0.0));
+        let mut views = vec![reference_view(&map, &net.config, p).unwrap()];
+        for (n, e) in [(6.0, 0.0), (-6.0, 0.0), (0.0, 6.0), (0.0, -6.0)] {
+            if let Ok(v) = reference_view(&map, &net.config, lf.to_geodetic(Ned::new(n, e, 0.0)).latlon()) {
+                views.push(v);
+            }
+        }
+        checked_edge |= views.len() < 5;
+        let mean = pilotage::fix::retrieval::mean_unit(&net.describe(&views).unwrap());
+        let want = w.apply(&mean).unwrap();
+        let got = &idx.vectors()[i * d..(i + 1) * d];
+        let err = want.iter().zip(got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(err < 1e-4, "node {i}: max |difference| {err}");
+        // And not the node's own view alone.
+        let single = w.apply(&net.describe(&views[..1]).unwrap()[0]).unwrap();
+        let diff = single.iter().zip(got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(diff > 1e-2, "node {i}: the stored vector is the single view's");
+    }
+    // The first grid node lies at the data's south-west edge: some of its offsets leave it.
+    assert!(checked_edge, "no edge node among those checked");
+    // Offsets outside [0, spacing] or not finite are refused before anything is rendered.
+    for bad in [f64::NAN, -1.0, 16.0] {
+        let opts = pilotage::fix::retrieval::IndexOptions { reference_offset_m: bad, ..Default::default() };
+        let e = opts.validate().expect_err("accepted a bad offset");
+        assert!(e.to_string().contains("reference_offset_m"), "{e}");
     }
 }
 
@@ -628,9 +673,9 @@ fn shipped_model_on_held_out_cross_date_queries() {
     let records: Vec<_> = views.iter().map(|v| fixes::run_query(&r, v).unwrap().0).collect();
     let rep = fixes::report(&records, entries, bytes);
     eprintln!("{rep:#?}");
-    // The issue's bounds, measured 2026-12-14 with the side discs (docs/retrieval.md): median
-    // 1.30 m, p95 3.19 m, 0.6% wrong, mean NIS 2.10, re-ranked R@1 94.8%, R@5 96.8%, raw R@1
-    // 88.6% (bound 80%):
+    // The issue's bounds, measured 2026-12-14 with the side discs and the reference offsets
+    // (docs/retrieval.md): median 1.31 m, p95 3.19 m, 0.6% wrong, mean NIS 2.11, re-ranked R@1
+    // 95.2%, R@5 97.2%, raw R@1 89.8% (bound 80%):
     assert!(rep.median_m <= 1.5, "median {:.2} m (issue: ≤ 1.5 m)", rep.median_m);
     assert!(rep.p95_m <= 5.0, "p95 {:.2} m (issue: ≤ 5 m)", rep.p95_m);
     assert!(rep.wrong_accepted <= 0.01, "{:.3} wrong fixes accepted (issue: ≤ 1%)", rep.wrong_accepted);
@@ -643,12 +688,13 @@ fn shipped_model_on_held_out_cross_date_queries() {
         rep.r_at_5_verified
     );
     // Not met (issue 6 stays open on it): the raw R@5, 94.8% against 95%; the bound sits a
-    // little below it so that a regression fails (87.8% with the centre disc alone, 82.2%
-    // without the whitening, 71.2% before the map-ground fine-tuning). Accepted 79.4%.
+    // little below it so that a regression fails (89.6% with the centre disc alone, 82.2%
+    // without the whitening, 71.2% before the map-ground fine-tuning). Accepted 79.6%.
     assert!(rep.r_at_5 >= 0.93, "raw R@5 {:.3}", rep.r_at_5);
     assert!(rep.accepted >= 0.75, "accepted {:.3}", rep.accepted);
     // The side discs are what lifts the raw recall: the same views ranked by the centre disc
-    // alone (same index, same separation) measured R@1 74.2%, R@5 88.6% (371 / 443 of 500).
+    // alone (same index, same separation) measured R@1 76.4%, R@5 89.6% (382 / 448 of 500)
+    // against 449 / 474 with them; the bound is half the measured gains (+33 / +13).
     let (mut centre, mut all) = ([0usize; 2], [0usize; 2]);
     for v in &views {
         let discs =
@@ -676,7 +722,7 @@ fn shipped_model_on_held_out_cross_date_queries() {
     eprintln!("raw R@1 / R@5 of 500: side discs {all:?}, centre disc alone {centre:?}");
     assert_eq!(all[0], (rep.r_at_1 * 500.0).round() as usize, "the fix's own ranking");
     assert!(
-        all[0] >= centre[0] + 50 && all[1] >= centre[1] + 25,
+        all[0] >= centre[0] + 33 && all[1] >= centre[1] + 13,
         "side discs R@1 / R@5 {} / {} of 500, centre disc alone {} / {}",
         all[0],
         all[1],

@@ -59,6 +59,10 @@ pub struct IndexManifest {
     pub build_seconds: f64,
     /// The whitening the stored descriptors went through (None: raw descriptors).
     pub whitening: Option<WhiteningInfo>,
+    /// Offset of the four extra views averaged into each descriptor, m (0, and absent in
+    /// indexes built before 2026-12-14: one view per node).
+    #[serde(default)]
+    pub reference_offset_m: f64,
 }
 
 /// How an index's whitening was fitted (its numbers live in `vectors.bin`).

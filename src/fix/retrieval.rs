@@ -598,11 +598,42 @@ pub struct IndexOptions {
     /// Whiten the descriptors with this shrinkage ([`super::index::Whitening`]); None stores
     /// them raw.
     pub whitening: Option<f64>,
+    /// Each node's descriptor is the mean of its own view's and those of four views this many
+    /// metres north, south, east and west of it ([`DEFAULT_REFERENCE_OFFSET_M`]; 0: its own
+    /// view alone). A query lies anywhere between the nodes; the mean describes the ground a
+    /// node stands for rather than the one point.
+    pub reference_offset_m: f64,
 }
+
+/// Offset of the four extra views averaged into every reference descriptor, m. Chosen on the
+/// development queries (docs/retrieval.md): 4, 6 and 8 m all beat a single view; 6 kept.
+pub const DEFAULT_REFERENCE_OFFSET_M: f64 = 6.0;
 
 impl Default for IndexOptions {
     fn default() -> Self {
-        Self { spacing_m: 15.0, whitening: Some(super::index::DEFAULT_SHRINKAGE) }
+        Self {
+            spacing_m: 15.0,
+            whitening: Some(super::index::DEFAULT_SHRINKAGE),
+            reference_offset_m: DEFAULT_REFERENCE_OFFSET_M,
+        }
+    }
+}
+
+impl IndexOptions {
+    /// Checks the fields that no rendering can catch; the error names field and value.
+    pub fn validate(&self) -> Result<(), FixError> {
+        if let Some(s) = self.whitening {
+            super::index::Whitening::check_shrinkage(s)?;
+        }
+        let o = self.reference_offset_m;
+        if !(o.is_finite() && (0.0..=self.spacing_m).contains(&o)) {
+            return Err(FixError::BadConfig {
+                field: "reference_offset_m",
+                value: o.to_string(),
+                reason: "must be finite, from 0 to the grid spacing",
+            });
+        }
+        Ok(())
     }
 }
 
@@ -628,27 +659,45 @@ pub fn build_index(
             reason: "an index needs a model loaded from a file (its fingerprint is recorded)",
         });
     }
-    // Checked before any view is rendered.
-    if let Some(s) = options.whitening {
-        super::index::Whitening::check_shrinkage(s)?;
-    }
+    // Checked before any view is rendered (the grid checks the spacing).
     let spacing_m = options.spacing_m;
     let grid = ReferenceGrid::over(map.bounds(), spacing_m, 0.5 * net.config.view_m)?;
+    options.validate()?;
+    let offset = options.reference_offset_m;
     let total = grid.len();
     let (mut positions, mut vectors) = (Vec::new(), Vec::new());
-    let mut batch = Vec::with_capacity(64);
+    // Views to describe, and where each node's views end in that list.
+    let (mut batch, mut ends) = (Vec::with_capacity(80), Vec::with_capacity(16));
     for i in 0..total {
         let p = grid.node(i);
         match reference_view(map, &net.config, p) {
             Ok(v) => {
                 positions.push(p);
                 batch.push(v);
+                if offset > 0.0 {
+                    let lf = LocalFrame::new(Geodetic::new(p.lat, p.lon, 0.0));
+                    for (n, e) in [(offset, 0.0), (-offset, 0.0), (0.0, offset), (0.0, -offset)] {
+                        let q = lf.to_geodetic(crate::geo::Ned::new(n, e, 0.0)).latlon();
+                        // A node at the data's edge averages the views that lie on it.
+                        match reference_view(map, &net.config, q) {
+                            Ok(v) => batch.push(v),
+                            Err(crate::nn::NnError::Map(crate::map::MapError::OutsideMap { .. })) => {}
+                            Err(e) => return Err(e.into()),
+                        }
+                    }
+                }
+                ends.push(batch.len());
             }
             Err(crate::nn::NnError::Map(crate::map::MapError::OutsideMap { .. })) => {}
             Err(e) => return Err(e.into()),
         }
-        if batch.len() == 64 || (i + 1 == total && !batch.is_empty()) {
-            vectors.extend(net.describe(&batch)?);
+        if batch.len() >= 64 || (i + 1 == total && !batch.is_empty()) {
+            let d = net.describe(&batch)?;
+            let mut start = 0;
+            for end in ends.drain(..) {
+                vectors.push(mean_unit(&d[start..end]));
+                start = end;
+            }
             batch.clear();
             progress(i + 1, total);
         }
@@ -675,7 +724,23 @@ pub fn build_index(
         command: command.into(),
         build_seconds: t0.elapsed().as_secs_f64(),
         whitening: whitening.as_ref().map(|w| w.info),
+        reference_offset_m: offset,
     };
     DescriptorIndex::write(out, &manifest, net.fingerprint, &vectors, &positions, whitening.as_ref())?;
     DescriptorIndex::open(out)
+}
+
+/// The unit mean of unit descriptors (one of them: itself).
+pub fn mean_unit(ds: &[Vec<f32>]) -> Vec<f32> {
+    let mut m = ds[0].clone();
+    for d in &ds[1..] {
+        for (a, b) in m.iter_mut().zip(d) {
+            *a += b;
+        }
+    }
+    let norm = m.iter().map(|x| x * x).sum::<f32>().sqrt();
+    if norm > 0.0 {
+        m.iter_mut().for_each(|x| *x /= norm);
+    }
+    m
 }

@@ -28,7 +28,7 @@ pub struct EvalFixesArgs {
     #[arg(long)]
     top_k: Option<usize>,
     /// Verify down to this rank when none of the top-k scores `extend_below_score` (default
-    /// 40; the --top-k value or less turns it off).
+    /// 20; the --top-k value or less turns it off).
     #[arg(long)]
     extend_top_k: Option<usize>,
     /// Describe the centre view disc only (no side discs; the ranking before 2026-12-14).

@@ -116,6 +116,10 @@ pub struct BuildArgs {
     /// libtorch threads (default: libtorch's choice).
     #[arg(long)]
     threads: Option<i32>,
+    /// Average each node's descriptor with those of four views this many metres north, south,
+    /// east and west of it (0: the node's view alone; docs/retrieval.md).
+    #[arg(long, default_value_t = pilotage::fix::retrieval::DEFAULT_REFERENCE_OFFSET_M)]
+    reference_offset: f64,
 }
 
 pub fn default_model() -> PathBuf {
@@ -124,7 +128,7 @@ pub fn default_model() -> PathBuf {
 
 /// The retrieval fix source of `pilotage fly --fixes retrieval`: `model` (default: the shipped
 /// one) with the index in `index` or, when none is named, the one kept for this map and model
-/// in `$PILOTAGE_DATA/index/<map>-<model fingerprint>-v<index format>`, built there the first
+/// in `$PILOTAGE_DATA/index/<map>-<model fingerprint>-v<index format>-o<reference offset>`, built there the first
 /// time with the default options.
 pub fn retrieval_source<'a>(
     map: &'a dyn pilotage::map::MapSource,
@@ -141,9 +145,10 @@ pub fn retrieval_source<'a>(
         None => {
             let stem = map_path.file_name().map_or("map".into(), |s| s.to_string_lossy().into_owned());
             let d = pilotage::data_dir().join("index").join(format!(
-                "{stem}-{:016x}-v{}",
+                "{stem}-{:016x}-v{}-o{}",
                 net.fingerprint,
-                pilotage::fix::index::VERSION
+                pilotage::fix::index::VERSION,
+                pilotage::fix::retrieval::DEFAULT_REFERENCE_OFFSET_M
             ));
             if !pilotage::fix::index::manifest_path(&d).is_file() {
                 if !quiet {
@@ -206,6 +211,7 @@ pub fn run(cmd: IndexCmd) -> Result<(), Box<dyn std::error::Error>> {
         pilotage::fix::retrieval::IndexOptions {
             spacing_m: a.spacing,
             whitening: (!a.no_whitening).then_some(a.whitening_shrinkage),
+            reference_offset_m: a.reference_offset,
         },
         &a.out,
         &command,
@@ -216,11 +222,16 @@ pub fn run(cmd: IndexCmd) -> Result<(), Box<dyn std::error::Error>> {
     )?;
     bar.finish_and_clear();
     println!(
-        "wrote {}: {} reference views of {} every {} m, D {}{}, {:.2} MB, {:.1} s",
+        "wrote {}: {} reference views of {} every {} m{}, D {}{}, {:.2} MB, {:.1} s",
         a.out.display(),
         idx.len(),
         map.name(),
         a.spacing,
+        if a.reference_offset > 0.0 {
+            format!(" (each the mean of 5 views {} m apart)", a.reference_offset)
+        } else {
+            String::new()
+        },
         idx.dim(),
         idx.whitening().map_or(", raw descriptors".to_string(), |w| format!(
             ", whitened (shrinkage {})",
