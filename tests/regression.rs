@@ -10,7 +10,7 @@ use pilotage::fix::FixError;
 use pilotage::fix::regression::{Regression, RegressionFixConfig, RegressionRejection, major_sigma};
 use pilotage::nn::pairs::Effects;
 use pilotage::nn::regression::{
-    Calibration, DeployedFit, Loss, NOMINAL_COVERAGE, Prediction, RegressionNet, Roi, coverage,
+    Calibration, DeployedFit, Loss, NOMINAL_COVERAGE, Prediction, RadialMap, RegressionNet, Roi, coverage,
     fit_deployed_scale, fit_temperature, loss,
 };
 use rand::SeedableRng;
@@ -83,6 +83,68 @@ fn the_temperature_recovers_a_known_miscalibration() {
         assert!((cal.coverage_after[k] - NOMINAL_COVERAGE[k]).abs() < 0.01);
     }
     assert!(cal.coverage_before[0] < 0.1, "{:?}", cal.coverage_before);
+}
+
+/// The quantile recalibration on a known heavy tail: 85% of errors a normal whose σ was
+/// overstated 2× and 15% one understated 4× (what the regression's recognised and mistaken
+/// views look like; no single σ scale fits that at 1σ, 2σ and 3σ). Fitted on 4 000 draws,
+/// then judged on 20 000 fresh ones: within 2.5 points of nominal at every level (the fit's
+/// sampling error is 0.8 points at 1σ, so the bound is 3 of those; on 400 draws, as the
+/// shipped map is fitted, it is 2.4). The map and its inverse agree, and a card's map that is
+/// not increasing is refused.
+#[test]
+fn the_quantile_recalibration_fits_a_heavy_tail() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    let n = rand_distr::StandardNormal;
+    let mut draw = |count: usize| -> Vec<f64> {
+        (0..count)
+            .map(|i| {
+                let (a, b): (f64, f64) = (n.sample(&mut rng), n.sample(&mut rng));
+                let s2 = if i % 20 < 17 { 0.25 } else { 16.0 };
+                s2 * (a * a + b * b)
+            })
+            .collect()
+    };
+    let (fit_on, judged) = (draw(4000), draw(20_000));
+    let best_t = fit_temperature(&judged);
+    let worst = (0..3).map(|k| (best_t.coverage_after[k] - NOMINAL_COVERAGE[k]).abs()).fold(0.0, f64::max);
+    assert!(worst > 0.05, "one temperature fits this tail ({worst}): the case proves nothing");
+    let m = RadialMap::fit(&fit_on).expect("400 values fit a map");
+    m.validate().unwrap();
+    let cal = Calibration { radial: Some(m), ..Calibration::IDENTITY };
+    let after: Vec<f64> = judged.iter().map(|&d| cal.radial_d2(d)).collect();
+    let c = coverage(&after, 1.0);
+    for k in 0..3 {
+        assert!(
+            (c[k] - NOMINAL_COVERAGE[k]).abs() < 0.025,
+            "{}σ: {} vs {}",
+            k + 1,
+            c[k],
+            NOMINAL_COVERAGE[k]
+        );
+    }
+    for k in [0.1, 0.8, 1.0, 2.0, 2.9, 3.0, 5.0] {
+        let r = cal.ellipse_radius(k);
+        assert!((m.rho(r) - k).abs() < 1e-9, "{k}: radius {r}, back {}", m.rho(r));
+    }
+    assert_eq!(Calibration::IDENTITY.ellipse_radius(2.0), 2.0);
+    assert_eq!(Calibration::IDENTITY.radial_d2(3.5), 3.5);
+    assert!(RadialMap::fit(&fit_on[..19]).is_none());
+    let mut bad = m;
+    bad.radius[5] = bad.radius[4];
+    assert!(bad.validate().unwrap_err().contains("radius[5]"));
+    // A card holding such a map is refused at load, naming the field.
+    let dir = tmp("radial");
+    for f in ["regression.safetensors", "retrieval.safetensors", "retrieval.json"] {
+        std::fs::copy(models().join(f), dir.join(f)).unwrap();
+    }
+    let mut card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(models().join("regression.json")).unwrap()).unwrap();
+    card["calibration"]["radial"]["radius"][3] = serde_json::json!(-1.0);
+    std::fs::write(dir.join("regression.json"), card.to_string()).unwrap();
+    let e = RegressionNet::load(&dir.join("regression.safetensors"), tch::Device::Cpu).err().expect("loaded");
+    assert!(e.to_string().contains("calibration.radial") && e.to_string().contains("radius[3]"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// The deployed stage's fixed point on a known case: σ overstated 2× (d² = χ²₂ / 4), σ of
@@ -279,12 +341,17 @@ fn the_shipped_model_on_the_other_date() {
     // 22.2%; docs/regression.md says why); bounds 1.25× those.
     assert!(mean(m) <= 47.0);
     assert!(num(m, &["errors", "median_m"]) <= 11.1);
-    // The shipped calibration (spread only, least validation NLL) improves the likelihood of
-    // the truth (measured 14.92 → 8.71) and leaves the ellipses on the wide side at 1σ and 2σ
-    // (measured 51.6 / 89.6 / 96.6%: underconfident, as the paper found).
+    // The shipped calibration: the spread of least validation NLL (the likelihood of the truth,
+    // measured 14.92 → 8.71; its own ellipses 51.6 / 89.6 / 96.6%, underconfident at 1σ as the
+    // paper found), then the quantile recalibration of the ellipses' size fitted on the same
+    // 400 validation views. Issue 7's bound, nominal ± 5 points at 1σ / 2σ / 3σ on these test
+    // views: measured 38.8 / 86.8 / 97.2%.
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
+    assert!(m["calibration"]["radial"]["radius"].is_array(), "no quantile recalibration");
     let c: Vec<f64> = (0..3).map(|k| m["coverage_calibrated"][k].as_f64().unwrap()).collect();
-    assert!(c[1] >= NOMINAL_COVERAGE[1] - 0.05 && c[2] >= NOMINAL_COVERAGE[2] - 0.05, "{c:?}");
+    for k in 0..3 {
+        assert!((c[k] - NOMINAL_COVERAGE[k]).abs() <= 0.05, "{}σ: {c:?}", k + 1);
+    }
     // The fix source, with the clean camera's stage on these views of the photometric mix
     // (σ × 0.900): measured 83.0% returned, median 7.8 m, p95 20.1 m (centre disc alone:
     // 63.8%, 8.8 m, 41.7 m); bounds 1.25× those.
@@ -341,15 +408,15 @@ fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     std::fs::remove_dir_all(png.parent().unwrap()).ok();
 }
 
-/// Issue 7's coverage bound (39.3% / 86.5% / 98.9% ± 5 points after calibration), refit on a
-/// copy of the shipped model with the calibration fitted for coverage (spread only, the mean
-/// stays the network's), then the same 500 test views. Measured 44.2 / 81.2 / 94.6%: 1σ and
-/// 3σ within the bound, 2σ 0.3 points outside it (the shipped calibration, fitted for the
-/// likelihood, measures 51.6 / 89.6 / 96.6%; softening the whole posterior 48.6 / 87.2 /
-/// 98.8% at a mean error of 129.6 m). The bounds: the issue's at 1σ and 3σ, 6 points at 2σ,
-/// so that a worse calibration fails.
+/// The shipped calibration is what its command gives: refit on a copy of the shipped model
+/// (`eval regress --recalibrate --calibration-mode quantile --side-discs true`, docs/regression.md)
+/// on the 400 validation views, the copy's card matches the shipped one's (logit scale 0.6,
+/// the spread only, the same quantile map to 1e-6), and the 500 test views then meet issue 7's
+/// coverage bound (39.3% / 86.5% / 98.9% ± 5 points; measured 38.8 / 86.8 / 97.2%). Before the
+/// quantile map: the coverage-fitted spread measured 44.2 / 81.2 / 94.6%, the likelihood one
+/// 51.6 / 89.6 / 96.6%.
 #[test]
-fn the_coverage_calibration_nearly_meets_the_coverage_bound() {
+fn the_quantile_calibration_reproduces_the_shipped_card() {
     let dir = tmp("coverage");
     for f in ["regression.safetensors", "regression.json", "retrieval.safetensors", "retrieval.json"] {
         std::fs::copy(models().join(f), dir.join(f)).unwrap();
@@ -361,7 +428,9 @@ fn the_coverage_calibration_nearly_meets_the_coverage_bound() {
         "--no-compare",
         "--recalibrate",
         "--calibration-mode",
-        "coverage",
+        "quantile",
+        "--side-discs",
+        "true",
         "--views",
         "500",
         "--seed",
@@ -374,14 +443,23 @@ fn the_coverage_calibration_nearly_meets_the_coverage_bound() {
     assert_eq!(num(m, &["errors_calibrated", "mean_m"]), num(m, &["errors", "mean_m"]));
     for k in 0..3 {
         let c = m["coverage_calibrated"][k].as_f64().unwrap();
-        let tolerance = if k == 1 { 0.06 } else { 0.05 };
-        assert!((c - NOMINAL_COVERAGE[k]).abs() <= tolerance, "{}σ: {c} vs {}", k + 1, NOMINAL_COVERAGE[k]);
+        assert!((c - NOMINAL_COVERAGE[k]).abs() <= 0.05, "{}σ: {c} vs {}", k + 1, NOMINAL_COVERAGE[k]);
     }
-    // The shipped card is untouched (fitted for the likelihood, at logit scale 0.6).
     let shipped: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(models().join("regression.json")).unwrap()).unwrap();
+    let copy: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("regression.json")).unwrap()).unwrap();
     assert_eq!(shipped["calibration"]["soften_mean"], false);
     assert!((num(&shipped, &["calibration", "logit_scale"]) - 0.6).abs() < 1e-9, "{shipped}");
+    for key in ["logit_scale", "temperature", "exponent"] {
+        let (a, b) = (num(&shipped, &["calibration", key]), num(&copy, &["calibration", key]));
+        assert!((a - b).abs() <= 1e-6 * a.abs(), "{key}: shipped {a}, refit {b}");
+    }
+    for j in 0..pilotage::nn::regression::RADIAL_KNOTS {
+        let a = shipped["calibration"]["radial"]["radius"][j].as_f64().unwrap();
+        let b = copy["calibration"]["radial"]["radius"][j].as_f64().unwrap();
+        assert!((a - b).abs() <= 1e-6 * a, "knot {j}: shipped {a}, refit {b}");
+    }
     // A deployed stage that no view can pass is refused, naming the limit, and the copy's card
     // is left as it was.
     let before = std::fs::read_to_string(dir.join("regression.json")).unwrap();

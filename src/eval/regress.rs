@@ -208,8 +208,9 @@ pub fn evaluate_model(
         }
         None => None,
     };
-    let d2c: Option<Vec<f64>> =
-        cal.zip(scored_cal.as_ref()).map(|(c, sc)| sc.iter().map(|s| s.d2_calibrated(&roi, &c)).collect());
+    let d2c: Option<Vec<f64>> = cal
+        .zip(scored_cal.as_ref())
+        .map(|(c, sc)| sc.iter().map(|s| c.radial_d2(s.d2_calibrated(&roi, &c))).collect());
     let errors_calibrated = scored_cal
         .as_ref()
         .map(|sc| errors_of(&sc.iter().collect::<Vec<_>>(), &footprints, view_m, roi.extent_m()));

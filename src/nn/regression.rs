@@ -301,10 +301,117 @@ pub struct Calibration {
     /// Coverage of the 1σ/2σ/3σ ellipses on those views before and after.
     pub coverage_before: [f64; 3],
     pub coverage_after: [f64; 3],
+    /// Quantile recalibration of the ellipses' size ([`RadialMap`], `--calibration-mode
+    /// quantile`): None keeps the normal's kσ ellipses.
+    #[serde(default)]
+    pub radial: Option<RadialMap>,
 }
 
 fn one() -> f64 {
     1.0
+}
+
+/// Radii ρ (in σ of the χ²(2) normal) of the knots of a [`RadialMap`]: 0.25, 0.5, … 3.5.
+pub const RADIAL_KNOTS: usize = 14;
+
+/// The knot radius j (0-based), in σ.
+pub fn radial_knot(j: usize) -> f64 {
+    0.25 * (j + 1) as f64
+}
+
+/// Quantile recalibration of a bivariate normal's ellipses (Kuleshov et al. 2018's recipe,
+/// in its radial form for two dimensions): the ellipse that holds a normal's kσ probability,
+/// 1 − exp(−k²/2), is the calibrated covariance's ellipse of Mahalanobis radius
+/// `radius(k)`, the validation views' quantile of that probability. The normal's shape (ρ,
+/// σx/σy) and centre stay; only the radial profile follows the errors' own: a narrow core of
+/// recognised views and a heavy tail of mistaken ones, which no single σ scale fits at 1σ,
+/// 2σ and 3σ together (docs/regression.md).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RadialMap {
+    /// Mahalanobis radius under the calibrated covariance at each knot ρ_j = 0.25 (j + 1),
+    /// strictly increasing.
+    pub radius: [f64; RADIAL_KNOTS],
+}
+
+fn knot_radii() -> [f64; RADIAL_KNOTS] {
+    std::array::from_fn(radial_knot)
+}
+
+/// The piecewise-linear map through (0, 0) and the increasing knots (xs, ys), the last
+/// knot's ratio ys/xs beyond it.
+fn piecewise(x: f64, xs: &[f64; RADIAL_KNOTS], ys: &[f64; RADIAL_KNOTS]) -> f64 {
+    let mut prev = (0.0, 0.0);
+    for (&xj, &yj) in xs.iter().zip(ys) {
+        if x <= xj {
+            return prev.1 + (yj - prev.1) * (x - prev.0) / (xj - prev.0);
+        }
+        prev = (xj, yj);
+    }
+    prev.1 * x / prev.0
+}
+
+impl RadialMap {
+    /// The map fitted on `d2` (squared Mahalanobis distances under the calibrated covariance
+    /// of the validation views): knot j at the empirical quantile of probability
+    /// 1 − exp(−ρ_j²/2) (Hazen plotting positions, linear between order statistics). None for
+    /// fewer than 20 finite values. Knots past the largest value extend its radius ratio.
+    pub fn fit(d2: &[f64]) -> Option<Self> {
+        let mut r: Vec<f64> = d2.iter().filter(|d| d.is_finite() && **d >= 0.0).map(|d| d.sqrt()).collect();
+        if r.len() < 20 {
+            return None;
+        }
+        r.sort_by(f64::total_cmp);
+        let n = r.len() as f64;
+        let mut radius = [0.0; RADIAL_KNOTS];
+        let mut last = 0.0f64;
+        for j in 0..RADIAL_KNOTS {
+            let rho = radial_knot(j);
+            let p = 1.0 - (-0.5 * rho * rho).exp();
+            // Position of p among the order statistics: (i + 0.5) / n for the i-th (0-based).
+            let x = p * n - 0.5;
+            let q = if x <= 0.0 {
+                r[0] * (p * n / 0.5).min(1.0)
+            } else if x >= n - 1.0 {
+                // Beyond the sample: the previous knot's ratio carries on.
+                if j > 0 { radius[j - 1] * rho / radial_knot(j - 1) } else { r[r.len() - 1] }
+            } else {
+                let i = x.floor() as usize;
+                let f = x - i as f64;
+                r[i] * (1.0 - f) + r[i + 1] * f
+            };
+            let q = q.max(last * (1.0 + 1e-9) + 1e-12);
+            radius[j] = q;
+            last = q;
+        }
+        Some(Self { radius })
+    }
+
+    /// The calibrated radius, in σ, of a Mahalanobis radius `r` under the calibrated
+    /// covariance: linear between (0, 0) and the knots, the last knots' ratio beyond.
+    pub fn rho(&self, r: f64) -> f64 {
+        piecewise(r, &self.radius, &knot_radii())
+    }
+
+    /// The Mahalanobis radius (under the calibrated covariance) of the calibrated kσ
+    /// ellipse: the inverse of [`rho`](Self::rho).
+    pub fn radius(&self, k: f64) -> f64 {
+        piecewise(k, &knot_radii(), &self.radius)
+    }
+
+    /// Checks a map read from a card: finite, positive, strictly increasing radii.
+    pub fn validate(&self) -> Result<(), String> {
+        let mut last = 0.0;
+        for (j, &r) in self.radius.iter().enumerate() {
+            if !(r.is_finite() && r > last) {
+                return Err(format!(
+                    "radius[{j}] = {r}: the radii must be finite and strictly increasing from 0"
+                ));
+            }
+            last = r;
+        }
+        Ok(())
+    }
 }
 
 impl Calibration {
@@ -318,6 +425,7 @@ impl Calibration {
         views: 0,
         coverage_before: [0.0; 3],
         coverage_after: [0.0; 3],
+        radial: None,
     };
     /// A calibrated σ, m, of a raw one of a view of this familiarity.
     pub fn sigma(&self, sigma_m: f64, familiarity: f64) -> f64 {
@@ -327,6 +435,25 @@ impl Calibration {
             (self.familiarity_gain * (FAMILIARITY_REF - familiarity)).exp()
         };
         self.temperature * SIGMA_REF_M * (sigma_m / SIGMA_REF_M).powf(self.exponent) * g
+    }
+
+    /// The squared calibrated radius of a squared Mahalanobis distance `d2` under the
+    /// calibrated covariance: `d2` itself without a [`RadialMap`]. A truth lies in the
+    /// calibrated kσ ellipse when this is ≤ k².
+    pub fn radial_d2(&self, d2: f64) -> f64 {
+        match &self.radial {
+            Some(m) => m.rho(d2.max(0.0).sqrt()).powi(2),
+            None => d2,
+        }
+    }
+
+    /// The factor on the calibrated covariance's σ (its Mahalanobis radius) of the ellipse
+    /// that holds the normal's kσ probability: k without a [`RadialMap`].
+    pub fn ellipse_radius(&self, k: f64) -> f64 {
+        match &self.radial {
+            Some(m) => m.radius(k),
+            None => k,
+        }
     }
 }
 
@@ -369,6 +496,7 @@ pub fn fit_temperature(d2: &[f64]) -> Calibration {
         views: d2.len(),
         coverage_before: coverage(d2, 1.0),
         coverage_after: coverage(d2, best.1),
+        radial: None,
     }
 }
 
@@ -476,6 +604,9 @@ pub enum CalibrationMode {
     /// at each logit scale, the least NLL within tolerance, else the least worst gap. The mean
     /// stays the trained posterior's.
     Coverage,
+    /// `Spread`'s normal (least NLL), then a quantile recalibration of its ellipses' size
+    /// ([`RadialMap`]) on the same views.
+    Quantile,
 }
 
 /// Largest coverage gap (absolute, at 1σ, 2σ and 3σ) a calibration may leave on the validation
@@ -500,7 +631,7 @@ pub fn fit_full_calibration(
     // (worst gap, NLL, calibration) of each scale, softening the spread only, then the mean too.
     let mut fits: Vec<(f64, f64, Calibration)> = Vec::new();
     let modes: &[bool] = match mode {
-        CalibrationMode::Spread | CalibrationMode::Coverage => &[false],
+        CalibrationMode::Spread | CalibrationMode::Coverage | CalibrationMode::Quantile => &[false],
         CalibrationMode::Posterior => &[true],
         CalibrationMode::Auto => &[false, true],
     };
@@ -511,7 +642,7 @@ pub fn fit_full_calibration(
             }
             net.set_logit_scale(k, soften_mean);
             let sc = score_input(net, &input, set)?;
-            let inner = if mode == CalibrationMode::Spread {
+            let inner = if matches!(mode, CalibrationMode::Spread | CalibrationMode::Quantile) {
                 fit_calibration_nll(&sc, &net.roi)
             } else {
                 fit_calibration(&sc, &net.roi)
@@ -532,7 +663,7 @@ pub fn fit_full_calibration(
     // pick a posterior so soft that every mean sits near the area's centre.
     let within: Vec<&(f64, f64, Calibration)> =
         fits.iter().filter(|f| f.0 <= CALIBRATION_TOLERANCE).collect();
-    let pick = if mode == CalibrationMode::Spread {
+    let pick = if matches!(mode, CalibrationMode::Spread | CalibrationMode::Quantile) {
         fits.iter().min_by(|a, b| a.1.total_cmp(&b.1))
     } else if within.is_empty() {
         fits.iter().min_by(|a, b| a.0.total_cmp(&b.0))
@@ -540,9 +671,17 @@ pub fn fit_full_calibration(
         within.into_iter().min_by(|a, b| a.1.total_cmp(&b.1))
     };
     let best = pick.map(|p| (p.0, p.1, p.2));
+    let mut c = best.expect("at least one scale").2;
+    if mode == CalibrationMode::Quantile {
+        net.set_logit_scale(c.logit_scale, c.soften_mean);
+        let sc = score_input(net, &input, set)?;
+        let d2: Vec<f64> = sc.iter().map(|s| s.d2_calibrated(&net.roi, &c)).collect();
+        c.radial = RadialMap::fit(&d2);
+        let after: Vec<f64> = d2.iter().map(|&d| c.radial_d2(d)).collect();
+        c.coverage_after = coverage(&after, 1.0);
+    }
     net.set_logit_scale(1.0, false);
     let raw_d2: Vec<f64> = raw.iter().map(|s| s.d2).collect();
-    let c = best.expect("at least one scale").2;
     Ok(Calibration { coverage_before: coverage(&raw_d2, 1.0), ..c })
 }
 
@@ -1250,6 +1389,12 @@ impl RegressionNet {
         card.config.validate().map_err(|e| NnError::File { path: cp.clone(), reason: e.to_string() })?;
         if !(card.roi.width_m > 0.0 && card.roi.height_m > 0.0) {
             return Err(NnError::File { path: cp, reason: "the ROI is empty".into() });
+        }
+        if let Some(m) = card.calibration.and_then(|c| c.radial) {
+            m.validate().map_err(|e| NnError::File {
+                path: cp.clone(),
+                reason: format!("calibration.radial: {e}"),
+            })?;
         }
         let mut net = Self::new(card.config, card.roi, device)?;
         match &card.backbone {

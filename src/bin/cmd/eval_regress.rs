@@ -211,8 +211,13 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     if let (Some(c), Some(k)) = (&main.reliability_calibrated, main.calibration) {
         curves.push((
             format!(
-                "{} calibrated (logit ×{:.1}, T {:.2}, exponent {:.2}, gain {:.0})",
-                main.model, k.logit_scale, k.temperature, k.exponent, k.familiarity_gain
+                "{} calibrated (logit ×{:.1}, T {:.2}, exponent {:.2}, gain {:.0}{})",
+                main.model,
+                k.logit_scale,
+                k.temperature,
+                k.exponent,
+                k.familiarity_gain,
+                if k.radial.is_some() { ", quantile map" } else { "" }
             ),
             c.clone(),
         ));
@@ -285,12 +290,22 @@ fn print_report(r: &RegressReport) {
             cov3(&m.coverage_raw),
             m.coverage_calibrated.as_ref().map_or("-".into(), cov3),
             m.calibration.map_or("-".into(), |k| format!(
-                "{:.1}{}, {:.3}, {:.2}, {:.0}",
+                "{:.1}{}, {:.3}, {:.2}, {:.0}{}",
                 k.logit_scale,
                 if k.soften_mean { " (mean too)" } else { "" },
                 k.temperature,
                 k.exponent,
-                k.familiarity_gain
+                k.familiarity_gain,
+                if k.radial.is_some() {
+                    format!(
+                        "; quantile map: 1σ/2σ/3σ at radius {:.2}/{:.2}/{:.2}",
+                        k.ellipse_radius(1.0),
+                        k.ellipse_radius(2.0),
+                        k.ellipse_radius(3.0)
+                    )
+                } else {
+                    String::new()
+                }
             )),
             m.nll_raw,
             m.nll_calibrated.map_or("-".into(), |v| format!("{v:.2}")),
