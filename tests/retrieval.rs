@@ -109,7 +109,7 @@ fn multi_disc_search_matches_a_brute_force() {
     // be the mean over the discs of the Gaussian-kernel (σ 7 m, cut at 3σ) average of the
     // similarities around its shifted point, computed here in f64 from the positions alone.
     use pilotage::fix::index::DiscQuery;
-    use pilotage::nn::retrieval::ReferenceGrid;
+    use pilotage::map::ReferenceGrid;
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
     let grid = ReferenceGrid {

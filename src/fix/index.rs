@@ -165,19 +165,7 @@ struct Lattice {
 
 impl Lattice {
     fn of(grid: &serde_json::Value, count: usize, position: impl Fn(usize) -> LatLon) -> Option<Self> {
-        // The manifest's grid (`nn::retrieval::ReferenceGrid`, read here field by field so that
-        // the index needs no network code).
-        #[derive(serde::Deserialize)]
-        struct Grid {
-            origin_lat_deg: f64,
-            origin_lon_deg: f64,
-            north0: f64,
-            east0: f64,
-            spacing_m: f64,
-            rows: usize,
-            cols: usize,
-        }
-        let g: Grid = serde_json::from_value(grid.clone()).ok()?;
+        let g: crate::map::ReferenceGrid = serde_json::from_value(grid.clone()).ok()?;
         if g.spacing_m.is_nan()
             || g.spacing_m <= 0.0
             || g.rows == 0
@@ -186,11 +174,7 @@ impl Lattice {
         {
             return None;
         }
-        let frame = crate::geo::LocalFrame::new(crate::geo::Geodetic::from_deg(
-            g.origin_lat_deg,
-            g.origin_lon_deg,
-            0.0,
-        ));
+        let frame = g.frame();
         let mut entry_at = vec![u32::MAX; g.rows * g.cols];
         let mut node_of = Vec::with_capacity(count);
         for i in 0..count {

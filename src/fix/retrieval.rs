@@ -650,7 +650,8 @@ pub fn build_index(
     command: &str,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<DescriptorIndex, FixError> {
-    use crate::nn::retrieval::{ReferenceGrid, reference_view};
+    use crate::map::ReferenceGrid;
+    use crate::nn::retrieval::reference_view;
     let t0 = Instant::now();
     if net.fingerprint == 0 {
         return Err(FixError::BadConfig {

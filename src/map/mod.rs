@@ -6,6 +6,7 @@
 
 mod cache;
 pub mod geotiff;
+mod grid;
 mod mbtiles;
 mod pyramid;
 mod render;
@@ -13,6 +14,7 @@ mod xyz;
 
 pub use cache::TileCache;
 pub use geotiff::GeoTiff;
+pub use grid::ReferenceGrid;
 pub use mbtiles::MbTiles;
 pub use pyramid::{TilePyramid, TileRange};
 pub use render::{RenderRequest, Window};
