@@ -371,7 +371,8 @@ impl RadialMap {
             // Position of p among the order statistics: (i + 0.5) / n for the i-th (0-based).
             let x = p * n - 0.5;
             let q = if x <= 0.0 {
-                r[0] * (p * n / 0.5).min(1.0)
+                // Below the first order statistic: linear from (0, 0).
+                r[0] * p * n / 0.5
             } else if x >= n - 1.0 {
                 // Beyond the sample: the previous knot's ratio carries on.
                 if j > 0 { radius[j - 1] * rho / radial_knot(j - 1) } else { r[r.len() - 1] }
@@ -674,9 +675,15 @@ pub fn fit_full_calibration(
     let mut c = best.expect("at least one scale").2;
     if mode == CalibrationMode::Quantile {
         net.set_logit_scale(c.logit_scale, c.soften_mean);
-        let sc = score_input(net, &input, set)?;
-        let d2: Vec<f64> = sc.iter().map(|s| s.d2_calibrated(&net.roi, &c)).collect();
-        c.radial = RadialMap::fit(&d2);
+        let sc = score_input(net, &input, set);
+        net.set_logit_scale(1.0, false);
+        let d2: Vec<f64> = sc?.iter().map(|s| s.d2_calibrated(&net.roi, &c)).collect();
+        let map = RadialMap::fit(&d2).ok_or_else(|| NnError::BadConfig {
+            field: "val_views",
+            value: d2.len().to_string(),
+            reason: "a quantile recalibration needs at least 20 validation views with a finite distance",
+        })?;
+        c.radial = Some(map);
         let after: Vec<f64> = d2.iter().map(|&d| c.radial_d2(d)).collect();
         c.coverage_after = coverage(&after, 1.0);
     }
