@@ -1,14 +1,15 @@
 //! One whole retrieval fix on CPU, one core (libtorch and OpenCV limited to one thread):
 //! network + exact kNN search + NCC verification (default; without the deeper verification
-//! of weak answers; the fix before the side discs; side discs with the old list depth), and
-//! each stage alone.
-//! `cargo bench --bench retrieval` (figures in docs/retrieval.md). The index is built from the
-//! shipped model into target/ once (about 20 s). Queries: 32 held-out WorldView-3 views.
+//! of weak answers; without the mirror images, i.e. the fix of 2026-12-14 evening; the fix
+//! before the side discs), and each stage alone.
+//! `cargo bench --bench retrieval` (figures in docs/retrieval.md). The two indexes (default
+//! options, and the same without mirror images) are built from the shipped model into
+//! target/ once (about a minute each). Queries: 32 held-out WorldView-3 views.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use pilotage::eval::fixes::{FixEvalConfig, queries};
 use pilotage::fix::index::{DescriptorIndex, DiscQuery};
-use pilotage::fix::retrieval::{Retrieval, RetrievalConfig, build_index};
+use pilotage::fix::retrieval::{IndexOptions, Retrieval, RetrievalConfig, build_index};
 use pilotage::nn::DescriptorNet;
 use std::hint::black_box;
 
@@ -21,18 +22,29 @@ fn bench(c: &mut Criterion) {
     let reference = pilotage::map::open(&data.join("tiles/wv2")).unwrap();
     let model =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/retrieval.safetensors");
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench-retrieval-index");
+    let target = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target");
     let (net, _) = DescriptorNet::load(&model, tch::Device::Cpu).unwrap();
-    let index = match DescriptorIndex::open(&dir) {
-        Ok(i) if i.fingerprint() == net.fingerprint => i,
-        _ => build_index(&net, &model, reference.as_ref(), Default::default(), &dir, "bench", &mut |_, _| {})
-            .unwrap(),
+    let plain = IndexOptions { mirrored: false, ..IndexOptions::default() };
+    // Reused only when built by this model with these options.
+    let index_for = |dir: &std::path::Path, opts: IndexOptions| match DescriptorIndex::open(dir) {
+        Ok(i)
+            if i.fingerprint() == net.fingerprint
+                && i.manifest.mirrored == opts.mirrored
+                && i.manifest.reference_offset_m == opts.reference_offset_m =>
+        {
+            i
+        }
+        _ => build_index(&net, &model, reference.as_ref(), opts, dir, "bench", &mut |_, _| {}).unwrap(),
     };
-    let r = Retrieval::new(net, index, reference.as_ref(), RetrievalConfig::default()).unwrap();
-    let with = |cfg: RetrievalConfig| {
+    let (dir, dir_plain) = (target.join("bench-retrieval-index"), target.join("bench-retrieval-index-plain"));
+    drop(index_for(&dir, IndexOptions::default()));
+    drop(index_for(&dir_plain, plain));
+    let with_index = |dir: &std::path::Path, cfg: RetrievalConfig| {
         let (net, _) = DescriptorNet::load(&model, tch::Device::Cpu).unwrap();
-        Retrieval::new(net, DescriptorIndex::open(&dir).unwrap(), reference.as_ref(), cfg).unwrap()
+        Retrieval::new(net, DescriptorIndex::open(dir).unwrap(), reference.as_ref(), cfg).unwrap()
     };
+    let r = with_index(&dir, RetrievalConfig::default());
+    let with = |cfg: RetrievalConfig| with_index(&dir, cfg);
     // The same fix without the deeper verification of weak answers (the top 10 for every query).
     let r10 = with(RetrievalConfig { extend_top_k: 10, ..RetrievalConfig::default() });
     // The fix before the side discs (2026-12-13): the centre disc only, the top 20 (40 for
@@ -44,9 +56,9 @@ fn bench(c: &mut Criterion) {
         candidate_separation_m: 0.0,
         ..RetrievalConfig::default()
     };
-    let r_before = with(before);
-    // Side discs, with the list and verification depth of before.
-    let r_sides = with(RetrievalConfig { side_discs: true, ..before });
+    let r_before = with_index(&dir_plain, before);
+    // The default fix without the mirror images (2026-12-14 evening).
+    let r_plain = with_index(&dir_plain, RetrievalConfig::default());
     let views = queries(
         cam.as_ref(),
         reference.as_ref(),
@@ -68,8 +80,8 @@ fn bench(c: &mut Criterion) {
     });
     for (name, rr) in [
         ("whole fix, top 10 only", &r10),
-        ("whole fix, centre disc, top 20/40 (before)", &r_before),
-        ("whole fix, side discs, top 20/40, no separation", &r_sides),
+        ("whole fix, no mirror images", &r_plain),
+        ("whole fix, centre disc, top 20/40, no mirror images (before the side discs)", &r_before),
     ] {
         g.bench_function(name, |b| {
             b.iter(|| {
@@ -88,7 +100,18 @@ fn bench(c: &mut Criterion) {
             )
         })
     });
-    g.bench_function("network, centre disc", |b| {
+    g.bench_function("network, three discs, no mirror images", |b| {
+        b.iter(|| {
+            let v = &views[i % views.len()];
+            i += 1;
+            black_box(
+                r_plain
+                    .describe_discs(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured)
+                    .unwrap(),
+            )
+        })
+    });
+    g.bench_function("network, centre disc and its mirror image", |b| {
         b.iter(|| {
             let v = &views[i % views.len()];
             i += 1;
@@ -107,7 +130,7 @@ fn bench(c: &mut Criterion) {
             black_box(r.index.search_discs(&q, 7.0, 20, None, 20.0).unwrap())
         })
     });
-    g.bench_function("search top 20", |b| {
+    g.bench_function("search top 20, one disc, D 256", |b| {
         b.iter(|| {
             let q = &descriptors[i % descriptors.len()];
             i += 1;

@@ -1,11 +1,11 @@
 //! Find a camera frame anywhere on the map with no prior: the retrieval fix (issue 6). The
 //! frame comes from the October tiles at a place in the map's held-out east, the map is the
-//! June tiles; the index is built on first use into `out/index` (about 10 s).
+//! June tiles; the index is built on first use into `out/index` (about a minute).
 //!
 //! `cargo run --release --example find_frame_without_prior`
 
 use pilotage::fix::index::DescriptorIndex;
-use pilotage::fix::retrieval::{Retrieval, RetrievalConfig, build_index};
+use pilotage::fix::retrieval::{IndexOptions, Retrieval, RetrievalConfig, build_index};
 use pilotage::geo::{Geodetic, LatLon, LocalFrame, Ned};
 use pilotage::map::{MapSource, RenderRequest, XyzTiles};
 use pilotage::nn::DescriptorNet;
@@ -19,7 +19,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (net, _) = DescriptorNet::load(&model, tch::Device::Cpu)?;
     let dir = Path::new("out/index");
     let index = match DescriptorIndex::open(dir) {
-        Ok(i) if i.fingerprint() == net.fingerprint => i,
+        // Reused when built by this model with the default options.
+        Ok(i)
+            if i.fingerprint() == net.fingerprint
+                && i.manifest.mirrored == IndexOptions::default().mirrored
+                && i.manifest.reference_offset_m == IndexOptions::default().reference_offset_m =>
+        {
+            i
+        }
         _ => build_index(&net, &model, &reference, Default::default(), dir, "example", &mut |_, _| {})?,
     };
     let retrieval = Retrieval::new(net, index, &reference, RetrievalConfig::default())?;

@@ -43,6 +43,13 @@ fn shipped_index() -> &'static Path {
     })
 }
 
+/// The shipped model with the CLI's index, default configuration.
+fn shipped_retrieval(map: &pilotage::map::XyzTiles) -> Retrieval<'_> {
+    let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
+    Retrieval::new(net, DescriptorIndex::open(shipped_index()).unwrap(), map, RetrievalConfig::default())
+        .unwrap()
+}
+
 #[test]
 fn north_up_view_of_a_turned_frame_matches_a_north_up_render() {
     // A frame turned 37° (what a camera yawed 37° sees), sampled north-up by the query code,
@@ -411,6 +418,7 @@ fn manifest(d: usize, n: usize, fp: u64) -> IndexManifest {
         build_seconds: 0.0,
         whitening: None,
         reference_offset_m: 0.0,
+        mirrored: false,
     }
 }
 
@@ -418,15 +426,18 @@ fn manifest(d: usize, n: usize, fp: u64) -> IndexManifest {
 fn reference_descriptors_are_the_mean_of_five_views() {
     // The CLI's index (default options) against descriptors computed here: a node's stored
     // vector is the whitened unit mean of its own view and the views 6 m N, S, E and W of it
-    // (those on the map's data). Tolerance 1e-4: the same network on batches of another size.
+    // (those on the map's data), each described with its mirror image (D 2 × 128). Tolerance
+    // 1e-4: the same network on batches of another size.
     use pilotage::geo::{Geodetic, LocalFrame, Ned};
     use pilotage::nn::retrieval::reference_view;
     let idx = DescriptorIndex::open(shipped_index()).unwrap();
     assert_eq!(idx.manifest.reference_offset_m, 6.0);
+    assert!(idx.manifest.mirrored, "mirrored by default");
     let map = common::wv2();
     let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
     let w = idx.whitening().expect("whitened by default");
     let d = idx.dim();
+    assert_eq!(d, 2 * net.dim());
     let mut checked_edge = false;
     for i in [0, 1, idx.len() / 3, idx.len() / 2, idx.len() - 1] {
         let p = idx.position(i);
@@ -438,13 +449,13 @@ fn reference_descriptors_are_the_mean_of_five_views() {
             }
         }
         checked_edge |= views.len() < 5;
-        let mean = pilotage::fix::retrieval::mean_unit(&net.describe(&views).unwrap());
+        let mean = pilotage::fix::retrieval::mean_unit(&net.describe_mirrored(&views, true).unwrap());
         let want = w.apply(&mean).unwrap();
         let got = &idx.vectors()[i * d..(i + 1) * d];
         let err = want.iter().zip(got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         assert!(err < 1e-4, "node {i}: max |difference| {err}");
         // And not the node's own view alone.
-        let single = w.apply(&net.describe(&views[..1]).unwrap()[0]).unwrap();
+        let single = w.apply(&net.describe_mirrored(&views[..1], true).unwrap()[0]).unwrap();
         let diff = single.iter().zip(got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         assert!(diff > 1e-2, "node {i}: the stored vector is the single view's");
     }
@@ -511,16 +522,66 @@ fn an_index_of_another_model_or_descriptor_size_is_refused() {
 }
 
 #[test]
-fn a_frame_of_the_wrong_size_is_a_clear_error() {
+fn mirrored_descriptors_are_a_view_and_its_mirror_image() {
+    // describe_mirrored: each row is [d(view), d(mirror image)] / √2, so that the inner product
+    // of two rows is the mean of the two looks' similarities; the mirror image of a view's
+    // mirror image is the view, so mirroring the input swaps the halves.
+    use pilotage::nn::retrieval::reference_view;
     let map = common::wv2();
     let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
-    let r = Retrieval::new(
-        net,
-        DescriptorIndex::open(shipped_index()).unwrap(),
-        &map,
-        RetrievalConfig::default(),
-    )
-    .unwrap();
+    let n = net.config.input as usize;
+    let c = map.bounds().centre();
+    let views: Vec<Vec<f32>> = [0.0, 30.0]
+        .iter()
+        .map(|e| {
+            let lf = pilotage::geo::LocalFrame::new(pilotage::geo::Geodetic::new(c.lat, c.lon, 0.0));
+            reference_view(&map, &net.config, lf.to_geodetic(pilotage::geo::Ned::new(0.0, *e, 0.0)).latlon())
+                .unwrap()
+        })
+        .collect();
+    let mirror = |v: &[f32]| -> Vec<f32> { v.chunks(n).flat_map(|row| row.iter().rev().copied()).collect() };
+    let mirrors: Vec<Vec<f32>> = views.iter().map(|v| mirror(v)).collect();
+    let (d, dm) = (net.describe(&views).unwrap(), net.describe(&mirrors).unwrap());
+    let both = net.describe_mirrored(&views, true).unwrap();
+    let swapped = net.describe_mirrored(&mirrors, true).unwrap();
+    let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let k = std::f32::consts::FRAC_1_SQRT_2;
+    for i in 0..views.len() {
+        let want: Vec<f32> = d[i].iter().chain(&dm[i]).map(|x| x * k).collect();
+        assert_eq!(both[i].len(), 2 * net.dim());
+        assert!(max_diff(&both[i], &want) < 1e-5, "view {i}: {}", max_diff(&both[i], &want));
+        let want_swapped: Vec<f32> = dm[i].iter().chain(&d[i]).map(|x| x * k).collect();
+        assert!(max_diff(&swapped[i], &want_swapped) < 1e-5, "mirror {i}");
+        let norm = both[i].iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-5, "norm {norm}");
+        // A view and its mirror image describe differently (the network is not mirror
+        // invariant), else the second half would add nothing.
+        assert!(max_diff(&d[i], &dm[i]) > 1e-2, "view {i}: its mirror image describes alike");
+    }
+    assert_eq!(net.describe_mirrored(&views, false).unwrap(), d);
+    // An index whose manifest says mirrored needs 2 × the model's D, and a mirrored index
+    // makes the fix describe its queries with their mirror images.
+    let fp = net.fingerprint;
+    let p = vec![c; 3];
+    let dir = tmp("mirrored-d");
+    let mut m = manifest(net.dim(), 3, fp);
+    m.mirrored = true;
+    DescriptorIndex::write(&dir, &m, fp, &vec![vec![0.1f32; net.dim()]; 3], &p, None).unwrap();
+    let e = Retrieval::new(net, DescriptorIndex::open(&dir).unwrap(), &map, RetrievalConfig::default())
+        .err()
+        .expect("accepted a mirrored index of the model's own D");
+    assert!(e.to_string().contains("mirrored descriptors of D 128") && e.to_string().contains("256"), "{e}");
+    let r = shipped_retrieval(&map);
+    let frame = vec![128u8; 320 * 240];
+    let q = r.describe(&frame, 320, 240, 0.5, 0.3).unwrap();
+    assert_eq!(q.len(), 256);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_frame_of_the_wrong_size_is_a_clear_error() {
+    let map = common::wv2();
+    let r = shipped_retrieval(&map);
     // Too small on the ground: 160×120 px at 0.5 m/px cannot hold the 112 m view disc.
     let small = vec![128u8; 160 * 120];
     let e = r.locate(&small, 160, 120, 0.5, 0.0).expect_err("a 160×120 frame was located");
@@ -673,9 +734,9 @@ fn shipped_model_on_held_out_cross_date_queries() {
     let records: Vec<_> = views.iter().map(|v| fixes::run_query(&r, v).unwrap().0).collect();
     let rep = fixes::report(&records, entries, bytes);
     eprintln!("{rep:#?}");
-    // The issue's bounds, measured 2026-12-14 with the side discs and the reference offsets
-    // (docs/retrieval.md): median 1.31 m, p95 3.19 m, 0.6% wrong, mean NIS 2.11, re-ranked R@1
-    // 95.2%, R@5 97.2%, raw R@1 89.8% (bound 80%):
+    // The issue's bounds, measured 2026-12-14 with the side discs, the reference offsets and
+    // the mirror images (docs/retrieval.md): median 1.32 m, p95 3.16 m, 0.4% wrong, mean NIS
+    // 2.13, re-ranked R@1 95.6%, R@5 97.4%, raw R@1 91.0%, raw R@5 95.4% (477 of 500):
     assert!(rep.median_m <= 1.5, "median {:.2} m (issue: ≤ 1.5 m)", rep.median_m);
     assert!(rep.p95_m <= 5.0, "p95 {:.2} m (issue: ≤ 5 m)", rep.p95_m);
     assert!(rep.wrong_accepted <= 0.01, "{:.3} wrong fixes accepted (issue: ≤ 1%)", rep.wrong_accepted);
@@ -687,14 +748,14 @@ fn shipped_model_on_held_out_cross_date_queries() {
         rep.r_at_1_verified,
         rep.r_at_5_verified
     );
-    // Not met (issue 6 stays open on it): the raw R@5, 94.8% against 95%; the bound sits a
-    // little below it so that a regression fails (89.6% with the centre disc alone, 82.2%
-    // without the whitening, 71.2% before the map-ground fine-tuning). Accepted 79.6%.
-    assert!(rep.r_at_5 >= 0.93, "raw R@5 {:.3}", rep.r_at_5);
+    // The raw R@5 met the bound by 2 queries of 500 (94.8% without the mirror images, 89.6%
+    // with the centre disc alone, 82.2% without the whitening, 71.2% before the map-ground
+    // fine-tuning). Accepted 80.2%.
+    assert!(rep.r_at_5 >= 0.95, "raw R@5 {:.3} (issue: ≥ 95%)", rep.r_at_5);
     assert!(rep.accepted >= 0.75, "accepted {:.3}", rep.accepted);
-    // The side discs are what lifts the raw recall: the same views ranked by the centre disc
-    // alone (same index, same separation) measured R@1 76.4%, R@5 89.6% (382 / 448 of 500)
-    // against 449 / 474 with them; the bound is half the measured gains (+33 / +13).
+    // The side discs lift the raw recall further: the same views ranked by the centre disc
+    // alone (same index, same separation) measured R@1 81.6%, R@5 92.6% (408 / 463 of 500)
+    // against 455 / 477 with them; the bound is half the measured gains (+23 / +7).
     let (mut centre, mut all) = ([0usize; 2], [0usize; 2]);
     for v in &views {
         let discs =
@@ -722,7 +783,7 @@ fn shipped_model_on_held_out_cross_date_queries() {
     eprintln!("raw R@1 / R@5 of 500: side discs {all:?}, centre disc alone {centre:?}");
     assert_eq!(all[0], (rep.r_at_1 * 500.0).round() as usize, "the fix's own ranking");
     assert!(
-        all[0] >= centre[0] + 33 && all[1] >= centre[1] + 13,
+        all[0] >= centre[0] + 23 && all[1] >= centre[1] + 7,
         "side discs R@1 / R@5 {} / {} of 500, centre disc alone {} / {}",
         all[0],
         all[1],

@@ -63,6 +63,12 @@ pub struct IndexManifest {
     /// indexes built before 2026-12-14: one view per node).
     #[serde(default)]
     pub reference_offset_m: f64,
+    /// Each stored vector is a view's descriptor followed by its mirror image's
+    /// (`nn::DescriptorNet::describe_mirrored`), so `dim` is twice the model's D and a query
+    /// is described the same way (false, and absent in indexes built before 2026-12-14
+    /// night: the model's descriptors alone).
+    #[serde(default)]
+    pub mirrored: bool,
 }
 
 /// How an index's whitening was fitted (its numbers live in `vectors.bin`).

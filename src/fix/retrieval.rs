@@ -318,10 +318,19 @@ impl<'a> Retrieval<'a> {
         config: RetrievalConfig,
     ) -> Result<Self, FixError> {
         config.validate()?;
-        if index.dim() != net.dim() {
+        let (mirrored, d) = (index.manifest.mirrored, net.dim());
+        let want = if mirrored { 2 * d } else { d };
+        if index.dim() != want {
             return Err(FixError::BadIndex {
                 path: index.dir.clone(),
-                reason: format!("holds descriptors of D {}, the model gives D {}", index.dim(), net.dim()),
+                reason: if mirrored {
+                    format!(
+                        "holds mirrored descriptors of D {}, the model gives D {d} (with its mirror image's, {want})",
+                        index.dim()
+                    )
+                } else {
+                    format!("holds descriptors of D {}, the model gives D {d}", index.dim())
+                },
             });
         }
         if index.fingerprint() != net.fingerprint {
@@ -336,7 +345,8 @@ impl<'a> Retrieval<'a> {
         Ok(Self { net, index, map, config })
     }
 
-    /// The descriptor of a frame (see [`locate`](Self::locate) for the arguments).
+    /// The descriptor of a frame (see [`locate`](Self::locate) for the arguments), as its index
+    /// stores them (with its mirror image's when the index is mirrored).
     pub fn describe(
         &self,
         frame: &[u8],
@@ -347,7 +357,7 @@ impl<'a> Retrieval<'a> {
     ) -> Result<Vec<f32>, FixError> {
         let centre = frame_discs(&self.net.config, frame, width, height, mpp, heading, false)?;
         let inputs: Vec<Vec<f32>> = centre.into_iter().map(|d| d.input).collect();
-        Ok(self.net.describe(&inputs)?.remove(0))
+        Ok(self.net.describe_mirrored(&inputs, self.index.manifest.mirrored)?.remove(0))
     }
 
     /// The descriptors of a frame's view discs with their ground offsets from the camera (m
@@ -367,7 +377,7 @@ impl<'a> Retrieval<'a> {
             frame_discs(&self.net.config, frame, width, height, mpp, heading, self.config.side_discs)?;
         let (inputs, offsets): (Vec<Vec<f32>>, Vec<[f64; 2]>) =
             discs.into_iter().map(|d| (d.input, d.offset_ne)).unzip();
-        let descriptors = self.net.describe(&inputs)?;
+        let descriptors = self.net.describe_mirrored(&inputs, self.index.manifest.mirrored)?;
         Ok(descriptors
             .into_iter()
             .zip(offsets)
@@ -603,6 +613,11 @@ pub struct IndexOptions {
     /// view alone). A query lies anywhere between the nodes; the mean describes the ground a
     /// node stands for rather than the one point.
     pub reference_offset_m: f64,
+    /// Store each view's descriptor followed by its mirror image's
+    /// ([`DescriptorNet::describe_mirrored`]; default true): the index holds 2·D and the
+    /// fix describes its query discs the same way, twice the network's work for a ranking
+    /// chosen on the development queries (docs/retrieval.md).
+    pub mirrored: bool,
 }
 
 /// Offset of the four extra views averaged into every reference descriptor, m. Chosen on the
@@ -615,6 +630,7 @@ impl Default for IndexOptions {
             spacing_m: 15.0,
             whitening: Some(super::index::DEFAULT_SHRINKAGE),
             reference_offset_m: DEFAULT_REFERENCE_OFFSET_M,
+            mirrored: true,
         }
     }
 }
@@ -693,7 +709,7 @@ pub fn build_index(
             Err(e) => return Err(e.into()),
         }
         if batch.len() >= 64 || (i + 1 == total && !batch.is_empty()) {
-            let d = net.describe(&batch)?;
+            let d = net.describe_mirrored(&batch, options.mirrored)?;
             let mut start = 0;
             for end in ends.drain(..) {
                 vectors.push(mean_unit(&d[start..end]));
@@ -714,7 +730,7 @@ pub fn build_index(
     let manifest = super::index::IndexManifest {
         kind: super::index::INDEX_KIND.into(),
         version: super::index::VERSION,
-        dim: net.dim(),
+        dim: vectors[0].len(),
         count: vectors.len(),
         model_fingerprint: format!("{:016x}", net.fingerprint),
         model: model_path.display().to_string(),
@@ -726,6 +742,7 @@ pub fn build_index(
         build_seconds: t0.elapsed().as_secs_f64(),
         whitening: whitening.as_ref().map(|w| w.info),
         reference_offset_m: offset,
+        mirrored: options.mirrored,
     };
     DescriptorIndex::write(out, &manifest, net.fingerprint, &vectors, &positions, whitening.as_ref())?;
     DescriptorIndex::open(out)

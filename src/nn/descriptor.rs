@@ -229,6 +229,29 @@ impl DescriptorNet {
         Ok(all.chunks(self.dim()).map(|c| c.to_vec()).collect())
     }
 
+    /// As [`describe`](Self::describe), with `mirrored` each view's descriptor followed by its
+    /// east–west mirror image's, the pair scaled by 1/√2: rows of 2·D, still of unit length,
+    /// whose inner product is the mean of the two views' similarities. The network was trained
+    /// with whole-batch mirror images (the USVLoc rule), so the mirror is a second, in-training
+    /// look at the same ground; a query and a reference both described this way compare like
+    /// with like (the mirror of a north-up view is a view of the mirrored ground, north still
+    /// up). Both halves run in one batch.
+    pub fn describe_mirrored(&self, views: &[Vec<f32>], mirrored: bool) -> Result<Vec<Vec<f32>>, NnError> {
+        if !mirrored {
+            return self.describe(views);
+        }
+        if views.is_empty() {
+            return Ok(Vec::new());
+        }
+        let x = views_batch(views, self.config.input)?.to_device(self.device());
+        let both = Tensor::cat(&[&x, &x.flip([3i64].as_slice())], 0);
+        let d = tch::no_grad(|| self.forward_t(&both, false));
+        let n = views.len() as i64;
+        let pair = Tensor::cat(&[d.narrow(0, 0, n), d.narrow(0, n, n)], 1) * std::f64::consts::FRAC_1_SQRT_2;
+        let all = Vec::<f32>::try_from(pair.to_device(Device::Cpu).flatten(0, -1))?;
+        Ok(all.chunks(2 * self.dim()).map(|c| c.to_vec()).collect())
+    }
+
     /// Writes the weights (`path`, safetensors, atomically) and the card beside them.
     pub fn save(&self, path: &Path, training: serde_json::Value) -> Result<(), NnError> {
         super::save_model(

@@ -120,6 +120,9 @@ pub struct BuildArgs {
     /// east and west of it (0: the node's view alone; docs/retrieval.md).
     #[arg(long, default_value_t = pilotage::fix::retrieval::DEFAULT_REFERENCE_OFFSET_M)]
     reference_offset: f64,
+    /// Store the views' descriptors alone, without their mirror images' (docs/retrieval.md).
+    #[arg(long)]
+    no_mirror: bool,
 }
 
 pub fn default_model() -> PathBuf {
@@ -128,7 +131,7 @@ pub fn default_model() -> PathBuf {
 
 /// The retrieval fix source of `pilotage fly --fixes retrieval`: `model` (default: the shipped
 /// one) with the index in `index` or, when none is named, the one kept for this map and model
-/// in `$PILOTAGE_DATA/index/<map>-<model fingerprint>-v<index format>-o<reference offset>`, built there the first
+/// in `$PILOTAGE_DATA/index/<map>-<model fingerprint>-v<index format>-o<reference offset>-m` (-m: mirrored), built there the first
 /// time with the default options.
 pub fn retrieval_source<'a>(
     map: &'a dyn pilotage::map::MapSource,
@@ -145,10 +148,11 @@ pub fn retrieval_source<'a>(
         None => {
             let stem = map_path.file_name().map_or("map".into(), |s| s.to_string_lossy().into_owned());
             let d = pilotage::data_dir().join("index").join(format!(
-                "{stem}-{:016x}-v{}-o{}",
+                "{stem}-{:016x}-v{}-o{}{}",
                 net.fingerprint,
                 pilotage::fix::index::VERSION,
-                pilotage::fix::retrieval::DEFAULT_REFERENCE_OFFSET_M
+                pilotage::fix::retrieval::DEFAULT_REFERENCE_OFFSET_M,
+                if pilotage::fix::retrieval::IndexOptions::default().mirrored { "-m" } else { "" }
             ));
             if !pilotage::fix::index::manifest_path(&d).is_file() {
                 if !quiet {
@@ -212,6 +216,7 @@ pub fn run(cmd: IndexCmd) -> Result<(), Box<dyn std::error::Error>> {
             spacing_m: a.spacing,
             whitening: (!a.no_whitening).then_some(a.whitening_shrinkage),
             reference_offset_m: a.reference_offset,
+            mirrored: !a.no_mirror,
         },
         &a.out,
         &command,
@@ -232,7 +237,11 @@ pub fn run(cmd: IndexCmd) -> Result<(), Box<dyn std::error::Error>> {
         } else {
             String::new()
         },
-        idx.dim(),
+        if idx.manifest.mirrored {
+            format!("{} (each view's {} and its mirror image's)", idx.dim(), idx.dim() / 2)
+        } else {
+            idx.dim().to_string()
+        },
         idx.whitening().map_or(", raw descriptors".to_string(), |w| format!(
             ", whitened (shrinkage {})",
             w.info.shrinkage
