@@ -1,7 +1,7 @@
 //! One direct regression fix on CPU, one libtorch thread: the north-up view of a 320×240
 //! frame, the network (frozen descriptor backbone + anchors head), and the whole fix; with the
-//! shipped card's side discs (three discs, their logits combined on the anchors) and with
-//! the centre disc alone.
+//! shipped card's side discs and their mirror images (three discs, each also mirrored, their
+//! logits combined on the anchors), without the mirror images, and with the centre disc alone.
 //! `cargo bench --bench regression` (figures in docs/regression.md). Frames: 32 test views of
 //! the camera date.
 
@@ -22,12 +22,16 @@ fn bench(c: &mut Criterion) {
     let set =
         test_set(cam.as_ref(), r.card(), &RegressEvalConfig { views: 32, seed: 5, ..Default::default() })
             .unwrap();
-    // The same head reading the centre disc alone (the fix before 2026-12-14).
-    let (mut net, mut card) =
-        pilotage::nn::regression::RegressionNet::load(&model, tch::Device::Cpu).unwrap();
-    net.config.side_discs = false;
-    card.config.side_discs = false;
-    let centre = Regression::new(net, card, RegressionFixConfig::default()).unwrap();
+    // The same head reading the centre disc alone (the fix before 2026-12-14), and the side
+    // discs without their mirror images (before 2026-12-14 night).
+    let variant = |side_discs: bool| {
+        let (mut net, mut card) =
+            pilotage::nn::regression::RegressionNet::load(&model, tch::Device::Cpu).unwrap();
+        (net.config.side_discs, card.config.side_discs) = (side_discs, side_discs);
+        (net.config.mirror_weight, card.config.mirror_weight) = (0.0, 0.0);
+        Regression::new(net, card, RegressionFixConfig::default()).unwrap()
+    };
+    let (centre, plain) = (variant(false), variant(true));
     let discs = set.discs.clone().expect("the shipped card reads side discs");
     let mut g = c.benchmark_group("regression_fix_320x240");
     let mut i = 0;
@@ -43,6 +47,13 @@ fn bench(c: &mut Criterion) {
             let v = &set.views[i % set.views.len()];
             i += 1;
             black_box(centre.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        })
+    });
+    g.bench_function("whole fix, no mirror images", |b| {
+        b.iter(|| {
+            let v = &set.views[i % set.views.len()];
+            i += 1;
+            black_box(plain.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
         })
     });
     g.bench_function("three discs' views", |b| {

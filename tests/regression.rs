@@ -271,7 +271,7 @@ fn the_fix_source_gives_typed_errors_for_bad_frames() {
     // The card's deployed stage multiplies the calibrated σ; `deployed_scale = false` keeps the
     // validation camera's σ, and an uncalibrated source uses neither.
     let s = r.card().deployed.expect("the shipped card has a deployed stage").scale;
-    assert!((0.3..1.0).contains(&s) && r.sigma_scale() == s, "{s}");
+    assert!((0.3..1.5).contains(&s) && r.sigma_scale() == s, "{s}");
     let plain = Regression::load(
         &models().join("regression.safetensors"),
         RegressionFixConfig { deployed_scale: false, ..Default::default() },
@@ -326,7 +326,8 @@ fn the_shipped_model_on_the_other_date() {
     let m = &models[0];
     eprintln!("{}", serde_json::to_string_pretty(m).unwrap());
     // The paper's ordering at one training budget: NLL beats MSE and the Euclidean distance
-    // (measured mean 37.6 m against 42.4 and 42.4 m, all three reading the side discs; 76.3
+    // (measured mean 26.8 m against 28.9 and 32.0 m, all three reading the side discs and
+    // their mirror images; 37.6 against 42.4 and 42.4 m without the mirror images; 76.3
     // against 88.2 and 94.3 m with the centre disc alone).
     let mean = |m: &serde_json::Value| num(m, &["errors", "mean_m"]);
     assert!(
@@ -336,16 +337,17 @@ fn the_shipped_model_on_the_other_date() {
         mean(&models[1]),
         mean(&models[2])
     );
-    // The network as trained, reading the side discs: measured mean 37.6 m, median 8.9 m
-    // (centre disc alone 76.3 / 16.6 m; issue 7's 8% of the footprint, 14 m, is not reached:
-    // 22.2%; docs/regression.md says why); bounds 1.25× those.
-    assert!(mean(m) <= 47.0);
-    assert!(num(m, &["errors", "median_m"]) <= 11.1);
+    // The network as trained, reading the side discs and their mirror images: measured mean
+    // 26.8 m, median 8.7 m (without the mirror images 37.6 / 8.9 m, centre disc alone 76.3 /
+    // 16.6 m; issue 7's 8% of the footprint, 14 m, is not reached: 15.7%; docs/regression.md
+    // says why); bounds 1.25× those.
+    assert!(mean(m) <= 33.5);
+    assert!(num(m, &["errors", "median_m"]) <= 10.9);
     // The shipped calibration: the spread of least validation NLL (the likelihood of the truth,
     // measured 14.92 → 8.71; its own ellipses 51.6 / 89.6 / 96.6%, underconfident at 1σ as the
     // paper found), then the quantile recalibration of the ellipses' size fitted on the same
     // 400 validation views. Issue 7's bound, nominal ± 5 points at 1σ / 2σ / 3σ on these test
-    // views: measured 38.8 / 86.8 / 97.2%.
+    // views: measured 35.2 / 85.2 / 97.6% (38.8 / 86.8 / 97.2% before the mirror images).
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
     assert!(m["calibration"]["radial"]["radius"].is_array(), "no quantile recalibration");
     let c: Vec<f64> = (0..3).map(|k| m["coverage_calibrated"][k].as_f64().unwrap()).collect();
@@ -353,12 +355,13 @@ fn the_shipped_model_on_the_other_date() {
         assert!((c[k] - NOMINAL_COVERAGE[k]).abs() <= 0.05, "{}σ: {c:?}", k + 1);
     }
     // The fix source, with the clean camera's stage on these views of the photometric mix
-    // (σ × 0.900): measured 83.0% returned, median 7.8 m, p95 20.1 m (centre disc alone:
-    // 63.8%, 8.8 m, 41.7 m); bounds 1.25× those.
-    assert!(num(m, &["fix_sigma_scale"]) < 1.0);
-    assert!(num(m, &["accepted"]) >= 0.66);
-    assert!(num(m, &["accepted_errors", "median_m"]) <= 9.8);
-    assert!(num(m, &["accepted_errors", "p95_m"]) <= 25.0);
+    // (σ × 1.015): measured 85.4% returned, median 8.1 m, p95 18.7 m (without the mirror
+    // images 83.0%, 7.8 m, 20.1 m; centre disc alone: 63.8%, 8.8 m, 41.7 m); bounds 1.25×
+    // those.
+    assert!((0.8..1.25).contains(&num(m, &["fix_sigma_scale"])));
+    assert!(num(m, &["accepted"]) >= 0.68);
+    assert!(num(m, &["accepted_errors", "median_m"]) <= 10.1);
+    assert!(num(m, &["accepted_errors", "p95_m"]) <= 23.4);
     // A fix on one thread must keep up with 10 Hz frames (the benchmark has the figure: 4 ms).
     assert!(num(m, &["latency_ms"]) < 100.0);
     // MSE and Euclidean heads have no σ: no calibration, no coverage.
@@ -367,11 +370,12 @@ fn the_shipped_model_on_the_other_date() {
     }
 }
 
-/// The fix source's deployed stage (fitted on clean validation views: σ × 0.900) on the 500
+/// The fix source's deployed stage (fitted on clean validation views: σ × 1.015) on the 500
 /// clean test views: the fixes it returns have the mean squared Mahalanobis distance a filter's
-/// NIS test expects, issue 7's 2 ± 0.5 (χ²₂'s mean). Measured with the side discs 1.84 inside
-/// the filter's 5σ gate (none outside it), 90.6% returned, median 7.7 m; the network's mean
-/// error on these clean views 15.9 m, 9.4% of the footprint (centre disc alone: 1.93, 1 of 354
+/// NIS test expects, issue 7's 2 ± 0.5 (χ²₂'s mean). Measured with the side discs and their
+/// mirror images 1.85 inside the filter's 5σ gate (none outside it), 95.0% returned, median
+/// 8.4 m; the network's mean error on these clean views 9.6 m, 5.7% of the footprint (without
+/// the mirror images 1.84, 90.6%, 7.7 m and 15.9 m, 9.4%; centre disc alone: 1.93, 1 of 354
 /// outside, 70.8%, 8.0 m).
 #[test]
 fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
@@ -402,19 +406,24 @@ fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     assert!((1.5..=2.5).contains(&d2), "mean d² {d2}");
     assert!(num(m, &["accepted_mean_d2"]) <= 3.0);
     assert!(num(m, &["accepted_outside_gate"]) <= 0.02 * 500.0);
-    assert!(num(m, &["accepted"]) >= 0.72);
-    assert!(num(m, &["accepted_errors", "median_m"]) <= 9.6);
-    assert!(num(m, &["errors", "mean_m"]) <= 19.9);
+    assert!(num(m, &["accepted"]) >= 0.76);
+    assert!(num(m, &["accepted_errors", "median_m"]) <= 10.5);
+    assert!(num(m, &["errors", "mean_m"]) <= 12.0);
+    // On clean views (a camera like the flights') the mean error is inside issue 7's 8% of the
+    // footprint (measured 5.7%); with the photometric mix it is not (15.7%).
+    let footprint = num(&r, &["mean_footprint_m"]);
+    assert!(num(m, &["errors", "mean_m"]) <= 0.08 * footprint, "footprint {footprint} m");
     std::fs::remove_dir_all(png.parent().unwrap()).ok();
 }
 
 /// The shipped calibration is what its command gives: refit on a copy of the shipped model
-/// (`eval regress --recalibrate --calibration-mode quantile --side-discs true`, docs/regression.md)
-/// on the 400 validation views, the copy's card matches the shipped one's (logit scale 0.6,
-/// the spread only, the same quantile map to 1e-6), and the 500 test views then meet issue 7's
-/// coverage bound (39.3% / 86.5% / 98.9% ± 5 points; measured 38.8 / 86.8 / 97.2%). Before the
-/// quantile map: the coverage-fitted spread measured 44.2 / 81.2 / 94.6%, the likelihood one
-/// 51.6 / 89.6 / 96.6%.
+/// (`eval regress --recalibrate --calibration-mode quantile --side-discs true --mirror-weight
+/// 1`, docs/regression.md) on the 400 validation views, the copy's card matches the shipped
+/// one's (logit scale 0.3, the spread only, the same quantile map to 1e-6), its weights file
+/// too (the mirror prototypes refitted from the carried map), and the 500 test views then meet
+/// issue 7's coverage bound (39.3% / 86.5% / 98.9% ± 5 points; measured 35.2 / 85.2 / 97.6%;
+/// 38.8 / 86.8 / 97.2% before the mirror images). Before the quantile map: the coverage-fitted
+/// spread measured 44.2 / 81.2 / 94.6%, the likelihood one 51.6 / 89.6 / 96.6%.
 #[test]
 fn the_quantile_calibration_reproduces_the_shipped_card() {
     let dir = tmp("coverage");
@@ -431,6 +440,8 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
         "quantile",
         "--side-discs",
         "true",
+        "--mirror-weight",
+        "1",
         "--views",
         "500",
         "--seed",
@@ -450,7 +461,18 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
     let copy: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("regression.json")).unwrap()).unwrap();
     assert_eq!(shipped["calibration"]["soften_mean"], false);
-    assert!((num(&shipped, &["calibration", "logit_scale"]) - 0.6).abs() < 1e-9, "{shipped}");
+    assert!((num(&shipped, &["calibration", "logit_scale"]) - 0.3).abs() < 1e-9, "{shipped}");
+    assert_eq!(num(&copy, &["config", "mirror_weight"]), 1.0);
+    // The same weights, the mirror prototypes included (refitted from the carried map).
+    let read = |p: &Path| -> std::collections::HashMap<String, Tensor> {
+        Tensor::read_safetensors(p).unwrap().into_iter().collect()
+    };
+    let (a, b) = (read(&models().join("regression.safetensors")), read(&model));
+    assert_eq!(a.len(), b.len());
+    for (k, t) in &a {
+        let d = (t - &b[k]).abs().max().double_value(&[]);
+        assert!(d <= 1e-6, "{k}: max |difference| {d}");
+    }
     for key in ["logit_scale", "temperature", "exponent"] {
         let (a, b) = (num(&shipped, &["calibration", key]), num(&copy, &["calibration", key]));
         assert!((a - b).abs() <= 1e-6 * a.abs(), "{key}: shipped {a}, refit {b}");
@@ -476,8 +498,12 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 }
 
 /// The regression alone as the filter's fix source over the 6.3 km survey at 145 m AGL (the
-/// camera on the date the network was never trained on), with the card's clean-camera stage.
-/// Measured with the side discs (release, 2026-12-14): fused mean 2.88 m, max 7.33 m, against
+/// camera on the date the network was never trained on), with the card's clean-camera stage,
+/// each answer fused 0.1 s after its request (the config's fixed latency: the flight is the
+/// same on any machine). Measured with the side discs and their mirror images (2026-12-14
+/// night): fused mean 3.08 m, max 8.15 m, ATE 3.47 m; 195 requested, 127 reached the gate, none
+/// rejected; mean NIS 1.60 (issue 7: 2 ± 0.5), 98.4% inside the 95% bound. Before, with the
+/// latency measured on this machine: with the side discs (release, 2026-12-14): fused mean 2.88 m, max 7.33 m, against
 /// VO alone 47 m, VO + compass 10.5 m and the fixes alone 35 m; 130 fixes reached the gate, 1
 /// of them rejected; mean NIS 1.33 over the 129 accepted, 1.84 with the rejected one (issue 7:
 /// 2 ± 0.5), 98.5% inside the 95% bound. With the centre disc alone (whitened head): 2.88 /
@@ -530,6 +556,8 @@ fn side_discs_halve_the_regression_error() {
     let (mut net, card) =
         RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
     assert!(card.config.side_discs && net.uses_side_discs());
+    // The side discs alone (the mirror images have their own test below).
+    net.config.mirror_weight = 0.0;
     let set =
         test_set(&common::wv3(), &card, &RegressEvalConfig { views: 200, ..Default::default() }).unwrap();
     let discs = set.discs.as_ref().unwrap();
@@ -551,4 +579,78 @@ fn side_discs_halve_the_regression_error() {
     }
     // No disc at all is an error, not a panic.
     assert!(net.predict_discs(&[vec![]]).unwrap_err().to_string().contains("centre disc"));
+}
+
+/// The mirror images' look (`RegressionConfig::mirror_weight`, the shipped card's 1): each disc
+/// is also described mirrored and compared with the carried map's mirrored views at the anchors'
+/// places. On the first 200 test views against the same head and calibration without it;
+/// measured on all 500: mean 26.8 against 37.6 m, p95 176 against 240 m.
+#[test]
+fn mirror_images_lower_the_regression_error() {
+    use pilotage::eval::regress::{RegressEvalConfig, test_set};
+    use pilotage::nn::regression::{RegressionNet, score};
+    let (mut net, card) =
+        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    assert_eq!(card.config.mirror_weight, 1.0);
+    let set =
+        test_set(&common::wv3(), &card, &RegressEvalConfig { views: 200, ..Default::default() }).unwrap();
+    let mean =
+        |v: &[pilotage::nn::regression::Scored]| v.iter().map(|s| s.error()).sum::<f64>() / v.len() as f64;
+    let with = mean(&score(&net, &set).unwrap());
+    net.config.mirror_weight = 0.0;
+    let without = mean(&score(&net, &set).unwrap());
+    eprintln!("mean error: mirror images {with:.1} m, without {without:.1} m");
+    assert!(with < 0.9 * without, "mirror images {with:.1} m, without {without:.1} m");
+}
+
+/// The mirror prototypes are the carried map's mirrored north-up views at the anchors' learned
+/// places, described by the head's own (whitened) descriptor; bad weights and a card that
+/// claims prototypes its file lacks are refused by name.
+#[test]
+fn mirror_prototypes_are_the_carried_maps_mirrored_views() {
+    use pilotage::nn::descriptor::{mirror_view, views_batch};
+    use pilotage::nn::regression::{RegressionConfig, RegressionNet};
+    use pilotage::nn::retrieval::reference_view;
+    let shipped = models().join("regression.safetensors");
+    let (net, _) = RegressionNet::load(&shipped, tch::Device::Cpu).unwrap();
+    let file: std::collections::HashMap<String, Tensor> =
+        Tensor::read_safetensors(&shipped).unwrap().into_iter().collect();
+    let (x, y, p) = (&file["anchors.x"], &file["anchors.y"], &file["anchors.mirror_prototypes"]);
+    let wv2 = common::wv2();
+    let vc = net.config.view();
+    let n = vc.input as usize;
+    for i in [0i64, 777, 2047] {
+        let (xi, yi) = (x.double_value(&[i]).clamp(0.0, 1.0), y.double_value(&[i]).clamp(0.0, 1.0));
+        let v = reference_view(&wv2, &vc, net.roi.denormalise(xi, yi)).unwrap();
+        let f =
+            tch::no_grad(|| net.features_t(&views_batch(&[mirror_view(&v, n)], vc.input).unwrap(), false));
+        let err = (f.squeeze_dim(0) - p.get(i)).abs().max().double_value(&[]);
+        assert!(err < 1e-5, "anchor {i}: max |difference| {err}");
+        // Not the unmirrored view's descriptor.
+        let g = tch::no_grad(|| net.features_t(&views_batch(&[v], vc.input).unwrap(), false));
+        assert!((g.squeeze_dim(0) - p.get(i)).abs().max().double_value(&[]) > 1e-2, "anchor {i}");
+    }
+    // Weights that are not finite, too large, or set without the side discs are refused.
+    for (w, side) in [(f64::NAN, true), (5.0, true), (-1.0, true), (1.0, false)] {
+        let c = RegressionConfig { mirror_weight: w, side_discs: side, ..RegressionConfig::default() };
+        let e = c.validate().expect_err("accepted a bad mirror weight");
+        assert!(e.to_string().contains("mirror_weight"), "{e}");
+    }
+    let (mut net, _) = RegressionNet::load(&shipped, tch::Device::Cpu).unwrap();
+    assert!(net.fit_mirror_prototypes(&wv2, 0.0).unwrap_err().to_string().contains("mirror_weight"));
+    // A card that says mirror_weight 1 over a file without the prototypes.
+    let dir = tmp("no-mirror");
+    for f in ["regression.json", "retrieval.safetensors", "retrieval.json"] {
+        std::fs::copy(models().join(f), dir.join(f)).unwrap();
+    }
+    let kept: Vec<(String, Tensor)> = file
+        .iter()
+        .filter(|(k, _)| !k.contains("mirror"))
+        .map(|(k, t)| (k.clone(), t.shallow_clone()))
+        .collect();
+    Tensor::write_safetensors(&kept, dir.join("regression.safetensors")).unwrap();
+    let e =
+        RegressionNet::load(&dir.join("regression.safetensors"), tch::Device::Cpu).err().unwrap().to_string();
+    assert!(e.contains("mirror_prototypes"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -139,7 +139,7 @@ struct FlyArgs {
     #[arg(long)]
     retrieval_model: Option<PathBuf>,
     /// The index for --fixes retrieval/both (`pilotage index build`). Default: the one kept in
-    /// $PILOTAGE_DATA/index/ for this map and model, built the first time (about 10 s).
+    /// $PILOTAGE_DATA/index/ for this map and model, built the first time (about a minute).
     #[arg(long)]
     index: Option<PathBuf>,
 }

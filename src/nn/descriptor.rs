@@ -498,6 +498,13 @@ pub fn prepare_view(cfg: &DescriptorConfig, view: &[u8]) -> Result<Vec<f32>, NnE
     Ok(out)
 }
 
+/// The east–west mirror image of a prepared `n`×`n` view (each row reversed): what
+/// [`DescriptorNet::describe_mirrored`] describes as a view's second look. The disc mask and the
+/// standardisation are symmetric, so this equals preparing the mirrored sample.
+pub fn mirror_view(v: &[f32], n: usize) -> Vec<f32> {
+    v.chunks(n).flat_map(|row| row.iter().rev().copied()).collect()
+}
+
 /// Which pixels of an `n`×`n` input lie in its inscribed disc.
 pub fn disc_mask(n: usize) -> Vec<bool> {
     let c = 0.5 * (n as f64 - 1.0);

@@ -154,6 +154,15 @@ pub struct RegressionConfig {
     /// false, the centre disc alone, for a card written before the option.
     #[serde(default)]
     pub side_discs: bool,
+    /// Weight of the mirror images' look (0: none, what a card written before the option
+    /// holds; anchors head with side discs only): each disc is also described mirrored
+    /// east–west and compared with `anchors/mirror_prototypes`, the descriptors of the
+    /// carried map's mirrored views at the anchors' places (fitted after training by
+    /// [`RegressionNet::fit_mirror_prototypes`], stored in the head: no map is read at run
+    /// time); its logits, times this weight, are added to the disc's. The retrieval index's
+    /// mirror images, for the head (docs/regression.md).
+    #[serde(default)]
+    pub mirror_weight: f64,
 }
 
 /// σ of the Gaussian kernel (cut at 3σ) that reads a side disc's logits between anchors, m:
@@ -182,6 +191,7 @@ impl Default for RegressionConfig {
             descriptor_dim: 128,
             whitening: 0.04,
             side_discs: true,
+            mirror_weight: 0.0,
         }
     }
 }
@@ -213,6 +223,17 @@ impl RegressionConfig {
                 "whitening",
                 self.whitening.to_string(),
                 "whitens a frozen place descriptor only (descriptor_dim > 0, frozen_backbone)",
+            );
+        }
+        let w = self.mirror_weight;
+        if !(w.is_finite() && (0.0..=4.0).contains(&w)) {
+            return bad("mirror_weight", w.to_string(), "must be finite, from 0 (none) to 4");
+        }
+        if w > 0.0 && !(self.head == Head::Anchors && self.side_discs) {
+            return bad(
+                "mirror_weight",
+                w.to_string(),
+                "the mirror images' look is read by the anchors head with side discs only",
             );
         }
         Ok(())
@@ -885,6 +906,9 @@ pub struct RegressionNet {
     cells: Option<(Tensor, Tensor)>,
     /// Anchors head: prototypes [M, D], log of the logit scale [1], log σ₀ [2].
     anchors: Option<(Tensor, Tensor, Tensor)>,
+    /// Anchors head with `mirror_weight` > 0: the unit descriptors of the carried map's
+    /// mirrored views at the anchors' places [M, D] (not trained).
+    mirror: Option<Tensor>,
     /// The descriptor's whitening, mean [D] and matrix [D, D] (not trained: fitted on the bank),
     /// when `config.whitening` > 0.
     whiten: Option<(Tensor, Tensor)>,
@@ -933,6 +957,7 @@ impl RegressionNet {
         });
         let k = config.grid_cells as i64;
         let mut anchors = None;
+        let mut mirror = None;
         let mut mlp = None;
         let mut cells = None;
         if config.head == Head::Anchors {
@@ -945,6 +970,9 @@ impl RegressionNet {
             let s0 = a.var("log_sigma0", &[2], nn::Init::Const(-4.0));
             anchors = Some((w, scale, s0));
             cells = Some((px, py));
+            if config.mirror_weight > 0.0 {
+                mirror = Some(a.zeros_no_train("mirror_prototypes", &[m, fdim]));
+            }
         } else {
             let outs = if config.head == Head::Grid { k * k + 2 } else { 5 };
             // The direct head starts near the centre of the area with σ ≈ 0.14 of it; the grid
@@ -994,6 +1022,7 @@ impl RegressionNet {
             mlp,
             cells,
             anchors,
+            mirror,
             whiten,
             fingerprint: 0,
             backbone_source: None,
@@ -1051,6 +1080,58 @@ impl RegressionNet {
                 py.shallow_clone().narrow(0, 0, m).copy_(&t.select(1, 1));
             });
         }
+    }
+
+    /// Anchors head with side discs: fits the mirror images' prototypes on `map`, the carried
+    /// map the bank was rendered from (the descriptor of each anchor's place, viewed north-up
+    /// and mirrored east–west, as a camera disc is mirrored in
+    /// [`disc_logits`](Self::disc_logits)), and sets `mirror_weight` to `weight`. The learned
+    /// prototypes stay as trained. An anchor whose view is not wholly on the map's data gets a
+    /// zero prototype (its mirror look adds nothing); returns how many did.
+    pub fn fit_mirror_prototypes(&mut self, map: &dyn MapSource, weight: f64) -> Result<usize, NnError> {
+        let mut cfg = self.config;
+        cfg.mirror_weight = weight;
+        cfg.validate()?;
+        if weight <= 0.0 {
+            return Err(NnError::BadConfig {
+                field: "mirror_weight",
+                value: weight.to_string(),
+                reason: "must be > 0 to fit the mirror images' prototypes",
+            });
+        }
+        let Some((px, py)) = &self.cells else {
+            unreachable!("a validated mirror weight implies the anchors head");
+        };
+        let cpu =
+            |t: &Tensor| Vec::<f64>::try_from(t.clamp(0.0, 1.0).to_kind(Kind::Double).to_device(Device::Cpu));
+        let (xs, ys) = (cpu(px)?, cpu(py)?);
+        let vc = self.config.view();
+        let n = vc.input as usize;
+        let (mut inputs, mut on) = (Vec::with_capacity(xs.len()), Vec::with_capacity(xs.len()));
+        for (x, y) in xs.iter().zip(&ys) {
+            match super::retrieval::reference_view(map, &vc, self.roi.denormalise(*x, *y)) {
+                Ok(v) => {
+                    inputs.push(super::descriptor::mirror_view(&v, n));
+                    on.push(1f32);
+                }
+                Err(NnError::Map(MapError::OutsideMap { .. })) => {
+                    inputs.push(vec![0f32; n * n]);
+                    on.push(0f32);
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        let dev = self.device();
+        let f = bank_features(self, &views_batch(&inputs, vc.input)?)
+            * Tensor::from_slice(&on).view([on.len() as i64, 1]).to_device(dev);
+        let var = match &self.mirror {
+            Some(t) => t.shallow_clone(),
+            None => (self.vs.root() / "anchors").zeros_no_train("mirror_prototypes", &f.size()),
+        };
+        tch::no_grad(|| var.shallow_clone().copy_(&f));
+        self.mirror = Some(var);
+        self.config = cfg;
+        Ok(on.iter().filter(|v| **v == 0.0).count())
     }
 
     /// The head's outputs [N, 6]: μx, μy (normalised), log σx, log σy (clamped), ρ, and the
@@ -1241,6 +1322,13 @@ impl RegressionNet {
             let wn = w / (w.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12);
             let cos = f.matmul(&wn.transpose(0, 1));
             let fam = cos.amax([1i64].as_slice(), true);
+            let cos = match &self.mirror {
+                Some(pm) if self.config.mirror_weight > 0.0 => {
+                    let fm = self.features_t(&x.flip([3i64].as_slice()), false);
+                    cos + fm.matmul(&pm.transpose(0, 1)) * self.config.mirror_weight
+                }
+                _ => cos,
+            };
             (cos * scale.exp(), fam)
         });
         let m = logits.size()[1] as usize;
@@ -2386,6 +2474,16 @@ pub fn fit_deployed(
     Ok(stage)
 }
 
+/// What [`recalibrate`] fitted, and the validation views' error under it (the point estimate
+/// does not depend on the spread; it does on the mirror images' look).
+#[derive(Debug, Clone, Copy)]
+pub struct Recalibrated {
+    pub calibration: Calibration,
+    pub deployed: Option<DeployedScale>,
+    pub validation_mean_m: f64,
+    pub validation_median_m: f64,
+}
+
 /// Refits the σ recalibration of the model at `path` on its validation views and writes it
 /// into the card (the weights are not touched). With `deployed`, also fits the fix source's
 /// second stage ([`DeployedScale`]) on the same validation places rendered with the deployed
@@ -2398,11 +2496,16 @@ pub fn recalibrate(
     mode: CalibrationMode,
     deployed: Option<DeployedFit>,
     side_discs: Option<bool>,
-) -> Result<(Calibration, Option<DeployedScale>), NnError> {
+    mirror: Option<(f64, &dyn MapSource)>,
+) -> Result<Recalibrated, NnError> {
     let (mut net, mut card) = RegressionNet::load(path, Device::Cpu)?;
     if let Some(b) = side_discs {
         card.config.side_discs = b;
         net.config.side_discs = b;
+    }
+    if let Some((w, map)) = mirror {
+        net.fit_mirror_prototypes(map, w)?;
+        card.config.mirror_weight = w;
     }
     if card.loss != Loss::Nll {
         return Err(NnError::File {
@@ -2412,11 +2515,20 @@ pub fn recalibrate(
     }
     let val = validation_set(camera_map, &card, None)?;
     let cal = fit_full_calibration(&mut net, &val, mode)?;
+    let mut errors: Vec<f64> =
+        score_input(&net, &head_input(&net, &val)?, &val)?.iter().map(Scored::error).collect();
+    errors.sort_by(f64::total_cmp);
+    let validation_mean_m = errors.iter().sum::<f64>() / errors.len().max(1) as f64;
+    let validation_median_m = errors.get(errors.len() / 2).copied().unwrap_or(f64::NAN);
     card.calibration = Some(cal);
     card.deployed = None;
     if let Some(d) = deployed {
         card.deployed = Some(deployed_stage(&mut net, &card, camera_map, d)?);
     }
+    if mirror.is_some() {
+        // The weights file gains (or renews) the mirror prototypes; the card follows it.
+        net.save(path, card.loss, card.calibration, card.training.clone())?;
+    }
     write_card(path, &card)?;
-    Ok((cal, card.deployed))
+    Ok(Recalibrated { calibration: cal, deployed: card.deployed, validation_mean_m, validation_median_m })
 }

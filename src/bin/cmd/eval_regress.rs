@@ -53,6 +53,15 @@ pub struct EvalRegressArgs {
     /// from now on, written into the card (default: as the card says).
     #[arg(long)]
     side_discs: Option<bool>,
+    /// With --recalibrate: fit the mirror images' prototypes on --carried-map and read each
+    /// disc's mirror image with this weight from now on (written into the model file and its
+    /// card; docs/regression.md). Default: as the card says.
+    #[arg(long)]
+    mirror_weight: Option<f64>,
+    /// The map the head was trained on, the one the vehicle carries (default:
+    /// $PILOTAGE_DATA/tiles/wv2): where --mirror-weight's prototypes are rendered.
+    #[arg(long)]
+    carried_map: Option<PathBuf>,
     /// Write --model's per-view records (JSON lines) to this file.
     #[arg(long)]
     dump: Option<PathBuf>,
@@ -118,15 +127,38 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
                 .into(),
         );
     }
+    let open_carried = || -> Result<Box<dyn pilotage::map::MapSource>, String> {
+        let p = a.carried_map.clone().unwrap_or_else(|| pilotage::data_dir().join("tiles/wv2"));
+        pilotage::map::open(&p).map_err(|e| format!("--carried-map {}: {e}", p.display()))
+    };
+    if a.mirror_weight.is_some() && !a.recalibrate {
+        return Err(
+            "--mirror-weight changes what the card's calibration was fitted on: give it with --recalibrate"
+                .into(),
+        );
+    }
     if a.recalibrate {
         eprintln!("refitting the σ recalibration of {} on its validation views ...", model.display());
-        let (c, dep) = pilotage::nn::regression::recalibrate(
+        let carried = match a.mirror_weight {
+            Some(_) => Some(open_carried()?),
+            None => None,
+        };
+        let mirror = a.mirror_weight.zip(carried.as_deref());
+        let r = pilotage::nn::regression::recalibrate(
             &model,
             cam.as_ref(),
             a.calibration_mode,
             deployed,
             a.side_discs,
+            mirror,
         )?;
+        let (c, dep) = (r.calibration, r.deployed);
+        eprintln!(
+            "validation views: mean error {:.1} m, median {:.1} m{}",
+            r.validation_mean_m,
+            r.validation_median_m,
+            a.mirror_weight.map_or(String::new(), |w| format!(" (mirror images' weight {w})"))
+        );
         eprintln!(
             "logit scale {:.1} ({}), temperature {:.3}, exponent {:.2}, familiarity gain {:.0}: validation coverage {:.1}/{:.1}/{:.1}% → {:.1}/{:.1}/{:.1}% ({} views)",
             c.logit_scale,
@@ -193,9 +225,16 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     for p in &compare {
         let (mut n, mut c) = RegressionNet::load(p, tch::Device::Cpu)?;
         // The other losses' heads read the views as --model does (its side discs or its
-        // centre disc), so that the comparison is of the losses alone.
+        // centre disc, its mirror images or not), so that the comparison is of the losses alone.
         n.config.side_discs = card.config.side_discs;
         c.config.side_discs = card.config.side_discs;
+        // And with its mirror images' look, fitted here on the carried map as --model's was.
+        let w = card.config.mirror_weight;
+        if w > 0.0 && n.config.mirror_weight != w {
+            n.fit_mirror_prototypes(open_carried()?.as_ref(), w)
+                .map_err(|e| format!("{}: {e}", p.display()))?;
+            c.config.mirror_weight = w;
+        }
         if c.roi != card.roi || c.config.view_m != card.config.view_m {
             return Err(format!(
                 "{}: another area or view than {}; the test views would differ",
