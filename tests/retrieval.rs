@@ -539,8 +539,7 @@ fn mirrored_descriptors_are_a_view_and_its_mirror_image() {
                 .unwrap()
         })
         .collect();
-    let mirror = |v: &[f32]| -> Vec<f32> { v.chunks(n).flat_map(|row| row.iter().rev().copied()).collect() };
-    let mirrors: Vec<Vec<f32>> = views.iter().map(|v| mirror(v)).collect();
+    let mirrors: Vec<Vec<f32>> = views.iter().map(|v| pilotage::nn::descriptor::mirror_view(v, n)).collect();
     let (d, dm) = (net.describe(&views).unwrap(), net.describe(&mirrors).unwrap());
     let both = net.describe_mirrored(&views, true).unwrap();
     let swapped = net.describe_mirrored(&mirrors, true).unwrap();
