@@ -5,6 +5,10 @@
 //! (x forward, y right, z down) and the OpenCV camera frame (x right, y down, z along the optical
 //! axis). A camera mounted looking straight down has its image "up" pointing forward; a mount
 //! tilt turns it forward about the camera x axis (0 = nadir, 45° = oblique).
+//!
+//! Radiometry: the lens's vignetting law ([`vignetting_loss`]) and a per-frame flat field
+//! ([`flatten_vignetting`]) that takes an estimated vignetting out of a grey frame before a
+//! network describes it.
 
 use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
 use nalgebra::{Matrix3, Rotation3, Vector3};
@@ -217,4 +221,120 @@ impl Camera {
     pub fn nadir_gsd(&self, altitude_agl: f64) -> f64 {
         altitude_agl / self.intrinsics.fx
     }
+}
+
+/// The vignetting law: the fraction of the corner's brightness loss at normalised radius `r`
+/// (0 at the principal point, 1 at the frame's corner; beyond 1 it keeps growing). The
+/// cos⁴-like falloff 1/(1 + r²)², scaled so that the corner's loss is 1: a frame with vignetting
+/// v is multiplied by 1 − v · `vignetting_loss(r)` (the simulator's `sim::photometric`).
+pub fn vignetting_loss(r: f64) -> f64 {
+    let fall = 1.0 / (1.0 + r * r).powi(2);
+    (1.0 - fall) / 0.75
+}
+
+/// The normalised radius of pixel (x, y) of a `width`×`height` frame (centred, 1 at the corner).
+fn frame_radius(x: usize, y: usize, width: usize, height: usize) -> f64 {
+    let (cx, cy) = (0.5 * (width as f64 - 1.0), 0.5 * (height as f64 - 1.0));
+    let rmax = cx.hypot(cy).max(0.5);
+    (x as f64 - cx).hypot(y as f64 - cy) / rmax
+}
+
+/// Rings of [`vignetting_loss`] the flat field is fitted on.
+const FLAT_FIELD_RINGS: usize = 12;
+
+/// Least R² of the rings' fit for the flat field to act: below it the ring profile is the
+/// scene's, not the lens's law. Chosen on the regression head's 400 validation views
+/// (docs/regression.md, "Vignetting"): mean error with the photometric mix 17.7 m at R² ≥ 0
+/// (every darkening taken out) and at 0.7, 18.8 at 0.8, 21.4 at 0.9 (30.4 without the flat
+/// field); at 0.7 the flat field touches 8% of clean frames instead of 47%.
+pub const FLAT_FIELD_MIN_R2: f64 = 0.7;
+
+/// A frame's vignetting as the flat field sees it ([`fit_vignetting`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VignettingFit {
+    /// Darkening at the corner, grey levels (positive: darker at the corners).
+    pub darkening: f64,
+    /// How much of the ring medians' spread the law explains (weighted R², 0..1).
+    pub r2: f64,
+}
+
+/// Fits the vignetting law to a grey `width`×`height` frame: the frame is cut into 12 rings of
+/// equal [`vignetting_loss`], and the ring medians (robust to a bright roof or a dark field)
+/// are fitted, weighted by the rings' pixel counts, with a line a − darkening · loss. None when
+/// the frame is too small, of the wrong length, or flat.
+pub fn fit_vignetting(frame: &[u8], width: u32, height: u32) -> Option<VignettingFit> {
+    let (w, h) = (width as usize, height as usize);
+    if w < 8 || h < 8 || frame.len() != w * h {
+        return None;
+    }
+    let min_count = (w * h / 1000).max(16);
+    let mut hist = vec![[0u32; 256]; FLAT_FIELD_RINGS];
+    for y in 0..h {
+        for x in 0..w {
+            let l = vignetting_loss(frame_radius(x, y, w, h));
+            let ring = ((l * FLAT_FIELD_RINGS as f64) as usize).min(FLAT_FIELD_RINGS - 1);
+            hist[ring][frame[y * w + x] as usize] += 1;
+        }
+    }
+    // (mean loss of the ring, median grey level, pixels)
+    let mut rings = Vec::with_capacity(FLAT_FIELD_RINGS);
+    for (k, hk) in hist.iter().enumerate() {
+        let n: u32 = hk.iter().sum();
+        if (n as usize) < min_count {
+            continue;
+        }
+        let (mut acc, mut med) = (0u32, 0usize);
+        for (v, c) in hk.iter().enumerate() {
+            acc += c;
+            if 2 * acc >= n {
+                med = v;
+                break;
+            }
+        }
+        rings.push(((k as f64 + 0.5) / FLAT_FIELD_RINGS as f64, med as f64, n as f64));
+    }
+    if rings.len() < 3 {
+        return None;
+    }
+    let sw: f64 = rings.iter().map(|r| r.2).sum();
+    let ml = rings.iter().map(|r| r.0 * r.2).sum::<f64>() / sw;
+    let mm = rings.iter().map(|r| r.1 * r.2).sum::<f64>() / sw;
+    let sll: f64 = rings.iter().map(|r| r.2 * (r.0 - ml).powi(2)).sum();
+    let smm: f64 = rings.iter().map(|r| r.2 * (r.1 - mm).powi(2)).sum();
+    let slm: f64 = rings.iter().map(|r| r.2 * (r.0 - ml) * (r.1 - mm)).sum();
+    if sll <= 1e-12 || smm <= 1e-12 {
+        return None;
+    }
+    let slope = slm / sll;
+    Some(VignettingFit { darkening: -slope, r2: (slm * slm / (sll * smm)).clamp(0.0, 1.0) })
+}
+
+/// Takes an estimated vignetting out of a grey `width`×`height` frame, in place, and returns
+/// the corner's darkening it took out, grey levels (0 when it took none out).
+///
+/// The law is fitted ([`fit_vignetting`]), and when the frame darkens towards the corners by
+/// half a grey level or more and the law explains the ring profile (R² ≥
+/// [`FLAT_FIELD_MIN_R2`]), darkening · loss is added back to every pixel. Only a darkening is
+/// taken out: ground has no preferred radial brightness, so a brightening is the scene's, and
+/// undoing it would only damage a clean frame. The correction is additive: after contrast,
+/// gamma and haze a frame's grey levels are no longer the radiance the vignetting multiplied,
+/// and per-view standardisation downstream takes out the rest of the gain. Why
+/// (docs/regression.md, "Vignetting"): under haze the scene's contrast shrinks but the
+/// vignetting's gradient does not, and the place descriptor reads the gradient as ground.
+pub fn flatten_vignetting(frame: &mut [u8], width: u32, height: u32) -> f64 {
+    let Some(fit) = fit_vignetting(frame, width, height) else {
+        return 0.0;
+    };
+    if !(fit.darkening >= 0.5 && fit.r2 >= FLAT_FIELD_MIN_R2) {
+        return 0.0;
+    }
+    let (w, h) = (width as usize, height as usize);
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            let l = vignetting_loss(frame_radius(x, y, w, h));
+            frame[i] = (frame[i] as f64 + fit.darkening * l).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    fit.darkening
 }

@@ -654,3 +654,34 @@ fn mirror_prototypes_are_the_carried_maps_mirrored_views() {
     assert!(e.contains("mirror_prototypes"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The flat field (`RegressionConfig::flat_field`, `camera::flatten_vignetting`; the shipped
+/// card's false, docs/regression.md says why): each camera frame's vignetting is taken out
+/// before its discs are cut. On the first 200 test views (the photometric mix), the shipped
+/// head read both ways (the mean is the trained posterior's, whatever the calibration);
+/// measured on all 500: mean 19.3 against 26.8 m, p95 35 against 176 m. The option needs
+/// --recalibrate, and says so.
+#[test]
+fn the_flat_field_lowers_the_regression_error() {
+    use pilotage::eval::regress::{RegressEvalConfig, test_set};
+    use pilotage::nn::regression::{RegressionNet, score};
+    let (mut net, mut card) =
+        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    assert!(!card.config.flat_field);
+    let cfg = RegressEvalConfig { views: 200, ..Default::default() };
+    let mean =
+        |v: &[pilotage::nn::regression::Scored]| v.iter().map(|s| s.error()).sum::<f64>() / v.len() as f64;
+    let without = mean(&score(&net, &test_set(&common::wv3(), &card, &cfg).unwrap()).unwrap());
+    card.config.flat_field = true;
+    net.config.flat_field = true;
+    let with = mean(&score(&net, &test_set(&common::wv3(), &card, &cfg).unwrap()).unwrap());
+    eprintln!("mean error: flat field {with:.1} m, frames as they are {without:.1} m");
+    assert!(with < 0.85 * without, "flat field {with:.1} m, without {without:.1} m");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["eval", "regress", "--flat-field", "true"])
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("--flat-field") && e.contains("--recalibrate"), "{e}");
+}

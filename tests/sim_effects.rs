@@ -118,3 +118,105 @@ fn sensor_noise_and_bias_have_the_configured_statistics() {
     assert!((mc + 1.0).abs() < 4.0 * 3.0 / n.sqrt() && (sc - 3.0).abs() < 4.0 * 3.0 / (2.0 * n).sqrt());
     assert!(Sensors::new(SensorConfig { baro_std_m: -1.0, ..Default::default() }, 0).is_err());
 }
+
+/// The flat field (`camera::flatten_vignetting`) against the simulator's vignetting on real
+/// frames: 40 places of the camera map, vignetting 0.1–0.3 with and without heavy haze (where
+/// the gradient outweighs the scene: docs/regression.md, "Vignetting"). It finds the corner's
+/// darkening (v times the frame's grey level before the lens) and takes it out; on the same
+/// frames without vignetting it changes little. Degenerate frames are left as they are.
+#[test]
+fn the_flat_field_takes_out_the_simulated_vignetting() {
+    use pilotage::camera::flatten_vignetting;
+    use rand::{Rng, SeedableRng};
+    let m = common::wv3();
+    let b = m.bounds();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let (mut rel_err, mut clean_change, mut residual_before, mut residual_after) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    // The brightness of the corners against the centre (ring medians), as a ratio.
+    let corner_ratio = |f: &[u8]| {
+        let (mut c, mut e) = (Vec::new(), Vec::new());
+        for y in 0..240usize {
+            for x in 0..320usize {
+                let r = ((x as f64 - 159.5).hypot(y as f64 - 119.5)) / 159.5f64.hypot(119.5);
+                if r < 0.3 {
+                    c.push(f[y * 320 + x]);
+                } else if r > 0.85 {
+                    e.push(f[y * 320 + x]);
+                }
+            }
+        }
+        let med = |v: &mut Vec<u8>| {
+            v.sort();
+            v[v.len() / 2] as f64
+        };
+        med(&mut e) / med(&mut c).max(1.0)
+    };
+    for i in 0..40 {
+        let p = pilotage::geo::LatLon::new(
+            rng.random_range(b.south + 0.3 * (b.north - b.south)..b.north - 0.3 * (b.north - b.south)),
+            rng.random_range(b.west + 0.3 * (b.east - b.west)..b.east - 0.3 * (b.east - b.west)),
+        );
+        let img = m.render(&RenderRequest::north_up(p, 320, 240, 0.5)).unwrap().data;
+        let haze = if i % 2 == 0 { 0.6 } else { 0.0 };
+        let v = rng.random_range(0.1..0.3);
+        let base = apply(Photometric { haze, ..Default::default() }, &img, 1);
+        let mut vig = apply(Photometric { haze, vignetting: v, ..Default::default() }, &img, 1);
+        let (mean, _) = mean_std(&base);
+        residual_before.push((corner_ratio(&vig) - corner_ratio(&base)).abs());
+        let found = flatten_vignetting(&mut vig, 320, 240);
+        rel_err.push(((found - v * mean).abs() / (v * mean), haze > 0.0));
+        residual_after.push((corner_ratio(&vig) - corner_ratio(&base)).abs());
+        let mut clean = base.clone();
+        flatten_vignetting(&mut clean, 320, 240);
+        let change =
+            clean.iter().zip(&base).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>() / 76800.0;
+        clean_change.push(change);
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let max = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
+    let hazy: Vec<f64> = rel_err.iter().filter(|e| e.1).map(|e| e.0).collect();
+    let clear: Vec<f64> = rel_err.iter().filter(|e| !e.1).map(|e| e.0).collect();
+    eprintln!(
+        "darkening found: relative error under haze mean {:.3}, max {:.3}; without haze mean {:.3}, max {:.3}; corner/centre ratio off by {:.3} before, {:.3} after; clean frames changed by {:.2} grey levels on average (max {:.2})",
+        mean(&hazy),
+        max(&hazy),
+        mean(&clear),
+        max(&clear),
+        mean(&residual_before),
+        mean(&residual_after),
+        mean(&clean_change),
+        max(&clean_change)
+    );
+    // Measured (2026-12-14): under haze the darkening is found within 18.5% on average (max
+    // 82%); without haze the scene's own radial brightness is as large as the lens's (97%
+    // off on average: the flat field is for the frames where the lens outweighs the scene);
+    // the corners' brightness against the centre is off by 0.157 before and 0.095 after; a
+    // frame without vignetting is changed by 3.2 grey levels on average. Bounds about 1.6×.
+    assert!(mean(&hazy) <= 0.3, "under haze {:.3}", mean(&hazy));
+    assert!(mean(&residual_after) <= 0.75 * mean(&residual_before));
+    assert!(mean(&clean_change) <= 5.0);
+    // Degenerate frames: too small, the wrong length, flat.
+    let mut tiny = vec![100u8; 16];
+    assert_eq!(flatten_vignetting(&mut tiny, 4, 4), 0.0);
+    assert!(tiny.iter().all(|&v| v == 100));
+    let mut wrong = vec![100u8; 100];
+    assert_eq!(flatten_vignetting(&mut wrong, 320, 240), 0.0);
+    let mut flat = vec![77u8; 320 * 240];
+    assert_eq!(flatten_vignetting(&mut flat, 320, 240), 0.0);
+    assert!(flat.iter().all(|&v| v == 77));
+    // The law is the simulator's: a flat grey frame darkened by v at the corner, exactly.
+    let mut grey = vec![200u8; 320 * 240];
+    Photometric { vignetting: 0.25, ..Default::default() }.apply(&mut grey, 320, 240, 1);
+    let corner = grey[0] as f64;
+    assert!(
+        (corner - 200.0 * (1.0 - 0.25 * pilotage::camera::vignetting_loss(1.0))).abs() <= 0.5,
+        "{corner}"
+    );
+    assert!(
+        (pilotage::camera::vignetting_loss(1.0) - 1.0).abs() < 1e-12
+            && pilotage::camera::vignetting_loss(0.0) == 0.0
+    );
+    let found = flatten_vignetting(&mut grey, 320, 240);
+    assert!((found - 50.0).abs() < 3.0, "a flat frame's darkening: {found}");
+}

@@ -9,9 +9,8 @@
 use super::FixError;
 use crate::geo::LatLon;
 use crate::nn::NnError;
-use crate::nn::descriptor::frame_discs;
-use crate::nn::regression::frame_input;
 use crate::nn::regression::{Calibration, Prediction, RegressionCard, RegressionConfig, RegressionNet, Roi};
+use crate::nn::regression::{frame_input, regression_discs};
 use nalgebra::Matrix2;
 use std::path::Path;
 use std::time::Instant;
@@ -194,7 +193,7 @@ impl Regression {
         // The centre disc alone, or with the side discs when the head reads them (a frame too
         // narrow for side discs is read by its centre disc).
         let (t1, p) = if self.net.uses_side_discs() {
-            let discs = frame_discs(&self.net.config.view(), frame, width, height, mpp, heading, true)?;
+            let discs = regression_discs(&self.net.config, frame, width, height, mpp, heading)?;
             (Instant::now(), self.net.predict_discs(std::slice::from_ref(&discs))?[0])
         } else {
             let input = frame_input(&self.net.config, frame, width, height, mpp, heading)?;

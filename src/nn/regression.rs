@@ -163,6 +163,12 @@ pub struct RegressionConfig {
     /// mirror images, for the head (docs/regression.md).
     #[serde(default)]
     pub mirror_weight: f64,
+    /// Take the vignetting out of each camera frame before its discs are cut
+    /// ([`crate::camera::flatten_vignetting`], a per-frame flat field). Camera frames only: the
+    /// bank's views of the map have no lens. Default false, what a card written before the
+    /// option holds; the shipped card's true (docs/regression.md, "Vignetting").
+    #[serde(default)]
+    pub flat_field: bool,
 }
 
 /// σ of the Gaussian kernel (cut at 3σ) that reads a side disc's logits between anchors, m:
@@ -192,6 +198,7 @@ impl Default for RegressionConfig {
             whitening: 0.04,
             side_discs: true,
             mirror_weight: 0.0,
+            flat_field: false,
         }
     }
 }
@@ -1773,11 +1780,42 @@ pub fn camera_input(cfg: &RegressionConfig, v: &CameraView) -> Result<Vec<f32>, 
 
 /// A camera view's discs: the centre one and the two side discs ([`frame_discs`]).
 pub fn camera_discs(cfg: &RegressionConfig, v: &CameraView) -> Result<Vec<ViewDisc>, NnError> {
-    frame_discs(&cfg.view(), &v.frame, v.width, v.height, v.mpp_measured, v.heading_measured, true)
+    regression_discs(cfg, &v.frame, v.width, v.height, v.mpp_measured, v.heading_measured)
+}
+
+/// The frame the head reads: flattened ([`crate::camera::flatten_vignetting`]) when the card
+/// says `flat_field`, else the frame itself.
+pub fn head_frame<'a>(
+    cfg: &RegressionConfig,
+    frame: &'a [u8],
+    width: u32,
+    height: u32,
+) -> std::borrow::Cow<'a, [u8]> {
+    if cfg.flat_field {
+        let mut f = frame.to_vec();
+        crate::camera::flatten_vignetting(&mut f, width, height);
+        std::borrow::Cow::Owned(f)
+    } else {
+        std::borrow::Cow::Borrowed(frame)
+    }
+}
+
+/// The three discs of a grey frame of `mpp` m/px whose image up points `heading` rad from
+/// north, as the head reads them ([`head_frame`], then [`frame_discs`]).
+pub fn regression_discs(
+    cfg: &RegressionConfig,
+    frame: &[u8],
+    width: u32,
+    height: u32,
+    mpp: f64,
+    heading: f64,
+) -> Result<Vec<ViewDisc>, NnError> {
+    let f = head_frame(cfg, frame, width, height);
+    frame_discs(&cfg.view(), &f, width, height, mpp, heading, true)
 }
 
 /// The network input of a grey frame of `mpp` m/px whose image up points `heading` rad from
-/// north (see [`north_up_view`]).
+/// north (see [`north_up_view`]; flattened first when the card says `flat_field`).
 pub fn frame_input(
     cfg: &RegressionConfig,
     frame: &[u8],
@@ -1787,7 +1825,8 @@ pub fn frame_input(
     heading: f64,
 ) -> Result<Vec<f32>, NnError> {
     let vc = cfg.view();
-    let view = north_up_view(frame, width, height, mpp, heading, vc.view_m, vc.sample_px())?;
+    let f = head_frame(cfg, frame, width, height);
+    let view = north_up_view(&f, width, height, mpp, heading, vc.view_m, vc.sample_px())?;
     prepare_view(&vc, &view)
 }
 
@@ -2489,7 +2528,9 @@ pub struct Recalibrated {
 /// second stage ([`DeployedScale`]) on the same validation places rendered with the deployed
 /// camera's effects (else the card's stage is dropped: it was fitted over the old
 /// calibration). `side_discs` Some(b) first switches the card's side discs
-/// ([`RegressionConfig::side_discs`]) to b. Returns the new calibration and the deployed stage.
+/// ([`RegressionConfig::side_discs`]) to b, `mirror` Some((w, carried map)) fits the mirror
+/// prototypes at weight w, and `flat_field` Some(b) switches the card's flat field
+/// ([`RegressionConfig::flat_field`]). Returns the new calibration and the deployed stage.
 pub fn recalibrate(
     path: &Path,
     camera_map: &dyn MapSource,
@@ -2497,11 +2538,16 @@ pub fn recalibrate(
     deployed: Option<DeployedFit>,
     side_discs: Option<bool>,
     mirror: Option<(f64, &dyn MapSource)>,
+    flat_field: Option<bool>,
 ) -> Result<Recalibrated, NnError> {
     let (mut net, mut card) = RegressionNet::load(path, Device::Cpu)?;
     if let Some(b) = side_discs {
         card.config.side_discs = b;
         net.config.side_discs = b;
+    }
+    if let Some(b) = flat_field {
+        card.config.flat_field = b;
+        net.config.flat_field = b;
     }
     if let Some((w, map)) = mirror {
         net.fit_mirror_prototypes(map, w)?;

@@ -151,11 +151,8 @@ impl Photometric {
             for y in 0..h {
                 for x in 0..w {
                     let r = (x as f64 - cx).hypot(y as f64 - cy) / rmax;
-                    // cos⁴ of an angle whose tangent grows with r, scaled so the corner loses
-                    // exactly `vignetting`.
-                    let fall = 1.0 / (1.0 + r * r).powi(2);
-                    let corner = 0.25;
-                    let k = 1.0 - self.vignetting * (1.0 - fall) / (1.0 - corner);
+                    // The lens's law (cos⁴-like), scaled so the corner loses exactly `vignetting`.
+                    let k = 1.0 - self.vignetting * crate::camera::vignetting_loss(r);
                     f[y * w + x] *= k;
                 }
             }

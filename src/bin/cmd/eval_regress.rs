@@ -58,6 +58,11 @@ pub struct EvalRegressArgs {
     /// card; docs/regression.md). Default: as the card says.
     #[arg(long)]
     mirror_weight: Option<f64>,
+    /// With --recalibrate: take the vignetting out of each camera frame before the head reads
+    /// it (`true`, `pilotage::camera::flatten_vignetting`) or not (`false`) from now on, written
+    /// into the card (default: as the card says).
+    #[arg(long)]
+    flat_field: Option<bool>,
     /// The map the head was trained on, the one the vehicle carries (default:
     /// $PILOTAGE_DATA/tiles/wv2): where --mirror-weight's prototypes are rendered.
     #[arg(long)]
@@ -131,6 +136,12 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         let p = a.carried_map.clone().unwrap_or_else(|| pilotage::data_dir().join("tiles/wv2"));
         pilotage::map::open(&p).map_err(|e| format!("--carried-map {}: {e}", p.display()))
     };
+    if a.flat_field.is_some() && !a.recalibrate {
+        return Err(
+            "--flat-field changes what the card's calibration was fitted on: give it with --recalibrate"
+                .into(),
+        );
+    }
     if a.mirror_weight.is_some() && !a.recalibrate {
         return Err(
             "--mirror-weight changes what the card's calibration was fitted on: give it with --recalibrate"
@@ -151,6 +162,7 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
             deployed,
             a.side_discs,
             mirror,
+            a.flat_field,
         )?;
         let (c, dep) = (r.calibration, r.deployed);
         eprintln!(
@@ -228,6 +240,9 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         // centre disc, its mirror images or not), so that the comparison is of the losses alone.
         n.config.side_discs = card.config.side_discs;
         c.config.side_discs = card.config.side_discs;
+        // The same frames too: flattened when --model's are.
+        n.config.flat_field = card.config.flat_field;
+        c.config.flat_field = card.config.flat_field;
         // And with its mirror images' look, fitted here on the carried map as --model's was.
         let w = card.config.mirror_weight;
         if w > 0.0 && n.config.mirror_weight != w {
