@@ -77,6 +77,23 @@ fn bench(c: &mut Criterion) {
             black_box(camera_input(r.config(), v).unwrap())
         })
     });
+    // The flat field (`RegressionConfig::flat_field`, off in the shipped card): fitting the
+    // lens law to one frame and taking it out.
+    g.bench_function("flat field", |b| {
+        b.iter(|| {
+            let v = &set.views[i % set.views.len()];
+            i += 1;
+            let mut f = v.frame.clone();
+            black_box(pilotage::camera::flatten_vignetting(&mut f, v.width, v.height))
+        })
+    });
+    g.bench_function("frame copy", |b| {
+        b.iter(|| {
+            let v = &set.views[i % set.views.len()];
+            i += 1;
+            black_box(v.frame.clone())
+        })
+    });
     g.bench_function("network, centre disc", |b| {
         b.iter(|| {
             let x = &set.inputs[i % set.inputs.len()];

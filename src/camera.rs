@@ -267,14 +267,20 @@ pub fn fit_vignetting(frame: &[u8], width: u32, height: u32) -> Option<Vignettin
     if w < 8 || h < 8 || frame.len() != w * h {
         return None;
     }
-    let min_count = (w * h / 1000).max(16);
+    fit_with_loss(frame, &loss_map(w, h))
+}
+
+/// [`vignetting_loss`] at every pixel of a `w`×`h` frame, row-major.
+fn loss_map(w: usize, h: usize) -> Vec<f32> {
+    (0..w * h).map(|i| vignetting_loss(frame_radius(i % w, i / w, w, h)) as f32).collect()
+}
+
+fn fit_with_loss(frame: &[u8], loss: &[f32]) -> Option<VignettingFit> {
+    let min_count = (frame.len() / 1000).max(16);
     let mut hist = vec![[0u32; 256]; FLAT_FIELD_RINGS];
-    for y in 0..h {
-        for x in 0..w {
-            let l = vignetting_loss(frame_radius(x, y, w, h));
-            let ring = ((l * FLAT_FIELD_RINGS as f64) as usize).min(FLAT_FIELD_RINGS - 1);
-            hist[ring][frame[y * w + x] as usize] += 1;
-        }
+    for (&v, &l) in frame.iter().zip(loss) {
+        let ring = ((l as f64 * FLAT_FIELD_RINGS as f64) as usize).min(FLAT_FIELD_RINGS - 1);
+        hist[ring][v as usize] += 1;
     }
     // (mean loss of the ring, median grey level, pixels)
     let mut rings = Vec::with_capacity(FLAT_FIELD_RINGS);
@@ -322,19 +328,19 @@ pub fn fit_vignetting(frame: &[u8], width: u32, height: u32) -> Option<Vignettin
 /// (docs/regression.md, "Vignetting"): under haze the scene's contrast shrinks but the
 /// vignetting's gradient does not, and the place descriptor reads the gradient as ground.
 pub fn flatten_vignetting(frame: &mut [u8], width: u32, height: u32) -> f64 {
-    let Some(fit) = fit_vignetting(frame, width, height) else {
+    let (w, h) = (width as usize, height as usize);
+    if w < 8 || h < 8 || frame.len() != w * h {
+        return 0.0;
+    }
+    let loss = loss_map(w, h);
+    let Some(fit) = fit_with_loss(frame, &loss) else {
         return 0.0;
     };
     if !(fit.darkening >= 0.5 && fit.r2 >= FLAT_FIELD_MIN_R2) {
         return 0.0;
     }
-    let (w, h) = (width as usize, height as usize);
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            let l = vignetting_loss(frame_radius(x, y, w, h));
-            frame[i] = (frame[i] as f64 + fit.darkening * l).round().clamp(0.0, 255.0) as u8;
-        }
+    for (v, &l) in frame.iter_mut().zip(&loss) {
+        *v = (*v as f64 + fit.darkening * l as f64).round().clamp(0.0, 255.0) as u8;
     }
     fit.darkening
 }
