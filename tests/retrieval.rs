@@ -819,3 +819,31 @@ fn shipped_model_on_held_out_cross_date_queries() {
         assert!(v[key].is_number(), "{key} missing: {v}");
     }
 }
+
+/// `RetrievalConfig::flat_field` (off by default; docs/retrieval.md, "Vignetting"): `locate`
+/// reads the frame with its vignetting taken out (`camera::flatten_vignetting`), descriptors
+/// and verification alike, so a hazy, vignetted frame located with it gives exactly what the
+/// flattened frame gives without it, and not what the raw frame gives.
+#[test]
+fn the_flat_field_option_locates_the_flattened_frame() {
+    let (cam, reference) = (common::wv3(), common::wv2());
+    let b = cam.bounds();
+    let p = pilotage::geo::LatLon::new(0.5 * (b.south + b.north), b.west + 0.8 * (b.east - b.west));
+    let mut frame = cam.render(&RenderRequest::north_up(p, 320, 240, 0.5).with_rotation(0.4)).unwrap().data;
+    pilotage::sim::Photometric { haze: 0.6, vignetting: 0.3, ..Default::default() }
+        .apply(&mut frame, 320, 240, 1);
+    let mut flat = frame.clone();
+    assert!(pilotage::camera::flatten_vignetting(&mut flat, 320, 240) > 10.0, "no vignetting found");
+    let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
+    let cfg = RetrievalConfig { flat_field: true, ..Default::default() };
+    let with = Retrieval::new(net, DescriptorIndex::open(shipped_index()).unwrap(), &reference, cfg).unwrap();
+    let plain = shipped_retrieval(&reference);
+    let places = |o: &pilotage::fix::retrieval::RetrievalOutcome| -> Vec<(usize, f64)> {
+        o.candidates.iter().map(|c| (c.hit.id, c.verified.as_ref().map_or(f64::NAN, |m| m.score))).collect()
+    };
+    let a = with.locate(&frame, 320, 240, 0.5, 0.4).unwrap();
+    let b = plain.locate(&flat, 320, 240, 0.5, 0.4).unwrap();
+    let c = plain.locate(&frame, 320, 240, 0.5, 0.4).unwrap();
+    assert_eq!(format!("{:?}", places(&a)), format!("{:?}", places(&b)));
+    assert_ne!(format!("{:?}", places(&a)), format!("{:?}", places(&c)));
+}

@@ -83,6 +83,9 @@ pub struct RetrievalConfig {
     /// entry in score order). With it the top 10 cover what the top 20 in score order did.
     pub candidate_separation_m: f64,
     pub covariance: CovarianceModel,
+    /// Take the vignetting out of each frame first ([`crate::camera::flatten_vignetting`]),
+    /// for the descriptors and the verification alike (default false; docs/retrieval.md).
+    pub flat_field: bool,
 }
 
 impl Default for RetrievalConfig {
@@ -105,6 +108,7 @@ impl Default for RetrievalConfig {
             disc_kernel_m: 7.0,
             candidate_separation_m: 20.0,
             covariance: CovarianceModel::default(),
+            flat_field: false,
         }
     }
 }
@@ -418,6 +422,15 @@ impl<'a> Retrieval<'a> {
                 reason: "the verification window must be larger than the frame",
             });
         }
+        let flattened;
+        let frame = if cfg.flat_field && frame.len() == (width as usize) * (height as usize) {
+            let mut f = frame.to_vec();
+            crate::camera::flatten_vignetting(&mut f, width, height);
+            flattened = f;
+            &flattened[..]
+        } else {
+            frame
+        };
         let mut timings = Timings::default();
         let t = Instant::now();
         let discs = self.describe_discs(frame, width, height, mpp, heading)?;

@@ -34,6 +34,9 @@ pub struct EvalFixesArgs {
     /// Describe the centre view disc only (no side discs; the ranking before 2026-12-14).
     #[arg(long)]
     no_side_discs: bool,
+    /// Take the vignetting out of each query frame first (`RetrievalConfig::flat_field`).
+    #[arg(long)]
+    flat_field: bool,
     /// Least distance between two candidates, m (default 20; 0 keeps every entry in score
     /// order).
     #[arg(long)]
@@ -77,6 +80,9 @@ pub fn run(a: EvalFixesArgs) -> Result<(), Box<dyn std::error::Error>> {
     let mut cfg = RetrievalConfig::default();
     if let Some(k) = a.extend_top_k {
         cfg.extend_top_k = k;
+    }
+    if a.flat_field {
+        cfg.flat_field = true;
     }
     if let Some(k) = a.top_k {
         cfg.top_k = k;
