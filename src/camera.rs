@@ -232,8 +232,9 @@ pub fn vignetting_loss(r: f64) -> f64 {
     (1.0 - fall) / 0.75
 }
 
-/// The normalised radius of pixel (x, y) of a `width`×`height` frame (centred, 1 at the corner).
-fn frame_radius(x: usize, y: usize, width: usize, height: usize) -> f64 {
+/// The normalised radius of pixel (x, y) of a `width`×`height` frame (centred, 1 at the corner):
+/// the argument of [`vignetting_loss`].
+pub fn frame_radius(x: usize, y: usize, width: usize, height: usize) -> f64 {
     let (cx, cy) = (0.5 * (width as f64 - 1.0), 0.5 * (height as f64 - 1.0));
     let rmax = cx.hypot(cy).max(0.5);
     (x as f64 - cx).hypot(y as f64 - cy) / rmax
@@ -343,4 +344,16 @@ pub fn flatten_vignetting(frame: &mut [u8], width: u32, height: u32) -> f64 {
         *v = (*v as f64 + fit.darkening * l as f64).round().clamp(0.0, 255.0) as u8;
     }
     fit.darkening
+}
+
+/// The frame with its vignetting taken out ([`flatten_vignetting`]) when `flat_field` holds,
+/// else the frame itself, uncopied: what the fix sources read when their config says so.
+pub fn flat_fielded(flat_field: bool, frame: &[u8], width: u32, height: u32) -> std::borrow::Cow<'_, [u8]> {
+    if flat_field {
+        let mut f = frame.to_vec();
+        flatten_vignetting(&mut f, width, height);
+        std::borrow::Cow::Owned(f)
+    } else {
+        std::borrow::Cow::Borrowed(frame)
+    }
 }

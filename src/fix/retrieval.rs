@@ -422,15 +422,8 @@ impl<'a> Retrieval<'a> {
                 reason: "the verification window must be larger than the frame",
             });
         }
-        let flattened;
-        let frame = if cfg.flat_field && frame.len() == (width as usize) * (height as usize) {
-            let mut f = frame.to_vec();
-            crate::camera::flatten_vignetting(&mut f, width, height);
-            flattened = f;
-            &flattened[..]
-        } else {
-            frame
-        };
+        let flat = crate::camera::flat_fielded(cfg.flat_field, frame, width, height);
+        let frame = &flat[..];
         let mut timings = Timings::default();
         let t = Instant::now();
         let discs = self.describe_discs(frame, width, height, mpp, heading)?;

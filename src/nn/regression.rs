@@ -166,7 +166,7 @@ pub struct RegressionConfig {
     /// Take the vignetting out of each camera frame before its discs are cut
     /// ([`crate::camera::flatten_vignetting`], a per-frame flat field). Camera frames only: the
     /// bank's views of the map have no lens. Default false, what a card written before the
-    /// option holds; the shipped card's true (docs/regression.md, "Vignetting").
+    /// option holds and the shipped card's (docs/regression.md, "Vignetting", says why).
     #[serde(default)]
     pub flat_field: bool,
 }
@@ -1791,13 +1791,7 @@ pub fn head_frame<'a>(
     width: u32,
     height: u32,
 ) -> std::borrow::Cow<'a, [u8]> {
-    if cfg.flat_field {
-        let mut f = frame.to_vec();
-        crate::camera::flatten_vignetting(&mut f, width, height);
-        std::borrow::Cow::Owned(f)
-    } else {
-        std::borrow::Cow::Borrowed(frame)
-    }
+    crate::camera::flat_fielded(cfg.flat_field, frame, width, height)
 }
 
 /// The three discs of a grey frame of `mpp` m/px whose image up points `heading` rad from

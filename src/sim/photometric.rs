@@ -146,12 +146,10 @@ impl Photometric {
             }
         }
         if self.vignetting > 0.0 {
-            let (cx, cy) = (0.5 * (w as f64 - 1.0), 0.5 * (h as f64 - 1.0));
-            let rmax = cx.hypot(cy);
             for y in 0..h {
                 for x in 0..w {
-                    let r = (x as f64 - cx).hypot(y as f64 - cy) / rmax;
                     // The lens's law (cos⁴-like), scaled so the corner loses exactly `vignetting`.
+                    let r = crate::camera::frame_radius(x, y, w, h);
                     let k = 1.0 - self.vignetting * crate::camera::vignetting_loss(r);
                     f[y * w + x] *= k;
                 }
