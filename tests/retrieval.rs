@@ -733,9 +733,10 @@ fn shipped_model_on_held_out_cross_date_queries() {
     let records: Vec<_> = views.iter().map(|v| fixes::run_query(&r, v).unwrap().0).collect();
     let rep = fixes::report(&records, entries, bytes);
     eprintln!("{rep:#?}");
-    // The issue's bounds, measured 2026-12-14 with the side discs, the reference offsets and
-    // the mirror images (docs/retrieval.md): median 1.32 m, p95 3.16 m, 0.4% wrong, mean NIS
-    // 2.13, re-ranked R@1 95.6%, R@5 97.4%, raw R@1 91.0%, raw R@5 95.4% (477 of 500):
+    // The issue's bounds, measured 2026-12-14 with the side discs, the reference offsets, the
+    // mirror images and the flat field (docs/retrieval.md): median 1.34 m, p95 3.12 m, 0.2%
+    // wrong, mean NIS 2.16, re-ranked R@1 96.6%, R@5 98.4%, raw R@1 91.8%, raw R@5 96.4% (482
+    // of 500; without the flat field 1.32 m, 3.16 m, 0.4%, 2.13, 95.6 / 97.4%, 91.0 / 95.4%):
     assert!(rep.median_m <= 1.5, "median {:.2} m (issue: ≤ 1.5 m)", rep.median_m);
     assert!(rep.p95_m <= 5.0, "p95 {:.2} m (issue: ≤ 5 m)", rep.p95_m);
     assert!(rep.wrong_accepted <= 0.01, "{:.3} wrong fixes accepted (issue: ≤ 1%)", rep.wrong_accepted);
@@ -747,18 +748,20 @@ fn shipped_model_on_held_out_cross_date_queries() {
         rep.r_at_1_verified,
         rep.r_at_5_verified
     );
-    // The raw R@5 met the bound by 2 queries of 500 (94.8% without the mirror images, 89.6%
-    // with the centre disc alone, 82.2% without the whitening, 71.2% before the map-ground
-    // fine-tuning). Accepted 80.2%.
+    // The raw R@5 meets the bound by 7 queries of 500 (95.4% without the flat field, 94.8%
+    // without the mirror images, 89.6% with the centre disc alone, 82.2% without the
+    // whitening, 71.2% before the map-ground fine-tuning). Accepted 80.8% (80.2% without).
     assert!(rep.r_at_5 >= 0.95, "raw R@5 {:.3} (issue: ≥ 95%)", rep.r_at_5);
     assert!(rep.accepted >= 0.75, "accepted {:.3}", rep.accepted);
     // The side discs lift the raw recall further: the same views ranked by the centre disc
-    // alone (same index, same separation) measured R@1 81.6%, R@5 92.6% (408 / 463 of 500)
-    // against 455 / 477 with them; the bound is half the measured gains (+23 / +7).
+    // alone (same index, same separation, flattened frames) measured R@1 83.4%, R@5 93.2%
+    // (417 / 466 of 500) against 459 / 482 with them (without the flat field 408 / 463
+    // against 455 / 477, where the bound was set); the bound is half those gains (+23 / +7).
     let (mut centre, mut all) = ([0usize; 2], [0usize; 2]);
     for v in &views {
-        let discs =
-            r.describe_discs(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap();
+        // As `locate` reads it: flattened (the default `flat_field`).
+        let frame = pilotage::camera::flat_fielded(r.config.flat_field, &v.frame, v.width, v.height);
+        let discs = r.describe_discs(&frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap();
         assert_eq!(discs.len(), 3, "a 320×240 frame at 135–160 m holds both side discs");
         let q: Vec<DiscQuery> = discs.iter().map(|x| x.query()).collect();
         let lf =
@@ -820,7 +823,7 @@ fn shipped_model_on_held_out_cross_date_queries() {
     }
 }
 
-/// `RetrievalConfig::flat_field` (off by default; docs/retrieval.md, "Vignetting"): `locate`
+/// `RetrievalConfig::flat_field` (on by default; docs/retrieval.md, "Vignetting"): `locate`
 /// reads the frame with its vignetting taken out (`camera::flatten_vignetting`), descriptors
 /// and verification alike, so a hazy, vignetted frame located with it gives exactly what the
 /// flattened frame gives without it, and not what the raw frame gives.
@@ -837,7 +840,11 @@ fn the_flat_field_option_locates_the_flattened_frame() {
     let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
     let cfg = RetrievalConfig { flat_field: true, ..Default::default() };
     let with = Retrieval::new(net, DescriptorIndex::open(shipped_index()).unwrap(), &reference, cfg).unwrap();
-    let plain = shipped_retrieval(&reference);
+    assert!(RetrievalConfig::default().flat_field, "the default since 2026-12-14");
+    let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
+    let cfg = RetrievalConfig { flat_field: false, ..Default::default() };
+    let plain =
+        Retrieval::new(net, DescriptorIndex::open(shipped_index()).unwrap(), &reference, cfg).unwrap();
     let places = |o: &pilotage::fix::retrieval::RetrievalOutcome| -> Vec<(usize, f64)> {
         o.candidates.iter().map(|c| (c.hit.id, c.verified.as_ref().map_or(f64::NAN, |m| m.score))).collect()
     };

@@ -84,7 +84,10 @@ pub struct RetrievalConfig {
     pub candidate_separation_m: f64,
     pub covariance: CovarianceModel,
     /// Take the vignetting out of each frame first ([`crate::camera::flatten_vignetting`]),
-    /// for the descriptors and the verification alike (default false; docs/retrieval.md).
+    /// for the descriptors and the verification alike (default true since 2026-12-14: the
+    /// test queries' raw R@5 95.4 → 96.4%, wrong fixes 0.4 → 0.2%, the flight the same;
+    /// docs/retrieval.md, "Vignetting"). It acts only on a frame whose ring profile the lens
+    /// law explains, so a clean frame is mostly read as it is.
     pub flat_field: bool,
 }
 
@@ -108,7 +111,7 @@ impl Default for RetrievalConfig {
             disc_kernel_m: 7.0,
             candidate_separation_m: 20.0,
             covariance: CovarianceModel::default(),
-            flat_field: false,
+            flat_field: true,
         }
     }
 }
@@ -368,7 +371,8 @@ impl<'a> Retrieval<'a> {
     /// north, m east): the centre disc first, then, with `side_discs` and a frame wide enough,
     /// the discs shifted left and right along the frame
     /// ([`side_disc_shift_px`](crate::nn::descriptor::side_disc_shift_px)), all
-    /// described in one batch.
+    /// described in one batch. The frame is read as given: [`locate`](Self::locate) flattens
+    /// it first when [`RetrievalConfig::flat_field`] says so.
     pub fn describe_discs(
         &self,
         frame: &[u8],

@@ -34,9 +34,10 @@ pub struct EvalFixesArgs {
     /// Describe the centre view disc only (no side discs; the ranking before 2026-12-14).
     #[arg(long)]
     no_side_discs: bool,
-    /// Take the vignetting out of each query frame first (`RetrievalConfig::flat_field`).
+    /// Take the vignetting out of each query frame first (`RetrievalConfig::flat_field`,
+    /// default true).
     #[arg(long)]
-    flat_field: bool,
+    flat_field: Option<bool>,
     /// Least distance between two candidates, m (default 20; 0 keeps every entry in score
     /// order).
     #[arg(long)]
@@ -81,8 +82,8 @@ pub fn run(a: EvalFixesArgs) -> Result<(), Box<dyn std::error::Error>> {
     if let Some(k) = a.extend_top_k {
         cfg.extend_top_k = k;
     }
-    if a.flat_field {
-        cfg.flat_field = true;
+    if let Some(b) = a.flat_field {
+        cfg.flat_field = b;
     }
     if let Some(k) = a.top_k {
         cfg.top_k = k;
