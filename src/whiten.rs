@@ -55,15 +55,77 @@ pub fn fit(rows: &[f32], dim: usize, shrinkage: f64) -> Result<WhiteningFit, Whi
         }
     }
     mean.iter_mut().for_each(|m| *m /= n as f64);
+    let c = second_moment(rows.chunks_exact(d).map(|v| (v, Some(&mean[..]))), d, n);
+    from_covariance(&mean, c, shrinkage)
+}
+
+/// Fits a whitening learnt from matching pairs: `queries[i]` and `references[i]` are
+/// descriptors of one place seen two ways (another date, another camera), row-major, `dim`
+/// each. The matrix whitens the second moment of their differences, (C_S + s·λ̄ I)^(−1/2), so
+/// that what changes between two views of one place weighs little and what is left weighs
+/// the most (the learnt whitening of Radenović, Tolias and Chum, 2018). The mean is the
+/// mean of `centre` (e.g. the reference views), which the map's views are centred on.
+pub fn fit_matched(
+    queries: &[f32],
+    references: &[f32],
+    centre: &[f32],
+    dim: usize,
+    shrinkage: f64,
+) -> Result<WhiteningFit, WhitenError> {
+    check_shrinkage(shrinkage)?;
+    let d = dim;
+    if d == 0
+        || queries.len() != references.len()
+        || !queries.len().is_multiple_of(d)
+        || centre.is_empty()
+        || !centre.len().is_multiple_of(d)
+    {
+        return Err(WhitenError::BadRows);
+    }
+    let n = queries.len() / d;
+    if n <= d {
+        return Err(WhitenError::TooFewRows { rows: n, dim: d });
+    }
+    if queries.iter().chain(references).chain(centre).any(|x| !x.is_finite()) {
+        return Err(WhitenError::BadRows);
+    }
+    let mut mean = vec![0f64; d];
+    for v in centre.chunks_exact(d) {
+        for (m, x) in mean.iter_mut().zip(v) {
+            *m += *x as f64;
+        }
+    }
+    let nc = (centre.len() / d) as f64;
+    mean.iter_mut().for_each(|m| *m /= nc);
+    let diffs: Vec<f32> = queries.iter().zip(references).map(|(q, r)| q - r).collect();
+    let c = second_moment(diffs.chunks_exact(d).map(|v| (v, None)), d, n);
+    from_covariance(&mean, c, shrinkage)
+}
+
+/// Σ (v − m)(v − m)ᵀ / n over the rows (m = 0 where a row's mean is None).
+fn second_moment<'a>(
+    rows: impl Iterator<Item = (&'a [f32], Option<&'a [f64]>)>,
+    d: usize,
+    n: usize,
+) -> nalgebra::DMatrix<f64> {
     let mut c = nalgebra::DMatrix::<f64>::zeros(d, d);
     let mut centred = nalgebra::DVector::<f64>::zeros(d);
-    for v in rows.chunks_exact(d) {
+    for (v, mean) in rows {
         for i in 0..d {
-            centred[i] = v[i] as f64 - mean[i];
+            centred[i] = v[i] as f64 - mean.map_or(0.0, |m| m[i]);
         }
         c.syger(1.0, &centred, &centred, 1.0);
     }
-    c /= n as f64;
+    c / n as f64
+}
+
+/// W = (C + s·λ̄ I)^(−1/2) by the eigen-decomposition of C.
+fn from_covariance(
+    mean: &[f64],
+    c: nalgebra::DMatrix<f64>,
+    shrinkage: f64,
+) -> Result<WhiteningFit, WhitenError> {
+    let d = mean.len();
     let eig = nalgebra::SymmetricEigen::new(c);
     let lambda_mean = eig.eigenvalues.iter().map(|l| l.max(0.0)).sum::<f64>() / d as f64;
     if !(lambda_mean.is_finite() && lambda_mean > 0.0) {

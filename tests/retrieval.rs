@@ -326,17 +326,8 @@ lam = np.maximum(lam, 0)
 w = v @ np.diag((lam + s * lam.mean()) ** -0.5) @ v.T
 print(" ".join("%.17g" % v for v in np.concatenate([mu, w.ravel()])))
 "#;
-    let o = std::process::Command::new(common::venv_bin("python"))
-        .arg("-c")
-        .arg(script)
-        .arg(&raw)
-        .arg(d.to_string())
-        .arg(s.to_string())
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let theirs: Vec<f64> =
-        String::from_utf8_lossy(&o.stdout).split_whitespace().map(|t| t.parse().unwrap()).collect();
+    let (ds, ss) = (d.to_string(), s.to_string());
+    let theirs = common::python_numbers(script, &[raw.as_os_str(), ds.as_ref(), ss.as_ref()]);
     assert_eq!(theirs.len(), d * (d + 1));
     let ours: Vec<f64> = w.mean.iter().chain(&w.matrix).map(|x| *x as f64).collect();
     let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0, f64::max);

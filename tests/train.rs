@@ -181,6 +181,9 @@ fn regression_training_in_both_recipes() {
         batch: 16,
         // More bank views than the descriptor's D = 128: the head's whitening is fitted on them.
         bank_views: 160,
+        // The whitening learnt from 200 matched pairs (camera views west of the held-out part
+        // and the carried map at their places), more than D = 128.
+        matched_pairs: 200,
         val_views: 12,
         init_backbone: Some(backbone.clone()),
         net: RegressionConfig { anchors: 32, ..Default::default() },
@@ -207,8 +210,12 @@ fn regression_training_in_both_recipes() {
     assert!(names.contains(&"whiten.mean") && names.contains(&"whiten.matrix"), "{names:?}");
     let matrix = &tensors.iter().find(|(n, _)| n == "whiten.matrix").unwrap().1;
     assert!(matrix.abs().sum(tch::Kind::Double).double_value(&[]) > 1.0, "the whitening was never fitted");
-    // Too few bank views for a whitening of D 128: the field is named.
-    let few = RegressionTrainConfig { bank_views: 64, ..cfg.clone() };
+    // Too few matched pairs for a learnt whitening of D 128: the field is named.
+    let e = RegressionTrainConfig { matched_pairs: 100, ..cfg.clone() }.validate().unwrap_err();
+    assert!(e.to_string().contains("matched_pairs") && e.to_string().contains("100"), "{e}");
+    // Without matched pairs the whitening is the bank's PCA, and it needs more bank views than
+    // D 128: the field is named.
+    let few = RegressionTrainConfig { bank_views: 64, matched_pairs: 0, ..cfg.clone() };
     let e = train(
         reference.as_ref(),
         cam.as_ref(),
@@ -227,8 +234,10 @@ fn regression_training_in_both_recipes() {
     let st2 = train(reference.as_ref(), cam.as_ref(), &more, tch::Device::Cpu, &out, true, "resume", &mut ())
         .unwrap();
     assert_eq!(st2.history.len(), 3);
+    // The resumed run keeps the first run's record (read back from the checkpoint's JSON card,
+    // whose float parsing may land one ulp off: serde_json is built without float_roundtrip).
     for (a, b) in st.history.iter().zip(&st2.history) {
-        assert_eq!(a.train_loss.to_bits(), b.train_loss.to_bits());
+        assert!((a.train_loss - b.train_loss).abs() <= 1e-12 * a.train_loss.abs(), "{a:?} {b:?}");
     }
     let other = RegressionTrainConfig { loss: Loss::Mse, epochs: 4, ..cfg.clone() };
     let e = train(reference.as_ref(), cam.as_ref(), &other, tch::Device::Cpu, &out, true, "x", &mut ())

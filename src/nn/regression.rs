@@ -139,10 +139,12 @@ pub struct RegressionConfig {
     /// features trained to agree across dates) instead of the pooled backbone (default 128;
     /// 0 = the pooled backbone).
     pub descriptor_dim: u32,
-    /// Whiten the descriptor before the head with this shrinkage: a PCA whitening fitted on the
-    /// bank's views of the carried map, as the retrieval index whitens on its reference views
-    /// (the same fit, [`crate::whiten::fit`]; default 0.04 for new heads; 0 = none, which is what a card
-    /// written before the option holds).
+    /// Whiten the descriptor before the head with this shrinkage: by default the whitening
+    /// learnt from matched pairs ([`RegressionTrainConfig::matched_pairs`],
+    /// [`crate::whiten::fit_matched`]; the shipped card's 0.01), else a PCA whitening fitted on
+    /// the bank's views of the carried map, as the retrieval index whitens on its reference
+    /// views ([`crate::whiten::fit`]). Default 0.04 for new heads; 0 = none, which is what a
+    /// card written before the option holds.
     #[serde(default = "no_whitening")]
     pub whitening: f64,
     /// Read three view discs of a camera frame, the centre one and two shifted along the
@@ -1178,24 +1180,32 @@ impl RegressionNet {
     }
 
     /// Fits the whitening on unwhitened descriptors `f` [N, D] (the bank's views of the carried
-    /// map) with the retrieval index's fit ([`crate::whiten::fit`]).
-    fn fit_whitening(&mut self, f: &Tensor) -> Result<(), NnError> {
+    /// map) with the retrieval index's fit ([`crate::whiten::fit`]); with `matched` (unwhitened
+    /// descriptors of camera views and of the carried map at the same places, [M, D] each), the
+    /// whitening learnt from those pairs instead ([`crate::whiten::fit_matched`]), centred on
+    /// the bank's mean.
+    fn fit_whitening(&mut self, f: &Tensor, matched: Option<(&Tensor, &Tensor)>) -> Result<(), NnError> {
         let Some((mean, matrix)) = &mut self.whiten else { return Ok(()) };
         let s = self.config.whitening;
         let (n, d) = (f.size()[0], f.size()[1]);
-        let rows = Vec::<f32>::try_from(f.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1))?;
-        let w = crate::whiten::fit(&rows, d as usize, s).map_err(|e| {
+        let rows_of =
+            |t: &Tensor| Vec::<f32>::try_from(t.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1));
+        let rows = rows_of(f)?;
+        let fitted = match matched {
+            None => crate::whiten::fit(&rows, d as usize, s),
+            Some((q, r)) => crate::whiten::fit_matched(&rows_of(q)?, &rows_of(r)?, &rows, d as usize, s),
+        };
+        let what = if matched.is_some() { "matched pairs" } else { "bank views" };
+        let m = matched.map_or(n, |(q, _)| q.size()[0]);
+        let w = fitted.map_err(|e| {
             let (value, reason) = match e {
                 crate::whiten::WhitenError::TooFewRows { .. } => {
-                    (format!("{s} with {n} bank views of D {d}"), "a whitening needs more views than D")
+                    (format!("{s} with {m} {what} of D {d}"), "a whitening needs more views than D")
                 }
                 crate::whiten::WhitenError::NoVariance => {
-                    (format!("{s}"), "the bank's descriptors do not vary")
+                    (format!("{s}"), "the descriptors (or their differences) do not vary")
                 }
-                _ => (
-                    format!("{s}"),
-                    "the bank's descriptors are not finite, or the shrinkage is not positive",
-                ),
+                _ => (format!("{s}"), "the descriptors are not finite, or the shrinkage is not positive"),
             };
             NnError::BadConfig { field: "whitening", value, reason }
         })?;
@@ -1626,6 +1636,16 @@ pub struct RegressionTrainConfig {
     /// camera date west of the split, the other date's held-out error doubled, 52 → 104 m
     /// median: the head learnt to recognise the date before the place).
     pub camera_share: f64,
+    /// Matching pairs the head's whitening is learnt from (with the frozen descriptor and
+    /// `net.whitening` > 0): camera views of the other date west of the held-out part, through
+    /// the camera path with the validation camera's effects (and the card's flat field), each
+    /// with the carried map's clean north-up view of the same place. The whitening then whitens
+    /// their differences ([`crate::whiten::fit_matched`]): what the date and the camera change
+    /// weighs little in the anchors' cosine (default 8 000, 1.5–2 min of rendering on 2 cores;
+    /// docs/regression.md). 0: the PCA whitening of the bank's views (cards trained before
+    /// 2026-12-14 evening; their records read 0).
+    #[serde(default)]
+    pub matched_pairs: usize,
     pub seed: u64,
     /// Start the backbone (and GeM p) from this model's (a place descriptor model with the same
     /// width, e.g. `fixtures/models/retrieval.safetensors`); the FC layers and the head start
@@ -1661,6 +1681,7 @@ impl Default for RegressionTrainConfig {
             effects: Effects::Clean,
             held_out: 0.35,
             camera_share: 0.0,
+            matched_pairs: 8_000,
             seed: 1,
             init_backbone: None,
             net: RegressionConfig::default(),
@@ -1710,6 +1731,13 @@ impl RegressionTrainConfig {
         }
         if self.net.frozen_backbone && self.bank_views < self.batch {
             return bad("bank_views", self.bank_views.to_string(), "must hold at least one batch");
+        }
+        if self.matched_pairs > 0 && self.matched_pairs <= self.net.descriptor_dim as usize {
+            return bad(
+                "matched_pairs",
+                self.matched_pairs.to_string(),
+                "a learnt whitening needs more pairs than the descriptor has dimensions",
+            );
         }
         if !(0.0..=1.0).contains(&self.camera_share) {
             return bad("camera_share", self.camera_share.to_string(), "must be in [0, 1]");
@@ -2125,6 +2153,7 @@ pub fn train(
         cfg.seed ^ VAL_SEED ^ 0x5A3E,
         cfg.val_views / 2,
     )?;
+    let matched = if state.epoch == 0 { matched_pair_inputs(map, camera_map, &regions, cfg)? } else { None };
     let cam_sampler = ViewSampler::new(camera_map, cfg.camera, camera_map.bounds())?;
     let mut opt = nn::adam(0.9, 0.999, cfg.weight_decay).build(net.var_store(), cfg.lr)?;
     let s = cfg.net.input as i64;
@@ -2149,7 +2178,19 @@ pub fn train(
         Ok((Tensor::from_slice(&xs).view([b, 1, s, s]), Tensor::from_slice(&ys).view([b, 2])))
     };
     if cfg.net.frozen_backbone {
-        let state = train_head(&mut net, &mut opt, &make, &val, &val_same, cfg, out, &ckpt, state, progress)?;
+        let state = train_head(
+            &mut net,
+            &mut opt,
+            &make,
+            matched.as_ref(),
+            &val,
+            &val_same,
+            cfg,
+            out,
+            &ckpt,
+            state,
+            progress,
+        )?;
         return finish(out, camera_map, cfg, state);
     }
     let batches = cfg.batches_per_epoch;
@@ -2205,6 +2246,48 @@ pub fn train(
         net.save(&ckpt, cfg.loss, None, serde_json::to_value(&state).expect("state serialises"))?;
     }
     finish(out, camera_map, cfg, state)
+}
+
+/// Seeds of the matched pairs' camera views (`seed ^ PAIRS_SEED`).
+pub const PAIRS_SEED: u64 = 0x9A1E_5EED;
+
+/// The matched pairs' prepared inputs ([`RegressionTrainConfig::matched_pairs`]), [M, 1, S, S]
+/// each: camera views west of the held-out part, and the carried map's clean north-up views
+/// of the same places (places whose view falls off the carried map's data are left out).
+/// None without matched pairs, an end-to-end backbone or a whitening.
+fn matched_pair_inputs(
+    map: &dyn MapSource,
+    camera_map: &dyn MapSource,
+    regions: &Regions,
+    cfg: &RegressionTrainConfig,
+) -> Result<Option<(Tensor, Tensor)>, NnError> {
+    if cfg.matched_pairs == 0 || !cfg.net.frozen_backbone || cfg.net.whitening <= 0.0 {
+        return Ok(None);
+    }
+    let net = RegressionConfig { side_discs: false, ..cfg.net };
+    let set = ViewSet::sample(
+        camera_map,
+        regions.train_camera,
+        cfg.camera,
+        &net,
+        cfg.seed ^ PAIRS_SEED,
+        cfg.matched_pairs,
+    )?;
+    let vc = cfg.net.view();
+    let sp = vc.sample_px();
+    let (mut q, mut r) = (Vec::new(), Vec::new());
+    for (v, input) in set.views.iter().zip(set.inputs) {
+        let req = RenderRequest::north_up(v.position, sp, sp, vc.view_m / sp as f64);
+        match map.render(&req) {
+            Ok(w) => {
+                r.push(prepare_view(&vc, &w.data)?);
+                q.push(input);
+            }
+            Err(MapError::OutsideMap { .. }) => continue,
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(Some((views_batch(&q, cfg.net.input)?, views_batch(&r, cfg.net.input)?)))
 }
 
 /// The end of a training run: the kept model's fix-source stage for the deployed camera, on its
@@ -2314,6 +2397,7 @@ fn train_head(
     net: &mut RegressionNet,
     opt: &mut nn::Optimizer,
     make: &(dyn Fn(u64, u64) -> Result<(Tensor, Tensor), NnError> + Sync),
+    matched: Option<&(Tensor, Tensor)>,
     val: &ViewSet,
     val_same: &ViewSet,
     cfg: &RegressionTrainConfig,
@@ -2349,7 +2433,9 @@ fn train_head(
     let refs = Tensor::from_slice(&refs).to_device(bank.device());
     if state.epoch == 0 {
         // The whitening, like the retrieval index's, from the carried map's statistics.
-        net.fit_whitening(&bank.index_select(0, &refs))?;
+        // (Or the whitening learnt from matching pairs, centred the same way.)
+        let m = matched.map(|(q, r)| (bank_raw_features(net, q), bank_raw_features(net, r)));
+        net.fit_whitening(&bank.index_select(0, &refs), m.as_ref().map(|(q, r)| (q, r)))?;
     }
     let bank = net.whiten_t(&bank);
     if state.epoch == 0 {

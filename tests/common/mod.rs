@@ -27,3 +27,11 @@ pub fn venv_bin(name: &str) -> PathBuf {
     assert!(p.exists(), "{} is missing: run scripts/setup first", p.display());
     p
 }
+
+/// Runs `script` with the venv's python (`python -c script args…`) and reads the numbers it
+/// prints, whitespace-separated; a failing script fails the test with its stderr.
+pub fn python_numbers(script: &str, args: &[&std::ffi::OsStr]) -> Vec<f64> {
+    let o = std::process::Command::new(venv_bin("python")).arg("-c").arg(script).args(args).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).split_whitespace().map(|t| t.parse().unwrap()).collect()
+}

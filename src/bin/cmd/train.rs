@@ -54,10 +54,18 @@ pub struct RegressArgs {
     /// then).
     #[arg(long)]
     end_to_end: bool,
-    /// Shrinkage of the descriptor's whitening, fitted on the bank's views of the carried map
-    /// (default 0.04; 0 = none).
+    /// Shrinkage of the descriptor's whitening, learnt from the matched pairs (or, with
+    /// --matched-pairs 0, fitted on the bank's views of the carried map); default 0.04, the
+    /// shipped card's 0.01; 0 = none.
     #[arg(long)]
     whitening: Option<f64>,
+    /// Matching pairs (camera views west of the held-out part and the carried map at the same
+    /// places) the whitening is learnt from instead of the bank's PCA (0 = the PCA).
+    #[arg(long)]
+    matched_pairs: Option<usize>,
+    /// Flatten the camera frames' vignetting before the head reads them (true or false).
+    #[arg(long)]
+    flat_field: Option<bool>,
     /// Network input, px (a multiple of 16).
     #[arg(long)]
     input: Option<u32>,
@@ -125,7 +133,8 @@ fn run_regress(a: RegressArgs) -> Result<(), Box<dyn std::error::Error>> {
          bank_views => cfg.bank_views,
          batch => cfg.batch, lr => cfg.lr, seed => cfg.seed, loss => cfg.loss,
          uncertainty => cfg.net.uncertainty, input => cfg.net.input, view_m => cfg.net.view_m,
-         head => cfg.net.head, camera_share => cfg.camera_share);
+         head => cfg.net.head, camera_share => cfg.camera_share, matched_pairs => cfg.matched_pairs,
+         flat_field => cfg.net.flat_field);
     if let Some(p) = a.init_backbone {
         cfg.init_backbone = Some(p);
     }
