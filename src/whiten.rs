@@ -48,13 +48,7 @@ pub fn fit(rows: &[f32], dim: usize, shrinkage: f64) -> Result<WhiteningFit, Whi
     if rows.iter().any(|x| !x.is_finite()) {
         return Err(WhitenError::BadRows);
     }
-    let mut mean = vec![0f64; d];
-    for v in rows.chunks_exact(d) {
-        for (m, x) in mean.iter_mut().zip(v) {
-            *m += *x as f64;
-        }
-    }
-    mean.iter_mut().for_each(|m| *m /= n as f64);
+    let mean = row_mean(rows, d);
     let c = second_moment(rows.chunks_exact(d).map(|v| (v, Some(&mean[..]))), d, n);
     from_covariance(&mean, c, shrinkage)
 }
@@ -89,17 +83,23 @@ pub fn fit_matched(
     if queries.iter().chain(references).chain(centre).any(|x| !x.is_finite()) {
         return Err(WhitenError::BadRows);
     }
+    let mean = row_mean(centre, d);
+    let diffs: Vec<f32> = queries.iter().zip(references).map(|(q, r)| q - r).collect();
+    let c = second_moment(diffs.chunks_exact(d).map(|v| (v, None)), d, n);
+    from_covariance(&mean, c, shrinkage)
+}
+
+/// The mean row of `rows` (row-major, `d` each; at least one row), in f64.
+fn row_mean(rows: &[f32], d: usize) -> Vec<f64> {
     let mut mean = vec![0f64; d];
-    for v in centre.chunks_exact(d) {
+    for v in rows.chunks_exact(d) {
         for (m, x) in mean.iter_mut().zip(v) {
             *m += *x as f64;
         }
     }
-    let nc = (centre.len() / d) as f64;
-    mean.iter_mut().for_each(|m| *m /= nc);
-    let diffs: Vec<f32> = queries.iter().zip(references).map(|(q, r)| q - r).collect();
-    let c = second_moment(diffs.chunks_exact(d).map(|v| (v, None)), d, n);
-    from_covariance(&mean, c, shrinkage)
+    let n = (rows.len() / d) as f64;
+    mean.iter_mut().for_each(|m| *m /= n);
+    mean
 }
 
 /// Σ (v − m)(v − m)ᵀ / n over the rows (m = 0 where a row's mean is None).

@@ -408,8 +408,9 @@ fn the_shipped_model_on_the_other_date() {
     eprintln!("{}", serde_json::to_string_pretty(m).unwrap());
     // Read as shipped (side discs, their mirror images, the flat field) the three losses land
     // within a metre of each other: measured mean 19.0 m NLL, 18.4 m MSE, 19.2 m Euclidean
-    // (with the bank's PCA whitening and no flat field: 26.8 against 28.9 and 32.0 m). The
-    // paper's ordering holds for the networks as trained, below (the centre disc alone).
+    // (with the bank's PCA whitening and no flat field: 26.8 against 28.9 and 32.0 m); bound:
+    // the NLL within 1.1× the best of the other two (measured 1.03×). The paper's ordering
+    // holds for the networks as trained, below (the centre disc alone).
     let mean = |m: &serde_json::Value| num(m, &["errors", "mean_m"]);
     assert!(
         mean(m) <= 1.1 * mean(&models[1]).min(mean(&models[2])),

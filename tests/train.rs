@@ -179,10 +179,10 @@ fn regression_training_in_both_recipes() {
     let cfg = RegressionTrainConfig {
         epochs: 2,
         batch: 16,
-        // More bank views than the descriptor's D = 128: the head's whitening is fitted on them.
         bank_views: 160,
         // The whitening learnt from 200 matched pairs (camera views west of the held-out part
-        // and the carried map at their places), more than D = 128.
+        // and the carried map at their places), more than the descriptor's D = 128; the bank's
+        // views centre it.
         matched_pairs: 200,
         val_views: 12,
         init_backbone: Some(backbone.clone()),
