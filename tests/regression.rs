@@ -658,6 +658,57 @@ fn regression_fixes_alone_keep_the_filter_bounded() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The sub-anchor refinement (`RegressionConfig::refine_scale`, not in the shipped card: the
+/// docs say why): the trained posterior sits almost whole on one anchor, so its mean is
+/// quantised to the anchors' spacing (about 24 m); softening the logits (× 0.1) over the
+/// anchors within 50 m of the most likely one puts the estimate between them. Read as shipped
+/// otherwise, on the first 200 test views (photometric mix): measured median 5.7 against
+/// 8.7 m, mean 13.8 against 17.0 m (all 500, recalibrated: median 6.1 against 9.2 m, mean
+/// 17.1 against 19.0 m). Bounds: the median at least 20% lower (measured 34% lower), the mean
+/// not higher. Bad values are refused by name.
+#[test]
+fn the_refinement_places_the_camera_between_anchors() {
+    use pilotage::eval::regress::{RegressEvalConfig, test_set};
+    use pilotage::nn::regression::{RegressionNet, score};
+    let (mut net, card) =
+        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    assert_eq!(card.config.refine_scale, 0.0, "the shipped card does not refine (docs/regression.md)");
+    let set =
+        test_set(&common::wv3(), &card, &RegressEvalConfig { views: 200, ..Default::default() }).unwrap();
+    let stats = |net: &RegressionNet| {
+        let mut e: Vec<f64> = score(net, &set).unwrap().iter().map(|s| s.error()).collect();
+        e.sort_by(f64::total_cmp);
+        (e[e.len() / 2], e.iter().sum::<f64>() / e.len() as f64)
+    };
+    let (med_plain, mean_plain) = stats(&net);
+    net.config.refine_scale = 0.1;
+    net.config.refine_radius_m = 50.0;
+    let (med, mean) = stats(&net);
+    eprintln!(
+        "refined: median {med:.2} m, mean {mean:.2} m; plain: median {med_plain:.2} m, mean {mean_plain:.2} m"
+    );
+    assert!(med <= 0.8 * med_plain, "median {med:.2} against {med_plain:.2} m");
+    assert!(mean <= mean_plain, "mean {mean:.2} against {mean_plain:.2} m");
+    // Calibrated (a logit scale on the spread), the refined mean is the same: it reads the raw
+    // logits.
+    let a = net.predict_discs(&set.discs.as_ref().unwrap()[..20]).unwrap();
+    net.set_logit_scale(0.4, false);
+    let b = net.predict_discs(&set.discs.as_ref().unwrap()[..20]).unwrap();
+    for (p, q) in a.iter().zip(&b) {
+        assert!((p.x - q.x).abs() < 1e-6 && (p.y - q.y).abs() < 1e-6);
+    }
+    // Bad values name the field.
+    for (k, r, field) in
+        [(f64::NAN, 50.0, "refine_scale"), (-1.0, 50.0, "refine_scale"), (0.1, 0.0, "refine_radius_m")]
+    {
+        let mut c = card.config;
+        c.refine_scale = k;
+        c.refine_radius_m = r;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains(field), "{e}");
+    }
+}
+
 /// The side discs (`RegressionConfig::side_discs`, the shipped card's): the same network placed
 /// where the centre disc and the two discs shifted along the frame agree. On the first 200
 /// test views (photometric mix) against the centre disc alone; measured on them (mirror images

@@ -171,6 +171,27 @@ pub struct RegressionConfig {
     /// option holds and the shipped card's (docs/regression.md, "Vignetting", says why).
     #[serde(default)]
     pub flat_field: bool,
+    /// Sub-anchor refinement of the point estimate (anchors head; 0 = none, what a card written
+    /// before the option holds): the trained posterior sits almost whole on one anchor (median
+    /// top-1 mass 0.995 on the validation views), so its mean is quantised to the anchors'
+    /// spacing (about 24 m; a nearest anchor lies 9 m away on average). At prediction the mean
+    /// is instead the softmax of the logits times this scale over the anchors within
+    /// [`refine_radius_m`](Self::refine_radius_m) of the most likely one: its neighbours weigh
+    /// by how well they too explain the view. Training and its loss are unchanged; the
+    /// calibration's spread is the second moment about this mean. Measured at 0.1 within 50 m
+    /// (docs/regression.md, "Sub-anchor refinement"): test mean 19.0 → 17.1 m, median 9.2 → 6.1
+    /// m; not in the shipped card, because the regression-alone flight's NIS then falls to
+    /// 1.36–1.43 (three seeds), below issue 7's 2 ± 0.5: the fixes' errors are correlated along
+    /// the route, and the filter takes them as independent. Default 0 (none).
+    #[serde(default)]
+    pub refine_scale: f64,
+    /// Radius of the refinement about the most likely anchor, m (default 50).
+    #[serde(default = "refine_radius")]
+    pub refine_radius_m: f64,
+}
+
+fn refine_radius() -> f64 {
+    50.0
 }
 
 /// σ of the Gaussian kernel (cut at 3σ) that reads a side disc's logits between anchors, m:
@@ -201,6 +222,8 @@ impl Default for RegressionConfig {
             side_discs: true,
             mirror_weight: 0.0,
             flat_field: false,
+            refine_scale: 0.0,
+            refine_radius_m: refine_radius(),
         }
     }
 }
@@ -244,6 +267,17 @@ impl RegressionConfig {
                 w.to_string(),
                 "the mirror images' look is read by the anchors head with side discs only",
             );
+        }
+        let k = self.refine_scale;
+        if !(k.is_finite() && (0.0..=10.0).contains(&k)) {
+            return bad("refine_scale", k.to_string(), "must be finite, from 0 (none) to 10");
+        }
+        let r = self.refine_radius_m;
+        if !(r.is_finite() && r > 0.0 && r <= 1000.0) {
+            return bad("refine_radius_m", r.to_string(), "must be a radius in (0, 1000] m");
+        }
+        if k > 0.0 && self.head != Head::Anchors {
+            return bad("refine_scale", k.to_string(), "refines the anchors head's estimate only");
         }
         Ok(())
     }
@@ -1226,7 +1260,7 @@ impl RegressionNet {
             let cos = f.matmul(&wn.transpose(0, 1));
             familiarity = Some(cos.amax([1i64].as_slice(), true));
             let logits = (cos * scale.exp()).dropout(self.config.dropout, train);
-            self.anchors_posterior_t(&logits)
+            self.anchors_posterior_t(&logits, !train)
         } else {
             let m = self.mlp.as_ref().expect("a direct or grid head has its MLP");
             let p = self.config.dropout;
@@ -1268,8 +1302,10 @@ impl RegressionNet {
     }
 
     /// The anchors head's (μ, log σ, ρ) of logits over its places [N, M]: the moments of
-    /// their softmax (at the calibration's logit scale) plus the learned spread σ₀².
-    fn anchors_posterior_t(&self, logits: &Tensor) -> (Tensor, Tensor, Tensor) {
+    /// their softmax (at the calibration's logit scale) plus the learned spread σ₀². With
+    /// `refine` and [`RegressionConfig::refine_scale`] > 0 the mean is the refined one
+    /// ([`refined_mean_t`](Self::refined_mean_t)) and the spread its second moment about it.
+    fn anchors_posterior_t(&self, logits: &Tensor, refine: bool) -> (Tensor, Tensor, Tensor) {
         let (lo, hi) = LOG_SIGMA_RANGE;
         let (Some((_, _, s0)), Some((px, py))) = (&self.anchors, &self.cells) else {
             unreachable!("called for the anchors head only")
@@ -1278,30 +1314,53 @@ impl RegressionNet {
             .softmax(1, Kind::Float);
         let s0 = (s0.clamp(lo, hi) * 2.0).exp().unsqueeze(0);
         let (px, py) = (px.clamp(0.0, 1.0), py.clamp(0.0, 1.0));
-        if self.logit_scale == 1.0 || self.soften_mean {
-            moments(&p, &px, &py, &s0)
-        } else {
-            // Calibrated: the mean from the trained posterior, the covariance the second
-            // moment of the softened posterior about that mean.
-            let ps = (logits * self.logit_scale).softmax(1, Kind::Float);
-            let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
-            let (mx, my) = (m(&px), m(&py));
-            let (dx, dy) = (px.unsqueeze(0) - &mx, py.unsqueeze(0) - &my);
-            let sum = |t: Tensor| (&ps * t).sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
-            let vx = sum(dx.square()) + s0.narrow(1, 0, 1);
-            let vy = sum(dy.square()) + s0.narrow(1, 1, 1);
-            let cov = sum(&dx * &dy);
-            let rho = (cov / (&vx * &vy).sqrt()).clamp(-0.95, 0.95);
-            let ls = (Tensor::cat(&[vx, vy], 1).log() * 0.5).clamp(lo, hi);
-            (Tensor::cat(&[mx, my], 1), ls, rho)
+        let refine = refine && self.config.refine_scale > 0.0;
+        if !refine && (self.logit_scale == 1.0 || self.soften_mean) {
+            return moments(&p, &px, &py, &s0);
         }
+        // The mean from the trained posterior (or refined), the covariance the second moment
+        // of the softened posterior (the trained one uncalibrated) about that mean.
+        let (mx, my) = if refine {
+            self.refined_mean_t(logits, &px, &py)
+        } else {
+            let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
+            (m(&px), m(&py))
+        };
+        let ps = if self.logit_scale == 1.0 || self.soften_mean {
+            p
+        } else {
+            (logits * self.logit_scale).softmax(1, Kind::Float)
+        };
+        let (dx, dy) = (px.unsqueeze(0) - &mx, py.unsqueeze(0) - &my);
+        let sum = |t: Tensor| (&ps * t).sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
+        let vx = sum(dx.square()) + s0.narrow(1, 0, 1);
+        let vy = sum(dy.square()) + s0.narrow(1, 1, 1);
+        let cov = sum(&dx * &dy);
+        let rho = (cov / (&vx * &vy).sqrt()).clamp(-0.95, 0.95);
+        let ls = (Tensor::cat(&[vx, vy], 1).log() * 0.5).clamp(lo, hi);
+        (Tensor::cat(&[mx, my], 1), ls, rho)
+    }
+
+    /// The refined mean [N, 1] × 2 of logits [N, M] ([`RegressionConfig::refine_scale`]): the
+    /// softmax of the logits times the refinement's scale over the anchors (at `px`, `py`,
+    /// normalised) within [`RegressionConfig::refine_radius_m`] of each row's most likely one.
+    fn refined_mean_t(&self, logits: &Tensor, px: &Tensor, py: &Tensor) -> (Tensor, Tensor) {
+        let best = logits.argmax(1, false);
+        let (cx, cy) = (px.index_select(0, &best).unsqueeze(1), py.index_select(0, &best).unsqueeze(1));
+        let d2 = ((px.unsqueeze(0) - cx) * self.roi.width_m).square()
+            + ((py.unsqueeze(0) - cy) * self.roi.height_m).square();
+        let r = self.config.refine_radius_m;
+        let w = (logits * self.config.refine_scale)
+            .masked_fill(&d2.gt(r * r), f64::NEG_INFINITY)
+            .softmax(1, Kind::Float);
+        (w.matmul(&px.unsqueeze(1)), w.matmul(&py.unsqueeze(1)))
     }
 
     /// The anchors head's output ([`OUTPUTS`] columns) for logits it did not compute itself
     /// (the combined logits of [`disc_logits`](Self::disc_logits)) and the views'
     /// familiarity [N, 1]. No dropout.
     pub fn head_from_logits_t(&self, logits: &Tensor, familiarity: &Tensor) -> Tensor {
-        let (mu, ls, rho) = self.anchors_posterior_t(logits);
+        let (mu, ls, rho) = self.anchors_posterior_t(logits, true);
         self.outputs_t(mu, ls, rho, familiarity.shallow_clone())
     }
 
@@ -2603,24 +2662,46 @@ pub struct Recalibrated {
     pub validation_median_m: f64,
 }
 
+/// How [`recalibrate`] changes the way a card reads camera frames before it refits (each
+/// None: as the card says).
+#[derive(Clone, Copy, Default)]
+pub struct Reading<'a> {
+    /// The side discs on or off ([`RegressionConfig::side_discs`]).
+    pub side_discs: Option<bool>,
+    /// The mirror images' weight, their prototypes fitted on this carried map.
+    pub mirror: Option<(f64, &'a dyn MapSource)>,
+    /// The flat field on or off ([`RegressionConfig::flat_field`]).
+    pub flat_field: Option<bool>,
+    /// The sub-anchor refinement's scale and radius, m ([`RegressionConfig::refine_scale`]).
+    pub refine: Option<(f64, f64)>,
+}
+
 /// Refits the σ recalibration of the model at `path` on its validation views and writes it
 /// into the card (the weights are not touched). With `deployed`, also fits the fix source's
 /// second stage ([`DeployedScale`]) on the same validation places rendered with the deployed
 /// camera's effects (else the card's stage is dropped: it was fitted over the old
-/// calibration). `side_discs` Some(b) first switches the card's side discs
-/// ([`RegressionConfig::side_discs`]) to b, `mirror` Some((w, carried map)) fits the mirror
-/// prototypes at weight w, and `flat_field` Some(b) switches the card's flat field
-/// ([`RegressionConfig::flat_field`]). Returns the new calibration and the deployed stage.
+/// calibration). `reading` first changes how the card reads frames: `side_discs` Some(b)
+/// switches the card's side discs ([`RegressionConfig::side_discs`]) to b, `mirror` Some((w,
+/// carried map)) fits the mirror prototypes at weight w, `flat_field` Some(b) switches the card's flat field
+/// ([`RegressionConfig::flat_field`]), and `refine` Some((scale, radius m)) sets the
+/// sub-anchor refinement ([`RegressionConfig::refine_scale`], scale 0 = none). Returns the new
+/// calibration and the deployed stage.
 pub fn recalibrate(
     path: &Path,
     camera_map: &dyn MapSource,
     mode: CalibrationMode,
     deployed: Option<DeployedFit>,
-    side_discs: Option<bool>,
-    mirror: Option<(f64, &dyn MapSource)>,
-    flat_field: Option<bool>,
+    reading: Reading<'_>,
 ) -> Result<Recalibrated, NnError> {
+    let Reading { side_discs, mirror, flat_field, refine } = reading;
     let (mut net, mut card) = RegressionNet::load(path, Device::Cpu)?;
+    if let Some((k, r)) = refine {
+        card.config.refine_scale = k;
+        card.config.refine_radius_m = r;
+        card.config.validate()?;
+        net.config.refine_scale = k;
+        net.config.refine_radius_m = r;
+    }
     if let Some(b) = side_discs {
         card.config.side_discs = b;
         net.config.side_discs = b;

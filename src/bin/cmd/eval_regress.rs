@@ -63,6 +63,14 @@ pub struct EvalRegressArgs {
     /// into the card (default: as the card says).
     #[arg(long)]
     flat_field: Option<bool>,
+    /// With --recalibrate: the sub-anchor refinement's scale on the logits (0 = none, the
+    /// shipped card's; docs/regression.md measured 0.1), written into the card (default: as the card says).
+    #[arg(long)]
+    refine_scale: Option<f64>,
+    /// With --recalibrate: the refinement's radius about the most likely anchor, m (default: as
+    /// the card says; 50 for new heads).
+    #[arg(long)]
+    refine_radius: Option<f64>,
     /// The map the head was trained on, the one the vehicle carries (default:
     /// $PILOTAGE_DATA/tiles/wv2): where --mirror-weight's prototypes are rendered.
     #[arg(long)]
@@ -142,6 +150,9 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
                 .into(),
         );
     }
+    if (a.refine_scale.is_some() || a.refine_radius.is_some()) && !a.recalibrate {
+        return Err("--refine-scale and --refine-radius change what the card's calibration was fitted on: give them with --recalibrate".into());
+    }
     if a.mirror_weight.is_some() && !a.recalibrate {
         return Err(
             "--mirror-weight changes what the card's calibration was fitted on: give it with --recalibrate"
@@ -155,14 +166,24 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
             None => None,
         };
         let mirror = a.mirror_weight.zip(carried.as_deref());
+        let refine = match (a.refine_scale, a.refine_radius) {
+            (None, None) => None,
+            (k, r) => {
+                let (_, card) = RegressionNet::load(&model, tch::Device::Cpu)?;
+                Some((k.unwrap_or(card.config.refine_scale), r.unwrap_or(card.config.refine_radius_m)))
+            }
+        };
         let r = pilotage::nn::regression::recalibrate(
             &model,
             cam.as_ref(),
             a.calibration_mode,
             deployed,
-            a.side_discs,
-            mirror,
-            a.flat_field,
+            pilotage::nn::regression::Reading {
+                side_discs: a.side_discs,
+                mirror,
+                flat_field: a.flat_field,
+                refine,
+            },
         )?;
         let (c, dep) = (r.calibration, r.deployed);
         eprintln!(
@@ -243,6 +264,11 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         // The same frames too: flattened when --model's are.
         n.config.flat_field = card.config.flat_field;
         c.config.flat_field = card.config.flat_field;
+        // And its point estimate: refined about the most likely anchor when --model's is.
+        n.config.refine_scale = card.config.refine_scale;
+        n.config.refine_radius_m = card.config.refine_radius_m;
+        c.config.refine_scale = card.config.refine_scale;
+        c.config.refine_radius_m = card.config.refine_radius_m;
         // And with its mirror images' look, fitted here on the carried map as --model's was.
         let w = card.config.mirror_weight;
         if w > 0.0 && n.config.mirror_weight != w {

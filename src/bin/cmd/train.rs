@@ -66,6 +66,13 @@ pub struct RegressArgs {
     /// Flatten the camera frames' vignetting before the head reads them (true or false).
     #[arg(long)]
     flat_field: Option<bool>,
+    /// Sub-anchor refinement of the predicted position: scale on the logits (default 0, none;
+    /// docs/regression.md measured 0.1).
+    #[arg(long)]
+    refine_scale: Option<f64>,
+    /// The refinement's radius about the most likely anchor, m (default 50).
+    #[arg(long)]
+    refine_radius: Option<f64>,
     /// Network input, px (a multiple of 16).
     #[arg(long)]
     input: Option<u32>,
@@ -134,7 +141,8 @@ fn run_regress(a: RegressArgs) -> Result<(), Box<dyn std::error::Error>> {
          batch => cfg.batch, lr => cfg.lr, seed => cfg.seed, loss => cfg.loss,
          uncertainty => cfg.net.uncertainty, input => cfg.net.input, view_m => cfg.net.view_m,
          head => cfg.net.head, camera_share => cfg.camera_share, matched_pairs => cfg.matched_pairs,
-         flat_field => cfg.net.flat_field);
+         flat_field => cfg.net.flat_field, refine_scale => cfg.net.refine_scale,
+         refine_radius => cfg.net.refine_radius_m);
     if let Some(p) = a.init_backbone {
         cfg.init_backbone = Some(p);
     }
