@@ -658,6 +658,38 @@ fn regression_fixes_alone_keep_the_filter_bounded() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `fixtures/routes/survey_east_145m.toml` (docs/regression.md, "Why the refined flight's NIS
+/// is low"): the regression-alone flight over ground where neither the descriptor backbone nor
+/// the head saw the camera's date. Every waypoint, and so every leg, lies in the card's held-out
+/// east (the eastern `held_out` share of its area: 35%, east of 684.7 m), inside both maps, at
+/// the height the 112 m view disc needs.
+#[test]
+fn the_east_survey_flies_the_held_out_east_only() {
+    use pilotage::map::MapSource;
+    use pilotage::sim::Route;
+    let (_, card) = pilotage::nn::regression::RegressionNet::load(
+        &models().join("regression.safetensors"),
+        tch::Device::Cpu,
+    )
+    .unwrap();
+    let held_out = card.training["config"]["held_out"].as_f64().unwrap();
+    assert!((held_out - 0.35).abs() < 1e-12, "{held_out}");
+    let b = card.roi.bounds;
+    let split_deg = (b.west + (1.0 - held_out) * (b.east - b.west)).to_degrees();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/survey_east_145m.toml");
+    let r = Route::load(&path).unwrap();
+    for m in [common::wv3(), common::wv2()] {
+        r.check_inside(&path, &m.bounds(), &m.name()).unwrap();
+    }
+    for w in &r.waypoints {
+        assert!(
+            w.lon_deg > split_deg && w.lat_deg.to_radians() > b.south && w.lat_deg.to_radians() < b.north
+        );
+        assert!(w.alt_m >= 130.0, "{}", w.alt_m);
+    }
+    assert!((2900.0..3100.0).contains(&r.length()), "{}", r.length());
+}
+
 /// The sub-anchor refinement (`RegressionConfig::refine_scale`, not in the shipped card: the
 /// docs say why): the trained posterior sits almost whole on one anchor, so its mean is
 /// quantised to the anchors' spacing (about 24 m); softening the logits (× 0.1) over the
@@ -706,6 +738,17 @@ fn the_refinement_places_the_camera_between_anchors() {
         c.refine_radius_m = r;
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains(field), "{e}");
+    }
+    // The option changes what the card's calibration was fitted on: the CLI needs
+    // --recalibrate with it, and says so.
+    for flag in ["--refine-scale", "--refine-radius"] {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+            .args(["eval", "regress", flag, "0.1"])
+            .env("PILOTAGE_DATA", common::data())
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains(flag) && e.contains("--recalibrate"), "{e}");
     }
 }
 

@@ -2672,8 +2672,11 @@ pub struct Reading<'a> {
     pub mirror: Option<(f64, &'a dyn MapSource)>,
     /// The flat field on or off ([`RegressionConfig::flat_field`]).
     pub flat_field: Option<bool>,
-    /// The sub-anchor refinement's scale and radius, m ([`RegressionConfig::refine_scale`]).
-    pub refine: Option<(f64, f64)>,
+    /// The sub-anchor refinement's scale on the logits ([`RegressionConfig::refine_scale`], 0 =
+    /// none).
+    pub refine_scale: Option<f64>,
+    /// The refinement's radius, m ([`RegressionConfig::refine_radius_m`]).
+    pub refine_radius_m: Option<f64>,
 }
 
 /// Refits the σ recalibration of the model at `path` on its validation views and writes it
@@ -2682,10 +2685,10 @@ pub struct Reading<'a> {
 /// camera's effects (else the card's stage is dropped: it was fitted over the old
 /// calibration). `reading` first changes how the card reads frames: `side_discs` Some(b)
 /// switches the card's side discs ([`RegressionConfig::side_discs`]) to b, `mirror` Some((w,
-/// carried map)) fits the mirror prototypes at weight w, `flat_field` Some(b) switches the card's flat field
-/// ([`RegressionConfig::flat_field`]), and `refine` Some((scale, radius m)) sets the
-/// sub-anchor refinement ([`RegressionConfig::refine_scale`], scale 0 = none). Returns the new
-/// calibration and the deployed stage.
+/// carried map)) fits the mirror prototypes at weight w, `flat_field` Some(b) switches the
+/// card's flat field ([`RegressionConfig::flat_field`]), and `refine_scale` /
+/// `refine_radius_m` set the sub-anchor refinement ([`RegressionConfig::refine_scale`], scale
+/// 0 = none; each None keeps the card's). Returns the new calibration and the deployed stage.
 pub fn recalibrate(
     path: &Path,
     camera_map: &dyn MapSource,
@@ -2693,14 +2696,14 @@ pub fn recalibrate(
     deployed: Option<DeployedFit>,
     reading: Reading<'_>,
 ) -> Result<Recalibrated, NnError> {
-    let Reading { side_discs, mirror, flat_field, refine } = reading;
+    let Reading { side_discs, mirror, flat_field, refine_scale, refine_radius_m } = reading;
     let (mut net, mut card) = RegressionNet::load(path, Device::Cpu)?;
-    if let Some((k, r)) = refine {
-        card.config.refine_scale = k;
-        card.config.refine_radius_m = r;
+    if refine_scale.is_some() || refine_radius_m.is_some() {
+        card.config.refine_scale = refine_scale.unwrap_or(card.config.refine_scale);
+        card.config.refine_radius_m = refine_radius_m.unwrap_or(card.config.refine_radius_m);
         card.config.validate()?;
-        net.config.refine_scale = k;
-        net.config.refine_radius_m = r;
+        net.config.refine_scale = card.config.refine_scale;
+        net.config.refine_radius_m = card.config.refine_radius_m;
     }
     if let Some(b) = side_discs {
         card.config.side_discs = b;

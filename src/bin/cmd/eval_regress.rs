@@ -166,13 +166,6 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
             None => None,
         };
         let mirror = a.mirror_weight.zip(carried.as_deref());
-        let refine = match (a.refine_scale, a.refine_radius) {
-            (None, None) => None,
-            (k, r) => {
-                let (_, card) = RegressionNet::load(&model, tch::Device::Cpu)?;
-                Some((k.unwrap_or(card.config.refine_scale), r.unwrap_or(card.config.refine_radius_m)))
-            }
-        };
         let r = pilotage::nn::regression::recalibrate(
             &model,
             cam.as_ref(),
@@ -182,7 +175,8 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
                 side_discs: a.side_discs,
                 mirror,
                 flat_field: a.flat_field,
-                refine,
+                refine_scale: a.refine_scale,
+                refine_radius_m: a.refine_radius,
             },
         )?;
         let (c, dep) = (r.calibration, r.deployed);
