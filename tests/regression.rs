@@ -621,7 +621,10 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 /// of them rejected; mean NIS 1.33 over the 129 accepted, 1.84 with the rejected one (issue 7:
 /// 2 ± 0.5), 98.5% inside the 95% bound. With the centre disc alone (whitened head): 2.88 /
 /// 7.46 m, 95 gated, NIS 1.00 accepted, 1.62 all. Before the whitening: fused mean 3.88 m, max 12.07 m, NIS
-/// 1.21 accepted and 3.30 with 3 rejected. Bounds: the measured ones (1.25×).
+/// 1.21 accepted and 3.30 with 3 rejected. Bounds: the measured ones (1.25×). The fused
+/// fixes' own d² (the truth under each fix's covariance, 2026-12-15): 1.77, against the NIS's
+/// 1.57: the fix source is honest, and the NIS sits lower because consecutive fixes' errors
+/// are correlated (docs/regression.md); bound issue 7's 2 ± 0.5 on it too.
 #[test]
 fn regression_fixes_alone_keep_the_filter_bounded() {
     let dir = tmp("fly");
@@ -651,6 +654,8 @@ fn regression_fixes_alone_keep_the_filter_bounded() {
         "mean NIS {acc} accepted, {nis} over {n} fixes"
     );
     assert!(num(f, &["nis_within_95"]) >= 0.9);
+    let d2 = num(f, &["fused_d2_mean"]);
+    assert!((1.5..=2.5).contains(&d2), "fixes' own d² {d2}, NIS {nis}");
     let fused = num(s, &["fused", "mean"]);
     assert!(fused <= 3.75 && num(s, &["fused", "max"]) <= 13.4, "fused {fused}");
     assert!(fused * 2.0 < num(s, &["vo_compass", "mean"]), "fused {fused}");

@@ -48,6 +48,10 @@ pub struct FixCounts {
     pub nis_mean_accepted: f64,
     /// Share of those NIS inside the 95% χ²₂ bound (5.991).
     pub nis_within_95: f64,
+    /// Mean squared Mahalanobis distance of the truth under the fused fixes' own covariances
+    /// (χ²₂: 2 when the fix source is honest). The NIS also carries the filter's error, and
+    /// its correlation with the fix's: fixes with correlated errors give a NIS below this.
+    pub fused_d2_mean: f64,
 }
 
 /// Mean time per frame in each stage, ms.
@@ -158,6 +162,7 @@ impl Summary {
         .unwrap_or(f64::NAN);
         let mut fixes = FixCounts { requested: log.fixes.len(), ..FixCounts::default() };
         let mut fused_err = Vec::new();
+        let mut fused_d2 = Vec::new();
         let mut nis = Vec::new();
         let mut nis_acc = Vec::new();
         for f in &log.fixes {
@@ -175,6 +180,7 @@ impl Summary {
                 (Some(o), _) if o.changed_state() => {
                     fixes.accepted += 1;
                     fused_err.push(f.error);
+                    fused_d2.push(f.d2);
                 }
                 (Some(FuseOutcome::Rejected { .. }), _) => fixes.rejected += 1,
                 (Some(_), _) => fixes.refused += 1,
@@ -186,6 +192,8 @@ impl Summary {
             fixes.fused_error_max = st.max;
         }
         fixes.nis_count = nis.len();
+        fixes.fused_d2_mean =
+            if fused_d2.is_empty() { f64::NAN } else { fused_d2.iter().sum::<f64>() / fused_d2.len() as f64 };
         fixes.nis_mean_accepted =
             if nis_acc.is_empty() { f64::NAN } else { nis_acc.iter().sum::<f64>() / nis_acc.len() as f64 };
         fixes.nis_mean = if nis.is_empty() { f64::NAN } else { nis.iter().sum::<f64>() / nis.len() as f64 };
@@ -298,11 +306,12 @@ impl Summary {
         );
         let _ = writeln!(
             o,
-            "fix NIS: mean {:.2} over {} gated fixes (χ²₂: 2; {:.2} over the accepted), {:.1}% inside the 95% bound",
+            "fix NIS: mean {:.2} over {} gated fixes (χ²₂: 2; {:.2} over the accepted), {:.1}% inside the 95% bound; the fused fixes' own d² (truth under their covariance) mean {:.2}",
             f.nis_mean,
             f.nis_count,
             f.nis_mean_accepted,
-            100.0 * f.nis_within_95
+            100.0 * f.nis_within_95,
+            f.fused_d2_mean
         );
         let _ = writeln!(o, "VO failures {}, lost-track frames {}", self.vo_failures, self.lost_frames);
         let p = &self.speed;
@@ -355,7 +364,7 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
     }
     std::fs::write(dir.join("trajectory.csv"), c)?;
     let mut f = String::from(
-        "t,source,lat_deg,lon_deg,error_m,sigma_m,score,peak_ratio,search_px,search_m,candidates,latency_s,fused_at,outcome\n",
+        "t,source,lat_deg,lon_deg,error_m,sigma_m,score,peak_ratio,search_px,search_m,candidates,latency_s,fused_at,d2,outcome\n",
     );
     for r in &log.fixes {
         let (la, lo) = r.position.map_or((f64::NAN, f64::NAN), |p| (p.lat.to_degrees(), p.lon.to_degrees()));
@@ -366,7 +375,7 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
         };
         let _ = writeln!(
             f,
-            "{:.3},{:?},{la:.9},{lo:.9},{:.3},{:.3},{:.4},{:.4},{},{:.1},{},{:.4},{},\"{}\"",
+            "{:.3},{:?},{la:.9},{lo:.9},{:.3},{:.3},{:.4},{:.4},{},{:.1},{},{:.4},{},{:.4},\"{}\"",
             r.t,
             r.source,
             r.error,
@@ -378,6 +387,7 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
             r.candidates.len(),
             r.latency_s,
             r.delivered_t.map_or(String::new(), |t| format!("{t:.3}")),
+            r.d2,
             what.replace('"', "'")
         );
     }

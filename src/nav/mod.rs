@@ -342,6 +342,10 @@ pub struct FixRecord {
     /// The fix's 1σ (major semi-axis), m: `fix_sigma` for a map match, the calibrated σ for
     /// a regression fix.
     pub sigma_m: f64,
+    /// The truth's squared Mahalanobis distance under the fix's own covariance (evaluation
+    /// only; NaN before an answer): the fix source's consistency apart from the filter's, χ²₂
+    /// mean 2 when its covariance is honest.
+    pub d2: f64,
     /// The filter's outcome, when it was fused.
     pub outcome: Option<FuseOutcome>,
     pub skipped: Option<FixSkip>,
@@ -363,6 +367,7 @@ impl FixRecord {
             latency_s: 0.0,
             delivered_t: None,
             sigma_m,
+            d2: f64::NAN,
             outcome: None,
             skipped: None,
         }
@@ -648,6 +653,7 @@ impl<'a> Navigator<'a> {
         rec.position = Some(position);
         rec.sigma_m = cov.symmetric_eigenvalues().max().max(0.0).sqrt();
         rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
+        rec.d2 = mahalanobis2(&cov, ne.n - truth_ne.n, ne.e - truth_ne.e);
         let pf = PositionFix { t: rec.t, north: ne.n, east: ne.e, cov };
         Decision { rec, plan: Plan { fusions: vec![(idx, pf)], fix_only: Some(ne) } }
     }
@@ -758,6 +764,7 @@ impl<'a> Navigator<'a> {
         rec.score = m.score;
         rec.peak_ratio = m.peak_ratio();
         rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
+        rec.d2 = (rec.error / self.cfg.fix_sigma).powi(2);
         if m.score < self.cfg.min_fix_score {
             rec.skipped = Some(FixSkip::WeakPeak);
             return Decision::none(rec);
@@ -997,4 +1004,13 @@ impl<'a> Navigator<'a> {
         self.last = Some(frame);
         step
     }
+}
+
+/// dᵀ C⁻¹ d for d = (dn, de) and a 2×2 covariance C (north, east); NaN when C is singular.
+fn mahalanobis2(c: &Matrix2<f64>, dn: f64, de: f64) -> f64 {
+    let det = c[(0, 0)] * c[(1, 1)] - c[(0, 1)] * c[(1, 0)];
+    if det.is_nan() || det <= 0.0 {
+        return f64::NAN;
+    }
+    (c[(1, 1)] * dn * dn - (c[(0, 1)] + c[(1, 0)]) * dn * de + c[(0, 0)] * de * de) / det
 }
