@@ -24,7 +24,13 @@ fn main() {
         if (k + 1) % 50 == 0 {
             let t = t0 + dt;
             let d = 5.0 * t / 2f64.sqrt();
-            let out = f.fuse_position(&PositionFix { t, north: d, east: d, cov: Matrix2::identity() * 25.0 });
+            let out = f.fuse_position(&PositionFix {
+                t,
+                north: d,
+                east: d,
+                cov: Matrix2::identity() * 25.0,
+                shares_bias: false,
+            });
             println!("t = {t:5.1} s: fix {out:?}");
         }
     }

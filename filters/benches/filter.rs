@@ -45,7 +45,13 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             t += 0.1;
             // Consistent with the 5 m/s the filter starts with, so every fix is accepted.
-            let p = PositionFix { t, north: 5.0 * t, east: 0.0, cov: Matrix2::identity() * 25.0 };
+            let p = PositionFix {
+                t,
+                north: 5.0 * t,
+                east: 0.0,
+                cov: Matrix2::identity() * 25.0,
+                shares_bias: false,
+            };
             black_box(f.fuse_position(black_box(&p)))
         })
     });

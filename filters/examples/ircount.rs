@@ -18,6 +18,7 @@ fn main() {
                     north: 5.0 * t,
                     east: 0.0,
                     cov: Matrix2::identity() * 25.0,
+                    shares_bias: false,
                 }));
             }
             "odo" => {

@@ -46,7 +46,21 @@ pub struct Config {
     /// because the lagging velocity was explained by rotating the heading instead.
     /// [`NavState::v_n`](crate::NavState) and `v_e` are in the local frame in both models.
     pub body_frame_velocity: bool,
-    /// Variance floors per state (position m², velocity m²/s², heading rad², scale, clones).
+    /// σ of the offset that the position fixes marked [`PositionFix::shares_bias`] have in
+    /// common, per axis, m (default 0: no such offset; the bias states stay at zero and those
+    /// fixes are fused as independent). A fix source whose consecutive errors are correlated
+    /// (its views of overlapping ground, a map's registration) gives the filter the white part
+    /// of its error as the fix's covariance and this as the shared part: the innovation's
+    /// covariance then carries the correlation, which a filter that takes the fixes as
+    /// independent reads as agreement. EQUATIONS.md §2c.
+    ///
+    /// [`PositionFix::shares_bias`]: crate::PositionFix::shares_bias
+    pub fix_bias_std: f64,
+    /// Distance flown over which that offset decorrelates to 1/e, m (default 100: about the
+    /// ground a downward camera's view covers at 150 m). A vehicle that hovers keeps it.
+    pub fix_bias_length: f64,
+    /// Variance floors per state (position m², velocity m²/s², heading rad², scale, clones,
+    /// fix bias m²).
     pub variance_floor: [f64; crate::N],
     /// Variance ceilings per state.
     pub variance_ceiling: [f64; crate::N],
@@ -69,8 +83,10 @@ impl Default for Config {
             dead_reckoning_after: 15.0,
             degraded_position_std: 100.0,
             body_frame_velocity: false,
-            variance_floor: [1e-6, 1e-6, 1e-8, 1e-8, 1e-10, 1e-10, 1e-6, 1e-6, 1e-10],
-            variance_ceiling: [1e12, 1e12, 1e6, 1e6, 1e2, 1.0, 1e12, 1e12, 1e2],
+            fix_bias_std: 0.0,
+            fix_bias_length: 100.0,
+            variance_floor: [1e-6, 1e-6, 1e-8, 1e-8, 1e-10, 1e-10, 1e-6, 1e-6, 1e-10, 1e-6, 1e-6],
+            variance_ceiling: [1e12, 1e12, 1e6, 1e6, 1e2, 1.0, 1e12, 1e12, 1e2, 1e12, 1e12],
         }
     }
 }
@@ -125,6 +141,8 @@ impl Config {
         gate("heading_gate", self.heading_gate)?;
         gate("velocity_gate", self.velocity_gate)?;
         nonneg("delay_horizon", self.delay_horizon)?;
+        nonneg("fix_bias_std", self.fix_bias_std)?;
+        pos("fix_bias_length", self.fix_bias_length)?;
         if self.reset_min_fixes < 2 {
             return Err(ConfigError {
                 field: "reset_min_fixes",

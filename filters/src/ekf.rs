@@ -119,6 +119,9 @@ impl<const H: usize> Ekf<H> {
         for (i, s) in d.iter().enumerate() {
             p[(i, i)] = s * s;
         }
+        // The shared fix offset starts at zero with its steady-state variance (§2c).
+        p[(B_N, B_N)] = cfg.fix_bias_std * cfg.fix_bias_std;
+        p[(B_E, B_E)] = cfg.fix_bias_std * cfg.fix_bias_std;
         let mut live = Snapshot {
             t: init.t,
             x,
@@ -173,6 +176,13 @@ impl<const H: usize> Ekf<H> {
     }
 
     /// Largest horizontal position standard deviation, m (square root of the larger eigenvalue).
+    /// The offset shared by the fixes marked [`PositionFix::shares_bias`] (north, east, m) and
+    /// its covariance; zero when [`Config::fix_bias_std`] is 0.
+    pub fn fix_bias(&self) -> (Vector2<f64>, Matrix2<f64>) {
+        let x = &self.live.x;
+        (Vector2::new(x[B_N], x[B_E]), self.live.p.fixed_view::<2, 2>(B_N, B_N).into_owned())
+    }
+
     pub fn position_std(&self) -> f64 {
         max_std(&self.position_covariance())
     }
@@ -259,7 +269,7 @@ impl<const H: usize> Ekf<H> {
     /// filter's time, if `t` is older). Increments the reset counter. The history is cleared:
     /// nothing older than a reset is replayed across it.
     pub fn reset_to(&mut self, t: f64, north: f64, east: f64, cov: Matrix2<f64>) -> FuseOutcome {
-        let probe = Input::Position(PositionFix { t, north, east, cov });
+        let probe = Input::Position(PositionFix { t, north, east, cov, shares_bias: false });
         if !probe.is_valid() {
             return FuseOutcome::NotFinite;
         }
@@ -267,7 +277,7 @@ impl<const H: usize> Ekf<H> {
         if t > s.t {
             propagate(&mut s, t, &self.cfg);
         }
-        let counter = reset_position(&mut s, Vector2::new(north, east), cov, &self.cfg);
+        let counter = reset_position(&mut s, Vector2::new(north, east), cov, false, &self.cfg);
         if !fuse::condition(&mut s.p, &self.cfg) {
             return FuseOutcome::NotPositiveDefinite;
         }
@@ -426,7 +436,7 @@ fn apply_raw(s: &mut Snapshot, input: &Input, cfg: &Config) -> (FuseOutcome, Opt
         }
         Input::Position(m) => {
             propagate(s, m.t, cfg);
-            let lin = fuse::position::linearize(s, m);
+            let lin = fuse::position::linearize(s, m, cfg);
             let u = fuse::update(s, &lin, cfg.position_gate, cfg);
             match u {
                 Update::Applied { .. } => {
@@ -443,7 +453,8 @@ fn apply_raw(s: &mut Snapshot, input: &Input, cfg: &Config) -> (FuseOutcome, Opt
                     let agree =
                         s.rejected.agreeing_tail(cfg.reset_min_fixes as usize, cfg.position_gate).is_some();
                     if lost && agree {
-                        let counter = reset_position(s, Vector2::new(m.north, m.east), m.cov, cfg);
+                        let biased = fuse::position::biased(m, cfg);
+                        let counter = reset_position(s, Vector2::new(m.north, m.east), m.cov, biased, cfg);
                         if fuse::condition(&mut s.p, cfg) {
                             s.last_aid_t = m.t;
                             return (FuseOutcome::Reset { counter }, Some(nis));
@@ -484,8 +495,16 @@ fn apply_raw(s: &mut Snapshot, input: &Input, cfg: &Config) -> (FuseOutcome, Opt
 
 /// Rebase (eq. 18b): position to `z` with covariance `r`; the clone moves by the same shift so
 /// that the odometry interval in progress keeps its relative displacement. Cross-covariances of
-/// position and clone with the other states are dropped. Returns the new reset counter.
-fn reset_position(s: &mut Snapshot, z: Vector2<f64>, r: Matrix2<f64>, cfg: &Config) -> u32 {
+/// position and clone with the other states are dropped. A fix that carries the shared offset
+/// (`biased`) rebases to z − b̂ with covariance r + P_bb and cross-covariance −P_bb with the
+/// offset (eq. 18c). Returns the new reset counter.
+fn reset_position(s: &mut Snapshot, z: Vector2<f64>, r: Matrix2<f64>, biased: bool, cfg: &Config) -> u32 {
+    let (z, r, pb) = if biased {
+        let pb = s.p.fixed_view::<2, 2>(B_N, B_N).into_owned();
+        (z - Vector2::new(s.x[B_N], s.x[B_E]), r + pb, Some(pb))
+    } else {
+        (z, r, None)
+    };
     let dn = z.x - s.x[P_N];
     let de = z.y - s.x[P_E];
     s.x[P_N] = z.x;
@@ -510,6 +529,17 @@ fn reset_position(s: &mut Snapshot, z: Vector2<f64>, r: Matrix2<f64>, cfg: &Conf
         // The relative displacement since the clone is kept, not re-measured: give it the
         // variance floor so that P stays positive definite.
         s.p[(cdx[a], cdx[a])] += cfg.variance_floor[cdx[a]].max(cfg.variance_floor[idx[a]]);
+    }
+    if let Some(pb) = pb {
+        let bdx = [B_N, B_E];
+        for a in 0..2 {
+            for b in 0..2 {
+                for i in [idx[a], cdx[a]] {
+                    s.p[(i, bdx[b])] = -pb[(a, b)];
+                    s.p[(bdx[b], i)] = -pb[(b, a)];
+                }
+            }
+        }
     }
     s.rejected.clear();
     s.last_fix_t = s.t;

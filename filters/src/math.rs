@@ -14,6 +14,16 @@ pub fn sqrt(x: f64) -> f64 {
     ComplexField::sqrt(x)
 }
 
+#[inline]
+pub fn exp(x: f64) -> f64 {
+    ComplexField::exp(x)
+}
+
+#[inline]
+pub fn hypot(x: f64, y: f64) -> f64 {
+    ComplexField::hypot(x, y)
+}
+
 /// Wraps an angle to (−π, π].
 #[inline]
 pub fn wrap_pi(a: f64) -> f64 {

@@ -23,8 +23,16 @@ pub struct PositionFix {
     pub t: f64,
     pub north: f64,
     pub east: f64,
-    /// Covariance of (north, east), m².
+    /// Covariance of (north, east), m²: with `shares_bias`, of the fix's own (white) error.
     pub cov: Matrix2<f64>,
+    /// The fix also carries the offset its source's fixes have in common (states
+    /// [`B_N`](crate::state::B_N), [`B_E`](crate::state::B_E); [`Config::fix_bias_std`]): its
+    /// model is p + b + w with w ~ N(0, `cov`). Without a modelled offset (`fix_bias_std` 0)
+    /// it is fused as independent, as a fix with `shares_bias` false always is.
+    ///
+    /// [`Config::fix_bias_std`]: crate::Config::fix_bias_std
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub shares_bias: bool,
 }
 
 /// A heading measurement (compass, map-matching), rad clockwise from north.
@@ -58,7 +66,7 @@ impl PositionFix {
     /// A fix given as latitude/longitude (radians) through a local projection.
     pub fn from_lat_lon(t: f64, lat: f64, lon: f64, cov: Matrix2<f64>, proj: &impl LocalProjection) -> Self {
         let ne = proj.to_north_east(lat, lon);
-        Self { t, north: ne.x, east: ne.y, cov }
+        Self { t, north: ne.x, east: ne.y, cov, shares_bias: false }
     }
 }
 

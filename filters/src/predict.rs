@@ -10,6 +10,9 @@ pub(crate) fn propagate(s: &mut Snapshot, t: f64, cfg: &Config) {
     if dt <= 0.0 {
         return;
     }
+    if cfg.fix_bias_std > 0.0 {
+        decay_fix_bias(s, dt, cfg);
+    }
     if cfg.body_frame_velocity {
         propagate_body(s, dt, cfg);
         s.t = t;
@@ -42,6 +45,28 @@ pub(crate) fn propagate(s: &mut Snapshot, t: f64, cfg: &Config) {
     s.t = t;
 }
 
+/// The shared fix offset over dt (EQUATIONS.md §2c): b ← φ b with φ = exp(−|v| dt / L), the
+/// distance flown at the velocity of the interval's start; its rows and columns of P scale by
+/// φ and its variance gains σ_b² (1 − φ²), so that a steady state keeps σ_b². ∂φ/∂v is
+/// neglected (φ is a decorrelation, not a motion).
+fn decay_fix_bias(s: &mut Snapshot, dt: f64, cfg: &Config) {
+    let d = crate::math::hypot(s.x[V_N], s.x[V_E]) * dt;
+    let phi = crate::math::exp(-d / cfg.fix_bias_length);
+    if !phi.is_finite() || phi >= 1.0 {
+        return;
+    }
+    for b in [B_N, B_E] {
+        s.x[b] *= phi;
+        for j in 0..N {
+            s.p[(b, j)] *= phi;
+        }
+        for i in 0..N {
+            s.p[(i, b)] *= phi;
+        }
+        s.p[(b, b)] += cfg.fix_bias_std * cfg.fix_bias_std * (1.0 - phi * phi);
+    }
+}
+
 /// Body-frame velocity (EQUATIONS.md §2b): p ← p + R(ψ)·v_b·dt, with the dense F P Fᵀ.
 fn propagate_body(s: &mut Snapshot, dt: f64, cfg: &Config) {
     let (f, q) = transition_body(&s.x, dt, cfg);
@@ -52,7 +77,8 @@ fn propagate_body(s: &mut Snapshot, dt: f64, cfg: &Config) {
     s.p = f * s.p * f.transpose() + q;
 }
 
-/// F and Q of the body-frame model at state `x` (eqs. 2b–5b).
+/// F and Q of the body-frame model at state `x` (eqs. 2b–5b), without the fix bias's decay
+/// (§2c: identity there, as with `fix_bias_std` 0).
 pub fn transition_body(x: &StateVector, dt: f64, cfg: &Config) -> (Covariance, Covariance) {
     let (sn, cs) = crate::math::sin_cos(x[YAW]);
     let (vx, vy) = (x[V_N], x[V_E]);
@@ -82,7 +108,8 @@ pub fn transition_body(x: &StateVector, dt: f64, cfg: &Config) -> (Covariance, C
     (f, q)
 }
 
-/// The dense F and Q of eqs. 3 and 5, for checks against other implementations.
+/// The dense F and Q of eqs. 3 and 5, for checks against other implementations; the fix
+/// bias's rows are the identity (its decay, §2c, depends on the velocity).
 pub fn transition(dt: f64, cfg: &Config) -> (Covariance, Covariance) {
     let mut f = Covariance::identity();
     f[(P_N, V_N)] = dt;

@@ -3,7 +3,7 @@
 use nalgebra::{SMatrix, SVector};
 
 /// Number of states.
-pub const N: usize = 9;
+pub const N: usize = 11;
 /// North position, m.
 pub const P_N: usize = 0;
 /// East position, m.
@@ -22,10 +22,30 @@ pub const C_N: usize = 6;
 pub const C_E: usize = 7;
 /// Clone of heading, rad.
 pub const C_YAW: usize = 8;
+/// North offset shared by the position fixes that say so ([`PositionFix::shares_bias`]), m:
+/// a first-order Gauss–Markov process over the distance flown (EQUATIONS.md §2c). Zero, and
+/// never touched, when [`Config::fix_bias_std`] is 0 (the default).
+///
+/// [`PositionFix::shares_bias`]: crate::PositionFix::shares_bias
+/// [`Config::fix_bias_std`]: crate::Config::fix_bias_std
+pub const B_N: usize = 9;
+/// East offset of the same, m.
+pub const B_E: usize = 10;
 
 /// Human-readable names of the states, by index.
-pub const NAMES: [&str; N] =
-    ["p_n", "p_e", "v_n", "v_e", "yaw", "vo_scale", "clone_p_n", "clone_p_e", "clone_yaw"];
+pub const NAMES: [&str; N] = [
+    "p_n",
+    "p_e",
+    "v_n",
+    "v_e",
+    "yaw",
+    "vo_scale",
+    "clone_p_n",
+    "clone_p_e",
+    "clone_yaw",
+    "fix_bias_n",
+    "fix_bias_e",
+];
 
 pub type StateVector = SVector<f64, N>;
 pub type Covariance = SMatrix<f64, N, N>;

@@ -92,3 +92,62 @@ fn nees_and_nis_are_consistent_over_50_seeds() {
     // Issue 4: the share of fix NIS above the χ²(2) 95% quantile lies in [3%, 7%].
     assert!((0.03..=0.07).contains(&above), "{above}");
 }
+
+/// Fixes whose errors share a slowly varying offset (a Gauss–Markov process over the distance
+/// flown, σ 4 m per axis, 1/e over 100 m, on top of a white 3 m: consecutive fixes 25 m apart
+/// are correlated 0.78·16/25 = 0.50, about what docs/regression.md measured for the regression
+/// fixes). Fused as independent fixes with their whole, honest marginal covariance (5 m), the
+/// filter reads their agreement as evidence: its NIS falls below 2 and its position NEES rises
+/// above its χ²; with the offset modelled (`Config::fix_bias_std`, `PositionFix::shares_bias`,
+/// the white 3 m as the fix's covariance) both come back to their χ² means. 20 seeds × 120
+/// fixes. Bounds: the mean NIS of the modelled filter inside the two-sided 95% χ²₂ band for
+/// 2 400 independent samples; the unmodelled one below that band's low end, and its NEES
+/// mean above the modelled one's by a third.
+#[test]
+fn a_modelled_fix_bias_keeps_correlated_fixes_consistent() {
+    use pilotage_filters::{Config, PositionFix};
+    let (white, shared, length) = (3.0, 4.0, 100.0);
+    let mut out = Vec::new();
+    for modelled in [false, true] {
+        let cfg = if modelled {
+            Config { fix_bias_std: shared, fix_bias_length: length, ..Config::default() }
+        } else {
+            Config::default()
+        };
+        let spec = FlightSpec {
+            fix_sigma: white,
+            fix_bias_std: shared,
+            fix_bias_length: length,
+            cfg,
+            ..FlightSpec::default()
+        };
+        let (mut nis, mut nees) = (Vec::new(), Vec::new());
+        for seed in 0..20 {
+            let mut flight = sim::fly(&spec, 5000 + seed);
+            for m in &mut flight.fixes {
+                *m = if modelled {
+                    PositionFix { shares_bias: true, ..*m }
+                } else {
+                    // The fix's whole error: white and shared, as independent.
+                    PositionFix { cov: m.cov * ((white * white + shared * shared) / (white * white)), ..*m }
+                };
+            }
+            let r = run(&flight, &spec, 300);
+            nis.extend(r.fix_nis);
+            nees.extend(r.nees);
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        eprintln!(
+            "modelled {modelled}: mean fix NIS {:.3} over {}, mean NEES (p_n, p_e, ψ) {:.3} over {}",
+            mean(&nis),
+            nis.len(),
+            mean(&nees),
+            nees.len()
+        );
+        out.push((mean(&nis), mean(&nees), nis.len()));
+    }
+    let (lo, hi) = sim::chi2_mean_band(2, out[1].2);
+    assert!((lo..=hi).contains(&out[1].0), "modelled: mean NIS {} outside [{lo:.3}, {hi:.3}]", out[1].0);
+    assert!(out[0].0 < lo, "unmodelled: mean NIS {} not below {lo:.3}", out[0].0);
+    assert!(out[0].1 > 1.33 * out[1].1, "NEES unmodelled {} against modelled {}", out[0].1, out[1].1);
+}

@@ -138,7 +138,7 @@ fn non_finite_inputs_give_not_finite_and_leave_the_state_bit_identical() {
             assert_eq!(f.fuse_odometry(&v), FuseOutcome::NotFinite, "{v:?}");
             calls += 1;
         }
-        let fix = PositionFix { t: t + 0.05, north: 1.0, east: 2.0, cov: cov2 };
+        let fix = PositionFix { t: t + 0.05, north: 1.0, east: 2.0, cov: cov2, shares_bias: false };
         let mut fixes = vec![
             PositionFix { t: b, ..fix },
             PositionFix { north: b, ..fix },
@@ -173,9 +173,15 @@ fn non_finite_inputs_give_not_finite_and_leave_the_state_bit_identical() {
     }
     // Not positive definite or not symmetric is refused the same way.
     let asym = Matrix2::new(25.0, 30.0, 0.0, 25.0);
-    assert_eq!(f.fuse_position(&PositionFix { t, north: 0.0, east: 0.0, cov: asym }), FuseOutcome::NotFinite);
+    assert_eq!(
+        f.fuse_position(&PositionFix { t, north: 0.0, east: 0.0, cov: asym, shares_bias: false }),
+        FuseOutcome::NotFinite
+    );
     let neg = Matrix2::new(-1.0, 0.0, 0.0, 25.0);
-    assert_eq!(f.fuse_position(&PositionFix { t, north: 0.0, east: 0.0, cov: neg }), FuseOutcome::NotFinite);
+    assert_eq!(
+        f.fuse_position(&PositionFix { t, north: 0.0, east: 0.0, cov: neg, shares_bias: false }),
+        FuseOutcome::NotFinite
+    );
     calls += 2;
     assert_eq!(bits(&f), before, "state changed");
     let total: u64 = [Source::Odometry, Source::Position, Source::Heading, Source::Velocity]
@@ -244,7 +250,7 @@ mod abuse {
                     }
                     Op::Pos(dt, n, e, v, c) => {
                         let cov = Matrix2::new(v.abs(), c, c, v.abs());
-                        f.fuse_position(&PositionFix { t: t + dt * 1e-3, north: n, east: e, cov });
+                        f.fuse_position(&PositionFix { t: t + dt * 1e-3, north: n, east: e, cov, shares_bias: false });
                     }
                     Op::Heading(dt, h, v) => { f.fuse_heading(&HeadingFix { t: t + dt * 1e-3, heading: h, var: v }); }
                     Op::Vel(dt, a, b, v) => {
@@ -272,8 +278,13 @@ fn a_fixes_only_flight_leaves_no_subnormal_covariance() {
         Ekf::new(Config::default(), InitialState { v_n: 5.0, ..InitialState::default() }).unwrap();
     for k in 1..=50_000 {
         let t = k as f64 * 0.1;
-        let out =
-            f.fuse_position(&PositionFix { t, north: 5.0 * t, east: 0.0, cov: Matrix2::identity() * 25.0 });
+        let out = f.fuse_position(&PositionFix {
+            t,
+            north: 5.0 * t,
+            east: 0.0,
+            cov: Matrix2::identity() * 25.0,
+            shares_bias: false,
+        });
         assert!(matches!(out, FuseOutcome::Accepted { .. }), "fix {k}: {out:?}");
     }
     let subnormal = f.covariance().iter().filter(|v| v.is_subnormal()).count();

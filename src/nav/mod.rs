@@ -608,7 +608,7 @@ impl<'a> Navigator<'a> {
     /// A map fix at `t`, `ne`, with the configured σ.
     fn map_fix(&self, t: f64, ne: Ned) -> PositionFix {
         let cov = Matrix2::identity() * self.cfg.fix_sigma.powi(2);
-        PositionFix { t, north: ne.n, east: ne.e, cov }
+        PositionFix { t, north: ne.n, east: ne.e, cov, shares_bias: false }
     }
 
     /// One direct regression fix for `frame`, to be fused with its own covariance (the
@@ -654,7 +654,7 @@ impl<'a> Navigator<'a> {
         rec.sigma_m = cov.symmetric_eigenvalues().max().max(0.0).sqrt();
         rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
         rec.d2 = mahalanobis2(&cov, ne.n - truth_ne.n, ne.e - truth_ne.e);
-        let pf = PositionFix { t: rec.t, north: ne.n, east: ne.e, cov };
+        let pf = PositionFix { t: rec.t, north: ne.n, east: ne.e, cov, shares_bias: false };
         Decision { rec, plan: Plan { fusions: vec![(idx, pf)], fix_only: Some(ne) } }
     }
 

@@ -40,6 +40,11 @@ pub struct FlightSpec {
     pub odo_sigma_theta: f64,
     pub init: InitialState,
     pub cfg: Config,
+    /// An offset the fixes share on top of their white error (`fix_sigma`): a first-order
+    /// Gauss–Markov process over the distance flown, σ per axis (m; 0 = none) and 1/e length
+    /// (m), the filter's §2c model. The fixes' `cov` stays the white part's.
+    pub fix_bias_std: f64,
+    pub fix_bias_length: f64,
 }
 
 impl Default for FlightSpec {
@@ -54,6 +59,8 @@ impl Default for FlightSpec {
             odo_sigma_theta: 0.2f64.to_radians(),
             init: InitialState { v_n: 4.0, v_e: 3.0, ..InitialState::default() },
             cfg: Config::default(),
+            fix_bias_std: 0.0,
+            fix_bias_length: 100.0,
         }
     }
 }
@@ -85,6 +92,10 @@ pub fn fly(spec: &FlightSpec, seed: u64) -> Flight {
     let q = Matrix2::new(dt * dt * dt / 3.0, dt * dt / 2.0, dt * dt / 2.0, dt) * qa;
     let l = q.cholesky().unwrap().l();
     let mut truth = vec![x];
+    // The shared fix offset (drawn only when there is one, so that other flights keep their
+    // random sequence).
+    let sb = spec.fix_bias_std;
+    let mut bias = if sb > 0.0 { (sb * n01(&mut rng), sb * n01(&mut rng)) } else { (0.0, 0.0) };
     let mut odometry = Vec::with_capacity(steps);
     let mut fixes = Vec::new();
     let mut fix_after = Vec::new();
@@ -113,12 +124,18 @@ pub fn fly(spec: &FlightSpec, seed: u64) -> Flight {
             cov: odo_cov,
         });
         truth.push(x);
+        if sb > 0.0 {
+            let phi = (-dn.hypot(de) / spec.fix_bias_length).exp();
+            let w = sb * (1.0 - phi * phi).sqrt();
+            bias = (phi * bias.0 + w * n01(&mut rng), phi * bias.1 + w * n01(&mut rng));
+        }
         if (k + 1) % fix_stride == 0 {
             fixes.push(PositionFix {
                 t: x.t,
-                north: x.p_n + spec.fix_sigma * n01(&mut rng),
-                east: x.p_e + spec.fix_sigma * n01(&mut rng),
+                north: x.p_n + bias.0 + spec.fix_sigma * n01(&mut rng),
+                east: x.p_e + bias.1 + spec.fix_sigma * n01(&mut rng),
                 cov: Matrix2::identity() * spec.fix_sigma.powi(2),
+                shares_bias: false,
             });
             fix_after.push(k);
         }
