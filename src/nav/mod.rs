@@ -640,7 +640,10 @@ impl<'a> Navigator<'a> {
     }
 
     /// A fix source's answer at `position` with covariance `cov` (north, east, m²), to be fused
-    /// at its frame's time; `truth_ne` for the record's error only.
+    /// at its frame's time; `truth_ne` for the record's error only. When the filter models an
+    /// offset shared by fixes (`[nav.filter] fix_bias_std` > 0, EQUATIONS.md §2c), a regression
+    /// fix carries it: its covariance, the whole error's, is split into the shared part σ_b² I
+    /// (at most 80% of its smallest variance) and the rest, which is fused as the fix's own.
     fn answer(
         &self,
         mut rec: FixRecord,
@@ -654,7 +657,13 @@ impl<'a> Navigator<'a> {
         rec.sigma_m = cov.symmetric_eigenvalues().max().max(0.0).sqrt();
         rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
         rec.d2 = mahalanobis2(&cov, ne.n - truth_ne.n, ne.e - truth_ne.e);
-        let pf = PositionFix { t: rec.t, north: ne.n, east: ne.e, cov, shares_bias: false };
+        let sb = self.ekf.config().fix_bias_std;
+        let pf = match own_part(&cov, sb) {
+            Some(own) if rec.source == FixSource::Regression => {
+                PositionFix { t: rec.t, north: ne.n, east: ne.e, cov: own, shares_bias: true }
+            }
+            _ => PositionFix { t: rec.t, north: ne.n, east: ne.e, cov, shares_bias: false },
+        };
         Decision { rec, plan: Plan { fusions: vec![(idx, pf)], fix_only: Some(ne) } }
     }
 
@@ -1013,4 +1022,37 @@ fn mahalanobis2(c: &Matrix2<f64>, dn: f64, de: f64) -> f64 {
         return f64::NAN;
     }
     (c[(1, 1)] * dn * dn - (c[(0, 1)] + c[(1, 0)]) * dn * de + c[(0, 0)] * de * de) / det
+}
+
+/// The part of a fix's covariance `cov` (its whole error's) that is its own when the filter
+/// models an offset of σ `sb` shared by the fixes (EQUATIONS.md §2c): cov − s I with s = σ_b²,
+/// at most 80% of cov's smallest variance so that the rest stays positive definite. None when
+/// no offset is modelled (`sb` 0) or `cov` is not a covariance.
+fn own_part(cov: &Matrix2<f64>, sb: f64) -> Option<Matrix2<f64>> {
+    let min = cov.symmetric_eigenvalues().min();
+    if !(sb > 0.0 && sb.is_finite() && min.is_finite() && min > 0.0) {
+        return None;
+    }
+    Some(cov - Matrix2::identity() * (sb * sb).min(0.8 * min))
+}
+
+#[cfg(test)]
+mod shared_offset_tests {
+    use super::*;
+
+    #[test]
+    fn the_own_part_leaves_the_shared_variance_out() {
+        let c = Matrix2::new(25.0, 5.0, 5.0, 36.0);
+        // σ_b 4 m: 16 m² out of each variance, the cross term kept.
+        let own = own_part(&c, 4.0).unwrap();
+        assert!((own - Matrix2::new(9.0, 5.0, 5.0, 20.0)).abs().max() < 1e-12, "{own}");
+        // A fix sharper than the offset keeps a fifth of its smallest variance.
+        let small = Matrix2::identity() * 4.0;
+        let own = own_part(&small, 4.0).unwrap();
+        assert!((own - Matrix2::identity() * 0.8).abs().max() < 1e-12, "{own}");
+        assert!(own.cholesky().is_some());
+        assert!(own_part(&c, 0.0).is_none());
+        assert!(own_part(&c, f64::NAN).is_none());
+        assert!(own_part(&Matrix2::new(1.0, 2.0, 2.0, 1.0), 1.0).is_none());
+    }
 }
