@@ -74,7 +74,7 @@ pub(crate) fn update<const M: usize>(
         Some(sel) => SMatrix::from_fn(|i, j| a[(i, sel[j])]),
         None => a * lin.h.transpose(),
     };
-    // One pass over the 9×9 entries, without 9×9 temporaries.
+    // One pass over the N×N entries, without N×N temporaries.
     let rk = lin.r * k.transpose();
     let mut p = a;
     for j in 0..N {
@@ -134,11 +134,24 @@ pub(crate) fn condition(p: &mut Covariance, cfg: &Config) -> bool {
 }
 
 /// Whether P + 10⁻⁹·diag(P) has a Cholesky factor: an in-place, allocation-free factorisation
-/// on a copy (about four times faster than nalgebra's generic one for 9×9).
+/// on a copy (about four times faster than nalgebra's generic one, measured for 9×9).
 fn positive_definite_jittered(p: &Covariance) -> bool {
+    // The shared fix offset's block, when nothing couples it to the rest (no offset modelled,
+    // §2c: its cross-covariances stay exactly 0), is positive definite on its own: factor the
+    // other states only.
+    let decoupled = (0..N).all(|j| j == B_N || j == B_E || (p[(B_N, j)] == 0.0 && p[(B_E, j)] == 0.0))
+        && p[(B_N, B_E)] == 0.0;
+    let n = if decoupled {
+        if !(p[(B_N, B_N)] > 0.0 && p[(B_E, B_E)] > 0.0) {
+            return false;
+        }
+        B_N
+    } else {
+        N
+    };
     // Column-major lower factor in a flat array; plain index loops the compiler unrolls.
     let mut l = [0.0f64; N * N];
-    for j in 0..N {
+    for j in 0..n {
         let mut d = p[(j, j)] * (1.0 + 1e-9);
         for k in 0..j {
             d -= l[j * N + k] * l[j * N + k];
@@ -149,7 +162,7 @@ fn positive_definite_jittered(p: &Covariance) -> bool {
         let djj = crate::math::sqrt(d);
         let inv = 1.0 / djj;
         l[j * N + j] = djj;
-        for i in j + 1..N {
+        for i in j + 1..n {
             let mut v = p[(i, j)];
             for k in 0..j {
                 v -= l[i * N + k] * l[j * N + k];
