@@ -175,7 +175,6 @@ impl<const H: usize> Ekf<H> {
         self.live.p.fixed_view::<2, 2>(P_N, P_N).into_owned()
     }
 
-    /// Largest horizontal position standard deviation, m (square root of the larger eigenvalue).
     /// The offset shared by the fixes marked [`PositionFix::shares_bias`] (north, east, m) and
     /// its covariance; zero when [`Config::fix_bias_std`] is 0.
     pub fn fix_bias(&self) -> (Vector2<f64>, Matrix2<f64>) {
@@ -183,6 +182,7 @@ impl<const H: usize> Ekf<H> {
         (Vector2::new(x[B_N], x[B_E]), self.live.p.fixed_view::<2, 2>(B_N, B_N).into_owned())
     }
 
+    /// Largest horizontal position standard deviation, m (square root of the larger eigenvalue).
     pub fn position_std(&self) -> f64 {
         max_std(&self.position_covariance())
     }

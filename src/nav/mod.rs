@@ -656,7 +656,8 @@ impl<'a> Navigator<'a> {
         rec.position = Some(position);
         rec.sigma_m = cov.symmetric_eigenvalues().max().max(0.0).sqrt();
         rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
-        rec.d2 = mahalanobis2(&cov, ne.n - truth_ne.n, ne.e - truth_ne.e);
+        let d = nalgebra::Vector2::new(ne.n - truth_ne.n, ne.e - truth_ne.e);
+        rec.d2 = cov.cholesky().map_or(f64::NAN, |c| d.dot(&c.solve(&d)));
         let sb = self.ekf.config().fix_bias_std;
         let pf = match own_part(&cov, sb) {
             Some(own) if rec.source == FixSource::Regression => {
@@ -1013,15 +1014,6 @@ impl<'a> Navigator<'a> {
         self.last = Some(frame);
         step
     }
-}
-
-/// dᵀ C⁻¹ d for d = (dn, de) and a 2×2 covariance C (north, east); NaN when C is singular.
-fn mahalanobis2(c: &Matrix2<f64>, dn: f64, de: f64) -> f64 {
-    let det = c[(0, 0)] * c[(1, 1)] - c[(0, 1)] * c[(1, 0)];
-    if det.is_nan() || det <= 0.0 {
-        return f64::NAN;
-    }
-    (c[(1, 1)] * dn * dn - (c[(0, 1)] + c[(1, 0)]) * dn * de + c[(0, 0)] * de * de) / det
 }
 
 /// The part of a fix's covariance `cov` (its whole error's) that is its own when the filter
