@@ -1,7 +1,8 @@
 //! One direct regression fix on CPU, one libtorch thread: the north-up view of a 320×240
 //! frame, the network (frozen descriptor backbone + anchors head), and the whole fix; with the
 //! shipped card's side discs and their mirror images (three discs, each also mirrored, their
-//! logits combined on the anchors), without the mirror images, and with the centre disc alone.
+//! logits combined on the anchors), with the quarter turns' looks added (an option:
+//! `RegressionConfig::turn_weight`), without the mirror images, and with the centre disc alone.
 //! `cargo bench --bench regression` (figures in docs/regression.md). Frames: 32 test views of
 //! the camera date.
 
@@ -22,8 +23,9 @@ fn bench(c: &mut Criterion) {
     let set =
         test_set(cam.as_ref(), r.card(), &RegressEvalConfig { views: 32, seed: 5, ..Default::default() })
             .unwrap();
-    // The same head reading the centre disc alone (the fix before 2026-12-14), and the side
-    // discs without their mirror images (before 2026-12-14 night).
+    // The same head reading the centre disc alone (the fix before 2026-12-14), the side discs
+    // without their mirror images (before 2026-12-14 night), and the shipped reading with the
+    // quarter turns' looks too (fitted here on the carried map, weight 0.4 as measured).
     let variant = |side_discs: bool| {
         let (mut net, mut card) =
             pilotage::nn::regression::RegressionNet::load(&model, tch::Device::Cpu).unwrap();
@@ -32,6 +34,14 @@ fn bench(c: &mut Criterion) {
         Regression::new(net, card, RegressionFixConfig::default()).unwrap()
     };
     let (centre, plain) = (variant(false), variant(true));
+    let turned = {
+        let (mut net, mut card) =
+            pilotage::nn::regression::RegressionNet::load(&model, tch::Device::Cpu).unwrap();
+        let carried = pilotage::map::open(&data.join("tiles/wv2")).unwrap();
+        net.fit_turn_prototypes(carried.as_ref(), 0.4).unwrap();
+        card.config.turn_weight = 0.4;
+        Regression::new(net, card, RegressionFixConfig::default()).unwrap()
+    };
     let discs = set.discs.clone().expect("the shipped card reads side discs");
     let mut g = c.benchmark_group("regression_fix_320x240");
     let mut i = 0;
@@ -54,6 +64,13 @@ fn bench(c: &mut Criterion) {
             let v = &set.views[i % set.views.len()];
             i += 1;
             black_box(plain.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        })
+    });
+    g.bench_function("whole fix, quarter turns too", |b| {
+        b.iter(|| {
+            let v = &set.views[i % set.views.len()];
+            i += 1;
+            black_box(turned.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
         })
     });
     g.bench_function("three discs' views", |b| {

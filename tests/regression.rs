@@ -757,6 +757,100 @@ fn the_refinement_places_the_camera_between_anchors() {
     }
 }
 
+/// The quarter turns' looks (`RegressionConfig::turn_weight`, an option, not in the shipped
+/// card: docs/regression.md, "Quarter turns", says why): each disc is also read turned a quarter
+/// left and right against the carried map's views turned alike. With the refinement, on the
+/// 500 test views (photometric mix): measured mean 14.5 against 17.1 m. The gain is a handful of
+/// views taken for another place: on the first 200 alone the two are 13.9 and 13.8 m, so the
+/// test reads all 500. Bound: the mean at least 8% lower (measured 15%).
+#[test]
+fn quarter_turns_lower_the_refined_regression_error() {
+    use pilotage::eval::regress::{RegressEvalConfig, test_set};
+    use pilotage::nn::regression::{RegressionNet, score};
+    let (mut net, card) =
+        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    assert_eq!(card.config.turn_weight, 0.0, "the shipped card reads no quarter turns (docs/regression.md)");
+    let set = test_set(&common::wv3(), &card, &RegressEvalConfig::default()).unwrap();
+    assert_eq!(set.views.len(), 500);
+    let mean = |net: &RegressionNet| {
+        score(net, &set).unwrap().iter().map(|s| s.error()).sum::<f64>() / set.views.len() as f64
+    };
+    net.config.refine_scale = 0.1;
+    net.config.refine_radius_m = 50.0;
+    let refined = mean(&net);
+    net.fit_turn_prototypes(&common::wv2(), 0.4).unwrap();
+    let turned = mean(&net);
+    eprintln!("mean error: refined {refined:.2} m, refined with the quarter turns {turned:.2} m");
+    assert!(turned <= 0.92 * refined, "quarter turns {turned:.2} m against {refined:.2} m");
+}
+
+/// The quarter turns' prototypes are the carried map's north-up views at the anchors' learned
+/// places, turned by `TURNS` and described by the head's own (whitened) descriptor, one block
+/// of anchors per turn; they are saved with the head and read back; bad weights, and a card
+/// that claims prototypes its file lacks, are refused by name.
+#[test]
+fn quarter_turn_prototypes_are_the_carried_maps_turned_views() {
+    use pilotage::nn::descriptor::views_batch;
+    use pilotage::nn::regression::{RegressionConfig, RegressionNet, TURNS};
+    use pilotage::nn::retrieval::reference_view;
+    let shipped = models().join("regression.safetensors");
+    let (mut net, card) = RegressionNet::load(&shipped, tch::Device::Cpu).unwrap();
+    let wv2 = common::wv2();
+    assert!(net.fit_turn_prototypes(&wv2, 0.0).unwrap_err().to_string().contains("turn_weight"));
+    let off_map = net.fit_turn_prototypes(&wv2, 0.4).unwrap();
+    assert_eq!(net.config.turn_weight, 0.4);
+    assert!(off_map < 100, "{off_map} of 2048 anchors off the map");
+    // Saved with the head and read back by a card that says so.
+    let dir = tmp("turns");
+    for f in ["retrieval.safetensors", "retrieval.json"] {
+        std::fs::copy(models().join(f), dir.join(f)).unwrap();
+    }
+    let path = dir.join("regression.safetensors");
+    net.save(&path, card.loss, card.calibration, card.training.clone()).unwrap();
+    let file: std::collections::HashMap<String, Tensor> =
+        Tensor::read_safetensors(&path).unwrap().into_iter().collect();
+    let (x, y, p) = (&file["anchors.x"], &file["anchors.y"], &file["anchors.turn_prototypes"]);
+    let m = x.size()[0];
+    assert_eq!(p.size(), [TURNS.len() as i64 * m, 128]);
+    let vc = net.config.view();
+    for i in [0i64, 777, 2047] {
+        let (xi, yi) = (x.double_value(&[i]).clamp(0.0, 1.0), y.double_value(&[i]).clamp(0.0, 1.0));
+        let v = views_batch(&[reference_view(&wv2, &vc, net.roi.denormalise(xi, yi)).unwrap()], vc.input)
+            .unwrap();
+        for (b, k) in TURNS.iter().enumerate() {
+            let f = tch::no_grad(|| net.features_t(&v.rot90(*k, [2i64, 3].as_slice()), false));
+            let err = (f.squeeze_dim(0) - p.get(b as i64 * m + i)).abs().max().double_value(&[]);
+            assert!(err < 1e-5, "anchor {i}, turn {k}: max |difference| {err}");
+        }
+        // Not the unturned view's descriptor.
+        let g = tch::no_grad(|| net.features_t(&v, false));
+        assert!((g.squeeze_dim(0) - p.get(i)).abs().max().double_value(&[]) > 1e-2, "anchor {i}");
+    }
+    let (back, back_card) = RegressionNet::load(&path, tch::Device::Cpu).unwrap();
+    assert_eq!(back_card.config.turn_weight, 0.4);
+    assert_eq!(back.config.turn_weight, 0.4);
+    // Weights that are not finite, too large, or set without the side discs are refused.
+    for (w, side) in [(f64::NAN, true), (5.0, true), (-1.0, true), (1.0, false)] {
+        let c = RegressionConfig { turn_weight: w, side_discs: side, ..RegressionConfig::default() };
+        let e = c.validate().expect_err("accepted a bad quarter turns' weight");
+        assert!(e.to_string().contains("turn_weight"), "{e}");
+    }
+    // The shipped weights under a card that claims the turns' prototypes.
+    std::fs::copy(&shipped, &path).unwrap();
+    let e = RegressionNet::load(&path, tch::Device::Cpu).err().unwrap().to_string();
+    assert!(e.contains("turn_prototypes"), "{e}");
+    // The option changes what the card's calibration was fitted on: the CLI needs
+    // --recalibrate with it, and says so.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["eval", "regress", "--turn-weight", "0.4"])
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("--turn-weight") && e.contains("--recalibrate"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// The side discs (`RegressionConfig::side_discs`, the shipped card's): the same network placed
 /// where the centre disc and the two discs shifted along the frame agree. On the first 200
 /// test views (photometric mix) against the centre disc alone; measured on them (mirror images

@@ -165,6 +165,21 @@ pub struct RegressionConfig {
     /// mirror images, for the head (docs/regression.md).
     #[serde(default)]
     pub mirror_weight: f64,
+    /// Weight of the quarter turns' looks (0: none, what a card written before the option
+    /// holds; anchors head with side discs only): each north-up disc is also described turned
+    /// a quarter left and a quarter right ([`TURNS`]) and compared with
+    /// `anchors/turn_prototypes`, the descriptors of the carried map's north-up views at the
+    /// anchors' places turned alike (fitted after training by
+    /// [`RegressionNet::fit_turn_prototypes`], stored in the head); their logits, times this
+    /// weight, are added to the disc's. The backbone never saw turned ground in training (its
+    /// augmentation is the mirror image), so each turn is a weaker but different look at the
+    /// same place. Measured at 0.4 (docs/regression.md, "Quarter turns": chosen on the
+    /// validation views, 0.3–0.5 within 0.3 m; at 0.7 and 1 they add more confusions than they
+    /// take away): with the refinement, test mean 17.1 → 14.5 m. Not in the shipped card: in
+    /// the regression-alone flight they let a run of confident fixes of another place through
+    /// while the filter is lost (NIS 2.5–2.6). Default 0 (none).
+    #[serde(default)]
+    pub turn_weight: f64,
     /// Take the vignetting out of each camera frame before its discs are cut
     /// ([`crate::camera::flatten_vignetting`], a per-frame flat field). Camera frames only: the
     /// bank's views of the map have no lens. Default false, what a card written before the
@@ -200,6 +215,20 @@ fn refine_radius() -> f64 {
 /// summed; averaged instead of summed 53.1–59.7 m.
 pub const DISC_KERNEL_M: f64 = 10.0;
 
+/// The looks of a disc fitted on the carried map after training.
+#[derive(Clone, Copy)]
+enum Look {
+    /// Mirrored east–west ([`RegressionConfig::mirror_weight`]).
+    Mirror,
+    /// Turned by each of [`TURNS`] ([`RegressionConfig::turn_weight`]).
+    Turns,
+}
+
+/// The quarter turns of [`RegressionConfig::turn_weight`]'s looks, as `rot90` counts over a
+/// view's image axes (rows, columns): 1 turns it a quarter counter-clockwise, 3 clockwise.
+/// `anchors/turn_prototypes` holds one block of M rows per entry, in this order.
+pub const TURNS: [i64; 2] = [1, 3];
+
 fn no_whitening() -> f64 {
     0.0
 }
@@ -221,6 +250,7 @@ impl Default for RegressionConfig {
             whitening: 0.04,
             side_discs: true,
             mirror_weight: 0.0,
+            turn_weight: 0.0,
             flat_field: false,
             refine_scale: 0.0,
             refine_radius_m: refine_radius(),
@@ -257,16 +287,25 @@ impl RegressionConfig {
                 "whitens a frozen place descriptor only (descriptor_dim > 0, frozen_backbone)",
             );
         }
-        let w = self.mirror_weight;
-        if !(w.is_finite() && (0.0..=4.0).contains(&w)) {
-            return bad("mirror_weight", w.to_string(), "must be finite, from 0 (none) to 4");
-        }
-        if w > 0.0 && !(self.head == Head::Anchors && self.side_discs) {
-            return bad(
+        let looks = [
+            (
                 "mirror_weight",
-                w.to_string(),
+                self.mirror_weight,
                 "the mirror images' look is read by the anchors head with side discs only",
-            );
+            ),
+            (
+                "turn_weight",
+                self.turn_weight,
+                "the quarter turns' looks are read by the anchors head with side discs only",
+            ),
+        ];
+        for (field, w, needs) in looks {
+            if !(w.is_finite() && (0.0..=4.0).contains(&w)) {
+                return bad(field, w.to_string(), "must be finite, from 0 (none) to 4");
+            }
+            if w > 0.0 && !(self.head == Head::Anchors && self.side_discs) {
+                return bad(field, w.to_string(), needs);
+            }
         }
         let k = self.refine_scale;
         if !(k.is_finite() && (0.0..=10.0).contains(&k)) {
@@ -952,6 +991,9 @@ pub struct RegressionNet {
     /// Anchors head with `mirror_weight` > 0: the unit descriptors of the carried map's
     /// mirrored views at the anchors' places [M, D] (not trained).
     mirror: Option<Tensor>,
+    /// Anchors head with `turn_weight` > 0: the unit descriptors of the carried map's views at
+    /// the anchors' places, turned by each of [`TURNS`] [2M, D] (not trained).
+    turns: Option<Tensor>,
     /// The descriptor's whitening, mean [D] and matrix [D, D] (not trained: fitted on the bank),
     /// when `config.whitening` > 0.
     whiten: Option<(Tensor, Tensor)>,
@@ -1001,6 +1043,7 @@ impl RegressionNet {
         let k = config.grid_cells as i64;
         let mut anchors = None;
         let mut mirror = None;
+        let mut turns = None;
         let mut mlp = None;
         let mut cells = None;
         if config.head == Head::Anchors {
@@ -1015,6 +1058,9 @@ impl RegressionNet {
             cells = Some((px, py));
             if config.mirror_weight > 0.0 {
                 mirror = Some(a.zeros_no_train("mirror_prototypes", &[m, fdim]));
+            }
+            if config.turn_weight > 0.0 {
+                turns = Some(a.zeros_no_train("turn_prototypes", &[TURNS.len() as i64 * m, fdim]));
             }
         } else {
             let outs = if config.head == Head::Grid { k * k + 2 } else { 5 };
@@ -1066,6 +1112,7 @@ impl RegressionNet {
             cells,
             anchors,
             mirror,
+            turns,
             whiten,
             fingerprint: 0,
             backbone_source: None,
@@ -1132,18 +1179,70 @@ impl RegressionNet {
     /// prototypes stay as trained. An anchor whose view is not wholly on the map's data gets a
     /// zero prototype (its mirror look adds nothing); returns how many did.
     pub fn fit_mirror_prototypes(&mut self, map: &dyn MapSource, weight: f64) -> Result<usize, NnError> {
+        self.fit_look(map, Look::Mirror, weight)
+    }
+
+    /// Anchors head with side discs: fits the quarter turns' prototypes on `map`, the carried
+    /// map (each anchor's north-up view turned by each of [`TURNS`], as a camera disc is turned
+    /// in [`disc_logits`](Self::disc_logits)), and sets `turn_weight` to `weight`. Off-map
+    /// anchors get zero prototypes, as in [`fit_mirror_prototypes`](Self::fit_mirror_prototypes);
+    /// returns how many did.
+    pub fn fit_turn_prototypes(&mut self, map: &dyn MapSource, weight: f64) -> Result<usize, NnError> {
+        self.fit_look(map, Look::Turns, weight)
+    }
+
+    /// Fits one look's prototypes on the carried map and sets its weight.
+    fn fit_look(&mut self, map: &dyn MapSource, look: Look, weight: f64) -> Result<usize, NnError> {
+        let (field, name) = match look {
+            Look::Mirror => ("mirror_weight", "mirror_prototypes"),
+            Look::Turns => ("turn_weight", "turn_prototypes"),
+        };
         let mut cfg = self.config;
-        cfg.mirror_weight = weight;
+        match look {
+            Look::Mirror => cfg.mirror_weight = weight,
+            Look::Turns => cfg.turn_weight = weight,
+        }
         cfg.validate()?;
         if weight <= 0.0 {
             return Err(NnError::BadConfig {
-                field: "mirror_weight",
+                field,
                 value: weight.to_string(),
-                reason: "must be > 0 to fit the mirror images' prototypes",
+                reason: match look {
+                    Look::Mirror => "must be > 0 to fit the mirror images' prototypes",
+                    Look::Turns => "must be > 0 to fit the quarter turns' prototypes",
+                },
             });
         }
+        let (x, on) = self.anchor_views(map)?;
+        let f = match look {
+            Look::Mirror => bank_features(self, &x.flip([3i64].as_slice())) * &on,
+            Look::Turns => Tensor::cat(
+                &TURNS
+                    .iter()
+                    .map(|k| bank_features(self, &x.rot90(*k, [2i64, 3].as_slice())) * &on)
+                    .collect::<Vec<_>>(),
+                0,
+            ),
+        };
+        let slot = match look {
+            Look::Mirror => &mut self.mirror,
+            Look::Turns => &mut self.turns,
+        };
+        let var = match slot {
+            Some(t) => t.shallow_clone(),
+            None => (self.vs.root() / "anchors").zeros_no_train(name, &f.size()),
+        };
+        tch::no_grad(|| var.shallow_clone().copy_(&f));
+        *slot = Some(var);
+        self.config = cfg;
+        Ok(on.size()[0] as usize - on.sum(Kind::Double).double_value(&[]).round() as usize)
+    }
+
+    /// The carried map's north-up views at the anchors' learned places [M, 1, S, S], and which
+    /// of them lie wholly on the map's data [M, 1] (1, or 0 with a zero view). Anchors head.
+    fn anchor_views(&self, map: &dyn MapSource) -> Result<(Tensor, Tensor), NnError> {
         let Some((px, py)) = &self.cells else {
-            unreachable!("a validated mirror weight implies the anchors head");
+            unreachable!("a validated look weight implies the anchors head");
         };
         let cpu =
             |t: &Tensor| Vec::<f64>::try_from(t.clamp(0.0, 1.0).to_kind(Kind::Double).to_device(Device::Cpu));
@@ -1154,7 +1253,7 @@ impl RegressionNet {
         for (x, y) in xs.iter().zip(&ys) {
             match super::retrieval::reference_view(map, &vc, self.roi.denormalise(*x, *y)) {
                 Ok(v) => {
-                    inputs.push(super::descriptor::mirror_view(&v, n));
+                    inputs.push(v);
                     on.push(1f32);
                 }
                 Err(NnError::Map(MapError::OutsideMap { .. })) => {
@@ -1165,16 +1264,10 @@ impl RegressionNet {
             }
         }
         let dev = self.device();
-        let f = bank_features(self, &views_batch(&inputs, vc.input)?)
-            * Tensor::from_slice(&on).view([on.len() as i64, 1]).to_device(dev);
-        let var = match &self.mirror {
-            Some(t) => t.shallow_clone(),
-            None => (self.vs.root() / "anchors").zeros_no_train("mirror_prototypes", &f.size()),
-        };
-        tch::no_grad(|| var.shallow_clone().copy_(&f));
-        self.mirror = Some(var);
-        self.config = cfg;
-        Ok(on.iter().filter(|v| **v == 0.0).count())
+        Ok((
+            views_batch(&inputs, vc.input)?,
+            Tensor::from_slice(&on).view([on.len() as i64, 1]).to_device(dev),
+        ))
     }
 
     /// The head's outputs [N, 6]: μx, μy (normalised), log σx, log σy (clamped), ρ, and the
@@ -1402,6 +1495,19 @@ impl RegressionNet {
                 Some(pm) if self.config.mirror_weight > 0.0 => {
                     let fm = self.features_t(&x.flip([3i64].as_slice()), false);
                     cos + fm.matmul(&pm.transpose(0, 1)) * self.config.mirror_weight
+                }
+                _ => cos,
+            };
+            let cos = match &self.turns {
+                Some(pt) if self.config.turn_weight > 0.0 => {
+                    let m = pt.size()[0] / TURNS.len() as i64;
+                    let mut c = cos;
+                    for (i, k) in TURNS.iter().enumerate() {
+                        let ft = self.features_t(&x.rot90(*k, [2i64, 3].as_slice()), false);
+                        let p = pt.narrow(0, i as i64 * m, m);
+                        c += ft.matmul(&p.transpose(0, 1)) * self.config.turn_weight;
+                    }
+                    c
                 }
                 _ => cos,
             };
@@ -2670,6 +2776,8 @@ pub struct Reading<'a> {
     pub side_discs: Option<bool>,
     /// The mirror images' weight, their prototypes fitted on this carried map.
     pub mirror: Option<(f64, &'a dyn MapSource)>,
+    /// The quarter turns' weight, their prototypes fitted on this carried map.
+    pub turns: Option<(f64, &'a dyn MapSource)>,
     /// The flat field on or off ([`RegressionConfig::flat_field`]).
     pub flat_field: Option<bool>,
     /// The sub-anchor refinement's scale on the logits ([`RegressionConfig::refine_scale`], 0 =
@@ -2696,7 +2804,7 @@ pub fn recalibrate(
     deployed: Option<DeployedFit>,
     reading: Reading<'_>,
 ) -> Result<Recalibrated, NnError> {
-    let Reading { side_discs, mirror, flat_field, refine_scale, refine_radius_m } = reading;
+    let Reading { side_discs, mirror, turns, flat_field, refine_scale, refine_radius_m } = reading;
     let (mut net, mut card) = RegressionNet::load(path, Device::Cpu)?;
     if refine_scale.is_some() || refine_radius_m.is_some() {
         card.config.refine_scale = refine_scale.unwrap_or(card.config.refine_scale);
@@ -2717,6 +2825,10 @@ pub fn recalibrate(
         net.fit_mirror_prototypes(map, w)?;
         card.config.mirror_weight = w;
     }
+    if let Some((w, map)) = turns {
+        net.fit_turn_prototypes(map, w)?;
+        card.config.turn_weight = w;
+    }
     if card.loss != Loss::Nll {
         return Err(NnError::File {
             path: path.with_extension("json"),
@@ -2735,8 +2847,8 @@ pub fn recalibrate(
     if let Some(d) = deployed {
         card.deployed = Some(deployed_stage(&mut net, &card, camera_map, d)?);
     }
-    if mirror.is_some() {
-        // The weights file gains (or renews) the mirror prototypes; the card follows it.
+    if mirror.is_some() || turns.is_some() {
+        // The weights file gains (or renews) the looks' prototypes; the card follows it.
         net.save(path, card.loss, card.calibration, card.training.clone())?;
     }
     write_card(path, &card)?;

@@ -58,6 +58,11 @@ pub struct EvalRegressArgs {
     /// card; docs/regression.md). Default: as the card says.
     #[arg(long)]
     mirror_weight: Option<f64>,
+    /// With --recalibrate: fit the quarter turns' prototypes on --carried-map and read each
+    /// disc turned a quarter left and right with this weight from now on (written into the
+    /// model file and its card; docs/regression.md, "Quarter turns"). Default: as the card says.
+    #[arg(long)]
+    turn_weight: Option<f64>,
     /// With --recalibrate: take the vignetting out of each camera frame before the head reads
     /// it (`true`, `pilotage::camera::flatten_vignetting`) or not (`false`) from now on, written
     /// into the card (default: as the card says).
@@ -159,13 +164,20 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
                 .into(),
         );
     }
+    if a.turn_weight.is_some() && !a.recalibrate {
+        return Err(
+            "--turn-weight changes what the card's calibration was fitted on: give it with --recalibrate"
+                .into(),
+        );
+    }
     if a.recalibrate {
         eprintln!("refitting the σ recalibration of {} on its validation views ...", model.display());
-        let carried = match a.mirror_weight {
+        let carried = match a.mirror_weight.or(a.turn_weight) {
             Some(_) => Some(open_carried()?),
             None => None,
         };
         let mirror = a.mirror_weight.zip(carried.as_deref());
+        let turns = a.turn_weight.zip(carried.as_deref());
         let r = pilotage::nn::regression::recalibrate(
             &model,
             cam.as_ref(),
@@ -174,6 +186,7 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
             pilotage::nn::regression::Reading {
                 side_discs: a.side_discs,
                 mirror,
+                turns,
                 flat_field: a.flat_field,
                 refine_scale: a.refine_scale,
                 refine_radius_m: a.refine_radius,
@@ -181,10 +194,11 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         )?;
         let (c, dep) = (r.calibration, r.deployed);
         eprintln!(
-            "validation views: mean error {:.1} m, median {:.1} m{}",
+            "validation views: mean error {:.1} m, median {:.1} m{}{}",
             r.validation_mean_m,
             r.validation_median_m,
-            a.mirror_weight.map_or(String::new(), |w| format!(" (mirror images' weight {w})"))
+            a.mirror_weight.map_or(String::new(), |w| format!(" (mirror images' weight {w})")),
+            a.turn_weight.map_or(String::new(), |w| format!(" (quarter turns' weight {w})"))
         );
         eprintln!(
             "logit scale {:.1} ({}), temperature {:.3}, exponent {:.2}, familiarity gain {:.0}: validation coverage {:.1}/{:.1}/{:.1}% → {:.1}/{:.1}/{:.1}% ({} views)",
@@ -269,6 +283,13 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
             n.fit_mirror_prototypes(open_carried()?.as_ref(), w)
                 .map_err(|e| format!("{}: {e}", p.display()))?;
             c.config.mirror_weight = w;
+        }
+        // And its quarter turns' looks likewise.
+        let w = card.config.turn_weight;
+        if w > 0.0 && n.config.turn_weight != w {
+            n.fit_turn_prototypes(open_carried()?.as_ref(), w)
+                .map_err(|e| format!("{}: {e}", p.display()))?;
+            c.config.turn_weight = w;
         }
         if c.roi != card.roi || c.config.view_m != card.config.view_m {
             return Err(format!(
