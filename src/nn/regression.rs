@@ -224,6 +224,17 @@ enum Look {
     Turns,
 }
 
+impl Look {
+    /// The look's transforms of views [N, 1, S, S], one per block of its prototypes: the one
+    /// place where a camera disc and the carried map's views are transformed, so the two agree.
+    fn views(self, x: &Tensor) -> Vec<Tensor> {
+        match self {
+            Look::Mirror => vec![x.flip([3i64].as_slice())],
+            Look::Turns => TURNS.iter().map(|k| x.rot90(*k, [2i64, 3].as_slice())).collect(),
+        }
+    }
+}
+
 /// The quarter turns of [`RegressionConfig::turn_weight`]'s looks, as `rot90` counts over a
 /// view's image axes (rows, columns): 1 turns it a quarter counter-clockwise, 3 clockwise.
 /// `anchors/turn_prototypes` holds one block of M rows per entry, in this order.
@@ -1193,37 +1204,24 @@ impl RegressionNet {
 
     /// Fits one look's prototypes on the carried map and sets its weight.
     fn fit_look(&mut self, map: &dyn MapSource, look: Look, weight: f64) -> Result<usize, NnError> {
-        let (field, name) = match look {
-            Look::Mirror => ("mirror_weight", "mirror_prototypes"),
-            Look::Turns => ("turn_weight", "turn_prototypes"),
-        };
         let mut cfg = self.config;
-        match look {
-            Look::Mirror => cfg.mirror_weight = weight,
-            Look::Turns => cfg.turn_weight = weight,
-        }
+        let (field, name, reason) = match look {
+            Look::Mirror => {
+                cfg.mirror_weight = weight;
+                ("mirror_weight", "mirror_prototypes", "must be > 0 to fit the mirror images' prototypes")
+            }
+            Look::Turns => {
+                cfg.turn_weight = weight;
+                ("turn_weight", "turn_prototypes", "must be > 0 to fit the quarter turns' prototypes")
+            }
+        };
         cfg.validate()?;
         if weight <= 0.0 {
-            return Err(NnError::BadConfig {
-                field,
-                value: weight.to_string(),
-                reason: match look {
-                    Look::Mirror => "must be > 0 to fit the mirror images' prototypes",
-                    Look::Turns => "must be > 0 to fit the quarter turns' prototypes",
-                },
-            });
+            return Err(NnError::BadConfig { field, value: weight.to_string(), reason });
         }
         let (x, on) = self.anchor_views(map)?;
-        let f = match look {
-            Look::Mirror => bank_features(self, &x.flip([3i64].as_slice())) * &on,
-            Look::Turns => Tensor::cat(
-                &TURNS
-                    .iter()
-                    .map(|k| bank_features(self, &x.rot90(*k, [2i64, 3].as_slice())) * &on)
-                    .collect::<Vec<_>>(),
-                0,
-            ),
-        };
+        let blocks: Vec<Tensor> = look.views(&x).iter().map(|v| bank_features(self, v) * &on).collect();
+        let f = Tensor::cat(&blocks, 0);
         let slot = match look {
             Look::Mirror => &mut self.mirror,
             Look::Turns => &mut self.turns,
@@ -1491,26 +1489,20 @@ impl RegressionNet {
             let wn = w / (w.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12);
             let cos = f.matmul(&wn.transpose(0, 1));
             let fam = cos.amax([1i64].as_slice(), true);
-            let cos = match &self.mirror {
-                Some(pm) if self.config.mirror_weight > 0.0 => {
-                    let fm = self.features_t(&x.flip([3i64].as_slice()), false);
-                    cos + fm.matmul(&pm.transpose(0, 1)) * self.config.mirror_weight
+            let mut cos = cos;
+            let looks = [
+                (Look::Mirror, &self.mirror, self.config.mirror_weight),
+                (Look::Turns, &self.turns, self.config.turn_weight),
+            ];
+            for (look, protos, w) in looks {
+                let Some(p) = protos.as_ref().filter(|_| w > 0.0) else { continue };
+                let views = look.views(&x);
+                let m = p.size()[0] / views.len() as i64;
+                for (i, v) in views.iter().enumerate() {
+                    let block = p.narrow(0, i as i64 * m, m);
+                    cos += self.features_t(v, false).matmul(&block.transpose(0, 1)) * w;
                 }
-                _ => cos,
-            };
-            let cos = match &self.turns {
-                Some(pt) if self.config.turn_weight > 0.0 => {
-                    let m = pt.size()[0] / TURNS.len() as i64;
-                    let mut c = cos;
-                    for (i, k) in TURNS.iter().enumerate() {
-                        let ft = self.features_t(&x.rot90(*k, [2i64, 3].as_slice()), false);
-                        let p = pt.narrow(0, i as i64 * m, m);
-                        c += ft.matmul(&p.transpose(0, 1)) * self.config.turn_weight;
-                    }
-                    c
-                }
-                _ => cos,
-            };
+            }
             (cos * scale.exp(), fam)
         });
         let m = logits.size()[1] as usize;
