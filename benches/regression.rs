@@ -1,8 +1,9 @@
 //! One direct regression fix on CPU, one libtorch thread: the north-up view of a 320×240
 //! frame, the network (frozen descriptor backbone + anchors head), and the whole fix; with the
-//! shipped card's side discs and their mirror images (three discs, each also mirrored, their
-//! logits combined on the anchors), with the quarter turns' looks added (an option:
-//! `RegressionConfig::turn_weight`), without the mirror images, and with the centre disc alone.
+//! shipped card's side discs, their mirror images and quarter turns (three discs, each also
+//! mirrored and turned a quarter either way, their logits combined on the anchors), without the
+//! quarter turns (the card before 2026-12-15), without the mirror images either, and with the
+//! centre disc alone.
 //! `cargo bench --bench regression` (figures in docs/regression.md). Frames: 32 test views of
 //! the camera date.
 
@@ -24,24 +25,17 @@ fn bench(c: &mut Criterion) {
         test_set(cam.as_ref(), r.card(), &RegressEvalConfig { views: 32, seed: 5, ..Default::default() })
             .unwrap();
     // The same head reading the centre disc alone (the fix before 2026-12-14), the side discs
-    // without their mirror images (before 2026-12-14 night), and the shipped reading with the
-    // quarter turns' looks too (fitted here on the carried map, weight 0.4 as measured).
-    let variant = |side_discs: bool| {
+    // without their mirror images (before 2026-12-14 night), and the side discs with their
+    // mirror images but no quarter turns (before 2026-12-15).
+    let variant = |side_discs: bool, mirror_weight: f64| {
         let (mut net, mut card) =
             pilotage::nn::regression::RegressionNet::load(&model, tch::Device::Cpu).unwrap();
         (net.config.side_discs, card.config.side_discs) = (side_discs, side_discs);
-        (net.config.mirror_weight, card.config.mirror_weight) = (0.0, 0.0);
+        (net.config.mirror_weight, card.config.mirror_weight) = (mirror_weight, mirror_weight);
+        (net.config.turn_weight, card.config.turn_weight) = (0.0, 0.0);
         Regression::new(net, card, RegressionFixConfig::default()).unwrap()
     };
-    let (centre, plain) = (variant(false), variant(true));
-    let turned = {
-        let (mut net, mut card) =
-            pilotage::nn::regression::RegressionNet::load(&model, tch::Device::Cpu).unwrap();
-        let carried = pilotage::map::open(&data.join("tiles/wv2")).unwrap();
-        net.fit_turn_prototypes(carried.as_ref(), 0.4).unwrap();
-        card.config.turn_weight = 0.4;
-        Regression::new(net, card, RegressionFixConfig::default()).unwrap()
-    };
+    let (centre, plain, unturned) = (variant(false, 0.0), variant(true, 0.0), variant(true, 1.0));
     let discs = set.discs.clone().expect("the shipped card reads side discs");
     let mut g = c.benchmark_group("regression_fix_320x240");
     let mut i = 0;
@@ -66,11 +60,13 @@ fn bench(c: &mut Criterion) {
             black_box(plain.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
         })
     });
-    g.bench_function("whole fix, quarter turns too", |b| {
+    g.bench_function("whole fix, no quarter turns", |b| {
         b.iter(|| {
             let v = &set.views[i % set.views.len()];
             i += 1;
-            black_box(turned.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+            black_box(
+                unturned.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap(),
+            )
         })
     });
     g.bench_function("three discs' views", |b| {

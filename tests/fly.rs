@@ -236,6 +236,11 @@ fn pilotage_config_prints_a_file_that_fly_accepts() {
     let o = std::process::Command::new(bin).args(["config", "--config"]).arg(&f).output().unwrap();
     let e = String::from_utf8_lossy(&o.stderr).into_owned();
     assert!(!o.status.success() && e.contains("accel_nois") && e.contains("c.toml"), "{e}");
+    // A bad value is an error naming the file, the field and the value.
+    std::fs::write(&f, "[nav]\nlost_fix_every = -1\n").unwrap();
+    let o = std::process::Command::new(bin).args(["config", "--config"]).arg(&f).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success() && e.contains("nav.lost_fix_every = -1") && e.contains("c.toml"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

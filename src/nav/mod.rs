@@ -20,7 +20,8 @@
 //!   enough to let a wrong fix through, so a fix must be confirmed: the next frame's match must
 //!   agree with it after the VO motion between the two (`confirm_tolerance`);
 //! - lost track (VO failing `lost_after_vo_failures` times in a row, or the filter in
-//!   `DeadReckoning`) widens the search window to `lost_search_px` and asks for a fix every frame.
+//!   `DeadReckoning`) widens the search window to `lost_search_px` and asks for a fix every frame
+//!   (or every `lost_fix_every` seconds).
 
 pub mod flight;
 
@@ -58,6 +59,13 @@ pub struct NavConfig {
     /// Search window side when lost, px (default 800; normal: `ncc.search_width`). Where the
     /// window would reach outside the map it shrinks towards the normal size.
     pub lost_search_px: u32,
+    /// Least time between fix requests while lost, s (default 0: every frame, which suits the
+    /// NCC matcher, whose lost search differs from its normal one). A regression fix does not
+    /// search, so asking again a frame later reads nearly the same view: its error repeats, and
+    /// the filter would take each repeat as new evidence. Measured on the 145 m survey with the
+    /// regression head: 97 lost frames drew 93 extra requests, one frame 135 m off (σ 31–58 m)
+    /// was fused 11 times, and the fixes' NIS went from 1.7 to 2.5–4.7.
+    pub lost_fix_every: f64,
     /// When lost and the position σ exceeds `coarse_above_std` (m, default 30), first search
     /// at `coarse_factor` times coarser resolution (default 4: a 400 px window then spans
     /// ±310 m at 120 m AGL), then refine at full resolution around the coarse peak.
@@ -149,6 +157,7 @@ impl Default for NavConfig {
             confirm_tolerance: 3.0,
             lost_after_vo_failures: 5,
             lost_search_px: 800,
+            lost_fix_every: 0.0,
             coarse_above_std: 30.0,
             coarse_factor: 4,
             max_turn_rate_deg_s: 60.0,
@@ -229,6 +238,9 @@ impl NavConfig {
         }
         if !(self.fix_every.is_finite() && self.fix_every > 0.0) {
             return bad("fix_every", self.fix_every, "must be finite and > 0");
+        }
+        if !finite_nonneg(self.lost_fix_every) {
+            return bad("lost_fix_every", self.lost_fix_every, "must be finite and ≥ 0");
         }
         if self.fix_sigma.is_nan() || self.fix_sigma <= 0.0 {
             return bad("fix_sigma", self.fix_sigma, "must be > 0");
@@ -948,7 +960,7 @@ impl<'a> Navigator<'a> {
             && (t - self.last_fix_t >= self.cfg.fix_every
                 || self.ekf.position_std() > self.cfg.fix_when_std_above
                 || self.pending.is_some()
-                || lost);
+                || (lost && t - self.last_fix_t >= self.cfg.lost_fix_every - 1e-9));
         let mut fix = None;
         if due {
             let c = Instant::now();
