@@ -87,6 +87,31 @@ fn the_cli_names_a_bad_device_and_prints_its_config() {
     assert_eq!(cfg.epochs, 3);
 }
 
+/// A settings file for `train regress` that names one field keeps every other at its
+/// documented default: the matched pairs of the learnt whitening among them (a file without
+/// `matched_pairs` used to train with the bank's PCA whitening instead, silently).
+#[cfg(all(feature = "vision", feature = "rerun"))]
+#[test]
+fn a_regression_settings_file_keeps_the_other_defaults() {
+    use pilotage::nn::regression::RegressionTrainConfig;
+    let dir = std::env::temp_dir().join(format!("pilotage-regress-config-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("mixed.toml");
+    std::fs::write(&file, "effects = \"mixed\"\n").unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["train", "regress", "--out", "/tmp/never.safetensors", "--print-config", "--config"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cfg: RegressionTrainConfig = toml::from_str(&String::from_utf8_lossy(&o.stdout)).unwrap();
+    let d = RegressionTrainConfig::default();
+    assert_eq!(cfg.effects, pilotage::nn::pairs::Effects::Mixed);
+    assert_eq!((cfg.matched_pairs, d.matched_pairs), (8_000, 8_000));
+    assert_eq!((cfg.bank_views, cfg.epochs, cfg.seed), (d.bank_views, d.epochs, d.seed));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// `pilotage train retrieval`'s loop: the same bookkeeping (checkpoint every epoch, resume
 /// keeps the history, another seed refused, bad settings named), on a tiny run of 2 + 1
 /// epochs of 3 batches.

@@ -1799,9 +1799,9 @@ pub struct RegressionTrainConfig {
     /// with the carried map's clean north-up view of the same place. The whitening then whitens
     /// their differences ([`crate::whiten::fit_matched`]): what the date and the camera change
     /// weighs little in the anchors' cosine (default 8 000, 1.5–2 min of rendering on 2 cores;
-    /// docs/regression.md). 0: the PCA whitening of the bank's views (cards trained before
-    /// 2026-12-14 evening; their records read 0).
-    #[serde(default)]
+    /// docs/regression.md). 0: the PCA whitening of the bank's views (the cards trained before
+    /// 2026-12-14 evening, none of them in the tree now). A settings file that leaves it out
+    /// gets the default, as for every other field (until 2026-12-18 it got 0, the PCA).
     pub matched_pairs: usize,
     pub seed: u64,
     /// Start the backbone (and GeM p) from this model's (a place descriptor model with the same
