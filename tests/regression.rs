@@ -538,8 +538,9 @@ fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
 /// (`eval regress --recalibrate --calibration-mode quantile --side-discs true --mirror-weight
 /// 1 --flat-field true --turn-weight 0.4 --refine-scale 0.1 --refine-radius 50`,
 /// docs/regression.md) on the 400 validation views, the copy's card matches the shipped one's
-/// (logit scale 0.3, the spread only, the same quantile map to 1e-6), its weights file too (the
-/// mirror and quarter turns' prototypes refitted from the carried map), and the 500 test views
+/// (logit scale 0.3, the spread only, the same quantile map to 1e-4), its weights file too (the
+/// mirror and quarter turns' prototypes refitted from the carried map, to 1e-5: float32 differs
+/// in the last bits between CPUs), and the 500 test views
 /// then meet issue 7's coverage bound (39.3% / 86.5% / 98.9% ± 5 points; measured 38.2 / 85.4 /
 /// 98.8%; the card before, without the refinement and the turns: 34.8 / 85.4 / 98.0%). Before the
 /// quantile map: the coverage-fitted spread measured 44.2 / 81.2 / 94.6%, the likelihood one
@@ -605,7 +606,9 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
     assert_eq!(a.len(), b.len());
     for (k, t) in &a {
         let d = (t - &b[k]).abs().max().double_value(&[]);
-        assert!(d <= 1e-6, "{k}: max |difference| {d}");
+        // 1e-5: the prototypes are refitted through the backbone, whose float32 differs in the
+        // last bits between CPUs (measured 1.7e-6 on an AMD EPYC with AVX2).
+        assert!(d <= 1e-5, "{k}: max |difference| {d}");
     }
     for key in ["logit_scale", "temperature", "exponent"] {
         let (a, b) = (num(&shipped, &["calibration", key]), num(&copy, &["calibration", key]));
@@ -614,7 +617,10 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
     for j in 0..pilotage::nn::regression::RADIAL_KNOTS {
         let a = shipped["calibration"]["radial"]["radius"][j].as_f64().unwrap();
         let b = copy["calibration"]["radial"]["radius"][j].as_f64().unwrap();
-        assert!((a - b).abs() <= 1e-6 * a, "knot {j}: shipped {a}, refit {b}");
+        // 1e-4: quantiles of the validation views' d², which move with the last bits of the
+        // backbone's float32 (measured 1.2e-5 on an AMD EPYC with AVX2; within 1e-6 on the
+        // machines of the runs before 2026-12-18).
+        assert!((a - b).abs() <= 1e-4 * a, "knot {j}: shipped {a}, refit {b}");
     }
     // A deployed stage that no view can pass is refused, naming the limit, and the copy's card
     // is left as it was.
@@ -846,7 +852,10 @@ fn quarter_turn_prototypes_are_the_carried_maps_turned_views() {
     let m = x.size()[0];
     assert_eq!(p.size(), [TURNS.len() as i64 * m, 128]);
     let d = (p - &shipped_file["anchors.turn_prototypes"]).abs().max().double_value(&[]);
-    assert!(d <= 1e-6, "refitted against shipped: max |difference| {d}");
+    // 1e-5, as the descriptors below: float32 through the backbone differs in the last bits
+    // between CPUs (refitted on an AMD EPYC with AVX2 against the file fitted on the machine of
+    // 2026-12-15: 1.8e-6); a wrong place or turn differs by more than 1e-2 (below).
+    assert!(d <= 1e-5, "refitted against shipped: max |difference| {d}");
     let vc = net.config.view();
     for i in [0i64, 777, 2047] {
         let (xi, yi) = (x.double_value(&[i]).clamp(0.0, 1.0), y.double_value(&[i]).clamp(0.0, 1.0));
