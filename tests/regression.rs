@@ -36,6 +36,42 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
+/// The shipped head's 500 test views (the camera date's test squares, seed 11, the photometric
+/// mix: `eval regress`'s default set) and their discs' cosines in every look the card reads,
+/// described once per test process: the tests of the looks and of the refinement read them
+/// under other configs (`RegressionNet::predict_cosines`), the first 200 views where their
+/// figures were measured on those (the first 200 of the 500 are the set of 200 of that seed).
+struct Shipped {
+    set: pilotage::nn::regression::ViewSet,
+    cos: pilotage::nn::regression::DiscCosines,
+}
+
+fn shipped() -> std::sync::MutexGuard<'static, Shipped> {
+    use pilotage::eval::regress::{RegressEvalConfig, test_set};
+    static CELL: std::sync::OnceLock<std::sync::Mutex<Shipped>> = std::sync::OnceLock::new();
+    CELL.get_or_init(|| {
+        let (net, card) =
+            RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+        let set = test_set(&common::wv3(), &card, &RegressEvalConfig::default()).unwrap();
+        assert_eq!(set.views.len(), 500);
+        let cos = net.disc_cosines(set.discs.as_ref().unwrap()).unwrap();
+        std::sync::Mutex::new(Shipped { set, cos })
+    })
+    .lock()
+    .unwrap_or_else(|e| e.into_inner())
+}
+
+/// The shipped head and its card.
+fn shipped_net() -> (RegressionNet, pilotage::nn::regression::RegressionCard) {
+    RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap()
+}
+
+/// The mean error (m) of `net` on the shipped set's first `n` views, from their cosines.
+fn mean_error(net: &RegressionNet, s: &Shipped, n: usize) -> f64 {
+    let sc = pilotage::nn::regression::score_cosines(net, &s.set.first(n), &s.cos.first(n)).unwrap();
+    sc.iter().map(|x| x.error()).sum::<f64>() / sc.len() as f64
+}
+
 /// The whitening learnt from matching pairs (`whiten::fit_matched`, the head's since
 /// 2026-12-14 evening): on synthetic places seen two ways, where the second view adds a large
 /// nuisance along two known directions, it equals numpy's eigen-decomposition of the same
@@ -455,6 +491,13 @@ fn the_shipped_model_on_the_other_date() {
     // The time per fix is reported (its figure is the benchmark's, docs/regression.md; no bound
     // here: this machine is shared).
     assert!(num(m, &["latency_ms"]) > 0.0);
+    // The fix source, run end to end on the first 50 views, predicts what the evaluation read
+    // from the set's discs (it judges the others from those predictions): the same discs,
+    // described one frame at a time, to float32's last bits: measured 1.0e-5 (σ, relative);
+    // bound 1e-4, 6 mm of the source's 60 m limit on σ.
+    for o in models {
+        assert!(num(o, &["fix_agreement"]) <= 1e-4, "{}: {}", o["model"], o["fix_agreement"]);
+    }
     // MSE and Euclidean heads have no σ: no calibration, no coverage.
     for o in &models[1..] {
         assert!(o["calibration"].is_null() && o["coverage_calibrated"].is_null());
@@ -463,24 +506,30 @@ fn the_shipped_model_on_the_other_date() {
     // centre disc alone, no mirror image, on the same 500 test views. Measured mean 56.9 m NLL,
     // 72.0 m MSE, 76.3 m Euclidean (the PCA-whitened heads: 76.3, 88.2, 94.3 m): the NLL wins,
     // as in the paper (0.0041 / 0.0198 / 0.0232 there); bound: 1.25× the NLL's.
-    use pilotage::eval::regress::{RegressEvalConfig, test_set};
+    // The three were trained over one ROI, split and camera: their test views are the shipped
+    // head's (rendered once, `shipped()`), each read by its own network.
+    let (_, reference) = shipped_net();
+    let s = shipped();
     let centre: Vec<f64> = ["regression", "regression-mse", "regression-euclidean"]
         .iter()
         .map(|name| {
-            let (mut net, mut card) =
+            let (mut net, card) =
                 RegressionNet::load(&self::models().join(format!("{name}.safetensors")), tch::Device::Cpu)
                     .unwrap();
+            assert_eq!(card.roi, reference.roi, "{name}");
+            for key in ["/config/held_out", "/config/camera"] {
+                assert_eq!(card.training.pointer(key), reference.training.pointer(key), "{name}: {key}");
+            }
+            assert_eq!(card.config.view(), reference.config.view(), "{name}");
+            assert_eq!(card.config.flat_field, reference.config.flat_field, "{name}");
             net.config.side_discs = false;
             net.config.mirror_weight = 0.0;
             read_as_before_the_turns(&mut net);
-            card.config = net.config;
-            let set =
-                test_set(&common::wv3(), &card, &RegressEvalConfig { views: 500, ..Default::default() })
-                    .unwrap();
-            let sc = pilotage::nn::regression::score(&net, &set).unwrap();
+            let sc = pilotage::nn::regression::score(&net, &s.set).unwrap();
             sc.iter().map(|s| s.error()).sum::<f64>() / sc.len() as f64
         })
         .collect();
+    drop(s);
     eprintln!(
         "centre disc alone: NLL {:.1} m, MSE {:.1} m, Euclidean {:.1} m",
         centre[0], centre[1], centre[2]
@@ -521,6 +570,8 @@ fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     let m = &r["models"][0];
     eprintln!("{}", serde_json::to_string_pretty(m).unwrap());
     assert_eq!(m["deployed"]["effects"], "clean");
+    // As on the photometric mix (the shipped model's test): measured 1.1e-5, bound 1e-4.
+    assert!(num(m, &["fix_agreement"]) <= 1e-4, "{}", m["fix_agreement"]);
     let d2 = num(m, &["accepted_mean_d2_gated"]);
     assert!((1.5..=2.5).contains(&d2), "mean d² {d2}");
     assert!(num(m, &["accepted_mean_d2"]) <= 3.5);
@@ -741,16 +792,14 @@ fn the_east_survey_flies_the_held_out_east_only() {
 /// least 20% lower, the mean not higher. Bad values are refused by name.
 #[test]
 fn the_refinement_places_the_camera_between_anchors() {
-    use pilotage::eval::regress::{RegressEvalConfig, test_set};
-    use pilotage::nn::regression::{RegressionNet, score};
-    let (mut net, card) =
-        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    use pilotage::nn::regression::score_cosines;
+    let (mut net, card) = shipped_net();
     assert_eq!(card.config.refine_scale, 0.1, "the shipped card refines (docs/regression.md)");
     assert_eq!(card.config.refine_radius_m, 50.0);
-    let set =
-        test_set(&common::wv3(), &card, &RegressEvalConfig { views: 200, ..Default::default() }).unwrap();
+    let s = shipped();
+    let (set, cos) = (s.set.first(200), s.cos.first(200));
     let stats = |net: &RegressionNet| {
-        let mut e: Vec<f64> = score(net, &set).unwrap().iter().map(|s| s.error()).collect();
+        let mut e: Vec<f64> = score_cosines(net, &set, &cos).unwrap().iter().map(|s| s.error()).collect();
         e.sort_by(f64::total_cmp);
         (e[e.len() / 2], e.iter().sum::<f64>() / e.len() as f64)
     };
@@ -794,6 +843,56 @@ fn the_refinement_places_the_camera_between_anchors() {
     }
 }
 
+/// The discs' cosines computed once (`disc_cosines`) and read under other configs
+/// (`predict_cosines`) give what the discs described again give (`predict_discs`, and
+/// `predict` for the centre disc alone): the shipped reading, each look off, the refinement
+/// off, a calibrated logit scale, on the first 20 of the shipped set's views, to 1e-6 (the
+/// cosines were described 64 views a batch, the discs here 20). Cosines of other views, and a
+/// look they were computed without, are refused by name.
+#[test]
+fn the_discs_cosines_read_as_the_discs_do() {
+    let (mut net, _) = shipped_net();
+    let s = shipped();
+    let set = s.set.first(20);
+    let cos = s.cos.first(20);
+    assert_eq!((cos.views(), s.cos.views()), (20, 500));
+    let discs = set.discs.as_ref().unwrap();
+    let close = |a: &[Prediction], b: &[Prediction], what: &str| {
+        assert_eq!(a.len(), b.len());
+        for (i, (p, q)) in a.iter().zip(b).enumerate() {
+            let d = [p.x - q.x, p.y - q.y, p.sigma_x - q.sigma_x, p.sigma_y - q.sigma_y, p.rho - q.rho];
+            assert!(d.iter().all(|x| x.abs() < 1e-6), "{what}, view {i}: {d:?}");
+        }
+    };
+    let shipped_config = net.config;
+    type Change = fn(&mut RegressionNet);
+    let variants: [(&str, Change); 5] = [
+        ("as shipped", |_| {}),
+        ("no mirror images", |n| n.config.mirror_weight = 0.0),
+        ("no quarter turns", |n| n.config.turn_weight = 0.0),
+        ("no refinement", |n| n.config.refine_scale = 0.0),
+        ("logit scale 0.4", |n| n.set_logit_scale(0.4, false)),
+    ];
+    for (what, change) in variants {
+        net.config = shipped_config;
+        net.set_logit_scale(1.0, false);
+        change(&mut net);
+        close(&net.predict_cosines(discs, &cos).unwrap(), &net.predict_discs(discs).unwrap(), what);
+    }
+    net.set_logit_scale(1.0, false);
+    net.config = shipped_config;
+    net.config.side_discs = false;
+    close(&net.predict_cosines(discs, &cos).unwrap(), &net.predict(&set.inputs).unwrap(), "centre disc");
+    net.config = shipped_config;
+    let e = net.predict_cosines(&discs[..19], &cos).unwrap_err().to_string();
+    assert!(e.contains("cosines"), "{e}");
+    net.config.turn_weight = 0.0;
+    let without = net.disc_cosines(&discs[..2]).unwrap();
+    net.config.turn_weight = 0.4;
+    let e = net.predict_cosines(&discs[..2], &without).unwrap_err().to_string();
+    assert!(e.contains("turn_weight"), "{e}");
+}
+
 /// The quarter turns' looks (`RegressionConfig::turn_weight`, the shipped card's 0.4 since
 /// 2026-12-15: docs/regression.md, "Quarter turns"): each disc is also read turned a quarter
 /// left and right against the carried map's views turned alike. With the refinement, on the
@@ -803,20 +902,13 @@ fn the_refinement_places_the_camera_between_anchors() {
 /// at least 8% lower (measured 15%).
 #[test]
 fn quarter_turns_lower_the_refined_regression_error() {
-    use pilotage::eval::regress::{RegressEvalConfig, test_set};
-    use pilotage::nn::regression::{RegressionNet, score};
-    let (mut net, card) =
-        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    let (mut net, card) = shipped_net();
     assert_eq!(card.config.turn_weight, 0.4, "the shipped card reads the quarter turns (docs/regression.md)");
     assert_eq!(card.config.refine_scale, 0.1);
-    let set = test_set(&common::wv3(), &card, &RegressEvalConfig::default()).unwrap();
-    assert_eq!(set.views.len(), 500);
-    let mean = |net: &RegressionNet| {
-        score(net, &set).unwrap().iter().map(|s| s.error()).sum::<f64>() / set.views.len() as f64
-    };
-    let turned = mean(&net);
+    let s = shipped();
+    let turned = mean_error(&net, &s, 500);
     net.config.turn_weight = 0.0;
-    let refined = mean(&net);
+    let refined = mean_error(&net, &s, 500);
     eprintln!("mean error: refined {refined:.2} m, refined with the quarter turns {turned:.2} m");
     assert!(turned <= 0.92 * refined, "quarter turns {turned:.2} m against {refined:.2} m");
 }
@@ -908,23 +1000,18 @@ fn quarter_turn_prototypes_are_the_carried_maps_turned_views() {
 /// 76.3 m). A view of one disc is the plain head.
 #[test]
 fn side_discs_halve_the_regression_error() {
-    use pilotage::eval::regress::{RegressEvalConfig, test_set};
-    use pilotage::nn::regression::{RegressionNet, score};
-    let (mut net, card) =
-        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    let (mut net, card) = shipped_net();
     assert!(card.config.side_discs && net.uses_side_discs());
     // The side discs alone (the mirror images and the quarter turns have their own tests).
     net.config.mirror_weight = 0.0;
     read_as_before_the_turns(&mut net);
-    let set =
-        test_set(&common::wv3(), &card, &RegressEvalConfig { views: 200, ..Default::default() }).unwrap();
+    let s = shipped();
+    let set = s.set.first(200);
     let discs = set.discs.as_ref().unwrap();
     assert!(discs.iter().all(|d| d.len() == 3));
-    let mean =
-        |v: &[pilotage::nn::regression::Scored]| v.iter().map(|s| s.error()).sum::<f64>() / v.len() as f64;
-    let both = mean(&score(&net, &set).unwrap());
+    let both = mean_error(&net, &s, 200);
     net.config.side_discs = false;
-    let centre = mean(&score(&net, &set).unwrap());
+    let centre = mean_error(&net, &s, 200);
     eprintln!("mean error: side discs {both:.1} m, centre disc {centre:.1} m");
     assert!(both < 0.7 * centre, "side discs {both:.1} m, centre disc {centre:.1} m");
     // One disc: the combined logits are the centre disc's own.
@@ -946,19 +1033,13 @@ fn side_discs_halve_the_regression_error() {
 /// 26.8 against 37.6 m).
 #[test]
 fn mirror_images_lower_the_regression_error() {
-    use pilotage::eval::regress::{RegressEvalConfig, test_set};
-    use pilotage::nn::regression::{RegressionNet, score};
-    let (mut net, card) =
-        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    let (mut net, card) = shipped_net();
     assert_eq!(card.config.mirror_weight, 1.0);
     read_as_before_the_turns(&mut net);
-    let set =
-        test_set(&common::wv3(), &card, &RegressEvalConfig { views: 200, ..Default::default() }).unwrap();
-    let mean =
-        |v: &[pilotage::nn::regression::Scored]| v.iter().map(|s| s.error()).sum::<f64>() / v.len() as f64;
-    let with = mean(&score(&net, &set).unwrap());
+    let s = shipped();
+    let with = mean_error(&net, &s, 200);
     net.config.mirror_weight = 0.0;
-    let without = mean(&score(&net, &set).unwrap());
+    let without = mean_error(&net, &s, 200);
     eprintln!("mean error: mirror images {with:.1} m, without {without:.1} m");
     assert!(with < 0.9 * without, "mirror images {with:.1} m, without {without:.1} m");
 }
@@ -1024,15 +1105,14 @@ fn mirror_prototypes_are_the_carried_maps_mirrored_views() {
 #[test]
 fn the_flat_field_lowers_the_regression_error() {
     use pilotage::eval::regress::{RegressEvalConfig, test_set};
-    use pilotage::nn::regression::{RegressionNet, score};
-    let (mut net, mut card) =
-        RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap();
+    use pilotage::nn::regression::score;
+    let (mut net, mut card) = shipped_net();
     assert!(card.config.flat_field);
     read_as_before_the_turns(&mut net);
     let cfg = RegressEvalConfig { views: 500, ..Default::default() };
     let mean =
         |v: &[pilotage::nn::regression::Scored]| v.iter().map(|s| s.error()).sum::<f64>() / v.len() as f64;
-    let with = mean(&score(&net, &test_set(&common::wv3(), &card, &cfg).unwrap()).unwrap());
+    let with = mean_error(&net, &shipped(), 500);
     card.config.flat_field = false;
     net.config.flat_field = false;
     let without = mean(&score(&net, &test_set(&common::wv3(), &card, &cfg).unwrap()).unwrap());

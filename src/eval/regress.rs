@@ -15,7 +15,7 @@ use crate::map::{GeoBounds, MapSource};
 use crate::nn::NnError;
 use crate::nn::regression::{
     Calibration, DeployedScale, NOMINAL_COVERAGE, Part, Regions, RegressionCard, RegressionNet,
-    RegressionTrainState, Scored, ViewSet, coverage, quantile, score,
+    RegressionTrainState, Scored, ViewSet, coverage, quantile, score, score_cosines,
 };
 use crate::nn::retrieval::CameraSampling;
 
@@ -39,6 +39,11 @@ impl Default for RegressEvalConfig {
         Self { views: 500, seed: 11, camera: None, effects: None, fix: RegressionFixConfig::default() }
     }
 }
+
+/// How many test views [`evaluate_model`] runs through the fix source end to end
+/// ([`Regression::locate`]: its latency, and its agreement with the evaluation's predictions);
+/// the others are judged from those predictions by the source's own rule.
+pub const FIX_TIMED_VIEWS: usize = 50;
 
 /// Errors in metres and as fractions.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -90,8 +95,14 @@ pub struct ModelReport {
     pub accepted_mean_d2: Option<f64>,
     pub rejected_too_uncertain: usize,
     pub rejected_outside: usize,
-    /// Whole fix (north-up view + network, one thread), mean over the test views, ms.
+    /// Whole fix (north-up view + network, one thread), mean over the first
+    /// [`FIX_TIMED_VIEWS`] test views, ms.
     pub latency_ms: f64,
+    /// On those views, the largest difference between the fix source's own prediction (the
+    /// frame read by [`Regression::locate`]) and the evaluation's (the set's discs), in the
+    /// mean (normalised ROI units) or in a σ (relative): the returned share and errors above
+    /// judge the evaluation's predictions by the source's own rule ([`Regression::judge`]).
+    pub fix_agreement: f64,
     /// Reliability: (nominal p, observed share) raw and calibrated, p = 0.05 … 0.99.
     pub reliability_raw: Vec<(f64, f64)>,
     pub reliability_calibrated: Option<Vec<(f64, f64)>>,
@@ -191,7 +202,17 @@ pub fn evaluate_model(
     cfg: &RegressEvalConfig,
 ) -> Result<ModelReport, crate::fix::FixError> {
     let mut net = net;
-    let scored = score(&net, set)?;
+    // The discs are described once: the raw and the calibrated readings differ in the logit
+    // scale only, which [`RegressionNet::predict_cosines`] applies after the backbone.
+    let cos = match &set.discs {
+        Some(d) if net.uses_side_discs() => Some(net.disc_cosines(d)?),
+        _ => None,
+    };
+    let score_once = |net: &crate::nn::regression::RegressionNet| match &cos {
+        Some(c) => score_cosines(net, set, c),
+        None => score(net, set),
+    };
+    let scored = score_once(&net)?;
     let roi = net.roi;
     let view_m = net.config.view_m;
     let footprints: Vec<f64> = set.views.iter().map(|v| v.mpp * v.width as f64).collect();
@@ -202,7 +223,7 @@ pub fn evaluate_model(
     let scored_cal: Option<Vec<Scored>> = match cal {
         Some(c) => {
             net.set_logit_scale(c.logit_scale, c.soften_mean);
-            let sc = score(&net, set)?;
+            let sc = score_once(&net)?;
             net.set_logit_scale(1.0, false);
             Some(sc)
         }
@@ -226,11 +247,24 @@ pub fn evaluate_model(
     let source = Regression::new(net, card, fixcfg)?;
     let (mut acc, mut too, mut outside) = (Vec::new(), 0, 0);
     let (mut acc_fp, mut acc_d2) = (Vec::new(), Vec::new());
-    let t0 = std::time::Instant::now();
     let fix_scored = scored_cal.as_ref().unwrap_or(&scored);
-    for ((v, s), fp) in set.views.iter().zip(fix_scored).zip(&footprints) {
+    // The fix source end to end on the first views: its time, and that it predicts what the
+    // evaluation did (the same discs, described again one frame at a time).
+    let timed = set.views.len().min(FIX_TIMED_VIEWS);
+    let mut fix_agreement = 0f64;
+    let t0 = std::time::Instant::now();
+    for (v, s) in set.views.iter().zip(fix_scored).take(timed) {
         let o = source.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured)?;
-        match o.result {
+        let (p, q) = (&o.prediction, &s.prediction);
+        let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1e-12);
+        for d in [(p.x - q.x).abs(), (p.y - q.y).abs(), rel(p.sigma_x, q.sigma_x), rel(p.sigma_y, q.sigma_y)]
+        {
+            fix_agreement = fix_agreement.max(if d.is_nan() { f64::INFINITY } else { d });
+        }
+    }
+    let latency_ms = 1e3 * t0.elapsed().as_secs_f64() / timed.max(1) as f64;
+    for (s, fp) in fix_scored.iter().zip(&footprints) {
+        match source.judge(&s.prediction) {
             Ok(_) => {
                 acc.push(s);
                 acc_fp.push(*fp);
@@ -240,7 +274,6 @@ pub fn evaluate_model(
             Err(RegressionRejection::OutsideArea { .. }) => outside += 1,
         }
     }
-    let latency_ms = 1e3 * t0.elapsed().as_secs_f64() / set.views.len().max(1) as f64;
     let gate2 = pilotage_filters::Config::default().position_gate.powi(2);
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let inside: Option<Vec<f64>> = (has_sigma && !acc_d2.is_empty())
@@ -271,6 +304,7 @@ pub fn evaluate_model(
         rejected_too_uncertain: too,
         rejected_outside: outside,
         latency_ms,
+        fix_agreement,
         reliability_raw: reliability(&d2, 1.0),
         reliability_calibrated: d2c.as_ref().map(|d| reliability(d, 1.0)),
     })

@@ -235,6 +235,38 @@ impl Look {
     }
 }
 
+/// Each disc's cosines to the anchors' prototypes, for a set of multi-disc views
+/// ([`RegressionNet::disc_cosines`]): the backbone's work of a prediction, kept so that the
+/// cheap rest ([`RegressionNet::predict_cosines`]) can be read several ways.
+pub struct DiscCosines {
+    /// Each view's count of discs, view after view.
+    counts: Vec<usize>,
+    /// [D, M]: the D discs of all views in order, against the M anchors' prototypes.
+    plain: Tensor,
+    /// Per look (the mirror image, then the quarter turns), the cosines [D, M] of each of its
+    /// views against its block of prototypes; empty where the config did not read the look.
+    looks: [Vec<Tensor>; 2],
+}
+
+impl DiscCosines {
+    /// How many views they describe.
+    pub fn views(&self) -> usize {
+        self.counts.len()
+    }
+
+    /// The cosines of the first `n` views (all of them where there are fewer).
+    pub fn first(&self, n: usize) -> DiscCosines {
+        let n = n.min(self.counts.len());
+        let rows = self.counts[..n].iter().sum::<usize>() as i64;
+        let cut = |t: &Tensor| t.narrow(0, 0, rows);
+        DiscCosines {
+            counts: self.counts[..n].to_vec(),
+            plain: cut(&self.plain),
+            looks: [0, 1].map(|k| self.looks[k].iter().map(cut).collect()),
+        }
+    }
+}
+
 /// The quarter turns of [`RegressionConfig::turn_weight`]'s looks, as `rot90` counts over a
 /// view's image axes (rows, columns): 1 turns it a quarter counter-clockwise, 3 clockwise.
 /// `anchors/turn_prototypes` holds one block of M rows per entry, in this order.
@@ -740,7 +772,17 @@ pub fn fit_full_calibration(
     mode: CalibrationMode,
 ) -> Result<Calibration, NnError> {
     let input = head_input(net, set)?;
-    let raw = score_input(net, &input, set)?;
+    fit_full_calibration_of(net, &input, set, mode)
+}
+
+/// [`fit_full_calibration`] from the head's input of the set, computed once by the caller.
+fn fit_full_calibration_of(
+    net: &mut RegressionNet,
+    input: &HeadInput,
+    set: &ViewSet,
+    mode: CalibrationMode,
+) -> Result<Calibration, NnError> {
+    let raw = score_input(net, input, set)?;
     let scales: Vec<f64> =
         if net.config.head == Head::Anchors { (1..=15).map(|k| 0.1 * k as f64).collect() } else { vec![1.0] };
     // (worst gap, NLL, calibration) of each scale, softening the spread only, then the mean too.
@@ -756,7 +798,7 @@ pub fn fit_full_calibration(
                 continue;
             }
             net.set_logit_scale(k, soften_mean);
-            let sc = score_input(net, &input, set)?;
+            let sc = score_input(net, input, set)?;
             let inner = if matches!(mode, CalibrationMode::Spread | CalibrationMode::Quantile) {
                 fit_calibration_nll(&sc, &net.roi)
             } else {
@@ -789,7 +831,7 @@ pub fn fit_full_calibration(
     let mut c = best.expect("at least one scale").2;
     if mode == CalibrationMode::Quantile {
         net.set_logit_scale(c.logit_scale, c.soften_mean);
-        let sc = score_input(net, &input, set);
+        let sc = score_input(net, input, set);
         net.set_logit_scale(1.0, false);
         let d2: Vec<f64> = sc?.iter().map(|s| s.d2_calibrated(&net.roi, &c)).collect();
         let map = RadialMap::fit(&d2).ok_or_else(|| NnError::BadConfig {
@@ -1468,7 +1510,18 @@ impl RegressionNet {
     /// anchor there is left out, the others scaled up to the view's count of discs. A view
     /// of one disc gets the centre disc's logits. Anchors head only.
     pub fn disc_logits(&self, views: &[Vec<ViewDisc>]) -> Result<(Tensor, Tensor), NnError> {
-        let (Some((w, scale, _)), Some((px, py))) = (&self.anchors, &self.cells) else {
+        let cos = self.disc_cosines(views)?;
+        self.combined_logits(views, &cos, 0, views.len(), false)
+    }
+
+    /// The backbone's share of [`disc_logits`](Self::disc_logits): each disc's cosines to the
+    /// anchors' prototypes, plainly and in each look the config reads now (mirror image,
+    /// quarter turns), before the looks' weights and the logit scale. Read back by
+    /// [`predict_cosines`](Self::predict_cosines), they let one set of views be read with the
+    /// looks' weights, the side discs, the refinement or the calibration changed, without
+    /// describing the discs again. Anchors head only.
+    pub fn disc_cosines(&self, views: &[Vec<ViewDisc>]) -> Result<DiscCosines, NnError> {
+        let Some((w, _, _)) = &self.anchors else {
             return Err(NnError::BadConfig {
                 field: "side_discs",
                 value: format!("{:?} head", self.config.head),
@@ -1482,28 +1535,134 @@ impl RegressionNet {
                 want: "the centre disc at least".into(),
             });
         }
-        let inputs: Vec<Vec<f32>> = views.iter().flatten().map(|d| d.input.clone()).collect();
-        let x = views_batch(&inputs, self.config.input)?.to_device(self.device());
+        let wn = w / (w.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12);
+        let looks = [(&self.mirror, self.config.mirror_weight), (&self.turns, self.config.turn_weight)];
+        let read = looks.map(|(p, w)| p.is_some() && w > 0.0);
+        let (mut plain, mut per_look) = (Vec::new(), [Vec::new(), Vec::new()]);
+        // 64 views a batch, as the views were always described: a batch's size may change
+        // the backbone's float32 in the last bits.
+        for chunk in views.chunks(64) {
+            let inputs: Vec<Vec<f32>> = chunk.iter().flatten().map(|d| d.input.clone()).collect();
+            let x = views_batch(&inputs, self.config.input)?.to_device(self.device());
+            tch::no_grad(|| {
+                plain.push(self.features_t(&x, false).matmul(&wn.transpose(0, 1)));
+                for (k, look) in [Look::Mirror, Look::Turns].into_iter().enumerate() {
+                    let Some(p) = looks[k].0.as_ref().filter(|_| read[k]) else { continue };
+                    let tv = look.views(&x);
+                    let m = p.size()[0] / tv.len() as i64;
+                    let blocks: Vec<Tensor> = tv
+                        .iter()
+                        .enumerate()
+                        .map(|(i, v)| {
+                            let block = p.narrow(0, i as i64 * m, m);
+                            self.features_t(v, false).matmul(&block.transpose(0, 1))
+                        })
+                        .collect();
+                    per_look[k].push(blocks);
+                }
+            });
+        }
+        let cat = |v: &[Tensor]| Tensor::cat(v, 0);
+        let looks = per_look.map(|chunks| {
+            let n = chunks.first().map_or(0, Vec::len);
+            (0..n).map(|i| cat(&chunks.iter().map(|c| c[i].shallow_clone()).collect::<Vec<_>>())).collect()
+        });
+        Ok(DiscCosines { counts: views.iter().map(Vec::len).collect(), plain: cat(&plain), looks })
+    }
+
+    /// Predictions for multi-disc views from their cosines ([`disc_cosines`](Self::disc_cosines)),
+    /// read under the config as it is now: the looks' weights, the logit scale, the refinement,
+    /// and the side discs (without them, each view's centre disc alone and plainly, as
+    /// [`predict`](Self::predict) reads it). A look the config reads must have been computed.
+    pub fn predict_cosines(
+        &self,
+        views: &[Vec<ViewDisc>],
+        cos: &DiscCosines,
+    ) -> Result<Vec<Prediction>, NnError> {
+        if cos.counts.len() != views.len() || cos.counts.iter().zip(views).any(|(c, v)| *c != v.len()) {
+            return Err(NnError::BadInput {
+                what: "disc cosines",
+                got: format!("{} views' cosines", cos.counts.len()),
+                want: format!("the cosines of these {} views", views.len()),
+            });
+        }
+        let centre_only = !self.uses_side_discs();
+        let mut out = Vec::with_capacity(views.len());
+        for start in (0..views.len()).step_by(64) {
+            let n = 64.min(views.len() - start);
+            let (l, fam) = self.combined_logits(views, cos, start, n, centre_only)?;
+            let o = tch::no_grad(|| self.head_from_logits_t(&l, &fam));
+            let v = Vec::<f64>::try_from(o.to_kind(Kind::Double).to_device(Device::Cpu).flatten(0, -1))?;
+            out.extend(v.chunks(OUTPUTS).map(prediction_of));
+        }
+        Ok(out)
+    }
+
+    /// The combined logits and familiarity (as [`disc_logits`](Self::disc_logits)) of views
+    /// `start..start + n` from their cosines, the looks weighted as the config says now; with
+    /// `centre_only`, each view's centre disc alone.
+    fn combined_logits(
+        &self,
+        views: &[Vec<ViewDisc>],
+        cos: &DiscCosines,
+        start: usize,
+        n: usize,
+        centre_only: bool,
+    ) -> Result<(Tensor, Tensor), NnError> {
+        let (Some((_, scale, _)), Some((px, py))) = (&self.anchors, &self.cells) else {
+            return Err(NnError::BadConfig {
+                field: "side_discs",
+                value: format!("{:?} head", self.config.head),
+                reason: "only the anchors head reads several discs",
+            });
+        };
+        let weights = [
+            ("mirror_weight", &self.mirror, self.config.mirror_weight),
+            ("turn_weight", &self.turns, self.config.turn_weight),
+        ];
+        for (k, (field, protos, w)) in weights.iter().enumerate() {
+            if !centre_only && protos.is_some() && *w > 0.0 && cos.looks[k].is_empty() {
+                return Err(NnError::BadConfig {
+                    field,
+                    value: w.to_string(),
+                    reason: "the disc cosines were computed without this look",
+                });
+            }
+        }
+        let views = &views[start..start + n];
+        let first: usize = cos.counts[..start].iter().sum();
+        let rows: usize = views.iter().map(Vec::len).sum();
+        // The rows read: every disc of the views, or each view's first.
+        let pick = |t: &Tensor| {
+            let t = t.narrow(0, first as i64, rows as i64);
+            if centre_only {
+                let mut at = Vec::with_capacity(n);
+                let mut r = 0i64;
+                for v in views {
+                    at.push(r);
+                    r += v.len() as i64;
+                }
+                t.index_select(0, &Tensor::from_slice(&at).to_device(t.device()))
+            } else {
+                t
+            }
+        };
+        let views: Vec<&[ViewDisc]> =
+            views.iter().map(|v| if centre_only { &v[..1] } else { &v[..] }).collect();
         let (logits, cos_max) = tch::no_grad(|| {
-            let f = self.features_t(&x, false);
-            let wn = w / (w.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12);
-            let cos = f.matmul(&wn.transpose(0, 1));
-            let fam = cos.amax([1i64].as_slice(), true);
-            let mut cos = cos;
-            let looks = [
-                (Look::Mirror, &self.mirror, self.config.mirror_weight),
-                (Look::Turns, &self.turns, self.config.turn_weight),
-            ];
-            for (look, protos, w) in looks {
-                let Some(p) = protos.as_ref().filter(|_| w > 0.0) else { continue };
-                let views = look.views(&x);
-                let m = p.size()[0] / views.len() as i64;
-                for (i, v) in views.iter().enumerate() {
-                    let block = p.narrow(0, i as i64 * m, m);
-                    cos += self.features_t(v, false).matmul(&block.transpose(0, 1)) * w;
+            let plain = pick(&cos.plain);
+            let fam = plain.amax([1i64].as_slice(), true);
+            // A copy: the rows picked may be a view of the kept cosines, which stay as they are.
+            let mut c = plain.copy();
+            for (k, (_, _, w)) in weights.iter().enumerate() {
+                if *w <= 0.0 || centre_only {
+                    continue;
+                }
+                for t in &cos.looks[k] {
+                    c += pick(t) * *w;
                 }
             }
-            (cos * scale.exp(), fam)
+            (c * scale.exp(), fam)
         });
         let m = logits.size()[1] as usize;
         let flat = Vec::<f32>::try_from(logits.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1))?;
@@ -1524,7 +1683,7 @@ impl RegressionNet {
         let mut out = Vec::with_capacity(views.len() * m);
         let mut fam = Vec::with_capacity(views.len());
         let mut row = 0;
-        for v in views {
+        for v in &views {
             let disc_logits = |k: usize| &flat[(row + k) * m..(row + k + 1) * m];
             fam.push(fam_all[row]);
             let (mut sum, mut count) = (vec![0f64; m], vec![0u32; m]);
@@ -2054,6 +2213,17 @@ pub struct ViewSet {
 }
 
 impl ViewSet {
+    /// The set's first `n` views (all of them where there are fewer): the set of `n` views
+    /// drawn from the same seed.
+    pub fn first(&self, n: usize) -> ViewSet {
+        let n = n.min(self.views.len());
+        ViewSet {
+            views: self.views[..n].to_vec(),
+            inputs: self.inputs[..n].to_vec(),
+            discs: self.discs.as_ref().map(|d| d[..n].to_vec()),
+        }
+    }
+
     /// `n` views centred in `within` (frames anywhere on the camera map), from `seed`'s
     /// sequence (view i from `pair_seed(seed, u64::MAX, i)`).
     pub fn sample(
@@ -2158,6 +2328,21 @@ pub fn score(net: &RegressionNet, set: &ViewSet) -> Result<Vec<Scored>, NnError>
         Some(d) if net.uses_side_discs() => net.predict_discs(d)?,
         _ => net.predict(&set.inputs)?,
     };
+    Ok(preds.into_iter().zip(&set.views).map(|(p, v)| scored(net, p, v.position)).collect())
+}
+
+/// Scores a network on a view set from the cosines of its discs
+/// ([`RegressionNet::disc_cosines`] of `set.discs`), read under the network's config as it is
+/// now: as [`score`] for a network that reads the side discs, without describing them again.
+pub fn score_cosines(net: &RegressionNet, set: &ViewSet, cos: &DiscCosines) -> Result<Vec<Scored>, NnError> {
+    let Some(discs) = &set.discs else {
+        return Err(NnError::BadInput {
+            what: "view set",
+            got: "no discs".into(),
+            want: "a set sampled for a network that reads the side discs".into(),
+        });
+    };
+    let preds = net.predict_cosines(discs, cos)?;
     Ok(preds.into_iter().zip(&set.views).map(|(p, v)| scored(net, p, v.position)).collect())
 }
 
@@ -2828,9 +3013,10 @@ pub fn recalibrate(
         });
     }
     let val = validation_set(camera_map, &card, None)?;
-    let cal = fit_full_calibration(&mut net, &val, mode)?;
-    let mut errors: Vec<f64> =
-        score_input(&net, &head_input(&net, &val)?, &val)?.iter().map(Scored::error).collect();
+    // The validation views are described once, for the fit and for their errors.
+    let input = head_input(&net, &val)?;
+    let cal = fit_full_calibration_of(&mut net, &input, &val, mode)?;
+    let mut errors: Vec<f64> = score_input(&net, &input, &val)?.iter().map(Scored::error).collect();
     errors.sort_by(f64::total_cmp);
     let validation_mean_m = errors.iter().sum::<f64>() / errors.len().max(1) as f64;
     let validation_median_m = errors.get(errors.len() / 2).copied().unwrap_or(f64::NAN);

@@ -412,7 +412,7 @@ fn print_report(r: &RegressReport) {
     println!();
     for m in r.models.iter().filter(|m: &&ModelReport| m.loss == "nll") {
         println!(
-            "fix source ({}, σ × {:.3}{}): {} returned as fixes, {} too uncertain, {} outside the area; accepted: {}; {:.2} ms per fix on one thread",
+            "fix source ({}, σ × {:.3}{}): {} returned as fixes, {} too uncertain, {} outside the area; accepted: {}; {:.2} ms per fix on one thread (the first {} views end to end, agreeing with the evaluation's predictions to {:.1e})",
             m.model,
             m.fix_sigma_scale,
             m.deployed.map_or(String::new(), |d| format!(", the {:?} camera's stage", d.effects).to_lowercase()),
@@ -429,7 +429,9 @@ fn print_report(r: &RegressReport) {
                 m.accepted_outside_gate,
                 m.accepted_mean_d2.map_or("-".into(), |v| format!("{v:.2}"))
             )),
-            m.latency_ms
+            m.latency_ms,
+            r.views.min(regress::FIX_TIMED_VIEWS),
+            m.fix_agreement
         );
     }
 }
