@@ -126,6 +126,14 @@ fn a_bad_config_names_the_file_and_field() {
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("bad.toml") && err.contains("fix_evry"), "{err}");
+    // A thread count below one is named too.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["fly", "--max-frames", "3", "--threads", "0", "--out"])
+        .arg(dir.join("out"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--threads 0"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -18,7 +18,11 @@ use rand_distr::Distribution;
 use std::path::{Path, PathBuf};
 use tch::Tensor;
 
+/// The shipped models' folder. Every test that reads a model comes through here, and so sets
+/// libtorch to one thread: the tests run two at a time on the 2-core machines, and two threads
+/// each beside another test's work halve the speed (docs/benchmarks.md).
 fn models() -> PathBuf {
+    tch::set_num_threads(1);
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models")
 }
 

@@ -138,6 +138,12 @@ struct FlyArgs {
     /// fixtures/models/retrieval.safetensors.
     #[arg(long)]
     retrieval_model: Option<PathBuf>,
+    /// libtorch threads for the networks (--vo hybrid / siamese, --fixes retrieval /
+    /// regression / both). Default 1, as the eval commands: their latencies are one core's,
+    /// and two threads beside other work on a 2-core machine made a retrieval flight 1.9×
+    /// slower (docs/benchmarks.md).
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
     /// The index for --fixes retrieval/both (`pilotage index build`). Default: the one kept in
     /// $PILOTAGE_DATA/index/ for this map and model, built the first time (about a minute).
     #[arg(long)]
@@ -217,6 +223,10 @@ fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::error::Error
     use pilotage::camera::{Camera, Intrinsics};
     use pilotage::eval::flight::{self, Summary};
     use pilotage::nav::flight::FlightSetup;
+    if a.threads < 1 {
+        return Err(format!("--threads {}: must be at least 1", a.threads).into());
+    }
+    tch::set_num_threads(a.threads);
     let data = pilotage::data_dir();
     let route_path = a
         .route
