@@ -15,7 +15,7 @@ use crate::map::{GeoBounds, MapSource};
 use crate::nn::NnError;
 use crate::nn::regression::{
     Calibration, DeployedScale, NOMINAL_COVERAGE, Part, Regions, RegressionCard, RegressionNet,
-    RegressionTrainState, Scored, ViewSet, coverage, quantile, score, score_cosines,
+    RegressionTrainState, Scored, ViewSet, coverage, head_input, quantile, score_input,
 };
 use crate::nn::retrieval::CameraSampling;
 
@@ -202,17 +202,10 @@ pub fn evaluate_model(
     cfg: &RegressEvalConfig,
 ) -> Result<ModelReport, crate::fix::FixError> {
     let mut net = net;
-    // The discs are described once: the raw and the calibrated readings differ in the logit
-    // scale only, which [`RegressionNet::predict_cosines`] applies after the backbone.
-    let cos = match &set.discs {
-        Some(d) if net.uses_side_discs() => Some(net.disc_cosines(d)?),
-        _ => None,
-    };
-    let score_once = |net: &crate::nn::regression::RegressionNet| match &cos {
-        Some(c) => score_cosines(net, set, c),
-        None => score(net, set),
-    };
-    let scored = score_once(&net)?;
+    // The views are described once: the raw and the calibrated readings differ in the logit
+    // scale only, which the head applies after what it reads.
+    let input = head_input(&net, set)?;
+    let scored = score_input(&net, &input, set)?;
     let roi = net.roi;
     let view_m = net.config.view_m;
     let footprints: Vec<f64> = set.views.iter().map(|v| v.mpp * v.width as f64).collect();
@@ -223,7 +216,7 @@ pub fn evaluate_model(
     let scored_cal: Option<Vec<Scored>> = match cal {
         Some(c) => {
             net.set_logit_scale(c.logit_scale, c.soften_mean);
-            let sc = score_once(&net)?;
+            let sc = score_input(&net, &input, set)?;
             net.set_logit_scale(1.0, false);
             Some(sc)
         }

@@ -1633,18 +1633,22 @@ impl RegressionNet {
         let first: usize = cos.counts[..start].iter().sum();
         let rows: usize = views.iter().map(Vec::len).sum();
         // The rows read: every disc of the views, or each view's first.
+        let centres = centre_only.then(|| {
+            let at: Vec<i64> = views
+                .iter()
+                .scan(0i64, |r, v| {
+                    let at = *r;
+                    *r += v.len() as i64;
+                    Some(at)
+                })
+                .collect();
+            Tensor::from_slice(&at).to_device(cos.plain.device())
+        });
         let pick = |t: &Tensor| {
             let t = t.narrow(0, first as i64, rows as i64);
-            if centre_only {
-                let mut at = Vec::with_capacity(n);
-                let mut r = 0i64;
-                for v in views {
-                    at.push(r);
-                    r += v.len() as i64;
-                }
-                t.index_select(0, &Tensor::from_slice(&at).to_device(t.device()))
-            } else {
-                t
+            match &centres {
+                Some(at) => t.index_select(0, at),
+                None => t,
             }
         };
         let views: Vec<&[ViewDisc]> =
@@ -2674,14 +2678,15 @@ fn in_chunks(x: &Tensor, f: impl Fn(&Tensor) -> Tensor) -> Tensor {
     Tensor::cat(&parts, 0)
 }
 
-/// What the head reads of a view set, computed once for the calibration's many scales: the
-/// features of its views, or with side discs their combined logits and familiarity.
-enum HeadInput {
+/// What the head reads of a view set, computed once for the calibration's many scales (and
+/// `eval regress`'s raw and calibrated readings): the features of its views, or with side
+/// discs their combined logits and familiarity. The logit scale is applied after it.
+pub(crate) enum HeadInput {
     Features(Tensor),
     Logits(Tensor, Tensor),
 }
 
-fn head_input(net: &RegressionNet, set: &ViewSet) -> Result<HeadInput, NnError> {
+pub(crate) fn head_input(net: &RegressionNet, set: &ViewSet) -> Result<HeadInput, NnError> {
     Ok(match &set.discs {
         Some(d) if net.uses_side_discs() => {
             let (l, fam) = net.disc_logits(d)?;
@@ -2691,7 +2696,11 @@ fn head_input(net: &RegressionNet, set: &ViewSet) -> Result<HeadInput, NnError> 
     })
 }
 
-fn score_input(net: &RegressionNet, input: &HeadInput, set: &ViewSet) -> Result<Vec<Scored>, NnError> {
+pub(crate) fn score_input(
+    net: &RegressionNet,
+    input: &HeadInput,
+    set: &ViewSet,
+) -> Result<Vec<Scored>, NnError> {
     match input {
         HeadInput::Features(f) => score_features(net, f, set),
         HeadInput::Logits(l, fam) => {
