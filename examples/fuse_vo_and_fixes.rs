@@ -30,6 +30,7 @@ fn main() {
                 east: d,
                 cov: Matrix2::identity() * 25.0,
                 shares_bias: false,
+                bias_loading: 1.0,
             });
             println!("t = {t:5.1} s: fix {out:?}");
         }

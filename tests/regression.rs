@@ -695,17 +695,21 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 /// The regression alone as the filter's fix source over the 6.3 km survey at 145 m AGL (the
 /// camera on the date the network was never trained on), with the card's clean-camera stage,
 /// each answer fused 0.1 s after its request (the config's fixed latency: the flight is the
-/// same on any machine), and while lost a fix at most every 1 s (`lost_fix_every`). Measured
-/// with the refinement and the quarter turns (2026-12-15, seed 1): fused mean 3.20 m, max
-/// 8.83 m, ATE 3.65 m; 109 requested, 101 reached the gate, 1 rejected; mean NIS 1.83 (issue
-/// 7: 2 ± 0.5), 1.47 over the accepted, 96.0% inside the 95% bound; the fused fixes' own d²
-/// (the truth under each fix's covariance) 1.81 (seeds 2 and 3: NIS 1.70 and 2.21). The same
+/// same on any machine), while lost a fix at most every 1 s (`lost_fix_every`), and since
+/// 2026-12-18 the fixes' shared error modelled as the config says (0.59 of each fix's smallest
+/// variance, over 80 m: EQUATIONS.md §2c). Measured so (seed 1): fused mean 3.10 m, max 8.39
+/// m, ATE 3.54 m; 109 requested, 101 reached the gate, 1 rejected; mean NIS 2.05 (issue 7:
+/// 2 ± 0.5), 1.68 over the accepted; own d² 1.81 (seeds 2 and 3: NIS 1.90 and 2.42). Without
+/// the shared error (2026-12-15, with the refinement and the quarter turns): fused mean 3.20 m,
+/// max 8.83 m, ATE 3.65 m; NIS 1.83, 1.47 over the accepted, 96.0% inside the 95% bound; the
+/// fused fixes' own d² (the truth under each fix's covariance) 1.81 (seeds 2 and 3: NIS 1.70
+/// and 2.21). The same
 /// card asking every frame while lost: NIS 2.52 (seed 2: 4.72), one ambiguous frame 135 m off
 /// fused 11 times. The card before (no refinement, no quarter turns; every frame while lost):
 /// 2.99 / 10.74 m, ATE 3.75 m, 132 gated, none rejected, NIS 1.57, own d² 1.77. Bounds: the
-/// measured ones (1.25×; the count 0.8×). The fused fixes' own d² sits above the NIS because
-/// consecutive fixes' errors are correlated (docs/regression.md); bound issue 7's 2 ± 0.5 on
-/// it too.
+/// measured ones (1.25×; the count 0.8×). Without the shared error the fused fixes' own d²
+/// sat above the NIS because consecutive fixes' errors are correlated (docs/regression.md);
+/// bound issue 7's 2 ± 0.5 on it too.
 #[test]
 fn regression_fixes_alone_keep_the_filter_bounded() {
     let dir = tmp("fly");

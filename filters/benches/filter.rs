@@ -51,6 +51,7 @@ fn bench(c: &mut Criterion) {
                 east: 0.0,
                 cov: Matrix2::identity() * 25.0,
                 shares_bias: false,
+                bias_loading: 1.0,
             };
             black_box(f.fuse_position(black_box(&p)))
         })

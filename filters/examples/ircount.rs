@@ -19,6 +19,7 @@ fn main() {
                     east: 0.0,
                     cov: Matrix2::identity() * 25.0,
                     shares_bias: false,
+                    bias_loading: 1.0,
                 }));
             }
             "odo" => {

@@ -269,7 +269,8 @@ impl<const H: usize> Ekf<H> {
     /// filter's time, if `t` is older). Increments the reset counter. The history is cleared:
     /// nothing older than a reset is replayed across it.
     pub fn reset_to(&mut self, t: f64, north: f64, east: f64, cov: Matrix2<f64>) -> FuseOutcome {
-        let probe = Input::Position(PositionFix { t, north, east, cov, shares_bias: false });
+        let probe =
+            Input::Position(PositionFix { t, north, east, cov, shares_bias: false, bias_loading: 1.0 });
         if !probe.is_valid() {
             return FuseOutcome::NotFinite;
         }

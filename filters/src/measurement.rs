@@ -33,6 +33,21 @@ pub struct PositionFix {
     /// [`Config::fix_bias_std`]: crate::Config::fix_bias_std
     #[cfg_attr(feature = "serde", serde(default))]
     pub shares_bias: bool,
+    /// How much of the shared offset this fix carries (eq. 15b: p + a·b + w), finite and > 0
+    /// when `shares_bias`; 1 (the default) for a source whose fixes all share one offset of
+    /// σ [`Config::fix_bias_std`]. A source whose fixes' σ vary widely gives each its own
+    /// share: the navigator's `fix_bias_share` ρ₀ sets a² σ_b² = ρ₀ × the fix's smallest
+    /// variance, so that a precise fix and a coarse one share the same fraction of their
+    /// error.
+    ///
+    /// [`Config::fix_bias_std`]: crate::Config::fix_bias_std
+    #[cfg_attr(feature = "serde", serde(default = "unit_loading"))]
+    pub bias_loading: f64,
+}
+
+#[cfg(feature = "serde")]
+fn unit_loading() -> f64 {
+    1.0
 }
 
 /// A heading measurement (compass, map-matching), rad clockwise from north.
@@ -66,7 +81,7 @@ impl PositionFix {
     /// A fix given as latitude/longitude (radians) through a local projection.
     pub fn from_lat_lon(t: f64, lat: f64, lon: f64, cov: Matrix2<f64>, proj: &impl LocalProjection) -> Self {
         let ne = proj.to_north_east(lat, lon);
-        Self { t, north: ne.x, east: ne.y, cov, shares_bias: false }
+        Self { t, north: ne.x, east: ne.y, cov, shares_bias: false, bias_loading: 1.0 }
     }
 }
 
@@ -106,7 +121,11 @@ impl Input {
                 let vals = [o.t0, o.t1, o.dx, o.dy, o.dtheta];
                 vals.iter().all(|v| v.is_finite()) && o.t1 >= o.t0 && spd3(&o.cov)
             }
-            Input::Position(p) => [p.t, p.north, p.east].iter().all(|v| v.is_finite()) && spd2(&p.cov),
+            Input::Position(p) => {
+                [p.t, p.north, p.east].iter().all(|v| v.is_finite())
+                    && spd2(&p.cov)
+                    && (!p.shares_bias || (p.bias_loading.is_finite() && p.bias_loading > 0.0))
+            }
             Input::Heading(h) => [h.t, h.heading, h.var].iter().all(|v| v.is_finite()) && h.var > 0.0,
             Input::Velocity(v) => [v.t, v.v_n, v.v_e].iter().all(|x| x.is_finite()) && spd2(&v.cov),
         }

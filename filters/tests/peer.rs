@@ -82,7 +82,9 @@ fn compare_with_filterpy(cfg: Config, shares_bias: bool) {
         );
         steps += 1;
         if next_fix < flight.fixes.len() && flight.fix_after[next_fix] == k && steps < 1000 {
-            let m = PositionFix { shares_bias, ..flight.fixes[next_fix] };
+            // With the offset, each fix carries its own share of it (eq. 15b's loading a).
+            let bias_loading = if shares_bias { 0.5 + 0.15 * (next_fix % 5) as f64 } else { 1.0 };
+            let m = PositionFix { shares_bias, bias_loading, ..flight.fixes[next_fix] };
             assert!(matches!(f.fuse_position(&m), FuseOutcome::Accepted { .. }));
             write!(script, "pos").unwrap();
             row(
@@ -90,7 +92,7 @@ fn compare_with_filterpy(cfg: Config, shares_bias: bool) {
                 [m.t, m.north, m.east]
                     .into_iter()
                     .chain(m.cov.transpose().iter().copied())
-                    .chain([if shares_bias { 1.0 } else { 0.0 }]),
+                    .chain([if shares_bias { m.bias_loading } else { 0.0 }]),
             );
             steps += 1;
             next_fix += 1;

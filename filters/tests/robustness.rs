@@ -138,7 +138,14 @@ fn non_finite_inputs_give_not_finite_and_leave_the_state_bit_identical() {
             assert_eq!(f.fuse_odometry(&v), FuseOutcome::NotFinite, "{v:?}");
             calls += 1;
         }
-        let fix = PositionFix { t: t + 0.05, north: 1.0, east: 2.0, cov: cov2, shares_bias: false };
+        let fix = PositionFix {
+            t: t + 0.05,
+            north: 1.0,
+            east: 2.0,
+            cov: cov2,
+            shares_bias: false,
+            bias_loading: 1.0,
+        };
         let mut fixes = vec![
             PositionFix { t: b, ..fix },
             PositionFix { north: b, ..fix },
@@ -171,15 +178,36 @@ fn non_finite_inputs_give_not_finite_and_leave_the_state_bit_identical() {
         calls += 1;
         assert_eq!(f.reset_to(t, b, 0.0, cov2), FuseOutcome::NotFinite);
     }
+    // A fix that shares the offset with a loading that is not a positive number is refused
+    // the same way (eq. 15b's a).
+    for a in [f64::NAN, f64::INFINITY, 0.0, -1.0] {
+        let m = PositionFix { t, north: 0.0, east: 0.0, cov: cov2, shares_bias: true, bias_loading: a };
+        assert_eq!(f.fuse_position(&m), FuseOutcome::NotFinite, "{a}");
+        calls += 1;
+    }
     // Not positive definite or not symmetric is refused the same way.
     let asym = Matrix2::new(25.0, 30.0, 0.0, 25.0);
     assert_eq!(
-        f.fuse_position(&PositionFix { t, north: 0.0, east: 0.0, cov: asym, shares_bias: false }),
+        f.fuse_position(&PositionFix {
+            t,
+            north: 0.0,
+            east: 0.0,
+            cov: asym,
+            shares_bias: false,
+            bias_loading: 1.0
+        }),
         FuseOutcome::NotFinite
     );
     let neg = Matrix2::new(-1.0, 0.0, 0.0, 25.0);
     assert_eq!(
-        f.fuse_position(&PositionFix { t, north: 0.0, east: 0.0, cov: neg, shares_bias: false }),
+        f.fuse_position(&PositionFix {
+            t,
+            north: 0.0,
+            east: 0.0,
+            cov: neg,
+            shares_bias: false,
+            bias_loading: 1.0
+        }),
         FuseOutcome::NotFinite
     );
     calls += 2;
@@ -250,7 +278,7 @@ mod abuse {
                     }
                     Op::Pos(dt, n, e, v, c) => {
                         let cov = Matrix2::new(v.abs(), c, c, v.abs());
-                        f.fuse_position(&PositionFix { t: t + dt * 1e-3, north: n, east: e, cov, shares_bias: false });
+                        f.fuse_position(&PositionFix { t: t + dt * 1e-3, north: n, east: e, cov, shares_bias: false, bias_loading: 1.0 });
                     }
                     Op::Heading(dt, h, v) => { f.fuse_heading(&HeadingFix { t: t + dt * 1e-3, heading: h, var: v }); }
                     Op::Vel(dt, a, b, v) => {
@@ -284,6 +312,7 @@ fn a_fixes_only_flight_leaves_no_subnormal_covariance() {
             east: 0.0,
             cov: Matrix2::identity() * 25.0,
             shares_bias: false,
+            bias_loading: 1.0,
         });
         assert!(matches!(out, FuseOutcome::Accepted { .. }), "fix {k}: {out:?}");
     }

@@ -121,6 +121,13 @@ pub struct NavConfig {
     pub retrieval_radius_min_m: f64,
     pub retrieval_lost_radius_m: f64,
     pub ncc: NccConfig,
+    /// With `[nav.filter] fix_bias_std` > 0, how a regression fix splits its covariance between
+    /// the offset its fixes share and its own error (EQUATIONS.md §2c). 0 (default): σ_b² of
+    /// each variance is shared, at most 80% of the smallest. ρ₀ in (0, 1): that fraction of
+    /// each fix's smallest variance is shared, the offset loaded per fix (eq. 15b), so that
+    /// fixes whose σ run from 4 to 20 m share the same part of their error. The validation
+    /// views measure ρ₀ ≈ 0.59 over L ≈ 80 m (docs/regression.md, "Four more ways…").
+    pub fix_bias_share: f64,
     /// A `[nav.filter]` table in a file sets only the fields it names; the others keep the
     /// navigator's defaults below (not the filter crate's own, which differ).
     #[serde(deserialize_with = "filter_over_nav_defaults")]
@@ -175,6 +182,7 @@ impl Default for NavConfig {
             retrieval_radius_min_m: 60.0,
             retrieval_lost_radius_m: 400.0,
             ncc: NccConfig::default(),
+            fix_bias_share: 0.0,
             // The velocity lives in the body frame (pilotage-filters EQUATIONS.md §2b), so the
             // predicted motion turns with the heading that VO's dθ drives. Noise tuned on the
             // default survey (docs/results.md, six settings tried): accel 0.7 m/s²/√Hz and
@@ -244,6 +252,13 @@ impl NavConfig {
         }
         if self.fix_sigma.is_nan() || self.fix_sigma <= 0.0 {
             return bad("fix_sigma", self.fix_sigma, "must be > 0");
+        }
+        if !(self.fix_bias_share.is_finite() && (0.0..1.0).contains(&self.fix_bias_share)) {
+            return bad(
+                "fix_bias_share",
+                self.fix_bias_share,
+                "must be in [0, 1): the share of a fix's variance its source's fixes have in common",
+            );
         }
         Ok(())
     }
@@ -620,7 +635,7 @@ impl<'a> Navigator<'a> {
     /// A map fix at `t`, `ne`, with the configured σ.
     fn map_fix(&self, t: f64, ne: Ned) -> PositionFix {
         let cov = Matrix2::identity() * self.cfg.fix_sigma.powi(2);
-        PositionFix { t, north: ne.n, east: ne.e, cov, shares_bias: false }
+        PositionFix { t, north: ne.n, east: ne.e, cov, shares_bias: false, bias_loading: 1.0 }
     }
 
     /// One direct regression fix for `frame`, to be fused with its own covariance (the
@@ -671,11 +686,18 @@ impl<'a> Navigator<'a> {
         let d = nalgebra::Vector2::new(ne.n - truth_ne.n, ne.e - truth_ne.e);
         rec.d2 = cov.cholesky().map_or(f64::NAN, |c| d.dot(&c.solve(&d)));
         let sb = self.ekf.config().fix_bias_std;
-        let pf = match own_part(&cov, sb) {
-            Some(own) if rec.source == FixSource::Regression => {
-                PositionFix { t: rec.t, north: ne.n, east: ne.e, cov: own, shares_bias: true }
+        let pf = match own_part(&cov, sb, self.cfg.fix_bias_share) {
+            Some((own, a)) if rec.source == FixSource::Regression => PositionFix {
+                t: rec.t,
+                north: ne.n,
+                east: ne.e,
+                cov: own,
+                shares_bias: true,
+                bias_loading: a,
+            },
+            _ => {
+                PositionFix { t: rec.t, north: ne.n, east: ne.e, cov, shares_bias: false, bias_loading: 1.0 }
             }
-            _ => PositionFix { t: rec.t, north: ne.n, east: ne.e, cov, shares_bias: false },
         };
         Decision { rec, plan: Plan { fusions: vec![(idx, pf)], fix_only: Some(ne) } }
     }
@@ -1032,12 +1054,17 @@ impl<'a> Navigator<'a> {
 /// models an offset of σ `sb` shared by the fixes (EQUATIONS.md §2c): cov − s I with s = σ_b²,
 /// at most 80% of cov's smallest variance so that the rest stays positive definite. None when
 /// no offset is modelled (`sb` 0) or `cov` is not a covariance.
-fn own_part(cov: &Matrix2<f64>, sb: f64) -> Option<Matrix2<f64>> {
+fn own_part(cov: &Matrix2<f64>, sb: f64, share: f64) -> Option<(Matrix2<f64>, f64)> {
     let min = cov.symmetric_eigenvalues().min();
     if !(sb > 0.0 && sb.is_finite() && min.is_finite() && min > 0.0) {
         return None;
     }
-    Some(cov - Matrix2::identity() * (sb * sb).min(0.8 * min))
+    // The variance the fix shares: the fraction `share` of its smallest variance, or σ_b² at
+    // most 80% of it. The offset is loaded by a with a² σ_b² that variance (EQUATIONS.md §2c,
+    // eq. 15b), so that the filter's model of the fix's whole error is its covariance: a fix
+    // sharper than the offset carries only the part of it that it can hold.
+    let shared = if share > 0.0 { share * min } else { (sb * sb).min(0.8 * min) };
+    Some((cov - Matrix2::identity() * shared, shared.sqrt() / sb))
 }
 
 #[cfg(test)]
@@ -1047,16 +1074,47 @@ mod shared_offset_tests {
     #[test]
     fn the_own_part_leaves_the_shared_variance_out() {
         let c = Matrix2::new(25.0, 5.0, 5.0, 36.0);
-        // σ_b 4 m: 16 m² out of each variance, the cross term kept.
-        let own = own_part(&c, 4.0).unwrap();
+        // σ_b 4 m: 16 m² out of each variance, the cross term kept, the whole offset carried.
+        let (own, a) = own_part(&c, 4.0, 0.0).unwrap();
         assert!((own - Matrix2::new(9.0, 5.0, 5.0, 20.0)).abs().max() < 1e-12, "{own}");
-        // A fix sharper than the offset keeps a fifth of its smallest variance.
+        assert!((a - 1.0).abs() < 1e-12, "{a}");
+        // A fix sharper than the offset keeps a fifth of its smallest variance and carries the
+        // offset scaled to the rest: a² σ_b² = 0.8 × 4 m².
         let small = Matrix2::identity() * 4.0;
-        let own = own_part(&small, 4.0).unwrap();
+        let (own, a) = own_part(&small, 4.0, 0.0).unwrap();
         assert!((own - Matrix2::identity() * 0.8).abs().max() < 1e-12, "{own}");
+        assert!((a * a * 16.0 - 3.2).abs() < 1e-12, "{a}");
         assert!(own.cholesky().is_some());
-        assert!(own_part(&c, 0.0).is_none());
-        assert!(own_part(&c, f64::NAN).is_none());
-        assert!(own_part(&Matrix2::new(1.0, 2.0, 2.0, 1.0), 1.0).is_none());
+        assert!(own_part(&c, 0.0, 0.0).is_none());
+        assert!(own_part(&c, f64::NAN, 0.0).is_none());
+        assert!(own_part(&Matrix2::new(1.0, 2.0, 2.0, 1.0), 1.0, 0.0).is_none());
+    }
+
+    #[test]
+    fn a_share_splits_every_fix_in_the_same_proportion() {
+        // ρ₀ 0.6: 60% of the smallest variance shared, whatever the fix's size; the filter's
+        // model of the whole error, own + a² σ_b² I, is the fix's covariance.
+        for (c, sb) in [
+            (Matrix2::new(25.0, 5.0, 5.0, 36.0), 4.5),
+            (Matrix2::new(400.0, 0.0, 0.0, 100.0), 4.5),
+            (Matrix2::identity() * 2.0, 1.0),
+        ] {
+            let min = c.symmetric_eigenvalues().min();
+            let (own, a) = own_part(&c, sb, 0.6).unwrap();
+            let whole = own + Matrix2::identity() * (a * sb).powi(2);
+            assert!((whole - c).abs().max() < 1e-9, "{whole} against {c}");
+            assert!(((a * sb).powi(2) - 0.6 * min).abs() < 1e-9);
+            assert!(own.cholesky().is_some(), "{own}");
+        }
+    }
+
+    #[test]
+    fn a_share_outside_zero_to_one_is_refused_by_name() {
+        for v in [-0.1, 1.0, 1.5, f64::NAN, f64::INFINITY] {
+            let cfg = NavConfig { fix_bias_share: v, ..NavConfig::default() };
+            let e = cfg.validate().unwrap_err();
+            assert_eq!(e.field, "fix_bias_share", "{v}");
+        }
+        assert!(NavConfig { fix_bias_share: 0.59, ..NavConfig::default() }.validate().is_ok());
     }
 }

@@ -10,7 +10,7 @@ Input (argv[1]): a text file of lines
     config ACCEL_NOISE YAW_NOISE SCALE_NOISE FIX_BIAS_STD FIX_BIAS_LENGTH
     init T X0..X10 P00..P10,10
     odo T0 T1 DX DY DTHETA R00..R22
-    pos T N E R00..R11 SHARES_BIAS (0 or 1)
+    pos T N E R00..R11 LOADING (0: no shared offset; else the offset's loading a, eq. 15b)
 Output (stdout): the final 11 state values and 121 covariance values, one per line.
 """
 import sys
@@ -63,8 +63,8 @@ def main(path):
             h[0, PN] = 1.0
             h[1, PE] = 1.0
             if vals[7] != 0.0 and bias[0] > 0.0:
-                h[0, BN] = 1.0
-                h[1, BE] = 1.0
+                h[0, BN] = vals[7]
+                h[1, BE] = vals[7]
             ekf.update(np.array([[n], [e]]), lambda x: h, lambda x: h @ x, R=r)
             ekf.x[YAW, 0] = wrap(ekf.x[YAW, 0])
             ekf.x[CYAW, 0] = wrap(ekf.x[CYAW, 0])

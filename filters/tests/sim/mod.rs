@@ -136,6 +136,7 @@ pub fn fly(spec: &FlightSpec, seed: u64) -> Flight {
                 east: x.p_e + bias.1 + spec.fix_sigma * n01(&mut rng),
                 cov: Matrix2::identity() * spec.fix_sigma.powi(2),
                 shares_bias: false,
+                bias_loading: 1.0,
             });
             fix_after.push(k);
         }
