@@ -260,6 +260,13 @@ impl NavConfig {
                 "must be in [0, 1): the share of a fix's variance its source's fixes have in common",
             );
         }
+        if self.fix_bias_share > 0.0 && self.filter.fix_bias_std <= 0.0 {
+            return bad(
+                "fix_bias_share",
+                self.fix_bias_share,
+                "needs [nav.filter] fix_bias_std > 0: without the offset state there is nothing to share",
+            );
+        }
         Ok(())
     }
 }
@@ -1115,6 +1122,11 @@ mod shared_offset_tests {
             let e = cfg.validate().unwrap_err();
             assert_eq!(e.field, "fix_bias_share", "{v}");
         }
-        assert!(NavConfig { fix_bias_share: 0.59, ..NavConfig::default() }.validate().is_ok());
+        // A share without the offset state would be ignored: refused instead.
+        let e = NavConfig { fix_bias_share: 0.59, ..NavConfig::default() }.validate().unwrap_err();
+        assert!(e.field == "fix_bias_share" && e.reason.contains("fix_bias_std"), "{e}");
+        let mut ok = NavConfig { fix_bias_share: 0.59, ..NavConfig::default() };
+        ok.filter.fix_bias_std = 4.5;
+        assert!(ok.validate().is_ok());
     }
 }
