@@ -696,10 +696,13 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 /// camera on the date the network was never trained on), with the card's clean-camera stage,
 /// each answer fused 0.1 s after its request (the config's fixed latency: the flight is the
 /// same on any machine), while lost a fix at most every 1 s (`lost_fix_every`), and since
-/// 2026-12-18 the fixes' shared error modelled as the config says (0.59 of each fix's smallest
-/// variance, over 80 m: EQUATIONS.md §2c). Measured so (seed 1): fused mean 3.10 m, max 8.39
-/// m, ATE 3.54 m; 109 requested, 101 reached the gate, 1 rejected; mean NIS 2.05 (issue 7:
-/// 2 ± 0.5), 1.68 over the accepted; own d² 1.81 (seeds 2 and 3: NIS 1.90 and 2.42). Without
+/// 2026-12-18 the fixes' shared error modelled as the config says (0.65 of each fix's smallest
+/// variance, over 67 m, as `eval regress --validation` fits: EQUATIONS.md §2c). Measured so
+/// (seed 1): fused mean 3.11 m, max 8.41 m, ATE 3.56 m; 109 requested, 101 reached the gate, 1
+/// rejected; mean NIS 2.03 (issue 7: 2 ± 0.5), 1.66 over the accepted; own d² 1.81 (seeds 2 and 3: NIS 1.88 and 2.40). With the first fit by hand (0.59
+/// over 80 m): fused mean 3.10 m, max 8.39 m, ATE 3.54 m; 109 requested, 101 reached the gate,
+/// 1 rejected; mean NIS 2.05, 1.68 over the accepted; own d² 1.81 (seeds 2 and 3: NIS 1.90 and
+/// 2.42). Without
 /// the shared error (2026-12-15, with the refinement and the quarter turns): fused mean 3.20 m,
 /// max 8.83 m, ATE 3.65 m; NIS 1.83, 1.47 over the accepted, 96.0% inside the 95% bound; the
 /// fused fixes' own d² (the truth under each fix's covariance) 1.81 (seeds 2 and 3: NIS 1.70
@@ -1133,4 +1136,109 @@ fn the_flat_field_lowers_the_regression_error() {
         .unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("--flat-field") && e.contains("--recalibrate"), "{e}");
+}
+
+/// `eval::regress::error_correlation` recovers a known exponential sharing. Twenty separate
+/// fields of 200 fixes each over 1 km² (5 km apart, so no pair crosses between them; the bins
+/// end at 500 m), each axis a Gaussian field with covariance 20 m² · exp(−d / 80 m) plus 15 m²
+/// of the fix's own (variance 35 m², share 0.57: the clean validation views' figures,
+/// docs/regression.md). Bounds: the share within 0.12 and the length within 30% (the spread of
+/// the twenty fields' fit measured over seeds 1–10: share 0.52–0.69, length 61–88 m).
+/// Independent errors of the same variance share next to nothing (share under 0.2; seeds
+/// 1–12: no fit or at most 0.14, from the closest bin's 280 pairs), and a non-finite error is
+/// refused by its index.
+#[test]
+fn the_error_correlation_recovers_a_known_sharing() {
+    use pilotage::eval::regress::error_correlation;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let normal = rand_distr::StandardNormal;
+    let (shared, length, own) = (20.0, 80.0, 15.0);
+    let (mut pts, mut errs, mut indep) = (Vec::new(), Vec::new(), Vec::new());
+    for field in 0..20 {
+        let n = 200;
+        let at: Vec<(f64, f64)> = (0..n)
+            .map(|_| {
+                let u = rand_distr::Uniform::new(0.0, 1000.0).unwrap();
+                (5000.0 * field as f64 + u.sample(&mut rng), u.sample(&mut rng))
+            })
+            .collect();
+        let c = nalgebra::DMatrix::from_fn(n, n, |i, j| {
+            let d = (at[i].0 - at[j].0).hypot(at[i].1 - at[j].1);
+            shared * (-d / length).exp() + if i == j { own } else { 0.0 }
+        });
+        let l = c.cholesky().unwrap().l();
+        let draw = |rng: &mut rand_chacha::ChaCha8Rng| {
+            let z = nalgebra::DVector::from_fn(n, |_, _| normal.sample(rng));
+            &l * z
+        };
+        let (e, nn) = (draw(&mut rng), draw(&mut rng));
+        for i in 0..n {
+            pts.push(at[i]);
+            errs.push((e[i], nn[i]));
+            let s: f64 = normal.sample(&mut rng);
+            let t: f64 = normal.sample(&mut rng);
+            indep.push((s * 35f64.sqrt(), t * 35f64.sqrt()));
+        }
+    }
+    let c = error_correlation(&pts, &errs).unwrap();
+    let f = c.fit.expect("a fit");
+    eprintln!("{c:#?}");
+    assert_eq!(c.fixes, 4000);
+    assert!((c.variance_m2 - 35.0).abs() < 3.0, "{}", c.variance_m2);
+    assert!((f.share - shared / (shared + own)).abs() < 0.12, "{f:?}");
+    assert!((f.length_m - length).abs() < 0.3 * length, "{f:?}");
+    assert!((f.bias_std_m - f.shared_m2.sqrt()).abs() < 1e-12);
+    assert!(c.bins[0].correlation > c.bins[4].correlation && c.bins[4].correlation > c.bins[8].correlation);
+    let i = error_correlation(&pts, &indep).unwrap();
+    assert!(i.fit.is_none_or(|f| f.share < 0.2), "{:?}", i.fit);
+    errs[7].1 = f64::NAN;
+    let e = error_correlation(&pts, &errs).unwrap_err().to_string();
+    assert!(e.contains("fix 7"), "{e}");
+    assert!(error_correlation(&pts[..3], &errs[..2]).is_err());
+}
+
+/// The fix offset's settings the regression-fixes flights use (`fixtures/configs/
+/// regression-fixes.toml`: `fix_bias_share` 0.65, `fix_bias_length` 67 m, `fix_bias_std` 4.7
+/// m) are what `eval regress --validation --effects clean` fits on the shipped card's clean
+/// validation views (the fixes returned and inside the filter's gate; measured 0.65, 67 m,
+/// 4.7 m on 2026-12-18, 385 fixes). Bounds: the share within 0.1 of the file's, the length
+/// within a factor of 1.5, σ within 1 m (the spread of the fit on twenty synthetic fields of
+/// known sharing, above, is ±0.12 and ±30%; a fit by hand on the same views, keeping the fixes
+/// within 50 m of the truth, had 0.59, 80 m and 4.5 m, and the flights' NIS differed by 0.02),
+/// and the correlation falling with separation. The test views never enter.
+#[test]
+fn the_flights_fix_offset_is_what_the_validation_views_measure() {
+    let png = tmp("corr").join("reliability.png");
+    let r = eval_json(&["--validation", "--effects", "clean", "--no-compare", "--png", path_str(&png)]);
+    assert_eq!(r["part"], "validation");
+    assert_eq!(num(&r, &["views"]), 400.0);
+    let c = &r["models"][0]["error_correlation"];
+    let f = &c["fit"];
+    let cfg: toml::Value = toml::from_str(
+        &std::fs::read_to_string(
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/configs/regression-fixes.toml"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let share = cfg["nav"]["fix_bias_share"].as_float().unwrap();
+    let length = cfg["nav"]["filter"]["fix_bias_length"].as_float().unwrap();
+    let std = cfg["nav"]["filter"]["fix_bias_std"].as_float().unwrap();
+    eprintln!("{}", serde_json::to_string_pretty(c).unwrap());
+    assert!(num(c, &["fixes"]) >= 350.0, "{c}");
+    assert!((num(f, &["share"]) - share).abs() <= 0.1, "{f} against {share}");
+    let l = num(f, &["length_m"]);
+    assert!(l >= length / 1.5 && l <= length * 1.5, "{f} against {length}");
+    assert!((num(f, &["bias_std_m"]) - std).abs() <= 1.0, "{f} against {std}");
+    let b = &c["bins"];
+    assert!(num(&b[0], &["correlation"]) > num(&b[4], &["correlation"]));
+    assert!(num(&b[4], &["correlation"]) > num(&b[8], &["correlation"]));
+    // --views and --seed pick test views, which --validation does not score.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["eval", "regress", "--validation", "--views", "100"])
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--validation"));
 }

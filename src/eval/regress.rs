@@ -106,11 +106,160 @@ pub struct ModelReport {
     /// Reliability: (nominal p, observed share) raw and calibrated, p = 0.05 … 0.99.
     pub reliability_raw: Vec<(f64, f64)>,
     pub reliability_calibrated: Option<Vec<(f64, f64)>>,
+    /// How the errors of the fixes a filter would fuse (returned, inside its gate) are shared
+    /// between views by their separation, and the fix offset's settings that model it
+    /// ([`error_correlation`]; NLL heads).
+    pub error_correlation: Option<ErrorCorrelation>,
+}
+
+/// The separation bins of [`error_correlation`], m: each bin is `[edge i, edge i+1)`.
+pub const CORRELATION_EDGES_M: [f64; 10] = [0.0, 15.0, 30.0, 50.0, 75.0, 100.0, 150.0, 200.0, 300.0, 500.0];
+
+/// The fewest pairs a bin needs to enter the fit of [`error_correlation`].
+pub const CORRELATION_MIN_PAIRS: usize = 30;
+
+/// The shortest length [`error_correlation`] fits, m: the first bin's far edge. A shorter one
+/// would put a shared part below the closest pairs' separation, where no pair measures it (on
+/// independent errors such fits found 25 m² at 5 m from noise).
+pub const CORRELATION_MIN_LENGTH_M: f64 = 15.0;
+
+/// One separation bin of [`ErrorCorrelation`].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct CorrelationBin {
+    pub from_m: f64,
+    pub to_m: f64,
+    pub pairs: usize,
+    /// The pairs' mean separation, m (NaN without pairs).
+    pub mean_separation_m: f64,
+    /// The mean over the pairs of ½(e_e·e_e' + e_n·e_n'), m² (NaN without pairs).
+    pub covariance_m2: f64,
+    /// That over [`ErrorCorrelation::variance_m2`].
+    pub correlation: f64,
+}
+
+/// An exponential fit C(d) = shared · exp(−d / length) of the binned covariance.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct CorrelationFit {
+    /// C(0⁺), m² per axis: the part of a fix's error variance that nearby fixes share.
+    pub shared_m2: f64,
+    pub length_m: f64,
+    /// `shared_m2` over the fixes' per-axis variance, clamped to [0, 0.95]: `[nav]
+    /// fix_bias_share` (ρ₀).
+    pub share: f64,
+    /// √`shared_m2`: `[nav.filter] fix_bias_std`, the offset state's unit.
+    pub bias_std_m: f64,
+    /// Root mean square of the fit's residuals over the bins it used, m².
+    pub rms_residual_m2: f64,
+    /// How many bins it used (those with at least [`CORRELATION_MIN_PAIRS`] pairs).
+    pub bins_used: usize,
+}
+
+/// The fixes' errors shared between views, by separation ([`error_correlation`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ErrorCorrelation {
+    /// How many fixes (views) the pairs come from.
+    pub fixes: usize,
+    /// Their per-axis second moment, the mean of ½(e_e² + e_n²), m².
+    pub variance_m2: f64,
+    pub bins: Vec<CorrelationBin>,
+    /// None where fewer than two bins have enough pairs or nothing is shared.
+    pub fit: Option<CorrelationFit>,
+}
+
+/// How the errors of fixes at `points` (east, north, m; any origin) with errors `errors`
+/// (east, north, m) are shared by separation: over every pair of fixes in each bin of
+/// [`CORRELATION_EDGES_M`], the mean of ½(e_e·e_e' + e_n·e_n') (the errors as they are, not
+/// centred: an offset common to the whole area is shared too), over the fixes' per-axis
+/// second moment; then C(d) = shared · exp(−d / length) fitted by least squares over the bins'
+/// mean separations (each bin with [`CORRELATION_MIN_PAIRS`] pairs or more counts once; the
+/// length from [`CORRELATION_MIN_LENGTH_M`] to 2 000 m on a log grid, the shared part in
+/// closed form for each). This is
+/// what `[nav] fix_bias_share` and `[nav.filter] fix_bias_std` / `fix_bias_length` model
+/// (EQUATIONS.md §2c): fixes taken `d` apart share `shared · exp(−d / length)`.
+pub fn error_correlation(points: &[(f64, f64)], errors: &[(f64, f64)]) -> Result<ErrorCorrelation, NnError> {
+    if points.len() != errors.len() {
+        return Err(NnError::BadInput {
+            what: "error correlation",
+            got: format!("{} points and {} errors", points.len(), errors.len()),
+            want: "one error per point".into(),
+        });
+    }
+    if let Some(i) =
+        points.iter().zip(errors).position(|(p, e)| ![p.0, p.1, e.0, e.1].iter().all(|v| v.is_finite()))
+    {
+        return Err(NnError::BadInput {
+            what: "error correlation",
+            got: format!("fix {i}: point {:?}, error {:?}", points[i], errors[i]),
+            want: "finite points and errors".into(),
+        });
+    }
+    let n = points.len();
+    let nb = CORRELATION_EDGES_M.len() - 1;
+    let (mut cnt, mut sep, mut cov) = (vec![0usize; nb], vec![0f64; nb], vec![0f64; nb]);
+    for i in 0..n {
+        for j in i + 1..n {
+            let d = (points[i].0 - points[j].0).hypot(points[i].1 - points[j].1);
+            let Some(b) = (0..nb).find(|&b| d >= CORRELATION_EDGES_M[b] && d < CORRELATION_EDGES_M[b + 1])
+            else {
+                continue;
+            };
+            cnt[b] += 1;
+            sep[b] += d;
+            cov[b] += 0.5 * (errors[i].0 * errors[j].0 + errors[i].1 * errors[j].1);
+        }
+    }
+    let variance = errors.iter().map(|e| 0.5 * (e.0 * e.0 + e.1 * e.1)).sum::<f64>() / n.max(1) as f64;
+    let bins: Vec<CorrelationBin> = (0..nb)
+        .map(|b| {
+            let k = cnt[b] as f64;
+            let (s, c) = if cnt[b] > 0 { (sep[b] / k, cov[b] / k) } else { (f64::NAN, f64::NAN) };
+            CorrelationBin {
+                from_m: CORRELATION_EDGES_M[b],
+                to_m: CORRELATION_EDGES_M[b + 1],
+                pairs: cnt[b],
+                mean_separation_m: s,
+                covariance_m2: c,
+                correlation: c / variance,
+            }
+        })
+        .collect();
+    let used: Vec<&CorrelationBin> = bins.iter().filter(|b| b.pairs >= CORRELATION_MIN_PAIRS).collect();
+    let mut fit: Option<CorrelationFit> = None;
+    if used.len() >= 2 && variance > 0.0 {
+        let mut best = (f64::INFINITY, 0.0, 0.0);
+        for k in 0..=600 {
+            let length =
+                CORRELATION_MIN_LENGTH_M * (2000.0 / CORRELATION_MIN_LENGTH_M).powf(k as f64 / 600.0);
+            let f: Vec<f64> = used.iter().map(|b| (-b.mean_separation_m / length).exp()).collect();
+            let num: f64 = used.iter().zip(&f).map(|(b, f)| b.covariance_m2 * f).sum();
+            let den: f64 = f.iter().map(|f| f * f).sum();
+            let shared = (num / den).max(0.0);
+            let sse: f64 = used.iter().zip(&f).map(|(b, f)| (b.covariance_m2 - shared * f).powi(2)).sum();
+            if sse < best.0 {
+                best = (sse, shared, length);
+            }
+        }
+        let (sse, shared, length) = best;
+        if shared > 0.0 {
+            fit = Some(CorrelationFit {
+                shared_m2: shared,
+                length_m: length,
+                share: (shared / variance).clamp(0.0, 0.95),
+                bias_std_m: shared.sqrt(),
+                rms_residual_m2: (sse / used.len() as f64).sqrt(),
+                bins_used: used.len(),
+            });
+        }
+    }
+    Ok(ErrorCorrelation { fixes: n, variance_m2: variance, bins, fit })
 }
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct RegressReport {
     pub camera_map: String,
+    /// Which views were scored: `test` (the protocol's) or `validation` (the model's own
+    /// selection and calibration views, for fitting what goes into a configuration).
+    pub part: String,
     pub views: usize,
     pub seed: u64,
     pub test_region: GeoBounds,
@@ -256,12 +405,16 @@ pub fn evaluate_model(
         }
     }
     let latency_ms = 1e3 * t0.elapsed().as_secs_f64() / timed.max(1) as f64;
-    for (s, fp) in fix_scored.iter().zip(&footprints) {
+    let (mut acc_at, mut acc_err) = (Vec::new(), Vec::new());
+    for ((s, fp), v) in fix_scored.iter().zip(&footprints).zip(&set.views) {
         match source.judge(&s.prediction) {
             Ok(_) => {
                 acc.push(s);
                 acc_fp.push(*fp);
                 acc_d2.push(s.d2_calibrated(&roi, source.calibration()) / source.sigma_scale().powi(2));
+                let (x, y) = roi.normalise(v.position);
+                acc_at.push((x * roi.width_m, y * roi.height_m));
+                acc_err.push((s.error_e, s.error_n));
             }
             Err(RegressionRejection::TooUncertain { .. }) => too += 1,
             Err(RegressionRejection::OutsideArea { .. }) => outside += 1,
@@ -269,6 +422,16 @@ pub fn evaluate_model(
     }
     let gate2 = pilotage_filters::Config::default().position_gate.powi(2);
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    // The fixes a filter would fuse: returned, and inside its gate.
+    let fused: Vec<usize> = (0..acc_d2.len()).filter(|&i| acc_d2[i] <= gate2).collect();
+    let error_correlation = if has_sigma && fused.len() >= 2 {
+        Some(error_correlation(
+            &fused.iter().map(|&i| acc_at[i]).collect::<Vec<_>>(),
+            &fused.iter().map(|&i| acc_err[i]).collect::<Vec<_>>(),
+        )?)
+    } else {
+        None
+    };
     let inside: Option<Vec<f64>> = (has_sigma && !acc_d2.is_empty())
         .then(|| acc_d2.iter().copied().filter(|d| *d <= gate2).collect::<Vec<_>>())
         .filter(|v| !v.is_empty());
@@ -300,6 +463,7 @@ pub fn evaluate_model(
         fix_agreement,
         reliability_raw: reliability(&d2, 1.0),
         reliability_calibrated: d2c.as_ref().map(|d| reliability(d, 1.0)),
+        error_correlation,
     })
 }
 

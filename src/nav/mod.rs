@@ -125,8 +125,9 @@ pub struct NavConfig {
     /// the offset its fixes share and its own error (EQUATIONS.md §2c). 0 (default): σ_b² of
     /// each variance is shared, at most 80% of the smallest. ρ₀ in (0, 1): that fraction of
     /// each fix's smallest variance is shared, the offset loaded per fix (eq. 15b), so that
-    /// fixes whose σ run from 4 to 20 m share the same part of their error. The validation
-    /// views measure ρ₀ ≈ 0.59 over L ≈ 80 m (docs/regression.md, "Four more ways…").
+    /// fixes whose σ run from 4 to 20 m share the same part of their error. `pilotage eval
+    /// regress --validation --effects clean` fits ρ₀, σ_b and L on a card's validation views
+    /// (the shipped card's: 0.65, 4.7 m, 67 m; docs/regression.md).
     pub fix_bias_share: f64,
     /// A `[nav.filter]` table in a file sets only the fields it names; the others keep the
     /// navigator's defaults below (not the filter crate's own, which differ).

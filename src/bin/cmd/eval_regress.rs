@@ -22,10 +22,17 @@ pub struct EvalRegressArgs {
     /// Score only --model.
     #[arg(long)]
     no_compare: bool,
-    #[arg(long, default_value_t = 500)]
-    views: usize,
-    #[arg(long, default_value_t = 11)]
-    seed: u64,
+    /// How many test views (default 500).
+    #[arg(long)]
+    views: Option<usize>,
+    /// The test views' seed (default 11).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Score --model's validation views (its card's, rendered with --effects) instead of the
+    /// test views: for fitting what goes into a configuration, such as the fix offset's
+    /// settings the error-correlation table ends with, on views the test never sees.
+    #[arg(long)]
+    validation: bool,
     /// Largest calibrated 1σ of a fix, m.
     #[arg(long)]
     max_sigma: Option<f64>,
@@ -98,8 +105,12 @@ fn fixtures(name: &str) -> PathBuf {
 }
 
 pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
-    if a.views < 10 {
-        return Err(format!("--views {}: need at least 10", a.views).into());
+    if a.validation && (a.views.is_some() || a.seed.is_some()) {
+        return Err("--views and --seed pick test views: --validation scores the views the card names".into());
+    }
+    let (views, seed) = (a.views.unwrap_or(500), a.seed.unwrap_or(11));
+    if views < 10 {
+        return Err(format!("--views {views}: need at least 10").into());
     }
     if a.threads < 1 {
         return Err(format!("--threads {}: must be at least 1", a.threads).into());
@@ -138,7 +149,7 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     };
     let effects =
         a.effects.as_deref().map(|e| parse_effects(e).map_err(|m| format!("--effects {m}"))).transpose()?;
-    let cfg = RegressEvalConfig { views: a.views, seed: a.seed, camera: None, effects, fix };
+    let cfg = RegressEvalConfig { views, seed, camera: None, effects, fix };
     if a.side_discs.is_some() && !a.recalibrate {
         return Err(
             "--side-discs changes what the card's calibration was fitted on: give it with --recalibrate"
@@ -235,8 +246,14 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     let (net, card) = RegressionNet::load(&model, tch::Device::Cpu)?;
-    eprintln!("rendering {} test views of {} ...", a.views, cam.name());
-    let set = regress::test_set(cam.as_ref(), &card, &cfg)?;
+    let part = if a.validation { "validation" } else { "test" };
+    let set = if a.validation {
+        eprintln!("rendering {}'s validation views of {} ...", model.display(), cam.name());
+        pilotage::nn::regression::validation_set(cam.as_ref(), &card, effects)?
+    } else {
+        eprintln!("rendering {views} test views of {} ...", cam.name());
+        regress::test_set(cam.as_ref(), &card, &cfg)?
+    };
     let test_region = pilotage::nn::regression::Regions::of(
         &card.roi,
         serde_json::from_value::<pilotage::nn::regression::RegressionTrainState>(card.training.clone())
@@ -246,8 +263,9 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     .held_out;
     let mut report = RegressReport {
         camera_map: cam.name(),
+        part: part.into(),
         views: set.views.len(),
-        seed: a.seed,
+        seed,
         test_region,
         roi_width_m: card.roi.width_m,
         roi_height_m: card.roi.height_m,
@@ -322,7 +340,7 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     }
     pilotage::plot::reliability_png(
         &a.png,
-        &format!("Reliability, {} test views of the other date", report.views),
+        &format!("Reliability, {} {part} views of the other date", report.views),
         &curves,
         800,
         640,
@@ -346,8 +364,8 @@ fn cov3(c: &[f64; 3]) -> String {
 
 fn print_report(r: &RegressReport) {
     println!(
-        "direct regression fixes: {} test views of {} (test squares of the held-out east), area {:.0}×{:.0} m, view disc {:.0} m, mean footprint {:.0} m wide",
-        r.views, r.camera_map, r.roi_width_m, r.roi_height_m, r.view_m, r.mean_footprint_m
+        "direct regression fixes: {} {} views of {} ({} squares of the held-out east), area {:.0}×{:.0} m, view disc {:.0} m, mean footprint {:.0} m wide",
+        r.views, r.part, r.camera_map, r.part, r.roi_width_m, r.roi_height_m, r.view_m, r.mean_footprint_m
     );
     println!();
     println!(
@@ -433,5 +451,31 @@ fn print_report(r: &RegressReport) {
             r.views.min(regress::FIX_TIMED_VIEWS),
             m.fix_agreement
         );
+    }
+    for m in &r.models {
+        let Some(c) = &m.error_correlation else { continue };
+        println!();
+        println!(
+            "{}: the fused fixes' errors shared by separation ({} fixes returned and inside the filter's gate, per-axis variance {:.1} m²)",
+            m.model, c.fixes, c.variance_m2
+        );
+        println!("| separation | pairs | mean separation | covariance | correlation |");
+        println!("|---|---|---|---|---|");
+        for b in &c.bins {
+            println!(
+                "| {:.0}–{:.0} m | {} | {:.1} m | {:.1} m² | {:.2} |",
+                b.from_m, b.to_m, b.pairs, b.mean_separation_m, b.covariance_m2, b.correlation
+            );
+        }
+        match &c.fit {
+            Some(f) => println!(
+                "fit C(d) = {:.1} m² · exp(−d / {:.0} m) over {} bins (rms residual {:.1} m²): [nav] fix_bias_share = {:.2}, [nav.filter] fix_bias_std = {:.1}, fix_bias_length = {:.0}",
+                f.shared_m2, f.length_m, f.bins_used, f.rms_residual_m2, f.share, f.bias_std_m, f.length_m
+            ),
+            None => println!(
+                "no fit: fewer than two bins with {} pairs, or nothing shared",
+                regress::CORRELATION_MIN_PAIRS
+            ),
+        }
     }
 }
