@@ -845,3 +845,49 @@ fn the_flat_field_option_locates_the_flattened_frame() {
     assert_eq!(format!("{:?}", places(&a)), format!("{:?}", places(&b)));
     assert_ne!(format!("{:?}", places(&a)), format!("{:?}", places(&c)));
 }
+
+/// `[camera] dark_share` (`train retrieval --dark-share`): that share of camera views gets the
+/// mix's crushing corner (brightness −25…−10, contrast 1.05…1.25) on top of its own draws, for
+/// training a descriptor on frames this dark imagery sends to black (docs/regression.md). On
+/// the same 24 draws of the camera date (the whole map, 150 m in from its edges): share 0
+/// leaves the views as they were (the sampler's random sequence untouched); share 1 darkens
+/// them (measured mean grey 61.1 → 38.4, pixels at 0 5.6% → 13.9%, 23 of the 24 darker;
+/// bounds: under 0.75× the mean, over twice the black, 20 darker), and a share outside [0, 1]
+/// is refused by name.
+#[test]
+fn the_dark_share_crushes_the_exposure_of_that_share() {
+    use pilotage::nn::retrieval::{CameraSampling, ViewSampler};
+    let m = common::wv3();
+    let area = pilotage::nn::regression::shrink(m.bounds(), 150.0);
+    let views = |share: f64| {
+        let s =
+            ViewSampler::new(&m, CameraSampling { dark_share: share, ..Default::default() }, area).unwrap();
+        (0..24u64).map(|i| s.sample(1000 + i, None).unwrap()).collect::<Vec<_>>()
+    };
+    let plain = ViewSampler::new(&m, CameraSampling::default(), area).unwrap();
+    let (none, all) = (views(0.0), views(1.0));
+    let stats = |v: &[pilotage::nn::retrieval::CameraView]| {
+        let n: usize = v.iter().map(|x| x.frame.len()).sum();
+        let mean = v.iter().flat_map(|x| x.frame.iter()).map(|p| *p as f64).sum::<f64>() / n as f64;
+        let zero = v.iter().flat_map(|x| x.frame.iter()).filter(|p| **p == 0).count() as f64 / n as f64;
+        (mean, zero)
+    };
+    for (i, v) in none.iter().enumerate() {
+        assert_eq!(v.frame, plain.sample(1000 + i as u64, None).unwrap().frame);
+    }
+    let ((m0, z0), (m1, z1)) = (stats(&none), stats(&all));
+    eprintln!("mean grey {m0:.1} -> {m1:.1}, at 0 {z0:.3} -> {z1:.3}");
+    let mean = |f: &[u8]| f.iter().map(|p| *p as f64).sum::<f64>() / f.len() as f64;
+    let darker = none.iter().zip(&all).filter(|(a, b)| mean(&b.frame) < mean(&a.frame)).count();
+    for (a, b) in none.iter().zip(&all) {
+        assert_eq!(a.position, b.position);
+    }
+    assert!(m1 < 0.75 * m0 && z1 > 2.0 * z0 && darker >= 20, "{m0} {m1} {z0} {z1}, {darker} darker");
+    for bad in [1.5, -0.1, f64::NAN] {
+        let e = ViewSampler::new(&m, CameraSampling { dark_share: bad, ..Default::default() }, area)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("camera.dark_share"), "{e}");
+    }
+}

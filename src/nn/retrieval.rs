@@ -66,6 +66,11 @@ pub struct CameraSampling {
     /// Altimeter scale error, uniform in ± this fraction (default 0.02).
     pub max_scale_error: f64,
     pub effects: Effects,
+    /// Share of views whose exposure is then crushed (default 0): brightness redrawn from
+    /// −25…−10 and contrast from 1.05…1.25, the corner of the mix that sends this dark
+    /// imagery's shadows to black (docs/regression.md, "where the gross views are"). For
+    /// training a descriptor on such frames; 0 draws nothing more.
+    pub dark_share: f64,
 }
 
 impl Default for CameraSampling {
@@ -79,6 +84,7 @@ impl Default for CameraSampling {
             max_heading_error_deg: 3.0,
             max_scale_error: 0.02,
             effects: Effects::Mixed,
+            dark_share: 0.0,
         }
     }
 }
@@ -104,6 +110,9 @@ impl CameraSampling {
         }
         if !(0.0..0.5).contains(&self.max_scale_error) {
             return bad("camera.max_scale_error", self.max_scale_error, "must be in [0, 0.5)");
+        }
+        if !(0.0..=1.0).contains(&self.dark_share) {
+            return bad("camera.dark_share", self.dark_share, "must be a share in [0, 1]");
         }
         Ok(())
     }
@@ -169,7 +178,11 @@ impl<'a> ViewSampler<'a> {
                 Err(MapError::OutsideMap { .. }) => continue,
                 Err(e) => return Err(e.into()),
             };
-            let fx = draw_effects(s.effects, &mut rng);
+            let mut fx = draw_effects(s.effects, &mut rng);
+            if s.dark_share > 0.0 && rng.random_bool(s.dark_share) {
+                fx.brightness = rng.random_range(-25.0..-10.0);
+                fx.contrast = rng.random_range(1.05..1.25);
+            }
             fx.apply(&mut frame, s.width, s.height, rng.random());
             let he = s.max_heading_error_deg.to_radians();
             let heading_measured = heading + if he > 0.0 { rng.random_range(-he..=he) } else { 0.0 };

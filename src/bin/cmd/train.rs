@@ -236,6 +236,10 @@ pub struct RetrievalArgs {
     /// the area, held-out ground included (the map is carried; its camera date stays unseen).
     #[arg(long)]
     map_ground: Option<f64>,
+    /// Share of camera views (training and validation queries) whose exposure is crushed on
+    /// top of the mix (`[camera] dark_share`; docs/regression.md).
+    #[arg(long)]
+    dark_share: Option<f64>,
     /// Start from this trained model (same network settings) instead of fresh weights.
     #[arg(long)]
     init: Option<PathBuf>,
@@ -280,7 +284,7 @@ fn run_retrieval(a: RetrievalArgs) -> Result<(), Box<dyn std::error::Error>> {
     set!(epochs => cfg.epochs, batches_per_epoch => cfg.batches_per_epoch, val_queries => cfg.val_queries,
          batch => cfg.batch, lr => cfg.lr, seed => cfg.seed, dim => cfg.net.fc_dim);
     cfg.batch_rotations |= a.batch_rotations;
-    set!(map_ground => cfg.map_ground);
+    set!(map_ground => cfg.map_ground, dark_share => cfg.camera.dark_share);
     if let Some(p) = a.init {
         cfg.init = Some(p);
     }
