@@ -261,6 +261,7 @@ pub struct RegressReport {
     /// selection and calibration views, for fitting what goes into a configuration).
     pub part: String,
     pub views: usize,
+    /// The test views' seed (with `part` validation, the views are the card's own seeds').
     pub seed: u64,
     pub test_region: GeoBounds,
     pub roi_width_m: f64,
@@ -432,9 +433,8 @@ pub fn evaluate_model(
     } else {
         None
     };
-    let inside: Option<Vec<f64>> = (has_sigma && !acc_d2.is_empty())
-        .then(|| acc_d2.iter().copied().filter(|d| *d <= gate2).collect::<Vec<_>>())
-        .filter(|v| !v.is_empty());
+    let inside: Option<Vec<f64>> =
+        (has_sigma && !fused.is_empty()).then(|| fused.iter().map(|&i| acc_d2[i]).collect());
     Ok(ModelReport {
         model: name.to_string(),
         loss,
