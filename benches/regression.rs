@@ -3,7 +3,7 @@
 //! shipped card's side discs, their mirror images and quarter turns (three discs, each also
 //! mirrored and turned a quarter either way, their logits combined on the anchors), without the
 //! quarter turns (the card before 2026-12-15), without the mirror images either, and with the
-//! centre disc alone.
+//! centre disc alone; and the pair of heads read as one (`nn::regression_pair`).
 //! `cargo bench --bench regression` (figures in docs/regression.md). Frames: 32 test views of
 //! the camera date.
 
@@ -44,6 +44,17 @@ fn bench(c: &mut Criterion) {
             let v = &set.views[i % set.views.len()];
             i += 1;
             black_box(r.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
+        })
+    });
+    // The pair (`fixtures/models/regression-pair.json`): both members read the frame, the
+    // sharper prediction is the fix.
+    let pair_card = model.with_file_name("regression-pair.json");
+    let pair = Regression::load(&pair_card, RegressionFixConfig::default()).unwrap();
+    g.bench_function("whole fix, pair", |b| {
+        b.iter(|| {
+            let v = &set.views[i % set.views.len()];
+            i += 1;
+            black_box(pair.locate(&v.frame, v.width, v.height, v.mpp_measured, v.heading_measured).unwrap())
         })
     });
     g.bench_function("whole fix, centre disc", |b| {

@@ -110,6 +110,10 @@ pub struct ModelReport {
     /// between views by their separation, and the fix offset's settings that model it
     /// ([`error_correlation`]; NLL heads).
     pub error_correlation: Option<ErrorCorrelation>,
+    /// Of a pair ([`crate::nn::regression_pair`]): how many views each member was picked
+    /// for, and each member's own calibrated mean error on them, m.
+    pub picked: Option<[usize; 2]>,
+    pub member_mean_m: Option<[f64; 2]>,
 }
 
 /// The separation bins of [`error_correlation`], m: each bin is `[edge i, edge i+1)`.
@@ -359,8 +363,6 @@ pub fn evaluate_model(
     let roi = net.roi;
     let view_m = net.config.view_m;
     let footprints: Vec<f64> = set.views.iter().map(|v| v.mpp * v.width as f64).collect();
-    let all: Vec<&Scored> = scored.iter().collect();
-    let d2: Vec<f64> = scored.iter().map(|s| s.d2).collect();
     let cal: Option<Calibration> = card.calibration;
     // The calibrated predictions: the logit scale changes the posterior, hence the mean too.
     let scored_cal: Option<Vec<Scored>> = match cal {
@@ -372,25 +374,111 @@ pub fn evaluate_model(
         }
         None => None,
     };
-    let d2c: Option<Vec<f64>> = cal
-        .zip(scored_cal.as_ref())
-        .map(|(c, sc)| sc.iter().map(|s| c.radial_d2(s.d2_calibrated(&roi, &c))).collect());
     let errors_calibrated = scored_cal
         .as_ref()
         .map(|sc| errors_of(&sc.iter().collect::<Vec<_>>(), &footprints, view_m, roi.extent_m()));
-    let train: Option<RegressionTrainState> = serde_json::from_value(card.training.clone()).ok();
-    let (epochs, train_seconds) =
-        train.as_ref().map_or((0, f64::NAN), |s| (s.epoch, s.history.iter().map(|h| h.seconds).sum()));
-    let loss = card.loss.name().to_string();
-    let head = format!("{:?}", card.config.head).to_lowercase();
-    let has_sigma = card.loss == crate::nn::regression::Loss::Nll;
+    let (epochs, train_seconds) = trained(&card);
+    let meta = Meta {
+        loss: card.loss.name().to_string(),
+        head: format!("{:?}", card.config.head).to_lowercase(),
+        epochs,
+        train_seconds,
+        has_sigma: card.loss == crate::nn::regression::Loss::Nll,
+        calibration: cal,
+        deployed: card.deployed,
+        roi,
+        view_m,
+    };
     // The fix source on the same views (calibrated when the card has it), timed per view.
     let fixcfg = RegressionFixConfig { calibrated: cal.is_some(), ..cfg.fix };
-    let deployed = card.deployed;
     let source = Regression::new(net, card, fixcfg)?;
+    let mut r = report(name, meta, &source, set, &scored, scored_cal.as_deref())?;
+    r.errors_calibrated = errors_calibrated;
+    Ok(r)
+}
+
+/// Epochs and training seconds from a card's record.
+fn trained(card: &RegressionCard) -> (usize, f64) {
+    let train: Option<RegressionTrainState> = serde_json::from_value(card.training.clone()).ok();
+    train.as_ref().map_or((0, f64::NAN), |s| (s.epoch, s.history.iter().map(|h| h.seconds).sum()))
+}
+
+/// What a report says of a model besides its predictions.
+struct Meta {
+    loss: String,
+    head: String,
+    epochs: usize,
+    train_seconds: f64,
+    has_sigma: bool,
+    calibration: Option<Calibration>,
+    deployed: Option<DeployedScale>,
+    roi: crate::nn::regression::Roi,
+    view_m: f64,
+}
+
+/// Scores a pair ([`crate::nn::regression_pair`]) on a test set sampled for its first member:
+/// raw, the picked members' predictions as trained; calibrated, each member's calibration and
+/// then the pair's.
+pub fn evaluate_pair(
+    name: &str,
+    mut pair: crate::nn::regression_pair::RegressionPair,
+    set: &ViewSet,
+    cfg: &RegressEvalConfig,
+) -> Result<ModelReport, crate::fix::FixError> {
+    use crate::nn::regression_pair::scored as scored_of;
+    let reading = pair.read_set(set)?;
+    let roi = pair.roi;
+    let view_m = pair.config().view_m;
+    let scored = scored_of(&roi, &reading.picked_raw(), set);
+    let scored_cal = scored_of(&roi, &reading.picked_calibrated(), set);
+    let footprints: Vec<f64> = set.views.iter().map(|v| v.mpp * v.width as f64).collect();
+    let member_mean_m = [0, 1].map(|k| {
+        let sc = scored_of(&roi, &reading.calibrated[k], set);
+        sc.iter().map(Scored::error).sum::<f64>() / sc.len().max(1) as f64
+    });
+    let (e0, t0) = trained(&pair.members[0].card);
+    let (_, t1) = trained(&pair.members[1].card);
+    let cal = pair.card.calibration;
+    let meta = Meta {
+        loss: "nll".into(),
+        head: "pair of anchors heads".into(),
+        epochs: e0,
+        train_seconds: t0 + t1,
+        has_sigma: true,
+        calibration: cal,
+        deployed: pair.card.deployed,
+        roi,
+        view_m,
+    };
+    let fixcfg = RegressionFixConfig { calibrated: cal.is_some(), ..cfg.fix };
+    let source = Regression::from_pair(pair, fixcfg)?;
+    let mut r = report(name, meta, &source, set, &scored, cal.is_some().then_some(&scored_cal[..]))?;
+    r.errors_calibrated =
+        Some(errors_of(&scored_cal.iter().collect::<Vec<_>>(), &footprints, view_m, roi.extent_m()));
+    r.picked = Some(reading.counts());
+    r.member_mean_m = Some(member_mean_m);
+    Ok(r)
+}
+
+/// The report of a model's raw and calibrated scores and of its fix source on the views.
+fn report(
+    name: &str,
+    meta: Meta,
+    source: &Regression,
+    set: &ViewSet,
+    scored: &[Scored],
+    scored_cal: Option<&[Scored]>,
+) -> Result<ModelReport, crate::fix::FixError> {
+    let Meta { loss, head, epochs, train_seconds, has_sigma, calibration: cal, deployed, roi, view_m } = meta;
+    let footprints: Vec<f64> = set.views.iter().map(|v| v.mpp * v.width as f64).collect();
+    let all: Vec<&Scored> = scored.iter().collect();
+    let d2: Vec<f64> = scored.iter().map(|s| s.d2).collect();
+    let d2c: Option<Vec<f64>> = cal
+        .zip(scored_cal)
+        .map(|(c, sc)| sc.iter().map(|s| c.radial_d2(s.d2_calibrated(&roi, &c))).collect());
     let (mut acc, mut too, mut outside) = (Vec::new(), 0, 0);
     let (mut acc_fp, mut acc_d2) = (Vec::new(), Vec::new());
-    let fix_scored = scored_cal.as_ref().unwrap_or(&scored);
+    let fix_scored = scored_cal.unwrap_or(scored);
     // The fix source end to end on the first views: its time, and that it predicts what the
     // evaluation did (the same discs, described again one frame at a time).
     let timed = set.views.len().min(FIX_TIMED_VIEWS);
@@ -445,9 +533,9 @@ pub fn evaluate_model(
         coverage_raw: coverage(&d2, 1.0),
         coverage_calibrated: d2c.as_ref().map(|d| coverage(d, 1.0)),
         calibration: cal,
-        nll_raw: nll_of(&scored, &roi, &Calibration::IDENTITY),
-        nll_calibrated: cal.zip(scored_cal.as_ref()).map(|(c, sc)| nll_of(sc, &roi, &c)),
-        errors_calibrated,
+        nll_raw: nll_of(scored, &roi, &Calibration::IDENTITY),
+        nll_calibrated: cal.zip(scored_cal).map(|(c, sc)| nll_of(sc, &roi, &c)),
+        errors_calibrated: None,
         deployed,
         fix_sigma_scale: source.sigma_scale(),
         accepted: acc.len() as f64 / scored.len().max(1) as f64,
@@ -464,6 +552,8 @@ pub fn evaluate_model(
         reliability_raw: reliability(&d2, 1.0),
         reliability_calibrated: d2c.as_ref().map(|d| reliability(d, 1.0)),
         error_correlation,
+        picked: None,
+        member_mean_m: None,
     })
 }
 

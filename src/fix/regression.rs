@@ -11,6 +11,7 @@ use crate::geo::LatLon;
 use crate::nn::NnError;
 use crate::nn::regression::{Calibration, Prediction, RegressionCard, RegressionConfig, RegressionNet, Roi};
 use crate::nn::regression::{frame_input, regression_discs};
+use crate::nn::regression_pair::RegressionPair;
 use nalgebra::Matrix2;
 use std::path::Path;
 use std::time::Instant;
@@ -101,17 +102,26 @@ impl std::fmt::Display for RegressionRejection {
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct RegressionOutcome {
     pub result: Result<RegressionFix, RegressionRejection>,
-    /// The network's raw output (normalised units, uncalibrated).
+    /// The network's output (normalised units), at the calibration's logit scale, σ not yet
+    /// recalibrated; of a pair, the picked member's with its own calibration folded into σ
+    /// ([`crate::nn::regression_pair::calibrated_prediction`]).
     #[serde(skip)]
     pub prediction: Prediction,
-    /// Seconds: the north-up view, the network.
+    /// Of a pair, the member picked (0 or 1); 0 for one network.
+    pub member: usize,
+    /// Seconds: the north-up view, the network (of a pair: both members' views and networks
+    /// in `network_s`, `view_s` 0).
     pub view_s: f64,
     pub network_s: f64,
 }
 
-/// The direct regression fix source.
+/// The direct regression fix source: one network, or a pair of them read as one
+/// ([`RegressionPair`]).
 pub struct Regression {
     net: RegressionNet,
+    /// A pair's second member and the pair itself (then `net` and `card` are its first
+    /// member's, and the calibration and deployed stage the pair's).
+    pair: Option<Box<RegressionPair>>,
     card: RegressionCard,
     cfg: RegressionFixConfig,
     calibration: Calibration,
@@ -120,10 +130,41 @@ pub struct Regression {
 }
 
 impl Regression {
-    /// Loads a model (its card must hold a calibration unless `cfg.calibrated` is false).
+    /// Loads a model (its card must hold a calibration unless `cfg.calibrated` is false), or
+    /// a pair when the card beside `path` is a pair's
+    /// ([`crate::nn::regression_pair::PAIR_KIND`]).
     pub fn load(path: &Path, cfg: RegressionFixConfig) -> Result<Self, FixError> {
+        if crate::nn::regression_pair::is_pair(path) {
+            return Self::from_pair(RegressionPair::load(path)?, cfg);
+        }
         let (net, card) = RegressionNet::load(path, tch::Device::Cpu)?;
         Self::new(net, card, cfg)
+    }
+
+    /// The fix source of a pair: calibrated by the pair's card (its members' calibrations are
+    /// always applied: the pick reads their calibrated σ), unless `cfg.calibrated` is false.
+    pub fn from_pair(pair: RegressionPair, cfg: RegressionFixConfig) -> Result<Self, FixError> {
+        cfg.validate()?;
+        let calibration = if cfg.calibrated {
+            pair.card.calibration.ok_or_else(|| {
+                FixError::Nn(NnError::BadConfig {
+                    field: "calibration",
+                    value: "none".into(),
+                    reason: "the pair's card holds no calibration: fit the pair (pilotage train regress-pair); set calibrated = false to use its members' calibrated σ as they are",
+                })
+            })?
+        } else {
+            Calibration::IDENTITY
+        };
+        let sigma_scale = match pair.card.deployed {
+            Some(d) if cfg.calibrated && cfg.deployed_scale => d.scale,
+            _ => 1.0,
+        };
+        let card = pair.first_card().clone();
+        // The first member's network stands for the pair where one network is asked for (its
+        // view settings, which both share); the pair itself reads the frames.
+        let (net, _) = RegressionNet::load(&pair.members[0].path, tch::Device::Cpu)?;
+        Ok(Self { net, pair: Some(Box::new(pair)), card, cfg, calibration, sigma_scale })
     }
 
     pub fn new(
@@ -148,12 +189,19 @@ impl Regression {
             Some(d) if cfg.calibrated && cfg.deployed_scale => d.scale,
             _ => 1.0,
         };
-        Ok(Self { net, card, cfg, calibration, sigma_scale })
+        Ok(Self { net, pair: None, card, cfg, calibration, sigma_scale })
+    }
+
+    /// The pair this source reads, when it is one.
+    pub fn pair(&self) -> Option<&RegressionPair> {
+        self.pair.as_deref()
     }
 
     pub fn config(&self) -> &RegressionConfig {
         &self.net.config
     }
+    /// The network's card (of a pair, its first member's: its training record names the
+    /// views both members share).
     pub fn card(&self) -> &RegressionCard {
         &self.card
     }
@@ -164,6 +212,7 @@ impl Regression {
     pub fn calibration(&self) -> &Calibration {
         &self.calibration
     }
+    /// The network (of a pair, its first member as trained, at logit scale 1).
     pub fn net(&self) -> &RegressionNet {
         &self.net
     }
@@ -190,6 +239,17 @@ impl Regression {
             return Err(FixError::BadFrame { width, height, len: frame.len() });
         }
         let t0 = Instant::now();
+        if let Some(pair) = &self.pair {
+            let (p, member) = pair.read_frame(frame, width, height, mpp, heading)?;
+            let t1 = Instant::now();
+            return Ok(RegressionOutcome {
+                result: self.judge(&p),
+                prediction: p,
+                member,
+                view_s: 0.0,
+                network_s: (t1 - t0).as_secs_f64(),
+            });
+        }
         // The centre disc alone, or with the side discs when the head reads them (a frame too
         // narrow for side discs is read by its centre disc).
         let (t1, p) = if self.net.uses_side_discs() {
@@ -203,6 +263,7 @@ impl Regression {
         Ok(RegressionOutcome {
             result: self.judge(&p),
             prediction: p,
+            member: 0,
             view_s: (t1 - t0).as_secs_f64(),
             network_s: (t2 - t1).as_secs_f64(),
         })

@@ -11,6 +11,7 @@
 pub mod descriptor;
 pub mod pairs;
 pub mod regression;
+pub mod regression_pair;
 pub mod retrieval;
 pub mod siamese;
 pub mod train;

@@ -2314,6 +2314,16 @@ pub struct Scored {
 }
 
 impl Scored {
+    /// A prediction over `roi` scored against the truth.
+    pub fn at(roi: &Roi, p: Prediction, truth: LatLon) -> Self {
+        let (x, y) = roi.normalise(truth);
+        Scored {
+            prediction: p,
+            error_e: (p.x - x) * roi.width_m,
+            error_n: (p.y - y) * roi.height_m,
+            d2: p.mahalanobis2(x, y),
+        }
+    }
     pub fn error(&self) -> f64 {
         self.error_e.hypot(self.error_n)
     }
@@ -2732,13 +2742,7 @@ fn prediction_of(r: &[f64]) -> Prediction {
 pub const OUTPUTS: usize = 6;
 
 fn scored(net: &RegressionNet, p: Prediction, truth: LatLon) -> Scored {
-    let (x, y) = net.roi.normalise(truth);
-    Scored {
-        prediction: p,
-        error_e: (p.x - x) * net.roi.width_m,
-        error_n: (p.y - y) * net.roi.height_m,
-        d2: p.mahalanobis2(x, y),
-    }
+    Scored::at(&net.roi, p, truth)
 }
 
 /// The frozen-backbone recipe: `bank_views` training views rendered once and described by the

@@ -12,7 +12,8 @@ pub struct EvalRegressArgs {
     /// date the network was not trained on).
     #[arg(long)]
     map: Option<PathBuf>,
-    /// The model (default: fixtures/models/regression.safetensors).
+    /// The model (default: fixtures/models/regression.safetensors), or a pair's card
+    /// (NAME.json, `train regress-pair`): two models read as one.
     #[arg(long)]
     model: Option<PathBuf>,
     /// Other models scored on the same views, for the loss comparison (default: the shipped
@@ -181,6 +182,14 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
                 .into(),
         );
     }
+    let is_pair = pilotage::nn::regression_pair::is_pair(&model);
+    if is_pair && (a.recalibrate || a.dump.is_some()) {
+        return Err(format!(
+            "{}: a pair's card: --recalibrate and --dump read one network (recalibrate its members, then fit the pair again with train regress-pair)",
+            model.display()
+        )
+        .into());
+    }
     if a.recalibrate {
         eprintln!("refitting the σ recalibration of {} on its validation views ...", model.display());
         let carried = match a.mirror_weight.or(a.turn_weight) {
@@ -245,7 +254,14 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
             );
         }
     }
-    let (net, card) = RegressionNet::load(&model, tch::Device::Cpu)?;
+    let (net, pair, card) = if is_pair {
+        let p = pilotage::nn::regression_pair::RegressionPair::load(&model)?;
+        let card = p.first_card().clone();
+        (None, Some(p), card)
+    } else {
+        let (n, c) = RegressionNet::load(&model, tch::Device::Cpu)?;
+        (Some(n), None, c)
+    };
     let part = if a.validation { "validation" } else { "test" };
     let set = if a.validation {
         eprintln!("rendering {}'s validation views of {} ...", model.display(), cam.name());
@@ -273,14 +289,18 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         mean_footprint_m: regress::mean_footprint(&set),
         models: Vec::new(),
     };
-    if let Some(d) = &a.dump {
-        let scored = pilotage::nn::regression::score(&net, &set)?;
+    if let (Some(d), Some(net)) = (&a.dump, &net) {
+        let scored = pilotage::nn::regression::score(net, &set)?;
         std::fs::write(d, regress::dump_lines(&scored, &net.roi))
             .map_err(|e| format!("{}: {e}", d.display()))?;
     }
     let name =
         |p: &PathBuf| p.file_stem().map_or_else(|| p.display().to_string(), |s| s.to_string_lossy().into());
-    report.models.push(regress::evaluate_model(&name(&model), net, card.clone(), &set, &cfg)?);
+    report.models.push(match (net, pair) {
+        (Some(net), _) => regress::evaluate_model(&name(&model), net, card.clone(), &set, &cfg)?,
+        (None, Some(p)) => regress::evaluate_pair(&name(&model), p, &set, &cfg)?,
+        (None, None) => unreachable!("a model or a pair is loaded"),
+    });
     for p in &compare {
         let (mut n, mut c) = RegressionNet::load(p, tch::Device::Cpu)?;
         // The other losses' heads read the views as --model does (its side discs or its
@@ -450,6 +470,13 @@ fn print_report(r: &RegressReport) {
             m.latency_ms,
             r.views.min(regress::FIX_TIMED_VIEWS),
             m.fix_agreement
+        );
+    }
+    for m in &r.models {
+        let (Some(k), Some(e)) = (m.picked, m.member_mean_m) else { continue };
+        println!(
+            "pair {}: the first member picked for {} views, the second for {}; each alone, calibrated: mean {:.1} m and {:.1} m",
+            m.model, k[0], k[1], e[0], e[1]
         );
     }
     for m in &r.models {

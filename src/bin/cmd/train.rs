@@ -16,6 +16,100 @@ pub enum TrainCmd {
     Retrieval(RetrievalArgs),
     /// The position regression network (issue 7): a position and its Gaussian from one view.
     Regress(RegressArgs),
+    /// Two trained regression models read as one (issue 7, `nn::regression_pair`): per view
+    /// the prediction of smaller calibrated covariance, calibrated again as a pair on the
+    /// first model's validation views. Trains nothing: fits the pair's card.
+    RegressPair(RegressPairArgs),
+}
+
+#[derive(clap::Args)]
+pub struct RegressPairArgs {
+    /// The first member (NAME.safetensors with its card, calibrated): its training record
+    /// names the validation views, which the second's must match.
+    #[arg(long)]
+    first: PathBuf,
+    /// The second member.
+    #[arg(long)]
+    second: PathBuf,
+    /// The pair's card to write (NAME.json; the members are named relative to its folder).
+    #[arg(long)]
+    out: PathBuf,
+    /// Tiles of the other date the validation views are rendered from (default: the
+    /// WorldView-3 date).
+    #[arg(long)]
+    camera_map: Option<PathBuf>,
+    /// The deployed camera's photometric effects for the fix source's stage (default clean);
+    /// `none` fits no stage.
+    #[arg(long, default_value = "clean")]
+    deployed_effects: String,
+    /// libtorch threads.
+    #[arg(long, default_value_t = 2)]
+    threads: i32,
+}
+
+fn run_regress_pair(a: RegressPairArgs) -> Result<(), Box<dyn std::error::Error>> {
+    if a.threads < 1 {
+        return Err(format!("--threads {}: must be at least 1", a.threads).into());
+    }
+    tch::set_num_threads(a.threads);
+    let deployed = match a.deployed_effects.as_str() {
+        "none" => None,
+        e => Some(pilotage::nn::regression::DeployedFit {
+            effects: serde_json::from_value(serde_json::Value::String(e.into())).map_err(|_| {
+                format!("--deployed-effects {e:?}: not one of none, clean, mixed, blur, haze, low-contrast")
+            })?,
+            ..Default::default()
+        }),
+    };
+    let cam_path = a.camera_map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
+    let cam = pilotage::map::open(&cam_path)?;
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let t0 = std::time::Instant::now();
+    let card = pilotage::nn::regression_pair::fit_pair(
+        &a.first,
+        &a.second,
+        &a.out,
+        cam.as_ref(),
+        deployed,
+        &command,
+    )?;
+    let s = t0.elapsed().as_secs_f64();
+    if let Some(f) = card.fit {
+        println!(
+            "validation views: {} ({} picked from {}, {} from {}): mean {:.2} m, median {:.2} m (the members alone: {:.2} and {:.2} m)",
+            f.views,
+            f.picked[0],
+            a.first.display(),
+            f.picked[1],
+            a.second.display(),
+            f.mean_m,
+            f.median_m,
+            f.member_mean_m[0],
+            f.member_mean_m[1]
+        );
+    }
+    if let Some(c) = card.calibration {
+        println!(
+            "pair calibration: temperature {:.3}, exponent {:.2}, familiarity gain {:.0}, quantile map: coverage {:.1}/{:.1}/{:.1}% -> {:.1}/{:.1}/{:.1}%",
+            c.temperature,
+            c.exponent,
+            c.familiarity_gain,
+            100.0 * c.coverage_before[0],
+            100.0 * c.coverage_before[1],
+            100.0 * c.coverage_before[2],
+            100.0 * c.coverage_after[0],
+            100.0 * c.coverage_after[1],
+            100.0 * c.coverage_after[2]
+        );
+    }
+    if let Some(d) = card.deployed {
+        println!(
+            "deployed camera ({:?}): fix σ × {:.3}; {} of {} kept, mean d² {:.2} -> {:.2}",
+            d.effects, d.scale, d.kept, d.views, d.mean_d2_before, d.mean_d2_after
+        );
+    }
+    println!("wrote {} ({s:.0} s)", a.out.display());
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -443,6 +537,7 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
         TrainCmd::Siamese(a) => a,
         TrainCmd::Retrieval(a) => return run_retrieval(a),
         TrainCmd::Regress(a) => return run_regress(a),
+        TrainCmd::RegressPair(a) => return run_regress_pair(a),
     };
     let mut cfg: TrainConfig = read_config(a.config.as_deref())?;
     if let Some(v) = a.epochs {

@@ -1,0 +1,456 @@
+//! Two position regressors read as one (issue 7): each camera view is read by both heads, and
+//! the fix is the prediction of the head whose calibrated covariance is the smaller (its
+//! determinant: the ellipse of smaller area).
+//!
+//! Why two: the heads see different frames well. The shipped head reads the place descriptor
+//! trained on the carried map's own brightness; the second reads a copy of that descriptor
+//! fine-tuned with 40% of its camera views crushed towards black (`train retrieval
+//! --dark-share 0.4`), the frames that the camera date's photometric mix sends to black and
+//! that made most of the shipped head's gross errors (docs/regression.md). Neither head is
+//! better on its own (test mean 14.5 m each), but each knows, by its σ, when it has recognised
+//! the place: picking the sharper ellipse per view took the validation mean from 12.4 to
+//! 10.7 m.
+//!
+//! A pick by the smaller σ is biased towards the member that is too sure of itself, so the
+//! picked predictions are calibrated again, as a whole: each member's σ first goes through its
+//! own card's calibration (its logit scale and σ map), and the pair's own [`Calibration`]
+//! (temperature, exponent and quantile map, fitted on the picked validation predictions, logit
+//! scale 1) maps those. The fix source's deployed stage ([`DeployedScale`]) is fitted on the
+//! same places rendered like the deployed camera, as for one head.
+//!
+//! The pair is a JSON card (kind [`PAIR_KIND`]) naming its two members, each a complete
+//! regression model (weights + card, each with its calibration), by file and fingerprint.
+
+use super::NnError;
+use super::regression::{
+    Calibration, DeployedFit, DeployedScale, Head, Loss, Prediction, RadialMap, RegressionCard,
+    RegressionConfig, RegressionNet, Roi, Scored, ViewSet, coverage, fit_calibration_nll, fit_deployed_scale,
+    frame_input, head_input, major_sigma, regression_discs, score_input, validation_set,
+};
+use crate::map::MapSource;
+use std::path::{Path, PathBuf};
+
+/// The `kind` of a pair's card.
+pub const PAIR_KIND: &str = "pilotage.regression-pair";
+
+/// One member of a pair: a regression model's weights file, relative to the pair's card (or
+/// absolute), and its FNV-1a 64 fingerprint, checked on load.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MemberRef {
+    pub file: String,
+    pub fingerprint: u64,
+}
+
+/// How often each member was picked, and the picked predictions' errors, on the views the
+/// pair's calibration was fitted on.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PairFitRecord {
+    pub views: usize,
+    pub picked: [usize; 2],
+    pub mean_m: f64,
+    pub median_m: f64,
+    /// Each member's own mean error on the same views, m.
+    pub member_mean_m: [f64; 2],
+}
+
+/// The card of a pair.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PairCard {
+    pub kind: String,
+    pub members: Vec<MemberRef>,
+    /// The pair's calibration of the picked predictions' σ (each member's own calibration
+    /// already applied); logit scale 1.
+    pub calibration: Option<Calibration>,
+    /// The fix source's deployed-camera stage over that calibration.
+    #[serde(default)]
+    pub deployed: Option<DeployedScale>,
+    #[serde(default)]
+    pub fit: Option<PairFitRecord>,
+    /// How the pair was made (the command).
+    #[serde(default)]
+    pub command: String,
+}
+
+/// A member loaded: the network held at its calibration's logit scale (as a fix source
+/// reads it), its card and that calibration.
+pub struct Member {
+    pub net: RegressionNet,
+    pub card: RegressionCard,
+    pub calibration: Calibration,
+    pub path: PathBuf,
+}
+
+/// The two members' readings of a set of views, and the pick.
+#[derive(Debug, Clone)]
+pub struct PairReading {
+    /// Each member's raw predictions (logit scale 1, σ uncalibrated).
+    pub raw: [Vec<Prediction>; 2],
+    /// Each member's calibrated predictions: at its calibration's logit scale, its σ map
+    /// folded into σ ([`calibrated_prediction`]).
+    pub calibrated: [Vec<Prediction>; 2],
+    /// The member picked for each view (0 or 1).
+    pub picked: Vec<usize>,
+}
+
+impl PairReading {
+    /// The picked members' raw predictions.
+    pub fn picked_raw(&self) -> Vec<Prediction> {
+        self.picked.iter().enumerate().map(|(i, &m)| self.raw[m][i]).collect()
+    }
+    /// The picked members' calibrated predictions (what the pair's calibration reads).
+    pub fn picked_calibrated(&self) -> Vec<Prediction> {
+        self.picked.iter().enumerate().map(|(i, &m)| self.calibrated[m][i]).collect()
+    }
+    /// How many views each member was picked for.
+    pub fn counts(&self) -> [usize; 2] {
+        let one = self.picked.iter().filter(|&&m| m == 1).count();
+        [self.picked.len() - one, one]
+    }
+}
+
+/// A prediction with `cal`'s σ map folded into its σ (in ROI units): its covariance under
+/// [`Calibration::IDENTITY`] is the calibrated covariance of `p`.
+pub fn calibrated_prediction(p: &Prediction, roi: &Roi, cal: &Calibration) -> Prediction {
+    Prediction {
+        sigma_x: cal.sigma(p.sigma_x * roi.width_m, p.familiarity) / roi.width_m,
+        sigma_y: cal.sigma(p.sigma_y * roi.height_m, p.familiarity) / roi.height_m,
+        ..*p
+    }
+}
+
+/// The area of a prediction's 1σ ellipse over π, in ROI units² (its covariance determinant's
+/// square root): the pick's criterion.
+pub fn ellipse_size(p: &Prediction) -> f64 {
+    p.sigma_x * p.sigma_y * (1.0 - p.rho * p.rho).max(0.0).sqrt()
+}
+
+/// The member of the smaller ellipse (the first on a tie; a NaN size loses).
+pub fn pick(a: &Prediction, b: &Prediction) -> usize {
+    let (sa, sb) = (ellipse_size(a), ellipse_size(b));
+    match (sa.is_nan(), sb.is_nan()) {
+        (true, false) => 1,
+        (false, false) if sb < sa => 1,
+        _ => 0,
+    }
+}
+
+/// The two regressors read as one.
+pub struct RegressionPair {
+    pub members: [Member; 2],
+    pub card: PairCard,
+    pub roi: Roi,
+    /// FNV-1a 64 of the pair's card.
+    pub fingerprint: u64,
+}
+
+fn file_err(path: &Path, reason: String) -> NnError {
+    NnError::File { path: path.into(), reason }
+}
+
+/// Whether a model file's card (`path` with extension json) is a pair's.
+pub fn is_pair(path: &Path) -> bool {
+    let cp = path.with_extension("json");
+    std::fs::read_to_string(cp)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("kind").and_then(|k| k.as_str()).map(|k| k == PAIR_KIND))
+        .unwrap_or(false)
+}
+
+/// Loads one member for a pair, checking that it can be one: a calibrated NLL anchors head.
+fn load_member(path: &Path, card_path: &Path, k: usize) -> Result<Member, NnError> {
+    let (mut net, card) = RegressionNet::load(path, tch::Device::Cpu)
+        .map_err(|e| file_err(card_path, format!("members[{k}]: {e}")))?;
+    if card.loss != Loss::Nll {
+        return Err(file_err(
+            card_path,
+            format!(
+                "members[{k}] {}: trained with the {} loss, it has no σ to pick by",
+                path.display(),
+                card.loss.name()
+            ),
+        ));
+    }
+    let Some(calibration) = card.calibration else {
+        return Err(file_err(
+            card_path,
+            format!("members[{k}] {}: its card holds no calibration: recalibrate it first", path.display()),
+        ));
+    };
+    net.set_logit_scale(calibration.logit_scale, calibration.soften_mean);
+    Ok(Member { net, card, calibration, path: path.into() })
+}
+
+/// The view settings both members must share, so that one set of views (and one frame's
+/// discs) serves both.
+fn same_views(a: &RegressionConfig, b: &RegressionConfig) -> Result<(), String> {
+    let checks = [
+        ("view geometry (input, base_channels, view_m)", a.view() == b.view()),
+        ("side_discs", a.side_discs == b.side_discs),
+        ("flat_field", a.flat_field == b.flat_field),
+        ("head", a.head == b.head),
+    ];
+    match checks.iter().find(|c| !c.1) {
+        Some((what, _)) => Err(format!("the members differ in {what}: one set of views cannot serve both")),
+        None => Ok(()),
+    }
+}
+
+/// The training fields that decide a card's validation and test views.
+fn view_seeds(card: &RegressionCard) -> serde_json::Value {
+    let c = card.training.get("config").cloned().unwrap_or_default();
+    // The camera read as settings, so that a field added since (at its default) is no difference.
+    let camera = c
+        .get("camera")
+        .and_then(|v| serde_json::from_value::<crate::nn::retrieval::CameraSampling>(v.clone()).ok())
+        .and_then(|v| serde_json::to_value(v).ok());
+    serde_json::json!([c.get("seed"), c.get("val_views"), c.get("held_out"), camera])
+}
+
+impl RegressionPair {
+    /// Loads the pair whose card is `path` (`NAME.json`; any extension is read as the card
+    /// beside it), checking its kind, its members' fingerprints and that they read the same
+    /// views of the same area.
+    pub fn load(path: &Path) -> Result<Self, NnError> {
+        let cp = path.with_extension("json");
+        let text = std::fs::read_to_string(&cp)
+            .map_err(|e| file_err(&cp, format!("cannot read the pair's card ({e})")))?;
+        let value: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| file_err(&cp, e.to_string()))?;
+        let kind = value.get("kind").and_then(|k| k.as_str()).unwrap_or("(none)");
+        if kind != PAIR_KIND {
+            return Err(file_err(&cp, format!("kind is {kind:?}, not a regression pair ({PAIR_KIND:?})")));
+        }
+        let card: PairCard = serde_json::from_value(value).map_err(|e| file_err(&cp, e.to_string()))?;
+        if card.members.len() != 2 {
+            return Err(file_err(&cp, format!("members: {} given, a pair has 2", card.members.len())));
+        }
+        if let Some(m) = card.calibration.and_then(|c| c.radial) {
+            m.validate().map_err(|e| file_err(&cp, format!("calibration.radial: {e}")))?;
+        }
+        if let Some(c) = &card.calibration
+            && (c.logit_scale != 1.0 || c.soften_mean)
+        {
+            return Err(file_err(
+                &cp,
+                format!(
+                    "calibration.logit_scale = {}: a pair's calibration reads its members' predictions as they are (1)",
+                    c.logit_scale
+                ),
+            ));
+        }
+        let dir = cp.parent().unwrap_or(Path::new("."));
+        let mut members = Vec::with_capacity(2);
+        for (k, m) in card.members.iter().enumerate() {
+            let mp = dir.join(&m.file);
+            let fp = super::descriptor::file_fingerprint(&mp)
+                .map_err(|e| file_err(&cp, format!("members[{k}]: {e}")))?;
+            if fp != m.fingerprint {
+                return Err(file_err(
+                    &cp,
+                    format!(
+                        "members[{k}] {} has changed (fingerprint {fp:016x}, the pair was fitted on {:016x}): fit the pair again",
+                        mp.display(),
+                        m.fingerprint
+                    ),
+                ));
+            }
+            members.push(load_member(&mp, &cp, k)?);
+        }
+        let [a, b]: [Member; 2] = members.try_into().map_err(|_| file_err(&cp, "two members".into()))?;
+        Self::check(&a, &b).map_err(|e| file_err(&cp, e))?;
+        let roi = a.net.roi;
+        let fingerprint = super::descriptor::fnv1a(text.as_bytes());
+        Ok(Self { members: [a, b], card, roi, fingerprint })
+    }
+
+    fn check(a: &Member, b: &Member) -> Result<(), String> {
+        if a.card.roi != b.card.roi {
+            return Err("the members cover different areas (roi)".into());
+        }
+        same_views(&a.card.config, &b.card.config)?;
+        if view_seeds(&a.card) != view_seeds(&b.card) {
+            return Err("the members were trained with other seeds, validation views or cameras: their validation views differ".into());
+        }
+        if a.card.config.head != Head::Anchors {
+            return Err(format!("the members' head is {:?}: a pair reads anchors heads", a.card.config.head));
+        }
+        Ok(())
+    }
+
+    /// The members' view settings (both share them): what a set of views for the pair is
+    /// sampled with.
+    pub fn config(&self) -> &RegressionConfig {
+        &self.members[0].net.config
+    }
+
+    /// The first member's card: its training record names the validation and test views both
+    /// members share.
+    pub fn first_card(&self) -> &RegressionCard {
+        &self.members[0].card
+    }
+
+    /// Both members' readings of a set of views (sampled with [`config`](Self::config)) and
+    /// the pick. Each member describes the views once; its raw and calibrated readings differ
+    /// in the logit scale only, which the head applies after what it reads.
+    pub fn read_set(&mut self, set: &ViewSet) -> Result<PairReading, NnError> {
+        let roi = self.roi;
+        let mut raw: [Vec<Prediction>; 2] = [Vec::new(), Vec::new()];
+        let mut cal: [Vec<Prediction>; 2] = [Vec::new(), Vec::new()];
+        for (k, m) in self.members.iter_mut().enumerate() {
+            let input = head_input(&m.net, set)?;
+            let c = m.calibration;
+            m.net.set_logit_scale(1.0, false);
+            let r = score_input(&m.net, &input, set);
+            m.net.set_logit_scale(c.logit_scale, c.soften_mean);
+            raw[k] = r?.into_iter().map(|s| s.prediction).collect();
+            cal[k] = score_input(&m.net, &input, set)?
+                .into_iter()
+                .map(|s| calibrated_prediction(&s.prediction, &roi, &c))
+                .collect();
+        }
+        let picked = cal[0].iter().zip(&cal[1]).map(|(a, b)| pick(a, b)).collect();
+        Ok(PairReading { raw, calibrated: cal, picked })
+    }
+
+    /// One grey frame of `mpp` m/px whose image up points `heading` rad from north, read by
+    /// both members: the picked member's calibrated prediction ([`calibrated_prediction`]) and
+    /// which member it is.
+    pub fn read_frame(
+        &self,
+        frame: &[u8],
+        width: u32,
+        height: u32,
+        mpp: f64,
+        heading: f64,
+    ) -> Result<(Prediction, usize), NnError> {
+        let cfg = self.config();
+        let mut out = [None, None];
+        if self.members[0].net.uses_side_discs() {
+            let discs = regression_discs(cfg, frame, width, height, mpp, heading)?;
+            for (k, m) in self.members.iter().enumerate() {
+                out[k] = Some(m.net.predict_discs(std::slice::from_ref(&discs))?[0]);
+            }
+        } else {
+            let input = frame_input(cfg, frame, width, height, mpp, heading)?;
+            for (k, m) in self.members.iter().enumerate() {
+                out[k] = Some(m.net.predict(std::slice::from_ref(&input))?[0]);
+            }
+        }
+        let [a, b] = [0, 1].map(|k| {
+            calibrated_prediction(
+                &out[k].expect("both members read"),
+                &self.roi,
+                &self.members[k].calibration,
+            )
+        });
+        let k = pick(&a, &b);
+        Ok((if k == 0 { a } else { b }, k))
+    }
+}
+
+/// Scored picked predictions of `set`'s views.
+pub fn scored(roi: &Roi, preds: &[Prediction], set: &ViewSet) -> Vec<Scored> {
+    preds.iter().zip(&set.views).map(|(p, v)| Scored::at(roi, *p, v.position)).collect()
+}
+
+fn mean_median(e: &mut [f64]) -> (f64, f64) {
+    e.sort_by(f64::total_cmp);
+    (e.iter().sum::<f64>() / e.len().max(1) as f64, e.get(e.len() / 2).copied().unwrap_or(f64::NAN))
+}
+
+/// Makes the pair of the models at `first` and `second` and writes its card at `out`
+/// (`NAME.json`, beside or above the members): the pair's calibration fitted on the first
+/// member's validation views (both members' own, checked), least NLL σ map then a quantile
+/// map ([`RadialMap`]), then with `deployed` the fix source's stage on the same places
+/// rendered like the deployed camera. `command` is recorded.
+pub fn fit_pair(
+    first: &Path,
+    second: &Path,
+    out: &Path,
+    camera_map: &dyn MapSource,
+    deployed: Option<DeployedFit>,
+    command: &str,
+) -> Result<PairCard, NnError> {
+    if out.extension().and_then(|e| e.to_str()) != Some("json") {
+        return Err(file_err(out, "a pair's card ends in .json".into()));
+    }
+    let a = load_member(first, out, 0)?;
+    let b = load_member(second, out, 1)?;
+    RegressionPair::check(&a, &b).map_err(|e| file_err(out, e))?;
+    let refs = [first, second].map(|p| -> Result<MemberRef, NnError> {
+        Ok(MemberRef { file: relative_to(p, out), fingerprint: super::descriptor::file_fingerprint(p)? })
+    });
+    let [ra, rb] = refs;
+    let roi = a.net.roi;
+    let val = validation_set(camera_map, &a.card, None)?;
+    let mut pair = RegressionPair {
+        members: [a, b],
+        card: PairCard {
+            kind: PAIR_KIND.into(),
+            members: vec![ra?, rb?],
+            calibration: None,
+            deployed: None,
+            fit: None,
+            command: command.into(),
+        },
+        roi,
+        fingerprint: 0,
+    };
+    let reading = pair.read_set(&val)?;
+    let sc = scored(&roi, &reading.picked_calibrated(), &val);
+    let member_mean_m = [0, 1].map(|k| {
+        let mut e: Vec<f64> = scored(&roi, &reading.calibrated[k], &val).iter().map(Scored::error).collect();
+        mean_median(&mut e).0
+    });
+    let mut e: Vec<f64> = sc.iter().map(Scored::error).collect();
+    let (mean_m, median_m) = mean_median(&mut e);
+    let mut cal = fit_calibration_nll(&sc, &roi);
+    let d2: Vec<f64> = sc.iter().map(|s| s.d2_calibrated(&roi, &cal)).collect();
+    let map = RadialMap::fit(&d2).ok_or_else(|| NnError::BadConfig {
+        field: "val_views",
+        value: d2.len().to_string(),
+        reason: "a quantile recalibration needs at least 20 validation views with a finite distance",
+    })?;
+    cal.radial = Some(map);
+    let after: Vec<f64> = d2.iter().map(|&d| cal.radial_d2(d)).collect();
+    cal.coverage_after = coverage(&after, 1.0);
+    pair.card.calibration = Some(cal);
+    pair.card.fit =
+        Some(PairFitRecord { views: sc.len(), picked: reading.counts(), mean_m, median_m, member_mean_m });
+    if let Some(d) = deployed {
+        let dv = validation_set(camera_map, &pair.members[0].card, Some(d.effects))?;
+        let r = pair.read_set(&dv)?;
+        let sc = scored(&roi, &r.picked_calibrated(), &dv);
+        let major: Vec<f64> =
+            sc.iter().map(|s| major_sigma(&s.prediction.covariance_ne(&roi, &cal))).collect();
+        let d2: Vec<f64> = sc.iter().map(|s| s.d2_calibrated(&roi, &cal)).collect();
+        pair.card.deployed = Some(
+            fit_deployed_scale(&major, &d2, d.max_sigma_m, d.gate_sigma, d.effects)
+                .ok_or(NnError::NothingToFit { views: major.len(), max_sigma_m: d.max_sigma_m })?,
+        );
+    }
+    let tmp = out.with_extension("tmp.json");
+    let text = serde_json::to_string_pretty(&pair.card).expect("a card serialises");
+    std::fs::write(&tmp, text + "\n").map_err(|e| file_err(&tmp, e.to_string()))?;
+    std::fs::rename(&tmp, out).map_err(|e| file_err(out, e.to_string()))?;
+    Ok(pair.card)
+}
+
+/// `target` relative to the folder of `card` when it lies under it, else as given (absolute
+/// when it can be made so).
+fn relative_to(target: &Path, card: &Path) -> String {
+    let t = std::fs::canonicalize(target).ok();
+    let dir = card.parent().map(|d| if d.as_os_str().is_empty() { Path::new(".") } else { d });
+    let d = dir.and_then(|d| std::fs::canonicalize(d).ok());
+    match (t, d) {
+        (Some(t), Some(d)) => match t.strip_prefix(&d) {
+            Ok(rel) => rel.display().to_string(),
+            Err(_) => t.display().to_string(),
+        },
+        _ => target.display().to_string(),
+    }
+}
