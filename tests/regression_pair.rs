@@ -8,7 +8,9 @@ mod common;
 use pilotage::fix::regression::{Regression, RegressionFixConfig};
 use pilotage::map::GeoBounds;
 use pilotage::nn::regression::{Calibration, NOMINAL_COVERAGE, Prediction, Roi};
-use pilotage::nn::regression_pair::{RegressionPair, calibrated_prediction, ellipse_size, pick};
+use pilotage::nn::regression_pair::{
+    RegressionPair, calibrated_prediction, ellipse_size, pick, with_disagreement,
+};
 use std::path::{Path, PathBuf};
 
 /// The shipped models' folder, libtorch at one thread (the tests run two at a time on the
@@ -79,11 +81,35 @@ fn the_pick_and_the_folded_calibration() {
         let f = calibrated_prediction(&q, &roi, &cal);
         assert_eq!((f.x, f.y, f.rho, f.familiarity), (q.x, q.y, q.rho, q.familiarity));
     }
+    // The disagreement: Σ + c·ΔΔᵀ, Δ = (0.1, −0.1) between a and b, against the closed form;
+    // the mean and familiarity stay the picked one's; c = 0 and agreeing means change nothing.
+    let c = 0.5;
+    let d = with_disagreement(&a, &b, c);
+    let cov = |q: &Prediction| {
+        let xy = q.rho * q.sigma_x * q.sigma_y;
+        [q.sigma_x * q.sigma_x, xy, q.sigma_y * q.sigma_y]
+    };
+    let (got, base) = (cov(&d), cov(&a));
+    let want = [base[0] + c * 0.01, base[1] - c * 0.01, base[2] + c * 0.01];
+    for k in 0..3 {
+        assert!((got[k] - want[k]).abs() <= 1e-12, "{got:?} {want:?}");
+    }
+    assert_eq!((d.x, d.y, d.familiarity), (a.x, a.y, a.familiarity));
+    // b's mean lies within √(1/c) σ of the widened ellipse (on its boundary for a point
+    // ellipse): the other member's guess is covered, not ignored.
+    assert!(d.mahalanobis2(b.x, b.y) <= 1.0 / c + 1e-9, "{}", d.mahalanobis2(b.x, b.y));
+    assert_eq!(with_disagreement(&a, &b, 0.0), a);
+    let same = Prediction { x: a.x, y: a.y, ..b };
+    let s = with_disagreement(&a, &same, 2.0);
+    assert!((s.sigma_x - a.sigma_x).abs() < 1e-15 && (s.rho - a.rho).abs() < 1e-15);
+    // A NaN mean on the other side leaves the pick as it is.
+    let lost = p(f64::NAN, 0.5, 0.01, 0.01, 0.0, 0.5);
+    assert_eq!(with_disagreement(&a, &lost, 1.0), a);
 }
 
 /// The pair's card names its members by file and fingerprint: a changed member, a card of
-/// another kind, a third member or a softened logit scale are refused, naming the card and
-/// the field; a member without σ cannot join a pair.
+/// another kind, a third member, a softened logit scale or a negative disagreement are
+/// refused, naming the card and the field; a member without σ cannot join a pair.
 #[test]
 fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     let dir = tmp("card");
@@ -115,6 +141,8 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     assert!(e.contains("members: 3 given"), "{e}");
     let e = edit(&|v| v["calibration"]["logit_scale"] = 0.5.into());
     assert!(e.contains("logit_scale"), "{e}");
+    let e = edit(&|v| v["disagreement"] = (-1.0).into());
+    assert!(e.contains("regression-pair.json") && e.contains("disagreement = -1"), "{e}");
     std::fs::write(&card, pc.to_string()).unwrap();
     // A member changed after the pair was fitted.
     let head = dir.join("regression-dark.safetensors");
@@ -137,6 +165,8 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
         &dir.join("other-pair.json"),
         &common::wv3(),
         None,
+        None,
+        0.0,
         "test",
     )
     .err()
@@ -201,16 +231,18 @@ fn the_shipped_pair_on_the_other_date() {
     let k = [0, 1].map(|i| m["picked"][i].as_f64().expect("picked counts"));
     assert_eq!(k[0] + k[1], 500.0);
     assert!(k[0] >= 75.0 && k[1] >= 75.0, "{k:?}");
-    // Issue 7's calibration bound is nominal ± 5 points at 1σ / 2σ / 3σ. Measured 44.4 / 83.2 /
-    // 97.2% (39.2 / 86.5 / 99.0% on the 400 validation views it was fitted on; raw 61.4 / 91.6 /
-    // 96.0%): 2σ and 3σ inside, 1σ 5.1 points over, which the bound of 6 points here records
-    // (the pair does not meet the issue's calibration bound yet; docs/regression.md).
+    // Issue 7's calibration bound: nominal ± 5 points at 1σ / 2σ / 3σ. Measured 41.4 / 84.6 /
+    // 97.2% (raw 61.4 / 91.6 / 96.0%), the calibration fitted on 1200 validation views (39.3 /
+    // 86.5 / 98.9% there) over the picked covariance widened by the members' disagreement.
+    // Fitted on the card's 400 views without it: 44.4 / 83.2 / 97.2%, 1σ 0.1 point outside; 400
+    // views hold the 1σ share to about ±2.4 points (binomial sd), docs/regression.md.
     assert!(m["calibration"]["radial"]["radius"].is_array(), "no quantile recalibration");
     let c: Vec<f64> = (0..3).map(|k| m["coverage_calibrated"][k].as_f64().unwrap()).collect();
     for k in 0..3 {
-        let bound = if k == 0 { 0.06 } else { 0.05 };
-        assert!((c[k] - NOMINAL_COVERAGE[k]).abs() <= bound, "{}σ: {c:?}", k + 1);
+        assert!((c[k] - NOMINAL_COVERAGE[k]).abs() <= 0.05, "{}σ: {c:?}", k + 1);
     }
+    // Measured NLL 17.07 raw, 7.76 calibrated (8.61 with the calibration of 400 views).
+    assert_eq!(m["calibration"]["views"], 1200);
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
     // The fix source, end to end on the first 50 views, reads what the evaluation read (both
     // members, the pick, the calibrations): measured 1.5e-5; bound 1e-4 as for one head.
@@ -220,9 +252,9 @@ fn the_shipped_pair_on_the_other_date() {
 
 /// The pair's deployed stage (fitted on clean validation views) on the 500 clean test views:
 /// the fixes it returns have the mean squared Mahalanobis distance a filter's NIS test
-/// expects, issue 7's 2 ± 0.5. Measured 1.87 inside the filter's 5σ gate (3 outside it; 2.21
-/// with them), 97.0% returned (15 too uncertain); the network's mean error on these clean views
-/// 8.90 m, 5.3% of the footprint (the single head: 9.3 m).
+/// expects, issue 7's 2 ± 0.5. Measured 2.06 inside the filter's 5σ gate (2 outside it; 2.27
+/// with them), 96.0% returned (20 too uncertain); the network's mean error on these clean views
+/// 8.90 m, 5.3% of the footprint (the single head: 9.3 m), the returned fixes' 7.50 m.
 #[test]
 fn the_pairs_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     let pair = models().join("regression-pair.json");
@@ -238,7 +270,9 @@ fn the_pairs_deployed_stage_gives_clean_fixes_a_consistent_nis() {
 }
 
 /// `train regress-pair` on copies of the members writes the shipped pair's card again: the
-/// same calibration and deployed stage, to rounding (the card is what the command makes).
+/// same picks, calibration and quantile map, to rounding (the card is what the command
+/// makes). With `--deployed-effects none`: the deployed stage reads the 1200 views again,
+/// rendered clean (another 170 s), and its effect is held by the test above.
 #[test]
 fn the_pair_command_reproduces_the_shipped_card() {
     let dir = tmp("refit");
@@ -251,6 +285,7 @@ fn the_pair_command_reproduces_the_shipped_card() {
         .arg(dir.join("regression-dark.safetensors"))
         .arg("--out")
         .arg(&out)
+        .args(["--views", "1200", "--disagreement", "1", "--deployed-effects", "none"])
         .env("PILOTAGE_DATA", common::data())
         .output()
         .unwrap();
@@ -265,7 +300,14 @@ fn the_pair_command_reproduces_the_shipped_card() {
         let (x, y) = (num(&a["calibration"], &[key]), num(&b["calibration"], &[key]));
         assert!((x - y).abs() <= 1e-6 * x.abs().max(1.0), "{key}: {x} {y}");
     }
-    let (x, y) = (num(&a["deployed"], &["scale"]), num(&b["deployed"], &["scale"]));
-    assert!((x - y).abs() <= 1e-6, "deployed scale {x} {y}");
+    assert_eq!(a["fit"]["views"], b["fit"]["views"]);
+    assert_eq!(a["disagreement"], b["disagreement"]);
+    let radii = |v: &serde_json::Value| -> Vec<f64> {
+        v["calibration"]["radial"]["radius"].as_array().unwrap().iter().map(|r| r.as_f64().unwrap()).collect()
+    };
+    let (ra, rb) = (radii(&a), radii(&b));
+    assert_eq!(ra.len(), rb.len());
+    assert!(ra.iter().zip(&rb).all(|(x, y)| (x - y).abs() <= 1e-6 * x.max(1.0)), "{ra:?} {rb:?}");
+    assert!(b["deployed"].is_null());
     std::fs::remove_dir_all(&dir).ok();
 }

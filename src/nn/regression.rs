@@ -2862,6 +2862,17 @@ pub fn validation_set(
     card: &RegressionCard,
     effects: Option<crate::nn::pairs::Effects>,
 ) -> Result<ViewSet, NnError> {
+    validation_views(camera_map, card, effects, None)
+}
+
+/// [`validation_set`] with `n` views instead of the card's `val_views`: the same draws in
+/// the same order, so the card's views are the first `val_views` of a larger set.
+pub fn validation_views(
+    camera_map: &dyn MapSource,
+    card: &RegressionCard,
+    effects: Option<crate::nn::pairs::Effects>,
+    n: Option<usize>,
+) -> Result<ViewSet, NnError> {
     let st: RegressionTrainState =
         serde_json::from_value(card.training.clone()).map_err(|e| NnError::BadConfig {
             field: "training",
@@ -2878,7 +2889,7 @@ pub fn validation_set(
         camera,
         &card.config,
         c.seed ^ VAL_SEED,
-        c.val_views,
+        n.unwrap_or(c.val_views),
     )
 }
 

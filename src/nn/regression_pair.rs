@@ -25,7 +25,7 @@ use super::NnError;
 use super::regression::{
     Calibration, DeployedFit, DeployedScale, Head, Loss, Prediction, RadialMap, RegressionCard,
     RegressionConfig, RegressionNet, Roi, Scored, ViewSet, coverage, fit_calibration_nll, fit_deployed_scale,
-    frame_input, head_input, major_sigma, regression_discs, score_input, validation_set,
+    frame_input, head_input, major_sigma, regression_discs, score_input, validation_views,
 };
 use crate::map::MapSource;
 use std::path::{Path, PathBuf};
@@ -67,6 +67,10 @@ pub struct PairCard {
     /// The fix source's deployed-camera stage over that calibration.
     #[serde(default)]
     pub deployed: Option<DeployedScale>,
+    /// How much of the members' disagreement joins the picked covariance: Σ + c·ΔΔᵀ, Δ the
+    /// difference of the two means ([`with_disagreement`]; 0, the default, none).
+    #[serde(default)]
+    pub disagreement: f64,
     #[serde(default)]
     pub fit: Option<PairFitRecord>,
     /// How the pair was made (the command).
@@ -93,6 +97,8 @@ pub struct PairReading {
     pub calibrated: [Vec<Prediction>; 2],
     /// The member picked for each view (0 or 1).
     pub picked: Vec<usize>,
+    /// The card's [`PairCard::disagreement`].
+    pub disagreement: f64,
 }
 
 impl PairReading {
@@ -100,9 +106,16 @@ impl PairReading {
     pub fn picked_raw(&self) -> Vec<Prediction> {
         self.picked.iter().enumerate().map(|(i, &m)| self.raw[m][i]).collect()
     }
-    /// The picked members' calibrated predictions (what the pair's calibration reads).
+    /// The picked members' calibrated predictions, the members' disagreement added
+    /// ([`with_disagreement`]): what the pair's calibration reads.
     pub fn picked_calibrated(&self) -> Vec<Prediction> {
-        self.picked.iter().enumerate().map(|(i, &m)| self.calibrated[m][i]).collect()
+        self.picked
+            .iter()
+            .enumerate()
+            .map(|(i, &m)| {
+                with_disagreement(&self.calibrated[m][i], &self.calibrated[1 - m][i], self.disagreement)
+            })
+            .collect()
     }
     /// How many views each member was picked for.
     pub fn counts(&self) -> [usize; 2] {
@@ -119,6 +132,26 @@ pub fn calibrated_prediction(p: &Prediction, roi: &Roi, cal: &Calibration) -> Pr
         sigma_y: cal.sigma(p.sigma_y * roi.height_m, p.familiarity) / roi.height_m,
         ..*p
     }
+}
+
+/// `picked` with `c` times the outer product of its mean's difference from `other`'s added to
+/// its covariance (ROI units): where the members agree the picked ellipse stays, where they
+/// disagree it grows along the line between them, so a view one member places confidently
+/// and wrongly is not fused as sure. `c` = 0 leaves `picked` as it is.
+pub fn with_disagreement(picked: &Prediction, other: &Prediction, c: f64) -> Prediction {
+    let (dx, dy) = (picked.x - other.x, picked.y - other.y);
+    if c == 0.0 || !(dx.is_finite() && dy.is_finite()) {
+        return *picked;
+    }
+    let (sx, sy) = (picked.sigma_x, picked.sigma_y);
+    let vx = sx * sx + c * dx * dx;
+    let vy = sy * sy + c * dy * dy;
+    let cov = picked.rho * sx * sy + c * dx * dy;
+    let (nx, ny) = (vx.sqrt(), vy.sqrt());
+    // Below 1 in magnitude by Cauchy–Schwarz for a positive-definite picked covariance; held
+    // off ±1 so that a degenerate input stays invertible.
+    let rho = (cov / (nx * ny)).clamp(-0.999, 0.999);
+    Prediction { sigma_x: nx, sigma_y: ny, rho, ..*picked }
 }
 
 /// The area of a prediction's 1σ ellipse over π, in ROI units² (its covariance determinant's
@@ -225,6 +258,9 @@ impl RegressionPair {
             return Err(file_err(&cp, format!("kind is {kind:?}, not a regression pair ({PAIR_KIND:?})")));
         }
         let card: PairCard = serde_json::from_value(value).map_err(|e| file_err(&cp, e.to_string()))?;
+        if !(card.disagreement.is_finite() && (0.0..=100.0).contains(&card.disagreement)) {
+            return Err(file_err(&cp, format!("disagreement = {}: must lie in [0, 100]", card.disagreement)));
+        }
         if card.members.len() != 2 {
             return Err(file_err(&cp, format!("members: {} given, a pair has 2", card.members.len())));
         }
@@ -313,7 +349,7 @@ impl RegressionPair {
                 .collect();
         }
         let picked = cal[0].iter().zip(&cal[1]).map(|(a, b)| pick(a, b)).collect();
-        Ok(PairReading { raw, calibrated: cal, picked })
+        Ok(PairReading { raw, calibrated: cal, picked, disagreement: self.card.disagreement })
     }
 
     /// One grey frame of `mpp` m/px whose image up points `heading` rad from north, read by
@@ -348,7 +384,8 @@ impl RegressionPair {
             )
         });
         let k = pick(&a, &b);
-        Ok((if k == 0 { a } else { b }, k))
+        let c = self.card.disagreement;
+        Ok((if k == 0 { with_disagreement(&a, &b, c) } else { with_disagreement(&b, &a, c) }, k))
     }
 }
 
@@ -366,17 +403,37 @@ fn mean_median(e: &mut [f64]) -> (f64, f64) {
 /// (`NAME.json`, beside or above the members): the pair's calibration fitted on the first
 /// member's validation views (both members' own, checked), least NLL σ map then a quantile
 /// map ([`RadialMap`]), then with `deployed` the fix source's stage on the same places
-/// rendered like the deployed camera. `command` is recorded.
+/// rendered like the deployed camera. `disagreement` is the card's
+/// [`PairCard::disagreement`]. `views` fits on that many of the validation draws
+/// instead of the card's `val_views` (the same draws extended: the views stay out of both
+/// members' training and test areas). `command` is recorded.
+#[allow(clippy::too_many_arguments)]
 pub fn fit_pair(
     first: &Path,
     second: &Path,
     out: &Path,
     camera_map: &dyn MapSource,
     deployed: Option<DeployedFit>,
+    views: Option<usize>,
+    disagreement: f64,
     command: &str,
 ) -> Result<PairCard, NnError> {
+    if !(disagreement.is_finite() && (0.0..=100.0).contains(&disagreement)) {
+        return Err(NnError::BadConfig {
+            field: "disagreement",
+            value: disagreement.to_string(),
+            reason: "the share of the members' disagreement added to the picked covariance lies in [0, 100]",
+        });
+    }
     if out.extension().and_then(|e| e.to_str()) != Some("json") {
         return Err(file_err(out, "a pair's card ends in .json".into()));
+    }
+    if let Some(n) = views.filter(|&n| !(20..=20_000).contains(&n)) {
+        return Err(NnError::BadConfig {
+            field: "views",
+            value: n.to_string(),
+            reason: "a pair's calibration is fitted on 20 to 20000 validation views",
+        });
     }
     let a = load_member(first, out, 0)?;
     let b = load_member(second, out, 1)?;
@@ -386,7 +443,7 @@ pub fn fit_pair(
     });
     let [ra, rb] = refs;
     let roi = a.net.roi;
-    let val = validation_set(camera_map, &a.card, None)?;
+    let val = validation_views(camera_map, &a.card, None, views)?;
     let mut pair = RegressionPair {
         members: [a, b],
         card: PairCard {
@@ -394,6 +451,7 @@ pub fn fit_pair(
             members: vec![ra?, rb?],
             calibration: None,
             deployed: None,
+            disagreement,
             fit: None,
             command: command.into(),
         },
@@ -422,7 +480,7 @@ pub fn fit_pair(
     pair.card.fit =
         Some(PairFitRecord { views: sc.len(), picked: reading.counts(), mean_m, median_m, member_mean_m });
     if let Some(d) = deployed {
-        let dv = validation_set(camera_map, &pair.members[0].card, Some(d.effects))?;
+        let dv = validation_views(camera_map, &pair.members[0].card, Some(d.effects), views)?;
         let r = pair.read_set(&dv)?;
         let sc = scored(&roi, &r.picked_calibrated(), &dv);
         let major: Vec<f64> =

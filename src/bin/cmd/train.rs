@@ -42,6 +42,14 @@ pub struct RegressPairArgs {
     /// `none` fits no stage.
     #[arg(long, default_value = "clean")]
     deployed_effects: String,
+    /// Validation draws the pair's calibration is fitted on (default: the first member's
+    /// val_views); the card's views are the first of them.
+    #[arg(long)]
+    views: Option<usize>,
+    /// How much of the members' disagreement joins the picked covariance (Σ + c·ΔΔᵀ, Δ the
+    /// difference of their means; 0: none).
+    #[arg(long, default_value_t = 0.0)]
+    disagreement: f64,
     /// libtorch threads.
     #[arg(long, default_value_t = 2)]
     threads: i32,
@@ -71,6 +79,8 @@ fn run_regress_pair(a: RegressPairArgs) -> Result<(), Box<dyn std::error::Error>
         &a.out,
         cam.as_ref(),
         deployed,
+        a.views,
+        a.disagreement,
         &command,
     )?;
     let s = t0.elapsed().as_secs_f64();
