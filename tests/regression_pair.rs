@@ -245,7 +245,8 @@ fn the_shipped_pair_on_the_other_date() {
     assert_eq!(m["calibration"]["views"], 1200);
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
     // The fix source, end to end on the first 50 views, reads what the evaluation read (both
-    // members, the pick, the calibrations): measured 1.5e-5; bound 1e-4 as for one head.
+    // members, the pick, the disagreement, the calibrations): measured 4.2e-5 (3.7e-5 on clean
+    // views); bound 1e-4 as for one head.
     assert!(num(m, &["fix_agreement"]) <= 1e-4, "{}", m["fix_agreement"]);
     assert!(num(m, &["latency_ms"]) > 0.0);
 }
