@@ -693,26 +693,27 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 }
 
 /// The regression alone as the filter's fix source over the 6.3 km survey at 145 m AGL (the
-/// camera on the date the network was never trained on), with the card's clean-camera stage,
-/// each answer fused 0.1 s after its request (the config's fixed latency: the flight is the
-/// same on any machine), while lost a fix at most every 1 s (`lost_fix_every`), and since
-/// 2026-12-18 the fixes' shared error modelled as the config says (0.65 of each fix's smallest
-/// variance, over 67 m, as `eval regress --validation` fits: EQUATIONS.md §2c). Measured so
-/// (seed 1): fused mean 3.11 m, max 8.41 m, ATE 3.56 m; 109 requested, 101 reached the gate, 1
-/// rejected; mean NIS 2.03 (issue 7: 2 ± 0.5), 1.66 over the accepted; own d² 1.81 (seeds 2 and 3: NIS 1.88 and 2.40). With the first fit by hand (0.59
-/// over 80 m): fused mean 3.10 m, max 8.39 m, ATE 3.54 m; 109 requested, 101 reached the gate,
-/// 1 rejected; mean NIS 2.05, 1.68 over the accepted; own d² 1.81 (seeds 2 and 3: NIS 1.90 and
-/// 2.42). Without
-/// the shared error (2026-12-15, with the refinement and the quarter turns): fused mean 3.20 m,
-/// max 8.83 m, ATE 3.65 m; NIS 1.83, 1.47 over the accepted, 96.0% inside the 95% bound; the
-/// fused fixes' own d² (the truth under each fix's covariance) 1.81 (seeds 2 and 3: NIS 1.70
-/// and 2.21). The same
-/// card asking every frame while lost: NIS 2.52 (seed 2: 4.72), one ambiguous frame 135 m off
-/// fused 11 times. The card before (no refinement, no quarter turns; every frame while lost):
-/// 2.99 / 10.74 m, ATE 3.75 m, 132 gated, none rejected, NIS 1.57, own d² 1.77. Bounds: the
-/// measured ones (1.25×; the count 0.8×). Without the shared error the fused fixes' own d²
-/// sat above the NIS because consecutive fixes' errors are correlated (docs/regression.md);
-/// bound issue 7's 2 ± 0.5 on it too.
+/// camera on the date the network was never trained on): `fly`'s default model, the shipped
+/// pair (`fixtures/models/regression-pair.json`: the sharper head's mean, both heads' average
+/// covariance widened by their disagreement, the pair's clean-camera stage), each answer fused
+/// 0.1 s after its request (the config's fixed latency: the flight is the same on any
+/// machine), while lost a fix at most every 1 s (`lost_fix_every`), the fixes' shared error
+/// modelled as the config says (0.65 of each fix's smallest variance, over 67 m, as `eval
+/// regress --validation` fits: EQUATIONS.md §2c).
+///
+/// Measured so (seed 1, 2026-12-20): fused mean 2.98 m, max 8.50 m; 109 requested, 99 reached
+/// the gate, 1 rejected; mean NIS 2.46 (issue 7: 2 ± 0.5), 1.86 over the accepted, 96.0%
+/// inside the 95% bound; the fused fixes' own d² (the truth under each fix's covariance) 2.08.
+/// Seeds 2 and 3: NIS 2.13 and 2.25, d² 1.94 and 1.80; the held-out east (seeds 1–3): 1.57 /
+/// 1.73 / 1.69. The NIS is highest on seed 1 because two fixes at t = 89.6 and 90.6 s, where
+/// the VO is lost over the fields, are 120–135 m off and both heads place them there.
+///
+/// The single head (`--regression-model fixtures/models/regression.safetensors`, the default
+/// until 2026-12-20): fused mean 3.11 m, max 8.41 m, NIS 2.03, 1.66 accepted, own d² 1.81
+/// (seeds 2 and 3: 1.88 and 2.40). The pair with its picked member's covariance: NIS 3.1–3.8
+/// (docs/regression.md). Without the shared error (the single head, 2026-12-15): NIS 1.83 but
+/// own d² above it, because consecutive fixes' errors are correlated; so issue 7's 2 ± 0.5
+/// bounds the own d² too. Bounds otherwise: the measured ones (1.25×; the count 0.8×).
 #[test]
 fn regression_fixes_alone_keep_the_filter_bounded() {
     let dir = tmp("fly");
@@ -733,6 +734,11 @@ fn regression_fixes_alone_keep_the_filter_bounded() {
     let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let s = &r["summary"];
     eprintln!("{}", serde_json::to_string_pretty(s).unwrap());
+    assert!(
+        r["regression_model"].as_str().unwrap().ends_with("fixtures/models/regression-pair.json"),
+        "{}",
+        r["regression_model"]
+    );
     let f = &s["fixes"];
     let (nis, n) = (num(f, &["nis_mean"]), num(f, &["nis_count"]));
     assert!(n >= 80.0, "only {n} fixes reached the gate");
@@ -1199,9 +1205,10 @@ fn the_error_correlation_recovers_a_known_sharing() {
 
 /// The fix offset's settings the regression-fixes flights use (`fixtures/configs/
 /// regression-fixes.toml`: `fix_bias_share` 0.65, `fix_bias_length` 67 m, `fix_bias_std` 4.7
-/// m) are what `eval regress --validation --effects clean` fits on the shipped card's clean
-/// validation views (the fixes returned and inside the filter's gate; measured 0.65, 67 m,
-/// 4.7 m on 2026-12-18, 385 fixes). Bounds: the share within 0.1 of the file's, the length
+/// m) are what `eval regress --validation --effects clean` fits on the clean validation views
+/// of the flights' fix source, the shipped pair (the fixes returned and inside the filter's
+/// gate; measured 0.62, 77 m, 4.4 m on 2026-12-20, 383 fixes; the file's figures were fitted
+/// on the single head's, 0.65, 67 m, 4.7 m on 2026-12-18, 385 fixes). Bounds: the share within 0.1 of the file's, the length
 /// within a factor of 1.5, σ within 1 m (the spread of the fit on twenty synthetic fields of
 /// known sharing, above, is ±0.12 and ±30%; a fit by hand on the same views, keeping the fixes
 /// within 50 m of the truth, had 0.59, 80 m and 4.5 m, and the flights' NIS differed by 0.02),
@@ -1209,7 +1216,17 @@ fn the_error_correlation_recovers_a_known_sharing() {
 #[test]
 fn the_flights_fix_offset_is_what_the_validation_views_measure() {
     let png = tmp("corr").join("reliability.png");
-    let r = eval_json(&["--validation", "--effects", "clean", "--no-compare", "--png", path_str(&png)]);
+    let pair = models().join("regression-pair.json");
+    let r = eval_json(&[
+        "--validation",
+        "--effects",
+        "clean",
+        "--no-compare",
+        "--model",
+        path_str(&pair),
+        "--png",
+        path_str(&png),
+    ]);
     assert_eq!(r["part"], "validation");
     assert_eq!(num(&r, &["views"]), 400.0);
     let c = &r["models"][0]["error_correlation"];

@@ -9,7 +9,8 @@ use pilotage::fix::regression::{Regression, RegressionFixConfig};
 use pilotage::map::GeoBounds;
 use pilotage::nn::regression::{Calibration, NOMINAL_COVERAGE, Prediction, Roi};
 use pilotage::nn::regression_pair::{
-    RegressionPair, calibrated_prediction, ellipse_size, pick, with_disagreement,
+    PairCovariance, PairOptions, RegressionPair, calibrated_prediction, combined, ellipse_size,
+    mean_covariance, pick, with_disagreement,
 };
 use std::path::{Path, PathBuf};
 
@@ -105,6 +106,32 @@ fn the_pick_and_the_folded_calibration() {
     // A NaN mean on the other side leaves the pick as it is.
     let lost = p(f64::NAN, 0.5, 0.01, 0.01, 0.0, 0.5);
     assert_eq!(with_disagreement(&a, &lost, 1.0), a);
+    // The members' average covariance: ½(Σa + Σb) entry by entry, a's mean and familiarity
+    // kept; then the disagreement on top of it (`combined`), and the picked covariance
+    // under `Picked`.
+    let m = mean_covariance(&a, &b);
+    let (ca, cb, cm) = (cov(&a), cov(&b), cov(&m));
+    for k in 0..3 {
+        assert!((cm[k] - 0.5 * (ca[k] + cb[k])).abs() <= 1e-15, "{cm:?} {ca:?} {cb:?}");
+    }
+    assert_eq!((m.x, m.y, m.familiarity), (a.x, a.y, a.familiarity));
+    let both = cov(&combined(&a, &b, PairCovariance::Mean, c));
+    let want = [cm[0] + c * 0.01, cm[1] - c * 0.01, cm[2] + c * 0.01];
+    for k in 0..3 {
+        assert!((both[k] - want[k]).abs() <= 1e-12, "{both:?} {want:?}");
+    }
+    assert_eq!(combined(&a, &b, PairCovariance::Picked, c), d);
+    assert_eq!(combined(&a, &b, PairCovariance::Picked, 0.0), a);
+    // Averaging with itself is the identity; an other without σ leaves the pick's.
+    let same = mean_covariance(&a, &a);
+    assert!((same.sigma_x - a.sigma_x).abs() < 1e-15 && (same.rho - a.rho).abs() < 1e-15);
+    let blind = p(0.5, 0.5, f64::NAN, 0.01, 0.0, 0.5);
+    assert_eq!(mean_covariance(&a, &blind), a);
+    // The names a card and the command use.
+    assert_eq!("mean".parse::<PairCovariance>(), Ok(PairCovariance::Mean));
+    assert_eq!("picked".parse::<PairCovariance>(), Ok(PairCovariance::Picked));
+    assert!("median".parse::<PairCovariance>().unwrap_err().contains("picked, mean"));
+    assert_eq!(serde_json::to_value(PairCovariance::Mean).unwrap(), "mean");
 }
 
 /// The pair's card names its members by file and fingerprint: a changed member, a card of
@@ -143,6 +170,8 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     assert!(e.contains("logit_scale"), "{e}");
     let e = edit(&|v| v["disagreement"] = (-1.0).into());
     assert!(e.contains("regression-pair.json") && e.contains("disagreement = -1"), "{e}");
+    let e = edit(&|v| v["covariance"] = "median".into());
+    assert!(e.contains("regression-pair.json") && e.contains("median"), "{e}");
     std::fs::write(&card, pc.to_string()).unwrap();
     // A member changed after the pair was fitted.
     let head = dir.join("regression-dark.safetensors");
@@ -159,20 +188,32 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     for f in ["regression-mse.safetensors", "regression-mse.json"] {
         std::fs::copy(models().join(f), dir.join(f)).unwrap();
     }
-    let e = pilotage::nn::regression_pair::fit_pair(
-        &dir.join("regression.safetensors"),
-        &dir.join("regression-mse.safetensors"),
-        &dir.join("other-pair.json"),
-        &common::wv3(),
-        None,
-        None,
-        0.0,
-        "test",
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    let map = common::wv3();
+    let refused = |second: &str, o: PairOptions| {
+        let r = pilotage::nn::regression_pair::fit_pair(
+            &dir.join("regression.safetensors"),
+            &dir.join(second),
+            &dir.join("other-pair.json"),
+            &map,
+            None,
+            o,
+            "test",
+        );
+        r.expect_err("fitted").to_string()
+    };
+    let e = refused("regression-mse.safetensors", PairOptions::default());
     assert!(e.contains("members[1]") && e.contains("mse"), "{e}");
+    assert!(!dir.join("other-pair.json").exists());
+    // The fit's own settings out of range are refused by name before any view is read.
+    for (o, field, value) in [
+        (PairOptions { disagreement: -0.5, ..Default::default() }, "disagreement", "-0.5"),
+        (PairOptions { disagreement: f64::NAN, ..Default::default() }, "disagreement", "NaN"),
+        (PairOptions { views: Some(5), ..Default::default() }, "views", "5"),
+        (PairOptions { views: Some(50_000), ..Default::default() }, "views", "50000"),
+    ] {
+        let e = refused("regression-dark.safetensors", o);
+        assert!(e.contains(field) && e.contains(value), "{e}");
+    }
     assert!(!dir.join("other-pair.json").exists());
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -231,31 +272,34 @@ fn the_shipped_pair_on_the_other_date() {
     let k = [0, 1].map(|i| m["picked"][i].as_f64().expect("picked counts"));
     assert_eq!(k[0] + k[1], 500.0);
     assert!(k[0] >= 75.0 && k[1] >= 75.0, "{k:?}");
-    // Issue 7's calibration bound: nominal ± 5 points at 1σ / 2σ / 3σ. Measured 41.4 / 84.6 /
-    // 97.2% (raw 61.4 / 91.6 / 96.0%), the calibration fitted on 1200 validation views (39.3 /
-    // 86.5 / 98.9% there) over the picked covariance widened by the members' disagreement.
-    // Fitted on the card's 400 views without it: 44.4 / 83.2 / 97.2%, 1σ 0.1 point outside; 400
-    // views hold the 1σ share to about ±2.4 points (binomial sd), docs/regression.md.
+    // Issue 7's calibration bound: nominal ± 5 points at 1σ / 2σ / 3σ. Measured 41.8 / 85.8 /
+    // 98.2% (raw 61.4 / 91.6 / 96.0%), the calibration fitted on 1200 validation views (39.3 /
+    // 86.5 / 98.9% there) over the members' average covariance widened by their disagreement.
+    // Over the picked member's covariance so widened: 41.4 / 84.6 / 97.2%; fitted on the card's
+    // 400 views without either: 44.4 / 83.2 / 97.2%, 1σ 0.1 point outside; 400 views hold the
+    // 1σ share to about ±2.4 points (binomial sd), docs/regression.md.
     assert!(m["calibration"]["radial"]["radius"].is_array(), "no quantile recalibration");
     let c: Vec<f64> = (0..3).map(|k| m["coverage_calibrated"][k].as_f64().unwrap()).collect();
     for k in 0..3 {
         assert!((c[k] - NOMINAL_COVERAGE[k]).abs() <= 0.05, "{}σ: {c:?}", k + 1);
     }
-    // Measured NLL 17.07 raw, 7.76 calibrated (8.61 with the calibration of 400 views).
+    // Measured NLL 17.07 raw, 8.50 calibrated (the picked covariance: 7.76; with the
+    // calibration of 400 views: 8.61).
     assert_eq!(m["calibration"]["views"], 1200);
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
     // The fix source, end to end on the first 50 views, reads what the evaluation read (both
-    // members, the pick, the disagreement, the calibrations): measured 4.2e-5 (3.7e-5 on clean
-    // views); bound 1e-4 as for one head.
+    // members, the pick, both covariances, the disagreement, the calibrations): measured 3.2e-5
+    // (3.6e-5 on clean views); bound 1e-4 as for one head.
     assert!(num(m, &["fix_agreement"]) <= 1e-4, "{}", m["fix_agreement"]);
     assert!(num(m, &["latency_ms"]) > 0.0);
 }
 
 /// The pair's deployed stage (fitted on clean validation views) on the 500 clean test views:
 /// the fixes it returns have the mean squared Mahalanobis distance a filter's NIS test
-/// expects, issue 7's 2 ± 0.5. Measured 2.06 inside the filter's 5σ gate (2 outside it; 2.27
-/// with them), 96.0% returned (20 too uncertain); the network's mean error on these clean views
-/// 8.90 m, 5.3% of the footprint (the single head: 9.3 m), the returned fixes' 7.50 m.
+/// expects, issue 7's 2 ± 0.5. Measured 1.76 inside the filter's 5σ gate (1.97 with those
+/// outside it), 94.2% returned; the network's mean error on these clean views 8.90 m, 5.3% of
+/// the footprint (the single head: 9.3 m), the returned fixes' 7.46 m. With the picked
+/// member's covariance: 2.06, 96.0% returned, 7.50 m.
 #[test]
 fn the_pairs_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     let pair = models().join("regression-pair.json");
@@ -286,7 +330,16 @@ fn the_pair_command_reproduces_the_shipped_card() {
         .arg(dir.join("regression-dark.safetensors"))
         .arg("--out")
         .arg(&out)
-        .args(["--views", "1200", "--disagreement", "1", "--deployed-effects", "none"])
+        .args([
+            "--views",
+            "1200",
+            "--disagreement",
+            "1",
+            "--covariance",
+            "mean",
+            "--deployed-effects",
+            "none",
+        ])
         .env("PILOTAGE_DATA", common::data())
         .output()
         .unwrap();
@@ -303,6 +356,8 @@ fn the_pair_command_reproduces_the_shipped_card() {
     }
     assert_eq!(a["fit"]["views"], b["fit"]["views"]);
     assert_eq!(a["disagreement"], b["disagreement"]);
+    assert_eq!(a["covariance"], "mean");
+    assert_eq!(b["covariance"], "mean");
     let radii = |v: &serde_json::Value| -> Vec<f64> {
         v["calibration"]["radial"]["radius"].as_array().unwrap().iter().map(|r| r.as_f64().unwrap()).collect()
     };

@@ -131,7 +131,10 @@ struct FlyArgs {
     /// (fixtures/routes/survey_145m.toml).
     #[arg(long, value_enum, default_value_t = FixKind::Ncc)]
     fixes: FixKind,
-    /// The model for --fixes regression/both. Default: fixtures/models/regression.safetensors.
+    /// The model for --fixes regression/both: a regression head (NAME.safetensors) or a
+    /// pair's card (NAME.json). Default: fixtures/models/regression-pair.json, the two heads
+    /// read as one (docs/regression.md); fixtures/models/regression.safetensors is the single
+    /// head.
     #[arg(long)]
     regression_model: Option<PathBuf>,
     /// The descriptor model for --fixes retrieval/both. Default:
@@ -298,16 +301,18 @@ fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::error::Error
     let vo_camera = dataset.as_ref().map_or(camera, |d| d.camera);
     let vo = odometry_source(a.vo, a.siamese_model.as_deref(), vo_camera)?;
     let vo_name = vo.as_ref().map_or("features", |v| v.name());
-    let regression = match a.fixes {
+    let regression_path = match a.fixes {
         FixKind::Ncc | FixKind::Retrieval => None,
-        FixKind::Regression | FixKind::Both => {
-            let p = a.regression_model.clone().unwrap_or_else(|| {
-                PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/regression.safetensors")
-            });
-            let r = pilotage::fix::regression::Regression::load(&p, Default::default())
-                .map_err(|e| format!("--regression-model {}: {e}", p.display()))?;
-            Some(r)
-        }
+        FixKind::Regression | FixKind::Both => Some(a.regression_model.clone().unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/regression-pair.json")
+        })),
+    };
+    let regression = match &regression_path {
+        None => None,
+        Some(p) => Some(
+            pilotage::fix::regression::Regression::load(p, Default::default())
+                .map_err(|e| format!("--regression-model {}: {e}", p.display()))?,
+        ),
     };
     if !matches!(a.fixes, FixKind::Retrieval | FixKind::Both)
         && let Some(flag) =
@@ -380,6 +385,7 @@ fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::error::Error
         "camera_map": if a.dataset.is_some() { None } else { Some(&cam_path) },
         "reference_map": map_path,
         "odometry": vo_name,
+        "regression_model": regression_path,
         "origin_deg": [log.origin_lat_deg, log.origin_lon_deg],
         "config": cfg,
         "summary": summary,

@@ -33,6 +33,52 @@ use std::path::{Path, PathBuf};
 /// The `kind` of a pair's card.
 pub const PAIR_KIND: &str = "pilotage.regression-pair";
 
+/// Which covariance goes with the picked mean.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PairCovariance {
+    /// The picked member's own (calibrated) covariance.
+    #[default]
+    Picked,
+    /// The average of both members' calibrated covariances ([`mean_covariance`]): the
+    /// sharper member picks the mean, but not alone how sure the fix is.
+    Mean,
+}
+
+impl std::str::FromStr for PairCovariance {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "picked" => Ok(Self::Picked),
+            "mean" => Ok(Self::Mean),
+            _ => Err(format!("{s:?}: not one of picked, mean")),
+        }
+    }
+}
+
+/// How a pair reads its members' predictions as one: the card's settings that
+/// [`fit_pair`] takes.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PairOptions {
+    /// Validation draws the calibration is fitted on (`None`: the first member's
+    /// `val_views`).
+    pub views: Option<usize>,
+    /// [`PairCard::disagreement`].
+    pub disagreement: f64,
+    /// [`PairCard::covariance`].
+    pub covariance: PairCovariance,
+}
+
+/// The refusal of a disagreement share outside [0, 100] (NaN included), shared by the card's
+/// load and [`fit_pair`].
+fn check_disagreement(c: f64) -> Result<(), String> {
+    if c.is_finite() && (0.0..=100.0).contains(&c) {
+        Ok(())
+    } else {
+        Err(format!("disagreement = {c}: must lie in [0, 100]"))
+    }
+}
+
 /// One member of a pair: a regression model's weights file, relative to the pair's card (or
 /// absolute), and its FNV-1a 64 fingerprint, checked on load.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -71,6 +117,9 @@ pub struct PairCard {
     /// difference of the two means ([`with_disagreement`]; 0, the default, none).
     #[serde(default)]
     pub disagreement: f64,
+    /// The covariance that goes with the picked mean (`picked`, the default, or `mean`).
+    #[serde(default)]
+    pub covariance: PairCovariance,
     #[serde(default)]
     pub fit: Option<PairFitRecord>,
     /// How the pair was made (the command).
@@ -99,6 +148,8 @@ pub struct PairReading {
     pub picked: Vec<usize>,
     /// The card's [`PairCard::disagreement`].
     pub disagreement: f64,
+    /// The card's [`PairCard::covariance`].
+    pub covariance: PairCovariance,
 }
 
 impl PairReading {
@@ -106,14 +157,20 @@ impl PairReading {
     pub fn picked_raw(&self) -> Vec<Prediction> {
         self.picked.iter().enumerate().map(|(i, &m)| self.raw[m][i]).collect()
     }
-    /// The picked members' calibrated predictions, the members' disagreement added
-    /// ([`with_disagreement`]): what the pair's calibration reads.
+    /// The picked members' calibrated predictions as the pair reads them ([`combined`]: the
+    /// card's covariance, the members' disagreement added): what the pair's calibration
+    /// reads.
     pub fn picked_calibrated(&self) -> Vec<Prediction> {
         self.picked
             .iter()
             .enumerate()
             .map(|(i, &m)| {
-                with_disagreement(&self.calibrated[m][i], &self.calibrated[1 - m][i], self.disagreement)
+                combined(
+                    &self.calibrated[m][i],
+                    &self.calibrated[1 - m][i],
+                    self.covariance,
+                    self.disagreement,
+                )
             })
             .collect()
     }
@@ -152,6 +209,31 @@ pub fn with_disagreement(picked: &Prediction, other: &Prediction, c: f64) -> Pre
     // off ±1 so that a degenerate input stays invertible.
     let rho = (cov / (nx * ny)).clamp(-0.999, 0.999);
     Prediction { sigma_x: nx, sigma_y: ny, rho, ..*picked }
+}
+
+/// `picked` with the average of its covariance and `other`'s (ROI units), its mean and
+/// familiarity kept. An `other` without a finite covariance leaves `picked` as it is.
+pub fn mean_covariance(picked: &Prediction, other: &Prediction) -> Prediction {
+    let cov = |q: &Prediction| [q.sigma_x * q.sigma_x, q.rho * q.sigma_x * q.sigma_y, q.sigma_y * q.sigma_y];
+    let (p, o) = (cov(picked), cov(other));
+    if !o.iter().all(|v| v.is_finite()) {
+        return *picked;
+    }
+    let [vx, xy, vy] = [0, 1, 2].map(|k| 0.5 * (p[k] + o[k]));
+    let (nx, ny) = (vx.sqrt(), vy.sqrt());
+    let rho = (xy / (nx * ny)).clamp(-0.999, 0.999);
+    Prediction { sigma_x: nx, sigma_y: ny, rho, ..*picked }
+}
+
+/// The pair's prediction from the picked member's and the other's calibrated predictions:
+/// the picked mean, the covariance `covariance` names, `c` times the members'
+/// disagreement added ([`with_disagreement`]).
+pub fn combined(picked: &Prediction, other: &Prediction, covariance: PairCovariance, c: f64) -> Prediction {
+    let base = match covariance {
+        PairCovariance::Picked => *picked,
+        PairCovariance::Mean => mean_covariance(picked, other),
+    };
+    with_disagreement(&base, other, c)
 }
 
 /// The area of a prediction's 1σ ellipse over π, in ROI units² (its covariance determinant's
@@ -258,9 +340,7 @@ impl RegressionPair {
             return Err(file_err(&cp, format!("kind is {kind:?}, not a regression pair ({PAIR_KIND:?})")));
         }
         let card: PairCard = serde_json::from_value(value).map_err(|e| file_err(&cp, e.to_string()))?;
-        if !(card.disagreement.is_finite() && (0.0..=100.0).contains(&card.disagreement)) {
-            return Err(file_err(&cp, format!("disagreement = {}: must lie in [0, 100]", card.disagreement)));
-        }
+        check_disagreement(card.disagreement).map_err(|e| file_err(&cp, e))?;
         if card.members.len() != 2 {
             return Err(file_err(&cp, format!("members: {} given, a pair has 2", card.members.len())));
         }
@@ -349,12 +429,18 @@ impl RegressionPair {
                 .collect();
         }
         let picked = cal[0].iter().zip(&cal[1]).map(|(a, b)| pick(a, b)).collect();
-        Ok(PairReading { raw, calibrated: cal, picked, disagreement: self.card.disagreement })
+        Ok(PairReading {
+            raw,
+            calibrated: cal,
+            picked,
+            disagreement: self.card.disagreement,
+            covariance: self.card.covariance,
+        })
     }
 
     /// One grey frame of `mpp` m/px whose image up points `heading` rad from north, read by
-    /// both members: the picked member's calibrated prediction ([`calibrated_prediction`]) and
-    /// which member it is.
+    /// both members: the pair's prediction ([`combined`] of the members' calibrated
+    /// predictions, [`calibrated_prediction`]) and which member was picked.
     pub fn read_frame(
         &self,
         frame: &[u8],
@@ -384,8 +470,8 @@ impl RegressionPair {
             )
         });
         let k = pick(&a, &b);
-        let c = self.card.disagreement;
-        Ok((if k == 0 { with_disagreement(&a, &b, c) } else { with_disagreement(&b, &a, c) }, k))
+        let (cov, c) = (self.card.covariance, self.card.disagreement);
+        Ok((if k == 0 { combined(&a, &b, cov, c) } else { combined(&b, &a, cov, c) }, k))
     }
 }
 
@@ -403,22 +489,21 @@ fn mean_median(e: &mut [f64]) -> (f64, f64) {
 /// (`NAME.json`, beside or above the members): the pair's calibration fitted on the first
 /// member's validation views (both members' own, checked), least NLL σ map then a quantile
 /// map ([`RadialMap`]), then with `deployed` the fix source's stage on the same places
-/// rendered like the deployed camera. `disagreement` is the card's
-/// [`PairCard::disagreement`]. `views` fits on that many of the validation draws
-/// instead of the card's `val_views` (the same draws extended: the views stay out of both
-/// members' training and test areas). `command` is recorded.
-#[allow(clippy::too_many_arguments)]
+/// rendered like the deployed camera. `options` give the card's disagreement and
+/// covariance, and with `views` the number of validation draws the fit reads instead of the
+/// card's `val_views` (the same draws extended: the views stay out of both members'
+/// training and test areas). `command` is recorded.
 pub fn fit_pair(
     first: &Path,
     second: &Path,
     out: &Path,
     camera_map: &dyn MapSource,
     deployed: Option<DeployedFit>,
-    views: Option<usize>,
-    disagreement: f64,
+    options: PairOptions,
     command: &str,
 ) -> Result<PairCard, NnError> {
-    if !(disagreement.is_finite() && (0.0..=100.0).contains(&disagreement)) {
+    let PairOptions { views, disagreement, covariance } = options;
+    if check_disagreement(disagreement).is_err() {
         return Err(NnError::BadConfig {
             field: "disagreement",
             value: disagreement.to_string(),
@@ -452,6 +537,7 @@ pub fn fit_pair(
             calibration: None,
             deployed: None,
             disagreement,
+            covariance,
             fit: None,
             command: command.into(),
         },

@@ -50,6 +50,10 @@ pub struct RegressPairArgs {
     /// difference of their means; 0: none).
     #[arg(long, default_value_t = 0.0)]
     disagreement: f64,
+    /// The covariance that goes with the picked mean: `picked` (the picked member's) or
+    /// `mean` (the average of both members').
+    #[arg(long, default_value = "picked")]
+    covariance: pilotage::nn::regression_pair::PairCovariance,
     /// libtorch threads.
     #[arg(long, default_value_t = 2)]
     threads: i32,
@@ -79,8 +83,11 @@ fn run_regress_pair(a: RegressPairArgs) -> Result<(), Box<dyn std::error::Error>
         &a.out,
         cam.as_ref(),
         deployed,
-        a.views,
-        a.disagreement,
+        pilotage::nn::regression_pair::PairOptions {
+            views: a.views,
+            disagreement: a.disagreement,
+            covariance: a.covariance,
+        },
         &command,
     )?;
     let s = t0.elapsed().as_secs_f64();
