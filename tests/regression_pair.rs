@@ -263,7 +263,10 @@ fn the_shipped_pair_on_the_other_date() {
     eprintln!("{}", serde_json::to_string_pretty(m).unwrap());
     // Issue 7's bound: the mean error at most 8% of the footprint. Measured 13.38 m, 7.92%
     // (median 5.56 m, p95 19.3 m); the single head 14.53 m, 8.6%; the second member alone
-    // 13.98 m, 8.3%.
+    // 13.98 m, 8.3%. These 500 views are a kind draw of a heavy tail: seeds 12 and 13 give
+    // 10.2% and 8.8%, 2000 views of seed 11 8.7% (docs/regression.md, "How far the mean bound
+    // holds"); the bound guards this set against getting worse, it does not show the 8% in
+    // general.
     assert!(num(m, &["errors", "mean_of_footprint"]) <= 0.08, "{}", m["errors"]);
     assert!(num(m, &["errors_calibrated", "mean_of_footprint"]) <= 0.08, "{}", m["errors_calibrated"]);
     // The pair beats the single head it contains on the same views.
