@@ -1208,8 +1208,8 @@ fn the_error_correlation_recovers_a_known_sharing() {
 /// m) are what `eval regress --validation --effects clean` fits on the clean validation views
 /// of the flights' fix source, the shipped pair (the fixes returned and inside the filter's
 /// gate; measured 0.62, 77 m, 4.4 m on 2026-12-20, 383 fixes; the file's figures were fitted
-/// on the single head's, 0.65, 67 m, 4.7 m on 2026-12-18, 385 fixes). Bounds: the share within 0.1 of the file's, the length
-/// within a factor of 1.5, σ within 1 m (the spread of the fit on twenty synthetic fields of
+/// on the single head's, 0.65, 67 m, 4.7 m on 2026-12-18, 385 fixes). Bounds: the share
+/// within 0.1 of the file's, the length within a factor of 1.5, σ within 1 m (the spread of the fit on twenty synthetic fields of
 /// known sharing, above, is ±0.12 and ±30%; a fit by hand on the same views, keeping the fixes
 /// within 50 m of the truth, had 0.59, 80 m and 4.5 m, and the flights' NIS differed by 0.02),
 /// and the correlation falling with separation. The test views never enter.

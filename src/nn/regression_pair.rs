@@ -200,29 +200,32 @@ pub fn with_disagreement(picked: &Prediction, other: &Prediction, c: f64) -> Pre
     if c == 0.0 || !(dx.is_finite() && dy.is_finite()) {
         return *picked;
     }
-    let (sx, sy) = (picked.sigma_x, picked.sigma_y);
-    let vx = sx * sx + c * dx * dx;
-    let vy = sy * sy + c * dy * dy;
-    let cov = picked.rho * sx * sy + c * dx * dy;
+    let [vx, xy, vy] = roi_covariance(picked);
+    with_roi_covariance(picked, [vx + c * dx * dx, xy + c * dx * dy, vy + c * dy * dy])
+}
+
+/// A prediction's covariance in ROI units: [σx², ρσxσy, σy²].
+fn roi_covariance(q: &Prediction) -> [f64; 3] {
+    [q.sigma_x * q.sigma_x, q.rho * q.sigma_x * q.sigma_y, q.sigma_y * q.sigma_y]
+}
+
+/// `q` with the covariance [σx², cov, σy²] (ROI units), its mean and familiarity kept. The
+/// correlation is below 1 in magnitude by Cauchy–Schwarz for a positive-definite covariance;
+/// it is held off ±1 so that a degenerate input stays invertible.
+fn with_roi_covariance(q: &Prediction, [vx, xy, vy]: [f64; 3]) -> Prediction {
     let (nx, ny) = (vx.sqrt(), vy.sqrt());
-    // Below 1 in magnitude by Cauchy–Schwarz for a positive-definite picked covariance; held
-    // off ±1 so that a degenerate input stays invertible.
-    let rho = (cov / (nx * ny)).clamp(-0.999, 0.999);
-    Prediction { sigma_x: nx, sigma_y: ny, rho, ..*picked }
+    let rho = (xy / (nx * ny)).clamp(-0.999, 0.999);
+    Prediction { sigma_x: nx, sigma_y: ny, rho, ..*q }
 }
 
 /// `picked` with the average of its covariance and `other`'s (ROI units), its mean and
 /// familiarity kept. An `other` without a finite covariance leaves `picked` as it is.
 pub fn mean_covariance(picked: &Prediction, other: &Prediction) -> Prediction {
-    let cov = |q: &Prediction| [q.sigma_x * q.sigma_x, q.rho * q.sigma_x * q.sigma_y, q.sigma_y * q.sigma_y];
-    let (p, o) = (cov(picked), cov(other));
+    let (p, o) = (roi_covariance(picked), roi_covariance(other));
     if !o.iter().all(|v| v.is_finite()) {
         return *picked;
     }
-    let [vx, xy, vy] = [0, 1, 2].map(|k| 0.5 * (p[k] + o[k]));
-    let (nx, ny) = (vx.sqrt(), vy.sqrt());
-    let rho = (xy / (nx * ny)).clamp(-0.999, 0.999);
-    Prediction { sigma_x: nx, sigma_y: ny, rho, ..*picked }
+    with_roi_covariance(picked, [0, 1, 2].map(|k| 0.5 * (p[k] + o[k])))
 }
 
 /// The pair's prediction from the picked member's and the other's calibrated predictions:
