@@ -9,7 +9,7 @@ use pilotage::fix::regression::{Regression, RegressionFixConfig};
 use pilotage::map::GeoBounds;
 use pilotage::nn::regression::{Calibration, NOMINAL_COVERAGE, Prediction, Roi};
 use pilotage::nn::regression_pair::{
-    PairCovariance, PairOptions, RegressionPair, calibrated_prediction, combined, ellipse_size,
+    PairCovariance, PairOptions, RegressionPair, calibrated_prediction, combined, ellipse_size, fused_mean,
     mean_covariance, pick, with_disagreement,
 };
 use std::path::{Path, PathBuf};
@@ -134,6 +134,59 @@ fn the_pick_and_the_folded_calibration() {
     assert_eq!(serde_json::to_value(PairCovariance::Mean).unwrap(), "mean");
 }
 
+/// Where the members' means lie within the card's distance, the pair's mean is their
+/// precision-weighted mean: (Σa⁻¹ + Σb⁻¹)⁻¹ (Σa⁻¹ μa + Σb⁻¹ μb), here against nalgebra's
+/// inverse, in ROI units and in metres alike; farther apart, at distance 0, or with a
+/// covariance that is not positive definite, the picked prediction stays.
+#[test]
+fn the_members_agreeing_means_are_fused_by_their_precisions() {
+    use nalgebra::{Matrix2, Vector2};
+    let roi = Roi {
+        bounds: GeoBounds { south: 39.66, west: -105.02, north: 39.71, east: -104.95 },
+        width_m: 1000.0,
+        height_m: 1200.0,
+    };
+    // 0.004 × 1000 m east and 0.002 × 1200 m north apart: 4.66 m.
+    let a = p(0.500, 0.500, 0.002, 0.004, 0.3, 0.7);
+    let b = p(0.504, 0.498, 0.003, 0.002, -0.2, 0.6);
+    let q = combined(&a, &b, PairCovariance::Mean, 1.0);
+    let cov = |r: &Prediction, sx: f64, sy: f64| {
+        let (x, y) = (r.sigma_x * sx, r.sigma_y * sy);
+        Matrix2::new(x * x, r.rho * x * y, r.rho * x * y, y * y)
+    };
+    for (sx, sy) in [(1.0, 1.0), (roi.width_m, roi.height_m)] {
+        let (ia, ib) = (cov(&a, sx, sy).try_inverse().unwrap(), cov(&b, sx, sy).try_inverse().unwrap());
+        let want = (ia + ib).try_inverse().unwrap()
+            * (ia * Vector2::new(a.x * sx, a.y * sy) + ib * Vector2::new(b.x * sx, b.y * sy));
+        let f = fused_mean(&q, &a, &b, 5.0, &roi);
+        assert!(
+            (f.x * sx - want.x).abs() <= 1e-12 * sx && (f.y * sy - want.y).abs() <= 1e-12 * sy,
+            "{f:?} {want}"
+        );
+        // The covariance and familiarity are the combined prediction's.
+        assert_eq!(
+            (f.sigma_x, f.sigma_y, f.rho, f.familiarity),
+            (q.sigma_x, q.sigma_y, q.rho, q.familiarity)
+        );
+        // The fused mean lies between the two (here, per axis).
+        assert!(f.x > a.x && f.x < b.x && f.y < a.y && f.y > b.y, "{f:?}");
+    }
+    // 4.66 m apart: not within 4.5 m; at 0 never; the same member twice is itself.
+    assert_eq!(fused_mean(&q, &a, &b, 4.5, &roi), q);
+    assert_eq!(fused_mean(&q, &a, &b, 0.0, &roi), q);
+    let s = fused_mean(&a, &a, &a, 5.0, &roi);
+    assert!((s.x - a.x).abs() < 1e-15 && (s.y - a.y).abs() < 1e-15);
+    // A member without a finite, positive-definite covariance leaves the pick.
+    for bad in [p(0.504, 0.498, f64::NAN, 0.002, 0.0, 0.6), p(0.504, 0.498, 0.0, 0.002, 0.0, 0.6)] {
+        assert_eq!(fused_mean(&q, &a, &bad, 5.0, &roi), q);
+        assert_eq!(fused_mean(&q, &bad, &a, 5.0, &roi), q);
+    }
+    // Equal covariances: the plain midpoint.
+    let c = p(0.502, 0.500, 0.002, 0.004, 0.3, 0.7);
+    let m = fused_mean(&a, &a, &c, 5.0, &roi);
+    assert!((m.x - 0.501).abs() < 1e-12 && (m.y - 0.5).abs() < 1e-12, "{m:?}");
+}
+
 /// The pair's card names its members by file and fingerprint: a changed member, a card of
 /// another kind, a third member, a softened logit scale or a negative disagreement are
 /// refused, naming the card and the field; a member without σ cannot join a pair.
@@ -172,6 +225,8 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     assert!(e.contains("regression-pair.json") && e.contains("disagreement = -1"), "{e}");
     let e = edit(&|v| v["covariance"] = "median".into());
     assert!(e.contains("regression-pair.json") && e.contains("median"), "{e}");
+    let e = edit(&|v| v["fuse_within_m"] = (-3.0).into());
+    assert!(e.contains("regression-pair.json") && e.contains("fuse_within_m = -3"), "{e}");
     std::fs::write(&card, pc.to_string()).unwrap();
     // A member changed after the pair was fitted.
     let head = dir.join("regression-dark.safetensors");
@@ -208,6 +263,8 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     for (o, field, value) in [
         (PairOptions { disagreement: -0.5, ..Default::default() }, "disagreement", "-0.5"),
         (PairOptions { disagreement: f64::NAN, ..Default::default() }, "disagreement", "NaN"),
+        (PairOptions { fuse_within_m: -1.0, ..Default::default() }, "fuse_within_m", "-1"),
+        (PairOptions { fuse_within_m: f64::INFINITY, ..Default::default() }, "fuse_within_m", "inf"),
         (PairOptions { views: Some(5), ..Default::default() }, "views", "5"),
         (PairOptions { views: Some(50_000), ..Default::default() }, "views", "50000"),
     ] {
@@ -361,6 +418,9 @@ fn the_pair_command_reproduces_the_shipped_card() {
     assert_eq!(a["disagreement"], b["disagreement"]);
     assert_eq!(a["covariance"], "mean");
     assert_eq!(b["covariance"], "mean");
+    // The shipped card fuses no means (the field absent: 0); the refit writes the 0.
+    assert!(a["fuse_within_m"].is_null());
+    assert_eq!(b["fuse_within_m"], 0.0);
     let radii = |v: &serde_json::Value| -> Vec<f64> {
         v["calibration"]["radial"]["radius"].as_array().unwrap().iter().map(|r| r.as_f64().unwrap()).collect()
     };

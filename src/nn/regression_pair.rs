@@ -67,6 +67,18 @@ pub struct PairOptions {
     pub disagreement: f64,
     /// [`PairCard::covariance`].
     pub covariance: PairCovariance,
+    /// [`PairCard::fuse_within_m`].
+    pub fuse_within_m: f64,
+}
+
+/// The refusal of a fusion distance outside [0, 1000] m (NaN included), shared by the card's
+/// load and [`fit_pair`].
+fn check_fuse_within(m: f64) -> Result<(), String> {
+    if m.is_finite() && (0.0..=1000.0).contains(&m) {
+        Ok(())
+    } else {
+        Err(format!("fuse_within_m = {m}: must lie in [0, 1000] m"))
+    }
 }
 
 /// The refusal of a disagreement share outside [0, 100] (NaN included), shared by the card's
@@ -120,6 +132,12 @@ pub struct PairCard {
     /// The covariance that goes with the picked mean (`picked`, the default, or `mean`).
     #[serde(default)]
     pub covariance: PairCovariance,
+    /// Where both members' means lie within this distance (m) of each other, the pair's mean
+    /// is their precision-weighted mean ([`fused_mean`]) instead of the picked one; the
+    /// covariance stays the one `covariance` and `disagreement` give. 0, the default: the
+    /// picked mean always.
+    #[serde(default)]
+    pub fuse_within_m: f64,
     #[serde(default)]
     pub fit: Option<PairFitRecord>,
     /// How the pair was made (the command).
@@ -150,6 +168,10 @@ pub struct PairReading {
     pub disagreement: f64,
     /// The card's [`PairCard::covariance`].
     pub covariance: PairCovariance,
+    /// The card's [`PairCard::fuse_within_m`].
+    pub fuse_within_m: f64,
+    /// The area the predictions are normalised over.
+    pub roi: Roi,
 }
 
 impl PairReading {
@@ -158,18 +180,20 @@ impl PairReading {
         self.picked.iter().enumerate().map(|(i, &m)| self.raw[m][i]).collect()
     }
     /// The picked members' calibrated predictions as the pair reads them ([`combined`]: the
-    /// card's covariance, the members' disagreement added): what the pair's calibration
-    /// reads.
+    /// card's covariance, the members' disagreement added; then [`fused_mean`] within the
+    /// card's distance): what the pair's calibration reads.
     pub fn picked_calibrated(&self) -> Vec<Prediction> {
         self.picked
             .iter()
             .enumerate()
             .map(|(i, &m)| {
-                combined(
-                    &self.calibrated[m][i],
-                    &self.calibrated[1 - m][i],
-                    self.covariance,
-                    self.disagreement,
+                let (a, b) = (&self.calibrated[m][i], &self.calibrated[1 - m][i]);
+                fused_mean(
+                    &combined(a, b, self.covariance, self.disagreement),
+                    a,
+                    b,
+                    self.fuse_within_m,
+                    &self.roi,
                 )
             })
             .collect()
@@ -237,6 +261,37 @@ pub fn combined(picked: &Prediction, other: &Prediction, covariance: PairCovaria
         PairCovariance::Mean => mean_covariance(picked, other),
     };
     with_disagreement(&base, other, c)
+}
+
+/// `q` with its mean replaced by the precision-weighted mean of `a`'s and `b`'s (each
+/// member's calibrated prediction; their covariances' inverses weigh them) where the two
+/// means lie within `within_m` metres of each other over `roi`: where the members agree on
+/// the place, each refines the other's estimate of where in it. Elsewhere, or where either
+/// covariance is not positive definite and finite, or `within_m` is 0, `q` as it is. The
+/// weighted mean is the same in ROI units as in metres (it is equivariant under a scaling
+/// of the axes).
+pub fn fused_mean(q: &Prediction, a: &Prediction, b: &Prediction, within_m: f64, roi: &Roi) -> Prediction {
+    let apart = ((a.x - b.x) * roi.width_m).hypot((a.y - b.y) * roi.height_m);
+    if !(within_m > 0.0 && apart < within_m) {
+        return *q;
+    }
+    // The inverse of [vx, xy; xy, vy] up to its determinant, which the weighted sum cancels
+    // only when both are scaled alike: divide each by its own determinant.
+    let inverse = |p: &Prediction| {
+        let [vx, xy, vy] = roi_covariance(p);
+        let det = vx * vy - xy * xy;
+        (det > 0.0 && det.is_finite()).then(|| [vy / det, -xy / det, vx / det])
+    };
+    let (Some(ia), Some(ib)) = (inverse(a), inverse(b)) else { return *q };
+    let [px, pxy, py] = [0, 1, 2].map(|k| ia[k] + ib[k]);
+    let rx = ia[0] * a.x + ia[1] * a.y + ib[0] * b.x + ib[1] * b.y;
+    let ry = ia[1] * a.x + ia[2] * a.y + ib[1] * b.x + ib[2] * b.y;
+    let det = px * py - pxy * pxy;
+    let (x, y) = ((py * rx - pxy * ry) / det, (px * ry - pxy * rx) / det);
+    if !(x.is_finite() && y.is_finite()) {
+        return *q;
+    }
+    Prediction { x, y, ..*q }
 }
 
 /// The area of a prediction's 1σ ellipse over π, in ROI units² (its covariance determinant's
@@ -344,6 +399,7 @@ impl RegressionPair {
         }
         let card: PairCard = serde_json::from_value(value).map_err(|e| file_err(&cp, e.to_string()))?;
         check_disagreement(card.disagreement).map_err(|e| file_err(&cp, e))?;
+        check_fuse_within(card.fuse_within_m).map_err(|e| file_err(&cp, e))?;
         if card.members.len() != 2 {
             return Err(file_err(&cp, format!("members: {} given, a pair has 2", card.members.len())));
         }
@@ -438,6 +494,8 @@ impl RegressionPair {
             picked,
             disagreement: self.card.disagreement,
             covariance: self.card.covariance,
+            fuse_within_m: self.card.fuse_within_m,
+            roi,
         })
     }
 
@@ -474,7 +532,8 @@ impl RegressionPair {
         });
         let k = pick(&a, &b);
         let (cov, c) = (self.card.covariance, self.card.disagreement);
-        Ok((if k == 0 { combined(&a, &b, cov, c) } else { combined(&b, &a, cov, c) }, k))
+        let (p, o) = if k == 0 { (&a, &b) } else { (&b, &a) };
+        Ok((fused_mean(&combined(p, o, cov, c), p, o, self.card.fuse_within_m, &self.roi), k))
     }
 }
 
@@ -505,12 +564,19 @@ pub fn fit_pair(
     options: PairOptions,
     command: &str,
 ) -> Result<PairCard, NnError> {
-    let PairOptions { views, disagreement, covariance } = options;
+    let PairOptions { views, disagreement, covariance, fuse_within_m } = options;
     if check_disagreement(disagreement).is_err() {
         return Err(NnError::BadConfig {
             field: "disagreement",
             value: disagreement.to_string(),
             reason: "the share of the members' disagreement added to the picked covariance lies in [0, 100]",
+        });
+    }
+    if check_fuse_within(fuse_within_m).is_err() {
+        return Err(NnError::BadConfig {
+            field: "fuse_within_m",
+            value: fuse_within_m.to_string(),
+            reason: "the distance within which the members' means are fused lies in [0, 1000] m",
         });
     }
     if out.extension().and_then(|e| e.to_str()) != Some("json") {
@@ -541,6 +607,7 @@ pub fn fit_pair(
             deployed: None,
             disagreement,
             covariance,
+            fuse_within_m,
             fit: None,
             command: command.into(),
         },

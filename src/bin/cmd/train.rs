@@ -54,6 +54,10 @@ pub struct RegressPairArgs {
     /// `mean` (the average of both members').
     #[arg(long, default_value = "picked")]
     covariance: pilotage::nn::regression_pair::PairCovariance,
+    /// Where both members' means lie within this many metres of each other, the fix's mean is
+    /// their precision-weighted mean instead of the picked one (0: the picked mean always).
+    #[arg(long, default_value_t = 0.0)]
+    fuse_within: f64,
     /// libtorch threads.
     #[arg(long, default_value_t = 2)]
     threads: i32,
@@ -87,6 +91,7 @@ fn run_regress_pair(a: RegressPairArgs) -> Result<(), Box<dyn std::error::Error>
             views: a.views,
             disagreement: a.disagreement,
             covariance: a.covariance,
+            fuse_within_m: a.fuse_within,
         },
         &command,
     )?;
