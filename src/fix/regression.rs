@@ -118,15 +118,20 @@ pub struct RegressionOutcome {
 /// The direct regression fix source: one network, or a pair of them read as one
 /// ([`RegressionPair`]).
 pub struct Regression {
-    net: RegressionNet,
-    /// A pair's second member and the pair itself (then `net` and `card` are its first
-    /// member's, and the calibration and deployed stage the pair's).
-    pair: Option<Box<RegressionPair>>,
+    model: Model,
+    /// The network's card (of a pair, its first member's; the calibration and deployed stage
+    /// are then the pair's).
     card: RegressionCard,
     cfg: RegressionFixConfig,
     calibration: Calibration,
     /// The deployed stage's factor on σ (1 without one).
     sigma_scale: f64,
+}
+
+/// What reads the frames: one network, or a pair (which holds both members' networks).
+enum Model {
+    One(Box<RegressionNet>),
+    Pair(Box<RegressionPair>),
 }
 
 impl Regression {
@@ -161,10 +166,7 @@ impl Regression {
             _ => 1.0,
         };
         let card = pair.first_card().clone();
-        // The first member's network stands for the pair where one network is asked for (its
-        // view settings, which both share); the pair itself reads the frames.
-        let (net, _) = RegressionNet::load(&pair.members[0].path, tch::Device::Cpu)?;
-        Ok(Self { net, pair: Some(Box::new(pair)), card, cfg, calibration, sigma_scale })
+        Ok(Self { model: Model::Pair(Box::new(pair)), card, cfg, calibration, sigma_scale })
     }
 
     pub fn new(
@@ -189,16 +191,19 @@ impl Regression {
             Some(d) if cfg.calibrated && cfg.deployed_scale => d.scale,
             _ => 1.0,
         };
-        Ok(Self { net, pair: None, card, cfg, calibration, sigma_scale })
+        Ok(Self { model: Model::One(Box::new(net)), card, cfg, calibration, sigma_scale })
     }
 
     /// The pair this source reads, when it is one.
     pub fn pair(&self) -> Option<&RegressionPair> {
-        self.pair.as_deref()
+        match &self.model {
+            Model::Pair(p) => Some(p),
+            Model::One(_) => None,
+        }
     }
 
     pub fn config(&self) -> &RegressionConfig {
-        &self.net.config
+        &self.net().config
     }
     /// The network's card (of a pair, its first member's: its training record names the
     /// views both members share).
@@ -206,15 +211,19 @@ impl Regression {
         &self.card
     }
     pub fn roi(&self) -> &Roi {
-        &self.net.roi
+        &self.net().roi
     }
     /// The σ recalibration in use (identity when `calibrated` is false).
     pub fn calibration(&self) -> &Calibration {
         &self.calibration
     }
-    /// The network (of a pair, its first member as trained, at logit scale 1).
+    /// The network (of a pair, its first member, at its own calibration's logit scale as the
+    /// pair reads it): its view settings and area are the pair's, which both members share.
     pub fn net(&self) -> &RegressionNet {
-        &self.net
+        match &self.model {
+            Model::One(n) => n,
+            Model::Pair(p) => &p.members[0].net,
+        }
     }
     /// The factor on the calibrated σ in use (the card's deployed stage, or 1).
     pub fn sigma_scale(&self) -> f64 {
@@ -222,7 +231,7 @@ impl Regression {
     }
     /// The covariance (north, east), m², this source gives a prediction.
     pub fn covariance(&self, p: &Prediction) -> Matrix2<f64> {
-        p.covariance_ne(&self.net.roi, &self.calibration) * (self.sigma_scale * self.sigma_scale)
+        p.covariance_ne(self.roi(), &self.calibration) * (self.sigma_scale * self.sigma_scale)
     }
 
     /// The fix for one frame: `frame` is `width`×`height` grey, `mpp` the ground metres per
@@ -239,25 +248,28 @@ impl Regression {
             return Err(FixError::BadFrame { width, height, len: frame.len() });
         }
         let t0 = Instant::now();
-        if let Some(pair) = &self.pair {
-            let (p, member) = pair.read_frame(frame, width, height, mpp, heading)?;
-            let t1 = Instant::now();
-            return Ok(RegressionOutcome {
-                result: self.judge(&p),
-                prediction: p,
-                member,
-                view_s: 0.0,
-                network_s: (t1 - t0).as_secs_f64(),
-            });
-        }
+        let net = match &self.model {
+            Model::One(n) => n,
+            Model::Pair(pair) => {
+                let (p, member) = pair.read_frame(frame, width, height, mpp, heading)?;
+                let t1 = Instant::now();
+                return Ok(RegressionOutcome {
+                    result: self.judge(&p),
+                    prediction: p,
+                    member,
+                    view_s: 0.0,
+                    network_s: (t1 - t0).as_secs_f64(),
+                });
+            }
+        };
         // The centre disc alone, or with the side discs when the head reads them (a frame too
         // narrow for side discs is read by its centre disc).
-        let (t1, p) = if self.net.uses_side_discs() {
-            let discs = regression_discs(&self.net.config, frame, width, height, mpp, heading)?;
-            (Instant::now(), self.net.predict_discs(std::slice::from_ref(&discs))?[0])
+        let (t1, p) = if net.uses_side_discs() {
+            let discs = regression_discs(&net.config, frame, width, height, mpp, heading)?;
+            (Instant::now(), net.predict_discs(std::slice::from_ref(&discs))?[0])
         } else {
-            let input = frame_input(&self.net.config, frame, width, height, mpp, heading)?;
-            (Instant::now(), self.net.predict(std::slice::from_ref(&input))?[0])
+            let input = frame_input(&net.config, frame, width, height, mpp, heading)?;
+            (Instant::now(), net.predict(std::slice::from_ref(&input))?[0])
         };
         let t2 = Instant::now();
         Ok(RegressionOutcome {
@@ -281,7 +293,7 @@ impl Regression {
             return Err(RegressionRejection::TooUncertain { sigma_m: sigma, max_m: self.cfg.max_sigma_m });
         }
         Ok(RegressionFix {
-            position: self.net.roi.denormalise(p.x, p.y),
+            position: self.roi().denormalise(p.x, p.y),
             cov_ne: [[cov[(0, 0)], cov[(0, 1)]], [cov[(1, 0)], cov[(1, 1)]]],
             sigma_major_m: sigma,
         })
