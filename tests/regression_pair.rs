@@ -430,3 +430,43 @@ fn the_pair_command_reproduces_the_shipped_card() {
     assert!(b["deployed"].is_null());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `train regress-pair` and `eval regress` read `--deployed-effects` alike: an unknown name is
+/// refused by both, naming the flag and the value, before any view is rendered.
+#[test]
+fn both_commands_refuse_an_unknown_deployed_camera() {
+    let pair = models().join("regression-pair.json");
+    let first = models().join("regression.safetensors");
+    let second = models().join("regression-dark.safetensors");
+    let out = tmp("effects").join("never-pair.json");
+    let runs: [Vec<&str>; 2] = [
+        vec![
+            "train",
+            "regress-pair",
+            "--first",
+            first.to_str().unwrap(),
+            "--second",
+            second.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--deployed-effects",
+            "foggy",
+        ],
+        vec!["eval", "regress", "--model", pair.to_str().unwrap(), "--deployed-effects", "foggy"],
+    ];
+    for args in runs {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+            .args(&args)
+            .env("PILOTAGE_DATA", common::data())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        assert!(
+            err.contains("--deployed-effects") && err.contains("\"foggy\"") && err.contains("none"),
+            "{err}"
+        );
+        assert!(!err.contains("rendering"), "{err}");
+    }
+    assert!(!out.exists());
+}

@@ -136,18 +136,7 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     if let Some(s) = a.max_sigma {
         fix.max_sigma_m = s;
     }
-    let parse_effects = |e: &str| {
-        serde_json::from_value::<pilotage::nn::pairs::Effects>(serde_json::Value::String(e.into()))
-            .map_err(|_| format!("{e:?}: not one of clean, mixed, blur, haze, low-contrast"))
-    };
-    let deployed = match a.deployed_effects.as_str() {
-        "none" => None,
-        e => Some(pilotage::nn::regression::DeployedFit {
-            effects: parse_effects(e).map_err(|m| format!("--deployed-effects {m}"))?,
-            max_sigma_m: fix.max_sigma_m,
-            ..Default::default()
-        }),
-    };
+    let deployed = deployed_fit(&a.deployed_effects, fix.max_sigma_m)?;
     let effects =
         a.effects.as_deref().map(|e| parse_effects(e).map_err(|m| format!("--effects {m}"))).transpose()?;
     let cfg = RegressEvalConfig { views, seed, camera: None, effects, fix };
@@ -505,4 +494,24 @@ fn print_report(r: &RegressReport) {
             ),
         }
     }
+}
+
+/// A photometric effects name (`clean`, `mixed`, `blur`, `haze`, `low-contrast`), or the
+/// message naming what was given.
+pub(crate) fn parse_effects(e: &str) -> Result<pilotage::nn::pairs::Effects, String> {
+    serde_json::from_value(serde_json::Value::String(e.into()))
+        .map_err(|_| format!("{e:?}: not one of clean, mixed, blur, haze, low-contrast"))
+}
+
+/// The deployed camera's stage a `--deployed-effects` value asks for (`none`: no stage), its
+/// fixes' largest 1σ `max_sigma_m`; shared by `eval regress` and `train regress-pair`.
+pub(crate) fn deployed_fit(
+    value: &str,
+    max_sigma_m: f64,
+) -> Result<Option<pilotage::nn::regression::DeployedFit>, String> {
+    if value == "none" {
+        return Ok(None);
+    }
+    let effects = parse_effects(value).map_err(|m| format!("--deployed-effects {m} (or none)"))?;
+    Ok(Some(pilotage::nn::regression::DeployedFit { effects, max_sigma_m, ..Default::default() }))
 }

@@ -68,15 +68,10 @@ fn run_regress_pair(a: RegressPairArgs) -> Result<(), Box<dyn std::error::Error>
         return Err(format!("--threads {}: must be at least 1", a.threads).into());
     }
     tch::set_num_threads(a.threads);
-    let deployed = match a.deployed_effects.as_str() {
-        "none" => None,
-        e => Some(pilotage::nn::regression::DeployedFit {
-            effects: serde_json::from_value(serde_json::Value::String(e.into())).map_err(|_| {
-                format!("--deployed-effects {e:?}: not one of none, clean, mixed, blur, haze, low-contrast")
-            })?,
-            ..Default::default()
-        }),
-    };
+    let deployed = crate::eval_regress::deployed_fit(
+        &a.deployed_effects,
+        pilotage::nn::regression::DeployedFit::default().max_sigma_m,
+    )?;
     let cam_path = a.camera_map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
     let cam = pilotage::map::open(&cam_path)?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
