@@ -275,8 +275,7 @@ pub fn fused_mean(q: &Prediction, a: &Prediction, b: &Prediction, within_m: f64,
     if !(within_m > 0.0 && apart < within_m) {
         return *q;
     }
-    // The inverse of [vx, xy; xy, vy] up to its determinant, which the weighted sum cancels
-    // only when both are scaled alike: divide each by its own determinant.
+    // Each covariance's inverse, [vy, −xy; −xy, vx] over its determinant, as [xx, xy, yy].
     let inverse = |p: &Prediction| {
         let [vx, xy, vy] = roi_covariance(p);
         let det = vx * vy - xy * xy;
