@@ -265,6 +265,8 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
         (PairOptions { disagreement: f64::NAN, ..Default::default() }, "disagreement", "NaN"),
         (PairOptions { fuse_within_m: -1.0, ..Default::default() }, "fuse_within_m", "-1"),
         (PairOptions { fuse_within_m: f64::INFINITY, ..Default::default() }, "fuse_within_m", "inf"),
+        (PairOptions { familiarity_gain: Some(-1.0), ..Default::default() }, "familiarity_gain", "-1"),
+        (PairOptions { familiarity_gain: Some(40.0), ..Default::default() }, "familiarity_gain", "40"),
         (PairOptions { views: Some(5), ..Default::default() }, "views", "5"),
         (PairOptions { views: Some(50_000), ..Default::default() }, "views", "50000"),
     ] {
@@ -318,11 +320,12 @@ fn the_shipped_pair_on_the_other_date() {
     let models = r["models"].as_array().unwrap();
     let (m, one) = (&models[0], &models[1]);
     eprintln!("{}", serde_json::to_string_pretty(m).unwrap());
-    // Issue 7's bound: the mean error at most 8% of the footprint. Measured 13.38 m, 7.92%
-    // (median 5.56 m, p95 19.3 m); the single head 14.53 m, 8.6%; the second member alone
-    // 13.98 m, 8.3%. These 500 views are a kind draw of a heavy tail: seeds 12 and 13 give
-    // 10.2% and 8.8%, 2000 views of seed 11 8.7% (docs/regression.md, "How far the mean bound
-    // holds"); the bound guards this set against getting worse, it does not show the 8% in
+    // Issue 7's bound: the mean error at most 8% of the footprint. Measured 13.38 m, 7.92% for
+    // the picked raw means (median 5.56 m, p95 19.3 m), 13.08 m, 7.75% for the fix's (the
+    // members' means fused where they agree within 40 m; median 5.44 m); the single head
+    // 14.53 m, 8.6%; the second member alone 13.98 m, 8.3%. These 500 views are a kind draw of a heavy tail: seeds 12 and 13 give
+    // 10.2% and 8.8%, 2000 views of seed 11 8.7% (fused 8.5%; docs/regression.md, "How far the
+    // mean bound holds", "Fusing the members' agreeing means"); the bound guards this set against getting worse, it does not show the 8% in
     // general.
     assert!(num(m, &["errors", "mean_of_footprint"]) <= 0.08, "{}", m["errors"]);
     assert!(num(m, &["errors_calibrated", "mean_of_footprint"]) <= 0.08, "{}", m["errors_calibrated"]);
@@ -332,9 +335,11 @@ fn the_shipped_pair_on_the_other_date() {
     let k = [0, 1].map(|i| m["picked"][i].as_f64().expect("picked counts"));
     assert_eq!(k[0] + k[1], 500.0);
     assert!(k[0] >= 75.0 && k[1] >= 75.0, "{k:?}");
-    // Issue 7's calibration bound: nominal ± 5 points at 1σ / 2σ / 3σ. Measured 41.8 / 85.8 /
-    // 98.2% (raw 61.4 / 91.6 / 96.0%), the calibration fitted on 1200 validation views (39.3 /
-    // 86.5 / 98.9% there) over the members' average covariance widened by their disagreement.
+    // Issue 7's calibration bound: nominal ± 5 points at 1σ / 2σ / 3σ. Measured 43.4 / 86.2 /
+    // 98.2%, the calibration fitted on 1200 validation views (39.3 / 86.5 / 98.9% there, its
+    // familiarity gain held at 0) over the members' average covariance widened by their
+    // disagreement, around the fused mean. The picked mean: 41.8 / 85.8 / 98.2%; with the gain
+    // fitted (4) on the fused means: 40.8 / 83.8 / 97.4%, but their flights fail the NIS bound.
     // Over the picked member's covariance so widened: 41.4 / 84.6 / 97.2%; fitted on the card's
     // 400 views without either: 44.4 / 83.2 / 97.2%, 1σ 0.1 point outside; 400 views hold the
     // 1σ share to about ±2.4 points (binomial sd), docs/regression.md.
@@ -343,8 +348,8 @@ fn the_shipped_pair_on_the_other_date() {
     for k in 0..3 {
         assert!((c[k] - NOMINAL_COVERAGE[k]).abs() <= 0.05, "{}σ: {c:?}", k + 1);
     }
-    // Measured NLL 17.07 raw, 8.50 calibrated (the picked covariance: 7.76; with the
-    // calibration of 400 views: 8.61).
+    // Measured NLL 8.45 calibrated (the picked mean: 8.50; the picked covariance: 7.76; with
+    // the calibration of 400 views: 8.61).
     assert_eq!(m["calibration"]["views"], 1200);
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
     // The fix source, end to end on the first 50 views, reads what the evaluation read (both
@@ -356,10 +361,11 @@ fn the_shipped_pair_on_the_other_date() {
 
 /// The pair's deployed stage (fitted on clean validation views) on the 500 clean test views:
 /// the fixes it returns have the mean squared Mahalanobis distance a filter's NIS test
-/// expects, issue 7's 2 ± 0.5. Measured 1.76 inside the filter's 5σ gate (1.97 with those
-/// outside it), 94.2% returned; the network's mean error on these clean views 8.90 m, 5.3% of
-/// the footprint (the single head: 9.3 m), the returned fixes' 7.46 m. With the picked
-/// member's covariance: 2.06, 96.0% returned, 7.50 m.
+/// expects, issue 7's 2 ± 0.5. Measured 1.73 inside the filter's 5σ gate (1.94 with those
+/// outside it), 94.2% returned; the fix's mean error on these clean views 8.49 m (the picked
+/// means' 8.90 m, 5.3% of the footprint; the single head: 9.3 m), the returned fixes' 7.08 m.
+/// Before the means were fused: 1.76, 94.2%, 7.46 m; with the picked member's covariance:
+/// 2.06, 96.0% returned, 7.50 m.
 #[test]
 fn the_pairs_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     let pair = models().join("regression-pair.json");
@@ -397,6 +403,10 @@ fn the_pair_command_reproduces_the_shipped_card() {
             "1",
             "--covariance",
             "mean",
+            "--fuse-within",
+            "40",
+            "--familiarity-gain",
+            "0",
             "--deployed-effects",
             "none",
         ])
@@ -418,9 +428,8 @@ fn the_pair_command_reproduces_the_shipped_card() {
     assert_eq!(a["disagreement"], b["disagreement"]);
     assert_eq!(a["covariance"], "mean");
     assert_eq!(b["covariance"], "mean");
-    // The shipped card fuses no means (the field absent: 0); the refit writes the 0.
-    assert!(a["fuse_within_m"].is_null());
-    assert_eq!(b["fuse_within_m"], 0.0);
+    assert_eq!(a["fuse_within_m"], 40.0);
+    assert_eq!(b["fuse_within_m"], 40.0);
     let radii = |v: &serde_json::Value| -> Vec<f64> {
         v["calibration"]["radial"]["radius"].as_array().unwrap().iter().map(|r| r.as_f64().unwrap()).collect()
     };

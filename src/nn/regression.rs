@@ -665,8 +665,25 @@ pub fn calibrated_nll(scored: &[Scored], roi: &Roi, cal: &Calibration) -> f64 {
 /// [`fit_calibration`]): a proper score, which rewards covering the gross errors and sharp
 /// ellipses around the good ones together.
 pub fn fit_calibration_nll(scored: &[Scored], roi: &Roi) -> Calibration {
+    fit_calibration_nll_at(scored, roi, None)
+}
+
+/// [`fit_calibration_nll`] with the familiarity gain held at `gain` (`None`: fitted on its
+/// grid like the temperature and exponent).
+pub fn fit_calibration_nll_at(scored: &[Scored], roi: &Roi, gain: Option<f64>) -> Calibration {
     let mut best = (f64::INFINITY, Calibration::IDENTITY);
-    for base in shapes(scored) {
+    let grid = shapes(scored);
+    let held = grid.iter().filter(|c| gain.is_none_or(|g| c.familiarity_gain == g)).count();
+    let shapes: Vec<Calibration> = if held > 0 {
+        grid.into_iter().filter(|c| gain.is_none_or(|g| c.familiarity_gain == g)).collect()
+    } else {
+        // A gain off the grid: the grid's exponents at that gain.
+        grid.into_iter()
+            .filter(|c| c.familiarity_gain == 0.0)
+            .map(|c| Calibration { familiarity_gain: gain.unwrap_or(0.0), ..c })
+            .collect()
+    };
+    for base in shapes {
         let mut t = 0.05;
         while t <= 50.0 {
             let c = Calibration { temperature: t, ..base };

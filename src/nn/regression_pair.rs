@@ -24,8 +24,9 @@
 use super::NnError;
 use super::regression::{
     Calibration, DeployedFit, DeployedScale, Head, Loss, Prediction, RadialMap, RegressionCard,
-    RegressionConfig, RegressionNet, Roi, Scored, ViewSet, coverage, fit_calibration_nll, fit_deployed_scale,
-    frame_input, head_input, major_sigma, regression_discs, score_input, validation_views,
+    RegressionConfig, RegressionNet, Roi, Scored, ViewSet, coverage, fit_calibration_nll_at,
+    fit_deployed_scale, frame_input, head_input, major_sigma, regression_discs, score_input,
+    validation_views,
 };
 use crate::map::MapSource;
 use std::path::{Path, PathBuf};
@@ -69,6 +70,10 @@ pub struct PairOptions {
     pub covariance: PairCovariance,
     /// [`PairCard::fuse_within_m`].
     pub fuse_within_m: f64,
+    /// The pair's calibration with its familiarity gain held at this value (`None`: fitted
+    /// on the grid, 0–32). Fused means agree on some gross views; a gain fitted on them can
+    /// shrink σ where the members agree, wrongly too (docs/regression.md, 2026-12-21).
+    pub familiarity_gain: Option<f64>,
 }
 
 /// The refusal of a fusion distance outside [0, 1000] m (NaN included), shared by the card's
@@ -563,7 +568,14 @@ pub fn fit_pair(
     options: PairOptions,
     command: &str,
 ) -> Result<PairCard, NnError> {
-    let PairOptions { views, disagreement, covariance, fuse_within_m } = options;
+    let PairOptions { views, disagreement, covariance, fuse_within_m, familiarity_gain } = options;
+    if let Some(g) = familiarity_gain.filter(|g| !(g.is_finite() && (0.0..=32.0).contains(g))) {
+        return Err(NnError::BadConfig {
+            field: "familiarity_gain",
+            value: g.to_string(),
+            reason: "the calibration's familiarity gain lies in [0, 32]",
+        });
+    }
     if check_disagreement(disagreement).is_err() {
         return Err(NnError::BadConfig {
             field: "disagreement",
@@ -621,7 +633,7 @@ pub fn fit_pair(
     });
     let mut e: Vec<f64> = sc.iter().map(Scored::error).collect();
     let (mean_m, median_m) = mean_median(&mut e);
-    let mut cal = fit_calibration_nll(&sc, &roi);
+    let mut cal = fit_calibration_nll_at(&sc, &roi, familiarity_gain);
     let d2: Vec<f64> = sc.iter().map(|s| s.d2_calibrated(&roi, &cal)).collect();
     let map = RadialMap::fit(&d2).ok_or_else(|| NnError::BadConfig {
         field: "val_views",

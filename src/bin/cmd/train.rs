@@ -58,6 +58,9 @@ pub struct RegressPairArgs {
     /// their precision-weighted mean instead of the picked one (0: the picked mean always).
     #[arg(long, default_value_t = 0.0)]
     fuse_within: f64,
+    /// Hold the pair's calibration's familiarity gain at this value (default: fitted, 0–32).
+    #[arg(long)]
+    familiarity_gain: Option<f64>,
     /// libtorch threads.
     #[arg(long, default_value_t = 2)]
     threads: i32,
@@ -87,6 +90,7 @@ fn run_regress_pair(a: RegressPairArgs) -> Result<(), Box<dyn std::error::Error>
             disagreement: a.disagreement,
             covariance: a.covariance,
             fuse_within_m: a.fuse_within,
+            familiarity_gain: a.familiarity_gain,
         },
         &command,
     )?;
