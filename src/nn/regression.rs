@@ -673,17 +673,16 @@ pub fn fit_calibration_nll(scored: &[Scored], roi: &Roi) -> Calibration {
 pub fn fit_calibration_nll_at(scored: &[Scored], roi: &Roi, gain: Option<f64>) -> Calibration {
     let mut best = (f64::INFINITY, Calibration::IDENTITY);
     let grid = shapes(scored);
-    let held = grid.iter().filter(|c| gain.is_none_or(|g| c.familiarity_gain == g)).count();
-    let shapes: Vec<Calibration> = if held > 0 {
-        grid.into_iter().filter(|c| gain.is_none_or(|g| c.familiarity_gain == g)).collect()
-    } else {
-        // A gain off the grid: the grid's exponents at that gain.
-        grid.into_iter()
+    // A held gain: the grid's exponents at that gain (on the grid or off it).
+    let grid: Vec<Calibration> = match gain {
+        None => grid,
+        Some(g) => grid
+            .into_iter()
             .filter(|c| c.familiarity_gain == 0.0)
-            .map(|c| Calibration { familiarity_gain: gain.unwrap_or(0.0), ..c })
-            .collect()
+            .map(|c| Calibration { familiarity_gain: g, ..c })
+            .collect(),
     };
-    for base in shapes {
+    for base in grid {
         let mut t = 0.05;
         while t <= 50.0 {
             let c = Calibration { temperature: t, ..base };
