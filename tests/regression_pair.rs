@@ -7,7 +7,7 @@ mod common;
 
 use pilotage::fix::regression::{Regression, RegressionFixConfig};
 use pilotage::map::GeoBounds;
-use pilotage::nn::regression::{Calibration, NOMINAL_COVERAGE, Prediction, Roi};
+use pilotage::nn::regression::{Calibration, FrameTone, NOMINAL_COVERAGE, Prediction, Roi, TONE_GAMMA_RANGE};
 use pilotage::nn::regression_pair::{
     PairCovariance, PairOptions, RegressionPair, calibrated_prediction, combined, ellipse_size, fused_mean,
     mean_covariance, pick, with_disagreement,
@@ -190,6 +190,56 @@ fn the_members_agreeing_means_are_fused_by_their_precisions() {
 /// The pair's card names its members by file and fingerprint: a changed member, a card of
 /// another kind, a third member, a softened logit scale or a negative disagreement are
 /// refused, naming the card and the field; a member without σ cannot join a pair.
+/// The tone curve a member reads the frames through: the adaptive one takes a flat frame's
+/// grey to the asked mean exactly (γ = ln(m / 255) / ln(g / 255)), holds γ to its range on a
+/// black or a white frame, and the identity leaves the frame borrowed; the names parse back
+/// from what they print, and a value out of range is refused naming the field and the value.
+#[test]
+fn the_frame_tone_curve() {
+    use std::borrow::Cow;
+    let tone: FrameTone = "mean:110".parse().unwrap();
+    assert_eq!(tone, FrameTone { mean_grey: 110.0, ..FrameTone::IDENTITY });
+    for g in [40u8, 50, 110, 140] {
+        let frame = vec![g; 320 * 240];
+        let want = (110.0f64 / 255.0).ln() / (g as f64 / 255.0).ln();
+        assert!((tone.gamma_of(&frame) - want).abs() < 1e-12, "{g}");
+        let out = tone.apply(Cow::Borrowed(&frame));
+        assert!(out.iter().all(|&p| p == 110), "grey {g} read as {}", out[0]);
+    }
+    // A frame near black would need γ ≈ 0.17, one near white ≈ 107: held to the range (greys
+    // 31 to 150 are reached exactly).
+    assert_eq!(tone.gamma_of(&[2u8; 100]), TONE_GAMMA_RANGE.0);
+    assert_eq!(tone.gamma_of(&[253u8; 100]), TONE_GAMMA_RANGE.1);
+    // Lifting only: a dark frame as with mean:110, a bright one as it is.
+    let lift: FrameTone = "lift:110".parse().unwrap();
+    assert_eq!(lift.gamma_of(&[50u8; 100]), tone.gamma_of(&[50u8; 100]));
+    assert_eq!(lift.gamma_of(&[140u8; 100]), 1.0);
+    assert!(matches!(lift.apply(Cow::Borrowed(&[140u8; 100][..])), Cow::Borrowed(_)));
+    // A fixed gamma lifts the shadows and keeps black and white.
+    let lift: FrameTone = "gamma:0.5".parse().unwrap();
+    let ramp: Vec<u8> = (0..=255).collect();
+    let out = lift.apply(Cow::Borrowed(&ramp));
+    assert_eq!((out[0], out[64], out[255]), (0, 128, 255));
+    assert!(matches!(FrameTone::IDENTITY.apply(Cow::Borrowed(&ramp)), Cow::Borrowed(_)));
+    for t in ["none", "gamma:0.7", "mean:110", "lift:90"] {
+        assert_eq!(t.parse::<FrameTone>().unwrap().to_string(), t);
+    }
+    for (t, field, value) in [
+        ("mean:300", "tone.mean_grey", "300"),
+        ("mean:8", "tone.mean_grey", "8"),
+        ("gamma:0", "tone.gamma", "0"),
+        ("gamma:NaN", "tone.gamma", "NaN"),
+        ("lift:0", "tone.mean_grey", "0"),
+    ] {
+        let e = t.parse::<FrameTone>().expect_err(t);
+        assert!(e.contains(field) && e.contains(value), "{e}");
+    }
+    for t in ["bright", "gamma:x", "mean"] {
+        let e = t.parse::<FrameTone>().expect_err(t);
+        assert!(e.contains(t), "{e}");
+    }
+}
+
 #[test]
 fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     let dir = tmp("card");
@@ -227,6 +277,10 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     assert!(e.contains("regression-pair.json") && e.contains("median"), "{e}");
     let e = edit(&|v| v["fuse_within_m"] = (-3.0).into());
     assert!(e.contains("regression-pair.json") && e.contains("fuse_within_m = -3"), "{e}");
+    let e = edit(&|v| {
+        v["tone"] = serde_json::json!([{"gamma": 1.0, "mean_grey": 0.0}, {"gamma": 9.0, "mean_grey": 0.0}])
+    });
+    assert!(e.contains("regression-pair.json") && e.contains("tone.gamma[1] = 9"), "{e}");
     std::fs::write(&card, pc.to_string()).unwrap();
     // A member changed after the pair was fitted.
     let head = dir.join("regression-dark.safetensors");
@@ -268,6 +322,14 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
         (PairOptions { familiarity_gain: Some(-1.0), ..Default::default() }, "familiarity_gain", "-1"),
         (PairOptions { familiarity_gain: Some(40.0), ..Default::default() }, "familiarity_gain", "40"),
         (PairOptions { views: Some(5), ..Default::default() }, "views", "5"),
+        (
+            PairOptions {
+                tone: [FrameTone::IDENTITY, FrameTone { mean_grey: 250.0, ..FrameTone::IDENTITY }],
+                ..Default::default()
+            },
+            "tone.mean_grey",
+            "250",
+        ),
         (PairOptions { views: Some(50_000), ..Default::default() }, "views", "50000"),
     ] {
         let e = refused("regression-dark.safetensors", o);

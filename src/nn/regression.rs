@@ -186,6 +186,13 @@ pub struct RegressionConfig {
     /// option holds and the shipped card's (docs/regression.md, "Vignetting", says why).
     #[serde(default)]
     pub flat_field: bool,
+    /// The tone curve the camera frame is read through, after the flat field ([`FrameTone`]).
+    /// Camera frames only, as the flat field. The identity, the default and what a card
+    /// written before the option holds: the frame as it is. A pair sets it per member
+    /// ([`crate::nn::regression_pair::PairCard::tone`]; docs/regression.md, "Reading the
+    /// frame's exposure").
+    #[serde(default)]
+    pub tone: FrameTone,
     /// Sub-anchor refinement of the point estimate (anchors head; 0 = none, what a card written
     /// before the option holds): the trained posterior sits almost whole on one anchor (median
     /// top-1 mass 0.995 on the validation views), so its mean is quantised to the anchors'
@@ -207,6 +214,109 @@ pub struct RegressionConfig {
 
 fn refine_radius() -> f64 {
     50.0
+}
+
+/// A tone curve over a grey frame: each level g becomes 255 (g / 255)^γ, γ either fixed
+/// (`gamma`) or, with `mean_grey` > 0, the one that takes the frame's mean level to
+/// `mean_grey` (γ = ln(mean_grey / 255) / ln(mean / 255), held to [`TONE_GAMMA_RANGE`], or to
+/// at most 1 with `lift_only`): a software exposure, lifting the shadows of a frame the camera
+/// under-exposed (γ < 1) and, unless `lift_only`, pressing a bright one (γ > 1). The default
+/// is the identity (γ 1, no mean). Written `none`, `gamma:G`, `mean:M` or `lift:M`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FrameTone {
+    pub gamma: f64,
+    /// The mean grey level the frame is taken to, in [16, 240]; 0: off (the fixed gamma).
+    pub mean_grey: f64,
+    /// With `mean_grey`: only lift (γ ≤ 1), a frame already brighter than `mean_grey` read
+    /// as it is.
+    pub lift_only: bool,
+}
+
+/// The adaptive gamma's range ([`FrameTone::mean_grey`]).
+pub const TONE_GAMMA_RANGE: (f64, f64) = (0.4, 1.6);
+
+impl Default for FrameTone {
+    fn default() -> Self {
+        Self::IDENTITY
+    }
+}
+
+impl std::str::FromStr for FrameTone {
+    type Err = String;
+    /// `none`, `gamma:G` or `mean:M` (the mean grey level the frame is taken to), checked.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let t = s.trim();
+        let num = |v: &str| v.parse::<f64>().map_err(|e| format!("{t:?}: {v:?} is not a number ({e})"));
+        let tone = match t.split_once(':') {
+            None if t == "none" => Self::IDENTITY,
+            Some(("gamma", v)) => Self { gamma: num(v)?, ..Self::IDENTITY },
+            Some(("mean", v)) => Self { mean_grey: num(v)?, ..Self::IDENTITY },
+            Some(("lift", v)) => Self { mean_grey: num(v)?, lift_only: true, ..Self::IDENTITY },
+            _ => return Err(format!("{t:?}: not one of none, gamma:G, mean:M, lift:M")),
+        };
+        tone.check().map_err(|(f, v, why)| format!("{t:?}: {f} = {v} {why}"))?;
+        Ok(tone)
+    }
+}
+
+impl std::fmt::Display for FrameTone {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match (self.gamma, self.mean_grey) {
+            (_, m) if m > 0.0 && self.lift_only => write!(f, "lift:{m}"),
+            (_, m) if m > 0.0 => write!(f, "mean:{m}"),
+            (1.0, _) => write!(f, "none"),
+            (g, _) => write!(f, "gamma:{g}"),
+        }
+    }
+}
+
+impl FrameTone {
+    pub const IDENTITY: Self = Self { gamma: 1.0, mean_grey: 0.0, lift_only: false };
+
+    /// The refusal of a gamma outside [0.25, 4] or a mean grey neither 0 nor in [16, 240]
+    /// (NaN included), naming the field.
+    pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
+        if !(self.gamma.is_finite() && (0.25..=4.0).contains(&self.gamma)) {
+            return Err(("tone.gamma", self.gamma, "must lie in [0.25, 4] (1: the frame as it is)"));
+        }
+        if !(self.mean_grey == 0.0 || (16.0..=240.0).contains(&self.mean_grey)) {
+            return Err(("tone.mean_grey", self.mean_grey, "must be 0 (off) or a grey level in [16, 240]"));
+        }
+        if self.lift_only && self.mean_grey == 0.0 {
+            return Err((
+                "tone.mean_grey",
+                0.0,
+                "lift_only lifts towards a mean grey: give one in [16, 240]",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The gamma this curve applies to `frame` (1 for an empty one).
+    pub fn gamma_of(&self, frame: &[u8]) -> f64 {
+        if self.mean_grey <= 0.0 {
+            return self.gamma;
+        }
+        if frame.is_empty() {
+            return 1.0;
+        }
+        let mean = frame.iter().map(|&p| p as f64).sum::<f64>() / frame.len() as f64;
+        // A frame all black or all white has no exposure to fix: the nearest bound.
+        let m = mean.clamp(1.0, 254.0) / 255.0;
+        let top = if self.lift_only { 1.0 } else { TONE_GAMMA_RANGE.1 };
+        ((self.mean_grey / 255.0).ln() / m.ln()).clamp(TONE_GAMMA_RANGE.0, top)
+    }
+
+    /// `frame` through the curve (borrowed as it is where the gamma is 1).
+    pub fn apply<'a>(&self, frame: std::borrow::Cow<'a, [u8]>) -> std::borrow::Cow<'a, [u8]> {
+        let g = self.gamma_of(&frame);
+        if g == 1.0 {
+            return frame;
+        }
+        let lut: Vec<u8> = (0..256u32).map(|i| (255.0 * (i as f64 / 255.0).powf(g)).round() as u8).collect();
+        std::borrow::Cow::Owned(frame.iter().map(|&p| lut[p as usize]).collect())
+    }
 }
 
 /// σ of the Gaussian kernel (cut at 3σ) that reads a side disc's logits between anchors, m:
@@ -295,6 +405,7 @@ impl Default for RegressionConfig {
             mirror_weight: 0.0,
             turn_weight: 0.0,
             flat_field: false,
+            tone: FrameTone::IDENTITY,
             refine_scale: 0.0,
             refine_radius_m: refine_radius(),
         }
@@ -349,6 +460,9 @@ impl RegressionConfig {
             if w > 0.0 && !(self.head == Head::Anchors && self.side_discs) {
                 return bad(field, w.to_string(), needs);
             }
+        }
+        if let Err((field, v, why)) = self.tone.check() {
+            return bad(field, v.to_string(), why);
         }
         let k = self.refine_scale;
         if !(k.is_finite() && (0.0..=10.0).contains(&k)) {
@@ -2148,14 +2262,15 @@ pub fn camera_discs(cfg: &RegressionConfig, v: &CameraView) -> Result<Vec<ViewDi
 }
 
 /// The frame the head reads: flattened ([`crate::camera::flatten_vignetting`]) when the card
-/// says `flat_field`, else the frame itself.
+/// says `flat_field`, then through the card's [`RegressionConfig::tone`] (the frame itself
+/// when neither changes it).
 pub fn head_frame<'a>(
     cfg: &RegressionConfig,
     frame: &'a [u8],
     width: u32,
     height: u32,
 ) -> std::borrow::Cow<'a, [u8]> {
-    crate::camera::flat_fielded(cfg.flat_field, frame, width, height)
+    cfg.tone.apply(crate::camera::flat_fielded(cfg.flat_field, frame, width, height))
 }
 
 /// The three discs of a grey frame of `mpp` m/px whose image up points `heading` rad from
@@ -2297,6 +2412,15 @@ impl ViewSet {
                 views.push(v);
             }
         }
+        Self::read(views, net)
+    }
+
+    /// The same views' frames read again as `net` reads them (its flat field, tone and discs).
+    pub fn read_as(&self, net: &RegressionConfig) -> Result<Self, NnError> {
+        Self::read(self.views.clone(), net)
+    }
+
+    fn read(views: Vec<CameraView>, net: &RegressionConfig) -> Result<Self, NnError> {
         let inputs = views.iter().map(|v| camera_input(net, v)).collect::<Result<Vec<_>, _>>()?;
         let discs = (net.side_discs && net.head == Head::Anchors)
             .then(|| views.iter().map(|v| camera_discs(net, v)).collect::<Result<Vec<_>, _>>())

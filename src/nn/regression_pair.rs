@@ -23,7 +23,7 @@
 
 use super::NnError;
 use super::regression::{
-    Calibration, DeployedFit, DeployedScale, Head, Loss, Prediction, RadialMap, RegressionCard,
+    Calibration, DeployedFit, DeployedScale, FrameTone, Head, Loss, Prediction, RadialMap, RegressionCard,
     RegressionConfig, RegressionNet, Roi, Scored, ViewSet, coverage, fit_calibration_nll_at,
     fit_deployed_scale, frame_input, head_input, major_sigma, regression_discs, score_input,
     validation_views,
@@ -74,6 +74,8 @@ pub struct PairOptions {
     /// on the grid, 0–32). Fused means agree on some gross views; a gain fitted on them can
     /// shrink σ where the members agree, wrongly too (docs/regression.md, 2026-12-21).
     pub familiarity_gain: Option<f64>,
+    /// [`PairCard::tone`] (the default: both members read the frame as it is).
+    pub tone: [FrameTone; 2],
 }
 
 /// The refusal of a fusion distance outside [0, 1000] m (NaN included), shared by the card's
@@ -143,6 +145,15 @@ pub struct PairCard {
     /// picked mean always.
     #[serde(default)]
     pub fuse_within_m: f64,
+    /// The tone curve each member reads the camera frames through, after the flat field
+    /// ([`FrameTone`]; [`RegressionConfig::tone`], which the pair sets on each member when it
+    /// loads them, in place of their own): a software exposure that lifts the shadows the
+    /// camera date's exposure crushes. The identity, the default and what a card written
+    /// before the option holds: the frames as they are. The pair's calibration and deployed
+    /// stage are fitted on frames so read (docs/regression.md, "Reading the frame's
+    /// exposure").
+    #[serde(default)]
+    pub tone: [FrameTone; 2],
     #[serde(default)]
     pub fit: Option<PairFitRecord>,
     /// How the pair was made (the command).
@@ -157,6 +168,16 @@ pub struct Member {
     pub card: RegressionCard,
     pub calibration: Calibration,
     pub path: PathBuf,
+}
+
+impl Member {
+    /// Reads camera frames through `tone` ([`RegressionConfig::tone`]): the net's and the
+    /// card's config both, so that the views sampled for the pair and its frames are read
+    /// alike.
+    fn set_tone(&mut self, tone: FrameTone) {
+        self.net.config.tone = tone;
+        self.card.config.tone = tone;
+    }
 }
 
 /// The two members' readings of a set of views, and the pick.
@@ -404,6 +425,9 @@ impl RegressionPair {
         let card: PairCard = serde_json::from_value(value).map_err(|e| file_err(&cp, e.to_string()))?;
         check_disagreement(card.disagreement).map_err(|e| file_err(&cp, e))?;
         check_fuse_within(card.fuse_within_m).map_err(|e| file_err(&cp, e))?;
+        for (k, t) in card.tone.iter().enumerate() {
+            t.check().map_err(|(f, v, why)| file_err(&cp, format!("{f}[{k}] = {v}: {why}")))?;
+        }
         if card.members.len() != 2 {
             return Err(file_err(&cp, format!("members: {} given, a pair has 2", card.members.len())));
         }
@@ -439,8 +463,11 @@ impl RegressionPair {
             }
             members.push(load_member(&mp, &cp, k)?);
         }
-        let [a, b]: [Member; 2] = members.try_into().map_err(|_| file_err(&cp, "two members".into()))?;
+        let [mut a, mut b]: [Member; 2] =
+            members.try_into().map_err(|_| file_err(&cp, "two members".into()))?;
         Self::check(&a, &b).map_err(|e| file_err(&cp, e))?;
+        a.set_tone(card.tone[0]);
+        b.set_tone(card.tone[1]);
         let roi = a.net.roi;
         let fingerprint = super::descriptor::fnv1a(text.as_bytes());
         Ok(Self { members: [a, b], card, roi, fingerprint })
@@ -472,14 +499,20 @@ impl RegressionPair {
         &self.members[0].card
     }
 
-    /// Both members' readings of a set of views (sampled with [`config`](Self::config)) and
-    /// the pick. Each member describes the views once; its raw and calibrated readings differ
-    /// in the logit scale only, which the head applies after what it reads.
+    /// Both members' readings of a set of views (sampled with [`config`](Self::config), the
+    /// first member's) and the pick. Each member describes the views once; its raw and
+    /// calibrated readings differ in the logit scale only, which the head applies after what
+    /// it reads. A second member whose tone differs from the first's reads the frames again
+    /// through its own.
     pub fn read_set(&mut self, set: &ViewSet) -> Result<PairReading, NnError> {
         let roi = self.roi;
         let mut raw: [Vec<Prediction>; 2] = [Vec::new(), Vec::new()];
         let mut cal: [Vec<Prediction>; 2] = [Vec::new(), Vec::new()];
+        let first_tone = self.members[0].net.config.tone;
         for (k, m) in self.members.iter_mut().enumerate() {
+            let own =
+                (k > 0 && m.net.config.tone != first_tone).then(|| set.read_as(&m.net.config)).transpose()?;
+            let set = own.as_ref().unwrap_or(set);
             let input = head_input(&m.net, set)?;
             let c = m.calibration;
             m.net.set_logit_scale(1.0, false);
@@ -514,17 +547,26 @@ impl RegressionPair {
         mpp: f64,
         heading: f64,
     ) -> Result<(Prediction, usize), NnError> {
-        let cfg = self.config();
         let mut out = [None, None];
+        // Each member reads the frame through its own tone (once where both share it).
+        let shared = self.members[0].net.config.tone == self.members[1].net.config.tone;
         if self.members[0].net.uses_side_discs() {
-            let discs = regression_discs(cfg, frame, width, height, mpp, heading)?;
+            let mut discs = None;
             for (k, m) in self.members.iter().enumerate() {
-                out[k] = Some(m.net.predict_discs(std::slice::from_ref(&discs))?[0]);
+                if discs.is_none() || !shared {
+                    discs = Some(regression_discs(&m.net.config, frame, width, height, mpp, heading)?);
+                }
+                let d = discs.as_ref().expect("read above");
+                out[k] = Some(m.net.predict_discs(std::slice::from_ref(d))?[0]);
             }
         } else {
-            let input = frame_input(cfg, frame, width, height, mpp, heading)?;
+            let mut input = None;
             for (k, m) in self.members.iter().enumerate() {
-                out[k] = Some(m.net.predict(std::slice::from_ref(&input))?[0]);
+                if input.is_none() || !shared {
+                    input = Some(frame_input(&m.net.config, frame, width, height, mpp, heading)?);
+                }
+                let x = input.as_ref().expect("read above");
+                out[k] = Some(m.net.predict(std::slice::from_ref(x))?[0]);
             }
         }
         let [a, b] = [0, 1].map(|k| {
@@ -568,7 +610,10 @@ pub fn fit_pair(
     options: PairOptions,
     command: &str,
 ) -> Result<PairCard, NnError> {
-    let PairOptions { views, disagreement, covariance, fuse_within_m, familiarity_gain } = options;
+    let PairOptions { views, disagreement, covariance, fuse_within_m, familiarity_gain, tone } = options;
+    for t in &tone {
+        t.check().map_err(|(field, v, reason)| NnError::BadConfig { field, value: v.to_string(), reason })?;
+    }
     if let Some(g) = familiarity_gain.filter(|g| !(g.is_finite() && (0.0..=32.0).contains(g))) {
         return Err(NnError::BadConfig {
             field: "familiarity_gain",
@@ -600,9 +645,11 @@ pub fn fit_pair(
             reason: "a pair's calibration is fitted on 20 to 20000 validation views",
         });
     }
-    let a = load_member(first, out, 0)?;
-    let b = load_member(second, out, 1)?;
+    let mut a = load_member(first, out, 0)?;
+    let mut b = load_member(second, out, 1)?;
     RegressionPair::check(&a, &b).map_err(|e| file_err(out, e))?;
+    a.set_tone(tone[0]);
+    b.set_tone(tone[1]);
     let refs = [first, second].map(|p| -> Result<MemberRef, NnError> {
         Ok(MemberRef { file: relative_to(p, out), fingerprint: super::descriptor::file_fingerprint(p)? })
     });
@@ -619,6 +666,7 @@ pub fn fit_pair(
             disagreement,
             covariance,
             fuse_within_m,
+            tone,
             fit: None,
             command: command.into(),
         },

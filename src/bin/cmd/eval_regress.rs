@@ -296,9 +296,11 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         // centre disc, its mirror images or not), so that the comparison is of the losses alone.
         n.config.side_discs = card.config.side_discs;
         c.config.side_discs = card.config.side_discs;
-        // The same frames too: flattened when --model's are.
+        // The same frames too: flattened when --model's are, through its (first member's) tone.
         n.config.flat_field = card.config.flat_field;
         c.config.flat_field = card.config.flat_field;
+        n.config.tone = card.config.tone;
+        c.config.tone = card.config.tone;
         // And its point estimate: refined about the most likely anchor when --model's is.
         n.config.refine_scale = card.config.refine_scale;
         n.config.refine_radius_m = card.config.refine_radius_m;

@@ -61,6 +61,12 @@ pub struct RegressPairArgs {
     /// Hold the pair's calibration's familiarity gain at this value (default: fitted, 0–32).
     #[arg(long)]
     familiarity_gain: Option<f64>,
+    /// The tone curve each member reads the camera frames through, FIRST[,SECOND] (one for
+    /// both), each `none`, `gamma:G`, `mean:M` (the gamma that takes the frame's mean grey
+    /// to M) or `lift:M` (the same, γ at most 1; docs/regression.md). Default none: the frames
+    /// as they are.
+    #[arg(long, value_parser = parse_tones)]
+    tone: Option<[pilotage::nn::regression::FrameTone; 2]>,
     /// libtorch threads.
     #[arg(long, default_value_t = 2)]
     threads: i32,
@@ -91,6 +97,7 @@ fn run_regress_pair(a: RegressPairArgs) -> Result<(), Box<dyn std::error::Error>
             covariance: a.covariance,
             fuse_within_m: a.fuse_within,
             familiarity_gain: a.familiarity_gain,
+            tone: a.tone.unwrap_or_default(),
         },
         &command,
     )?;
@@ -243,6 +250,17 @@ impl RegressionProgress for Bars {
             r.val_same_date.median_m
         );
         if self.bar.is_hidden() { eprintln!("{line}") } else { self.bar.println(line) }
+    }
+}
+
+/// `--tone FIRST[,SECOND]`: one curve for both members, or one each.
+fn parse_tones(s: &str) -> Result<[pilotage::nn::regression::FrameTone; 2], String> {
+    let t: Vec<pilotage::nn::regression::FrameTone> =
+        s.split(',').map(str::parse).collect::<Result<_, _>>().map_err(|e| format!("--tone {e}"))?;
+    match t[..] {
+        [a] => Ok([a, a]),
+        [a, b] => Ok([a, b]),
+        _ => Err(format!("--tone {s:?}: one curve, or two (the first member's, the second's)")),
     }
 }
 
