@@ -187,9 +187,6 @@ fn the_members_agreeing_means_are_fused_by_their_precisions() {
     assert!((m.x - 0.501).abs() < 1e-12 && (m.y - 0.5).abs() < 1e-12, "{m:?}");
 }
 
-/// The pair's card names its members by file and fingerprint: a changed member, a card of
-/// another kind, a third member, a softened logit scale or a negative disagreement are
-/// refused, naming the card and the field; a member without σ cannot join a pair.
 /// The tone curve a member reads the frames through: the adaptive one takes a flat frame's
 /// grey to the asked mean exactly (γ = ln(m / 255) / ln(g / 255)), holds γ to its range on a
 /// black or a white frame, and the identity leaves the frame borrowed; the names parse back
@@ -234,12 +231,58 @@ fn the_frame_tone_curve() {
         let e = t.parse::<FrameTone>().expect_err(t);
         assert!(e.contains(field) && e.contains(value), "{e}");
     }
+    // A card's gamma beside a mean grey would be ignored: refused.
+    let both = FrameTone { gamma: 0.7, mean_grey: 110.0, lift_only: false };
+    assert_eq!(both.check().unwrap_err().0, "tone.gamma");
     for t in ["bright", "gamma:x", "mean"] {
         let e = t.parse::<FrameTone>().expect_err(t);
         assert!(e.contains(t), "{e}");
     }
 }
 
+/// A pair whose members read the frames through different curves: the first member's readings
+/// change and the second's do not (it reads the frames again through its own), and the fix
+/// source's reading of each frame (`read_frame`, each member's discs through its own curve) is
+/// the set's reading, to the 1e-4 of the fix agreement bound (a fraction of the ROI).
+#[test]
+fn each_member_reads_the_frames_through_its_own_tone() {
+    let dir = tmp("tone");
+    copy_pair(&dir);
+    let card = dir.join("regression-pair.json");
+    let map = common::wv3();
+    let mut plain = RegressionPair::load(&card).unwrap();
+    let set = pilotage::nn::regression::validation_views(&map, plain.first_card(), None, Some(24)).unwrap();
+    let a = plain.read_set(&set).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&card).unwrap()).unwrap();
+    v["tone"] =
+        serde_json::to_value(["mean:110".parse::<FrameTone>().unwrap(), FrameTone::IDENTITY]).unwrap();
+    std::fs::write(&card, v.to_string()).unwrap();
+    let mut toned = RegressionPair::load(&card).unwrap();
+    assert_eq!(toned.config().tone.mean_grey, 110.0);
+    // The views sampled for it read the first member's frames through its curve.
+    let tset = pilotage::nn::regression::validation_views(&map, toned.first_card(), None, Some(24)).unwrap();
+    let b = toned.read_set(&tset).unwrap();
+    let moved =
+        a.calibrated[0].iter().zip(&b.calibrated[0]).filter(|(p, q)| p.x != q.x || p.y != q.y).count();
+    // The mix's frames are nearly all darker than grey 110, so nearly every one is lifted; the
+    // bound asks for half of them to move.
+    assert!(moved >= 12, "the curve moved {moved} of 24 first-member means");
+    for (p, q) in a.calibrated[1].iter().zip(&b.calibrated[1]) {
+        assert!((p.x - q.x).abs() < 1e-9 && (p.y - q.y).abs() < 1e-9, "second member changed");
+    }
+    let fused = b.picked_calibrated();
+    for (view, want) in tset.views.iter().zip(&fused) {
+        let (got, _) = toned
+            .read_frame(&view.frame, view.width, view.height, view.mpp_measured, view.heading_measured)
+            .unwrap();
+        assert!((got.x - want.x).abs() < 1e-4 && (got.y - want.y).abs() < 1e-4, "{got:?} {want:?}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The pair's card names its members by file and fingerprint: a changed member, a card of
+/// another kind, a third member, a softened logit scale or a negative disagreement are
+/// refused, naming the card and the field; a member without σ cannot join a pair.
 #[test]
 fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     let dir = tmp("card");

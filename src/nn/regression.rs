@@ -244,7 +244,8 @@ impl Default for FrameTone {
 
 impl std::str::FromStr for FrameTone {
     type Err = String;
-    /// `none`, `gamma:G` or `mean:M` (the mean grey level the frame is taken to), checked.
+    /// `none`, `gamma:G`, `mean:M` (the mean grey level the frame is taken to) or `lift:M`,
+    /// checked.
     fn from_str(s: &str) -> Result<Self, String> {
         let t = s.trim();
         let num = |v: &str| v.parse::<f64>().map_err(|e| format!("{t:?}: {v:?} is not a number ({e})"));
@@ -274,14 +275,22 @@ impl std::fmt::Display for FrameTone {
 impl FrameTone {
     pub const IDENTITY: Self = Self { gamma: 1.0, mean_grey: 0.0, lift_only: false };
 
-    /// The refusal of a gamma outside [0.25, 4] or a mean grey neither 0 nor in [16, 240]
-    /// (NaN included), naming the field.
+    /// The refusal of a gamma outside [0.25, 4], a mean grey neither 0 nor in [16, 240] (NaN
+    /// included), a gamma other than 1 beside a mean grey, or `lift_only` without one, naming
+    /// the field.
     pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
         if !(self.gamma.is_finite() && (0.25..=4.0).contains(&self.gamma)) {
             return Err(("tone.gamma", self.gamma, "must lie in [0.25, 4] (1: the frame as it is)"));
         }
         if !(self.mean_grey == 0.0 || (16.0..=240.0).contains(&self.mean_grey)) {
             return Err(("tone.mean_grey", self.mean_grey, "must be 0 (off) or a grey level in [16, 240]"));
+        }
+        if self.mean_grey > 0.0 && self.gamma != 1.0 {
+            return Err((
+                "tone.gamma",
+                self.gamma,
+                "is unused with a mean grey (the gamma is the frame's): leave it 1",
+            ));
         }
         if self.lift_only && self.mean_grey == 0.0 {
             return Err((
