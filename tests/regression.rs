@@ -702,13 +702,18 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 /// modelled as the config says (0.65 of each fix's smallest variance, over 67 m, as `eval
 /// regress --validation` fits: EQUATIONS.md §2c).
 ///
-/// Measured so (seed 1, 2026-12-21): fused mean 2.90 m, max 7.95 m; 109 requested, 99 reached
-/// the gate; mean NIS 2.31 (issue 7: 2 ± 0.5), 1.71 over the accepted; the fused fixes' own d²
-/// (the truth under each fix's covariance) 1.95. Seeds 2 and 3: NIS 1.98 and 2.10, d² 1.81 and
-/// 1.68; the held-out east (seeds 1–3): 1.62 / 1.83 / 1.72. (The pair before its means were
-/// fused: 2.46 / 1.86 accepted, d² 2.08 on seed 1; 2.13 and 2.25 on seeds 2 and 3.) The NIS is
-/// highest on seed 1 because two fixes at t = 89.6 and 90.6 s, where the VO is lost over the
-/// fields, are 120–135 m off and both heads place them there.
+/// Measured so (seed 1, 2026-12-21, the first member reading the frames through `lift:80`):
+/// fused mean 2.88 m, max 8.15 m; 110 requested, 99 reached the gate; mean NIS 2.18 (issue 7:
+/// 2 ± 0.5), 1.32 over the accepted; the fused fixes' own d² (the truth under each fix's
+/// covariance) 1.56. Seeds 2–5: NIS 1.96, 2.64, 2.14 and 2.68, d² 1.83, 1.63, 1.68 and 1.56;
+/// the held-out east (seeds 1–3): 1.60 / 1.74 / 1.65. The card before the tone curve: seeds
+/// 1–5 2.31, 1.98, 2.10, 2.22 and 2.64; east 1.62 / 1.83 / 1.72: the five survey flights'
+/// mean 2.32 with the curve, 2.25 without. A flight's NIS is high where the fixes at t = 89.6
+/// and 90.6 s (and on some seeds 160.7 s), where the VO is lost over the fields, are 125–135 m
+/// off and both heads place them there, with σ 15–23 m as the seed's camera noise falls: the
+/// gate rejects them (NIS 30–78), and on seeds 3 and 5 they add 1.2–1.3 to the mean; this
+/// test's seed is not the worst one. (Before the means were fused: 2.46 / 1.86 accepted, d²
+/// 2.08 on seed 1.)
 ///
 /// The single head (`--regression-model fixtures/models/regression.safetensors`, the default
 /// until 2026-12-20): fused mean 3.11 m, max 8.41 m, NIS 2.03, 1.66 accepted, own d² 1.81
@@ -1209,8 +1214,9 @@ fn the_error_correlation_recovers_a_known_sharing() {
 /// regression-fixes.toml`: `fix_bias_share` 0.65, `fix_bias_length` 67 m, `fix_bias_std` 4.7
 /// m) are what `eval regress --validation --effects clean` fits on the clean validation views
 /// of the flights' fix source, the shipped pair (the fixes returned and inside the filter's
-/// gate; measured 0.68, 73 m, 4.4 m on 2026-12-21, 384 fixes, its means fused where they
-/// agree; 0.62, 77 m, 4.4 m before, 383 fixes; the file's figures were fitted
+/// gate; measured 0.70, 80 m, 4.5 m on 2026-12-21, 386 fixes, its first member reading the
+/// frames through `lift:80`; 0.68, 73 m, 4.4 m before, 384 fixes, its means fused where they
+/// agree; 0.62, 77 m, 4.4 m before that, 383 fixes; the file's figures were fitted
 /// on the single head's, 0.65, 67 m, 4.7 m on 2026-12-18, 385 fixes). Bounds: the share
 /// within 0.1 of the file's, the length within a factor of 1.5, σ within 1 m (the spread of the fit on twenty synthetic fields of
 /// known sharing, above, is ±0.12 and ±30%; a fit by hand on the same views, keeping the fixes

@@ -250,10 +250,14 @@ fn each_member_reads_the_frames_through_its_own_tone() {
     copy_pair(&dir);
     let card = dir.join("regression-pair.json");
     let map = common::wv3();
+    // The shipped card's curves (`lift:80` for the first member) put aside: both plain.
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&card).unwrap()).unwrap();
+    v["tone"] = serde_json::to_value([FrameTone::IDENTITY, FrameTone::IDENTITY]).unwrap();
+    std::fs::write(&card, v.to_string()).unwrap();
     let mut plain = RegressionPair::load(&card).unwrap();
+    assert_eq!(plain.config().tone, FrameTone::IDENTITY);
     let set = pilotage::nn::regression::validation_views(&map, plain.first_card(), None, Some(24)).unwrap();
     let a = plain.read_set(&set).unwrap();
-    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&card).unwrap()).unwrap();
     v["tone"] =
         serde_json::to_value(["mean:110".parse::<FrameTone>().unwrap(), FrameTone::IDENTITY]).unwrap();
     std::fs::write(&card, v.to_string()).unwrap();
@@ -425,40 +429,41 @@ fn the_shipped_pair_on_the_other_date() {
     let models = r["models"].as_array().unwrap();
     let (m, one) = (&models[0], &models[1]);
     eprintln!("{}", serde_json::to_string_pretty(m).unwrap());
-    // Issue 7's bound: the mean error at most 8% of the footprint. Measured 13.38 m, 7.92% for
-    // the picked raw means (median 5.56 m, p95 19.3 m), 13.08 m, 7.75% for the fix's (the
-    // members' means fused where they agree within 40 m; median 5.44 m); the single head
-    // 14.53 m, 8.6%; the second member alone 13.98 m, 8.3%. These 500 views are a kind draw of a heavy tail: seeds 12 and 13 give
-    // 10.2% and 8.8%, 2000 views of seed 11 8.7% (fused 8.5%; docs/regression.md, "How far the
-    // mean bound holds", "Fusing the members' agreeing means"); the bound guards this set against getting worse, it does not show the 8% in
-    // general.
+    // Issue 7's bound: the mean error at most 8% of the footprint. Measured 12.64 m, 7.45% for
+    // the picked raw means (median 5.58 m, p95 18.0 m), 12.41 m, 7.32% for the fix's (the
+    // members' means fused where they agree within 40 m; median 5.41 m), the first member
+    // reading the frames through `lift:80`; the single head 14.53 m, 8.6%; the members alone
+    // 14.73 and 13.98 m. Over 2000 views of seed 11: 12.44 m, 7.35% (before the tone curve
+    // 14.40 m, 8.52%; docs/regression.md, "Reading the frame's exposure"): the mean's tail is
+    // heavy (the 2.8% of views over 100 m off carried half of it), so the bound guards this set
+    // against getting worse, and the 2000 views are the figure that shows the 8%.
     assert!(num(m, &["errors", "mean_of_footprint"]) <= 0.08, "{}", m["errors"]);
     assert!(num(m, &["errors_calibrated", "mean_of_footprint"]) <= 0.08, "{}", m["errors_calibrated"]);
     // The pair beats the single head it contains on the same views.
     assert!(num(m, &["errors", "mean_m"]) < num(one, &["errors", "mean_m"]));
-    // Both members are picked: measured 164 and 336 of 500 (123 and 277 of 400 validation).
+    // Both members are picked: measured 161 and 339 of 500 (439 and 761 of the 1200 validation).
     let k = [0, 1].map(|i| m["picked"][i].as_f64().expect("picked counts"));
     assert_eq!(k[0] + k[1], 500.0);
     assert!(k[0] >= 75.0 && k[1] >= 75.0, "{k:?}");
-    // Issue 7's calibration bound: nominal ± 5 points at 1σ / 2σ / 3σ. Measured 43.4 / 86.2 /
-    // 98.2%, the calibration fitted on 1200 validation views (39.3 / 86.5 / 98.9% there, its
-    // familiarity gain held at 0) over the members' average covariance widened by their
-    // disagreement, around the fused mean. The picked mean: 41.8 / 85.8 / 98.2%; with the gain
-    // fitted (4) on the fused means: 40.8 / 83.8 / 97.4%, but their flights fail the NIS bound.
-    // Over the picked member's covariance so widened: 41.4 / 84.6 / 97.2%; fitted on the card's
-    // 400 views without either: 44.4 / 83.2 / 97.2%, 1σ 0.1 point outside; 400 views hold the
-    // 1σ share to about ±2.4 points (binomial sd), docs/regression.md.
+    // Issue 7's calibration bound: nominal ± 5 points at 1σ / 2σ / 3σ. Measured 43.8 / 86.4 /
+    // 99.2% (2000 views: 43.8 / 88.2 / 99.05%), the calibration fitted on 1200 validation views
+    // (39.3 / 86.5 / 98.9% there, its familiarity gain held at 0; fitted, it is 0 too) over the
+    // members' average covariance widened by their disagreement, around the fused mean. Before
+    // the tone curve: 43.4 / 86.2 / 98.2%; with the gain fitted (4) on the untoned members:
+    // 40.8 / 83.8 / 97.4%, but their flights fail the NIS bound. Fitted on 400 views without
+    // the fusion or the disagreement: 44.4 / 83.2 / 97.2%, 1σ 0.1 point outside; 400 views hold
+    // the 1σ share to about ±2.4 points (binomial sd), docs/regression.md.
     assert!(m["calibration"]["radial"]["radius"].is_array(), "no quantile recalibration");
     let c: Vec<f64> = (0..3).map(|k| m["coverage_calibrated"][k].as_f64().unwrap()).collect();
     for k in 0..3 {
         assert!((c[k] - NOMINAL_COVERAGE[k]).abs() <= 0.05, "{}σ: {c:?}", k + 1);
     }
-    // Measured NLL 8.45 calibrated (the picked mean: 8.50; the picked covariance: 7.76; with
-    // the calibration of 400 views: 8.61).
+    // Measured NLL 6.88 calibrated, 14.48 raw (before the tone curve 8.45; the picked
+    // covariance: 7.76; with the calibration of 400 views: 8.61).
     assert_eq!(m["calibration"]["views"], 1200);
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
     // The fix source, end to end on the first 50 views, reads what the evaluation read (both
-    // members, the pick, both covariances, the disagreement, the calibrations): measured 3.2e-5
+    // members, the pick, both covariances, the disagreement, the calibrations, the tone curve): measured 3.5e-5
     // (3.6e-5 on clean views); bound 1e-4 as for one head.
     assert!(num(m, &["fix_agreement"]) <= 1e-4, "{}", m["fix_agreement"]);
     assert!(num(m, &["latency_ms"]) > 0.0);
@@ -466,11 +471,12 @@ fn the_shipped_pair_on_the_other_date() {
 
 /// The pair's deployed stage (fitted on clean validation views) on the 500 clean test views:
 /// the fixes it returns have the mean squared Mahalanobis distance a filter's NIS test
-/// expects, issue 7's 2 ± 0.5. Measured 1.73 inside the filter's 5σ gate (1.94 with those
-/// outside it), 94.2% returned; the fix's mean error on these clean views 8.49 m (the picked
-/// means' 8.90 m, 5.3% of the footprint; the single head: 9.3 m), the returned fixes' 7.08 m.
-/// Before the means were fused: 1.76, 94.2%, 7.46 m; with the picked member's covariance:
-/// 2.06, 96.0% returned, 7.50 m.
+/// expects, issue 7's 2 ± 0.5. Measured 1.69 inside the filter's 5σ gate (1.84 with those
+/// outside it), 95.0% returned; the fix's mean error on these clean views 7.31 m (the picked
+/// means' 7.59 m, 4.5% of the footprint; the members alone 9.21 and 12.28 m; the single head:
+/// 9.3 m), the returned fixes' 6.72 m. Before the tone curve: 1.73, 94.2%, 8.49 m; before the
+/// means were fused: 1.76, 94.2%, 7.46 m returned; with the picked member's covariance: 2.06,
+/// 96.0% returned, 7.50 m.
 #[test]
 fn the_pairs_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     let pair = models().join("regression-pair.json");
@@ -512,6 +518,8 @@ fn the_pair_command_reproduces_the_shipped_card() {
             "40",
             "--familiarity-gain",
             "0",
+            "--tone",
+            "lift:80,none",
             "--deployed-effects",
             "none",
         ])
@@ -535,6 +543,9 @@ fn the_pair_command_reproduces_the_shipped_card() {
     assert_eq!(b["covariance"], "mean");
     assert_eq!(a["fuse_within_m"], 40.0);
     assert_eq!(b["fuse_within_m"], 40.0);
+    assert_eq!(a["tone"], b["tone"]);
+    assert_eq!(a["tone"][0]["mean_grey"], 80.0);
+    assert_eq!(a["tone"][0]["lift_only"], true);
     let radii = |v: &serde_json::Value| -> Vec<f64> {
         v["calibration"]["radial"]["radius"].as_array().unwrap().iter().map(|r| r.as_f64().unwrap()).collect()
     };
