@@ -712,8 +712,10 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 /// and 90.6 s (and on some seeds 160.7 s), where the VO is lost over the fields, are 125–135 m
 /// off and both heads place them there, with σ 15–23 m as the seed's camera noise falls: the
 /// gate rejects them (NIS 30–78), and on seeds 3 and 5 they add 1.2–1.3 to the mean; this
-/// test's seed is not the worst one. (Before the means were fused: 2.46 / 1.86 accepted, d²
-/// 2.08 on seed 1.)
+/// test's seed is not the worst one. So the test flies seeds 1–3 side by side and holds
+/// issue 7's 2 ± 0.5 on their fixes pooled (measured 2.26 over 297; seeds 1–5: 2.32), each
+/// flight within 2 ± 1, and seed 1 to 2 ± 0.5 as before. (Before the means were fused: 2.46 /
+/// 1.86 accepted, d² 2.08 on seed 1.)
 ///
 /// The single head (`--regression-model fixtures/models/regression.safetensors`, the default
 /// until 2026-12-20): fused mean 3.11 m, max 8.41 m, NIS 2.03, 1.66 accepted, own d² 1.81
@@ -727,18 +729,59 @@ fn regression_fixes_alone_keep_the_filter_bounded() {
     // A fix every 5 s, not whenever σ is large (the file says why).
     let cfg = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/configs/regression-fixes.toml");
     let route = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/survey_145m.toml");
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-        .args(["fly", "--json", "--fixes", "regression", "--route"])
-        .arg(&route)
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--out")
-        .arg(dir.join("out"))
-        .env("PILOTAGE_DATA", common::data())
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // Seed 1 is the config as it is; seeds 2 and 3 fly beside it (the camera's noise and the
+    // VO's draws), the same config with its seed set.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let flights: Vec<_> = (1..=3)
+        .map(|seed| {
+            let c = if seed == 1 {
+                cfg.clone()
+            } else {
+                let c = dir.join(format!("seed{seed}.toml"));
+                std::fs::write(&c, format!("seed = {seed}\n{text}")).unwrap();
+                c
+            };
+            std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+                .args(["fly", "--json", "--fixes", "regression", "--route"])
+                .arg(&route)
+                .arg("--config")
+                .arg(&c)
+                .arg("--out")
+                .arg(dir.join(format!("out{seed}")))
+                .env("PILOTAGE_DATA", common::data())
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let runs: Vec<serde_json::Value> = flights
+        .into_iter()
+        .map(|child| {
+            let o = child.wait_with_output().unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            serde_json::from_slice(&o.stdout).unwrap()
+        })
+        .collect();
+    // Issue 7's bound on the fixes of the three flights pooled; each flight's own mean within
+    // 2 ± 1 (five seeds of two cards measured 1.96–2.68: one or two fixes of another place,
+    // rejected by the gate, add up to 1.3 to a flight's mean of about 100).
+    let (mut sum, mut count, mut d2_sum) = (0.0, 0.0, 0.0);
+    for (k, r) in runs.iter().enumerate() {
+        let f = &r["summary"]["fixes"];
+        let (nis, n) = (num(f, &["nis_mean"]), num(f, &["nis_count"]));
+        eprintln!("seed {}: NIS {nis} over {n}, accepted {}", k + 1, f["nis_mean_accepted"]);
+        assert!(n >= 80.0 && (1.0..=3.0).contains(&nis), "seed {}: NIS {nis} over {n}", k + 1);
+        assert!(num(&r["summary"], &["fused", "mean"]) <= 4.0, "seed {}: {}", k + 1, r["summary"]["fused"]);
+        sum += nis * n;
+        count += n;
+        d2_sum += num(f, &["fused_d2_mean"]);
+    }
+    let (pooled, d2_pooled) = (sum / count, d2_sum / 3.0);
+    eprintln!("pooled NIS {pooled} over {count}, own d² {d2_pooled}");
+    assert!((1.5..=2.5).contains(&pooled), "pooled NIS {pooled} over {count} fixes");
+    assert!((1.5..=2.5).contains(&d2_pooled), "pooled own d² {d2_pooled}");
+    let r = &runs[0];
     let s = &r["summary"];
     eprintln!("{}", serde_json::to_string_pretty(s).unwrap());
     assert!(
@@ -765,7 +808,7 @@ fn regression_fixes_alone_keep_the_filter_bounded() {
     // requests are spaced by lost_fix_every, not asked every frame: consecutive requests at
     // least 1 s apart (measured 8 gaps of 1.0 s).
     assert!(num(s, &["lost_frames"]) >= 20.0, "{s}");
-    let csv = std::fs::read_to_string(dir.join("out/fixes.csv")).unwrap();
+    let csv = std::fs::read_to_string(dir.join("out1/fixes.csv")).unwrap();
     let t: Vec<f64> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap().parse().unwrap()).collect();
     let gaps: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
     assert!(gaps.iter().all(|g| *g >= 1.0 - 1e-6), "{gaps:?}");
