@@ -713,7 +713,9 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 /// off and both heads place them there, with σ 15–23 m as the seed's camera noise falls: the
 /// gate rejects them (NIS 30–78), and on seeds 3 and 5 they add 1.2–1.3 to the mean; this
 /// test's seed is not the worst one. So the test flies seeds 1–3 side by side and holds
-/// issue 7's 2 ± 0.5 on their fixes pooled (measured 2.26 over 297; seeds 1–5: 2.32), each
+/// issue 7's 2 ± 0.5 on their fixes pooled, the NIS averaged over Monte Carlo runs as the
+/// filter consistency test takes it (Bar-Shalom, Li & Kirubarajan 2001, §5.4; measured 2.26
+/// over 297, the χ²₂ 95% band of such a mean 1.77–2.23; seeds 1–5: 2.32), each
 /// flight within 2 ± 1, and seed 1 to 2 ± 0.5 as before. (Before the means were fused: 2.46 /
 /// 1.86 accepted, d² 2.08 on seed 1.)
 ///
