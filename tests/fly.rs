@@ -5,16 +5,9 @@
 #![cfg(all(feature = "vision", feature = "nn", feature = "rerun"))]
 
 mod common;
+use common::num;
 
 use serde_json::Value;
-
-fn num(v: &Value, path: &[&str]) -> f64 {
-    let mut x = v;
-    for p in path {
-        x = &x[*p];
-    }
-    x.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number: {x}"))
-}
 
 #[test]
 fn the_default_flight_stays_bounded_and_writes_its_files() {

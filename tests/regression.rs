@@ -5,6 +5,7 @@
 #![allow(clippy::needless_range_loop)]
 
 mod common;
+use common::num;
 
 use pilotage::fix::FixError;
 use pilotage::fix::regression::{Regression, RegressionFixConfig, RegressionRejection, major_sigma};
@@ -431,14 +432,6 @@ fn eval_json(args: &[&str]) -> serde_json::Value {
 
 fn path_str(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-fn num(v: &serde_json::Value, path: &[&str]) -> f64 {
-    let mut x = v;
-    for p in path {
-        x = &x[*p];
-    }
-    x.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number: {x}"))
 }
 
 /// The shipped models on the 500 test views of the camera date (test squares of the held-out

@@ -4,6 +4,7 @@
 #![cfg(feature = "nn")]
 
 mod common;
+use common::num;
 
 use pilotage::fix::regression::{Regression, RegressionFixConfig};
 use pilotage::map::GeoBounds;
@@ -395,14 +396,6 @@ fn eval_json(args: &[&str]) -> serde_json::Value {
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
-}
-
-fn num(v: &serde_json::Value, path: &[&str]) -> f64 {
-    let mut x = v;
-    for p in path {
-        x = &x[*p];
-    }
-    x.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number: {x}"))
 }
 
 /// The shipped pair on the 500 test views of the camera date (seed 11, the photometric mix:

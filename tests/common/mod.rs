@@ -21,6 +21,16 @@ pub fn wv2() -> XyzTiles {
     XyzTiles::open(data().join("tiles/wv2")).expect("open wv2 tiles")
 }
 
+/// The number at `path` in a JSON report (`pilotage … --json`); a missing or non-numeric field
+/// fails the test, naming the path and what is there.
+pub fn num(v: &serde_json::Value, path: &[&str]) -> f64 {
+    let mut x = v;
+    for p in path {
+        x = &x[*p];
+    }
+    x.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number: {x}"))
+}
+
 /// The project's venv binaries (rerun, python).
 pub fn venv_bin(name: &str) -> PathBuf {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin").join(name);
