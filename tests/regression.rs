@@ -5,10 +5,11 @@
 #![allow(clippy::needless_range_loop)]
 
 mod common;
-use common::num;
+use common::{eval_json, num};
 
 use pilotage::fix::FixError;
 use pilotage::fix::regression::{Regression, RegressionFixConfig, RegressionRejection, major_sigma};
+use pilotage::map::GeoBounds;
 use pilotage::nn::pairs::Effects;
 use pilotage::nn::regression::{
     Calibration, DeployedFit, Loss, NOMINAL_COVERAGE, Prediction, RadialMap, RegressionNet, Roi, coverage,
@@ -328,6 +329,19 @@ fn roi_coordinates_and_ellipse_axes() {
     let (sn, se) = (0.02 * roi.height_m * 2.0, 0.01 * roi.width_m * 2.0);
     assert!((m[(0, 0)] - sn * sn).abs() < 1e-9 && (m[(1, 1)] - se * se).abs() < 1e-9);
     assert!((m[(0, 1)] - 0.5 * sn * se).abs() < 1e-9);
+    // A ROI read from a file must be one its bounds make: each bad field is named.
+    assert_eq!(roi.check(), Ok(()));
+    let b = roi.bounds;
+    for (bad, field) in [
+        (Roi { bounds: GeoBounds { north: b.south, ..b }, ..roi }, "roi.bounds"),
+        (Roi { bounds: GeoBounds { west: f64::NAN, ..b }, ..roi }, "roi.bounds.west = NaN"),
+        (Roi { bounds: GeoBounds { north: 2.0, ..b }, ..roi }, "roi.bounds.north = 2"),
+        (Roi { width_m: 2.0 * roi.width_m, ..roi }, "roi.width_m"),
+        (Roi { height_m: f64::INFINITY, ..roi }, "roi.height_m = inf"),
+    ] {
+        let e = bad.check().expect_err("accepted");
+        assert!(e.contains(field), "{e}");
+    }
 }
 
 /// The shipped model is a head over the retrieval model's frozen backbone: it names that file
@@ -365,6 +379,16 @@ fn a_head_refuses_a_backbone_it_was_not_trained_on() {
         .unwrap()
         .to_string();
     assert!(e.contains("not a position regressor"), "{e}");
+    // A card whose ROI its bounds do not make (here a width twice theirs) is refused by name,
+    // before its weights are read.
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("regression.json")).unwrap()).unwrap();
+    let w = v["roi"]["width_m"].as_f64().unwrap();
+    v["roi"]["width_m"] = (2.0 * w).into();
+    std::fs::write(dir.join("regression.json"), v.to_string()).unwrap();
+    let e =
+        RegressionNet::load(&dir.join("regression.safetensors"), tch::Device::Cpu).err().unwrap().to_string();
+    assert!(e.contains("regression.json") && e.contains("roi.width_m"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -417,17 +441,6 @@ fn the_fix_source_gives_typed_errors_for_bad_frames() {
     )
     .unwrap();
     assert_eq!(raw.sigma_scale(), 1.0);
-}
-
-fn eval_json(args: &[&str]) -> serde_json::Value {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-        .args(["eval", "regress", "--json"])
-        .args(args)
-        .env("PILOTAGE_DATA", common::data())
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap()
 }
 
 fn path_str(p: &Path) -> &str {

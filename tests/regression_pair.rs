@@ -4,7 +4,7 @@
 #![cfg(feature = "nn")]
 
 mod common;
-use common::num;
+use common::{eval_json, num};
 
 use pilotage::fix::regression::{Regression, RegressionFixConfig};
 use pilotage::map::GeoBounds;
@@ -385,17 +385,6 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     }
     assert!(!dir.join("other-pair.json").exists());
     std::fs::remove_dir_all(&dir).ok();
-}
-
-fn eval_json(args: &[&str]) -> serde_json::Value {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-        .args(["eval", "regress", "--json"])
-        .args(args)
-        .env("PILOTAGE_DATA", common::data())
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap()
 }
 
 /// The shipped pair on the 500 test views of the camera date (seed 11, the photometric mix:

@@ -529,6 +529,43 @@ impl Roi {
     pub fn extent_m(&self) -> f64 {
         self.width_m.max(self.height_m)
     }
+    /// Whether a ROI read from a file is one [`Roi::new`] could have made: finite bounds on the
+    /// globe (radians) with south < north and west < east, and the extents those bounds give
+    /// (to 1e-6). A box of zero or NaN size would make every normalised coordinate NaN or
+    /// infinite; extents that disagree with the bounds would scale σ and errors wrongly.
+    pub fn check(&self) -> Result<(), String> {
+        let b = &self.bounds;
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        let pi = std::f64::consts::PI;
+        for (name, v, lim) in [
+            ("south", b.south, half_pi),
+            ("north", b.north, half_pi),
+            ("west", b.west, pi),
+            ("east", b.east, pi),
+        ] {
+            if !(v.is_finite() && v.abs() <= lim) {
+                return Err(format!(
+                    "roi.bounds.{name} = {v}: not a {} in radians",
+                    if lim < 2.0 { "latitude" } else { "longitude" }
+                ));
+            }
+        }
+        if b.south >= b.north || b.west >= b.east {
+            return Err(format!(
+                "roi.bounds: south {} .. north {}, west {} .. east {}: an empty box (south < north and west < east)",
+                b.south, b.north, b.west, b.east
+            ));
+        }
+        let want = Roi::new(self.bounds);
+        for (name, v, w) in
+            [("width_m", self.width_m, want.width_m), ("height_m", self.height_m, want.height_m)]
+        {
+            if !(v.is_finite() && (v - w).abs() <= 1e-6 * w) {
+                return Err(format!("roi.{name} = {v}: its bounds give {w:.3} m"));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The reference σ of the power-law calibration, m.
@@ -1958,9 +1995,7 @@ impl RegressionNet {
         let card: RegressionCard = serde_json::from_value(value)
             .map_err(|e| NnError::File { path: cp.clone(), reason: e.to_string() })?;
         card.config.validate().map_err(|e| NnError::File { path: cp.clone(), reason: e.to_string() })?;
-        if !(card.roi.width_m > 0.0 && card.roi.height_m > 0.0) {
-            return Err(NnError::File { path: cp, reason: "the ROI is empty".into() });
-        }
+        card.roi.check().map_err(|reason| NnError::File { path: cp.clone(), reason })?;
         if let Some(m) = card.calibration.and_then(|c| c.radial) {
             m.validate().map_err(|e| NnError::File {
                 path: cp.clone(),

@@ -31,6 +31,19 @@ pub fn num(v: &serde_json::Value, path: &[&str]) -> f64 {
     x.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number: {x}"))
 }
 
+/// `pilotage eval regress --json ARGS` on the setup's data, its report read; a failing run fails
+/// the test with its stderr.
+pub fn eval_json(args: &[&str]) -> serde_json::Value {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["eval", "regress", "--json"])
+        .args(args)
+        .env("PILOTAGE_DATA", data())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 /// The project's venv binaries (rerun, python).
 pub fn venv_bin(name: &str) -> PathBuf {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin").join(name);
