@@ -537,17 +537,14 @@ impl Roi {
         let b = &self.bounds;
         let half_pi = std::f64::consts::FRAC_PI_2;
         let pi = std::f64::consts::PI;
-        for (name, v, lim) in [
-            ("south", b.south, half_pi),
-            ("north", b.north, half_pi),
-            ("west", b.west, pi),
-            ("east", b.east, pi),
+        for (name, v, lim, what) in [
+            ("south", b.south, half_pi, "latitude"),
+            ("north", b.north, half_pi, "latitude"),
+            ("west", b.west, pi, "longitude"),
+            ("east", b.east, pi, "longitude"),
         ] {
             if !(v.is_finite() && v.abs() <= lim) {
-                return Err(format!(
-                    "roi.bounds.{name} = {v}: not a {} in radians",
-                    if lim < 2.0 { "latitude" } else { "longitude" }
-                ));
+                return Err(format!("roi.bounds.{name} = {v}: not a {what} in radians"));
             }
         }
         if b.south >= b.north || b.west >= b.east {
