@@ -2,7 +2,7 @@
 //! frame, the network (frozen descriptor backbone + anchors head), and the whole fix; with the
 //! shipped card's side discs, their mirror images and quarter turns (three discs, each also
 //! mirrored and turned a quarter either way, their logits combined on the anchors), without the
-//! quarter turns (the card before 2026-12-15), without the mirror images either, and with the
+//! quarter turns, without the mirror images either, and with the
 //! centre disc alone; and the pair of heads read as one (`nn::regression_pair`).
 //! `cargo bench --bench regression` (figures in docs/regression.md). Frames: 32 test views of
 //! the camera date.
@@ -24,9 +24,9 @@ fn bench(c: &mut Criterion) {
     let set =
         test_set(cam.as_ref(), r.card(), &RegressEvalConfig { views: 32, seed: 5, ..Default::default() })
             .unwrap();
-    // The same head reading the centre disc alone (the fix before 2026-12-14), the side discs
-    // without their mirror images (before 2026-12-14 night), and the side discs with their
-    // mirror images but no quarter turns (before 2026-12-15).
+    // The same head reading the centre disc alone, the side discs without their mirror
+    // images, and the side discs with their mirror images but no quarter turns: what each look
+    // costs.
     let variant = |side_discs: bool, mirror_weight: f64| {
         let (mut net, mut card) =
             pilotage::nn::regression::RegressionNet::load(&model, tch::Device::Cpu).unwrap();

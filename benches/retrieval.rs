@@ -1,7 +1,7 @@
 //! One whole retrieval fix on CPU, one core (libtorch and OpenCV limited to one thread):
 //! network + exact kNN search + NCC verification (default; without the deeper verification
-//! of weak answers; without the mirror images, i.e. the fix of 2026-12-14 evening; the fix
-//! before the side discs), and each stage alone.
+//! of weak answers; without the mirror images; the centre disc alone with the top 20 in score
+//! order), and each stage alone.
 //! `cargo bench --bench retrieval` (figures in docs/retrieval.md). The two indexes (default
 //! options, and the same without mirror images) are built from the shipped model into
 //! target/ once (about a minute each). Queries: 32 held-out WorldView-3 views.
@@ -47,7 +47,7 @@ fn bench(c: &mut Criterion) {
     let with = |cfg: RetrievalConfig| with_index(&dir, cfg);
     // The same fix without the deeper verification of weak answers (the top 10 for every query).
     let r10 = with(RetrievalConfig { extend_top_k: 10, ..RetrievalConfig::default() });
-    // The fix before the side discs (2026-12-13): the centre disc only, the top 20 (40 for
+    // The centre disc only, the top 20 (40 for
     // weak answers) in score order, no separation.
     let before = RetrievalConfig {
         side_discs: false,
@@ -57,7 +57,7 @@ fn bench(c: &mut Criterion) {
         ..RetrievalConfig::default()
     };
     let r_before = with_index(&dir_plain, before);
-    // The default fix without the mirror images (2026-12-14 evening).
+    // The default fix without the mirror images.
     let r_plain = with_index(&dir_plain, RetrievalConfig::default());
     let views = queries(
         cam.as_ref(),
@@ -81,7 +81,7 @@ fn bench(c: &mut Criterion) {
     for (name, rr) in [
         ("whole fix, top 10 only", &r10),
         ("whole fix, no mirror images", &r_plain),
-        ("whole fix, centre disc, top 20/40, no mirror images (before the side discs)", &r_before),
+        ("whole fix, centre disc, top 20/40, no mirror images", &r_before),
     ] {
         g.bench_function(name, |b| {
             b.iter(|| {

@@ -245,7 +245,7 @@ const FLAT_FIELD_RINGS: usize = 12;
 
 /// Least R² of the rings' fit for the flat field to act: below it the ring profile is the
 /// scene's, not the lens's law. Chosen on the regression head's 400 validation views
-/// (docs/regression.md, "Vignetting"): mean error with the photometric mix 17.7 m at R² ≥ 0
+/// (docs/log/regression.md, "Vignetting"): mean error with the photometric mix 17.7 m at R² ≥ 0
 /// (every darkening taken out) and at 0.7, 18.8 at 0.8, 21.4 at 0.9 (30.4 without the flat
 /// field); at 0.7 the flat field touches 8% of clean frames instead of 47%.
 pub const FLAT_FIELD_MIN_R2: f64 = 0.7;
@@ -326,7 +326,7 @@ fn fit_with_loss(frame: &[u8], loss: &[f32]) -> Option<VignettingFit> {
 /// undoing it would only damage a clean frame. The correction is additive: after contrast,
 /// gamma and haze a frame's grey levels are no longer the radiance the vignetting multiplied,
 /// and per-view standardisation downstream takes out the rest of the gain. Why
-/// (docs/regression.md, "Vignetting"): under haze the scene's contrast shrinks but the
+/// (docs/log/regression.md, "Vignetting"): under haze the scene's contrast shrinks but the
 /// vignetting's gradient does not, and the place descriptor reads the gradient as ground.
 pub fn flatten_vignetting(frame: &mut [u8], width: u32, height: u32) -> f64 {
     let (w, h) = (width as usize, height as usize);

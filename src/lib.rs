@@ -1,6 +1,6 @@
 //! pilotage: navigation for drones and boats without GNSS.
 //!
-//! Data flows one way (../shared/DESIGN.md): `geo` and `map` at the bottom, then `vo` and `fix`
+//! Data flows one way (docs/architecture.md): `geo` and `map` at the bottom, then `vo` and `fix`
 //! (measurement sources), `nav` (the navigator), and `eval` / `viz` downstream. The navigation
 //! filter lives in its own crate, [`pilotage_filters`], re-exported here as [`filters`].
 
@@ -20,6 +20,7 @@ pub mod nn;
 #[cfg(feature = "vision")]
 pub mod plot;
 pub mod sim;
+pub mod stats;
 pub mod vo;
 pub mod whiten;
 

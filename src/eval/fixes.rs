@@ -129,14 +129,6 @@ pub struct FixReport {
     pub total_p95_ms: f64,
 }
 
-fn pct(v: &mut [f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * q).round() as usize]
-}
-
 /// The query views of an evaluation (a pure function of the maps and the config).
 pub fn queries(
     camera_map: &dyn MapSource,
@@ -233,15 +225,16 @@ pub fn report(records: &[QueryRecord], index_entries: usize, index_bytes: usize)
     let share = |f: &dyn Fn(&QueryRecord) -> bool| records.iter().filter(|r| f(r)).count() as f64 / n;
     let at = |k: usize| share(&|r: &QueryRecord| r.rel.iter().take(k).any(|&v| v >= 0.0));
     let mut err: Vec<f64> = records.iter().filter_map(|r| r.error_m()).collect();
+    err.sort_by(f64::total_cmp);
     let good_nis: Vec<f64> =
         records.iter().filter(|r| r.error_m().is_some_and(|e| e <= 20.0)).filter_map(|r| r.nis()).collect();
     let all_nis: Vec<f64> = records.iter().filter_map(|r| r.nis()).collect();
     let mean = |v: &[f64]| if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 };
-    let mut compass: Vec<f64> = records.iter().map(|r| r.compass_error.abs().to_degrees()).collect();
-    let mut heading: Vec<f64> =
+    let compass: Vec<f64> = records.iter().map(|r| r.compass_error.abs().to_degrees()).collect();
+    let heading: Vec<f64> =
         records.iter().filter_map(|r| r.heading_error.map(|h| h.abs().to_degrees())).collect();
     let ms = |f: &dyn Fn(&QueryRecord) -> f64| mean(&records.iter().map(|r| 1e3 * f(r)).collect::<Vec<_>>());
-    let mut total: Vec<f64> = records.iter().map(|r| 1e3 * (r.network_s + r.search_s + r.verify_s)).collect();
+    let total: Vec<f64> = records.iter().map(|r| 1e3 * (r.network_s + r.search_s + r.verify_s)).collect();
     FixReport {
         queries: records.len(),
         r_at_1: at(1),
@@ -249,9 +242,9 @@ pub fn report(records: &[QueryRecord], index_entries: usize, index_bytes: usize)
         r_at_1_verified: share(&|r: &QueryRecord| r.verified_rel.first().is_some_and(|&v| v >= 0.0)),
         r_at_5_verified: share(&|r: &QueryRecord| r.verified_rel.iter().take(5).any(|&v| v >= 0.0)),
         accepted: err.len() as f64 / n,
-        median_m: pct(&mut err, 0.5),
-        p90_m: pct(&mut err, 0.9),
-        p95_m: pct(&mut err, 0.95),
+        median_m: crate::stats::nearest_rank_sorted(&err, 0.5),
+        p90_m: crate::stats::nearest_rank_sorted(&err, 0.9),
+        p95_m: crate::stats::nearest_rank_sorted(&err, 0.95),
         max_m: err.last().copied().unwrap_or(f64::NAN),
         rejected: share(&|r| r.rejection.is_some()),
         rejected_ambiguous: share(&|r| r.rejection.as_deref() == Some("ambiguous")),
@@ -264,15 +257,15 @@ pub fn report(records: &[QueryRecord], index_entries: usize, index_bytes: usize)
         }),
         mean_nis: mean(&good_nis),
         mean_nis_all: mean(&all_nis),
-        median_compass_deg: pct(&mut compass, 0.5),
-        median_heading_deg: pct(&mut heading, 0.5),
+        median_compass_deg: crate::stats::nearest_rank(&compass, 0.5),
+        median_heading_deg: crate::stats::nearest_rank(&heading, 0.5),
         index_entries,
         index_mb: index_bytes as f64 / 1e6,
         network_ms: ms(&|r| r.network_s),
         search_ms: ms(&|r| r.search_s),
         verify_ms: ms(&|r| r.verify_s),
         total_ms: mean(&total),
-        total_p95_ms: pct(&mut total, 0.95),
+        total_p95_ms: crate::stats::nearest_rank(&total, 0.95),
     }
 }
 

@@ -34,21 +34,9 @@ impl ErrorStats {
         Some(Self {
             count: n,
             mean: v.iter().sum::<f64>() / n as f64,
-            median: quantile_sorted(&v, 0.5),
-            p95: quantile_sorted(&v, 0.95),
+            median: crate::stats::quantile_sorted(&v, 0.5),
+            p95: crate::stats::quantile_sorted(&v, 0.95),
             max: v[n - 1],
         })
     }
-}
-
-/// Linear-interpolated quantile of sorted data (numpy's default, "linear").
-pub fn quantile_sorted(v: &[f64], q: f64) -> f64 {
-    let n = v.len();
-    if n == 1 {
-        return v[0];
-    }
-    let pos = q.clamp(0.0, 1.0) * (n - 1) as f64;
-    let i = pos.floor() as usize;
-    let f = pos - i as f64;
-    if i + 1 < n { v[i] + (v[i + 1] - v[i]) * f } else { v[n - 1] }
 }

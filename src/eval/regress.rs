@@ -15,7 +15,7 @@ use crate::map::{GeoBounds, MapSource};
 use crate::nn::NnError;
 use crate::nn::regression::{
     Calibration, DeployedScale, NOMINAL_COVERAGE, Part, Regions, RegressionCard, RegressionNet,
-    RegressionTrainState, Scored, ViewSet, coverage, head_input, quantile, score_input,
+    RegressionTrainState, Scored, ViewSet, coverage, head_input, score_input,
 };
 use crate::nn::retrieval::CameraSampling;
 
@@ -301,8 +301,8 @@ fn errors_of(scored: &[&Scored], footprints: &[f64], view_m: f64, extent_m: f64)
     let mean = e.iter().sum::<f64>() / n;
     RegressErrors {
         mean_m: mean,
-        median_m: quantile(&e, 0.5),
-        p95_m: quantile(&e, 0.95),
+        median_m: crate::stats::nearest_rank(&e, 0.5),
+        p95_m: crate::stats::nearest_rank(&e, 0.95),
         mean_of_footprint: e.iter().zip(footprints).map(|(e, f)| e / f).sum::<f64>() / n,
         mean_of_view: mean / view_m,
         mean_of_roi: mean / extent_m,

@@ -2,7 +2,7 @@
 //! TUM and KITTI readers, evo's timestamp association, Umeyama alignment (SE(3) or Sim(3)), the
 //! absolute pose error (APE/ATE) and the relative pose error (RPE) with evo's statistics.
 //!
-//! Conventions follow evo so that the numbers agree to 1e-6 (tests/eval_traj.rs):
+//! Conventions follow evo so that the numbers agree to 1e-6 (tests/it/eval_traj.rs):
 //! - a pose is a 3×3 matrix and a translation taken as written: KITTI rows are not
 //!   re-orthonormalised, and an inverse is `(Rᵀ, −Rᵀt)` as in evo's `se3_inverse`;
 //! - association starts from the trajectory with fewer poses and keeps, for each of its stamps,
@@ -287,7 +287,7 @@ impl EvoStats {
         Some(Self {
             rmse: (sse / n).sqrt(),
             mean,
-            median: crate::eval::quantile_sorted(&s, 0.5),
+            median: crate::stats::quantile_sorted(&s, 0.5),
             std: var.sqrt(),
             min: s[0],
             max: s[s.len() - 1],

@@ -141,7 +141,7 @@ fn stats(answers: &[Option<Answer>], pairs: &[Pair], ms: f64) -> MethodStats {
     }
     let q = |v: &mut Vec<f64>, q: f64| {
         v.sort_by(f64::total_cmp);
-        if v.is_empty() { f64::NAN } else { super::quantile_sorted(v, q) }
+        crate::stats::quantile_sorted(v, q)
     };
     let answered = px.len();
     MethodStats {

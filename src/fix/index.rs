@@ -59,14 +59,14 @@ pub struct IndexManifest {
     pub build_seconds: f64,
     /// The whitening the stored descriptors went through (None: raw descriptors).
     pub whitening: Option<WhiteningInfo>,
-    /// Offset of the four extra views averaged into each descriptor, m (0, and absent in
-    /// indexes built before 2026-12-14: one view per node).
+    /// Offset of the four extra views averaged into each descriptor, m (0, or absent from the
+    /// manifest: one view per node).
     #[serde(default)]
     pub reference_offset_m: f64,
     /// Each stored vector is a view's descriptor followed by its mirror image's
     /// (`nn::DescriptorNet::describe_mirrored`), so `dim` is twice the model's D and a query
-    /// is described the same way (false, and absent in indexes built before 2026-12-14
-    /// night: the model's descriptors alone).
+    /// is described the same way (false, or absent from the manifest: the model's descriptors
+    /// alone).
     #[serde(default)]
     pub mirrored: bool,
 }

@@ -31,7 +31,7 @@ pub struct NccConfig {
     /// magnitude ≥ `texture_threshold`, grey levels per px) for a match to be tried (defaults
     /// 0.5 and 4). A frame that is mostly water or a flat roof correlates with whatever edge
     /// it has left, and two consecutive frames agree on the same wrong place: on a flat disc
-    /// painted over both dates such pairs were confirmed 22 m off (tests/lost_track.rs).
+    /// painted over both dates such pairs were confirmed 22 m off (tests/it/lost_track.rs).
     pub min_texture_fraction: f64,
     pub texture_threshold: f64,
     /// Grey value for the parts of the search window beyond the map's data; `None` (the

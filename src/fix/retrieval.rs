@@ -84,9 +84,9 @@ pub struct RetrievalConfig {
     pub candidate_separation_m: f64,
     pub covariance: CovarianceModel,
     /// Take the vignetting out of each frame first ([`crate::camera::flatten_vignetting`]),
-    /// for the descriptors and the verification alike (default true since 2026-12-14: the
-    /// test queries' raw R@5 95.4 → 96.4%, wrong fixes 0.4 → 0.2%, the flight the same;
-    /// docs/retrieval.md, "Vignetting"). It acts only on a frame whose ring profile the lens
+    /// for the descriptors and the verification alike (default true: on the test queries raw
+    /// R@5 96.4% against 95.4% without, wrong fixes 0.2% against 0.4%; docs/log/retrieval.md,
+    /// "Vignetting"). It acts only on a frame whose ring profile the lens
     /// law explains, so a clean frame is mostly read as it is.
     pub flat_field: bool,
 }

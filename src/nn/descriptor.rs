@@ -83,6 +83,8 @@ impl DescriptorConfig {
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct DescriptorCard {
     pub kind: String,
+    /// [`super::CARD_FORMAT`], checked on load.
+    pub format: u32,
     pub config: DescriptorConfig,
     #[serde(default)]
     pub training: serde_json::Value,
@@ -257,7 +259,12 @@ impl DescriptorNet {
         super::save_model(
             &self.vs,
             path,
-            &DescriptorCard { kind: CARD_KIND.into(), config: self.config, training },
+            &DescriptorCard {
+                kind: CARD_KIND.into(),
+                format: super::CARD_FORMAT,
+                config: self.config,
+                training,
+            },
         )
     }
 
@@ -265,13 +272,7 @@ impl DescriptorNet {
     /// shapes; records the weights file's fingerprint.
     pub fn load(path: &Path, device: Device) -> Result<(Self, DescriptorCard), NnError> {
         let cp = card_path(path);
-        let card: DescriptorCard = super::read_card(path)?;
-        if card.kind != CARD_KIND {
-            return Err(NnError::File {
-                path: cp,
-                reason: format!("kind is {:?}, not a place descriptor model ({CARD_KIND:?})", card.kind),
-            });
-        }
+        let card: DescriptorCard = super::read_card(path, CARD_KIND, "place descriptor model")?;
         card.config.validate().map_err(|e| NnError::File { path: cp, reason: e.to_string() })?;
         let mut net = Self::new(card.config, device)?;
         super::siamese::load_checked(&mut net.vs, path)?;

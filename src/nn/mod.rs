@@ -87,12 +87,61 @@ pub(crate) fn save_model(
     std::fs::write(&cp, text + "\n").map_err(|e| NnError::File { path: cp, reason: e.to_string() })
 }
 
-/// Reads the JSON card beside a weights file.
-pub(crate) fn read_card<T: serde::de::DeserializeOwned>(weights: &std::path::Path) -> Result<T, NnError> {
+/// The format of the model cards this build writes and reads: the `"format"` field beside
+/// `"kind"` in every card (Siamese VO, place descriptor, position regressor, regression pair).
+/// A card of another format, or of none, is refused on load, naming the file and the value:
+/// its fields may not mean what this build reads them as. Bump it whenever a card field is
+/// added, removed or changes meaning, and rewrite the shipped cards with it.
+pub const CARD_FORMAT: u32 = 1;
+
+/// Reads the JSON card beside a weights file (`weights` with extension `json`) as the card
+/// `kind` names: its `kind` and its `format` ([`CARD_FORMAT`]) are checked before any other
+/// field is parsed, so that another model's card or an older card is refused with a message
+/// that says which, not with a missing field. `what` names the model in that message.
+pub(crate) fn read_card<T: serde::de::DeserializeOwned>(
+    weights: &std::path::Path,
+    kind: &str,
+    what: &str,
+) -> Result<T, NnError> {
     let cp = weights.with_extension("json");
     let text = std::fs::read_to_string(&cp).map_err(|e| NnError::File {
         path: cp.clone(),
         reason: format!("cannot read the model card ({e}); a model is NAME.safetensors + NAME.json"),
     })?;
-    serde_json::from_str(&text).map_err(|e| NnError::File { path: cp, reason: e.to_string() })
+    let value: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| NnError::File { path: cp.clone(), reason: e.to_string() })?;
+    check_card_header(&value, kind, what).map_err(|reason| NnError::File { path: cp.clone(), reason })?;
+    serde_json::from_value(value).map_err(|e| NnError::File { path: cp, reason: e.to_string() })
+}
+
+/// The card's `kind` is `kind` and its `format` is [`CARD_FORMAT`]; else why not.
+pub(crate) fn check_card_header(value: &serde_json::Value, kind: &str, what: &str) -> Result<(), String> {
+    let got = value.get("kind").and_then(|k| k.as_str()).unwrap_or("(none)");
+    if got != kind {
+        return Err(format!("kind is {got:?}, not a {what} ({kind:?})"));
+    }
+    match value.get("format") {
+        Some(f) if f.as_u64() == Some(CARD_FORMAT as u64) => Ok(()),
+        Some(f) => Err(format!(
+            "format = {f}: this build reads card format {CARD_FORMAT} only (refit or retrain the model with it)"
+        )),
+        None => Err(format!(
+            "no format: a card from before card format {CARD_FORMAT} (refit or retrain the model with this build)"
+        )),
+    }
+}
+
+/// `target` as a path relative to the folder of `file` when it lies under it (how a card names
+/// the files beside it), else absolute when it can be made so, else as given.
+pub(crate) fn relative_to(target: &std::path::Path, file: &std::path::Path) -> String {
+    let t = std::fs::canonicalize(target).ok();
+    let dir = file.parent().map(|d| if d.as_os_str().is_empty() { std::path::Path::new(".") } else { d });
+    let d = dir.and_then(|d| std::fs::canonicalize(d).ok());
+    match (t, d) {
+        (Some(t), Some(d)) => match t.strip_prefix(&d) {
+            Ok(rel) => rel.display().to_string(),
+            Err(_) => t.display().to_string(),
+        },
+        _ => target.display().to_string(),
+    }
 }

@@ -93,6 +93,8 @@ impl SiameseConfig {
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct ModelCard {
     pub kind: String,
+    /// [`super::CARD_FORMAT`], checked on load.
+    pub format: u32,
     pub config: SiameseConfig,
     /// How it was trained and what it reached (free-form; written by nn::train).
     #[serde(default)]
@@ -236,7 +238,7 @@ const GEO_FEATURES: i64 = 5;
 ///
 /// Geometry (image y down): the scene turning by φ in the image means the camera turned by
 /// dθ = −φ; frame 2's centre lies at p* = R(φ)ᵀ(−t) in frame 1, so the camera moved forward by
-/// −p*_y and right by p*_x (tests/vo_siamese.rs checks this against the camera model).
+/// −p*_y and right by p*_x (tests/it/vo_siamese.rs checks this against the camera model).
 pub fn procrustes_motion(p: &Tensor, q: &Tensor, w: &Tensor, width: f64) -> (Tensor, Tensor, Tensor) {
     let wsum = w.sum_dim_intlist(1, false, Kind::Float); // [n]
     let wn = (w / wsum.unsqueeze(1)).unsqueeze(2); // [n, i, 1]
@@ -621,6 +623,7 @@ impl SiameseDisplacementNet {
             path,
             &ModelCard {
                 kind: CARD_KIND.into(),
+                format: super::CARD_FORMAT,
                 config: self.config,
                 training,
                 readout_gate: self.readout_gate,
@@ -659,13 +662,7 @@ pub fn card_path(weights: &Path) -> PathBuf {
 
 fn read_card(path: &Path) -> Result<ModelCard, NnError> {
     let cp = card_path(path);
-    let card: ModelCard = super::read_card(path)?;
-    if card.kind != CARD_KIND {
-        return Err(NnError::File {
-            path: cp,
-            reason: format!("kind is {:?}, not a Siamese displacement model ({CARD_KIND:?})", card.kind),
-        });
-    }
+    let card: ModelCard = super::read_card(path, CARD_KIND, "Siamese displacement model")?;
     card.config.validate().map_err(|e| NnError::File { path: cp.clone(), reason: e.to_string() })?;
     if let Some(g) = &card.readout_gate {
         g.validate().map_err(|e| NnError::File { path: cp, reason: e.to_string() })?;

@@ -11,6 +11,7 @@ use super::NnError;
 use super::pairs::{Pair, PairConfig, PairSampler, Region};
 use super::siamese::{Readout, ReadoutGate, SiameseConfig, SiameseDisplacementNet, THETA_SCALE};
 use crate::map::MapSource;
+use crate::stats::nearest_rank;
 use std::path::{Path, PathBuf};
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor};
@@ -157,28 +158,19 @@ pub fn pair_error(p: &Pair, o: &super::SiameseOutput) -> PairError {
     }
 }
 
-fn percentile(v: &mut [f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    let i = ((v.len() - 1) as f64 * q).round() as usize;
-    v[i]
-}
-
 impl SiameseMetrics {
     pub fn of(errors: &[PairError], nll: f64) -> Self {
-        let mut t: Vec<f64> = errors.iter().map(|e| 100.0 * e.translation).collect();
-        let mut r: Vec<f64> = errors.iter().map(|e| e.rotation.to_degrees()).collect();
+        let t: Vec<f64> = errors.iter().map(|e| 100.0 * e.translation).collect();
+        let r: Vec<f64> = errors.iter().map(|e| e.rotation.to_degrees()).collect();
         let n = errors.len().max(1) as f64;
         let within = |k: usize| errors.iter().filter(|e| e.z[k] <= 1.0).count() as f64 / n;
         let within_1sigma = [within(0), within(1), within(2)];
         Self {
             pairs: errors.len(),
-            median_translation_pct: percentile(&mut t, 0.5),
-            p90_translation_pct: percentile(&mut t, 0.9),
-            median_rotation_deg: percentile(&mut r, 0.5),
-            p90_rotation_deg: percentile(&mut r, 0.9),
+            median_translation_pct: nearest_rank(&t, 0.5),
+            p90_translation_pct: nearest_rank(&t, 0.9),
+            median_rotation_deg: nearest_rank(&r, 0.5),
+            p90_rotation_deg: nearest_rank(&r, 0.9),
             within_1sigma,
             within_1sigma_all: within_1sigma.iter().sum::<f64>() / 3.0,
             nll,
@@ -495,16 +487,16 @@ pub fn fit_readout_gate(
     }
     let reads = readouts(net, pairs)?;
     let rotation = |gate: Option<&ReadoutGate>| {
-        let mut e: Vec<f64> = pairs
+        let e: Vec<f64> = pairs
             .iter()
             .zip(&reads)
             .map(|(p, r)| crate::geo::wrap_pi(r.gated(gate).dtheta - p.dtheta).abs().to_degrees())
             .collect();
-        (percentile(&mut e, 0.5), percentile(&mut e, 0.9))
+        (nearest_rank(&e, 0.5), nearest_rank(&e, 0.9))
     };
-    let mut rms: Vec<f64> = reads.iter().map(|r| r.fit_rms).filter(|v| v.is_finite()).collect();
+    let rms: Vec<f64> = reads.iter().map(|r| r.fit_rms).filter(|v| v.is_finite()).collect();
     let mut candidates = vec![0.0];
-    candidates.extend((1..40).map(|k| percentile(&mut rms, k as f64 / 40.0)));
+    candidates.extend((1..40).map(|k| nearest_rank(&rms, k as f64 / 40.0)));
     candidates.push(f64::MAX);
     let (med_h, p90_h) = rotation(None);
     let mut gate = ReadoutGate {
@@ -539,8 +531,8 @@ pub fn fit_readout_gate(
     }
     gate.readout_share = taken.len() as f64 / pairs.len() as f64;
     for k in 0..3 {
-        let mut z: Vec<f64> = taken.iter().map(|(p, r)| pair_error(p, &r.fit).z[k]).collect();
-        let q = percentile(&mut z, 0.6827);
+        let z: Vec<f64> = taken.iter().map(|(p, r)| pair_error(p, &r.fit).z[k]).collect();
+        let q = nearest_rank(&z, 0.6827);
         if q.is_finite() && q > 0.0 {
             gate.sigma_scale[k] = q;
         }

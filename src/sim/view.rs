@@ -19,7 +19,7 @@ const MAX_SOURCE_SIDE: f64 = 4096.0;
 /// Renders what `camera` at `pose` sees of `map` (flat ground `pose.altitude_agl` below).
 ///
 /// A level nadir camera with square pixels and a centred principal point is one rotated map
-/// window at `altitude/f` m/px (a single bilinear resampling, exact by `tests/camera.rs`). Any
+/// window at `altitude/f` m/px (a single bilinear resampling, exact by `tests/it/camera.rs`). Any
 /// other pose goes through the ground homography: a north-up window covering the footprint at
 /// the finest ground resolution the view needs, then a bilinear warp of it into the image.
 pub fn render_view(

@@ -18,7 +18,7 @@ pub struct SiameseOdometry {
     pub net: SiameseDisplacementNet,
     pub camera: Camera,
     /// Multiplies the network's σ (default 1: the shipped model's 1σ holds 60–76% of its
-    /// held-out errors, tests/vo_siamese.rs).
+    /// held-out errors, tests/it/vo_siamese.rs).
     pub sigma_scale: f64,
 }
 

@@ -31,7 +31,7 @@ pub struct EvalFixesArgs {
     /// 20; the --top-k value or less turns it off).
     #[arg(long)]
     extend_top_k: Option<usize>,
-    /// Describe the centre view disc only (no side discs; the ranking before 2026-12-14).
+    /// Describe the centre view disc only (no side discs).
     #[arg(long)]
     no_side_discs: bool,
     /// Take the vignetting out of each query frame first (`RetrievalConfig::flat_field`,
@@ -49,9 +49,8 @@ pub struct EvalFixesArgs {
     /// then describe places the network was trained on).
     #[arg(long)]
     training_region: bool,
-    /// libtorch threads (default 1: latency on one core).
-    #[arg(long, default_value_t = 1)]
-    threads: i32,
+    #[command(flatten)]
+    threads: crate::threads::Threads,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
@@ -68,10 +67,7 @@ pub fn run(a: EvalFixesArgs) -> Result<(), Box<dyn std::error::Error>> {
     if a.queries == 0 {
         return Err("--queries 0: need at least one query".into());
     }
-    if a.threads < 1 {
-        return Err(format!("--threads {}: must be at least 1", a.threads).into());
-    }
-    tch::set_num_threads(a.threads);
+    a.threads.apply();
     let data = pilotage::data_dir();
     let reference = pilotage::map::open(&a.map.unwrap_or_else(|| data.join("tiles/wv2")))?;
     let camera = pilotage::map::open(&a.camera_map.unwrap_or_else(|| data.join("tiles/wv3")))?;

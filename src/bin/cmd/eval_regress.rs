@@ -40,16 +40,16 @@ pub struct EvalRegressArgs {
     /// Where the reliability plot goes.
     #[arg(long, default_value = "out/regress/reliability.png")]
     png: PathBuf,
-    /// libtorch threads (default 1: latency on one core).
-    #[arg(long, default_value_t = 1)]
-    threads: i32,
+    #[command(flatten)]
+    threads: crate::threads::Threads,
     /// First refit --model's σ recalibration on its validation views (the south half of the
     /// held-out east, the seeds it was trained with) and write it into its card.
     #[arg(long)]
     recalibrate: bool,
-    /// With --recalibrate: soften the spread only (the default), the whole posterior, or
-    /// pick the sharper of the two that meets the coverage (auto).
-    #[arg(long, value_enum, default_value_t = pilotage::nn::regression::CalibrationMode::Spread)]
+    /// With --recalibrate: how the σ recalibration may soften the posterior. Default
+    /// `quantile`, the shipped cards' (the spread's normal of least NLL, then a quantile map
+    /// of its ellipses' size).
+    #[arg(long, value_enum, default_value_t = pilotage::nn::regression::CalibrationMode::Quantile)]
     calibration_mode: pilotage::nn::regression::CalibrationMode,
     /// With --recalibrate: the deployed camera's photometric effects (default clean, the
     /// simulated flights'), on which the fix source's second stage is fitted: one factor on σ
@@ -68,7 +68,7 @@ pub struct EvalRegressArgs {
     mirror_weight: Option<f64>,
     /// With --recalibrate: fit the quarter turns' prototypes on --carried-map and read each
     /// disc turned a quarter left and right with this weight from now on (written into the
-    /// model file and its card; docs/regression.md, "Quarter turns"). Default: as the card says.
+    /// model file and its card; docs/log/regression.md, "Quarter turns"). Default: as the card says.
     #[arg(long)]
     turn_weight: Option<f64>,
     /// With --recalibrate: take the vignetting out of each camera frame before the head reads
@@ -76,8 +76,8 @@ pub struct EvalRegressArgs {
     /// into the card (default: as the card says).
     #[arg(long)]
     flat_field: Option<bool>,
-    /// With --recalibrate: the sub-anchor refinement's scale on the logits (0 = none, the
-    /// shipped card's; docs/regression.md measured 0.1), written into the card (default: as the card says).
+    /// With --recalibrate: the sub-anchor refinement's scale on the logits (0 = none; the
+    /// shipped card's 0.1), written into the card (default: as the card says).
     #[arg(long)]
     refine_scale: Option<f64>,
     /// With --recalibrate: the refinement's radius about the most likely anchor, m (default: as
@@ -113,10 +113,7 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     if views < 10 {
         return Err(format!("--views {views}: need at least 10").into());
     }
-    if a.threads < 1 {
-        return Err(format!("--threads {}: must be at least 1", a.threads).into());
-    }
-    tch::set_num_threads(a.threads);
+    a.threads.apply();
     let cam_path = a.map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
     let cam = pilotage::map::open(&cam_path)?;
     let default_model = a.model.is_none();

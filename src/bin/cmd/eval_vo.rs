@@ -22,9 +22,8 @@ pub struct EvalVoArgs {
     /// Only these sets (comma-separated: clean, mixed, blur, haze, low-texture, large).
     #[arg(long)]
     sets: Option<String>,
-    /// libtorch threads (default 1: the per-pair times are for one core).
-    #[arg(long, default_value_t = 1)]
-    threads: i32,
+    #[command(flatten)]
+    threads: crate::threads::Threads,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
@@ -38,10 +37,7 @@ pub fn run(a: EvalVoArgs) -> Result<(), Box<dyn std::error::Error>> {
     if a.pairs == 0 {
         return Err("--pairs 0: need at least one pair per set".into());
     }
-    if a.threads < 1 {
-        return Err(format!("--threads {}: must be at least 1", a.threads).into());
-    }
-    tch::set_num_threads(a.threads);
+    a.threads.apply();
     let map_path = a.map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
     let map = pilotage::map::open(&map_path)?;
     let model = a.model.unwrap_or_else(default_model);
@@ -72,7 +68,7 @@ pub fn run(a: EvalVoArgs) -> Result<(), Box<dyn std::error::Error>> {
             "model": model.display().to_string(),
             "pairs_per_set": a.pairs,
             "seed": a.seed,
-            "libtorch_threads": a.threads,
+            "libtorch_threads": a.threads.threads,
             "sets": reports,
         });
         println!("{}", serde_json::to_string(&v)?);

@@ -113,9 +113,8 @@ pub struct BuildArgs {
     /// Store the raw descriptors (no whitening).
     #[arg(long)]
     no_whitening: bool,
-    /// libtorch threads (default: libtorch's choice).
-    #[arg(long)]
-    threads: Option<i32>,
+    #[command(flatten)]
+    threads: crate::threads::Threads,
     /// Average each node's descriptor with those of four views this many metres north, south,
     /// east and west of it (0: the node's view alone; docs/retrieval.md).
     #[arg(long, default_value_t = pilotage::fix::retrieval::DEFAULT_REFERENCE_OFFSET_M)]
@@ -189,12 +188,7 @@ pub fn run(cmd: IndexCmd) -> Result<(), Box<dyn std::error::Error>> {
         IndexCmd::Build(a) => a,
         IndexCmd::Bench(b) => return bench(b),
     };
-    if let Some(n) = a.threads {
-        if n < 1 {
-            return Err(format!("--threads {n}: must be at least 1").into());
-        }
-        tch::set_num_threads(n);
-    }
+    a.threads.apply();
     let model = a.model.unwrap_or_else(default_model);
     let (net, _) = pilotage::nn::DescriptorNet::load(&model, tch::Device::Cpu)?;
     let map = pilotage::map::open(&a.map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv2")))?;

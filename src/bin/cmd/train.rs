@@ -42,41 +42,39 @@ pub struct RegressPairArgs {
     /// `none` fits no stage.
     #[arg(long, default_value = "clean")]
     deployed_effects: String,
-    /// Validation draws the pair's calibration is fitted on (default: the first member's
-    /// val_views); the card's views are the first of them.
+    /// Validation draws the pair's calibration is fitted on; the card's views are the first
+    /// of them. Default: the shipped card's 1200.
     #[arg(long)]
     views: Option<usize>,
     /// How much of the members' disagreement joins the picked covariance (Σ + c·ΔΔᵀ, Δ the
-    /// difference of their means; 0: none).
-    #[arg(long, default_value_t = 0.0)]
-    disagreement: f64,
+    /// difference of their means; 0: none). Default: the shipped card's 1.
+    #[arg(long)]
+    disagreement: Option<f64>,
     /// The covariance that goes with the picked mean: `picked` (the picked member's) or
-    /// `mean` (the average of both members').
-    #[arg(long, default_value = "picked")]
-    covariance: pilotage::nn::regression_pair::PairCovariance,
+    /// `mean` (the average of both members'). Default: the shipped card's `mean`.
+    #[arg(long)]
+    covariance: Option<pilotage::nn::regression_pair::PairCovariance>,
     /// Where both members' means lie within this many metres of each other, the fix's mean is
     /// their precision-weighted mean instead of the picked one (0: the picked mean always).
-    #[arg(long, default_value_t = 0.0)]
-    fuse_within: f64,
-    /// Hold the pair's calibration's familiarity gain at this value (default: fitted, 0–32).
+    /// Default: the shipped card's 40.
     #[arg(long)]
-    familiarity_gain: Option<f64>,
+    fuse_within: Option<f64>,
+    /// The pair's calibration's familiarity gain held at this value (0–32), or `fit` to fit
+    /// it on the grid. Default: the shipped card's 0.
+    #[arg(long, value_parser = parse_gain)]
+    familiarity_gain: Option<Gain>,
     /// The tone curve each member reads the camera frames through, FIRST[,SECOND] (one for
     /// both), each `none`, `gamma:G`, `mean:M` (the gamma that takes the frame's mean grey
-    /// to M) or `lift:M` (the same, γ at most 1; docs/regression.md). Default none: the frames
-    /// as they are.
+    /// to M) or `lift:M` (the same, γ at most 1; docs/regression.md). Default: the shipped
+    /// card's `lift:80,none`.
     #[arg(long, value_parser = parse_tones)]
     tone: Option<[pilotage::nn::regression::FrameTone; 2]>,
-    /// libtorch threads.
-    #[arg(long, default_value_t = 2)]
-    threads: i32,
+    #[command(flatten)]
+    threads: crate::threads::Threads,
 }
 
 fn run_regress_pair(a: RegressPairArgs) -> Result<(), Box<dyn std::error::Error>> {
-    if a.threads < 1 {
-        return Err(format!("--threads {}: must be at least 1", a.threads).into());
-    }
-    tch::set_num_threads(a.threads);
+    a.threads.apply();
     let deployed = crate::eval_regress::deployed_fit(
         &a.deployed_effects,
         pilotage::nn::regression::DeployedFit::default().max_sigma_m,
@@ -91,13 +89,16 @@ fn run_regress_pair(a: RegressPairArgs) -> Result<(), Box<dyn std::error::Error>
         &a.out,
         cam.as_ref(),
         deployed,
-        pilotage::nn::regression_pair::PairOptions {
-            views: a.views,
-            disagreement: a.disagreement,
-            covariance: a.covariance,
-            fuse_within_m: a.fuse_within,
-            familiarity_gain: a.familiarity_gain,
-            tone: a.tone.unwrap_or_default(),
+        {
+            let d = pilotage::nn::regression_pair::PairOptions::SHIPPED;
+            pilotage::nn::regression_pair::PairOptions {
+                views: a.views.or(d.views),
+                disagreement: a.disagreement.unwrap_or(d.disagreement),
+                covariance: a.covariance.unwrap_or(d.covariance),
+                fuse_within_m: a.fuse_within.unwrap_or(d.fuse_within_m),
+                familiarity_gain: a.familiarity_gain.map_or(d.familiarity_gain, |g| g.0),
+                tone: a.tone.unwrap_or(d.tone),
+            }
         },
         &command,
     )?;
@@ -189,7 +190,7 @@ pub struct RegressArgs {
     #[arg(long)]
     flat_field: Option<bool>,
     /// Sub-anchor refinement of the predicted position: scale on the logits (default 0, none;
-    /// docs/regression.md measured 0.1).
+    /// the shipped card's 0.1, set with its recalibration).
     #[arg(long)]
     refine_scale: Option<f64>,
     /// The refinement's radius about the most likely anchor, m (default 50).
@@ -219,9 +220,8 @@ pub struct RegressArgs {
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// libtorch threads (default: libtorch's choice).
-    #[arg(long)]
-    threads: Option<i32>,
+    #[command(flatten)]
+    threads: crate::threads::Threads,
     /// Continue from the checkpoint beside --out (same network, loss and seed).
     #[arg(long)]
     resume: bool,
@@ -251,6 +251,17 @@ impl RegressionProgress for Bars {
         );
         if self.bar.is_hidden() { eprintln!("{line}") } else { self.bar.println(line) }
     }
+}
+
+/// `--familiarity-gain`: a gain held at that value, or `fit` (None).
+#[derive(Clone, Copy, Debug)]
+struct Gain(Option<f64>);
+
+fn parse_gain(s: &str) -> Result<Gain, String> {
+    if s == "fit" {
+        return Ok(Gain(None));
+    }
+    s.parse::<f64>().map(|g| Gain(Some(g))).map_err(|_| format!("{s:?}: a gain (0–32) or `fit`"))
 }
 
 /// `--tone FIRST[,SECOND]`: one curve for both members, or one each.
@@ -295,7 +306,7 @@ fn run_regress(a: RegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         print!("{}", toml::to_string(&cfg)?);
         return Ok(());
     }
-    set_threads(a.threads)?;
+    a.threads.apply();
     let device = pilotage::nn::parse_device(&a.device)?;
     let data = pilotage::data_dir();
     let map = pilotage::map::open(&a.map.unwrap_or_else(|| data.join("tiles/wv2")))?;
@@ -379,9 +390,8 @@ pub struct RetrievalArgs {
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// libtorch threads (default: libtorch's choice).
-    #[arg(long)]
-    threads: Option<i32>,
+    #[command(flatten)]
+    threads: crate::threads::Threads,
     /// Continue from the checkpoint beside --out (same network, camera and seed).
     #[arg(long)]
     resume: bool,
@@ -426,7 +436,7 @@ fn run_retrieval(a: RetrievalArgs) -> Result<(), Box<dyn std::error::Error>> {
         print!("{}", toml::to_string(&cfg)?);
         return Ok(());
     }
-    set_threads(a.threads)?;
+    a.threads.apply();
     let device = pilotage::nn::parse_device(&a.device)?;
     let data = pilotage::data_dir();
     let cam = pilotage::map::open(&a.camera_map.unwrap_or_else(|| data.join("tiles/wv3")))?;
@@ -498,9 +508,8 @@ pub struct SiameseArgs {
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// libtorch threads (default: libtorch's choice).
-    #[arg(long)]
-    threads: Option<i32>,
+    #[command(flatten)]
+    threads: crate::threads::Threads,
     /// Threads rendering pairs beside training.
     #[arg(long)]
     render_threads: Option<usize>,
@@ -611,7 +620,7 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
         print!("{}", toml::to_string(&cfg)?);
         return Ok(());
     }
-    set_threads(a.threads)?;
+    a.threads.apply();
     let device = pilotage::nn::parse_device(&a.device)?;
     let map_path = a.map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
     let map = pilotage::map::open(&map_path)?;
@@ -647,7 +656,7 @@ pub fn run(cmd: TrainCmd) -> Result<(), Box<dyn std::error::Error>> {
 
 /// `train siamese --fit-readout-gate`: the gate of an existing model, its weights untouched.
 fn fit_readout_gate(a: &SiameseArgs, flags: TrainConfig) -> Result<(), Box<dyn std::error::Error>> {
-    set_threads(a.threads)?;
+    a.threads.apply();
     let device = pilotage::nn::parse_device(&a.device)?;
     let (mut net, card) = pilotage::nn::SiameseDisplacementNet::load(&a.out, device)?;
     // The validation pairs the model was trained with (its card), else the flags' settings.
@@ -687,17 +696,6 @@ fn read_config<T: Default + serde::de::DeserializeOwned>(
     let Some(p) = path else { return Ok(T::default()) };
     let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
     Ok(toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?)
-}
-
-/// `--threads N` for libtorch.
-fn set_threads(n: Option<i32>) -> Result<(), Box<dyn std::error::Error>> {
-    if let Some(n) = n {
-        if n < 1 {
-            return Err(format!("--threads {n}: must be at least 1").into());
-        }
-        tch::set_num_threads(n);
-    }
-    Ok(())
 }
 
 /// The folder a model file goes to.

@@ -31,6 +31,12 @@ use super::regression::{
 use crate::map::MapSource;
 use std::path::{Path, PathBuf};
 
+mod combine;
+mod fit;
+
+pub use combine::*;
+pub use fit::*;
+
 /// The `kind` of a pair's card.
 pub const PAIR_KIND: &str = "pilotage.regression-pair";
 
@@ -58,8 +64,11 @@ impl std::str::FromStr for PairCovariance {
 }
 
 /// How a pair reads its members' predictions as one: the card's settings that
-/// [`fit_pair`] takes.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// [`fit_pair`] takes. The default is the shipped card's (`fixtures/models/regression-pair.json`,
+/// docs/regression.md): 1200 validation draws, the members' disagreement added whole, both
+/// members' average covariance, means fused within 40 m, the familiarity gain held at 0, and
+/// the first member reading the frames through `lift:80`, the second as they are.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PairOptions {
     /// Validation draws the calibration is fitted on (`None`: the first member's
     /// `val_views`).
@@ -72,10 +81,28 @@ pub struct PairOptions {
     pub fuse_within_m: f64,
     /// The pair's calibration with its familiarity gain held at this value (`None`: fitted
     /// on the grid, 0–32). Fused means agree on some gross views; a gain fitted on them can
-    /// shrink σ where the members agree, wrongly too (docs/regression.md, 2026-12-21).
+    /// shrink σ where the members agree, wrongly too (docs/log/regression.md).
     pub familiarity_gain: Option<f64>,
-    /// [`PairCard::tone`] (the default: both members read the frame as it is).
+    /// [`PairCard::tone`].
     pub tone: [FrameTone; 2],
+}
+
+impl PairOptions {
+    /// The shipped card's settings.
+    pub const SHIPPED: Self = Self {
+        views: Some(1200),
+        disagreement: 1.0,
+        covariance: PairCovariance::Mean,
+        fuse_within_m: 40.0,
+        familiarity_gain: Some(0.0),
+        tone: [FrameTone { gamma: 1.0, mean_grey: 80.0, lift_only: true }, FrameTone::IDENTITY],
+    };
+}
+
+impl Default for PairOptions {
+    fn default() -> Self {
+        Self::SHIPPED
+    }
 }
 
 /// The refusal of a fusion distance outside [0, 1000] m (NaN included), shared by the card's
@@ -125,6 +152,8 @@ pub struct PairFitRecord {
 #[serde(deny_unknown_fields)]
 pub struct PairCard {
     pub kind: String,
+    /// [`super::CARD_FORMAT`], checked on load.
+    pub format: u32,
     pub members: Vec<MemberRef>,
     /// The pair's calibration of the picked predictions' σ (each member's own calibration
     /// already applied); logit scale 1.
@@ -150,7 +179,7 @@ pub struct PairCard {
     /// loads them, in place of their own): a software exposure that lifts the shadows the
     /// camera date's exposure crushes. The identity, the default and what a card written
     /// before the option holds: the frames as they are. The pair's calibration and deployed
-    /// stage are fitted on frames so read (docs/regression.md, "Reading the frame's
+    /// stage are fitted on frames so read (docs/log/regression.md, "Reading the frame's
     /// exposure").
     #[serde(default)]
     pub tone: [FrameTone; 2],
@@ -228,110 +257,6 @@ impl PairReading {
     pub fn counts(&self) -> [usize; 2] {
         let one = self.picked.iter().filter(|&&m| m == 1).count();
         [self.picked.len() - one, one]
-    }
-}
-
-/// A prediction with `cal`'s σ map folded into its σ (in ROI units): its covariance under
-/// [`Calibration::IDENTITY`] is the calibrated covariance of `p`.
-pub fn calibrated_prediction(p: &Prediction, roi: &Roi, cal: &Calibration) -> Prediction {
-    Prediction {
-        sigma_x: cal.sigma(p.sigma_x * roi.width_m, p.familiarity) / roi.width_m,
-        sigma_y: cal.sigma(p.sigma_y * roi.height_m, p.familiarity) / roi.height_m,
-        ..*p
-    }
-}
-
-/// `picked` with `c` times the outer product of its mean's difference from `other`'s added to
-/// its covariance (ROI units): where the members agree the picked ellipse stays, where they
-/// disagree it grows along the line between them, so a view one member places confidently
-/// and wrongly is not fused as sure. `c` = 0 leaves `picked` as it is.
-pub fn with_disagreement(picked: &Prediction, other: &Prediction, c: f64) -> Prediction {
-    let (dx, dy) = (picked.x - other.x, picked.y - other.y);
-    if c == 0.0 || !(dx.is_finite() && dy.is_finite()) {
-        return *picked;
-    }
-    let [vx, xy, vy] = roi_covariance(picked);
-    with_roi_covariance(picked, [vx + c * dx * dx, xy + c * dx * dy, vy + c * dy * dy])
-}
-
-/// A prediction's covariance in ROI units: [σx², ρσxσy, σy²].
-fn roi_covariance(q: &Prediction) -> [f64; 3] {
-    [q.sigma_x * q.sigma_x, q.rho * q.sigma_x * q.sigma_y, q.sigma_y * q.sigma_y]
-}
-
-/// `q` with the covariance [σx², cov, σy²] (ROI units), its mean and familiarity kept. The
-/// correlation is below 1 in magnitude by Cauchy–Schwarz for a positive-definite covariance;
-/// it is held off ±1 so that a degenerate input stays invertible.
-fn with_roi_covariance(q: &Prediction, [vx, xy, vy]: [f64; 3]) -> Prediction {
-    let (nx, ny) = (vx.sqrt(), vy.sqrt());
-    let rho = (xy / (nx * ny)).clamp(-0.999, 0.999);
-    Prediction { sigma_x: nx, sigma_y: ny, rho, ..*q }
-}
-
-/// `picked` with the average of its covariance and `other`'s (ROI units), its mean and
-/// familiarity kept. An `other` without a finite covariance leaves `picked` as it is.
-pub fn mean_covariance(picked: &Prediction, other: &Prediction) -> Prediction {
-    let (p, o) = (roi_covariance(picked), roi_covariance(other));
-    if !o.iter().all(|v| v.is_finite()) {
-        return *picked;
-    }
-    with_roi_covariance(picked, [0, 1, 2].map(|k| 0.5 * (p[k] + o[k])))
-}
-
-/// The pair's prediction from the picked member's and the other's calibrated predictions:
-/// the picked mean, the covariance `covariance` names, `c` times the members'
-/// disagreement added ([`with_disagreement`]).
-pub fn combined(picked: &Prediction, other: &Prediction, covariance: PairCovariance, c: f64) -> Prediction {
-    let base = match covariance {
-        PairCovariance::Picked => *picked,
-        PairCovariance::Mean => mean_covariance(picked, other),
-    };
-    with_disagreement(&base, other, c)
-}
-
-/// `q` with its mean replaced by the precision-weighted mean of `a`'s and `b`'s (each
-/// member's calibrated prediction; their covariances' inverses weigh them) where the two
-/// means lie within `within_m` metres of each other over `roi`: where the members agree on
-/// the place, each refines the other's estimate of where in it. Elsewhere, or where either
-/// covariance is not positive definite and finite, or `within_m` is 0, `q` as it is. The
-/// weighted mean is the same in ROI units as in metres (it is equivariant under a scaling
-/// of the axes).
-pub fn fused_mean(q: &Prediction, a: &Prediction, b: &Prediction, within_m: f64, roi: &Roi) -> Prediction {
-    let apart = ((a.x - b.x) * roi.width_m).hypot((a.y - b.y) * roi.height_m);
-    if !(within_m > 0.0 && apart < within_m) {
-        return *q;
-    }
-    // Each covariance's inverse, [vy, −xy; −xy, vx] over its determinant, as [xx, xy, yy].
-    let inverse = |p: &Prediction| {
-        let [vx, xy, vy] = roi_covariance(p);
-        let det = vx * vy - xy * xy;
-        (det > 0.0 && det.is_finite()).then(|| [vy / det, -xy / det, vx / det])
-    };
-    let (Some(ia), Some(ib)) = (inverse(a), inverse(b)) else { return *q };
-    let [px, pxy, py] = [0, 1, 2].map(|k| ia[k] + ib[k]);
-    let rx = ia[0] * a.x + ia[1] * a.y + ib[0] * b.x + ib[1] * b.y;
-    let ry = ia[1] * a.x + ia[2] * a.y + ib[1] * b.x + ib[2] * b.y;
-    let det = px * py - pxy * pxy;
-    let (x, y) = ((py * rx - pxy * ry) / det, (px * ry - pxy * rx) / det);
-    if !(x.is_finite() && y.is_finite()) {
-        return *q;
-    }
-    Prediction { x, y, ..*q }
-}
-
-/// The area of a prediction's 1σ ellipse over π, in ROI units² (its covariance determinant's
-/// square root): the pick's criterion.
-pub fn ellipse_size(p: &Prediction) -> f64 {
-    p.sigma_x * p.sigma_y * (1.0 - p.rho * p.rho).max(0.0).sqrt()
-}
-
-/// The member of the smaller ellipse (the first on a tie; a NaN size loses).
-pub fn pick(a: &Prediction, b: &Prediction) -> usize {
-    let (sa, sb) = (ellipse_size(a), ellipse_size(b));
-    match (sa.is_nan(), sb.is_nan()) {
-        (true, false) => 1,
-        (false, false) if sb < sa => 1,
-        _ => 0,
     }
 }
 
@@ -418,10 +343,7 @@ impl RegressionPair {
             .map_err(|e| file_err(&cp, format!("cannot read the pair's card ({e})")))?;
         let value: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| file_err(&cp, e.to_string()))?;
-        let kind = value.get("kind").and_then(|k| k.as_str()).unwrap_or("(none)");
-        if kind != PAIR_KIND {
-            return Err(file_err(&cp, format!("kind is {kind:?}, not a regression pair ({PAIR_KIND:?})")));
-        }
+        super::check_card_header(&value, PAIR_KIND, "regression pair").map_err(|e| file_err(&cp, e))?;
         let card: PairCard = serde_json::from_value(value).map_err(|e| file_err(&cp, e.to_string()))?;
         check_disagreement(card.disagreement).map_err(|e| file_err(&cp, e))?;
         check_fuse_within(card.fuse_within_m).map_err(|e| file_err(&cp, e))?;
@@ -580,150 +502,5 @@ impl RegressionPair {
         let (cov, c) = (self.card.covariance, self.card.disagreement);
         let (p, o) = if k == 0 { (&a, &b) } else { (&b, &a) };
         Ok((fused_mean(&combined(p, o, cov, c), p, o, self.card.fuse_within_m, &self.roi), k))
-    }
-}
-
-/// Scored picked predictions of `set`'s views.
-pub fn scored(roi: &Roi, preds: &[Prediction], set: &ViewSet) -> Vec<Scored> {
-    preds.iter().zip(&set.views).map(|(p, v)| Scored::at(roi, *p, v.position)).collect()
-}
-
-fn mean_median(e: &mut [f64]) -> (f64, f64) {
-    e.sort_by(f64::total_cmp);
-    (e.iter().sum::<f64>() / e.len().max(1) as f64, e.get(e.len() / 2).copied().unwrap_or(f64::NAN))
-}
-
-/// Makes the pair of the models at `first` and `second` and writes its card at `out`
-/// (`NAME.json`, beside or above the members): the pair's calibration fitted on the first
-/// member's validation views (both members' own, checked), least NLL σ map then a quantile
-/// map ([`RadialMap`]), then with `deployed` the fix source's stage on the same places
-/// rendered like the deployed camera. `options` give the card's disagreement and
-/// covariance, and with `views` the number of validation draws the fit reads instead of the
-/// card's `val_views` (the same draws extended: the views stay out of both members'
-/// training and test areas). `command` is recorded.
-pub fn fit_pair(
-    first: &Path,
-    second: &Path,
-    out: &Path,
-    camera_map: &dyn MapSource,
-    deployed: Option<DeployedFit>,
-    options: PairOptions,
-    command: &str,
-) -> Result<PairCard, NnError> {
-    let PairOptions { views, disagreement, covariance, fuse_within_m, familiarity_gain, tone } = options;
-    for t in &tone {
-        t.check().map_err(|(field, v, reason)| NnError::BadConfig { field, value: v.to_string(), reason })?;
-    }
-    if let Some(g) = familiarity_gain.filter(|g| !(g.is_finite() && (0.0..=32.0).contains(g))) {
-        return Err(NnError::BadConfig {
-            field: "familiarity_gain",
-            value: g.to_string(),
-            reason: "the calibration's familiarity gain lies in [0, 32]",
-        });
-    }
-    if check_disagreement(disagreement).is_err() {
-        return Err(NnError::BadConfig {
-            field: "disagreement",
-            value: disagreement.to_string(),
-            reason: "the share of the members' disagreement added to the picked covariance lies in [0, 100]",
-        });
-    }
-    if check_fuse_within(fuse_within_m).is_err() {
-        return Err(NnError::BadConfig {
-            field: "fuse_within_m",
-            value: fuse_within_m.to_string(),
-            reason: "the distance within which the members' means are fused lies in [0, 1000] m",
-        });
-    }
-    if out.extension().and_then(|e| e.to_str()) != Some("json") {
-        return Err(file_err(out, "a pair's card ends in .json".into()));
-    }
-    if let Some(n) = views.filter(|&n| !(20..=20_000).contains(&n)) {
-        return Err(NnError::BadConfig {
-            field: "views",
-            value: n.to_string(),
-            reason: "a pair's calibration is fitted on 20 to 20000 validation views",
-        });
-    }
-    let mut a = load_member(first, out, 0)?;
-    let mut b = load_member(second, out, 1)?;
-    RegressionPair::check(&a, &b).map_err(|e| file_err(out, e))?;
-    a.set_tone(tone[0]);
-    b.set_tone(tone[1]);
-    let refs = [first, second].map(|p| -> Result<MemberRef, NnError> {
-        Ok(MemberRef { file: relative_to(p, out), fingerprint: super::descriptor::file_fingerprint(p)? })
-    });
-    let [ra, rb] = refs;
-    let roi = a.net.roi;
-    let val = validation_views(camera_map, &a.card, None, views)?;
-    let mut pair = RegressionPair {
-        members: [a, b],
-        card: PairCard {
-            kind: PAIR_KIND.into(),
-            members: vec![ra?, rb?],
-            calibration: None,
-            deployed: None,
-            disagreement,
-            covariance,
-            fuse_within_m,
-            tone,
-            fit: None,
-            command: command.into(),
-        },
-        roi,
-        fingerprint: 0,
-    };
-    let reading = pair.read_set(&val)?;
-    let sc = scored(&roi, &reading.picked_calibrated(), &val);
-    let member_mean_m = [0, 1].map(|k| {
-        let mut e: Vec<f64> = scored(&roi, &reading.calibrated[k], &val).iter().map(Scored::error).collect();
-        mean_median(&mut e).0
-    });
-    let mut e: Vec<f64> = sc.iter().map(Scored::error).collect();
-    let (mean_m, median_m) = mean_median(&mut e);
-    let mut cal = fit_calibration_nll_at(&sc, &roi, familiarity_gain);
-    let d2: Vec<f64> = sc.iter().map(|s| s.d2_calibrated(&roi, &cal)).collect();
-    let map = RadialMap::fit(&d2).ok_or_else(|| NnError::BadConfig {
-        field: "val_views",
-        value: d2.len().to_string(),
-        reason: "a quantile recalibration needs at least 20 validation views with a finite distance",
-    })?;
-    cal.radial = Some(map);
-    let after: Vec<f64> = d2.iter().map(|&d| cal.radial_d2(d)).collect();
-    cal.coverage_after = coverage(&after, 1.0);
-    pair.card.calibration = Some(cal);
-    pair.card.fit =
-        Some(PairFitRecord { views: sc.len(), picked: reading.counts(), mean_m, median_m, member_mean_m });
-    if let Some(d) = deployed {
-        let dv = validation_views(camera_map, &pair.members[0].card, Some(d.effects), views)?;
-        let r = pair.read_set(&dv)?;
-        let sc = scored(&roi, &r.picked_calibrated(), &dv);
-        let major: Vec<f64> =
-            sc.iter().map(|s| major_sigma(&s.prediction.covariance_ne(&roi, &cal))).collect();
-        let d2: Vec<f64> = sc.iter().map(|s| s.d2_calibrated(&roi, &cal)).collect();
-        pair.card.deployed = Some(
-            fit_deployed_scale(&major, &d2, d.max_sigma_m, d.gate_sigma, d.effects)
-                .ok_or(NnError::NothingToFit { views: major.len(), max_sigma_m: d.max_sigma_m })?,
-        );
-    }
-    let tmp = out.with_extension("tmp.json");
-    let text = serde_json::to_string_pretty(&pair.card).expect("a card serialises");
-    std::fs::write(&tmp, text + "\n").map_err(|e| file_err(&tmp, e.to_string()))?;
-    std::fs::rename(&tmp, out).map_err(|e| file_err(out, e.to_string()))?;
-    Ok(pair.card)
-}
-
-/// `target` relative to the folder of `card` when it lies under it, else as given (absolute
-/// when it can be made so).
-fn relative_to(target: &Path, card: &Path) -> String {
-    let t = std::fs::canonicalize(target).ok();
-    let dir = card.parent().map(|d| if d.as_os_str().is_empty() { Path::new(".") } else { d });
-    let d = dir.and_then(|d| std::fs::canonicalize(d).ok());
-    match (t, d) {
-        (Some(t), Some(d)) => match t.strip_prefix(&d) {
-            Ok(rel) => rel.display().to_string(),
-            Err(_) => t.display().to_string(),
-        },
-        _ => target.display().to_string(),
     }
 }

@@ -1,0 +1,329 @@
+use super::*;
+
+#[derive(clap::Args)]
+pub(super) struct ConfigArgs {
+    /// A configuration file to check and print merged over the defaults.
+    #[arg(long)]
+    pub(super) config: Option<PathBuf>,
+}
+
+pub(super) fn load_fly_config(
+    path: Option<&std::path::Path>,
+) -> Result<FlyConfig, Box<dyn std::error::Error>> {
+    Ok(match path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            let c: FlyConfig = toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+            c.nav.validate().map_err(|e| format!("{}: {e}", p.display()))?;
+            c
+        }
+        None => FlyConfig::default(),
+    })
+}
+
+#[derive(clap::Args)]
+pub(super) struct FlyArgs {
+    /// Route (.toml or .geojson). Default: fixtures/routes/survey.toml.
+    #[arg(long)]
+    pub(super) route: Option<PathBuf>,
+    /// The reference map the navigator fixes against. Default: $PILOTAGE_DATA/tiles/wv2.
+    #[arg(long)]
+    pub(super) map: Option<PathBuf>,
+    /// The map the simulated camera sees. Default: $PILOTAGE_DATA/tiles/wv3 (another date).
+    #[arg(long)]
+    pub(super) camera_map: Option<PathBuf>,
+    /// TOML configuration with optional tables [nav], [nav.filter], [nav.ncc], [trajectory],
+    /// [sensors], [photometric], and `seed` (`pilotage config` prints the defaults).
+    #[arg(long)]
+    pub(super) config: Option<PathBuf>,
+    /// Output folder. Default: out/<route name>-<unix time>.
+    #[arg(long)]
+    pub(super) out: Option<PathBuf>,
+    /// Stop after this many frames.
+    #[arg(long)]
+    pub(super) max_frames: Option<usize>,
+    /// Fly a recorded flight instead of simulating one: a folder in `pilotage sim`'s format
+    /// (run.toml, groundtruth.csv, sensors.csv, frames/). --route, --camera-map and the
+    /// [trajectory], [sensors], [photometric] settings then do not apply.
+    #[arg(long, conflicts_with_all = ["route", "camera_map"])]
+    pub(super) dataset: Option<PathBuf>,
+    /// Print report.json to stdout instead of the table.
+    #[arg(long)]
+    pub(super) json: bool,
+    /// Frame-to-frame odometry: `features` (ORB + refined homography, the default) or `hybrid`
+    /// (the Siamese network seeding and checking the features, falling back to it).
+    #[arg(long, value_enum, default_value_t = VoKind::Features)]
+    pub(super) vo: VoKind,
+    /// The Siamese model for --vo hybrid. Default: fixtures/models/siamese.safetensors.
+    #[arg(long)]
+    pub(super) siamese_model: Option<PathBuf>,
+    /// Absolute fixes: `ncc` (the frame matched against the reference map around the estimate,
+    /// the default), `retrieval` (descriptor retrieval within the filter's uncertainty, the
+    /// whole map when lost, verified against the reference map), `regression` (the direct
+    /// regression network alone, its calibrated covariance; no map is read for fixes) or
+    /// `both` (retrieval, and the regression for the frames retrieval refuses). The networks
+    /// need the frame to cover their 112 m view disc: 130 m AGL and up for the shipped models
+    /// (fixtures/routes/survey_145m.toml).
+    #[arg(long, value_enum, default_value_t = FixKind::Ncc)]
+    pub(super) fixes: FixKind,
+    /// The model for --fixes regression/both: a regression head (NAME.safetensors) or a
+    /// pair's card (NAME.json). Default: fixtures/models/regression-pair.json, the two heads
+    /// read as one (docs/regression.md); fixtures/models/regression.safetensors is the single
+    /// head.
+    #[arg(long)]
+    pub(super) regression_model: Option<PathBuf>,
+    /// The descriptor model for --fixes retrieval/both. Default:
+    /// fixtures/models/retrieval.safetensors.
+    #[arg(long)]
+    pub(super) retrieval_model: Option<PathBuf>,
+    #[command(flatten)]
+    pub(super) threads: crate::threads::Threads,
+    /// The index for --fixes retrieval/both (`pilotage index build`). Default: the one kept in
+    /// $PILOTAGE_DATA/index/ for this map and model, built the first time (about a minute).
+    #[arg(long)]
+    pub(super) index: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(super) enum FixKind {
+    Ncc,
+    Retrieval,
+    Regression,
+    Both,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(super) enum VoKind {
+    Features,
+    Hybrid,
+}
+
+/// The odometry source of `pilotage fly --vo` for `camera` (`None`: the navigator's default).
+pub(super) fn odometry_source(
+    kind: VoKind,
+    model: Option<&std::path::Path>,
+    camera: pilotage::camera::Camera,
+) -> Result<Option<Box<dyn pilotage::vo::OdometrySource>>, Box<dyn std::error::Error>> {
+    use pilotage::vo::hybrid::HybridOdometry;
+    let path = model.map(PathBuf::from).unwrap_or_else(eval_vo::default_model);
+    Ok(match kind {
+        VoKind::Features => None,
+        VoKind::Hybrid => Some(Box::new(HybridOdometry::load(&path, camera)?)),
+    })
+}
+
+/// `pilotage fly --config` file: every table and field optional.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub(super) struct FlyConfig {
+    pub(super) seed: u64,
+    pub(super) nav: pilotage::nav::NavConfig,
+    pub(super) trajectory: pilotage::sim::TrajectoryConfig,
+    pub(super) sensors: pilotage::sim::SensorConfig,
+    pub(super) photometric: pilotage::sim::Photometric,
+}
+
+impl Default for FlyConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            nav: Default::default(),
+            trajectory: Default::default(),
+            sensors: Default::default(),
+            photometric: Default::default(),
+        }
+    }
+}
+
+pub(super) fn fly(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
+    fly_or_bench(a, false)
+}
+
+pub(super) fn bench(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
+    if a.out.is_some() {
+        return Err("--out: bench writes nothing".into());
+    }
+    if cfg!(debug_assertions) {
+        eprintln!("pilotage bench: this is a debug build; time a release build (cargo build --release)");
+    }
+    fly_or_bench(a, true)
+}
+
+/// `fly`, or with `bench` the same flight with nothing recorded or written and the stage
+/// timing printed.
+pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::error::Error>> {
+    use pilotage::camera::{Camera, Intrinsics};
+    use pilotage::eval::flight::{self, Summary};
+    use pilotage::nav::flight::FlightSetup;
+    a.threads.apply();
+    let data = pilotage::data_dir();
+    let route_path = a
+        .route
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/survey.toml"));
+    let map_path = a.map.unwrap_or_else(|| data.join("tiles/wv2"));
+    let cam_path = a.camera_map.unwrap_or_else(|| data.join("tiles/wv3"));
+    let cfg = load_fly_config(a.config.as_deref())?;
+    let reference = pilotage::map::open(&map_path)?;
+    let camera = Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians())?);
+    let dataset = match &a.dataset {
+        Some(d) => Some(pilotage::sim::Dataset::open(d)?),
+        None => None,
+    };
+    let camera_map = if dataset.is_none() { Some(pilotage::map::open(&cam_path)?) } else { None };
+    let route = match &camera_map {
+        Some(cm) => {
+            let route = pilotage::sim::Route::load(&route_path)?;
+            route.check_inside(&route_path, &cm.bounds(), &cm.name())?;
+            route.check_inside(&route_path, &reference.bounds(), &reference.name())?;
+            Some(route)
+        }
+        None => None,
+    };
+    let name = match &a.dataset {
+        Some(d) => d.file_name().map_or("dataset".into(), |s| s.to_string_lossy().into_owned()),
+        None => route_path.file_stem().map_or("route".into(), |s| s.to_string_lossy().into_owned()),
+    };
+    let out = a.out.unwrap_or_else(|| {
+        let secs =
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+        PathBuf::from("out").join(format!("{name}-{secs}"))
+    });
+    if !bench {
+        std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+    }
+    if !a.json {
+        match (&a.dataset, &route, &camera_map) {
+            (Some(d), _, _) => {
+                eprintln!("flying the recording {}: fixes on {}", d.display(), reference.name())
+            }
+            (None, Some(r), Some(cm)) => eprintln!(
+                "flying {} ({:.2} km): camera on {}, fixes on {}",
+                route_path.display(),
+                r.length() / 1e3,
+                cm.name(),
+                reference.name()
+            ),
+            _ => {}
+        }
+    }
+    let pb = indicatif::ProgressBar::new(0);
+    if a.json {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let fx = dataset.as_ref().map_or(camera.intrinsics.fx, |d| d.camera.intrinsics.fx);
+    let mut recorder =
+        if bench { None } else { Some(pilotage::viz::FlightRecorder::create(&out.join("run.rrd"), 1.0)?) };
+    let mut rec_err = None;
+    let observe = |f: &pilotage::sim::Frame, s: &pilotage::nav::Step, i: usize, n: usize| {
+        pb.set_length(n as u64);
+        pb.set_position(i as u64);
+        if let Some(r) = recorder.as_mut()
+            && rec_err.is_none()
+            && let Err(e) = r.step(f, s, Some((reference.as_ref(), fx)))
+        {
+            rec_err = Some(e);
+        }
+    };
+    let vo_camera = dataset.as_ref().map_or(camera, |d| d.camera);
+    let vo = odometry_source(a.vo, a.siamese_model.as_deref(), vo_camera)?;
+    let vo_name = vo.as_ref().map_or("features", |v| v.name());
+    let regression_path = match a.fixes {
+        FixKind::Ncc | FixKind::Retrieval => None,
+        FixKind::Regression | FixKind::Both => Some(a.regression_model.clone().unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/regression-pair.json")
+        })),
+    };
+    let regression = match &regression_path {
+        None => None,
+        Some(p) => Some(
+            pilotage::fix::regression::Regression::load(p, Default::default())
+                .map_err(|e| format!("--regression-model {}: {e}", p.display()))?,
+        ),
+    };
+    if !matches!(a.fixes, FixKind::Retrieval | FixKind::Both)
+        && let Some(flag) =
+            [("--index", a.index.is_some()), ("--retrieval-model", a.retrieval_model.is_some())]
+                .into_iter()
+                .find_map(|(f, given)| given.then_some(f))
+    {
+        return Err(format!("{flag} is for --fixes retrieval or both").into());
+    }
+    if !matches!(a.fixes, FixKind::Regression | FixKind::Both) && a.regression_model.is_some() {
+        return Err("--regression-model is for --fixes regression or both".into());
+    }
+    let retrieval = match a.fixes {
+        FixKind::Retrieval | FixKind::Both => Some(index_cmd::retrieval_source(
+            reference.as_ref(),
+            &map_path,
+            a.retrieval_model.as_deref(),
+            a.index.as_deref(),
+            a.json,
+        )?),
+        FixKind::Ncc | FixKind::Regression => None,
+    };
+    let plugins =
+        pilotage::nav::Plugins { vo, regression: regression.as_ref(), retrieval: retrieval.as_ref() };
+    let log = match (dataset, route, &camera_map) {
+        (Some(d), _, _) => pilotage::nav::flight::fly_dataset(
+            d,
+            a.max_frames,
+            cfg.nav,
+            reference.as_ref(),
+            plugins,
+            observe,
+        )?,
+        (None, Some(route), Some(cm)) => {
+            let setup = FlightSetup {
+                route,
+                camera,
+                trajectory: cfg.trajectory,
+                sensors: cfg.sensors,
+                photometric: cfg.photometric,
+                nav: cfg.nav,
+                seed: cfg.seed,
+                max_frames: a.max_frames,
+            };
+            pilotage::nav::flight::fly_with(&setup, cm.as_ref(), reference.as_ref(), plugins, observe)?
+        }
+        _ => return Err("no frame source".into()),
+    };
+    pb.finish_and_clear();
+    if let Some(e) = rec_err {
+        return Err(e.into());
+    }
+    if bench {
+        let b = flight::Breakdown::of(&log).ok_or("the flight produced no frames")?;
+        if a.json {
+            println!("{}", serde_json::to_string_pretty(&b)?);
+        } else {
+            println!("{}", b.table());
+        }
+        return Ok(());
+    }
+    if let Some(r) = recorder {
+        r.finish(&log)?;
+    }
+    let summary = Summary::of(&log).ok_or("the flight produced no frames")?;
+    flight::write_trajectories(&log, &out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let report = serde_json::json!({
+        "route": if a.dataset.is_some() { None } else { Some(&route_path) },
+        "dataset": a.dataset,
+        "camera_map": if a.dataset.is_some() { None } else { Some(&cam_path) },
+        "reference_map": map_path,
+        "odometry": vo_name,
+        "regression_model": regression_path,
+        "origin_deg": [log.origin_lat_deg, log.origin_lon_deg],
+        "config": cfg,
+        "summary": summary,
+    });
+    pilotage::plot::trajectory_png(&log, &out.join("trajectory.png"), 1600, 1000, 10.0)?;
+    let json = serde_json::to_string_pretty(&report)?;
+    std::fs::write(out.join("report.json"), &json).map_err(|e| format!("{}: {e}", out.display()))?;
+    if a.json {
+        println!("{json}");
+    } else {
+        println!("{}", summary.table());
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}

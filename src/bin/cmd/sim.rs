@@ -1,0 +1,209 @@
+use super::*;
+
+#[derive(clap::Args)]
+pub(super) struct SimArgs {
+    /// The map the camera sees: XYZ tile folder, .mbtiles or GeoTIFF.
+    #[arg(long)]
+    pub(super) map: PathBuf,
+    /// Route: .toml ([[waypoint]] lat_deg, lon_deg, alt_m, speed_mps) or .geojson LineString.
+    #[arg(long)]
+    pub(super) route: PathBuf,
+    /// Output folder (frames/, groundtruth.csv, groundtruth.tum).
+    #[arg(long)]
+    pub(super) out: PathBuf,
+    /// Stop after this many frames.
+    #[arg(long)]
+    pub(super) max_frames: Option<usize>,
+    /// Camera rate, Hz.
+    #[arg(long, default_value_t = 10.0)]
+    pub(super) rate_hz: f64,
+    #[arg(long, default_value_t = 320)]
+    pub(super) width: u32,
+    #[arg(long, default_value_t = 240)]
+    pub(super) height: u32,
+    /// Horizontal field of view, degrees.
+    #[arg(long, default_value_t = 60.0)]
+    pub(super) hfov_deg: f64,
+    /// Camera tilt forward from nadir, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) tilt_deg: f64,
+    /// Largest turn rate, °/s.
+    #[arg(long, default_value_t = 30.0)]
+    pub(super) max_turn_rate_deg_s: f64,
+    /// Wind crab angle (yaw minus course), degrees.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub(super) crab_deg: f64,
+    /// Roll/pitch oscillation amplitude, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) oscillation_deg: f64,
+    /// Cross-date mode: the map the navigator will use as its reference (for example the
+    /// WorldView-2 tiles while the camera sees WorldView-3); recorded in run.toml.
+    #[arg(long)]
+    pub(super) reference_map: Option<PathBuf>,
+    /// Seed of the sensor noise and the photometric effects.
+    #[arg(long, default_value_t = 1)]
+    pub(super) seed: u64,
+    /// Photometric: Gaussian noise σ, grey levels.
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) noise_std: f64,
+    /// Photometric: brightness offset, grey levels.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub(super) brightness: f64,
+    /// Photometric: contrast factor.
+    #[arg(long, default_value_t = 1.0)]
+    pub(super) contrast: f64,
+    /// Photometric: gamma.
+    #[arg(long, default_value_t = 1.0)]
+    pub(super) gamma: f64,
+    /// Photometric: motion blur along the image x axis, px.
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) blur_px: f64,
+    /// Photometric: haze fraction 0..1.
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) haze: f64,
+    /// Photometric: vignetting (corner darkening fraction) 0..1.
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) vignetting: f64,
+    /// Photometric: number of cloud shadows per frame.
+    #[arg(long, default_value_t = 0)]
+    pub(super) clouds: u32,
+}
+
+pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
+    use pilotage::camera::{Camera, Intrinsics, Pose};
+    use pilotage::sim::{Route, Simulator, TrajectoryConfig};
+    use std::io::Write as _;
+    let map = pilotage::map::open(&a.map)?;
+    let route = Route::load(&a.route)?;
+    route.check_inside(&a.route, &map.bounds(), &map.name())?;
+    let cfg = TrajectoryConfig {
+        rate_hz: a.rate_hz,
+        max_turn_rate_deg_s: a.max_turn_rate_deg_s,
+        crab_deg: a.crab_deg,
+        oscillation_deg: a.oscillation_deg,
+        ..TrajectoryConfig::default()
+    };
+    let photo = pilotage::sim::Photometric {
+        noise_std: a.noise_std,
+        brightness: a.brightness,
+        contrast: a.contrast,
+        gamma: a.gamma,
+        blur_px: a.blur_px,
+        haze: a.haze,
+        vignetting: a.vignetting,
+        cloud_shadows: a.clouds,
+        ..Default::default()
+    };
+    photo
+        .validate()
+        .map_err(|(field, value)| format!("--{}: {value} is out of range", field.replace('_', "-")))?;
+    if let Some(r) = &a.reference_map {
+        let reference = pilotage::map::open(r)?;
+        route.check_inside(&a.route, &reference.bounds(), &reference.name())?;
+    }
+
+    let cam = Camera {
+        intrinsics: Intrinsics::from_hfov(a.width, a.height, a.hfov_deg.to_radians())?,
+        tilt: a.tilt_deg.to_radians(),
+    };
+    let simulator = Simulator::new(
+        map.as_ref(),
+        cam,
+        &route,
+        &cfg,
+        pilotage::sim::SensorConfig::default(),
+        photo,
+        a.seed,
+    )?;
+    let total = simulator.remaining();
+    let duration = total.saturating_sub(1) as f64 / a.rate_hz;
+    let n = a.max_frames.unwrap_or(total).min(total);
+    let frames = a.out.join("frames");
+    std::fs::create_dir_all(&frames).map_err(|e| format!("cannot create {}: {e}", frames.display()))?;
+    let csv_path = a.out.join("groundtruth.csv");
+    let tum_path = a.out.join("groundtruth.tum");
+    let mut csv = std::io::BufWriter::new(
+        std::fs::File::create(&csv_path).map_err(|e| format!("{}: {e}", csv_path.display()))?,
+    );
+    let mut tum = std::io::BufWriter::new(
+        std::fs::File::create(&tum_path).map_err(|e| format!("{}: {e}", tum_path.display()))?,
+    );
+    let sensors_path = a.out.join("sensors.csv");
+    let mut sen = std::io::BufWriter::new(
+        std::fs::File::create(&sensors_path).map_err(|e| format!("{}: {e}", sensors_path.display()))?,
+    );
+    writeln!(sen, "t,roll_deg,pitch_deg,baro_alt_m,compass_deg")?;
+    writeln!(csv, "t,lat_deg,lon_deg,alt_m,roll_deg,pitch_deg,yaw_deg")?;
+    writeln!(
+        tum,
+        "# t x_east y_north z_up qx qy qz qw (body FLU to local ENU; origin at the first waypoint)"
+    )?;
+    let pb = indicatif::ProgressBar::new(n as u64);
+    for frame in simulator.take(n) {
+        let f = frame?;
+        let (i, s, r) = (f.index, f.truth, f.sensors);
+        f.image.save_png(&frames.join(format!("{i:06}.png")))?;
+        writeln!(
+            sen,
+            "{:.3},{:.4},{:.4},{:.3},{:.4}",
+            r.t,
+            r.roll.to_degrees(),
+            r.pitch.to_degrees(),
+            r.baro_alt,
+            r.compass_heading.to_degrees()
+        )?;
+        writeln!(
+            csv,
+            "{:.3},{:.9},{:.9},{:.3},{:.4},{:.4},{:.4}",
+            s.t,
+            s.position.lat_deg(),
+            s.position.lon_deg(),
+            s.alt_agl,
+            s.roll.to_degrees(),
+            s.pitch.to_degrees(),
+            s.yaw.to_degrees()
+        )?;
+        // ENU = C·NED, FLU = D·FRD with C, D proper rotations: R_enu_flu = C R_ned_frd D.
+        let pose =
+            Pose { position: s.position, altitude_agl: s.alt_agl, roll: s.roll, pitch: s.pitch, yaw: s.yaw };
+        let r = pose.r_ned_body().into_inner();
+        let c = nalgebra::Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0);
+        let d = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, -1.0, -1.0));
+        let q = nalgebra::UnitQuaternion::from_matrix(&(c * r * d));
+        writeln!(
+            tum,
+            "{:.3} {:.4} {:.4} {:.4} {:.9} {:.9} {:.9} {:.9}",
+            s.t, s.ned.e, s.ned.n, -s.ned.d, q.i, q.j, q.k, q.w
+        )?;
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let run = format!(
+        "# Written by pilotage sim.\ncamera_map = {:?}\nreference_map = {:?}\nroute = {:?}\nseed = {}\nframes = {n}\nwidth = {}\nheight = {}\nhfov_deg = {}\ntilt_deg = {}\nrate_hz = {}\n",
+        map.name(),
+        a.reference_map.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| map.name()),
+        a.route.display().to_string(),
+        a.seed,
+        a.width,
+        a.height,
+        a.hfov_deg,
+        a.tilt_deg,
+        a.rate_hz
+    );
+    std::fs::write(a.out.join("run.toml"), run)
+        .map_err(|e| format!("{}: {e}", a.out.join("run.toml").display()))?;
+    let km = route.length() / 1000.0;
+    println!("route   {}  ({} waypoints, {km:.2} km)", a.route.display(), route.waypoints.len());
+    println!(
+        "flown   {} samples at {} Hz ({:.1} s); wrote {n} frames of {}×{} px",
+        total, a.rate_hz, duration, a.width, a.height
+    );
+    println!(
+        "output  {}/frames/, {}, {}, {}, run.toml",
+        a.out.display(),
+        csv_path.display(),
+        tum_path.display(),
+        sensors_path.display()
+    );
+    Ok(())
+}

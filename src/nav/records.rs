@@ -1,0 +1,167 @@
+use super::*;
+
+/// What a navigator flies on besides its defaults.
+#[derive(Default)]
+pub struct Plugins<'a> {
+    /// Frame-to-frame odometry (default: ORB features).
+    pub vo: Option<Box<dyn crate::vo::OdometrySource + 'a>>,
+    /// Take every absolute fix from direct regression (issue 7) instead of the NCC matcher:
+    /// no reference map is read for fixes, each fix carries its own calibrated covariance.
+    #[cfg(feature = "nn")]
+    pub regression: Option<&'a crate::fix::regression::Regression>,
+    /// Take every absolute fix from retrieval (issue 6): the descriptor index searched around
+    /// the estimate (the whole map when lost), the candidates verified against the reference
+    /// map. With `regression` set too, a frame that retrieval refuses asks the regression.
+    #[cfg(feature = "nn")]
+    pub retrieval: Option<&'a crate::fix::retrieval::Retrieval<'a>>,
+}
+
+/// Which fix source answered a request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FixSource {
+    /// The frame correlated with the reference map around the estimate (`fix::ncc`).
+    Ncc,
+    /// Descriptor retrieval, then verification against the map (`fix::retrieval`).
+    Retrieval,
+    /// Direct regression of the position (`fix::regression`).
+    Regression,
+}
+
+/// A retrieval candidate, for the record and the rerun view.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct FixCandidate {
+    pub position: LatLon,
+    /// Descriptor similarity (inner product of unit vectors).
+    pub similarity: f32,
+    /// The verification's NCC score, when it ran.
+    pub score: Option<f64>,
+}
+
+/// Why a requested fix was not fused.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub enum FixSkip {
+    /// The matcher gave no answer (the search window left the map, for example).
+    NoMatch(String),
+    /// Peak score below `min_fix_score`.
+    WeakPeak,
+    /// Best/second peak ratio below `min_peak_ratio`.
+    Ambiguous,
+    /// Held until the next frame's match confirms it.
+    Pending,
+    /// The next frame's match disagreed with the held one.
+    Disagreed,
+    /// The regression or retrieval fix source refused the frame (too uncertain, outside its
+    /// area; weak, indistinct or ambiguous).
+    Refused(String),
+}
+
+/// One requested fix and what became of it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FixRecord {
+    /// The time of the frame the fix came from (and at which it is fused).
+    pub t: f64,
+    pub source: FixSource,
+    /// The match's position (when the matcher answered).
+    pub position: Option<LatLon>,
+    pub score: f64,
+    pub peak_ratio: f64,
+    /// Distance of the match from the truth, m (evaluation only).
+    pub error: f64,
+    /// Search window side, px (0 for a regression or retrieval fix).
+    pub search_px: u32,
+    /// Retrieval: the radius searched around the estimate, m (infinite: the whole map).
+    pub search_m: f64,
+    /// Retrieval: the candidates and their verification.
+    pub candidates: Vec<FixCandidate>,
+    /// Seconds from the request to the answer reaching the filter (see [`FixLatency`]).
+    pub latency_s: f64,
+    /// When the answer reached the filter (the step's time; `None` when nothing was fused).
+    pub delivered_t: Option<f64>,
+    /// The fix's 1σ (major semi-axis), m: `fix_sigma` for a map match, the calibrated σ for
+    /// a regression fix.
+    pub sigma_m: f64,
+    /// The truth's squared Mahalanobis distance under the fix's own covariance (evaluation
+    /// only; NaN before an answer): the fix source's consistency apart from the filter's, χ²₂
+    /// mean 2 when its covariance is honest.
+    pub d2: f64,
+    /// The filter's outcome, when it was fused.
+    pub outcome: Option<FuseOutcome>,
+    pub skipped: Option<FixSkip>,
+}
+
+impl FixRecord {
+    /// A fix requested at `t`, before the matcher has answered.
+    pub(super) fn requested(t: f64, source: FixSource, search_px: u32, sigma_m: f64) -> Self {
+        Self {
+            t,
+            source,
+            position: None,
+            score: f64::NAN,
+            peak_ratio: f64::NAN,
+            error: f64::NAN,
+            search_px,
+            search_m: f64::NAN,
+            candidates: Vec::new(),
+            latency_s: 0.0,
+            delivered_t: None,
+            sigma_m,
+            d2: f64::NAN,
+            outcome: None,
+            skipped: None,
+        }
+    }
+}
+
+/// Time spent in each stage for one step, s.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct StageTimes {
+    pub vo: f64,
+    pub filter: f64,
+    pub fix: f64,
+}
+
+/// One navigator step, with the truth beside it for evaluation.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Step {
+    pub t: f64,
+    pub estimate: LatLon,
+    pub truth: LatLon,
+    /// Estimate and truth in the local frame of the start, m.
+    pub estimate_ne: (f64, f64),
+    pub truth_ne: (f64, f64),
+    /// Horizontal error, m.
+    pub error: f64,
+    pub position_std: f64,
+    /// Position covariance (north, east), m².
+    pub position_cov: [[f64; 2]; 2],
+    pub yaw: f64,
+    pub truth_yaw: f64,
+    pub heading_error: f64,
+    /// The odometry's fuse outcome; `None` on the first frame and when VO failed.
+    pub odometry: Option<FuseOutcome>,
+    /// Feature VO found no usable homography between this frame and the previous one.
+    pub vo_failed: bool,
+    /// VO-only dead reckoning (baseline), local frame, and its error, m.
+    pub vo_only_ne: (f64, f64),
+    pub vo_only_yaw: f64,
+    pub vo_only_error: f64,
+    /// VO + compass dead reckoning (baseline), local frame, and its error, m.
+    pub vo_compass_ne: (f64, f64),
+    pub vo_compass_yaw: f64,
+    pub vo_compass_error: f64,
+    /// Fixes-only baseline: the last usable fix, held; `None` before the first.
+    pub fix_only_ne: Option<(f64, f64)>,
+    pub fix_only_error: Option<f64>,
+    /// The fix requested at this frame, if any, as it stood when requested (its filter
+    /// outcome is set here only when it was fused in the same step).
+    pub fix: Option<FixRecord>,
+    /// Fix records whose answer reached the filter in this step (outcomes set).
+    pub delivered: Vec<FixRecord>,
+    /// The odometry's inlier correspondences (previous frame x, y → this frame x, y, px), when
+    /// the source reports them; `fly` keeps them only until the step is observed.
+    pub vo_matches: Vec<[f32; 4]>,
+    pub health: Health,
+    pub lost: bool,
+    pub times: StageTimes,
+}

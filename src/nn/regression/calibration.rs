@@ -1,0 +1,561 @@
+use super::*;
+
+/// The reference σ of the power-law calibration, m.
+pub const SIGMA_REF_M: f64 = 10.0;
+/// The reference familiarity of the calibration (about the median of camera-date views).
+pub const FAMILIARITY_REF: f64 = 0.75;
+
+/// A recalibration of σ fitted on validation views: each axis's σ (in metres) becomes
+/// `temperature · σ_ref · (σ / σ_ref)^exponent`, σ_ref = 10 m, ρ kept. With exponent 1 it is
+/// a plain temperature. The second parameter is there because the network's errors are a
+/// mixture: views it recognises, whose σ it overstates, and views it mistakes for another
+/// place, where σ is large but not large enough: one factor cannot shrink the first and widen
+/// the second (measured: the best single temperature left the 1σ/2σ/3σ coverage 12, 9 and 12
+/// points off on the validation views; see docs/regression.md).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Calibration {
+    pub temperature: f64,
+    #[serde(default = "one")]
+    pub exponent: f64,
+    /// σ is also multiplied by exp(gain · (0.75 − familiarity)): views unlike any trained
+    /// place get wider ellipses (default 0).
+    #[serde(default)]
+    pub familiarity_gain: f64,
+    /// The anchors head's covariance is the second moment, about the trained posterior's mean,
+    /// of the posterior with its logits multiplied by this (default 1: the trained moments).
+    /// It is the classifier's temperature scaling, applied to the spread only: below 1 a view
+    /// that a distant place could also explain gets a σ reaching it, while the mean stays the
+    /// trained posterior's (softening the mean too pulled it towards the area's centre: test
+    /// mean error 94 → 148 m). The date change makes such views common; the same-date
+    /// training never showed them.
+    #[serde(default = "one")]
+    pub logit_scale: f64,
+    /// Soften the posterior for the mean as well (`true`), or only for the spread about the
+    /// trained mean (`false`, default). See [`fit_full_calibration`] for which is chosen.
+    #[serde(default)]
+    pub soften_mean: bool,
+    /// Views it was fitted on.
+    pub views: usize,
+    /// Coverage of the 1σ/2σ/3σ ellipses on those views before and after.
+    pub coverage_before: [f64; 3],
+    pub coverage_after: [f64; 3],
+    /// Quantile recalibration of the ellipses' size ([`RadialMap`], `--calibration-mode
+    /// quantile`): None keeps the normal's kσ ellipses.
+    #[serde(default)]
+    pub radial: Option<RadialMap>,
+}
+
+pub(super) fn one() -> f64 {
+    1.0
+}
+
+/// Radii ρ (in σ of the χ²(2) normal) of the knots of a [`RadialMap`]: 0.25, 0.5, … 3.5.
+pub const RADIAL_KNOTS: usize = 14;
+
+/// The knot radius j (0-based), in σ.
+pub fn radial_knot(j: usize) -> f64 {
+    0.25 * (j + 1) as f64
+}
+
+/// Quantile recalibration of a bivariate normal's ellipses (Kuleshov et al. 2018's recipe,
+/// in its radial form for two dimensions): the ellipse that holds a normal's kσ probability,
+/// 1 − exp(−k²/2), is the calibrated covariance's ellipse of Mahalanobis radius
+/// `radius(k)`, the validation views' quantile of that probability. The normal's shape (ρ,
+/// σx/σy) and centre stay; only the radial profile follows the errors' own: a narrow core of
+/// recognised views and a heavy tail of mistaken ones, which no single σ scale fits at 1σ,
+/// 2σ and 3σ together (docs/regression.md).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RadialMap {
+    /// Mahalanobis radius under the calibrated covariance at each knot ρ_j = 0.25 (j + 1),
+    /// strictly increasing.
+    pub radius: [f64; RADIAL_KNOTS],
+}
+
+pub(super) fn knot_radii() -> [f64; RADIAL_KNOTS] {
+    std::array::from_fn(radial_knot)
+}
+
+/// The piecewise-linear map through (0, 0) and the increasing knots (xs, ys), the last
+/// knot's ratio ys/xs beyond it.
+pub(super) fn piecewise(x: f64, xs: &[f64; RADIAL_KNOTS], ys: &[f64; RADIAL_KNOTS]) -> f64 {
+    let mut prev = (0.0, 0.0);
+    for (&xj, &yj) in xs.iter().zip(ys) {
+        if x <= xj {
+            return prev.1 + (yj - prev.1) * (x - prev.0) / (xj - prev.0);
+        }
+        prev = (xj, yj);
+    }
+    prev.1 * x / prev.0
+}
+
+impl RadialMap {
+    /// The map fitted on `d2` (squared Mahalanobis distances under the calibrated covariance
+    /// of the validation views): knot j at the empirical quantile of probability
+    /// 1 − exp(−ρ_j²/2) (Hazen plotting positions, linear between order statistics). None for
+    /// fewer than 20 finite values. Knots past the largest value extend its radius ratio.
+    pub fn fit(d2: &[f64]) -> Option<Self> {
+        let mut r: Vec<f64> = d2.iter().filter(|d| d.is_finite() && **d >= 0.0).map(|d| d.sqrt()).collect();
+        if r.len() < 20 {
+            return None;
+        }
+        r.sort_by(f64::total_cmp);
+        let n = r.len() as f64;
+        let mut radius = [0.0; RADIAL_KNOTS];
+        let mut last = 0.0f64;
+        for j in 0..RADIAL_KNOTS {
+            let rho = radial_knot(j);
+            let p = 1.0 - (-0.5 * rho * rho).exp();
+            // Position of p among the order statistics: (i + 0.5) / n for the i-th (0-based).
+            let x = p * n - 0.5;
+            let q = if x <= 0.0 {
+                // Below the first order statistic: linear from (0, 0).
+                r[0] * p * n / 0.5
+            } else if x >= n - 1.0 {
+                // Beyond the sample: the previous knot's ratio carries on.
+                if j > 0 { radius[j - 1] * rho / radial_knot(j - 1) } else { r[r.len() - 1] }
+            } else {
+                let i = x.floor() as usize;
+                let f = x - i as f64;
+                r[i] * (1.0 - f) + r[i + 1] * f
+            };
+            let q = q.max(last * (1.0 + 1e-9) + 1e-12);
+            radius[j] = q;
+            last = q;
+        }
+        Some(Self { radius })
+    }
+
+    /// The calibrated radius, in σ, of a Mahalanobis radius `r` under the calibrated
+    /// covariance: linear between (0, 0) and the knots, the last knots' ratio beyond.
+    pub fn rho(&self, r: f64) -> f64 {
+        piecewise(r, &self.radius, &knot_radii())
+    }
+
+    /// The Mahalanobis radius (under the calibrated covariance) of the calibrated kσ
+    /// ellipse: the inverse of [`rho`](Self::rho).
+    pub fn radius(&self, k: f64) -> f64 {
+        piecewise(k, &knot_radii(), &self.radius)
+    }
+
+    /// Checks a map read from a card: finite, positive, strictly increasing radii.
+    pub fn validate(&self) -> Result<(), String> {
+        let mut last = 0.0;
+        for (j, &r) in self.radius.iter().enumerate() {
+            if !(r.is_finite() && r > last) {
+                return Err(format!(
+                    "radius[{j}] = {r}: the radii must be finite and strictly increasing from 0"
+                ));
+            }
+            last = r;
+        }
+        Ok(())
+    }
+}
+
+impl Calibration {
+    /// No change.
+    pub const IDENTITY: Calibration = Calibration {
+        temperature: 1.0,
+        exponent: 1.0,
+        familiarity_gain: 0.0,
+        logit_scale: 1.0,
+        soften_mean: false,
+        views: 0,
+        coverage_before: [0.0; 3],
+        coverage_after: [0.0; 3],
+        radial: None,
+    };
+    /// A calibrated σ, m, of a raw one of a view of this familiarity.
+    pub fn sigma(&self, sigma_m: f64, familiarity: f64) -> f64 {
+        let g = if self.familiarity_gain == 0.0 {
+            1.0
+        } else {
+            (self.familiarity_gain * (FAMILIARITY_REF - familiarity)).exp()
+        };
+        self.temperature * SIGMA_REF_M * (sigma_m / SIGMA_REF_M).powf(self.exponent) * g
+    }
+
+    /// The squared calibrated radius of a squared Mahalanobis distance `d2` under the
+    /// calibrated covariance: `d2` itself without a [`RadialMap`]. A truth lies in the
+    /// calibrated kσ ellipse when this is ≤ k².
+    pub fn radial_d2(&self, d2: f64) -> f64 {
+        match &self.radial {
+            Some(m) => m.rho(d2.max(0.0).sqrt()).powi(2),
+            None => d2,
+        }
+    }
+
+    /// The factor on the calibrated covariance's σ (its Mahalanobis radius) of the ellipse
+    /// that holds the normal's kσ probability: k without a [`RadialMap`].
+    pub fn ellipse_radius(&self, k: f64) -> f64 {
+        match &self.radial {
+            Some(m) => m.radius(k),
+            None => k,
+        }
+    }
+}
+
+/// Coverage of the 1σ/2σ/3σ ellipses: the share of squared Mahalanobis distances ≤ k².
+pub fn coverage(d2: &[f64], temperature: f64) -> [f64; 3] {
+    let n = d2.len().max(1) as f64;
+    let t2 = temperature * temperature;
+    let mut out = [0.0; 3];
+    for (k, o) in out.iter_mut().enumerate() {
+        let lim = ((k + 1) * (k + 1)) as f64;
+        *o = d2.iter().filter(|&&d| d / t2 <= lim).count() as f64 / n;
+    }
+    out
+}
+
+pub(super) fn worst_gap(c: &[f64; 3]) -> f64 {
+    (0..3).map(|k| (c[k] - NOMINAL_COVERAGE[k]).abs()).fold(0.0, f64::max)
+}
+
+/// The temperature whose 1σ/2σ/3σ coverage is closest to the nominal (the least worst of the
+/// three absolute gaps, on a log grid from 0.05 to 50 with 0.5% steps): the criterion
+/// itself, where the maximum-likelihood temperature (mean d² / 2) is dragged by a few gross
+/// errors into too wide 1σ ellipses. Exponent 1.
+pub fn fit_temperature(d2: &[f64]) -> Calibration {
+    let mut best = (f64::INFINITY, 1.0);
+    let mut t = 0.05;
+    while t <= 50.0 {
+        let g = worst_gap(&coverage(d2, t));
+        if g < best.0 - 1e-12 {
+            best = (g, t);
+        }
+        t *= 1.005;
+    }
+    Calibration {
+        temperature: best.1,
+        exponent: 1.0,
+        familiarity_gain: 0.0,
+        logit_scale: 1.0,
+        soften_mean: false,
+        views: d2.len(),
+        coverage_before: coverage(d2, 1.0),
+        coverage_after: coverage(d2, best.1),
+        radial: None,
+    }
+}
+
+/// Mean NLL (m, with ln 2π) of the truth under the recalibrated normals.
+pub fn calibrated_nll(scored: &[Scored], roi: &Roi, cal: &Calibration) -> f64 {
+    scored
+        .iter()
+        .map(|s| {
+            let m = s.prediction.covariance_ne(roi, cal);
+            (2.0 * std::f64::consts::PI).ln()
+                + 0.5 * m.determinant().max(1e-300).ln()
+                + 0.5 * s.d2_calibrated(roi, cal)
+        })
+        .sum::<f64>()
+        / scored.len().max(1) as f64
+}
+
+/// The (temperature, exponent, familiarity gain) of least NLL on `scored` (same grid as
+/// [`fit_calibration`]): a proper score, which rewards covering the gross errors and sharp
+/// ellipses around the good ones together.
+pub fn fit_calibration_nll(scored: &[Scored], roi: &Roi) -> Calibration {
+    fit_calibration_nll_at(scored, roi, None)
+}
+
+/// [`fit_calibration_nll`] with the familiarity gain held at `gain` (`None`: fitted on its
+/// grid like the temperature and exponent).
+pub fn fit_calibration_nll_at(scored: &[Scored], roi: &Roi, gain: Option<f64>) -> Calibration {
+    let mut best = (f64::INFINITY, Calibration::IDENTITY);
+    let grid = shapes(scored);
+    // A held gain: the grid's exponents at that gain (on the grid or off it).
+    let grid: Vec<Calibration> = match gain {
+        None => grid,
+        Some(g) => grid
+            .into_iter()
+            .filter(|c| c.familiarity_gain == 0.0)
+            .map(|c| Calibration { familiarity_gain: g, ..c })
+            .collect(),
+    };
+    for base in grid {
+        let mut t = 0.05;
+        while t <= 50.0 {
+            let c = Calibration { temperature: t, ..base };
+            let nll = calibrated_nll(scored, roi, &c);
+            if nll < best.0 {
+                best = (nll, c);
+            }
+            t *= 1.03;
+        }
+    }
+    with_coverage(scored, roi, best.1)
+}
+
+/// `cal` with its view count and its coverage before and after on `scored`.
+pub(super) fn with_coverage(scored: &[Scored], roi: &Roi, cal: Calibration) -> Calibration {
+    let raw: Vec<f64> = scored.iter().map(|s| s.d2).collect();
+    let after: Vec<f64> = scored.iter().map(|s| s.d2_calibrated(roi, &cal)).collect();
+    Calibration {
+        views: scored.len(),
+        coverage_before: coverage(&raw, 1.0),
+        coverage_after: coverage(&after, 1.0),
+        ..cal
+    }
+}
+
+/// The (familiarity gain, exponent) shapes of the calibration grids: gains 0–32 in steps of 4
+/// (anchors head only), exponents 0.5–4 in steps of 0.1.
+pub(super) fn shapes(scored: &[Scored]) -> Vec<Calibration> {
+    let anchors = scored.iter().any(|s| s.prediction.familiarity != 1.0);
+    let gains: Vec<f64> = if anchors { (0..=8).map(|g| 4.0 * g as f64).collect() } else { vec![0.0] };
+    let mut out = Vec::new();
+    for &gain in &gains {
+        for bi in 0..=35 {
+            out.push(Calibration {
+                exponent: 0.5 + 0.1 * bi as f64,
+                familiarity_gain: gain,
+                ..Calibration::IDENTITY
+            });
+        }
+    }
+    out
+}
+
+/// The (temperature, exponent, familiarity gain) whose 1σ/2σ/3σ coverage on `scored` is
+/// closest to the nominal (least worst gap, then least summed gap): exponents 0.5–4 in steps
+/// of 0.1, gains 0–32 in steps of 4 (anchors head only), temperatures on a log grid 0.02–50 in
+/// 1% steps. The logit scale is the network's (see [`fit_full_calibration`]).
+pub fn fit_calibration(scored: &[Scored], roi: &Roi) -> Calibration {
+    let mut best = (f64::INFINITY, f64::INFINITY, Calibration::IDENTITY);
+    for base in shapes(scored) {
+        // d² under this shape and temperature 1; a temperature then divides it by T².
+        let d2: Vec<f64> = scored.iter().map(|s| s.d2_calibrated(roi, &base)).collect();
+        let mut t = 0.02;
+        while t <= 50.0 {
+            let c = coverage(&d2, t);
+            let (g, sum) = (worst_gap(&c), (0..3).map(|k| (c[k] - NOMINAL_COVERAGE[k]).abs()).sum::<f64>());
+            if g < best.0 - 1e-12 || (g < best.0 + 1e-12 && sum < best.1) {
+                best = (g, sum, Calibration { temperature: t, ..base });
+            }
+            t *= 1.01;
+        }
+    }
+    with_coverage(scored, roi, best.2)
+}
+
+/// Which logit softening a calibration may use.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum CalibrationMode {
+    /// The spread only, the mean staying the trained posterior's; the σ map and the logit scale
+    /// of least validation NLL (default: the better navigator, measured in docs/regression.md).
+    #[default]
+    Spread,
+    /// The whole posterior, mean included, by the coverage criterion (least NLL of the fits
+    /// within [`CALIBRATION_TOLERANCE`] at 1σ/2σ/3σ).
+    Posterior,
+    /// Both, by the coverage criterion: the least NLL within tolerance.
+    Auto,
+    /// The spread only, by the coverage criterion: the σ map fitted to the 1σ/2σ/3σ coverage
+    /// at each logit scale, the least NLL within tolerance, else the least worst gap. The mean
+    /// stays the trained posterior's.
+    Coverage,
+    /// `Spread`'s normal (least NLL), then a quantile recalibration of its ellipses' size
+    /// ([`RadialMap`]) on the same views.
+    Quantile,
+}
+
+/// Largest coverage gap (absolute, at 1σ, 2σ and 3σ) a calibration may leave on the validation
+/// views to be preferred for its sharpness: 3 points, inside the issue's ±5 with room for the
+/// difference between validation and test views.
+pub const CALIBRATION_TOLERANCE: f64 = 0.03;
+
+/// The full recalibration of a network on a view set: for each logit scale 0.1–1.5 (anchors
+/// head; 1 for the others), softening the spread only and then the mean too, the σ map of
+/// [`fit_calibration`] on the predictions at that scale; of those within
+/// [`CALIBRATION_TOLERANCE`], the one of least NLL (else the least worst gap). Leaves the
+/// network at logit scale 1.
+pub fn fit_full_calibration(
+    net: &mut RegressionNet,
+    set: &ViewSet,
+    mode: CalibrationMode,
+) -> Result<Calibration, NnError> {
+    let input = head_input(net, set)?;
+    fit_full_calibration_of(net, &input, set, mode)
+}
+
+/// [`fit_full_calibration`] from the head's input of the set, computed once by the caller.
+pub(super) fn fit_full_calibration_of(
+    net: &mut RegressionNet,
+    input: &HeadInput,
+    set: &ViewSet,
+    mode: CalibrationMode,
+) -> Result<Calibration, NnError> {
+    let raw = score_input(net, input, set)?;
+    let scales: Vec<f64> =
+        if net.config.head == Head::Anchors { (1..=15).map(|k| 0.1 * k as f64).collect() } else { vec![1.0] };
+    // (worst gap, NLL, calibration) of each scale, softening the spread only, then the mean too.
+    let mut fits: Vec<(f64, f64, Calibration)> = Vec::new();
+    let modes: &[bool] = match mode {
+        CalibrationMode::Spread | CalibrationMode::Coverage | CalibrationMode::Quantile => &[false],
+        CalibrationMode::Posterior => &[true],
+        CalibrationMode::Auto => &[false, true],
+    };
+    for &soften_mean in modes {
+        for &k in &scales {
+            if soften_mean && k == 1.0 && mode == CalibrationMode::Auto {
+                continue;
+            }
+            net.set_logit_scale(k, soften_mean);
+            let sc = score_input(net, input, set)?;
+            let inner = if matches!(mode, CalibrationMode::Spread | CalibrationMode::Quantile) {
+                fit_calibration_nll(&sc, &net.roi)
+            } else {
+                fit_calibration(&sc, &net.roi)
+            };
+            let c = Calibration { logit_scale: k, soften_mean, ..inner };
+            let g = worst_gap(&c.coverage_after);
+            let nll = calibrated_nll(&sc, &net.roi, &c);
+            if std::env::var_os("PILOTAGE_DEBUG_CALIBRATION").is_some() {
+                eprintln!(
+                    "logit scale {k:.1} (mean too: {soften_mean}): worst gap {g:.3}, NLL {nll:.2}, {c:?}"
+                );
+            }
+            fits.push((g, nll, c));
+        }
+    }
+    // The sharpest (least NLL) of the scales whose coverage is within CALIBRATION_TOLERANCE of
+    // the nominal at 1σ, 2σ and 3σ; when none is, the least worst gap. Coverage alone would
+    // pick a posterior so soft that every mean sits near the area's centre.
+    let within: Vec<&(f64, f64, Calibration)> =
+        fits.iter().filter(|f| f.0 <= CALIBRATION_TOLERANCE).collect();
+    let pick = if matches!(mode, CalibrationMode::Spread | CalibrationMode::Quantile) {
+        fits.iter().min_by(|a, b| a.1.total_cmp(&b.1))
+    } else if within.is_empty() {
+        fits.iter().min_by(|a, b| a.0.total_cmp(&b.0))
+    } else {
+        within.into_iter().min_by(|a, b| a.1.total_cmp(&b.1))
+    };
+    let best = pick.map(|p| (p.0, p.1, p.2));
+    let mut c = best.expect("at least one scale").2;
+    if mode == CalibrationMode::Quantile {
+        net.set_logit_scale(c.logit_scale, c.soften_mean);
+        let sc = score_input(net, input, set);
+        net.set_logit_scale(1.0, false);
+        let d2: Vec<f64> = sc?.iter().map(|s| s.d2_calibrated(&net.roi, &c)).collect();
+        let map = RadialMap::fit(&d2).ok_or_else(|| NnError::BadConfig {
+            field: "val_views",
+            value: d2.len().to_string(),
+            reason: "a quantile recalibration needs at least 20 validation views with a finite distance",
+        })?;
+        c.radial = Some(map);
+        let after: Vec<f64> = d2.iter().map(|&d| c.radial_d2(d)).collect();
+        c.coverage_after = coverage(&after, 1.0);
+    }
+    net.set_logit_scale(1.0, false);
+    let raw_d2: Vec<f64> = raw.iter().map(|s| s.d2).collect();
+    Ok(Calibration { coverage_before: coverage(&raw_d2, 1.0), ..c })
+}
+
+/// The major semi-axis of a 2×2 covariance's 1σ ellipse (square root of its larger
+/// eigenvalue).
+pub fn major_sigma(c: &nalgebra::Matrix2<f64>) -> f64 {
+    let (a, b, d) = (c[(0, 0)], 0.5 * (c[(0, 1)] + c[(1, 0)]), c[(1, 1)]);
+    let mid = 0.5 * (a + d);
+    (mid + (0.25 * (a - d).powi(2) + b * b).sqrt()).max(0.0).sqrt()
+}
+
+/// A second calibration stage, for the fix source only: one factor on the calibrated σ,
+/// fitted on validation views rendered like the deployed camera (`effects`), so that the
+/// fixes the source returns and a filter would take (σ within `max_sigma_m`, inside a
+/// `gate_sigma` innovation gate) have a mean squared Mahalanobis distance of 2, the χ²(2)
+/// mean a filter's NIS test expects.
+///
+/// Why a second stage: the card's [`Calibration`] is fitted on the validation camera's
+/// photometric mix (blur, haze, clouds) over all views, where the population of errors has a
+/// heavy tail; a clean camera's returned fixes are much better than their σ says (measured on
+/// the shipped model: 83% inside the 1σ ellipse against the nominal 39%, and a flight's mean
+/// NIS of 0.57).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeployedScale {
+    /// Multiplies the calibrated σ of every fix.
+    pub scale: f64,
+    /// The photometric effects of the views it was fitted on.
+    pub effects: crate::nn::pairs::Effects,
+    /// The fix source's limit and the filter's gate it was fitted for.
+    pub max_sigma_m: f64,
+    pub gate_sigma: f64,
+    /// Validation views, how many of them the fit kept (returned and inside the gate), and how
+    /// many were returned but fell outside the gate (a filter would reject them).
+    pub views: usize,
+    pub kept: usize,
+    pub gated: usize,
+    /// Mean squared Mahalanobis distance of all returned fixes after, gated ones included
+    /// (the heavy tail a Gaussian cannot carry: views mistaken for another place).
+    pub mean_d2_returned: f64,
+    /// Mean squared Mahalanobis distance of the kept fixes before (scale 1, the views the
+    /// source returns at scale 1) and after.
+    pub mean_d2_before: f64,
+    pub mean_d2_after: f64,
+    /// Coverage of the 1σ/2σ/3σ ellipses of the kept fixes after.
+    pub coverage_after: [f64; 3],
+}
+
+/// Fits [`DeployedScale::scale`] on scored views: `major` is each view's calibrated 1σ major
+/// semi-axis (m) and `d2` its squared Mahalanobis distance under the calibrated covariance.
+/// The kept set depends on the scale (a smaller σ lets more views pass `max_sigma_m`, and
+/// moves the gate), so the fit is a fixed point: s ← s·√(mean d²(s) / 2), from s = 1.
+/// Returns None when no view is kept.
+pub fn fit_deployed_scale(
+    major: &[f64],
+    d2: &[f64],
+    max_sigma_m: f64,
+    gate_sigma: f64,
+    effects: crate::nn::pairs::Effects,
+) -> Option<DeployedScale> {
+    // d² at scale s of the fixes the source returns (σ within the limit), and of those the
+    // filter's gate keeps.
+    let returned = |s: f64| -> Vec<f64> {
+        major
+            .iter()
+            .zip(d2)
+            .filter(|(m, d)| m.is_finite() && d.is_finite() && **m * s <= max_sigma_m)
+            .map(|(_, d)| d / (s * s))
+            .collect()
+    };
+    let kept =
+        |s: f64| -> Vec<f64> { returned(s).into_iter().filter(|d| *d <= gate_sigma * gate_sigma).collect() };
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let before = kept(1.0);
+    let mut s = 1.0f64;
+    let mut k = before.clone();
+    for _ in 0..200 {
+        if k.is_empty() {
+            return None;
+        }
+        let next = s * (mean(&k) / 2.0).sqrt();
+        let done = (next / s - 1.0).abs() < 1e-6;
+        s = next;
+        k = kept(s);
+        if done {
+            break;
+        }
+    }
+    if k.is_empty() {
+        return None;
+    }
+    let returned = returned(s);
+    Some(DeployedScale {
+        scale: s,
+        effects,
+        max_sigma_m,
+        gate_sigma,
+        views: major.len(),
+        kept: k.len(),
+        gated: returned.len() - k.len(),
+        mean_d2_returned: mean(&returned),
+        mean_d2_before: mean(&before),
+        mean_d2_after: mean(&k),
+        coverage_after: coverage(&k, 1.0),
+    })
+}

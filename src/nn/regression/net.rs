@@ -1,0 +1,448 @@
+use super::*;
+
+/// One prediction, in ROI-normalised units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prediction {
+    pub x: f64,
+    pub y: f64,
+    pub sigma_x: f64,
+    pub sigma_y: f64,
+    pub rho: f64,
+    /// How familiar the view looks: the anchors head's largest cosine between the descriptor
+    /// and a prototype (1 for the other heads). A view of another date or season that
+    /// resembles no trained place scores low, and its σ deserves less trust.
+    pub familiarity: f64,
+}
+
+impl Prediction {
+    /// Squared Mahalanobis distance of a normalised (x, y) from this prediction.
+    pub fn mahalanobis2(&self, x: f64, y: f64) -> f64 {
+        let (zx, zy) = ((x - self.x) / self.sigma_x, (y - self.y) / self.sigma_y);
+        let q = 1.0 - self.rho * self.rho;
+        (zx * zx - 2.0 * self.rho * zx * zy + zy * zy) / q
+    }
+    /// The covariance in metres, (north, east) order, σ recalibrated by `cal`.
+    pub fn covariance_ne(&self, roi: &Roi, cal: &Calibration) -> nalgebra::Matrix2<f64> {
+        let sn = cal.sigma(self.sigma_y * roi.height_m, self.familiarity);
+        let se = cal.sigma(self.sigma_x * roi.width_m, self.familiarity);
+        let c = self.rho * sn * se;
+        nalgebra::Matrix2::new(sn * sn, c, c, se * se)
+    }
+}
+
+/// Feature batch norm → FC + ReLU + dropout → FC + ReLU + dropout → linear outputs.
+pub(super) struct Mlp {
+    pub(super) feat_bn: nn::BatchNorm,
+    pub(super) fc1: nn::Linear,
+    pub(super) fc2: nn::Linear,
+    pub(super) head: nn::Linear,
+}
+
+/// The regression network and its weights.
+pub struct RegressionNet {
+    pub config: RegressionConfig,
+    pub roi: Roi,
+    pub(super) vs: nn::VarStore,
+    pub(super) backbone: Backbone,
+    pub(super) gem_p: Tensor,
+    /// The place descriptor's FC layer (to D, then L2 norm), when `descriptor_dim` > 0.
+    pub(super) desc_fc: Option<nn::Linear>,
+    /// The FC layers with dropout and the linear head (direct and grid heads).
+    pub(super) mlp: Option<Mlp>,
+    /// Grid head: the cell centres' x and y [K²] (constants); anchors head: the learned
+    /// positions.
+    pub(super) cells: Option<(Tensor, Tensor)>,
+    /// Anchors head: prototypes [M, D], log of the logit scale [1], log σ₀ [2].
+    pub(super) anchors: Option<(Tensor, Tensor, Tensor)>,
+    /// Anchors head with `mirror_weight` > 0: the unit descriptors of the carried map's
+    /// mirrored views at the anchors' places [M, D] (not trained).
+    pub(super) mirror: Option<Tensor>,
+    /// Anchors head with `turn_weight` > 0: the unit descriptors of the carried map's views at
+    /// the anchors' places, turned by each of [`TURNS`] [2M, D] (not trained).
+    pub(super) turns: Option<Tensor>,
+    /// The descriptor's whitening, mean [D] and matrix [D, D] (not trained: fitted on the bank),
+    /// when `config.whitening` > 0.
+    pub(super) whiten: Option<(Tensor, Tensor)>,
+    /// FNV-1a 64 of the weights file it was loaded from (0 for a fresh network).
+    pub fingerprint: u64,
+    /// The descriptor model the backbone was copied from, and its fingerprint.
+    pub(super) backbone_source: Option<(PathBuf, u64)>,
+    /// Multiplies the anchors head's logits (a calibration's `logit_scale`; 1 = raw), for the
+    /// spread only or for the mean too.
+    pub(super) logit_scale: f64,
+    pub(super) soften_mean: bool,
+}
+
+/// Bounds of log σ in normalised units: e^−9 of a 1 km area is 0.1 m, e^0 the whole area.
+pub(super) const LOG_SIGMA_RANGE: (f64, f64) = (-9.0, 0.0);
+
+/// (μ, log σ, ρ) of a softmax `p` [N, K] over places at (px, py) [K], plus a spread σ₀²
+/// [N or 1, 2].
+pub(super) fn moments(p: &Tensor, px: &Tensor, py: &Tensor, s0: &Tensor) -> (Tensor, Tensor, Tensor) {
+    let (lo, hi) = LOG_SIGMA_RANGE;
+    let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
+    let (mx, my) = (m(px), m(py));
+    let vx = (m(&px.square()) - mx.square()).clamp_min(0.0) + s0.narrow(1, 0, 1);
+    let vy = (m(&py.square()) - my.square()).clamp_min(0.0) + s0.narrow(1, 1, 1);
+    let cov = m(&(px * py)) - &mx * &my;
+    let rho = (cov / (&vx * &vy).sqrt()).clamp(-0.95, 0.95);
+    let ls = (Tensor::cat(&[vx, vy], 1).log() * 0.5).clamp(lo, hi);
+    (Tensor::cat(&[mx, my], 1), ls, rho)
+}
+
+impl RegressionNet {
+    pub fn new(config: RegressionConfig, roi: Roi, device: Device) -> Result<Self, NnError> {
+        config.validate()?;
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let backbone = Backbone::new(&root, config.base_channels as i64);
+        let ch = backbone.out_channels;
+        let h = config.hidden as i64;
+        let gem_p = root.var("gem_p", &[1], nn::Init::Const(3.0));
+        let desc_fc = (config.descriptor_dim > 0)
+            .then(|| nn::linear(&root / "fc", ch, config.descriptor_dim as i64, Default::default()));
+        let fdim = if config.descriptor_dim > 0 { config.descriptor_dim as i64 } else { ch };
+        let whiten = (config.whitening > 0.0).then(|| {
+            let w = &root / "whiten";
+            (w.zeros_no_train("mean", &[fdim]), w.zeros_no_train("matrix", &[fdim, fdim]))
+        });
+        let k = config.grid_cells as i64;
+        let mut anchors = None;
+        let mut mirror = None;
+        let mut turns = None;
+        let mut mlp = None;
+        let mut cells = None;
+        if config.head == Head::Anchors {
+            let m = config.anchors as i64;
+            let a = &root / "anchors";
+            let w = a.var("prototypes", &[m, fdim], nn::Init::Randn { mean: 0.0, stdev: 1.0 });
+            let px = a.var("x", &[m], nn::Init::Uniform { lo: 0.0, up: 1.0 });
+            let py = a.var("y", &[m], nn::Init::Uniform { lo: 0.0, up: 1.0 });
+            let scale = a.var("log_scale", &[1], nn::Init::Const(20f64.ln()));
+            let s0 = a.var("log_sigma0", &[2], nn::Init::Const(-4.0));
+            anchors = Some((w, scale, s0));
+            cells = Some((px, py));
+            if config.mirror_weight > 0.0 {
+                mirror = Some(a.zeros_no_train("mirror_prototypes", &[m, fdim]));
+            }
+            if config.turn_weight > 0.0 {
+                turns = Some(a.zeros_no_train("turn_prototypes", &[TURNS.len() as i64 * m, fdim]));
+            }
+        } else {
+            let outs = if config.head == Head::Grid { k * k + 2 } else { 5 };
+            // The direct head starts near the centre of the area with σ ≈ 0.14 of it; the grid
+            // head uniform over the cells, σ₀ half a cell.
+            let head = nn::linear(
+                &root / "head",
+                h,
+                outs,
+                nn::LinearConfig {
+                    ws_init: nn::Init::Randn { mean: 0.0, stdev: 1e-3 },
+                    bs_init: Some(nn::Init::Const(0.0)),
+                    bias: true,
+                },
+            );
+            let bias = head.bs.as_ref().expect("the head has a bias");
+            if config.head == Head::Direct {
+                tch::no_grad(|| {
+                    let _ = bias.narrow(0, 2, 2).fill_(-2.0);
+                });
+            } else {
+                tch::no_grad(|| {
+                    let _ = bias.narrow(0, k * k, 2).fill_((0.5 / k as f64).ln());
+                });
+                let c: Vec<f32> = (0..k).map(|i| (i as f32 + 0.5) / k as f32).collect();
+                // Cell (row j, column i) at index j·K + i: x = c[i], y = c[j].
+                let xs: Vec<f32> = (0..k * k).map(|n| c[(n % k) as usize]).collect();
+                let ys: Vec<f32> = (0..k * k).map(|n| c[(n / k) as usize]).collect();
+                cells = Some((
+                    Tensor::from_slice(&xs).to_device(device),
+                    Tensor::from_slice(&ys).to_device(device),
+                ));
+            }
+            mlp = Some(Mlp {
+                feat_bn: nn::batch_norm1d(&root / "feat_bn", fdim, Default::default()),
+                fc1: nn::linear(&root / "mlp1", fdim, h, Default::default()),
+                fc2: nn::linear(&root / "mlp2", h, h, Default::default()),
+                head,
+            });
+        }
+        Ok(Self {
+            config,
+            roi,
+            vs,
+            backbone,
+            gem_p,
+            desc_fc,
+            mlp,
+            cells,
+            anchors,
+            mirror,
+            turns,
+            whiten,
+            fingerprint: 0,
+            backbone_source: None,
+            logit_scale: 1.0,
+            soften_mean: false,
+        })
+    }
+
+    pub fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+    /// Multiplies the anchors head's logits from now on (1 = the trained network): for the
+    /// covariance only, or with `soften_mean` for the mean too.
+    pub fn set_logit_scale(&mut self, k: f64, soften_mean: bool) {
+        self.logit_scale = k;
+        self.soften_mean = soften_mean;
+    }
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// Copies the backbone's and GeM's weights from another model's file (a place descriptor
+    /// model): every variable of this network whose name starts `stem`, `s1b1` … or is `gem_p`
+    /// must be in the file with the same shape.
+    pub fn init_backbone_from(&mut self, path: &Path) -> Result<(), NnError> {
+        let file_err = |reason: String| NnError::File { path: path.into(), reason };
+        let card: crate::nn::descriptor::DescriptorCard =
+            crate::nn::read_card(path, crate::nn::descriptor::CARD_KIND, "place descriptor model")?;
+        let v = self.config.view();
+        if card.config.input != v.input || card.config.view_m != v.view_m {
+            return Err(file_err(format!(
+                "its views are {} px over {} m, this network's {} px over {} m: the features would not match",
+                card.config.input, card.config.view_m, v.input, v.view_m
+            )));
+        }
+        let copied = copy_tensors(&self.vs, path, |n| !is_head_var(n), false)?;
+        if copied == 0 {
+            return Err(file_err("no backbone tensor to copy".into()));
+        }
+        self.backbone_source = Some((path.to_path_buf(), crate::nn::descriptor::file_fingerprint(path)?));
+        Ok(())
+    }
+
+    /// Anchors head: the prototypes and positions start from a random subset of training
+    /// features and their targets (no-op for the other heads).
+    pub fn init_anchors(&mut self, features: &Tensor, targets: &Tensor, seed: u64) {
+        if let (Some((w, _, _)), Some((px, py))) = (&self.anchors, &self.cells) {
+            tch::manual_seed(seed as i64);
+            let n = features.size()[0];
+            let m = w.size()[0].min(n);
+            let idx = Tensor::randperm(n, (Kind::Int64, features.device())).narrow(0, 0, m);
+            tch::no_grad(|| {
+                w.shallow_clone().narrow(0, 0, m).copy_(&features.index_select(0, &idx));
+                let t = targets.index_select(0, &idx);
+                px.shallow_clone().narrow(0, 0, m).copy_(&t.select(1, 0));
+                py.shallow_clone().narrow(0, 0, m).copy_(&t.select(1, 1));
+            });
+        }
+    }
+}
+
+impl RegressionNet {
+    /// The head's outputs [N, 6]: μx, μy (normalised), log σx, log σy (clamped), ρ, and the
+    /// view's familiarity (see [`Prediction::familiarity`]).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let bn_train = train && !self.config.frozen_backbone;
+        self.head_t(&self.features_t(x, bn_train), train)
+    }
+
+    /// The features the head reads, of views [N, 1, S, S]: the pooled backbone [N, 8c] or,
+    /// with `descriptor_dim`, the unit place descriptor [N, D], whitened when the config says so.
+    pub fn features_t(&self, x: &Tensor, train: bool) -> Tensor {
+        self.whiten_t(&self.raw_features_t(x, train))
+    }
+
+    /// [`features_t`](Self::features_t) before the whitening.
+    pub(super) fn raw_features_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let f = gem(&self.backbone.forward_t(x, train), &self.gem_p);
+        match &self.desc_fc {
+            Some(fc) => {
+                let d = f.apply(fc);
+                &d / (d.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12)
+            }
+            None => f,
+        }
+    }
+
+    /// Whitened unit descriptors of unit descriptors `f` [N, D] (`f` itself without whitening).
+    pub(super) fn whiten_t(&self, f: &Tensor) -> Tensor {
+        match &self.whiten {
+            Some((mean, matrix)) => {
+                let y = (f - mean).matmul(&matrix.transpose(0, 1));
+                &y / (y.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12)
+            }
+            None => f.shallow_clone(),
+        }
+    }
+
+    /// Fits the whitening on unwhitened descriptors `f` [N, D] (the bank's views of the carried
+    /// map) with the retrieval index's fit ([`crate::whiten::fit`]); with `matched` (unwhitened
+    /// descriptors of camera views and of the carried map at the same places, [M, D] each), the
+    /// whitening learnt from those pairs instead ([`crate::whiten::fit_matched`]), centred on
+    /// the bank's mean.
+    pub(super) fn fit_whitening(
+        &mut self,
+        f: &Tensor,
+        matched: Option<(&Tensor, &Tensor)>,
+    ) -> Result<(), NnError> {
+        let Some((mean, matrix)) = &mut self.whiten else { return Ok(()) };
+        let s = self.config.whitening;
+        let (n, d) = (f.size()[0], f.size()[1]);
+        let rows_of =
+            |t: &Tensor| Vec::<f32>::try_from(t.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1));
+        let rows = rows_of(f)?;
+        let fitted = match matched {
+            None => crate::whiten::fit(&rows, d as usize, s),
+            Some((q, r)) => crate::whiten::fit_matched(&rows_of(q)?, &rows_of(r)?, &rows, d as usize, s),
+        };
+        let what = if matched.is_some() { "matched pairs" } else { "bank views" };
+        let m = matched.map_or(n, |(q, _)| q.size()[0]);
+        let w = fitted.map_err(|e| {
+            let (value, reason) = match e {
+                crate::whiten::WhitenError::TooFewRows { .. } => {
+                    (format!("{s} with {m} {what} of D {d}"), "a whitening needs more views than D")
+                }
+                crate::whiten::WhitenError::NoVariance => {
+                    (format!("{s}"), "the descriptors (or their differences) do not vary")
+                }
+                _ => (format!("{s}"), "the descriptors are not finite, or the shrinkage is not positive"),
+            };
+            NnError::BadConfig { field: "whitening", value, reason }
+        })?;
+        let dev = mean.device();
+        tch::no_grad(|| {
+            mean.copy_(&Tensor::from_slice(&w.mean).to_device(dev));
+            matrix.copy_(&Tensor::from_slice(&w.matrix).view([d, d]).to_device(dev));
+        });
+        Ok(())
+    }
+
+    /// The head's outputs from pooled features (see [`forward_t`](Self::forward_t)).
+    pub fn head_t(&self, f: &Tensor, train: bool) -> Tensor {
+        let (lo, hi) = LOG_SIGMA_RANGE;
+        let mut familiarity = None;
+        let (mu, ls, rho) = if let (Some((w, scale, _)), Some(_)) = (&self.anchors, &self.cells) {
+            let wn = w / (w.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12);
+            let cos = f.matmul(&wn.transpose(0, 1));
+            familiarity = Some(cos.amax([1i64].as_slice(), true));
+            let logits = (cos * scale.exp()).dropout(self.config.dropout, train);
+            self.anchors_posterior_t(&logits, !train)
+        } else {
+            let m = self.mlp.as_ref().expect("a direct or grid head has its MLP");
+            let p = self.config.dropout;
+            let h = f
+                .apply_t(&m.feat_bn, train)
+                .apply(&m.fc1)
+                .relu()
+                .dropout(p, train)
+                .apply(&m.fc2)
+                .relu()
+                .dropout(p, train);
+            let o = m.head.forward_t(&h, train);
+            match &self.cells {
+                None => (
+                    o.narrow(1, 0, 2) + 0.5,
+                    o.narrow(1, 2, 2).clamp(lo, hi),
+                    o.narrow(1, 4, 1).tanh() * 0.95,
+                ),
+                Some((px, py)) => {
+                    let kk = px.size()[0];
+                    let p = o.narrow(1, 0, kk).softmax(1, Kind::Float);
+                    let s0 = (o.narrow(1, kk, 2) * 2.0).clamp(2.0 * lo, 2.0 * hi).exp();
+                    moments(&p, px, py, &s0)
+                }
+            }
+        };
+        let fam = familiarity.unwrap_or_else(|| mu.narrow(1, 0, 1).ones_like());
+        self.outputs_t(mu, ls, rho, fam)
+    }
+
+    /// The network's output columns ([`OUTPUTS`]) of a posterior's (μ, log σ, ρ) and the
+    /// views' familiarity.
+    pub(super) fn outputs_t(&self, mu: Tensor, ls: Tensor, rho: Tensor, fam: Tensor) -> Tensor {
+        let rho = match self.config.uncertainty {
+            Uncertainty::Bivariate => rho,
+            Uncertainty::Independent => rho * 0.0,
+        };
+        Tensor::cat(&[mu, ls, rho, fam], 1)
+    }
+
+    /// The anchors head's (μ, log σ, ρ) of logits over its places [N, M]: the moments of
+    /// their softmax (at the calibration's logit scale) plus the learned spread σ₀². With
+    /// `refine` and [`RegressionConfig::refine_scale`] > 0 the mean is the refined one
+    /// ([`refined_mean_t`](Self::refined_mean_t)) and the spread its second moment about it.
+    pub(super) fn anchors_posterior_t(&self, logits: &Tensor, refine: bool) -> (Tensor, Tensor, Tensor) {
+        let (lo, hi) = LOG_SIGMA_RANGE;
+        let (Some((_, _, s0)), Some((px, py))) = (&self.anchors, &self.cells) else {
+            unreachable!("called for the anchors head only")
+        };
+        let p = if self.soften_mean { logits * self.logit_scale } else { logits.shallow_clone() }
+            .softmax(1, Kind::Float);
+        let s0 = (s0.clamp(lo, hi) * 2.0).exp().unsqueeze(0);
+        let (px, py) = (px.clamp(0.0, 1.0), py.clamp(0.0, 1.0));
+        let refine = refine && self.config.refine_scale > 0.0;
+        if !refine && (self.logit_scale == 1.0 || self.soften_mean) {
+            return moments(&p, &px, &py, &s0);
+        }
+        // The mean from the trained posterior (or refined), the covariance the second moment
+        // of the softened posterior (the trained one uncalibrated) about that mean.
+        let (mx, my) = if refine {
+            self.refined_mean_t(logits, &px, &py)
+        } else {
+            let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
+            (m(&px), m(&py))
+        };
+        let ps = if self.logit_scale == 1.0 || self.soften_mean {
+            p
+        } else {
+            (logits * self.logit_scale).softmax(1, Kind::Float)
+        };
+        let (dx, dy) = (px.unsqueeze(0) - &mx, py.unsqueeze(0) - &my);
+        let sum = |t: Tensor| (&ps * t).sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
+        let vx = sum(dx.square()) + s0.narrow(1, 0, 1);
+        let vy = sum(dy.square()) + s0.narrow(1, 1, 1);
+        let cov = sum(&dx * &dy);
+        let rho = (cov / (&vx * &vy).sqrt()).clamp(-0.95, 0.95);
+        let ls = (Tensor::cat(&[vx, vy], 1).log() * 0.5).clamp(lo, hi);
+        (Tensor::cat(&[mx, my], 1), ls, rho)
+    }
+
+    /// The refined mean [N, 1] × 2 of logits [N, M] ([`RegressionConfig::refine_scale`]): the
+    /// softmax of the logits times the refinement's scale over the anchors (at `px`, `py`,
+    /// normalised) within [`RegressionConfig::refine_radius_m`] of each row's most likely one.
+    pub(super) fn refined_mean_t(&self, logits: &Tensor, px: &Tensor, py: &Tensor) -> (Tensor, Tensor) {
+        let best = logits.argmax(1, false);
+        let (cx, cy) = (px.index_select(0, &best).unsqueeze(1), py.index_select(0, &best).unsqueeze(1));
+        let d2 = ((px.unsqueeze(0) - cx) * self.roi.width_m).square()
+            + ((py.unsqueeze(0) - cy) * self.roi.height_m).square();
+        let r = self.config.refine_radius_m;
+        let w = (logits * self.config.refine_scale)
+            .masked_fill(&d2.gt(r * r), f64::NEG_INFINITY)
+            .softmax(1, Kind::Float);
+        (w.matmul(&px.unsqueeze(1)), w.matmul(&py.unsqueeze(1)))
+    }
+
+    /// The anchors head's output ([`OUTPUTS`] columns) for logits it did not compute itself
+    /// (the combined logits of [`disc_logits`](Self::disc_logits)) and the views'
+    /// familiarity [N, 1]. No dropout.
+    pub fn head_from_logits_t(&self, logits: &Tensor, familiarity: &Tensor) -> Tensor {
+        let (mu, ls, rho) = self.anchors_posterior_t(logits, true);
+        self.outputs_t(mu, ls, rho, familiarity.shallow_clone())
+    }
+}
+
+impl RegressionNet {
+    /// Predictions for prepared views (from [`prepare_view`] with [`RegressionConfig::view`]).
+    pub fn predict(&self, views: &[Vec<f32>]) -> Result<Vec<Prediction>, NnError> {
+        let mut out = Vec::with_capacity(views.len());
+        for chunk in views.chunks(128) {
+            let x = views_batch(chunk, self.config.input)?.to_device(self.device());
+            let o = tch::no_grad(|| self.forward_t(&x, false));
+            let v = Vec::<f64>::try_from(o.to_kind(Kind::Double).to_device(Device::Cpu).flatten(0, -1))?;
+            out.extend(v.chunks(OUTPUTS).map(prediction_of));
+        }
+        Ok(out)
+    }
+}
