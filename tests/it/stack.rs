@@ -1,7 +1,7 @@
 //! The heavy stack links and runs: libtorch through tch (without LD_LIBRARY_PATH), rerun
 //! recordings that the real `rerun` CLI accepts, and the CLI's honesty about unfinished commands.
 
-mod common;
+use crate::common;
 
 #[cfg(feature = "nn")]
 #[test]
@@ -31,7 +31,7 @@ fn locate_writes_a_recording_that_rerun_verifies() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&st.stdout);
     assert!(st.status.success(), "locate failed: {stdout}\n{}", String::from_utf8_lossy(&st.stderr));
-    // The printed error is a real number below the cross-date bound of tests/locate.rs.
+    // The printed error is a real number below the cross-date bound of tests/it/locate.rs.
     let line = stdout.lines().find(|l| l.starts_with("error")).expect("an error line");
     let err_m: f64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
     assert!(err_m < 5.0, "{line}");

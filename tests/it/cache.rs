@@ -1,6 +1,6 @@
 //! The tile cache keeps its memory limit and serves repeated tiles without decoding again.
 
-mod common;
+use crate::common;
 
 use pilotage::map::{MapSource, RenderRequest, TileCache, TilePyramid, XyzTiles};
 use std::sync::Arc;

@@ -2,7 +2,7 @@
 //! WorldView-2) with feature VO and map-matching fixes through the EKF.
 #![cfg(feature = "vision")]
 
-mod common;
+use crate::common;
 
 use pilotage::camera::{Camera, Intrinsics};
 use pilotage::filters::FuseOutcome;

@@ -1,7 +1,7 @@
 //! Feature homographies on real photographs (Debian opencv-doc samples), not simulated frames.
 #![cfg(feature = "vision")]
 
-mod common;
+use crate::common;
 
 use nalgebra::{Matrix3, Vector3};
 use pilotage::vo::feature::{OrbConfig, estimate_homography};
@@ -98,8 +98,8 @@ fn aligned_ncc(a: &[u8], b: &[u8], w: u32, hgt: u32, h: &Matrix3<f64>) -> (f64, 
 /// ratio test taken against the nearest feature *elsewhere* (the simulation detects each
 /// feature several times), ORB gives 71 inliers of 329 matches (21.6%), and the homography
 /// aligns the two: aero3 and aero1 warped through it correlate at 0.654 over their overlap (48%
-/// of aero3), 0.526 with the homography shifted by 4 px, −0.07 for plain ORB's. Measured
-/// 2026-12-13 (release 39 s; SIFT at tilts 5: 51 of 236, 0.652, 63 s). The overlay
+/// of aero3), 0.526 with the homography shifted by 4 px, −0.07 for plain ORB's. Measured in
+/// a release build (39 s; SIFT at tilts 5: 51 of 236, 0.652, 63 s). The overlay
 /// (warped aero1 red, aero3 green) puts the main road and the industrial blocks on each other;
 /// tall buildings stand apart (parallax: a homography holds for the ground plane only).
 #[test]

@@ -1,7 +1,7 @@
 //! Bad map input gives clear errors that name the file and the value; MBTiles agree with the
 //! XYZ folder they were packed from.
 
-mod common;
+use crate::common;
 
 use pilotage::camera::{CameraError, Pose};
 use pilotage::geo::{LatLon, WebMercator};

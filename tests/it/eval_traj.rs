@@ -2,7 +2,7 @@
 //! ground truth and ORB-SLAM estimate; TUM freiburg1_xyz with RGBD-SLAM, whose timestamps
 //! must be associated). Issue 8 asks for agreement within 1e-6.
 
-mod common;
+use crate::common;
 
 use pilotage::eval::traj::{self, Align, Delta, EvoStats, PoseRelation, Trajectory};
 use std::path::PathBuf;

@@ -1,18 +1,15 @@
-//! Two regression heads read as one (issue 7, `nn::regression_pair`): the pick and the folded
-//! calibration against closed forms, the pair's card (its members' fingerprints, their views,
-//! foreign files), and the shipped pair on the test views of the date it was never trained on.
+//! Two regression heads read as one (issue 7, `nn::regression_pair`): the pair's card (its
+//! members' fingerprints, their views, foreign files), and the shipped pair on the test views of
+//! the date it was never trained on. The pick, the folded calibration, the fused mean and the
+//! tone curve against their closed forms are unit tests beside them (`cargo test --lib`).
 #![cfg(feature = "nn")]
 
-mod common;
+use crate::common;
 use common::{eval_json, num};
 
 use pilotage::fix::regression::{Regression, RegressionFixConfig};
-use pilotage::map::GeoBounds;
-use pilotage::nn::regression::{Calibration, FrameTone, NOMINAL_COVERAGE, Prediction, Roi, TONE_GAMMA_RANGE};
-use pilotage::nn::regression_pair::{
-    PairCovariance, PairOptions, RegressionPair, calibrated_prediction, combined, ellipse_size, fused_mean,
-    mean_covariance, pick, with_disagreement,
-};
+use pilotage::nn::regression::{FrameTone, NOMINAL_COVERAGE};
+use pilotage::nn::regression_pair::{PairOptions, RegressionPair};
 use std::path::{Path, PathBuf};
 
 /// The shipped models' folder, libtorch at one thread (the tests run two at a time on the
@@ -44,200 +41,6 @@ const PAIR_FILES: [&str; 9] = [
 fn copy_pair(dir: &Path) {
     for f in PAIR_FILES {
         std::fs::copy(models().join(f), dir.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
-    }
-}
-
-fn p(x: f64, y: f64, sx: f64, sy: f64, rho: f64, familiarity: f64) -> Prediction {
-    Prediction { x, y, sigma_x: sx, sigma_y: sy, rho, familiarity }
-}
-
-/// The pick takes the smaller 1σ ellipse (σx σy √(1 − ρ²), its area over π), the first on a
-/// tie, and never a NaN one; a member's calibration folded into σ gives the covariance that
-/// calibration gives the raw prediction, to rounding.
-#[test]
-fn the_pick_and_the_folded_calibration() {
-    // Ellipse sizes 0.01·0.02·√(1 − 0.09) = 1.908e-4 and 0.015² = 2.25e-4: the first, though its
-    // larger σ is the larger of the four.
-    let a = p(0.5, 0.5, 0.01, 0.02, 0.3, 0.8);
-    let b = p(0.4, 0.6, 0.015, 0.015, 0.0, 0.8);
-    assert!((ellipse_size(&a) - 0.01 * 0.02 * 0.91f64.sqrt()).abs() < 1e-15);
-    assert_eq!(pick(&a, &b), 0);
-    assert_eq!(pick(&b, &a), 1);
-    assert_eq!(pick(&a, &a), 0);
-    let nan = p(0.5, 0.5, f64::NAN, 0.01, 0.0, 0.8);
-    assert_eq!(pick(&nan, &b), 1);
-    assert_eq!(pick(&b, &nan), 0);
-    // A calibration with every term: temperature, exponent, familiarity gain.
-    let roi = Roi {
-        bounds: GeoBounds { south: 39.66, west: -105.02, north: 39.71, east: -104.95 },
-        width_m: 5990.0,
-        height_m: 5560.0,
-    };
-    let cal = Calibration { temperature: 0.8, exponent: 1.3, familiarity_gain: 4.0, ..Calibration::IDENTITY };
-    for q in [a, b, p(0.1, 0.9, 0.002, 0.03, -0.6, 0.55)] {
-        let want = q.covariance_ne(&roi, &cal);
-        let got = calibrated_prediction(&q, &roi, &cal).covariance_ne(&roi, &Calibration::IDENTITY);
-        for k in 0..4 {
-            assert!((got[k] - want[k]).abs() <= 1e-9 * want[k].abs().max(1.0), "{got} {want}");
-        }
-        let f = calibrated_prediction(&q, &roi, &cal);
-        assert_eq!((f.x, f.y, f.rho, f.familiarity), (q.x, q.y, q.rho, q.familiarity));
-    }
-    // The disagreement: Σ + c·ΔΔᵀ, Δ = (0.1, −0.1) between a and b, against the closed form;
-    // the mean and familiarity stay the picked one's; c = 0 and agreeing means change nothing.
-    let c = 0.5;
-    let d = with_disagreement(&a, &b, c);
-    let cov = |q: &Prediction| {
-        let xy = q.rho * q.sigma_x * q.sigma_y;
-        [q.sigma_x * q.sigma_x, xy, q.sigma_y * q.sigma_y]
-    };
-    let (got, base) = (cov(&d), cov(&a));
-    let want = [base[0] + c * 0.01, base[1] - c * 0.01, base[2] + c * 0.01];
-    for k in 0..3 {
-        assert!((got[k] - want[k]).abs() <= 1e-12, "{got:?} {want:?}");
-    }
-    assert_eq!((d.x, d.y, d.familiarity), (a.x, a.y, a.familiarity));
-    // b's mean lies within √(1/c) σ of the widened ellipse (on its boundary for a point
-    // ellipse): the other member's guess is covered, not ignored.
-    assert!(d.mahalanobis2(b.x, b.y) <= 1.0 / c + 1e-9, "{}", d.mahalanobis2(b.x, b.y));
-    assert_eq!(with_disagreement(&a, &b, 0.0), a);
-    let same = Prediction { x: a.x, y: a.y, ..b };
-    let s = with_disagreement(&a, &same, 2.0);
-    assert!((s.sigma_x - a.sigma_x).abs() < 1e-15 && (s.rho - a.rho).abs() < 1e-15);
-    // A NaN mean on the other side leaves the pick as it is.
-    let lost = p(f64::NAN, 0.5, 0.01, 0.01, 0.0, 0.5);
-    assert_eq!(with_disagreement(&a, &lost, 1.0), a);
-    // The members' average covariance: ½(Σa + Σb) entry by entry, a's mean and familiarity
-    // kept; then the disagreement on top of it (`combined`), and the picked covariance
-    // under `Picked`.
-    let m = mean_covariance(&a, &b);
-    let (ca, cb, cm) = (cov(&a), cov(&b), cov(&m));
-    for k in 0..3 {
-        assert!((cm[k] - 0.5 * (ca[k] + cb[k])).abs() <= 1e-15, "{cm:?} {ca:?} {cb:?}");
-    }
-    assert_eq!((m.x, m.y, m.familiarity), (a.x, a.y, a.familiarity));
-    let both = cov(&combined(&a, &b, PairCovariance::Mean, c));
-    let want = [cm[0] + c * 0.01, cm[1] - c * 0.01, cm[2] + c * 0.01];
-    for k in 0..3 {
-        assert!((both[k] - want[k]).abs() <= 1e-12, "{both:?} {want:?}");
-    }
-    assert_eq!(combined(&a, &b, PairCovariance::Picked, c), d);
-    assert_eq!(combined(&a, &b, PairCovariance::Picked, 0.0), a);
-    // Averaging with itself is the identity; an other without σ leaves the pick's.
-    let same = mean_covariance(&a, &a);
-    assert!((same.sigma_x - a.sigma_x).abs() < 1e-15 && (same.rho - a.rho).abs() < 1e-15);
-    let blind = p(0.5, 0.5, f64::NAN, 0.01, 0.0, 0.5);
-    assert_eq!(mean_covariance(&a, &blind), a);
-    // The names a card and the command use.
-    assert_eq!("mean".parse::<PairCovariance>(), Ok(PairCovariance::Mean));
-    assert_eq!("picked".parse::<PairCovariance>(), Ok(PairCovariance::Picked));
-    assert!("median".parse::<PairCovariance>().unwrap_err().contains("picked, mean"));
-    assert_eq!(serde_json::to_value(PairCovariance::Mean).unwrap(), "mean");
-}
-
-/// Where the members' means lie within the card's distance, the pair's mean is their
-/// precision-weighted mean: (Σa⁻¹ + Σb⁻¹)⁻¹ (Σa⁻¹ μa + Σb⁻¹ μb), here against nalgebra's
-/// inverse, in ROI units and in metres alike; farther apart, at distance 0, or with a
-/// covariance that is not positive definite, the picked prediction stays.
-#[test]
-fn the_members_agreeing_means_are_fused_by_their_precisions() {
-    use nalgebra::{Matrix2, Vector2};
-    let roi = Roi {
-        bounds: GeoBounds { south: 39.66, west: -105.02, north: 39.71, east: -104.95 },
-        width_m: 1000.0,
-        height_m: 1200.0,
-    };
-    // 0.004 × 1000 m east and 0.002 × 1200 m north apart: 4.66 m.
-    let a = p(0.500, 0.500, 0.002, 0.004, 0.3, 0.7);
-    let b = p(0.504, 0.498, 0.003, 0.002, -0.2, 0.6);
-    let q = combined(&a, &b, PairCovariance::Mean, 1.0);
-    let cov = |r: &Prediction, sx: f64, sy: f64| {
-        let (x, y) = (r.sigma_x * sx, r.sigma_y * sy);
-        Matrix2::new(x * x, r.rho * x * y, r.rho * x * y, y * y)
-    };
-    for (sx, sy) in [(1.0, 1.0), (roi.width_m, roi.height_m)] {
-        let (ia, ib) = (cov(&a, sx, sy).try_inverse().unwrap(), cov(&b, sx, sy).try_inverse().unwrap());
-        let want = (ia + ib).try_inverse().unwrap()
-            * (ia * Vector2::new(a.x * sx, a.y * sy) + ib * Vector2::new(b.x * sx, b.y * sy));
-        let f = fused_mean(&q, &a, &b, 5.0, &roi);
-        assert!(
-            (f.x * sx - want.x).abs() <= 1e-12 * sx && (f.y * sy - want.y).abs() <= 1e-12 * sy,
-            "{f:?} {want}"
-        );
-        // The covariance and familiarity are the combined prediction's.
-        assert_eq!(
-            (f.sigma_x, f.sigma_y, f.rho, f.familiarity),
-            (q.sigma_x, q.sigma_y, q.rho, q.familiarity)
-        );
-        // The fused mean lies between the two (here, per axis).
-        assert!(f.x > a.x && f.x < b.x && f.y < a.y && f.y > b.y, "{f:?}");
-    }
-    // 4.66 m apart: not within 4.5 m; at 0 never; the same member twice is itself.
-    assert_eq!(fused_mean(&q, &a, &b, 4.5, &roi), q);
-    assert_eq!(fused_mean(&q, &a, &b, 0.0, &roi), q);
-    let s = fused_mean(&a, &a, &a, 5.0, &roi);
-    assert!((s.x - a.x).abs() < 1e-15 && (s.y - a.y).abs() < 1e-15);
-    // A member without a finite, positive-definite covariance leaves the pick.
-    for bad in [p(0.504, 0.498, f64::NAN, 0.002, 0.0, 0.6), p(0.504, 0.498, 0.0, 0.002, 0.0, 0.6)] {
-        assert_eq!(fused_mean(&q, &a, &bad, 5.0, &roi), q);
-        assert_eq!(fused_mean(&q, &bad, &a, 5.0, &roi), q);
-    }
-    // Equal covariances: the plain midpoint.
-    let c = p(0.502, 0.500, 0.002, 0.004, 0.3, 0.7);
-    let m = fused_mean(&a, &a, &c, 5.0, &roi);
-    assert!((m.x - 0.501).abs() < 1e-12 && (m.y - 0.5).abs() < 1e-12, "{m:?}");
-}
-
-/// The tone curve a member reads the frames through: the adaptive one takes a flat frame's
-/// grey to the asked mean exactly (γ = ln(m / 255) / ln(g / 255)), holds γ to its range on a
-/// black or a white frame, and the identity leaves the frame borrowed; the names parse back
-/// from what they print, and a value out of range is refused naming the field and the value.
-#[test]
-fn the_frame_tone_curve() {
-    use std::borrow::Cow;
-    let tone: FrameTone = "mean:110".parse().unwrap();
-    assert_eq!(tone, FrameTone { mean_grey: 110.0, ..FrameTone::IDENTITY });
-    for g in [40u8, 50, 110, 140] {
-        let frame = vec![g; 320 * 240];
-        let want = (110.0f64 / 255.0).ln() / (g as f64 / 255.0).ln();
-        assert!((tone.gamma_of(&frame) - want).abs() < 1e-12, "{g}");
-        let out = tone.apply(Cow::Borrowed(&frame));
-        assert!(out.iter().all(|&p| p == 110), "grey {g} read as {}", out[0]);
-    }
-    // A frame near black would need γ ≈ 0.17, one near white ≈ 107: held to the range (greys
-    // 31 to 150 are reached exactly).
-    assert_eq!(tone.gamma_of(&[2u8; 100]), TONE_GAMMA_RANGE.0);
-    assert_eq!(tone.gamma_of(&[253u8; 100]), TONE_GAMMA_RANGE.1);
-    // Lifting only: a dark frame as with mean:110, a bright one as it is.
-    let lift: FrameTone = "lift:110".parse().unwrap();
-    assert_eq!(lift.gamma_of(&[50u8; 100]), tone.gamma_of(&[50u8; 100]));
-    assert_eq!(lift.gamma_of(&[140u8; 100]), 1.0);
-    assert!(matches!(lift.apply(Cow::Borrowed(&[140u8; 100][..])), Cow::Borrowed(_)));
-    // A fixed gamma lifts the shadows and keeps black and white.
-    let lift: FrameTone = "gamma:0.5".parse().unwrap();
-    let ramp: Vec<u8> = (0..=255).collect();
-    let out = lift.apply(Cow::Borrowed(&ramp));
-    assert_eq!((out[0], out[64], out[255]), (0, 128, 255));
-    assert!(matches!(FrameTone::IDENTITY.apply(Cow::Borrowed(&ramp)), Cow::Borrowed(_)));
-    for t in ["none", "gamma:0.7", "mean:110", "lift:90"] {
-        assert_eq!(t.parse::<FrameTone>().unwrap().to_string(), t);
-    }
-    for (t, field, value) in [
-        ("mean:300", "tone.mean_grey", "300"),
-        ("mean:8", "tone.mean_grey", "8"),
-        ("gamma:0", "tone.gamma", "0"),
-        ("gamma:NaN", "tone.gamma", "NaN"),
-        ("lift:0", "tone.mean_grey", "0"),
-    ] {
-        let e = t.parse::<FrameTone>().expect_err(t);
-        assert!(e.contains(field) && e.contains(value), "{e}");
-    }
-    // A card's gamma beside a mean grey would be ignored: refused.
-    let both = FrameTone { gamma: 0.7, mean_grey: 110.0, lift_only: false };
-    assert_eq!(both.check().unwrap_err().0, "tone.gamma");
-    for t in ["bright", "gamma:x", "mean"] {
-        let e = t.parse::<FrameTone>().expect_err(t);
-        assert!(e.contains(t), "{e}");
     }
 }
 
@@ -416,7 +219,7 @@ fn the_shipped_pair_on_the_other_date() {
     // members' means fused where they agree within 40 m; median 5.41 m), the first member
     // reading the frames through `lift:80`; the single head 14.53 m, 8.6%; the members alone
     // 14.73 and 13.98 m. Over 2000 views of seed 11: 12.44 m, 7.35% (before the tone curve
-    // 14.40 m, 8.52%; docs/regression.md, "Reading the frame's exposure"): the mean's tail is
+    // 14.40 m, 8.52%; docs/log/regression.md, "Reading the frame's exposure"): the mean's tail is
     // heavy (the 2.8% of views over 100 m off carried half of it), so the bound guards this set
     // against getting worse, and the 2000 views are the figure that shows the 8%.
     assert!(num(m, &["errors", "mean_of_footprint"]) <= 0.08, "{}", m["errors"]);
@@ -473,38 +276,24 @@ fn the_pairs_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     assert!(num(m, &["accepted"]) >= 0.78);
 }
 
-/// `train regress-pair` on copies of the members writes the shipped pair's card again: the
-/// same picks, calibration and quantile map, to rounding (the card is what the command
-/// makes). With `--deployed-effects none`: the deployed stage reads the 1200 views again,
-/// rendered clean (another 170 s), and its effect is held by the test above.
+/// `train regress-pair` on copies of the members, with its defaults, writes the shipped
+/// pair's card again: the same settings, picks, calibration and quantile map, within the
+/// spread between CPUs (the card is what the command makes with no settings given). With
+/// `--deployed-effects none`: the deployed stage reads the 1200 views again, rendered clean
+/// (another 170 s), and its effect is held by the test above.
 #[test]
 fn the_pair_command_reproduces_the_shipped_card() {
     let dir = tmp("refit");
     copy_pair(&dir);
     let out = dir.join("refit-pair.json");
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-        .args(["train", "regress-pair", "--threads", "1", "--first"])
+        .args(["train", "regress-pair", "--first"])
         .arg(dir.join("regression.safetensors"))
         .arg("--second")
         .arg(dir.join("regression-dark.safetensors"))
         .arg("--out")
         .arg(&out)
-        .args([
-            "--views",
-            "1200",
-            "--disagreement",
-            "1",
-            "--covariance",
-            "mean",
-            "--fuse-within",
-            "40",
-            "--familiarity-gain",
-            "0",
-            "--tone",
-            "lift:80,none",
-            "--deployed-effects",
-            "none",
-        ])
+        .args(["--deployed-effects", "none"])
         .env("PILOTAGE_DATA", common::data())
         .output()
         .unwrap();
@@ -533,7 +322,14 @@ fn the_pair_command_reproduces_the_shipped_card() {
     };
     let (ra, rb) = (radii(&a), radii(&b));
     assert_eq!(ra.len(), rb.len());
-    assert!(ra.iter().zip(&rb).all(|(x, y)| (x - y).abs() <= 1e-6 * x.max(1.0)), "{ra:?} {rb:?}");
+    // 5e-4 of each knot: the knots are quantiles of the 1200 validation views' radii, read
+    // through both members' float32 backbones, whose last bits differ between CPUs. The card
+    // refitted on an AMD EPYC (AVX2) differs from the shipped one (fitted on an Intel Xeon) by
+    // up to 3.7e-5 of a knot (1.4e-5 absolute); the bound is 13x that. A card of other settings
+    // is far outside it: the card before the tone curve differs by up to 0.165 of a knot.
+    for (x, y) in ra.iter().zip(&rb) {
+        assert!((x - y).abs() <= 5e-4 * x, "knot {x} refitted as {y}: {ra:?} {rb:?}");
+    }
     assert!(b["deployed"].is_null());
     std::fs::remove_dir_all(&dir).ok();
 }

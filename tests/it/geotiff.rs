@@ -1,7 +1,7 @@
 //! The GeoTIFF reader against the tiles gdal2tiles made from the same file.
 #![cfg(feature = "vision")]
 
-mod common;
+use crate::common;
 
 use pilotage::fix::ncc;
 use pilotage::geo::LatLon;

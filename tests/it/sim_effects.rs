@@ -1,6 +1,6 @@
 //! Photometric effects and sensor noise do what they say, measured on a real frame.
 
-mod common;
+use crate::common;
 
 use pilotage::map::{MapSource, RenderRequest};
 use pilotage::sim::{Photometric, SensorConfig, Sensors};
@@ -121,7 +121,7 @@ fn sensor_noise_and_bias_have_the_configured_statistics() {
 
 /// The flat field (`camera::flatten_vignetting`) against the simulator's vignetting on real
 /// frames: 40 places of the camera map, vignetting 0.1–0.3 with and without heavy haze (where
-/// the gradient outweighs the scene: docs/regression.md, "Vignetting"). It finds the corner's
+/// the gradient outweighs the scene: docs/log/regression.md, "Vignetting"). It finds the corner's
 /// darkening (v times the frame's grey level before the lens) and takes it out; on the same
 /// frames without vignetting it changes little. Degenerate frames are left as they are.
 #[test]
@@ -188,7 +188,7 @@ fn the_flat_field_takes_out_the_simulated_vignetting() {
         mean(&clean_change),
         max(&clean_change)
     );
-    // Measured (2026-12-14): under haze the darkening is found within 18.5% on average (max
+    // Measured: under haze the darkening is found within 18.5% on average (max
     // 82%); without haze the scene's own radial brightness is as large as the lens's (97%
     // off on average: the flat field is for the frames where the lens outweighs the scene);
     // the corners' brightness against the centre is off by 0.157 before and 0.095 after; a

@@ -5,7 +5,7 @@
 //! returns.
 #![cfg(feature = "vision")]
 
-mod common;
+use crate::common;
 
 use pilotage::camera::{Camera, Intrinsics};
 use pilotage::filters::Health;

@@ -1,6 +1,6 @@
 //! The two real tile pyramids that scripts/setup builds from the Longmont GeoTIFFs.
 
-mod common;
+use crate::common;
 
 use pilotage::geo::{LatLon, TileId, Utm, WebMercator, utm::Hemisphere};
 use pilotage::map::{MapSource, TilePyramid, XyzTiles};

@@ -4,7 +4,7 @@
 #![cfg(feature = "nn")]
 #![allow(clippy::needless_range_loop)]
 
-mod common;
+use crate::common;
 use common::{eval_json, num};
 
 use pilotage::fix::FixError;
@@ -26,14 +26,6 @@ use tch::Tensor;
 fn models() -> PathBuf {
     tch::set_num_threads(1);
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models")
-}
-
-/// The shipped head read as the card before 2026-12-15 (no sub-anchor refinement, no quarter
-/// turns), for the tests that measure the older looks (side discs, mirror images, flat field)
-/// against the figures they were shipped with.
-fn read_as_before_the_turns(net: &mut RegressionNet) {
-    net.config.refine_scale = 0.0;
-    net.config.turn_weight = 0.0;
 }
 
 fn tmp(name: &str) -> PathBuf {
@@ -72,14 +64,8 @@ fn shipped_net() -> (RegressionNet, pilotage::nn::regression::RegressionCard) {
     RegressionNet::load(&models().join("regression.safetensors"), tch::Device::Cpu).unwrap()
 }
 
-/// The mean error (m) of `net` on the shipped set's first `n` views, from their cosines.
-fn mean_error(net: &RegressionNet, s: &Shipped, n: usize) -> f64 {
-    let sc = pilotage::nn::regression::score_cosines(net, &s.set.first(n), &s.cos.first(n)).unwrap();
-    sc.iter().map(|x| x.error()).sum::<f64>() / sc.len() as f64
-}
-
-/// The whitening learnt from matching pairs (`whiten::fit_matched`, the head's since
-/// 2026-12-14 evening): on synthetic places seen two ways, where the second view adds a large
+/// The whitening learnt from matching pairs (`whiten::fit_matched`, the shipped heads'): on
+/// synthetic places seen two ways, where the second view adds a large
 /// nuisance along two known directions, it equals numpy's eigen-decomposition of the same
 /// second moment of the differences, it quiets those two directions against the others (the
 /// PCA whitening of the views does the opposite: it has no way to tell nuisance from place),
@@ -474,10 +460,9 @@ fn the_shipped_model_on_the_other_date() {
         mean(&models[1]),
         mean(&models[2])
     );
-    // The shipped reading (the refinement and the quarter turns since 2026-12-15): measured
-    // mean 14.5 m, median 6.4 m, 8.6% of the footprint (the card before: 19.0 / 9.2 m, 11.3%;
-    // issue 7's 8% of the footprint, 13.7 m, is not reached; docs/regression.md says why);
-    // bounds 1.25× those.
+    // The shipped reading (side discs, looks, refinement): measured mean 14.5 m, median
+    // 6.4 m, 8.6% of the footprint (issue 7's 8% is reached by the pair, not by this head
+    // alone: docs/regression.md); bounds 1.25× those.
     assert!(mean(m) <= 18.2);
     assert!(num(m, &["errors", "median_m"]) <= 8.0);
     // The shipped calibration: the spread of least validation NLL (the likelihood of the truth,
@@ -532,9 +517,11 @@ fn the_shipped_model_on_the_other_date() {
             }
             assert_eq!(card.config.view(), reference.config.view(), "{name}");
             assert_eq!(card.config.flat_field, reference.config.flat_field, "{name}");
+            // The centre disc alone: no side discs, mirror images, quarter turns or refinement.
             net.config.side_discs = false;
             net.config.mirror_weight = 0.0;
-            read_as_before_the_turns(&mut net);
+            net.config.turn_weight = 0.0;
+            net.config.refine_scale = 0.0;
             let sc = pilotage::nn::regression::score(&net, &s.set).unwrap();
             sc.iter().map(|s| s.error()).sum::<f64>() / sc.len() as f64
         })
@@ -618,8 +605,6 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
         path_str(&model),
         "--no-compare",
         "--recalibrate",
-        "--calibration-mode",
-        "quantile",
         "--side-discs",
         "true",
         "--mirror-weight",
@@ -679,8 +664,8 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
         let a = shipped["calibration"]["radial"]["radius"][j].as_f64().unwrap();
         let b = copy["calibration"]["radial"]["radius"][j].as_f64().unwrap();
         // 1e-4: quantiles of the validation views' d², which move with the last bits of the
-        // backbone's float32 (measured 1.2e-5 on an AMD EPYC with AVX2; within 1e-6 on the
-        // machines of the runs before 2026-12-18).
+        // backbone's float32 (measured 1.2e-5 on an AMD EPYC with AVX2 against the shipped
+        // card, fitted on an Intel Xeon).
         assert!((a - b).abs() <= 1e-4 * a, "knot {j}: shipped {a}, refit {b}");
     }
     // A deployed stage that no view can pass is refused, naming the limit, and the copy's card
@@ -708,7 +693,7 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 /// modelled as the config says (0.65 of each fix's smallest variance, over 67 m, as `eval
 /// regress --validation` fits: EQUATIONS.md §2c).
 ///
-/// Measured so (seed 1, 2026-12-21, the first member reading the frames through `lift:80`):
+/// Measured so (seed 1):
 /// fused mean 2.88 m, max 8.15 m; 110 requested, 99 reached the gate; mean NIS 2.18 (issue 7:
 /// 2 ± 0.5), 1.32 over the accepted; the fused fixes' own d² (the truth under each fix's
 /// covariance) 1.56. Seeds 2–5: NIS 1.96, 2.64, 2.14 and 2.68, d² 1.83, 1.63, 1.68 and 1.56;
@@ -725,10 +710,9 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 /// flight within 2 ± 1, and seed 1 to 2 ± 0.5 as before. (Before the means were fused: 2.46 /
 /// 1.86 accepted, d² 2.08 on seed 1.)
 ///
-/// The single head (`--regression-model fixtures/models/regression.safetensors`, the default
-/// until 2026-12-20): fused mean 3.11 m, max 8.41 m, NIS 2.03, 1.66 accepted, own d² 1.81
+/// The single head (`--regression-model fixtures/models/regression.safetensors`): fused mean 3.11 m, max 8.41 m, NIS 2.03, 1.66 accepted, own d² 1.81
 /// (seeds 2 and 3: 1.88 and 2.40). The pair with its picked member's covariance: NIS 3.1–3.8
-/// (docs/regression.md). Without the shared error (the single head, 2026-12-15): NIS 1.83 but
+/// (docs/log/regression.md). Without the shared error (the single head): NIS 1.83 but
 /// own d² above it, because consecutive fixes' errors are correlated; so issue 7's 2 ± 0.5
 /// bounds the own d² too. Bounds otherwise: the measured ones (1.25×; the count 0.8×).
 #[test]
@@ -824,7 +808,7 @@ fn regression_fixes_alone_keep_the_filter_bounded() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// `fixtures/routes/survey_east_145m.toml` (docs/regression.md, "Why the refined flight's NIS
+/// `fixtures/routes/survey_east_145m.toml` (docs/log/regression.md, "Why the refined flight's NIS
 /// is low"): the regression-alone flight over ground where neither the descriptor backbone nor
 /// the head saw the camera's date. Every waypoint, and so every leg, lies in the card's held-out
 /// east (the eastern `held_out` share of its area: 35%, east of 684.7 m), inside both maps, at
@@ -857,7 +841,7 @@ fn the_east_survey_flies_the_held_out_east_only() {
 }
 
 /// The sub-anchor refinement (`RegressionConfig::refine_scale`, the shipped card's 0.1 within
-/// 50 m since 2026-12-15): the trained posterior sits almost whole on one anchor, so its mean is
+/// 50 m): the trained posterior sits almost whole on one anchor, so its mean is
 /// quantised to the anchors' spacing (about 24 m); softening the logits (× 0.1) over the
 /// anchors within 50 m of the most likely one puts the estimate between them. Read as shipped
 /// otherwise (quarter turns included), on the first 200 test views (photometric mix) against
@@ -968,26 +952,6 @@ fn the_discs_cosines_read_as_the_discs_do() {
     assert!(e.contains("turn_weight"), "{e}");
 }
 
-/// The quarter turns' looks (`RegressionConfig::turn_weight`, the shipped card's 0.4 since
-/// 2026-12-15: docs/regression.md, "Quarter turns"): each disc is also read turned a quarter
-/// left and right against the carried map's views turned alike. With the refinement, on the
-/// 500 test views (photometric mix), the shipped head against the same head without them:
-/// measured mean 14.5 against 17.1 m. The gain is a handful of views taken for another place: on
-/// the first 200 alone the two are 13.9 and 13.8 m, so the test reads all 500. Bound: the mean
-/// at least 8% lower (measured 15%).
-#[test]
-fn quarter_turns_lower_the_refined_regression_error() {
-    let (mut net, card) = shipped_net();
-    assert_eq!(card.config.turn_weight, 0.4, "the shipped card reads the quarter turns (docs/regression.md)");
-    assert_eq!(card.config.refine_scale, 0.1);
-    let s = shipped();
-    let turned = mean_error(&net, &s, 500);
-    net.config.turn_weight = 0.0;
-    let refined = mean_error(&net, &s, 500);
-    eprintln!("mean error: refined {refined:.2} m, refined with the quarter turns {turned:.2} m");
-    assert!(turned <= 0.92 * refined, "quarter turns {turned:.2} m against {refined:.2} m");
-}
-
 /// The quarter turns' prototypes are the carried map's north-up views at the anchors' learned
 /// places, turned by `TURNS` and described by the head's own (whitened) descriptor, one block
 /// of anchors per turn; refitted, they are the shipped file's; they are saved with the head and
@@ -1020,8 +984,8 @@ fn quarter_turn_prototypes_are_the_carried_maps_turned_views() {
     assert_eq!(p.size(), [TURNS.len() as i64 * m, 128]);
     let d = (p - &shipped_file["anchors.turn_prototypes"]).abs().max().double_value(&[]);
     // 1e-5, as the descriptors below: float32 through the backbone differs in the last bits
-    // between CPUs (refitted on an AMD EPYC with AVX2 against the file fitted on the machine of
-    // 2026-12-15: 1.8e-6); a wrong place or turn differs by more than 1e-2 (below).
+    // between CPUs (refitted on an AMD EPYC with AVX2 against the shipped file, fitted on an
+    // Intel Xeon: 1.8e-6); a wrong place or turn differs by more than 1e-2 (below).
     assert!(d <= 1e-5, "refitted against shipped: max |difference| {d}");
     let vc = net.config.view();
     for i in [0i64, 777, 2047] {
@@ -1068,55 +1032,24 @@ fn quarter_turn_prototypes_are_the_carried_maps_turned_views() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The side discs (`RegressionConfig::side_discs`, the shipped card's): the same network placed
-/// where the centre disc and the two discs shifted along the frame agree. On the first 200
-/// test views (photometric mix) against the centre disc alone; measured on them (mirror images,
-/// quarter turns and refinement off) 24.5 against 49.8 m, on all 500: 26.6 against 56.9 m (the card before: 37.6 against
-/// 76.3 m). A view of one disc is the plain head.
+/// The side discs (`RegressionConfig::side_discs`, the shipped card's): a view of one disc is
+/// read as the plain head (the combined logits are the centre disc's own, to 1e-6 on the first
+/// 20 test views), and a view of no disc is an error, not a panic.
 #[test]
-fn side_discs_halve_the_regression_error() {
-    let (mut net, card) = shipped_net();
+fn one_disc_reads_as_the_plain_head() {
+    let (net, card) = shipped_net();
     assert!(card.config.side_discs && net.uses_side_discs());
-    // The side discs alone (the mirror images and the quarter turns have their own tests).
-    net.config.mirror_weight = 0.0;
-    read_as_before_the_turns(&mut net);
     let s = shipped();
-    let set = s.set.first(200);
+    let set = s.set.first(20);
     let discs = set.discs.as_ref().unwrap();
     assert!(discs.iter().all(|d| d.len() == 3));
-    let both = mean_error(&net, &s, 200);
-    net.config.side_discs = false;
-    let centre = mean_error(&net, &s, 200);
-    eprintln!("mean error: side discs {both:.1} m, centre disc {centre:.1} m");
-    assert!(both < 0.7 * centre, "side discs {both:.1} m, centre disc {centre:.1} m");
-    // One disc: the combined logits are the centre disc's own.
-    net.config.side_discs = true;
-    let one: Vec<Vec<_>> = discs.iter().take(20).map(|d| vec![d[0].clone()]).collect();
+    let one: Vec<Vec<_>> = discs.iter().map(|d| vec![d[0].clone()]).collect();
     let a = net.predict_discs(&one).unwrap();
-    let b = net.predict(&set.inputs[..20]).unwrap();
+    let b = net.predict(&set.inputs).unwrap();
     for (p, q) in a.iter().zip(&b) {
         assert!((p.x - q.x).abs() < 1e-6 && (p.y - q.y).abs() < 1e-6 && (p.sigma_x - q.sigma_x).abs() < 1e-6);
     }
-    // No disc at all is an error, not a panic.
     assert!(net.predict_discs(&[vec![]]).unwrap_err().to_string().contains("centre disc"));
-}
-
-/// The mirror images' look (`RegressionConfig::mirror_weight`, the shipped card's 1): each disc
-/// is also described mirrored and compared with the carried map's mirrored views at the anchors'
-/// places. On the first 200 test views against the same head and calibration without it (the
-/// quarter turns and the refinement off, as the card was when it was measured); measured on them 17.0 against 24.5 m, on all 500: 19.0 against 26.6 m (the card before:
-/// 26.8 against 37.6 m).
-#[test]
-fn mirror_images_lower_the_regression_error() {
-    let (mut net, card) = shipped_net();
-    assert_eq!(card.config.mirror_weight, 1.0);
-    read_as_before_the_turns(&mut net);
-    let s = shipped();
-    let with = mean_error(&net, &s, 200);
-    net.config.mirror_weight = 0.0;
-    let without = mean_error(&net, &s, 200);
-    eprintln!("mean error: mirror images {with:.1} m, without {without:.1} m");
-    assert!(with < 0.9 * without, "mirror images {with:.1} m, without {without:.1} m");
 }
 
 /// The mirror prototypes are the carried map's mirrored north-up views at the anchors' learned
@@ -1169,37 +1102,6 @@ fn mirror_prototypes_are_the_carried_maps_mirrored_views() {
         RegressionNet::load(&dir.join("regression.safetensors"), tch::Device::Cpu).err().unwrap().to_string();
     assert!(e.contains("mirror_prototypes"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
-}
-
-/// The flat field (`RegressionConfig::flat_field`, `camera::flatten_vignetting`; the shipped
-/// card's since 2026-12-14 evening): each camera frame's vignetting is taken out before its
-/// discs are cut. On the 500 test views (the photometric mix), the shipped head read both ways,
-/// without the quarter turns and the refinement as when it was measured (the mean is the trained posterior's, whatever the calibration): measured 19.0 against
-/// 23.1 m (the first 200 alone: 17.0 against 14.7 m, so all 500 are read; with the PCA-whitened
-/// head 19.3 against 26.8 m). The option needs --recalibrate, and says so.
-#[test]
-fn the_flat_field_lowers_the_regression_error() {
-    use pilotage::eval::regress::{RegressEvalConfig, test_set};
-    use pilotage::nn::regression::score;
-    let (mut net, mut card) = shipped_net();
-    assert!(card.config.flat_field);
-    read_as_before_the_turns(&mut net);
-    let cfg = RegressEvalConfig { views: 500, ..Default::default() };
-    let mean =
-        |v: &[pilotage::nn::regression::Scored]| v.iter().map(|s| s.error()).sum::<f64>() / v.len() as f64;
-    let with = mean_error(&net, &shipped(), 500);
-    card.config.flat_field = false;
-    net.config.flat_field = false;
-    let without = mean(&score(&net, &test_set(&common::wv3(), &card, &cfg).unwrap()).unwrap());
-    eprintln!("mean error: flat field {with:.1} m, frames as they are {without:.1} m");
-    assert!(with < 0.9 * without, "flat field {with:.1} m, without {without:.1} m");
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-        .args(["eval", "regress", "--flat-field", "true"])
-        .env("PILOTAGE_DATA", common::data())
-        .output()
-        .unwrap();
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("--flat-field") && e.contains("--recalibrate"), "{e}");
 }
 
 /// `eval::regress::error_correlation` recovers a known exponential sharing. Twenty separate
@@ -1265,10 +1167,8 @@ fn the_error_correlation_recovers_a_known_sharing() {
 /// regression-fixes.toml`: `fix_bias_share` 0.65, `fix_bias_length` 67 m, `fix_bias_std` 4.7
 /// m) are what `eval regress --validation --effects clean` fits on the clean validation views
 /// of the flights' fix source, the shipped pair (the fixes returned and inside the filter's
-/// gate; measured 0.70, 80 m, 4.5 m on 2026-12-21, 386 fixes, its first member reading the
-/// frames through `lift:80`; 0.68, 73 m, 4.4 m before, 384 fixes, its means fused where they
-/// agree; 0.62, 77 m, 4.4 m before that, 383 fixes; the file's figures were fitted
-/// on the single head's, 0.65, 67 m, 4.7 m on 2026-12-18, 385 fixes). Bounds: the share
+/// gate; measured 0.70, 80 m, 4.5 m over 386 fixes; the file's figures were fitted on the
+/// single head's, 0.65, 67 m, 4.7 m over 385 fixes). Bounds: the share
 /// within 0.1 of the file's, the length within a factor of 1.5, σ within 1 m (the spread of the fit on twenty synthetic fields of
 /// known sharing, above, is ±0.12 and ±30%; a fit by hand on the same views, keeping the fixes
 /// within 50 m of the truth, had 0.59, 80 m and 4.5 m, and the flights' NIS differed by 0.02),

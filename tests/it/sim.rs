@@ -1,6 +1,6 @@
 //! Routes, trajectories and the `pilotage sim` command over the real tiles.
 
-mod common;
+use crate::common;
 
 use pilotage::map::MapSource;
 use pilotage::sim::{Route, RouteError, TrajectoryConfig, fly};

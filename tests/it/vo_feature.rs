@@ -1,7 +1,7 @@
 //! Feature VO on frames the simulator renders along a real route over the real tiles.
 #![cfg(feature = "vision")]
 
-mod common;
+use crate::common;
 
 use pilotage::camera::{Camera, Intrinsics};
 use pilotage::sim::{Photometric, Route, SensorConfig, Simulator, TrajectoryConfig};
@@ -67,7 +67,7 @@ fn feature_odometry_matches_the_true_motion_frame_to_frame() {
         worst_th.to_degrees()
     );
     assert!(max_turn.to_degrees() > 1.0, "the window should include the turn");
-    // Bound: 0.15 px of the refined homography at this GSD (tests/view.rs measures 0.02–0.06 px)
+    // Bound: 0.15 px of the refined homography at this GSD (tests/it/view.rs measures 0.02–0.06 px)
     // in each of the two frames, 3σ.
     assert!(worst_d < 3.0 * 0.15 * gsd * std::f64::consts::SQRT_2, "{worst_d} m");
     assert!(worst_th < 3.0 * (vo.sigma_px * std::f64::consts::SQRT_2 / 60.0), "{worst_th} rad");
@@ -125,7 +125,7 @@ fn cross_check_and_affine_or_similarity_models() {
     let clean = standard_sets().into_iter().find(|s| s.name == "clean").unwrap();
     let pairs = set_pairs(&map, base, &clean, 40, 3).unwrap();
     let default = FeatureOdometry::new(base.camera().unwrap());
-    // (The default itself is covered by tests/vo_hybrid.rs on 200 pairs.)
+    // (The default itself is covered by tests/it/vo_hybrid.rs on 200 pairs.)
     let mut variants = Vec::new();
     for (cross_check, model) in [
         (true, MotionModel::Homography),
@@ -164,8 +164,8 @@ fn cross_check_and_affine_or_similarity_models() {
 /// The covariance from the inlier geometry (`geometry_gain` κ = 3, fitted on development pairs,
 /// seed 3: the pooled 68th percentile of |error| / (r/√n) over the clean, mixed, blur and haze
 /// sets). On the evaluation pairs (held-out east, seed 7) the geometric σ alone covers
-/// 84.5 / 63.1 / 57.6 / 77.7% of the translation errors within 1σ (clean / mixed / blur / haze,
-/// 2026-12-13), and it ranks the pairs: those it calls uncertain are the ones that are off.
+/// 84.5 / 63.1 / 57.6 / 77.7% of the translation errors within 1σ (clean / mixed / blur /
+/// haze), and it ranks the pairs: those it calls uncertain are the ones that are off.
 #[cfg(feature = "nn")]
 #[test]
 fn the_covariance_follows_the_inlier_geometry() {

@@ -3,7 +3,7 @@
 //! the other date, with an index built by the CLI. The exact search is checked against faiss.
 #![cfg(all(feature = "vision", feature = "nn"))]
 
-mod common;
+use crate::common;
 
 use pilotage::fix::FixError;
 use pilotage::fix::index::{DescriptorIndex, IndexManifest, search_exact};
@@ -31,7 +31,7 @@ fn shipped_index() -> &'static Path {
     DIR.get_or_init(|| {
         let out = tmp("index");
         let st = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-            .args(["index", "build", "--out"])
+            .args(["index", "build", "--threads", "2", "--out"])
             .arg(&out)
             .env("PILOTAGE_DATA", common::data())
             .output()
@@ -724,8 +724,8 @@ fn shipped_model_on_held_out_cross_date_queries() {
     let records: Vec<_> = views.iter().map(|v| fixes::run_query(&r, v).unwrap().0).collect();
     let rep = fixes::report(&records, entries, bytes);
     eprintln!("{rep:#?}");
-    // The issue's bounds, measured 2026-12-14 with the side discs, the reference offsets, the
-    // mirror images and the flat field (docs/retrieval.md): median 1.34 m, p95 3.12 m, 0.2%
+    // The issue's bounds, measured with the side discs, the reference offsets, the mirror
+    // images and the flat field (docs/retrieval.md): median 1.34 m, p95 3.12 m, 0.2%
     // wrong, mean NIS 2.16, re-ranked R@1 96.6%, R@5 98.4%, raw R@1 91.8%, raw R@5 96.4% (482
     // of 500; without the flat field 1.32 m, 3.16 m, 0.4%, 2.13, 95.6 / 97.4%, 91.0 / 95.4%):
     assert!(rep.median_m <= 1.5, "median {:.2} m (issue: ≤ 1.5 m)", rep.median_m);
@@ -814,7 +814,7 @@ fn shipped_model_on_held_out_cross_date_queries() {
     }
 }
 
-/// `RetrievalConfig::flat_field` (on by default; docs/retrieval.md, "Vignetting"): `locate`
+/// `RetrievalConfig::flat_field` (on by default; docs/log/retrieval.md, "Vignetting"): `locate`
 /// reads the frame with its vignetting taken out (`camera::flatten_vignetting`), descriptors
 /// and verification alike, so a hazy, vignetted frame located with it gives exactly what the
 /// flattened frame gives without it, and not what the raw frame gives.
@@ -831,7 +831,7 @@ fn the_flat_field_option_locates_the_flattened_frame() {
     let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
     let cfg = RetrievalConfig { flat_field: true, ..Default::default() };
     let with = Retrieval::new(net, DescriptorIndex::open(shipped_index()).unwrap(), &reference, cfg).unwrap();
-    assert!(RetrievalConfig::default().flat_field, "the default since 2026-12-14");
+    assert!(RetrievalConfig::default().flat_field, "the flat field is the default");
     let (net, _) = DescriptorNet::load(&model_path(), tch::Device::Cpu).unwrap();
     let cfg = RetrievalConfig { flat_field: false, ..Default::default() };
     let plain =

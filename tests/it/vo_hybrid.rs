@@ -87,7 +87,7 @@ fn hybrid_holds_on_hard_pairs() {
 }
 
 /// Share of hard pairs the hybrid must land within 10% of the footprint: issue 5's 90%.
-/// Measured 2026-12-13 with the network's read-out gate: 90.75% (blur 99.5, haze 99.0, low
+/// Measured with the network's read-out gate: 90.75% (blur 99.5, haze 99.0, low
 /// texture 97.5, large displacement 67.0%; 90.5% with the head alone); the network's
 /// large-displacement answers are the weak part.
 const HARD_HYBRID_MIN: f64 = 0.9;

@@ -299,3 +299,62 @@ fn regression_training_in_both_recipes() {
     assert!(card.backbone.is_none());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Every shipped model card carries the card format this build reads (`nn::CARD_FORMAT`), and
+/// a card of another format, or of none (a card from before the format), is refused on load
+/// naming the card file and the value, for each kind of model: the Siamese VO network, the
+/// place descriptor, the position regressor and the regression pair.
+#[test]
+fn every_card_carries_the_format_this_build_reads() {
+    use pilotage::nn::CARD_FORMAT;
+    use pilotage::nn::descriptor::DescriptorNet;
+    use pilotage::nn::regression::RegressionNet;
+    use pilotage::nn::regression_pair::RegressionPair;
+    let models = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models");
+    let dir = std::env::temp_dir().join(format!("pilotage-card-format-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for e in std::fs::read_dir(&models).unwrap() {
+        let p = e.unwrap().path();
+        if matches!(p.extension().and_then(|x| x.to_str()), Some("json" | "safetensors")) {
+            std::fs::copy(&p, dir.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    type Load = fn(&std::path::Path) -> Result<(), String>;
+    let loads: [(&str, Load); 4] = [
+        ("siamese", |p| {
+            SiameseDisplacementNet::load(p, tch::Device::Cpu).map(drop).map_err(|e| e.to_string())
+        }),
+        ("retrieval", |p| DescriptorNet::load(p, tch::Device::Cpu).map(drop).map_err(|e| e.to_string())),
+        ("regression", |p| RegressionNet::load(p, tch::Device::Cpu).map(drop).map_err(|e| e.to_string())),
+        ("regression-pair", |p| RegressionPair::load(p).map(drop).map_err(|e| e.to_string())),
+    ];
+    for (name, load) in loads {
+        let weights = dir.join(format!("{name}.safetensors"));
+        let card = dir.join(format!("{name}.json"));
+        let text = std::fs::read_to_string(&card).unwrap();
+        let shipped: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(shipped["format"], CARD_FORMAT, "{name}.json");
+        load(&weights).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let mut v = shipped.clone();
+        v["format"] = (CARD_FORMAT + 1).into();
+        std::fs::write(&card, v.to_string()).unwrap();
+        let e = load(&weights).expect_err("loaded a card of another format");
+        assert!(
+            e.contains(&format!("{name}.json")) && e.contains(&format!("format = {}", CARD_FORMAT + 1)),
+            "{e}"
+        );
+        v.as_object_mut().unwrap().remove("format");
+        std::fs::write(&card, v.to_string()).unwrap();
+        let e = load(&weights).expect_err("loaded a card without a format");
+        assert!(e.contains(&format!("{name}.json")) && e.contains("no format"), "{e}");
+        std::fs::write(&card, text).unwrap();
+    }
+    // The other shipped cards carry it too.
+    for f in ["regression-dark", "regression-dark-backbone", "regression-mse", "regression-euclidean"] {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(models.join(format!("{f}.json"))).unwrap())
+                .unwrap();
+        assert_eq!(v["format"], CARD_FORMAT, "{f}.json");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

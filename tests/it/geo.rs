@@ -1,7 +1,7 @@
 //! Geodesy against authorities nobody here wrote: geographiclib's GeodTest cases (PyPI
 //! geographiclib, in the venv) and Debian geographiclib-tools' GeoConvert.
 
-mod common;
+use crate::common;
 
 use pilotage::geo::utm::Hemisphere;
 use pilotage::geo::{Ecef, Geodetic, LatLon, LocalFrame, Ned, Utm, geodesic_inverse, wrap_deg};

@@ -4,7 +4,7 @@
 //! rerun accepts the recording.
 #![cfg(all(feature = "vision", feature = "nn", feature = "rerun"))]
 
-mod common;
+use crate::common;
 use common::num;
 
 use serde_json::Value;
@@ -126,7 +126,7 @@ fn a_bad_config_names_the_file_and_field() {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("--threads 0"), "{err}");
+    assert!(!o.status.success() && err.contains("'0' for '--threads") && err.contains("at least 1"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -2,7 +2,7 @@
 //! camera model predicts.
 #![cfg(feature = "vision")]
 
-mod common;
+use crate::common;
 
 use nalgebra::{Matrix3, Vector3};
 use pilotage::camera::{Camera, Intrinsics, Pose};

@@ -1,7 +1,7 @@
 //! The smoke job: a frame rendered from one date's tiles, found on the other date's tiles.
 #![cfg(feature = "vision")]
 
-mod common;
+use crate::common;
 
 use pilotage::eval::cross_date::{self, CrossDateConfig};
 

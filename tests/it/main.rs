@@ -1,0 +1,29 @@
+//! The integration tests: one binary, so that the OpenCV, libtorch and rerun stack links once
+//! and the tests of every subsystem share one process (and its once-built view sets and
+//! indexes). `cargo test --workspace --test it MODULE::` runs one module.
+
+mod common;
+
+mod cache;
+mod camera;
+mod eval_traj;
+mod fly;
+mod geo;
+mod geotiff;
+mod locate;
+mod lost_track;
+mod map_errors;
+mod nav;
+mod regression;
+mod regression_pair;
+mod retrieval;
+mod sim;
+mod sim_effects;
+mod stack;
+mod tiles;
+mod train;
+mod view;
+mod vo_feature;
+mod vo_hybrid;
+mod vo_real_images;
+mod vo_siamese;
