@@ -380,7 +380,7 @@ pub fn evaluate_model(
     let (epochs, train_seconds) = trained(&card);
     let meta = Meta {
         loss: card.loss.name().to_string(),
-        head: format!("{:?}", card.config.head).to_lowercase(),
+        head: "anchors".into(),
         epochs,
         train_seconds,
         has_sigma: card.loss == crate::nn::regression::Loss::Nll,

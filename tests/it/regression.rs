@@ -583,9 +583,8 @@ fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
 }
 
 /// The shipped calibration is what its command gives: refit on a copy of the shipped model
-/// (`eval regress --recalibrate --calibration-mode quantile --side-discs true --mirror-weight
-/// 1 --flat-field true --turn-weight 0.4 --refine-scale 0.1 --refine-radius 50`,
-/// docs/regression.md) on the 400 validation views, the copy's card matches the shipped one's
+/// (`eval regress --recalibrate`, no other flag: the card's looks and refinement, the quantile
+/// map, the clean camera's stage) on the 400 validation views, the copy's card matches the shipped one's
 /// (logit scale 0.3, the spread only, the same quantile map to 1e-4), its weights file too (the
 /// mirror and quarter turns' prototypes refitted from the carried map, to 1e-5: float32 differs
 /// in the last bits between CPUs), and the 500 test views
@@ -605,18 +604,6 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
         path_str(&model),
         "--no-compare",
         "--recalibrate",
-        "--side-discs",
-        "true",
-        "--mirror-weight",
-        "1",
-        "--flat-field",
-        "true",
-        "--turn-weight",
-        "0.4",
-        "--refine-scale",
-        "0.1",
-        "--refine-radius",
-        "50",
         "--views",
         "500",
         "--seed",
@@ -889,17 +876,6 @@ fn the_refinement_places_the_camera_between_anchors() {
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains(field), "{e}");
     }
-    // The option changes what the card's calibration was fitted on: the CLI needs
-    // --recalibrate with it, and says so.
-    for flag in ["--refine-scale", "--refine-radius"] {
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-            .args(["eval", "regress", flag, "0.1"])
-            .env("PILOTAGE_DATA", common::data())
-            .output()
-            .unwrap();
-        let e = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success() && e.contains(flag) && e.contains("--recalibrate"), "{e}");
-    }
 }
 
 /// The discs' cosines computed once (`disc_cosines`) and read under other configs
@@ -1006,7 +982,12 @@ fn quarter_turn_prototypes_are_the_carried_maps_turned_views() {
     assert_eq!(back.config.turn_weight, 0.4);
     // Weights that are not finite, too large, or set without the side discs are refused.
     for (w, side) in [(f64::NAN, true), (5.0, true), (-1.0, true), (1.0, false)] {
-        let c = RegressionConfig { turn_weight: w, side_discs: side, ..RegressionConfig::default() };
+        let c = RegressionConfig {
+            turn_weight: w,
+            side_discs: side,
+            mirror_weight: 0.0,
+            ..RegressionConfig::default()
+        };
         let e = c.validate().expect_err("accepted a bad quarter turns' weight");
         assert!(e.to_string().contains("turn_weight"), "{e}");
     }
@@ -1020,25 +1001,20 @@ fn quarter_turn_prototypes_are_the_carried_maps_turned_views() {
     Tensor::write_safetensors(&kept, &path).unwrap();
     let e = RegressionNet::load(&path, tch::Device::Cpu).err().unwrap().to_string();
     assert!(e.contains("turn_prototypes"), "{e}");
-    // The option changes what the card's calibration was fitted on: the CLI needs
-    // --recalibrate with it, and says so.
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-        .args(["eval", "regress", "--turn-weight", "0.4"])
-        .env("PILOTAGE_DATA", common::data())
-        .output()
-        .unwrap();
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("--turn-weight") && e.contains("--recalibrate"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
 /// The side discs (`RegressionConfig::side_discs`, the shipped card's): a view of one disc is
-/// read as the plain head (the combined logits are the centre disc's own, to 1e-6 on the first
-/// 20 test views), and a view of no disc is an error, not a panic.
+/// read as the plain head (without the looks and the refinement, the combined logits are the
+/// centre disc's own, to 1e-6 on the first 20 test views), and a view of no disc is an error,
+/// not a panic.
 #[test]
 fn one_disc_reads_as_the_plain_head() {
-    let (net, card) = shipped_net();
+    let (mut net, card) = shipped_net();
     assert!(card.config.side_discs && net.uses_side_discs());
+    net.config.mirror_weight = 0.0;
+    net.config.turn_weight = 0.0;
+    net.config.refine_scale = 0.0;
     let s = shipped();
     let set = s.set.first(20);
     let discs = set.discs.as_ref().unwrap();

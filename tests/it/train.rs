@@ -112,6 +112,42 @@ fn a_regression_settings_file_keeps_the_other_defaults() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The defaults are the shipped head's: `RegressionConfig::default()` is the shipped card's
+/// reading field for field, and `RegressionTrainConfig::default()` its training's settings
+/// (but where the recipe's record differs by design: the epochs read without the looks, whose
+/// weights the card's `config` holds, and the training's own calibration was the spread, the
+/// quantile map fitted after it), so `train regress --out X` with no other flag trains it.
+#[test]
+fn the_regression_defaults_are_the_shipped_card() {
+    use pilotage::nn::regression::{CalibrationMode, RegressionConfig, RegressionTrainConfig};
+    let models = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models");
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(models.join("regression.json")).unwrap()).unwrap();
+    let shipped: RegressionConfig = serde_json::from_value(card["config"].clone()).unwrap();
+    assert_eq!(RegressionConfig::default(), shipped);
+    // Every setting the record holds (a setting added since, such as the camera's dark share,
+    // is at its neutral default in the record's absence).
+    fn same(default: &serde_json::Value, record: &serde_json::Value, at: &str) {
+        match record.as_object() {
+            Some(o) => o.iter().for_each(|(k, v)| same(&default[k], v, &format!("{at}.{k}"))),
+            None => assert_eq!(default, record, "training setting {at}"),
+        }
+    }
+    let d = serde_json::to_value(RegressionTrainConfig::default()).unwrap();
+    let trained = card["training"]["config"].as_object().unwrap();
+    for (k, v) in trained {
+        if !["net", "calibration", "init_backbone"].contains(&k.as_str()) {
+            same(&d[k], v, k);
+        }
+    }
+    assert_eq!(d["camera"]["dark_share"], 0.0);
+    assert_eq!(RegressionTrainConfig::default().calibration, CalibrationMode::Quantile);
+    // The epochs read the views as the shipped head was trained: no looks, no refinement.
+    let net = &trained["net"];
+    assert_eq!((net["mirror_weight"].as_f64(), net["whitening"].as_f64()), (Some(0.0), Some(0.01)));
+    assert_eq!(net["flat_field"], true);
+}
+
 /// `pilotage train retrieval`'s loop: the same bookkeeping (checkpoint every epoch, resume
 /// keeps the history, another seed refused, bad settings named), on a tiny run of 2 + 1
 /// epochs of 3 batches.
@@ -184,13 +220,13 @@ fn retrieval_training_checkpoints_resumes_and_refuses_another_run() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// `train regress` in both recipes: the frozen backbone (a head over the shipped descriptor,
-/// checkpoint, resume, refusal of another run) and end to end (a tiny direct head), with the
-/// loss finite and the card complete.
+/// `train regress` on a tiny budget: a head over the shipped descriptor, its looks, calibration
+/// and stage fitted at the end, checkpoint, resume, refusal of another run and of bad
+/// settings, with the loss finite and the card complete.
 #[test]
-fn regression_training_in_both_recipes() {
+fn regression_training_checkpoints_resumes_and_refuses_another_run() {
     use pilotage::nn::regression::{
-        Head, Loss, RegressionConfig, RegressionNet, RegressionTrainConfig, checkpoint_path, train,
+        Loss, RegressionConfig, RegressionNet, RegressionTrainConfig, checkpoint_path, train,
     };
     tch::set_num_threads(1);
     let data = pilotage::data_dir();
@@ -209,7 +245,8 @@ fn regression_training_in_both_recipes() {
         // and the carried map at their places), more than the descriptor's D = 128; the bank's
         // views centre it.
         matched_pairs: 200,
-        val_views: 12,
+        // 20: the least the quantile map takes.
+        val_views: 20,
         init_backbone: Some(backbone.clone()),
         net: RegressionConfig { anchors: 32, ..Default::default() },
         ..RegressionTrainConfig::default()
@@ -218,18 +255,25 @@ fn regression_training_in_both_recipes() {
         .unwrap();
     assert_eq!((st.epoch, st.history.len()), (2, 2));
     for r in &st.history {
-        assert!(r.train_loss.is_finite() && r.val.views == 12 && r.val.mean_m.is_finite(), "{r:?}");
+        assert!(r.train_loss.is_finite() && r.val.views == 20 && r.val.mean_m.is_finite(), "{r:?}");
     }
     assert!(checkpoint_path(&out).exists());
     let (_, card) = RegressionNet::load(&out, tch::Device::Cpu).unwrap();
     assert!(card.calibration.is_some() && card.backbone.is_some());
-    // The deployed camera's stage, when any of the 12 clean views passes the 60 m limit.
+    // Read as the defaults say at the end: the looks' prototypes fitted on the carried map, the
+    // refinement, the quantile map.
+    assert_eq!(
+        (card.config.mirror_weight, card.config.turn_weight, card.config.refine_scale),
+        (1.0, 0.4, 0.1)
+    );
+    assert!(card.calibration.unwrap().radial.is_some(), "no quantile map");
+    // The deployed camera's stage, when any of the 20 clean views passes the 60 m limit.
     if let Some(d) = card.deployed {
-        assert!(d.scale.is_finite() && d.scale > 0.0 && d.views == 12 && d.kept > 0, "{d:?}");
+        assert!(d.scale.is_finite() && d.scale > 0.0 && d.views == 20 && d.kept > 0, "{d:?}");
     }
     // The whitening travels in the head file: a fresh load predicts what the trained head did
     // on its validation views, and the head was fitted with the default shrinkage.
-    assert_eq!(card.config.whitening, 0.04);
+    assert_eq!(card.config.whitening, 0.01);
     let tensors = tch::Tensor::read_safetensors(&out).unwrap();
     let names: Vec<&str> = tensors.iter().map(|(n, _)| n.as_str()).collect();
     assert!(names.contains(&"whiten.mean") && names.contains(&"whiten.matrix"), "{names:?}");
@@ -268,35 +312,11 @@ fn regression_training_in_both_recipes() {
     let e = train(reference.as_ref(), cam.as_ref(), &other, tch::Device::Cpu, &out, true, "x", &mut ())
         .expect_err("resumed another run");
     assert!(e.to_string().contains("head.ckpt.json"), "{e}");
-    // Frozen without a backbone to freeze: the field is named.
+    // Without the descriptor model to read: the field is named.
     let bad = RegressionTrainConfig { init_backbone: None, ..cfg.clone() };
     let e = train(reference.as_ref(), cam.as_ref(), &bad, tch::Device::Cpu, &out, false, "x", &mut ())
         .expect_err("trained without a backbone");
-    assert!(e.to_string().contains("frozen_backbone"), "{e}");
-    // End to end, a tiny network with the direct head.
-    let e2e = RegressionTrainConfig {
-        epochs: 1,
-        batch: 8,
-        batches_per_epoch: 2,
-        val_views: 10,
-        net: RegressionConfig {
-            input: 32,
-            base_channels: 4,
-            hidden: 16,
-            head: Head::Direct,
-            descriptor_dim: 0,
-            frozen_backbone: false,
-            whitening: 0.0,
-            ..Default::default()
-        },
-        ..RegressionTrainConfig::default()
-    };
-    let out2 = dir.join("e2e.safetensors");
-    let st = train(reference.as_ref(), cam.as_ref(), &e2e, tch::Device::Cpu, &out2, false, "e2e", &mut ())
-        .unwrap();
-    assert!(st.history[0].train_loss.is_finite());
-    let (_, card) = RegressionNet::load(&out2, tch::Device::Cpu).unwrap();
-    assert!(card.backbone.is_none());
+    assert!(e.to_string().contains("init_backbone"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -336,13 +356,13 @@ fn every_card_carries_the_format_this_build_reads() {
         assert_eq!(shipped["format"], CARD_FORMAT, "{name}.json");
         load(&weights).unwrap_or_else(|e| panic!("{name}: {e}"));
         let mut v = shipped.clone();
-        v["format"] = (CARD_FORMAT + 1).into();
-        std::fs::write(&card, v.to_string()).unwrap();
-        let e = load(&weights).expect_err("loaded a card of another format");
-        assert!(
-            e.contains(&format!("{name}.json")) && e.contains(&format!("format = {}", CARD_FORMAT + 1)),
-            "{e}"
-        );
+        // A newer format, and the older one (whose regression cards held the heads removed since).
+        for other in [CARD_FORMAT + 1, CARD_FORMAT - 1] {
+            v["format"] = other.into();
+            std::fs::write(&card, v.to_string()).unwrap();
+            let e = load(&weights).expect_err("loaded a card of another format");
+            assert!(e.contains(&format!("{name}.json")) && e.contains(&format!("format = {other}")), "{e}");
+        }
         v.as_object_mut().unwrap().remove("format");
         std::fs::write(&card, v.to_string()).unwrap();
         let e = load(&weights).expect_err("loaded a card without a format");

@@ -42,13 +42,13 @@ pub struct EvalRegressArgs {
     png: PathBuf,
     #[command(flatten)]
     threads: crate::threads::Threads,
-    /// First refit --model's σ recalibration on its validation views (the south half of the
-    /// held-out east, the seeds it was trained with) and write it into its card.
+    /// First refit --model's looks' prototypes (on --carried-map), its σ recalibration on its
+    /// validation views and its deployed stage, and write them into its files: on a copy of
+    /// a shipped card this gives the shipped card again.
     #[arg(long)]
     recalibrate: bool,
-    /// With --recalibrate: how the σ recalibration may soften the posterior. Default
-    /// `quantile`, the shipped cards' (the spread's normal of least NLL, then a quantile map
-    /// of its ellipses' size).
+    /// With --recalibrate: `quantile` (the shipped cards': the spread's normal of least NLL,
+    /// then a quantile map of its ellipses' size) or `spread` (the normal alone).
     #[arg(long, value_enum, default_value_t = pilotage::nn::regression::CalibrationMode::Quantile)]
     calibration_mode: pilotage::nn::regression::CalibrationMode,
     /// With --recalibrate: the deployed camera's photometric effects (default clean, the
@@ -57,35 +57,9 @@ pub struct EvalRegressArgs {
     /// filter's default gate; `none` fits no second stage.
     #[arg(long, default_value = "clean")]
     deployed_effects: String,
-    /// With --recalibrate: read the side discs (`true`) or the centre disc alone (`false`)
-    /// from now on, written into the card (default: as the card says).
-    #[arg(long)]
-    side_discs: Option<bool>,
-    /// With --recalibrate: fit the mirror images' prototypes on --carried-map and read each
-    /// disc's mirror image with this weight from now on (written into the model file and its
-    /// card; docs/regression.md). Default: as the card says.
-    #[arg(long)]
-    mirror_weight: Option<f64>,
-    /// With --recalibrate: fit the quarter turns' prototypes on --carried-map and read each
-    /// disc turned a quarter left and right with this weight from now on (written into the
-    /// model file and its card; docs/log/regression.md, "Quarter turns"). Default: as the card says.
-    #[arg(long)]
-    turn_weight: Option<f64>,
-    /// With --recalibrate: take the vignetting out of each camera frame before the head reads
-    /// it (`true`, `pilotage::camera::flatten_vignetting`) or not (`false`) from now on, written
-    /// into the card (default: as the card says).
-    #[arg(long)]
-    flat_field: Option<bool>,
-    /// With --recalibrate: the sub-anchor refinement's scale on the logits (0 = none; the
-    /// shipped card's 0.1), written into the card (default: as the card says).
-    #[arg(long)]
-    refine_scale: Option<f64>,
-    /// With --recalibrate: the refinement's radius about the most likely anchor, m (default: as
-    /// the card says; 50 for new heads).
-    #[arg(long)]
-    refine_radius: Option<f64>,
     /// The map the head was trained on, the one the vehicle carries (default:
-    /// $PILOTAGE_DATA/tiles/wv2): where --mirror-weight's prototypes are rendered.
+    /// $PILOTAGE_DATA/tiles/wv2): where --recalibrate renders the prototypes of the looks the
+    /// card reads (mirror images, quarter turns).
     #[arg(long)]
     carried_map: Option<PathBuf>,
     /// Write --model's per-view records (JSON lines) to this file.
@@ -137,37 +111,10 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     let effects =
         a.effects.as_deref().map(|e| parse_effects(e).map_err(|m| format!("--effects {m}"))).transpose()?;
     let cfg = RegressEvalConfig { views, seed, camera: None, effects, fix };
-    if a.side_discs.is_some() && !a.recalibrate {
-        return Err(
-            "--side-discs changes what the card's calibration was fitted on: give it with --recalibrate"
-                .into(),
-        );
-    }
     let open_carried = || -> Result<Box<dyn pilotage::map::MapSource>, String> {
         let p = a.carried_map.clone().unwrap_or_else(|| pilotage::data_dir().join("tiles/wv2"));
         pilotage::map::open(&p).map_err(|e| format!("--carried-map {}: {e}", p.display()))
     };
-    if a.flat_field.is_some() && !a.recalibrate {
-        return Err(
-            "--flat-field changes what the card's calibration was fitted on: give it with --recalibrate"
-                .into(),
-        );
-    }
-    if (a.refine_scale.is_some() || a.refine_radius.is_some()) && !a.recalibrate {
-        return Err("--refine-scale and --refine-radius change what the card's calibration was fitted on: give them with --recalibrate".into());
-    }
-    if a.mirror_weight.is_some() && !a.recalibrate {
-        return Err(
-            "--mirror-weight changes what the card's calibration was fitted on: give it with --recalibrate"
-                .into(),
-        );
-    }
-    if a.turn_weight.is_some() && !a.recalibrate {
-        return Err(
-            "--turn-weight changes what the card's calibration was fitted on: give it with --recalibrate"
-                .into(),
-        );
-    }
     let is_pair = pilotage::nn::regression_pair::is_pair(&model);
     if is_pair && (a.recalibrate || a.dump.is_some()) {
         return Err(format!(
@@ -178,38 +125,22 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     }
     if a.recalibrate {
         eprintln!("refitting the σ recalibration of {} on its validation views ...", model.display());
-        let carried = match a.mirror_weight.or(a.turn_weight) {
-            Some(_) => Some(open_carried()?),
-            None => None,
-        };
-        let mirror = a.mirror_weight.zip(carried.as_deref());
-        let turns = a.turn_weight.zip(carried.as_deref());
+        let carried = open_carried()?;
         let r = pilotage::nn::regression::recalibrate(
             &model,
             cam.as_ref(),
             a.calibration_mode,
             deployed,
-            pilotage::nn::regression::Reading {
-                side_discs: a.side_discs,
-                mirror,
-                turns,
-                flat_field: a.flat_field,
-                refine_scale: a.refine_scale,
-                refine_radius_m: a.refine_radius,
-            },
+            pilotage::nn::regression::Reading::of_card(carried.as_ref()),
         )?;
         let (c, dep) = (r.calibration, r.deployed);
         eprintln!(
-            "validation views: mean error {:.1} m, median {:.1} m{}{}",
-            r.validation_mean_m,
-            r.validation_median_m,
-            a.mirror_weight.map_or(String::new(), |w| format!(" (mirror images' weight {w})")),
-            a.turn_weight.map_or(String::new(), |w| format!(" (quarter turns' weight {w})"))
+            "validation views: mean error {:.1} m, median {:.1} m",
+            r.validation_mean_m, r.validation_median_m
         );
         eprintln!(
-            "logit scale {:.1} ({}), temperature {:.3}, exponent {:.2}, familiarity gain {:.0}: validation coverage {:.1}/{:.1}/{:.1}% → {:.1}/{:.1}/{:.1}% ({} views)",
+            "logit scale {:.1} (spread only), temperature {:.3}, exponent {:.2}, familiarity gain {:.0}: validation coverage {:.1}/{:.1}/{:.1}% → {:.1}/{:.1}/{:.1}% ({} views)",
             c.logit_scale,
-            if c.soften_mean { "mean and spread" } else { "spread only" },
             c.temperature,
             c.exponent,
             c.familiarity_gain,

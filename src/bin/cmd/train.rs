@@ -163,34 +163,28 @@ pub struct RegressArgs {
     /// independent (σx, σy) or bivariate (σx, σy, ρ).
     #[arg(long, value_enum)]
     uncertainty: Option<pilotage::nn::regression::Uncertainty>,
-    /// direct (five linear outputs) or grid (moments of a softmax over a grid of places).
-    #[arg(long, value_enum)]
-    head: Option<pilotage::nn::regression::Head>,
     /// Share of each batch drawn from the camera date west of the held-out part.
     #[arg(long)]
     camera_share: Option<f64>,
-    /// Start the backbone from a place descriptor model of the same width and view (default
-    /// with the frozen backbone: fixtures/models/retrieval.safetensors).
+    /// The place descriptor model the head reads, frozen (default
+    /// fixtures/models/retrieval.safetensors).
     #[arg(long)]
     init_backbone: Option<PathBuf>,
-    /// Train the backbone too (end to end) instead of freezing the descriptor's (no whitening
-    /// then).
-    #[arg(long)]
-    end_to_end: bool,
     /// Shrinkage of the descriptor's whitening, learnt from the matched pairs (or, with
-    /// --matched-pairs 0, fitted on the bank's views of the carried map); default 0.04, the
-    /// shipped card's 0.01; 0 = none.
+    /// --matched-pairs 0, fitted on the bank's views of the carried map); default 0.01, the
+    /// shipped heads'; 0 = none.
     #[arg(long)]
     whitening: Option<f64>,
     /// Matching pairs (camera views west of the held-out part and the carried map at the same
     /// places) the whitening is learnt from instead of the bank's PCA (0 = the PCA).
     #[arg(long)]
     matched_pairs: Option<usize>,
-    /// Flatten the camera frames' vignetting before the head reads them (true or false).
+    /// Flatten the camera frames' vignetting before the head reads them (true, the default, or
+    /// false).
     #[arg(long)]
     flat_field: Option<bool>,
-    /// Sub-anchor refinement of the predicted position: scale on the logits (default 0, none;
-    /// the shipped card's 0.1, set with its recalibration).
+    /// Sub-anchor refinement of the predicted position: scale on the logits (default 0.1, the
+    /// shipped heads'; 0 = none), set on the kept head at the end of the training.
     #[arg(long)]
     refine_scale: Option<f64>,
     /// The refinement's radius about the most likely anchor, m (default 50).
@@ -205,10 +199,8 @@ pub struct RegressArgs {
     #[arg(long)]
     epochs: Option<usize>,
     #[arg(long)]
-    batches_per_epoch: Option<usize>,
-    #[arg(long)]
     val_views: Option<usize>,
-    /// Training views rendered once for the frozen backbone's head.
+    /// Training views rendered once for the head.
     #[arg(long)]
     bank_views: Option<usize>,
     #[arg(long)]
@@ -280,24 +272,20 @@ fn run_regress(a: RegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     macro_rules! set {
         ($($f:ident => $dst:expr),*) => { $(if let Some(v) = a.$f { $dst = v; })* };
     }
-    set!(epochs => cfg.epochs, batches_per_epoch => cfg.batches_per_epoch, val_views => cfg.val_views,
+    set!(epochs => cfg.epochs, val_views => cfg.val_views,
          bank_views => cfg.bank_views,
          batch => cfg.batch, lr => cfg.lr, seed => cfg.seed, loss => cfg.loss,
          uncertainty => cfg.net.uncertainty, input => cfg.net.input, view_m => cfg.net.view_m,
-         head => cfg.net.head, camera_share => cfg.camera_share, matched_pairs => cfg.matched_pairs,
+         camera_share => cfg.camera_share, matched_pairs => cfg.matched_pairs,
          flat_field => cfg.net.flat_field, refine_scale => cfg.net.refine_scale,
          refine_radius => cfg.net.refine_radius_m);
     if let Some(p) = a.init_backbone {
         cfg.init_backbone = Some(p);
     }
-    if a.end_to_end {
-        cfg.net.frozen_backbone = false;
-        cfg.net.whitening = 0.0;
-    }
     if let Some(w) = a.whitening {
         cfg.net.whitening = w;
     }
-    if cfg.net.frozen_backbone && cfg.init_backbone.is_none() {
+    if cfg.init_backbone.is_none() {
         cfg.init_backbone =
             Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/retrieval.safetensors"));
     }
@@ -314,13 +302,13 @@ fn run_regress(a: RegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     create_parent(&a.out)?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     eprintln!(
-        "training on {} views, validating on {} camera views; loss {}, {:?} head, {} epochs × {} batches of {}, device {:?}, {} libtorch threads",
+        "training on {} views, validating on {} camera views; loss {}, {:?} head, {} passes over {} views in batches of {}, device {:?}, {} libtorch threads",
         map.name(),
         cam.name(),
         cfg.loss.name(),
         cfg.net.uncertainty,
         cfg.epochs,
-        cfg.batches_per_epoch,
+        cfg.bank_views,
         cfg.batch,
         device,
         tch::get_num_threads()

@@ -253,8 +253,8 @@ pub fn calibrated_nll(scored: &[Scored], roi: &Roi, cal: &Calibration) -> f64 {
         / scored.len().max(1) as f64
 }
 
-/// The (temperature, exponent, familiarity gain) of least NLL on `scored` (same grid as
-/// [`fit_calibration`]): a proper score, which rewards covering the gross errors and sharp
+/// The (temperature, exponent, familiarity gain) of least NLL on `scored` (exponents 0.5–4 in
+/// steps of 0.1, gains 0–32 in steps of 4 for the anchors head): a proper score, which rewards covering the gross errors and sharp
 /// ellipses around the good ones together.
 pub fn fit_calibration_nll(scored: &[Scored], roi: &Roi) -> Calibration {
     fit_calibration_nll_at(scored, roi, None)
@@ -318,62 +318,27 @@ pub(super) fn shapes(scored: &[Scored]) -> Vec<Calibration> {
     out
 }
 
-/// The (temperature, exponent, familiarity gain) whose 1σ/2σ/3σ coverage on `scored` is
-/// closest to the nominal (least worst gap, then least summed gap): exponents 0.5–4 in steps
-/// of 0.1, gains 0–32 in steps of 4 (anchors head only), temperatures on a log grid 0.02–50 in
-/// 1% steps. The logit scale is the network's (see [`fit_full_calibration`]).
-pub fn fit_calibration(scored: &[Scored], roi: &Roi) -> Calibration {
-    let mut best = (f64::INFINITY, f64::INFINITY, Calibration::IDENTITY);
-    for base in shapes(scored) {
-        // d² under this shape and temperature 1; a temperature then divides it by T².
-        let d2: Vec<f64> = scored.iter().map(|s| s.d2_calibrated(roi, &base)).collect();
-        let mut t = 0.02;
-        while t <= 50.0 {
-            let c = coverage(&d2, t);
-            let (g, sum) = (worst_gap(&c), (0..3).map(|k| (c[k] - NOMINAL_COVERAGE[k]).abs()).sum::<f64>());
-            if g < best.0 - 1e-12 || (g < best.0 + 1e-12 && sum < best.1) {
-                best = (g, sum, Calibration { temperature: t, ..base });
-            }
-            t *= 1.01;
-        }
-    }
-    with_coverage(scored, roi, best.2)
-}
-
-/// Which logit softening a calibration may use.
+/// How a network's σ is recalibrated on its validation views. Both keep the trained
+/// posterior's mean and fit the spread only: a logit scale and a σ map of least validation NLL
+/// ([`fit_calibration_nll`]).
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum,
 )]
 #[serde(rename_all = "lowercase")]
 pub enum CalibrationMode {
-    /// The spread only, the mean staying the trained posterior's; the σ map and the logit scale
-    /// of least validation NLL (default: the better navigator, measured in docs/regression.md).
-    #[default]
+    /// The normal of least NLL alone: the training's own calibration, before the looks are
+    /// fitted.
     Spread,
-    /// The whole posterior, mean included, by the coverage criterion (least NLL of the fits
-    /// within [`CALIBRATION_TOLERANCE`] at 1σ/2σ/3σ).
-    Posterior,
-    /// Both, by the coverage criterion: the least NLL within tolerance.
-    Auto,
-    /// The spread only, by the coverage criterion: the σ map fitted to the 1σ/2σ/3σ coverage
-    /// at each logit scale, the least NLL within tolerance, else the least worst gap. The mean
-    /// stays the trained posterior's.
-    Coverage,
-    /// `Spread`'s normal (least NLL), then a quantile recalibration of its ellipses' size
-    /// ([`RadialMap`]) on the same views.
+    /// [`Spread`](Self::Spread)'s normal, then a quantile recalibration of its ellipses' size
+    /// ([`RadialMap`]) on the same views: what the shipped cards carry.
+    #[default]
     Quantile,
 }
 
-/// Largest coverage gap (absolute, at 1σ, 2σ and 3σ) a calibration may leave on the validation
-/// views to be preferred for its sharpness: 3 points, inside the issue's ±5 with room for the
-/// difference between validation and test views.
-pub const CALIBRATION_TOLERANCE: f64 = 0.03;
-
-/// The full recalibration of a network on a view set: for each logit scale 0.1–1.5 (anchors
-/// head; 1 for the others), softening the spread only and then the mean too, the σ map of
-/// [`fit_calibration`] on the predictions at that scale; of those within
-/// [`CALIBRATION_TOLERANCE`], the one of least NLL (else the least worst gap). Leaves the
-/// network at logit scale 1.
+/// The full recalibration of a network on a view set: for each logit scale 0.1–1.5 on the
+/// spread, the σ map of least NLL ([`fit_calibration_nll`]) on the predictions at that scale;
+/// the scale of least NLL wins, and [`CalibrationMode::Quantile`] then fits the quantile map of
+/// its Mahalanobis radii. Leaves the network at logit scale 1.
 pub fn fit_full_calibration(
     net: &mut RegressionNet,
     set: &ViewSet,
@@ -391,54 +356,28 @@ pub(super) fn fit_full_calibration_of(
     mode: CalibrationMode,
 ) -> Result<Calibration, NnError> {
     let raw = score_input(net, input, set)?;
-    let scales: Vec<f64> =
-        if net.config.head == Head::Anchors { (1..=15).map(|k| 0.1 * k as f64).collect() } else { vec![1.0] };
-    // (worst gap, NLL, calibration) of each scale, softening the spread only, then the mean too.
-    let mut fits: Vec<(f64, f64, Calibration)> = Vec::new();
-    let modes: &[bool] = match mode {
-        CalibrationMode::Spread | CalibrationMode::Coverage | CalibrationMode::Quantile => &[false],
-        CalibrationMode::Posterior => &[true],
-        CalibrationMode::Auto => &[false, true],
-    };
-    for &soften_mean in modes {
-        for &k in &scales {
-            if soften_mean && k == 1.0 && mode == CalibrationMode::Auto {
-                continue;
+    let scales: Vec<f64> = (1..=15).map(|k| 0.1 * k as f64).collect();
+    // (NLL, calibration) of each scale on the spread.
+    let mut best: Option<(f64, Calibration)> = None;
+    for &k in &scales {
+        net.set_logit_scale(k, false);
+        let sc = score_input(net, input, set);
+        let sc = match sc {
+            Ok(sc) => sc,
+            Err(e) => {
+                net.set_logit_scale(1.0, false);
+                return Err(e);
             }
-            net.set_logit_scale(k, soften_mean);
-            let sc = score_input(net, input, set)?;
-            let inner = if matches!(mode, CalibrationMode::Spread | CalibrationMode::Quantile) {
-                fit_calibration_nll(&sc, &net.roi)
-            } else {
-                fit_calibration(&sc, &net.roi)
-            };
-            let c = Calibration { logit_scale: k, soften_mean, ..inner };
-            let g = worst_gap(&c.coverage_after);
-            let nll = calibrated_nll(&sc, &net.roi, &c);
-            if std::env::var_os("PILOTAGE_DEBUG_CALIBRATION").is_some() {
-                eprintln!(
-                    "logit scale {k:.1} (mean too: {soften_mean}): worst gap {g:.3}, NLL {nll:.2}, {c:?}"
-                );
-            }
-            fits.push((g, nll, c));
+        };
+        let c = Calibration { logit_scale: k, soften_mean: false, ..fit_calibration_nll(&sc, &net.roi) };
+        let nll = calibrated_nll(&sc, &net.roi, &c);
+        if best.as_ref().is_none_or(|b| nll.total_cmp(&b.0).is_lt()) {
+            best = Some((nll, c));
         }
     }
-    // The sharpest (least NLL) of the scales whose coverage is within CALIBRATION_TOLERANCE of
-    // the nominal at 1σ, 2σ and 3σ; when none is, the least worst gap. Coverage alone would
-    // pick a posterior so soft that every mean sits near the area's centre.
-    let within: Vec<&(f64, f64, Calibration)> =
-        fits.iter().filter(|f| f.0 <= CALIBRATION_TOLERANCE).collect();
-    let pick = if matches!(mode, CalibrationMode::Spread | CalibrationMode::Quantile) {
-        fits.iter().min_by(|a, b| a.1.total_cmp(&b.1))
-    } else if within.is_empty() {
-        fits.iter().min_by(|a, b| a.0.total_cmp(&b.0))
-    } else {
-        within.into_iter().min_by(|a, b| a.1.total_cmp(&b.1))
-    };
-    let best = pick.map(|p| (p.0, p.1, p.2));
-    let mut c = best.expect("at least one scale").2;
+    let mut c = best.expect("at least one scale").1;
     if mode == CalibrationMode::Quantile {
-        net.set_logit_scale(c.logit_scale, c.soften_mean);
+        net.set_logit_scale(c.logit_scale, false);
         let sc = score_input(net, input, set);
         net.set_logit_scale(1.0, false);
         let d2: Vec<f64> = sc?.iter().map(|s| s.d2_calibrated(&net.roi, &c)).collect();

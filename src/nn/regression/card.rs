@@ -34,7 +34,7 @@ pub struct BackboneRef {
 /// Whether a variable belongs to the head (trained) rather than the backbone (shared with the
 /// place descriptor).
 pub(super) fn is_head_var(name: &str) -> bool {
-    ["mlp", "head", "feat_bn", "anchors", "whiten"].iter().any(|p| name.starts_with(p))
+    ["anchors", "whiten"].iter().any(|p| name.starts_with(p))
 }
 
 impl RegressionNet {
@@ -46,12 +46,10 @@ impl RegressionNet {
         calibration: Option<Calibration>,
         training: serde_json::Value,
     ) -> Result<(), NnError> {
-        let shared = match (&self.backbone_source, self.config.frozen_backbone) {
-            (Some((p, fp)), true) => {
-                Some(BackboneRef { file: crate::nn::relative_to(p, path), fingerprint: *fp })
-            }
-            _ => None,
-        };
+        let shared = self
+            .backbone_source
+            .as_ref()
+            .map(|(p, fp)| BackboneRef { file: crate::nn::relative_to(p, path), fingerprint: *fp });
         let card = RegressionCard {
             kind: CARD_KIND.into(),
             format: crate::nn::CARD_FORMAT,

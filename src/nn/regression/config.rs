@@ -10,26 +10,6 @@ pub enum Uncertainty {
     Bivariate,
 }
 
-/// How the head turns features into the Gaussian.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Head {
-    /// Five linear outputs: μx, μy, log σx, log σy, ρ (through tanh).
-    Direct,
-    /// A softmax over a `grid_cells`² grid of places covering the ROI; (μ, Σ) are the
-    /// moments of that distribution plus a learned within-cell spread (σ₀x, σ₀y): still a
-    /// bivariate normal out, still trained end to end by the loss on (μ, Σ), but each output is
-    /// a detector of one part of the area, which a network learns far faster than a
-    /// coordinate.
-    Grid,
-    /// A softmax over `anchors` learned places, each a unit prototype descriptor and a
-    /// position: logits = scale · cos(descriptor, prototype). (μ, Σ) are the moments plus a
-    /// learned spread, as for the grid. A nearest-prototype rule degrades like a nearest
-    /// neighbour when the date changes the descriptor, where an MLP extrapolates. Needs
-    /// `descriptor_dim` > 0; with a frozen backbone the prototypes start from training views.
-    Anchors,
-}
-
 /// The training loss.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -60,23 +40,20 @@ pub struct RegressionConfig {
     pub input: u32,
     /// Channels of the backbone's first stage, c (default 16; output 8c).
     pub base_channels: u32,
-    /// Width of the two hidden FC layers (default 512).
-    pub hidden: u32,
-    /// Dropout after each hidden layer (default 0.2).
+    /// Dropout on the anchors' logits in training (default 0.2).
     pub dropout: f64,
     /// Ground diameter of the north-up view disc, m (default 112, the place descriptor's: the
     /// disc inside a 320×240 frame at 0.47 m/px or coarser, 130 m AGL and up with the 60°
     /// camera).
     pub view_m: f64,
     pub uncertainty: Uncertainty,
-    pub head: Head,
-    /// Cells per side of the grid head (default 16).
-    pub grid_cells: u32,
-    /// Prototypes of the anchors head (default 2048).
+    /// Learned places of the head (default 2048): a softmax over them, each a unit prototype
+    /// descriptor and a position, logits = scale · cos(descriptor, prototype); (μ, Σ) are the
+    /// posterior's moments plus a learned spread. A nearest-prototype rule degrades like a
+    /// nearest neighbour when the date changes the descriptor, where an MLP extrapolates. The
+    /// backbone (and GeM and FC) are a place descriptor model's, frozen
+    /// ([`RegressionTrainConfig::init_backbone`]); the prototypes start from training views.
     pub anchors: u32,
-    /// The backbone (and GeM) are a place descriptor model's, frozen: only the FC layers and
-    /// the head are trained (default true; see [`RegressionTrainConfig::init_backbone`]).
-    pub frozen_backbone: bool,
     /// Read the place descriptor (the backbone model's FC layer to D, L2-normalised: the
     /// features trained to agree across dates) instead of the pooled backbone (default 128;
     /// 0 = the pooled backbone).
@@ -84,9 +61,8 @@ pub struct RegressionConfig {
     /// Whiten the descriptor before the head with this shrinkage: the whitening learnt from
     /// matched pairs ([`RegressionTrainConfig::matched_pairs`], [`crate::whiten::fit_matched`]),
     /// or with no matched pairs a PCA whitening fitted on the bank's views of the carried map,
-    /// as the retrieval index whitens its reference views ([`crate::whiten::fit`]). 0 = none.
-    /// The shipped head's is 0.01; `train regress` takes 0.04 unless told (`--whitening`).
-    #[serde(default = "no_whitening")]
+    /// as the retrieval index whitens its reference views ([`crate::whiten::fit`]). 0 = none;
+    /// default 0.01, the shipped heads'.
     pub whitening: f64,
     /// Read three view discs of a camera frame, the centre one and two shifted along the
     /// frame (`nn::descriptor::frame_discs`), and place the camera where all three agree:
@@ -94,15 +70,14 @@ pub struct RegressionConfig {
     /// Gaussian kernel of [`DISC_KERNEL_M`], and the three are summed (their likelihoods
     /// multiplied) before the softmax. Training is unchanged (one disc per bank view); the
     /// calibration is fitted on what the head then predicts. false: the centre disc alone.
-    #[serde(default)]
+    /// Default true.
     pub side_discs: bool,
     /// Weight of the mirror images' look (anchors head with side discs only; 0 = none): each
     /// disc is also described mirrored east–west and compared with
     /// `anchors/mirror_prototypes`, the descriptors of the carried map's mirrored views at the
     /// anchors' places (fitted after training by [`RegressionNet::fit_mirror_prototypes`],
     /// stored in the head: no map is read at run time); its logits, times this weight, are
-    /// added to the disc's (docs/regression.md). The shipped head reads it at 1.
-    #[serde(default)]
+    /// added to the disc's (docs/regression.md). Default 1, the shipped heads'.
     pub mirror_weight: f64,
     /// Weight of the quarter turns' looks (anchors head with side discs only; 0 = none): each
     /// north-up disc is also described turned a quarter left and a quarter right ([`TURNS`])
@@ -110,21 +85,18 @@ pub struct RegressionConfig {
     /// north-up views at the anchors' places turned alike (fitted after training by
     /// [`RegressionNet::fit_turn_prototypes`], stored in the head); their logits, times this
     /// weight, are added to the disc's. The backbone never saw turned ground in training, so
-    /// each turn is a weaker but different look at the same place. The shipped head reads
-    /// them at 0.4 (docs/log/regression.md, "Quarter turns").
-    #[serde(default)]
+    /// each turn is a weaker but different look at the same place. Default 0.4, the shipped
+    /// heads' (docs/log/regression.md, "Quarter turns").
     pub turn_weight: f64,
     /// Take the vignetting out of each camera frame before its discs are cut
     /// ([`crate::camera::flatten_vignetting`], a per-frame flat field). Camera frames only: the
-    /// bank's views of the map have no lens. The shipped heads do (docs/regression.md,
-    /// "Vignetting").
-    #[serde(default)]
+    /// bank's views of the map have no lens. Default true, the shipped heads'
+    /// (docs/log/regression.md, "Vignetting").
     pub flat_field: bool,
     /// The tone curve the camera frame is read through, after the flat field ([`FrameTone`]).
     /// Camera frames only, as the flat field; the identity reads the frame as it is. A pair
     /// sets it per member ([`crate::nn::regression_pair::PairCard::tone`]; docs/regression.md,
-    /// "Reading the frame's exposure").
-    #[serde(default)]
+    /// "Reading the frame's exposure"). Default the identity.
     pub tone: FrameTone,
     /// Sub-anchor refinement of the point estimate (anchors head; 0 = none): the trained
     /// posterior sits almost whole on one anchor, so its mean is quantised to the anchors'
@@ -132,17 +104,11 @@ pub struct RegressionConfig {
     /// this scale over the anchors within [`refine_radius_m`](Self::refine_radius_m) of the
     /// most likely one: its neighbours weigh by how well they too explain the view. Training
     /// and its loss are unchanged; the calibration's spread is the second moment about this
-    /// mean. The shipped head refines at 0.1 within 50 m (docs/log/regression.md, "Sub-anchor
+    /// mean. Default 0.1 within 50 m, the shipped heads' (docs/log/regression.md, "Sub-anchor
     /// refinement").
-    #[serde(default)]
     pub refine_scale: f64,
     /// Radius of the refinement about the most likely anchor, m (default 50).
-    #[serde(default = "refine_radius")]
     pub refine_radius_m: f64,
-}
-
-pub(super) fn refine_radius() -> f64 {
-    50.0
 }
 
 /// A tone curve over a grey frame: each level g becomes 255 (g / 255)^γ, γ either fixed
@@ -257,32 +223,24 @@ impl FrameTone {
     }
 }
 
-pub(super) fn no_whitening() -> f64 {
-    0.0
-}
-
 impl Default for RegressionConfig {
     fn default() -> Self {
         Self {
             input: 96,
             base_channels: 16,
-            hidden: 512,
             dropout: 0.2,
             view_m: 112.0,
             uncertainty: Uncertainty::Bivariate,
-            head: Head::Anchors,
-            grid_cells: 16,
             anchors: 2048,
-            frozen_backbone: true,
             descriptor_dim: 128,
-            whitening: 0.04,
+            whitening: 0.01,
             side_discs: true,
-            mirror_weight: 0.0,
-            turn_weight: 0.0,
-            flat_field: false,
+            mirror_weight: 1.0,
+            turn_weight: 0.4,
+            flat_field: true,
             tone: FrameTone::IDENTITY,
-            refine_scale: 0.0,
-            refine_radius_m: refine_radius(),
+            refine_scale: 0.1,
+            refine_radius_m: 50.0,
         }
     }
 }
@@ -291,17 +249,11 @@ impl RegressionConfig {
     pub fn validate(&self) -> Result<(), NnError> {
         let bad = |field, value: String, reason| Err(NnError::BadConfig { field, value, reason });
         self.view().validate()?;
-        if !(8..=4096).contains(&self.hidden) {
-            return bad("hidden", self.hidden.to_string(), "must be in 8..=4096");
-        }
         if !(2..=65536).contains(&self.anchors) {
             return bad("anchors", self.anchors.to_string(), "must be in 2..=65536");
         }
-        if self.head == Head::Anchors && self.descriptor_dim == 0 {
-            return bad("head", "anchors".into(), "needs descriptor_dim > 0 (unit descriptors)");
-        }
-        if !(2..=64).contains(&self.grid_cells) {
-            return bad("grid_cells", self.grid_cells.to_string(), "must be in 2..=64");
+        if self.descriptor_dim == 0 {
+            return bad("descriptor_dim", "0".into(), "the anchors compare unit descriptors: must be > 0");
         }
         if !(0.0..0.9).contains(&self.dropout) {
             return bad("dropout", self.dropout.to_string(), "must be in [0, 0.9)");
@@ -309,30 +261,15 @@ impl RegressionConfig {
         if !(self.whitening.is_finite() && self.whitening >= 0.0) {
             return bad("whitening", self.whitening.to_string(), "must be 0 (none) or a positive shrinkage");
         }
-        if self.whitening > 0.0 && (self.descriptor_dim == 0 || !self.frozen_backbone) {
-            return bad(
-                "whitening",
-                self.whitening.to_string(),
-                "whitens a frozen place descriptor only (descriptor_dim > 0, frozen_backbone)",
-            );
-        }
         let looks = [
-            (
-                "mirror_weight",
-                self.mirror_weight,
-                "the mirror images' look is read by the anchors head with side discs only",
-            ),
-            (
-                "turn_weight",
-                self.turn_weight,
-                "the quarter turns' looks are read by the anchors head with side discs only",
-            ),
+            ("mirror_weight", self.mirror_weight, "the mirror images' look is read with the side discs only"),
+            ("turn_weight", self.turn_weight, "the quarter turns' looks are read with the side discs only"),
         ];
         for (field, w, needs) in looks {
             if !(w.is_finite() && (0.0..=4.0).contains(&w)) {
                 return bad(field, w.to_string(), "must be finite, from 0 (none) to 4");
             }
-            if w > 0.0 && !(self.head == Head::Anchors && self.side_discs) {
+            if w > 0.0 && !self.side_discs {
                 return bad(field, w.to_string(), needs);
             }
         }
@@ -346,9 +283,6 @@ impl RegressionConfig {
         let r = self.refine_radius_m;
         if !(r.is_finite() && r > 0.0 && r <= 1000.0) {
             return bad("refine_radius_m", r.to_string(), "must be a radius in (0, 1000] m");
-        }
-        if k > 0.0 && self.head != Head::Anchors {
-            return bad("refine_scale", k.to_string(), "refines the anchors head's estimate only");
         }
         Ok(())
     }

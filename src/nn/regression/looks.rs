@@ -181,11 +181,7 @@ impl RegressionNet {
     /// describing the discs again. Anchors head only.
     pub fn disc_cosines(&self, views: &[Vec<ViewDisc>]) -> Result<DiscCosines, NnError> {
         let Some((w, _, _)) = &self.anchors else {
-            return Err(NnError::BadConfig {
-                field: "side_discs",
-                value: format!("{:?} head", self.config.head),
-                reason: "only the anchors head reads several discs",
-            });
+            unreachable!("the head has its anchors");
         };
         if let Some(i) = views.iter().position(|v| v.is_empty()) {
             return Err(NnError::BadInput {
@@ -269,11 +265,7 @@ impl RegressionNet {
         centre_only: bool,
     ) -> Result<(Tensor, Tensor), NnError> {
         let (Some((_, scale, _)), Some((px, py))) = (&self.anchors, &self.cells) else {
-            return Err(NnError::BadConfig {
-                field: "side_discs",
-                value: format!("{:?} head", self.config.head),
-                reason: "only the anchors head reads several discs",
-            });
+            unreachable!("the head has its anchors");
         };
         let weights = [
             ("mirror_weight", &self.mirror, self.config.mirror_weight),

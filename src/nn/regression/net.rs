@@ -8,8 +8,8 @@ pub struct Prediction {
     pub sigma_x: f64,
     pub sigma_y: f64,
     pub rho: f64,
-    /// How familiar the view looks: the anchors head's largest cosine between the descriptor
-    /// and a prototype (1 for the other heads). A view of another date or season that
+    /// How familiar the view looks: the head's largest cosine between the descriptor and a
+    /// prototype. A view of another date or season that
     /// resembles no trained place scores low, and its σ deserves less trust.
     pub familiarity: f64,
 }
@@ -30,14 +30,6 @@ impl Prediction {
     }
 }
 
-/// Feature batch norm → FC + ReLU + dropout → FC + ReLU + dropout → linear outputs.
-pub(super) struct Mlp {
-    pub(super) feat_bn: nn::BatchNorm,
-    pub(super) fc1: nn::Linear,
-    pub(super) fc2: nn::Linear,
-    pub(super) head: nn::Linear,
-}
-
 /// The regression network and its weights.
 pub struct RegressionNet {
     pub config: RegressionConfig,
@@ -45,20 +37,17 @@ pub struct RegressionNet {
     pub(super) vs: nn::VarStore,
     pub(super) backbone: Backbone,
     pub(super) gem_p: Tensor,
-    /// The place descriptor's FC layer (to D, then L2 norm), when `descriptor_dim` > 0.
+    /// The place descriptor's FC layer (to D, then L2 norm).
     pub(super) desc_fc: Option<nn::Linear>,
-    /// The FC layers with dropout and the linear head (direct and grid heads).
-    pub(super) mlp: Option<Mlp>,
-    /// Grid head: the cell centres' x and y [K²] (constants); anchors head: the learned
-    /// positions.
+    /// The anchors' learned positions, x and y [M].
     pub(super) cells: Option<(Tensor, Tensor)>,
-    /// Anchors head: prototypes [M, D], log of the logit scale [1], log σ₀ [2].
+    /// The anchors' prototypes [M, D], log of the logit scale [1], log σ₀ [2].
     pub(super) anchors: Option<(Tensor, Tensor, Tensor)>,
-    /// Anchors head with `mirror_weight` > 0: the unit descriptors of the carried map's
-    /// mirrored views at the anchors' places [M, D] (not trained).
+    /// With `mirror_weight` > 0: the unit descriptors of the carried map's mirrored views at
+    /// the anchors' places [M, D] (not trained).
     pub(super) mirror: Option<Tensor>,
-    /// Anchors head with `turn_weight` > 0: the unit descriptors of the carried map's views at
-    /// the anchors' places, turned by each of [`TURNS`] [2M, D] (not trained).
+    /// With `turn_weight` > 0: the unit descriptors of the carried map's views at the anchors'
+    /// places, turned by each of [`TURNS`] [2M, D] (not trained).
     pub(super) turns: Option<Tensor>,
     /// The descriptor's whitening, mean [D] and matrix [D, D] (not trained: fitted on the bank),
     /// when `config.whitening` > 0.
@@ -97,76 +86,25 @@ impl RegressionNet {
         let root = vs.root();
         let backbone = Backbone::new(&root, config.base_channels as i64);
         let ch = backbone.out_channels;
-        let h = config.hidden as i64;
         let gem_p = root.var("gem_p", &[1], nn::Init::Const(3.0));
-        let desc_fc = (config.descriptor_dim > 0)
-            .then(|| nn::linear(&root / "fc", ch, config.descriptor_dim as i64, Default::default()));
-        let fdim = if config.descriptor_dim > 0 { config.descriptor_dim as i64 } else { ch };
+        let desc_fc = Some(nn::linear(&root / "fc", ch, config.descriptor_dim as i64, Default::default()));
+        let fdim = config.descriptor_dim as i64;
         let whiten = (config.whitening > 0.0).then(|| {
             let w = &root / "whiten";
             (w.zeros_no_train("mean", &[fdim]), w.zeros_no_train("matrix", &[fdim, fdim]))
         });
-        let k = config.grid_cells as i64;
-        let mut anchors = None;
-        let mut mirror = None;
-        let mut turns = None;
-        let mut mlp = None;
-        let mut cells = None;
-        if config.head == Head::Anchors {
-            let m = config.anchors as i64;
-            let a = &root / "anchors";
-            let w = a.var("prototypes", &[m, fdim], nn::Init::Randn { mean: 0.0, stdev: 1.0 });
-            let px = a.var("x", &[m], nn::Init::Uniform { lo: 0.0, up: 1.0 });
-            let py = a.var("y", &[m], nn::Init::Uniform { lo: 0.0, up: 1.0 });
-            let scale = a.var("log_scale", &[1], nn::Init::Const(20f64.ln()));
-            let s0 = a.var("log_sigma0", &[2], nn::Init::Const(-4.0));
-            anchors = Some((w, scale, s0));
-            cells = Some((px, py));
-            if config.mirror_weight > 0.0 {
-                mirror = Some(a.zeros_no_train("mirror_prototypes", &[m, fdim]));
-            }
-            if config.turn_weight > 0.0 {
-                turns = Some(a.zeros_no_train("turn_prototypes", &[TURNS.len() as i64 * m, fdim]));
-            }
-        } else {
-            let outs = if config.head == Head::Grid { k * k + 2 } else { 5 };
-            // The direct head starts near the centre of the area with σ ≈ 0.14 of it; the grid
-            // head uniform over the cells, σ₀ half a cell.
-            let head = nn::linear(
-                &root / "head",
-                h,
-                outs,
-                nn::LinearConfig {
-                    ws_init: nn::Init::Randn { mean: 0.0, stdev: 1e-3 },
-                    bs_init: Some(nn::Init::Const(0.0)),
-                    bias: true,
-                },
-            );
-            let bias = head.bs.as_ref().expect("the head has a bias");
-            if config.head == Head::Direct {
-                tch::no_grad(|| {
-                    let _ = bias.narrow(0, 2, 2).fill_(-2.0);
-                });
-            } else {
-                tch::no_grad(|| {
-                    let _ = bias.narrow(0, k * k, 2).fill_((0.5 / k as f64).ln());
-                });
-                let c: Vec<f32> = (0..k).map(|i| (i as f32 + 0.5) / k as f32).collect();
-                // Cell (row j, column i) at index j·K + i: x = c[i], y = c[j].
-                let xs: Vec<f32> = (0..k * k).map(|n| c[(n % k) as usize]).collect();
-                let ys: Vec<f32> = (0..k * k).map(|n| c[(n / k) as usize]).collect();
-                cells = Some((
-                    Tensor::from_slice(&xs).to_device(device),
-                    Tensor::from_slice(&ys).to_device(device),
-                ));
-            }
-            mlp = Some(Mlp {
-                feat_bn: nn::batch_norm1d(&root / "feat_bn", fdim, Default::default()),
-                fc1: nn::linear(&root / "mlp1", fdim, h, Default::default()),
-                fc2: nn::linear(&root / "mlp2", h, h, Default::default()),
-                head,
-            });
-        }
+        let m = config.anchors as i64;
+        let a = &root / "anchors";
+        let w = a.var("prototypes", &[m, fdim], nn::Init::Randn { mean: 0.0, stdev: 1.0 });
+        let px = a.var("x", &[m], nn::Init::Uniform { lo: 0.0, up: 1.0 });
+        let py = a.var("y", &[m], nn::Init::Uniform { lo: 0.0, up: 1.0 });
+        let scale = a.var("log_scale", &[1], nn::Init::Const(20f64.ln()));
+        let s0 = a.var("log_sigma0", &[2], nn::Init::Const(-4.0));
+        let anchors = Some((w, scale, s0));
+        let cells = Some((px, py));
+        let mirror = (config.mirror_weight > 0.0).then(|| a.zeros_no_train("mirror_prototypes", &[m, fdim]));
+        let turns = (config.turn_weight > 0.0)
+            .then(|| a.zeros_no_train("turn_prototypes", &[TURNS.len() as i64 * m, fdim]));
         Ok(Self {
             config,
             roi,
@@ -174,7 +112,6 @@ impl RegressionNet {
             backbone,
             gem_p,
             desc_fc,
-            mlp,
             cells,
             anchors,
             mirror,
@@ -244,8 +181,8 @@ impl RegressionNet {
     /// The head's outputs [N, 6]: μx, μy (normalised), log σx, log σy (clamped), ρ, and the
     /// view's familiarity (see [`Prediction::familiarity`]).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
-        let bn_train = train && !self.config.frozen_backbone;
-        self.head_t(&self.features_t(x, bn_train), train)
+        // The backbone is frozen: its batch norm reads its running statistics, in training too.
+        self.head_t(&self.features_t(x, false), train)
     }
 
     /// The features the head reads, of views [N, 1, S, S]: the pooled backbone [N, 8c] or,
@@ -319,44 +256,15 @@ impl RegressionNet {
         Ok(())
     }
 
-    /// The head's outputs from pooled features (see [`forward_t`](Self::forward_t)).
+    /// The head's outputs from unit descriptors (see [`forward_t`](Self::forward_t)).
     pub fn head_t(&self, f: &Tensor, train: bool) -> Tensor {
-        let (lo, hi) = LOG_SIGMA_RANGE;
-        let mut familiarity = None;
-        let (mu, ls, rho) = if let (Some((w, scale, _)), Some(_)) = (&self.anchors, &self.cells) {
-            let wn = w / (w.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12);
-            let cos = f.matmul(&wn.transpose(0, 1));
-            familiarity = Some(cos.amax([1i64].as_slice(), true));
-            let logits = (cos * scale.exp()).dropout(self.config.dropout, train);
-            self.anchors_posterior_t(&logits, !train)
-        } else {
-            let m = self.mlp.as_ref().expect("a direct or grid head has its MLP");
-            let p = self.config.dropout;
-            let h = f
-                .apply_t(&m.feat_bn, train)
-                .apply(&m.fc1)
-                .relu()
-                .dropout(p, train)
-                .apply(&m.fc2)
-                .relu()
-                .dropout(p, train);
-            let o = m.head.forward_t(&h, train);
-            match &self.cells {
-                None => (
-                    o.narrow(1, 0, 2) + 0.5,
-                    o.narrow(1, 2, 2).clamp(lo, hi),
-                    o.narrow(1, 4, 1).tanh() * 0.95,
-                ),
-                Some((px, py)) => {
-                    let kk = px.size()[0];
-                    let p = o.narrow(1, 0, kk).softmax(1, Kind::Float);
-                    let s0 = (o.narrow(1, kk, 2) * 2.0).clamp(2.0 * lo, 2.0 * hi).exp();
-                    moments(&p, px, py, &s0)
-                }
-            }
-        };
-        let fam = familiarity.unwrap_or_else(|| mu.narrow(1, 0, 1).ones_like());
-        self.outputs_t(mu, ls, rho, fam)
+        let Some((w, scale, _)) = &self.anchors else { unreachable!("the head has its anchors") };
+        let wn = w / (w.norm_scalaropt_dim(2, [1i64].as_slice(), true) + 1e-12);
+        let cos = f.matmul(&wn.transpose(0, 1));
+        let familiarity = cos.amax([1i64].as_slice(), true);
+        let logits = (cos * scale.exp()).dropout(self.config.dropout, train);
+        let (mu, ls, rho) = self.anchors_posterior_t(&logits, !train);
+        self.outputs_t(mu, ls, rho, familiarity)
     }
 
     /// The network's output columns ([`OUTPUTS`]) of a posterior's (μ, log σ, ρ) and the

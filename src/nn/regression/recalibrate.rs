@@ -66,18 +66,19 @@ pub struct Recalibrated {
     pub validation_median_m: f64,
 }
 
-/// How [`recalibrate`] changes the way a card reads camera frames before it refits (each
-/// None: as the card says).
+/// How [`recalibrate`] reads the card before it refits: the looks' weights and the
+/// refinement (each None: as the card says), and the carried map the looks' prototypes are
+/// rendered from.
 #[derive(Clone, Copy, Default)]
 pub struct Reading<'a> {
-    /// The side discs on or off ([`RegressionConfig::side_discs`]).
-    pub side_discs: Option<bool>,
-    /// The mirror images' weight, their prototypes fitted on this carried map.
-    pub mirror: Option<(f64, &'a dyn MapSource)>,
-    /// The quarter turns' weight, their prototypes fitted on this carried map.
-    pub turns: Option<(f64, &'a dyn MapSource)>,
-    /// The flat field on or off ([`RegressionConfig::flat_field`]).
-    pub flat_field: Option<bool>,
+    /// The map the head was trained on, the one the vehicle carries: with it, the prototypes
+    /// of every look the card then reads (mirror images, quarter turns) are fitted again on
+    /// it; without it they stay the weights file's, and a look turned on is an error.
+    pub carried: Option<&'a dyn MapSource>,
+    /// The mirror images' weight ([`RegressionConfig::mirror_weight`]).
+    pub mirror_weight: Option<f64>,
+    /// The quarter turns' weight ([`RegressionConfig::turn_weight`]).
+    pub turn_weight: Option<f64>,
     /// The sub-anchor refinement's scale on the logits ([`RegressionConfig::refine_scale`], 0 =
     /// none).
     pub refine_scale: Option<f64>,
@@ -85,16 +86,20 @@ pub struct Reading<'a> {
     pub refine_radius_m: Option<f64>,
 }
 
+impl<'a> Reading<'a> {
+    /// The card read as it says, its looks' prototypes fitted again on `carried`.
+    pub fn of_card(carried: &'a dyn MapSource) -> Self {
+        Self { carried: Some(carried), ..Self::default() }
+    }
+}
+
 /// Refits the σ recalibration of the model at `path` on its validation views and writes it
-/// into the card (the weights are not touched). With `deployed`, also fits the fix source's
-/// second stage ([`DeployedScale`]) on the same validation places rendered with the deployed
-/// camera's effects (else the card's stage is dropped: it was fitted over the old
-/// calibration). `reading` first changes how the card reads frames: `side_discs` Some(b)
-/// switches the card's side discs ([`RegressionConfig::side_discs`]) to b, `mirror` Some((w,
-/// carried map)) fits the mirror prototypes at weight w, `flat_field` Some(b) switches the
-/// card's flat field ([`RegressionConfig::flat_field`]), and `refine_scale` /
-/// `refine_radius_m` set the sub-anchor refinement ([`RegressionConfig::refine_scale`], scale
-/// 0 = none; each None keeps the card's). Returns the new calibration and the deployed stage.
+/// into the card; the trained weights are not touched. `reading` first sets how the card reads
+/// frames (the looks' weights and the refinement) and, with a carried map, fits the looks'
+/// prototypes again (written into the weights file). With `deployed`, also fits the fix
+/// source's second stage ([`DeployedScale`]) on the same validation places rendered with the
+/// deployed camera's effects (else the card's stage is dropped: it was fitted over the old
+/// calibration). Returns the new calibration and the deployed stage.
 pub fn recalibrate(
     path: &Path,
     camera_map: &dyn MapSource,
@@ -102,37 +107,44 @@ pub fn recalibrate(
     deployed: Option<DeployedFit>,
     reading: Reading<'_>,
 ) -> Result<Recalibrated, NnError> {
-    let Reading { side_discs, mirror, turns, flat_field, refine_scale, refine_radius_m } = reading;
+    let Reading { carried, mirror_weight, turn_weight, refine_scale, refine_radius_m } = reading;
     let (mut net, mut card) = RegressionNet::load(path, Device::Cpu)?;
-    if refine_scale.is_some() || refine_radius_m.is_some() {
-        card.config.refine_scale = refine_scale.unwrap_or(card.config.refine_scale);
-        card.config.refine_radius_m = refine_radius_m.unwrap_or(card.config.refine_radius_m);
-        card.config.validate()?;
-        net.config.refine_scale = card.config.refine_scale;
-        net.config.refine_radius_m = card.config.refine_radius_m;
-    }
-    if let Some(b) = side_discs {
-        card.config.side_discs = b;
-        net.config.side_discs = b;
-    }
-    if let Some(b) = flat_field {
-        card.config.flat_field = b;
-        net.config.flat_field = b;
-    }
-    if let Some((w, map)) = mirror {
-        net.fit_mirror_prototypes(map, w)?;
-        card.config.mirror_weight = w;
-    }
-    if let Some((w, map)) = turns {
-        net.fit_turn_prototypes(map, w)?;
-        card.config.turn_weight = w;
-    }
     if card.loss != Loss::Nll {
         return Err(NnError::File {
             path: path.with_extension("json"),
             reason: format!("trained with the {} loss: its σ outputs were never trained", card.loss.name()),
         });
     }
+    card.config.refine_scale = refine_scale.unwrap_or(card.config.refine_scale);
+    card.config.refine_radius_m = refine_radius_m.unwrap_or(card.config.refine_radius_m);
+    let mirror = mirror_weight.unwrap_or(card.config.mirror_weight);
+    let turns = turn_weight.unwrap_or(card.config.turn_weight);
+    card.config.validate()?;
+    net.config.refine_scale = card.config.refine_scale;
+    net.config.refine_radius_m = card.config.refine_radius_m;
+    let looks_changed = mirror != card.config.mirror_weight || turns != card.config.turn_weight;
+    match carried {
+        Some(map) => {
+            if mirror > 0.0 {
+                net.fit_mirror_prototypes(map, mirror)?;
+            }
+            if turns > 0.0 {
+                net.fit_turn_prototypes(map, turns)?;
+            }
+        }
+        None if looks_changed => {
+            return Err(NnError::BadConfig {
+                field: "carried",
+                value: "none".into(),
+                reason: "a changed look's prototypes are rendered from the carried map: give it",
+            });
+        }
+        None => {}
+    }
+    net.config.mirror_weight = mirror;
+    net.config.turn_weight = turns;
+    card.config.mirror_weight = mirror;
+    card.config.turn_weight = turns;
     let val = validation_set(camera_map, &card, None)?;
     // The validation views are described once, for the fit and for their errors.
     let input = head_input(&net, &val)?;
@@ -146,7 +158,7 @@ pub fn recalibrate(
     if let Some(d) = deployed {
         card.deployed = Some(deployed_stage(&mut net, &card, camera_map, d)?);
     }
-    if mirror.is_some() || turns.is_some() {
+    if carried.is_some() {
         // The weights file gains (or renews) the looks' prototypes; the card follows it.
         net.save(path, card.loss, card.calibration, card.training.clone())?;
     }

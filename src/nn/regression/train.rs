@@ -27,7 +27,6 @@ pub struct RegressionTrainConfig {
     pub epochs: usize,
     /// Views per batch (default 32).
     pub batch: usize,
-    pub batches_per_epoch: usize,
     /// Camera views of the other date validated after every epoch, and the temperature is
     /// fitted on (default 400).
     pub val_views: usize,
@@ -65,14 +64,16 @@ pub struct RegressionTrainConfig {
     /// leaves it out gets the default, as for every other field.
     pub matched_pairs: usize,
     pub seed: u64,
-    /// Start the backbone (and GeM p) from this model's (a place descriptor model with the same
-    /// width, e.g. `fixtures/models/retrieval.safetensors`); the FC layers and the head start
-    /// fresh. Default: none, everything from `seed`.
+    /// The place descriptor model the head reads, frozen (its backbone, GeM p and FC; the same
+    /// width and view): required (`train regress` names fixtures/models/retrieval.safetensors
+    /// unless told).
     pub init_backbone: Option<PathBuf>,
-    /// With a frozen backbone: the training views rendered once, whose pooled features the
-    /// head trains on for `epochs` passes (default 24 576); `batches_per_epoch` is then unused.
+    /// The training views rendered once, whose descriptors the head trains on for `epochs`
+    /// passes (default 24 576).
     pub bank_views: usize,
-    /// How the σ recalibration fitted at the end may soften the posterior (default spread).
+    /// The σ recalibration fitted at the end, on the validation views read with the card's
+    /// looks (default quantile, the shipped cards'). During training each kept epoch gets the
+    /// spread's normal, read without the looks.
     pub calibration: CalibrationMode,
     /// The fix source's deployed-camera stage fitted at the end ([`DeployedScale`]; default
     /// the clean camera of the simulated flights, the fix source's 60 m limit and the
@@ -88,7 +89,6 @@ impl Default for RegressionTrainConfig {
         Self {
             epochs: 10,
             batch: 64,
-            batches_per_epoch: 150,
             val_views: 400,
             lr: 1e-3,
             weight_decay: 0.0,
@@ -104,7 +104,7 @@ impl Default for RegressionTrainConfig {
             init_backbone: None,
             net: RegressionConfig::default(),
             bank_views: 24_576,
-            calibration: CalibrationMode::Spread,
+            calibration: CalibrationMode::Quantile,
             deployed: Some(DeployedFit::default()),
             camera: CameraSampling::default(),
         }
@@ -119,9 +119,6 @@ impl RegressionTrainConfig {
         }
         if !(2..=512).contains(&self.batch) {
             return bad("batch", self.batch.to_string(), "must be in 2..=512 (batch norm needs 2)");
-        }
-        if self.batches_per_epoch == 0 {
-            return bad("batches_per_epoch", "0".into(), "must be at least 1");
         }
         if self.val_views < 10 {
             return bad("val_views", self.val_views.to_string(), "must be at least 10");
@@ -144,10 +141,14 @@ impl RegressionTrainConfig {
         if !(self.held_out > 0.0 && self.held_out < 1.0) {
             return bad("held_out", self.held_out.to_string(), "must be in (0, 1)");
         }
-        if self.net.frozen_backbone && self.init_backbone.is_none() {
-            return bad("net.frozen_backbone", "true".into(), "needs init_backbone (the model to freeze)");
+        if self.init_backbone.is_none() {
+            return bad(
+                "init_backbone",
+                "none".into(),
+                "the head reads a frozen place descriptor: name its model",
+            );
         }
-        if self.net.frozen_backbone && self.bank_views < self.batch {
+        if self.bank_views < self.batch {
             return bad("bank_views", self.bank_views.to_string(), "must hold at least one batch");
         }
         if self.matched_pairs > 0 && self.matched_pairs <= self.net.descriptor_dim as usize {
@@ -209,9 +210,12 @@ pub fn checkpoint_path(out: &Path) -> PathBuf {
 pub const VAL_SEED: u64 = 0x7A11_DA7E;
 
 /// Trains on views of `map` (the carried reference), validates on camera views of
-/// `camera_map` after every epoch, keeps the best epoch (validation mean error) at `out` and,
-/// for the NLL loss, fits the σ recalibration on the validation views into its card, then the
-/// fix source's deployed-camera stage (`cfg.deployed`, [`DeployedScale`]).
+/// `camera_map` after every epoch, and keeps the best epoch (validation mean error) at `out`.
+/// The epochs read the views without the looks of `cfg.net` (mirror images, quarter turns)
+/// and without the refinement: those read the trained anchors, so they are fitted at the end
+/// ([`finish`]). For the NLL loss the kept head then gets its looks' prototypes on `map`, the
+/// σ recalibration on the validation views ([`recalibrate`], `cfg.calibration`) and the fix
+/// source's deployed-camera stage (`cfg.deployed`, [`DeployedScale`]).
 #[allow(clippy::too_many_arguments)]
 pub fn train(
     map: &dyn MapSource,
@@ -227,8 +231,8 @@ pub fn train(
     let ckpt = checkpoint_path(out);
     let roi = Roi::new(common_bounds(map, camera_map)?);
     tch::manual_seed(cfg.seed as i64);
-    let mut net = RegressionNet::new(cfg.net, roi, device)?;
-    let mut state = if resume {
+    let mut net = RegressionNet::new(trained_reading(&cfg.net), roi, device)?;
+    let state = if resume {
         let (loaded, card) = RegressionNet::load(&ckpt, device)?;
         let st: RegressionTrainState =
             serde_json::from_value(card.training.clone()).map_err(|e| NnError::File {
@@ -303,75 +307,25 @@ pub fn train(
         let b = cfg.batch as i64;
         Ok((Tensor::from_slice(&xs).view([b, 1, s, s]), Tensor::from_slice(&ys).view([b, 2])))
     };
-    if cfg.net.frozen_backbone {
-        let state = train_head(
-            &mut net,
-            &mut opt,
-            &make,
-            matched.as_ref(),
-            &val,
-            &val_same,
-            cfg,
-            out,
-            &ckpt,
-            state,
-            progress,
-        )?;
-        return finish(out, camera_map, cfg, state);
-    }
-    let batches = cfg.batches_per_epoch;
-    for epoch in state.epoch + 1..=cfg.epochs {
-        let t0 = std::time::Instant::now();
-        let frac = (epoch - 1) as f64 / cfg.epochs.max(2) as f64;
-        let lr = cfg.lr * (0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * frac).cos()));
-        opt.set_lr(lr);
-        progress.epoch_start(epoch, batches);
-        let mut loss_sum = 0.0;
-        let mut next = Some(make(epoch as u64, 0)?);
-        for k in 0..batches {
-            let (x, y) = next.take().expect("a batch is ready");
-            let (l, rendered) = std::thread::scope(|sc| {
-                let h = (k + 1 < batches).then(|| sc.spawn(|| make(epoch as u64, k as u64 + 1)));
-                let o = net.forward_t(&x.to_device(device), true);
-                let l = loss(&o, &y.to_device(device), cfg.loss);
-                opt.backward_step_clip_norm(&l, cfg.clip_norm);
-                (l.double_value(&[]), h.map(|h| h.join().expect("the batch renderer panicked")))
-            });
-            if !l.is_finite() {
-                return Err(NnError::Diverged { epoch, batch: k, loss: l });
-            }
-            if let Some(r) = rendered {
-                next = Some(r?);
-            }
-            loss_sum += l;
-            progress.batch(k, loss_sum / (k + 1) as f64);
-        }
-        let scored = score(&net, &val)?;
-        let rec = RegressionEpoch {
-            epoch,
-            train_loss: loss_sum / batches as f64,
-            lr,
-            seconds: t0.elapsed().as_secs_f64(),
-            val: RegressionMetrics::of(&scored, &roi),
-            val_same_date: RegressionMetrics::of(&score(&net, &val_same)?, &roi),
-        };
-        progress.regression_epoch_end(&rec);
-        let mean = rec.val.mean_m;
-        state.history.push(rec);
-        state.epoch = epoch;
-        if mean < state.best_mean_m {
-            state.best_mean_m = mean;
-            state.best_epoch = epoch;
-            let cal = if cfg.loss == Loss::Nll {
-                Some(fit_full_calibration(&mut net, &val, cfg.calibration)?)
-            } else {
-                None
-            };
-            net.save(out, cfg.loss, cal, serde_json::to_value(&state).expect("state serialises"))?;
-        }
-        net.save(&ckpt, cfg.loss, None, serde_json::to_value(&state).expect("state serialises"))?;
-    }
-    finish(out, camera_map, cfg, state)
+    let state = train_head(
+        &mut net,
+        &mut opt,
+        &make,
+        matched.as_ref(),
+        &val,
+        &val_same,
+        cfg,
+        out,
+        &ckpt,
+        state,
+        progress,
+    )?;
+    finish(out, map, camera_map, cfg, state)
+}
+
+/// How the epochs read the views: `net` without its looks and refinement.
+pub(super) fn trained_reading(net: &RegressionConfig) -> RegressionConfig {
+    RegressionConfig { mirror_weight: 0.0, turn_weight: 0.0, refine_scale: 0.0, ..*net }
 }
 
 /// Seeds of the matched pairs' camera views (`seed ^ PAIRS_SEED`).
@@ -380,14 +334,14 @@ pub const PAIRS_SEED: u64 = 0x9A1E_5EED;
 /// The matched pairs' prepared inputs ([`RegressionTrainConfig::matched_pairs`]), [M, 1, S, S]
 /// each: camera views west of the held-out part, and the carried map's clean north-up views
 /// of the same places (places whose view falls off the carried map's data are left out).
-/// None without matched pairs, an end-to-end backbone or a whitening.
+/// None without matched pairs or a whitening.
 pub(super) fn matched_pair_inputs(
     map: &dyn MapSource,
     camera_map: &dyn MapSource,
     regions: &Regions,
     cfg: &RegressionTrainConfig,
 ) -> Result<Option<(Tensor, Tensor)>, NnError> {
-    if cfg.matched_pairs == 0 || !cfg.net.frozen_backbone || cfg.net.whitening <= 0.0 {
+    if cfg.matched_pairs == 0 || cfg.net.whitening <= 0.0 {
         return Ok(None);
     }
     let net = RegressionConfig { side_discs: false, ..cfg.net };
@@ -416,16 +370,33 @@ pub(super) fn matched_pair_inputs(
     Ok(Some((views_batch(&q, cfg.net.input)?, views_batch(&r, cfg.net.input)?)))
 }
 
-/// The end of a training run: the kept model's fix-source stage for the deployed camera, on its
-/// validation places. A head so poor that no view passes the fix source's limit keeps none (the
-/// fix source then uses the calibrated σ as it is), which the card shows.
+/// The end of a training run, for the NLL loss: the kept head read as `cfg.net` says (its
+/// looks' prototypes fitted on `map`, the carried map, and its refinement), recalibrated on its
+/// validation views by `cfg.calibration` where that reading or mode differs from the epochs',
+/// then the fix-source stage for the deployed camera on its validation places. A head so poor
+/// that no view passes the fix source's limit keeps no stage (the fix source then uses the
+/// calibrated σ as it is), which the card shows.
 pub(super) fn finish(
     out: &Path,
+    map: &dyn MapSource,
     camera_map: &dyn MapSource,
     cfg: &RegressionTrainConfig,
     state: RegressionTrainState,
 ) -> Result<RegressionTrainState, NnError> {
-    if let (Loss::Nll, Some(d), true) = (cfg.loss, cfg.deployed, state.best_epoch > 0) {
+    if cfg.loss != Loss::Nll || state.best_epoch == 0 {
+        return Ok(state);
+    }
+    if trained_reading(&cfg.net) != cfg.net || cfg.calibration != CalibrationMode::Spread {
+        let reading = Reading {
+            carried: Some(map),
+            mirror_weight: Some(cfg.net.mirror_weight),
+            turn_weight: Some(cfg.net.turn_weight),
+            refine_scale: Some(cfg.net.refine_scale),
+            refine_radius_m: Some(cfg.net.refine_radius_m),
+        };
+        recalibrate(out, camera_map, cfg.calibration, None, reading)?;
+    }
+    if let Some(d) = cfg.deployed {
         match fit_deployed(out, camera_map, d) {
             Ok(_) | Err(NnError::NothingToFit { .. }) => {}
             Err(e) => return Err(e),
@@ -515,8 +486,8 @@ pub(super) fn scored(net: &RegressionNet, p: Prediction, truth: LatLon) -> Score
     Scored::at(&net.roi, p, truth)
 }
 
-/// The frozen-backbone recipe: `bank_views` training views rendered once and described by the
-/// frozen backbone, then `epochs` shuffled passes of the FC layers and the head over them.
+/// The training: `bank_views` training views rendered once and described by the frozen
+/// backbone, then `epochs` shuffled passes of the head over them.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn train_head(
     net: &mut RegressionNet,
@@ -612,14 +583,14 @@ pub(super) fn train_head(
             state.best_mean_m = mean;
             state.best_epoch = epoch;
             let cal = if cfg.loss == Loss::Nll {
-                Some(fit_full_calibration(net, val, cfg.calibration)?)
+                Some(fit_full_calibration(net, val, CalibrationMode::Spread)?)
             } else {
                 None
             };
             net.save(out, cfg.loss, cal, serde_json::to_value(&state).expect("state serialises"))?;
         }
     }
-    // The bank is not kept: a resumed frozen run renders it again (same seeds, same bank).
+    // The bank is not kept: a resumed run renders it again (same seeds, same bank).
     net.save(ckpt, cfg.loss, None, serde_json::to_value(&state).expect("state serialises"))?;
     Ok(state)
 }

@@ -225,7 +225,8 @@ impl ViewSet {
 
     fn read(views: Vec<CameraView>, net: &RegressionConfig) -> Result<Self, NnError> {
         let inputs = views.iter().map(|v| camera_input(net, v)).collect::<Result<Vec<_>, _>>()?;
-        let discs = (net.side_discs && net.head == Head::Anchors)
+        let discs = net
+            .side_discs
             .then(|| views.iter().map(|v| camera_discs(net, v)).collect::<Result<Vec<_>, _>>())
             .transpose()?;
         Ok(Self { views, inputs, discs })

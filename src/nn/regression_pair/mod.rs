@@ -23,7 +23,7 @@
 
 use super::NnError;
 use super::regression::{
-    Calibration, DeployedFit, DeployedScale, FrameTone, Head, Loss, Prediction, RadialMap, RegressionCard,
+    Calibration, DeployedFit, DeployedScale, FrameTone, Loss, Prediction, RadialMap, RegressionCard,
     RegressionConfig, RegressionNet, Roi, Scored, ViewSet, coverage, fit_calibration_nll_at,
     fit_deployed_scale, frame_input, head_input, major_sigma, regression_discs, score_input,
     validation_views,
@@ -314,7 +314,6 @@ fn same_views(a: &RegressionConfig, b: &RegressionConfig) -> Result<(), String> 
         ("view geometry (input, base_channels, view_m)", a.view() == b.view()),
         ("side_discs", a.side_discs == b.side_discs),
         ("flat_field", a.flat_field == b.flat_field),
-        ("head", a.head == b.head),
     ];
     match checks.iter().find(|c| !c.1) {
         Some((what, _)) => Err(format!("the members differ in {what}: one set of views cannot serve both")),
@@ -402,9 +401,6 @@ impl RegressionPair {
         same_views(&a.card.config, &b.card.config)?;
         if view_seeds(&a.card) != view_seeds(&b.card) {
             return Err("the members were trained with other seeds, validation views or cameras: their validation views differ".into());
-        }
-        if a.card.config.head != Head::Anchors {
-            return Err(format!("the members' head is {:?}: a pair reads anchors heads", a.card.config.head));
         }
         Ok(())
     }
