@@ -367,9 +367,9 @@ pub fn evaluate_model(
     // The calibrated predictions: the logit scale changes the posterior, hence the mean too.
     let scored_cal: Option<Vec<Scored>> = match cal {
         Some(c) => {
-            net.set_logit_scale(c.logit_scale, c.soften_mean);
+            net.set_logit_scale(c.logit_scale);
             let sc = score_input(&net, &input, set)?;
-            net.set_logit_scale(1.0, false);
+            net.set_logit_scale(1.0);
             Some(sc)
         }
         None => None,

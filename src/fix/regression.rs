@@ -186,7 +186,7 @@ impl Regression {
         } else {
             Calibration::IDENTITY
         };
-        net.set_logit_scale(calibration.logit_scale, calibration.soften_mean);
+        net.set_logit_scale(calibration.logit_scale);
         let sigma_scale = match card.deployed {
             Some(d) if cfg.calibrated && cfg.deployed_scale => d.scale,
             _ => 1.0,

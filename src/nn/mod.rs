@@ -92,7 +92,7 @@ pub(crate) fn save_model(
 /// A card of another format, or of none, is refused on load, naming the file and the value:
 /// its fields may not mean what this build reads them as. Bump it whenever a card field is
 /// added, removed or changes meaning, and rewrite the shipped cards with it.
-pub const CARD_FORMAT: u32 = 2;
+pub const CARD_FORMAT: u32 = 3;
 
 /// Reads the JSON card beside a weights file (`weights` with extension `json`) as the card
 /// `kind` names: its `kind` and its `format` ([`CARD_FORMAT`]) are checked before any other

@@ -447,11 +447,9 @@ fn the_shipped_model_on_the_other_date() {
     let m = &models[0];
     eprintln!("{}", serde_json::to_string_pretty(m).unwrap());
     // Read as shipped (side discs, mirror images, quarter turns, the refinement, the flat
-    // field), measured mean 14.5 m NLL, 16.4 m MSE, 17.7 m Euclidean: the paper's ordering
-    // (the card before, without the quarter turns and the refinement: 19.0, 18.4, 19.2 m; with
-    // the bank's PCA whitening and no flat field: 26.8, 28.9, 32.0 m); bound: the NLL within
-    // 1.1× the best of the other two (measured 0.88×, before 1.03×). The paper's ordering holds
-    // for the networks as trained too, below (the centre disc alone).
+    // field), measured mean 14.5 m NLL, 16.4 m MSE, 17.7 m Euclidean: the paper's ordering;
+    // bound: the NLL within 1.1× the best of the other two (measured 0.88×). The paper's
+    // ordering holds for the networks as trained too, below (the centre disc alone).
     let mean = |m: &serde_json::Value| num(m, &["errors", "mean_m"]);
     assert!(
         mean(m) <= 1.1 * mean(&models[1]).min(mean(&models[2])),
@@ -469,7 +467,7 @@ fn the_shipped_model_on_the_other_date() {
     // measured 14.92 → 8.71; its own ellipses 51.6 / 89.6 / 96.6%, underconfident at 1σ as the
     // paper found), then the quantile recalibration of the ellipses' size fitted on the same
     // 400 validation views. Issue 7's bound, nominal ± 5 points at 1σ / 2σ / 3σ on these test
-    // views: measured 38.2 / 85.4 / 98.8% (the card before: 34.8 / 85.4 / 98.0%).
+    // views: measured 38.2 / 85.4 / 98.8%.
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
     assert!(m["calibration"]["radial"]["radius"].is_array(), "no quantile recalibration");
     let c: Vec<f64> = (0..3).map(|k| m["coverage_calibrated"][k].as_f64().unwrap()).collect();
@@ -477,8 +475,8 @@ fn the_shipped_model_on_the_other_date() {
         assert!((c[k] - NOMINAL_COVERAGE[k]).abs() <= 0.05, "{}σ: {c:?}", k + 1);
     }
     // The fix source, with the clean camera's stage on these views of the photometric mix
-    // (σ × 0.937): measured 92.6% returned, median 6.0 m, p95 17.4 m (the card before: 92.4%,
-    // 8.9 m, 19.7 m); bounds 1.25× those (the share returned: 0.8× it).
+    // (σ × 0.937): measured 92.6% returned, median 6.0 m, p95 17.4 m; bounds 1.25× those (the
+    // share returned: 0.8× it).
     assert!((0.8..1.25).contains(&num(m, &["fix_sigma_scale"])));
     assert!(num(m, &["accepted"]) >= 0.74);
     assert!(num(m, &["accepted_errors", "median_m"]) <= 7.5);
@@ -539,9 +537,7 @@ fn the_shipped_model_on_the_other_date() {
 /// clean test views: the fixes it returns have the mean squared Mahalanobis distance a filter's
 /// NIS test expects, issue 7's 2 ± 0.5 (χ²₂'s mean). Measured 1.86 inside the filter's 5σ gate
 /// (1 outside it; 1.95 with it), 94.8% returned, median 5.9 m; the network's mean error on these
-/// clean views 9.3 m, 5.5% of the footprint (the card before the refinement and the quarter
-/// turns: 2.01, 2 outside, 97.0%, 8.6 m, and 13.8 m, 8.1%; before the flat field and the learnt
-/// whitening: 1.85, none outside, 95.0%, 8.4 m, and 9.6 m, 5.7%).
+/// clean views 9.3 m, 5.5% of the footprint.
 #[test]
 fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     // A photometric setting that does not exist is named.
@@ -589,9 +585,7 @@ fn the_deployed_stage_gives_clean_fixes_a_consistent_nis() {
 /// mirror and quarter turns' prototypes refitted from the carried map, to 1e-5: float32 differs
 /// in the last bits between CPUs), and the 500 test views
 /// then meet issue 7's coverage bound (39.3% / 86.5% / 98.9% ± 5 points; measured 38.2 / 85.4 /
-/// 98.8%; the card before, without the refinement and the turns: 34.8 / 85.4 / 98.0%). Before the
-/// quantile map: the coverage-fitted spread measured 44.2 / 81.2 / 94.6%, the likelihood one
-/// 51.6 / 89.6 / 96.6%.
+/// 98.8%; the likelihood spread alone, without the quantile map: 51.6 / 89.6 / 96.6%).
 #[test]
 fn the_quantile_calibration_reproduces_the_shipped_card() {
     let dir = tmp("coverage");
@@ -612,7 +606,6 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
         path_str(&dir.join("r.png")),
     ]);
     let m = &r["models"][0];
-    assert_eq!(m["calibration"]["soften_mean"], false);
     assert_eq!(num(m, &["errors_calibrated", "mean_m"]), num(m, &["errors", "mean_m"]));
     for k in 0..3 {
         let c = m["coverage_calibrated"][k].as_f64().unwrap();
@@ -622,7 +615,6 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
         serde_json::from_str(&std::fs::read_to_string(models().join("regression.json")).unwrap()).unwrap();
     let copy: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("regression.json")).unwrap()).unwrap();
-    assert_eq!(shipped["calibration"]["soften_mean"], false);
     assert!((num(&shipped, &["calibration", "logit_scale"]) - 0.3).abs() < 1e-9, "{shipped}");
     assert_eq!(num(&copy, &["config", "mirror_weight"]), 1.0);
     assert_eq!(num(&copy, &["config", "turn_weight"]), 0.4);
@@ -684,9 +676,8 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 /// fused mean 2.88 m, max 8.15 m; 110 requested, 99 reached the gate; mean NIS 2.18 (issue 7:
 /// 2 ± 0.5), 1.32 over the accepted; the fused fixes' own d² (the truth under each fix's
 /// covariance) 1.56. Seeds 2–5: NIS 1.96, 2.64, 2.14 and 2.68, d² 1.83, 1.63, 1.68 and 1.56;
-/// the held-out east (seeds 1–3): 1.60 / 1.74 / 1.65. The card before the tone curve: seeds
-/// 1–5 2.31, 1.98, 2.10, 2.22 and 2.64; east 1.62 / 1.83 / 1.72: the five survey flights'
-/// mean 2.32 with the curve, 2.25 without. A flight's NIS is high where the fixes at t = 89.6
+/// the held-out east (seeds 1–3): 1.60 / 1.74 / 1.65; the five survey flights' mean 2.32. A
+/// flight's NIS is high where the fixes at t = 89.6
 /// and 90.6 s (and on some seeds 160.7 s), where the VO is lost over the fields, are 125–135 m
 /// off and both heads place them there, with σ 15–23 m as the seed's camera noise falls: the
 /// gate rejects them (NIS 30–78), and on seeds 3 and 5 they add 1.2–1.3 to the mean; this
@@ -694,12 +685,10 @@ fn the_quantile_calibration_reproduces_the_shipped_card() {
 /// issue 7's 2 ± 0.5 on their fixes pooled, the NIS averaged over Monte Carlo runs as the
 /// filter consistency test takes it (Bar-Shalom, Li & Kirubarajan 2001, §5.4; measured 2.26
 /// over 297, the χ²₂ 95% band of such a mean 1.77–2.23; seeds 1–5: 2.32), each
-/// flight within 2 ± 1, and seed 1 to 2 ± 0.5 as before. (Before the means were fused: 2.46 /
-/// 1.86 accepted, d² 2.08 on seed 1.)
+/// flight within 2 ± 1, and seed 1 to 2 ± 0.5.
 ///
 /// The single head (`--regression-model fixtures/models/regression.safetensors`): fused mean 3.11 m, max 8.41 m, NIS 2.03, 1.66 accepted, own d² 1.81
-/// (seeds 2 and 3: 1.88 and 2.40). The pair with its picked member's covariance: NIS 3.1–3.8
-/// (docs/log/regression.md). Without the shared error (the single head): NIS 1.83 but
+/// (seeds 2 and 3: 1.88 and 2.40). Without the shared error (the single head): NIS 1.83 but
 /// own d² above it, because consecutive fixes' errors are correlated; so issue 7's 2 ± 0.5
 /// bounds the own d² too. Bounds otherwise: the measured ones (1.25×; the count 0.8×).
 #[test]
@@ -861,7 +850,7 @@ fn the_refinement_places_the_camera_between_anchors() {
     // Calibrated (a logit scale on the spread), the refined mean is the same: it reads the raw
     // logits.
     let a = net.predict_discs(&set.discs.as_ref().unwrap()[..20]).unwrap();
-    net.set_logit_scale(0.4, false);
+    net.set_logit_scale(0.4);
     let b = net.predict_discs(&set.discs.as_ref().unwrap()[..20]).unwrap();
     for (p, q) in a.iter().zip(&b) {
         assert!((p.x - q.x).abs() < 1e-6 && (p.y - q.y).abs() < 1e-6);
@@ -906,15 +895,15 @@ fn the_discs_cosines_read_as_the_discs_do() {
         ("no mirror images", |n| n.config.mirror_weight = 0.0),
         ("no quarter turns", |n| n.config.turn_weight = 0.0),
         ("no refinement", |n| n.config.refine_scale = 0.0),
-        ("logit scale 0.4", |n| n.set_logit_scale(0.4, false)),
+        ("logit scale 0.4", |n| n.set_logit_scale(0.4)),
     ];
     for (what, change) in variants {
         net.config = shipped_config;
-        net.set_logit_scale(1.0, false);
+        net.set_logit_scale(1.0);
         change(&mut net);
         close(&net.predict_cosines(discs, &cos).unwrap(), &net.predict_discs(discs).unwrap(), what);
     }
-    net.set_logit_scale(1.0, false);
+    net.set_logit_scale(1.0);
     net.config = shipped_config;
     net.config.side_discs = false;
     close(&net.predict_cosines(discs, &cos).unwrap(), &net.predict(&set.inputs).unwrap(), "centre disc");

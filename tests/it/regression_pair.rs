@@ -63,10 +63,10 @@ fn each_member_reads_the_frames_through_its_own_tone() {
     let set = pilotage::nn::regression::validation_views(&map, plain.first_card(), None, Some(24)).unwrap();
     let a = plain.read_set(&set).unwrap();
     v["tone"] =
-        serde_json::to_value(["mean:110".parse::<FrameTone>().unwrap(), FrameTone::IDENTITY]).unwrap();
+        serde_json::to_value(["lift:110".parse::<FrameTone>().unwrap(), FrameTone::IDENTITY]).unwrap();
     std::fs::write(&card, v.to_string()).unwrap();
     let mut toned = RegressionPair::load(&card).unwrap();
-    assert_eq!(toned.config().tone.mean_grey, 110.0);
+    assert_eq!(toned.config().tone.lift_to, 110.0);
     // The views sampled for it read the first member's frames through its curve.
     let tset = pilotage::nn::regression::validation_views(&map, toned.first_card(), None, Some(24)).unwrap();
     let b = toned.read_set(&tset).unwrap();
@@ -124,14 +124,10 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
     assert!(e.contains("logit_scale"), "{e}");
     let e = edit(&|v| v["disagreement"] = (-1.0).into());
     assert!(e.contains("regression-pair.json") && e.contains("disagreement = -1"), "{e}");
-    let e = edit(&|v| v["covariance"] = "median".into());
-    assert!(e.contains("regression-pair.json") && e.contains("median"), "{e}");
     let e = edit(&|v| v["fuse_within_m"] = (-3.0).into());
     assert!(e.contains("regression-pair.json") && e.contains("fuse_within_m = -3"), "{e}");
-    let e = edit(&|v| {
-        v["tone"] = serde_json::json!([{"gamma": 1.0, "mean_grey": 0.0}, {"gamma": 9.0, "mean_grey": 0.0}])
-    });
-    assert!(e.contains("regression-pair.json") && e.contains("tone.gamma[1] = 9"), "{e}");
+    let e = edit(&|v| v["tone"] = serde_json::json!([{"lift_to": 0.0}, {"lift_to": 9.0}]));
+    assert!(e.contains("regression-pair.json") && e.contains("tone.lift_to[1] = 9"), "{e}");
     std::fs::write(&card, pc.to_string()).unwrap();
     // A member changed after the pair was fitted.
     let head = dir.join("regression-dark.safetensors");
@@ -174,11 +170,8 @@ fn a_pair_refuses_a_changed_member_and_a_foreign_card() {
         (PairOptions { familiarity_gain: Some(40.0), ..Default::default() }, "familiarity_gain", "40"),
         (PairOptions { views: Some(5), ..Default::default() }, "views", "5"),
         (
-            PairOptions {
-                tone: [FrameTone::IDENTITY, FrameTone { mean_grey: 250.0, ..FrameTone::IDENTITY }],
-                ..Default::default()
-            },
-            "tone.mean_grey",
+            PairOptions { tone: [FrameTone::IDENTITY, FrameTone { lift_to: 250.0 }], ..Default::default() },
+            "tone.lift_to",
             "250",
         ),
         (PairOptions { views: Some(50_000), ..Default::default() }, "views", "50000"),
@@ -218,8 +211,7 @@ fn the_shipped_pair_on_the_other_date() {
     // the picked raw means (median 5.58 m, p95 18.0 m), 12.41 m, 7.32% for the fix's (the
     // members' means fused where they agree within 40 m; median 5.41 m), the first member
     // reading the frames through `lift:80`; the single head 14.53 m, 8.6%; the members alone
-    // 14.73 and 13.98 m. Over 2000 views of seed 11: 12.44 m, 7.35% (before the tone curve
-    // 14.40 m, 8.52%; docs/log/regression.md, "Reading the frame's exposure"): the mean's tail is
+    // 14.73 and 13.98 m. Over 2000 views of seed 11: 12.44 m, 7.35%: the mean's tail is
     // heavy (the 2.8% of views over 100 m off carried half of it), so the bound guards this set
     // against getting worse, and the 2000 views are the figure that shows the 8%.
     assert!(num(m, &["errors", "mean_of_footprint"]) <= 0.08, "{}", m["errors"]);
@@ -233,18 +225,15 @@ fn the_shipped_pair_on_the_other_date() {
     // Issue 7's calibration bound: nominal ± 5 points at 1σ / 2σ / 3σ. Measured 43.8 / 86.4 /
     // 99.2% (2000 views: 43.8 / 88.2 / 99.05%), the calibration fitted on 1200 validation views
     // (39.3 / 86.5 / 98.9% there, its familiarity gain held at 0; fitted, it is 0 too) over the
-    // members' average covariance widened by their disagreement, around the fused mean. Before
-    // the tone curve: 43.4 / 86.2 / 98.2%; with the gain fitted (4) on the untoned members:
-    // 40.8 / 83.8 / 97.4%, but their flights fail the NIS bound. Fitted on 400 views without
-    // the fusion or the disagreement: 44.4 / 83.2 / 97.2%, 1σ 0.1 point outside; 400 views hold
-    // the 1σ share to about ±2.4 points (binomial sd), docs/regression.md.
+    // members' average covariance widened by their disagreement, around the fused mean. 400
+    // validation views would hold the 1σ share to only about ±2.4 points (binomial sd),
+    // docs/regression.md.
     assert!(m["calibration"]["radial"]["radius"].is_array(), "no quantile recalibration");
     let c: Vec<f64> = (0..3).map(|k| m["coverage_calibrated"][k].as_f64().unwrap()).collect();
     for k in 0..3 {
         assert!((c[k] - NOMINAL_COVERAGE[k]).abs() <= 0.05, "{}σ: {c:?}", k + 1);
     }
-    // Measured NLL 6.88 calibrated, 14.48 raw (before the tone curve 8.45; the picked
-    // covariance: 7.76; with the calibration of 400 views: 8.61).
+    // Measured NLL 6.88 calibrated, 14.48 raw.
     assert_eq!(m["calibration"]["views"], 1200);
     assert!(num(m, &["nll_calibrated"]) < num(m, &["nll_raw"]));
     // The fix source, end to end on the first 50 views, reads what the evaluation read (both
@@ -259,9 +248,7 @@ fn the_shipped_pair_on_the_other_date() {
 /// expects, issue 7's 2 ± 0.5. Measured 1.69 inside the filter's 5σ gate (1.84 with those
 /// outside it), 95.0% returned; the fix's mean error on these clean views 7.31 m (the picked
 /// means' 7.59 m, 4.5% of the footprint; the members alone 9.21 and 12.28 m; the single head:
-/// 9.3 m), the returned fixes' 6.72 m. Before the tone curve: 1.73, 94.2%, 8.49 m; before the
-/// means were fused: 1.76, 94.2%, 7.46 m returned; with the picked member's covariance: 2.06,
-/// 96.0% returned, 7.50 m.
+/// 9.3 m), the returned fixes' 6.72 m.
 #[test]
 fn the_pairs_deployed_stage_gives_clean_fixes_a_consistent_nis() {
     let pair = models().join("regression-pair.json");
@@ -310,13 +297,11 @@ fn the_pair_command_reproduces_the_shipped_card() {
     }
     assert_eq!(a["fit"]["views"], b["fit"]["views"]);
     assert_eq!(a["disagreement"], b["disagreement"]);
-    assert_eq!(a["covariance"], "mean");
-    assert_eq!(b["covariance"], "mean");
     assert_eq!(a["fuse_within_m"], 40.0);
     assert_eq!(b["fuse_within_m"], 40.0);
     assert_eq!(a["tone"], b["tone"]);
-    assert_eq!(a["tone"][0]["mean_grey"], 80.0);
-    assert_eq!(a["tone"][0]["lift_only"], true);
+    assert_eq!(a["tone"][0]["lift_to"], 80.0);
+    assert_eq!(a["tone"][1]["lift_to"], 0.0);
     let radii = |v: &serde_json::Value| -> Vec<f64> {
         v["calibration"]["radial"]["radius"].as_array().unwrap().iter().map(|r| r.as_f64().unwrap()).collect()
     };
@@ -326,7 +311,7 @@ fn the_pair_command_reproduces_the_shipped_card() {
     // through both members' float32 backbones, whose last bits differ between CPUs. The card
     // refitted on an AMD EPYC (AVX2) differs from the shipped one (fitted on an Intel Xeon) by
     // up to 3.7e-5 of a knot (1.4e-5 absolute); the bound is 13x that. A card of other settings
-    // is far outside it: the card before the tone curve differs by up to 0.165 of a knot.
+    // is far outside it: a pair read without the tone curve differs by up to 0.165 of a knot.
     for (x, y) in ra.iter().zip(&rb) {
         assert!((x - y).abs() <= 5e-4 * x, "knot {x} refitted as {y}: {ra:?} {rb:?}");
     }

@@ -342,9 +342,8 @@ fn print_report(r: &RegressReport) {
             cov3(&m.coverage_raw),
             m.coverage_calibrated.as_ref().map_or("-".into(), cov3),
             m.calibration.map_or("-".into(), |k| format!(
-                "{:.1}{}, {:.3}, {:.2}, {:.0}{}",
+                "{:.1}, {:.3}, {:.2}, {:.0}{}",
                 k.logit_scale,
-                if k.soften_mean { " (mean too)" } else { "" },
                 k.temperature,
                 k.exponent,
                 k.familiarity_gain,

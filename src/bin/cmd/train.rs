@@ -46,14 +46,10 @@ pub struct RegressPairArgs {
     /// of them. Default: the shipped card's 1200.
     #[arg(long)]
     views: Option<usize>,
-    /// How much of the members' disagreement joins the picked covariance (Σ + c·ΔΔᵀ, Δ the
-    /// difference of their means; 0: none). Default: the shipped card's 1.
+    /// How much of the members' disagreement joins their average covariance (Σ + c·ΔΔᵀ, Δ
+    /// the difference of their means; 0: none). Default: the shipped card's 1.
     #[arg(long)]
     disagreement: Option<f64>,
-    /// The covariance that goes with the picked mean: `picked` (the picked member's) or
-    /// `mean` (the average of both members'). Default: the shipped card's `mean`.
-    #[arg(long)]
-    covariance: Option<pilotage::nn::regression_pair::PairCovariance>,
     /// Where both members' means lie within this many metres of each other, the fix's mean is
     /// their precision-weighted mean instead of the picked one (0: the picked mean always).
     /// Default: the shipped card's 40.
@@ -64,9 +60,8 @@ pub struct RegressPairArgs {
     #[arg(long, value_parser = parse_gain)]
     familiarity_gain: Option<Gain>,
     /// The tone curve each member reads the camera frames through, FIRST[,SECOND] (one for
-    /// both), each `none`, `gamma:G`, `mean:M` (the gamma that takes the frame's mean grey
-    /// to M) or `lift:M` (the same, γ at most 1; docs/regression.md). Default: the shipped
-    /// card's `lift:80,none`.
+    /// both), each `none` or `lift:M` (a frame darker than mean grey M is lifted to it by a
+    /// gamma; docs/regression.md). Default: the shipped card's `lift:80,none`.
     #[arg(long, value_parser = parse_tones)]
     tone: Option<[pilotage::nn::regression::FrameTone; 2]>,
     #[command(flatten)]
@@ -94,7 +89,6 @@ fn run_regress_pair(a: RegressPairArgs) -> Result<(), Box<dyn std::error::Error>
             pilotage::nn::regression_pair::PairOptions {
                 views: a.views.or(d.views),
                 disagreement: a.disagreement.unwrap_or(d.disagreement),
-                covariance: a.covariance.unwrap_or(d.covariance),
                 fuse_within_m: a.fuse_within.unwrap_or(d.fuse_within_m),
                 familiarity_gain: a.familiarity_gain.map_or(d.familiarity_gain, |g| g.0),
                 tone: a.tone.unwrap_or(d.tone),
@@ -160,9 +154,6 @@ pub struct RegressArgs {
     /// nll (Gaussian negative log-likelihood), mse or euclidean.
     #[arg(long, value_enum)]
     loss: Option<pilotage::nn::regression::Loss>,
-    /// independent (σx, σy) or bivariate (σx, σy, ρ).
-    #[arg(long, value_enum)]
-    uncertainty: Option<pilotage::nn::regression::Uncertainty>,
     /// Share of each batch drawn from the camera date west of the held-out part.
     #[arg(long)]
     camera_share: Option<f64>,
@@ -275,7 +266,7 @@ fn run_regress(a: RegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     set!(epochs => cfg.epochs, val_views => cfg.val_views,
          bank_views => cfg.bank_views,
          batch => cfg.batch, lr => cfg.lr, seed => cfg.seed, loss => cfg.loss,
-         uncertainty => cfg.net.uncertainty, input => cfg.net.input, view_m => cfg.net.view_m,
+         input => cfg.net.input, view_m => cfg.net.view_m,
          camera_share => cfg.camera_share, matched_pairs => cfg.matched_pairs,
          flat_field => cfg.net.flat_field, refine_scale => cfg.net.refine_scale,
          refine_radius => cfg.net.refine_radius_m);
@@ -302,11 +293,10 @@ fn run_regress(a: RegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     create_parent(&a.out)?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     eprintln!(
-        "training on {} views, validating on {} camera views; loss {}, {:?} head, {} passes over {} views in batches of {}, device {:?}, {} libtorch threads",
+        "training on {} views, validating on {} camera views; loss {}, {} passes over {} views in batches of {}, device {:?}, {} libtorch threads",
         map.name(),
         cam.name(),
         cfg.loss.name(),
-        cfg.net.uncertainty,
         cfg.epochs,
         cfg.bank_views,
         cfg.batch,

@@ -15,25 +15,17 @@ pub const FAMILIARITY_REF: f64 = 0.75;
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Calibration {
     pub temperature: f64,
-    #[serde(default = "one")]
     pub exponent: f64,
     /// σ is also multiplied by exp(gain · (0.75 − familiarity)): views unlike any trained
-    /// place get wider ellipses (default 0).
-    #[serde(default)]
+    /// place get wider ellipses (0: none).
     pub familiarity_gain: f64,
     /// The anchors head's covariance is the second moment, about the trained posterior's mean,
-    /// of the posterior with its logits multiplied by this (default 1: the trained moments).
-    /// It is the classifier's temperature scaling, applied to the spread only: below 1 a view
-    /// that a distant place could also explain gets a σ reaching it, while the mean stays the
-    /// trained posterior's (softening the mean too pulled it towards the area's centre: test
-    /// mean error 94 → 148 m). The date change makes such views common; the same-date
-    /// training never showed them.
-    #[serde(default = "one")]
+    /// of the posterior with its logits multiplied by this (1: the trained moments). It is
+    /// the classifier's temperature scaling, applied to the spread only: below 1 a view that
+    /// a distant place could also explain gets a σ reaching it, while the mean stays the
+    /// trained posterior's (softening the mean too pulls it towards the area's centre). The
+    /// date change makes such views common; the same-date training never showed them.
     pub logit_scale: f64,
-    /// Soften the posterior for the mean as well (`true`), or only for the spread about the
-    /// trained mean (`false`, default). See [`fit_full_calibration`] for which is chosen.
-    #[serde(default)]
-    pub soften_mean: bool,
     /// Views it was fitted on.
     pub views: usize,
     /// Coverage of the 1σ/2σ/3σ ellipses on those views before and after.
@@ -41,12 +33,7 @@ pub struct Calibration {
     pub coverage_after: [f64; 3],
     /// Quantile recalibration of the ellipses' size ([`RadialMap`], `--calibration-mode
     /// quantile`): None keeps the normal's kσ ellipses.
-    #[serde(default)]
     pub radial: Option<RadialMap>,
-}
-
-pub(super) fn one() -> f64 {
-    1.0
 }
 
 /// Radii ρ (in σ of the χ²(2) normal) of the knots of a [`RadialMap`]: 0.25, 0.5, … 3.5.
@@ -160,7 +147,6 @@ impl Calibration {
         exponent: 1.0,
         familiarity_gain: 0.0,
         logit_scale: 1.0,
-        soften_mean: false,
         views: 0,
         coverage_before: [0.0; 3],
         coverage_after: [0.0; 3],
@@ -231,7 +217,6 @@ pub fn fit_temperature(d2: &[f64]) -> Calibration {
         exponent: 1.0,
         familiarity_gain: 0.0,
         logit_scale: 1.0,
-        soften_mean: false,
         views: d2.len(),
         coverage_before: coverage(d2, 1.0),
         coverage_after: coverage(d2, best.1),
@@ -360,16 +345,16 @@ pub(super) fn fit_full_calibration_of(
     // (NLL, calibration) of each scale on the spread.
     let mut best: Option<(f64, Calibration)> = None;
     for &k in &scales {
-        net.set_logit_scale(k, false);
+        net.set_logit_scale(k);
         let sc = score_input(net, input, set);
         let sc = match sc {
             Ok(sc) => sc,
             Err(e) => {
-                net.set_logit_scale(1.0, false);
+                net.set_logit_scale(1.0);
                 return Err(e);
             }
         };
-        let c = Calibration { logit_scale: k, soften_mean: false, ..fit_calibration_nll(&sc, &net.roi) };
+        let c = Calibration { logit_scale: k, ..fit_calibration_nll(&sc, &net.roi) };
         let nll = calibrated_nll(&sc, &net.roi, &c);
         if best.as_ref().is_none_or(|b| nll.total_cmp(&b.0).is_lt()) {
             best = Some((nll, c));
@@ -377,9 +362,9 @@ pub(super) fn fit_full_calibration_of(
     }
     let mut c = best.expect("at least one scale").1;
     if mode == CalibrationMode::Quantile {
-        net.set_logit_scale(c.logit_scale, false);
+        net.set_logit_scale(c.logit_scale);
         let sc = score_input(net, input, set);
-        net.set_logit_scale(1.0, false);
+        net.set_logit_scale(1.0);
         let d2: Vec<f64> = sc?.iter().map(|s| s.d2_calibrated(&net.roi, &c)).collect();
         let map = RadialMap::fit(&d2).ok_or_else(|| NnError::BadConfig {
             field: "val_views",
@@ -390,7 +375,7 @@ pub(super) fn fit_full_calibration_of(
         let after: Vec<f64> = d2.iter().map(|&d| c.radial_d2(d)).collect();
         c.coverage_after = coverage(&after, 1.0);
     }
-    net.set_logit_scale(1.0, false);
+    net.set_logit_scale(1.0);
     let raw_d2: Vec<f64> = raw.iter().map(|s| s.d2).collect();
     Ok(Calibration { coverage_before: coverage(&raw_d2, 1.0), ..c })
 }

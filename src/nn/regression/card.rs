@@ -11,14 +11,12 @@ pub struct RegressionCard {
     pub loss: Loss,
     /// A frozen backbone is not stored again: the card names the place descriptor model it
     /// comes from (a file name beside this model, or a path) and that file's fingerprint.
-    #[serde(default)]
     pub backbone: Option<BackboneRef>,
-    #[serde(default)]
     pub calibration: Option<Calibration>,
     /// The fix source's second calibration stage, for the deployed camera (absent: 1).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub deployed: Option<DeployedScale>,
-    #[serde(default)]
+    /// How it was trained ([`RegressionTrainState`]).
     pub training: serde_json::Value,
 }
 

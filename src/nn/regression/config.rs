@@ -1,15 +1,5 @@
 use super::*;
 
-/// The uncertainty the head outputs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Uncertainty {
-    /// σx, σy, ρ = 0.
-    Independent,
-    /// σx, σy, ρ.
-    Bivariate,
-}
-
 /// The training loss.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -46,7 +36,6 @@ pub struct RegressionConfig {
     /// disc inside a 320×240 frame at 0.47 m/px or coarser, 130 m AGL and up with the 60°
     /// camera).
     pub view_m: f64,
-    pub uncertainty: Uncertainty,
     /// Learned places of the head (default 2048): a softmax over them, each a unit prototype
     /// descriptor and a position, logits = scale · cos(descriptor, prototype); (μ, Σ) are the
     /// posterior's moments plus a learned spread. A nearest-prototype rule degrades like a
@@ -111,25 +100,20 @@ pub struct RegressionConfig {
     pub refine_radius_m: f64,
 }
 
-/// A tone curve over a grey frame: each level g becomes 255 (g / 255)^γ, γ either fixed
-/// (`gamma`) or, with `mean_grey` > 0, the one that takes the frame's mean level to
-/// `mean_grey` (γ = ln(mean_grey / 255) / ln(mean / 255), held to [`TONE_GAMMA_RANGE`], or to
-/// at most 1 with `lift_only`): a software exposure, lifting the shadows of a frame the camera
-/// under-exposed (γ < 1) and, unless `lift_only`, pressing a bright one (γ > 1). The default
-/// is the identity (γ 1, no mean). Written `none`, `gamma:G`, `mean:M` or `lift:M`.
+/// A software exposure over a grey frame: with `lift_to` > 0, a frame whose mean level is below
+/// `lift_to` has each level g taken to 255 (g / 255)^γ, γ = ln(lift_to / 255) / ln(mean / 255)
+/// held to [[`TONE_MIN_GAMMA`], 1], which lifts the shadows of a frame the camera
+/// under-exposed and keeps black and white; a frame at or above `lift_to` is read as it is.
+/// `lift_to` = 0 is the identity (the default). Written `none` or `lift:M`.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(deny_unknown_fields)]
 pub struct FrameTone {
-    pub gamma: f64,
-    /// The mean grey level the frame is taken to, in [16, 240]; 0: off (the fixed gamma).
-    pub mean_grey: f64,
-    /// With `mean_grey`: only lift (γ ≤ 1), a frame already brighter than `mean_grey` read
-    /// as it is.
-    pub lift_only: bool,
+    /// The mean grey level a darker frame is lifted to, in [16, 240]; 0: off.
+    pub lift_to: f64,
 }
 
-/// The adaptive gamma's range ([`FrameTone::mean_grey`]).
-pub const TONE_GAMMA_RANGE: (f64, f64) = (0.4, 1.6);
+/// The smallest gamma the lift applies (a frame near black would need γ ≈ 0.17).
+pub const TONE_MIN_GAMMA: f64 = 0.4;
 
 impl Default for FrameTone {
     fn default() -> Self {
@@ -139,18 +123,19 @@ impl Default for FrameTone {
 
 impl std::str::FromStr for FrameTone {
     type Err = String;
-    /// `none`, `gamma:G`, `mean:M` (the mean grey level the frame is taken to) or `lift:M`,
-    /// checked.
+    /// `none` or `lift:M` (the mean grey level a darker frame is lifted to), checked.
     fn from_str(s: &str) -> Result<Self, String> {
         let t = s.trim();
-        let num = |v: &str| v.parse::<f64>().map_err(|e| format!("{t:?}: {v:?} is not a number ({e})"));
         let tone = match t.split_once(':') {
             None if t == "none" => Self::IDENTITY,
-            Some(("gamma", v)) => Self { gamma: num(v)?, ..Self::IDENTITY },
-            Some(("mean", v)) => Self { mean_grey: num(v)?, ..Self::IDENTITY },
-            Some(("lift", v)) => Self { mean_grey: num(v)?, lift_only: true, ..Self::IDENTITY },
-            _ => return Err(format!("{t:?}: not one of none, gamma:G, mean:M, lift:M")),
+            Some(("lift", v)) => {
+                Self { lift_to: v.parse::<f64>().map_err(|e| format!("{t:?}: {v:?} is not a number ({e})"))? }
+            }
+            _ => return Err(format!("{t:?}: not one of none, lift:M")),
         };
+        if t != "none" && tone.lift_to == 0.0 {
+            return Err(format!("{t:?}: tone.lift_to = 0 must be a grey level in [16, 240] (none: no lift)"));
+        }
         tone.check().map_err(|(f, v, why)| format!("{t:?}: {f} = {v} {why}"))?;
         Ok(tone)
     }
@@ -158,58 +143,30 @@ impl std::str::FromStr for FrameTone {
 
 impl std::fmt::Display for FrameTone {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match (self.gamma, self.mean_grey) {
-            (_, m) if m > 0.0 && self.lift_only => write!(f, "lift:{m}"),
-            (_, m) if m > 0.0 => write!(f, "mean:{m}"),
-            (1.0, _) => write!(f, "none"),
-            (g, _) => write!(f, "gamma:{g}"),
-        }
+        if self.lift_to > 0.0 { write!(f, "lift:{}", self.lift_to) } else { write!(f, "none") }
     }
 }
 
 impl FrameTone {
-    pub const IDENTITY: Self = Self { gamma: 1.0, mean_grey: 0.0, lift_only: false };
+    pub const IDENTITY: Self = Self { lift_to: 0.0 };
 
-    /// The refusal of a gamma outside [0.25, 4], a mean grey neither 0 nor in [16, 240] (NaN
-    /// included), a gamma other than 1 beside a mean grey, or `lift_only` without one, naming
-    /// the field.
+    /// The refusal of a level neither 0 nor in [16, 240] (NaN included), naming the field.
     pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
-        if !(self.gamma.is_finite() && (0.25..=4.0).contains(&self.gamma)) {
-            return Err(("tone.gamma", self.gamma, "must lie in [0.25, 4] (1: the frame as it is)"));
-        }
-        if !(self.mean_grey == 0.0 || (16.0..=240.0).contains(&self.mean_grey)) {
-            return Err(("tone.mean_grey", self.mean_grey, "must be 0 (off) or a grey level in [16, 240]"));
-        }
-        if self.mean_grey > 0.0 && self.gamma != 1.0 {
-            return Err((
-                "tone.gamma",
-                self.gamma,
-                "is unused with a mean grey (the gamma is the frame's): leave it 1",
-            ));
-        }
-        if self.lift_only && self.mean_grey == 0.0 {
-            return Err((
-                "tone.mean_grey",
-                0.0,
-                "lift_only lifts towards a mean grey: give one in [16, 240]",
-            ));
+        if !(self.lift_to == 0.0 || (16.0..=240.0).contains(&self.lift_to)) {
+            return Err(("tone.lift_to", self.lift_to, "must be 0 (off) or a grey level in [16, 240]"));
         }
         Ok(())
     }
 
-    /// The gamma this curve applies to `frame` (1 for an empty one).
+    /// The gamma this curve applies to `frame` (1 for an empty one, or with the lift off).
     pub fn gamma_of(&self, frame: &[u8]) -> f64 {
-        if self.mean_grey <= 0.0 {
-            return self.gamma;
-        }
-        if frame.is_empty() {
+        if self.lift_to <= 0.0 || frame.is_empty() {
             return 1.0;
         }
         let mean = frame.iter().map(|&p| p as f64).sum::<f64>() / frame.len() as f64;
         // A frame all black or all white has no exposure to fix: the nearest bound.
         let m = mean.clamp(1.0, 254.0) / 255.0;
-        let top = if self.lift_only { 1.0 } else { TONE_GAMMA_RANGE.1 };
-        ((self.mean_grey / 255.0).ln() / m.ln()).clamp(TONE_GAMMA_RANGE.0, top)
+        ((self.lift_to / 255.0).ln() / m.ln()).clamp(TONE_MIN_GAMMA, 1.0)
     }
 
     /// `frame` through the curve (borrowed as it is where the gamma is 1).
@@ -230,7 +187,6 @@ impl Default for RegressionConfig {
             base_channels: 16,
             dropout: 0.2,
             view_m: 112.0,
-            uncertainty: Uncertainty::Bivariate,
             anchors: 2048,
             descriptor_dim: 128,
             whitening: 0.01,
@@ -301,54 +257,46 @@ impl RegressionConfig {
 mod tests {
     use super::*;
 
-    /// The tone curve a member reads the frames through: the adaptive one takes a flat frame's
-    /// grey to the asked mean exactly (γ = ln(m / 255) / ln(g / 255)), holds γ to its range on a
-    /// black or a white frame, and the identity leaves the frame borrowed; the names parse back
-    /// from what they print, and a value out of range is refused naming the field and the value.
+    /// The tone curve a member reads the frames through: a flat frame darker than the asked
+    /// level is taken to it exactly (γ = ln(m / 255) / ln(g / 255)), one near black is held to
+    /// the smallest gamma, a brighter one and the identity leave the frame borrowed; black and
+    /// white stay; the names parse back from what they print, and a value out of range is
+    /// refused naming the field and the value.
     #[test]
     fn the_frame_tone_curve() {
         use std::borrow::Cow;
-        let tone: FrameTone = "mean:110".parse().unwrap();
-        assert_eq!(tone, FrameTone { mean_grey: 110.0, ..FrameTone::IDENTITY });
-        for g in [40u8, 50, 110, 140] {
+        let tone: FrameTone = "lift:110".parse().unwrap();
+        assert_eq!(tone, FrameTone { lift_to: 110.0 });
+        for g in [40u8, 50, 109] {
             let frame = vec![g; 320 * 240];
             let want = (110.0f64 / 255.0).ln() / (g as f64 / 255.0).ln();
             assert!((tone.gamma_of(&frame) - want).abs() < 1e-12, "{g}");
             let out = tone.apply(Cow::Borrowed(&frame));
             assert!(out.iter().all(|&p| p == 110), "grey {g} read as {}", out[0]);
         }
-        // A frame near black would need γ ≈ 0.17, one near white ≈ 107: held to the range (greys
-        // 31 to 150 are reached exactly).
-        assert_eq!(tone.gamma_of(&[2u8; 100]), TONE_GAMMA_RANGE.0);
-        assert_eq!(tone.gamma_of(&[253u8; 100]), TONE_GAMMA_RANGE.1);
-        // Lifting only: a dark frame as with mean:110, a bright one as it is.
-        let lift: FrameTone = "lift:110".parse().unwrap();
-        assert_eq!(lift.gamma_of(&[50u8; 100]), tone.gamma_of(&[50u8; 100]));
-        assert_eq!(lift.gamma_of(&[140u8; 100]), 1.0);
-        assert!(matches!(lift.apply(Cow::Borrowed(&[140u8; 100][..])), Cow::Borrowed(_)));
-        // A fixed gamma lifts the shadows and keeps black and white.
-        let lift: FrameTone = "gamma:0.5".parse().unwrap();
+        // Greys 31 and up are reached exactly; below, the gamma is held.
+        assert_eq!(tone.gamma_of(&[2u8; 100]), TONE_MIN_GAMMA);
+        for g in [110u8, 140, 253] {
+            assert_eq!(tone.gamma_of(&[g; 100]), 1.0);
+            assert!(matches!(tone.apply(Cow::Borrowed(&[g; 100][..])), Cow::Borrowed(_)));
+        }
+        // A ramp (mean 127.5) lifted towards 200 needs γ 0.35, held to 0.4: the shadows rise,
+        // black and white stay, the order of the levels too.
         let ramp: Vec<u8> = (0..=255).collect();
-        let out = lift.apply(Cow::Borrowed(&ramp));
-        assert_eq!((out[0], out[64], out[255]), (0, 128, 255));
+        let bright: FrameTone = "lift:200".parse().unwrap();
+        assert_eq!(bright.gamma_of(&ramp), TONE_MIN_GAMMA);
+        let out = bright.apply(Cow::Borrowed(&ramp));
+        assert_eq!((out[0], out[255]), (0, 255));
+        assert!(out.windows(2).all(|w| w[0] <= w[1]) && out[64] > 64);
         assert!(matches!(FrameTone::IDENTITY.apply(Cow::Borrowed(&ramp)), Cow::Borrowed(_)));
-        for t in ["none", "gamma:0.7", "mean:110", "lift:90"] {
+        for t in ["none", "lift:90"] {
             assert_eq!(t.parse::<FrameTone>().unwrap().to_string(), t);
         }
-        for (t, field, value) in [
-            ("mean:300", "tone.mean_grey", "300"),
-            ("mean:8", "tone.mean_grey", "8"),
-            ("gamma:0", "tone.gamma", "0"),
-            ("gamma:NaN", "tone.gamma", "NaN"),
-            ("lift:0", "tone.mean_grey", "0"),
-        ] {
+        for (t, value) in [("lift:300", "300"), ("lift:8", "8"), ("lift:0", "0"), ("lift:NaN", "NaN")] {
             let e = t.parse::<FrameTone>().expect_err(t);
-            assert!(e.contains(field) && e.contains(value), "{e}");
+            assert!(e.contains("tone.lift_to") && e.contains(value), "{e}");
         }
-        // A card's gamma beside a mean grey would be ignored: refused.
-        let both = FrameTone { gamma: 0.7, mean_grey: 110.0, lift_only: false };
-        assert_eq!(both.check().unwrap_err().0, "tone.gamma");
-        for t in ["bright", "gamma:x", "mean"] {
+        for t in ["bright", "lift:x", "gamma:0.7", "mean:110"] {
             let e = t.parse::<FrameTone>().expect_err(t);
             assert!(e.contains(t), "{e}");
         }

@@ -56,10 +56,9 @@ pub struct RegressionNet {
     pub fingerprint: u64,
     /// The descriptor model the backbone was copied from, and its fingerprint.
     pub(super) backbone_source: Option<(PathBuf, u64)>,
-    /// Multiplies the anchors head's logits (a calibration's `logit_scale`; 1 = raw), for the
-    /// spread only or for the mean too.
+    /// Multiplies the anchors head's logits for the spread (a calibration's `logit_scale`;
+    /// 1 = raw); the mean is the trained posterior's.
     pub(super) logit_scale: f64,
-    pub(super) soften_mean: bool,
 }
 
 /// Bounds of log σ in normalised units: e^−9 of a 1 km area is 0.1 m, e^0 the whole area.
@@ -120,18 +119,16 @@ impl RegressionNet {
             fingerprint: 0,
             backbone_source: None,
             logit_scale: 1.0,
-            soften_mean: false,
         })
     }
 
     pub fn var_store(&self) -> &nn::VarStore {
         &self.vs
     }
-    /// Multiplies the anchors head's logits from now on (1 = the trained network): for the
-    /// covariance only, or with `soften_mean` for the mean too.
-    pub fn set_logit_scale(&mut self, k: f64, soften_mean: bool) {
+    /// Multiplies the anchors head's logits for the covariance from now on (1 = the trained
+    /// network); the mean stays the trained posterior's.
+    pub fn set_logit_scale(&mut self, k: f64) {
         self.logit_scale = k;
-        self.soften_mean = soften_mean;
     }
     pub fn device(&self) -> Device {
         self.vs.device()
@@ -270,10 +267,6 @@ impl RegressionNet {
     /// The network's output columns ([`OUTPUTS`]) of a posterior's (μ, log σ, ρ) and the
     /// views' familiarity.
     pub(super) fn outputs_t(&self, mu: Tensor, ls: Tensor, rho: Tensor, fam: Tensor) -> Tensor {
-        let rho = match self.config.uncertainty {
-            Uncertainty::Bivariate => rho,
-            Uncertainty::Independent => rho * 0.0,
-        };
         Tensor::cat(&[mu, ls, rho, fam], 1)
     }
 
@@ -286,12 +279,11 @@ impl RegressionNet {
         let (Some((_, _, s0)), Some((px, py))) = (&self.anchors, &self.cells) else {
             unreachable!("called for the anchors head only")
         };
-        let p = if self.soften_mean { logits * self.logit_scale } else { logits.shallow_clone() }
-            .softmax(1, Kind::Float);
+        let p = logits.softmax(1, Kind::Float);
         let s0 = (s0.clamp(lo, hi) * 2.0).exp().unsqueeze(0);
         let (px, py) = (px.clamp(0.0, 1.0), py.clamp(0.0, 1.0));
         let refine = refine && self.config.refine_scale > 0.0;
-        if !refine && (self.logit_scale == 1.0 || self.soften_mean) {
+        if !refine && self.logit_scale == 1.0 {
             return moments(&p, &px, &py, &s0);
         }
         // The mean from the trained posterior (or refined), the covariance the second moment
@@ -302,11 +294,8 @@ impl RegressionNet {
             let m = |c: &Tensor| p.matmul(&c.unsqueeze(1));
             (m(&px), m(&py))
         };
-        let ps = if self.logit_scale == 1.0 || self.soften_mean {
-            p
-        } else {
-            (logits * self.logit_scale).softmax(1, Kind::Float)
-        };
+        let ps =
+            if self.logit_scale == 1.0 { p } else { (logits * self.logit_scale).softmax(1, Kind::Float) };
         let (dx, dy) = (px.unsqueeze(0) - &mx, py.unsqueeze(0) - &my);
         let sum = |t: Tensor| (&ps * t).sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
         let vx = sum(dx.square()) + s0.narrow(1, 0, 1);

@@ -32,9 +32,9 @@ pub(super) fn deployed_stage(
         reason: "the deployed stage scales the calibrated σ: calibrate first",
     })?;
     let val = validation_set(camera_map, card, Some(d.effects))?;
-    net.set_logit_scale(cal.logit_scale, cal.soften_mean);
+    net.set_logit_scale(cal.logit_scale);
     let sc = score(net, &val);
-    net.set_logit_scale(1.0, false);
+    net.set_logit_scale(1.0);
     let sc = sc?;
     let major: Vec<f64> =
         sc.iter().map(|s| major_sigma(&s.prediction.covariance_ne(&net.roi, &cal))).collect();

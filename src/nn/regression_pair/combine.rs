@@ -48,14 +48,11 @@ pub fn mean_covariance(picked: &Prediction, other: &Prediction) -> Prediction {
 }
 
 /// The pair's prediction from the picked member's and the other's calibrated predictions:
-/// the picked mean, the covariance `covariance` names, `c` times the members'
-/// disagreement added ([`with_disagreement`]).
-pub fn combined(picked: &Prediction, other: &Prediction, covariance: PairCovariance, c: f64) -> Prediction {
-    let base = match covariance {
-        PairCovariance::Picked => *picked,
-        PairCovariance::Mean => mean_covariance(picked, other),
-    };
-    with_disagreement(&base, other, c)
+/// the picked mean, both members' average covariance ([`mean_covariance`]: the sharper member
+/// picks the mean, but not alone how sure the fix is), `c` times the members' disagreement
+/// added ([`with_disagreement`]).
+pub fn combined(picked: &Prediction, other: &Prediction, c: f64) -> Prediction {
+    with_disagreement(&mean_covariance(picked, other), other, c)
 }
 
 /// `q` with its mean replaced by the precision-weighted mean of `a`'s and `b`'s (each
@@ -171,31 +168,23 @@ mod tests {
         let lost = p(f64::NAN, 0.5, 0.01, 0.01, 0.0, 0.5);
         assert_eq!(with_disagreement(&a, &lost, 1.0), a);
         // The members' average covariance: ½(Σa + Σb) entry by entry, a's mean and familiarity
-        // kept; then the disagreement on top of it (`combined`), and the picked covariance
-        // under `Picked`.
+        // kept; then the disagreement on top of it (`combined`).
         let m = mean_covariance(&a, &b);
         let (ca, cb, cm) = (cov(&a), cov(&b), cov(&m));
         for k in 0..3 {
             assert!((cm[k] - 0.5 * (ca[k] + cb[k])).abs() <= 1e-15, "{cm:?} {ca:?} {cb:?}");
         }
         assert_eq!((m.x, m.y, m.familiarity), (a.x, a.y, a.familiarity));
-        let both = cov(&combined(&a, &b, PairCovariance::Mean, c));
+        let both = cov(&combined(&a, &b, c));
         let want = [cm[0] + c * 0.01, cm[1] - c * 0.01, cm[2] + c * 0.01];
         for k in 0..3 {
             assert!((both[k] - want[k]).abs() <= 1e-12, "{both:?} {want:?}");
         }
-        assert_eq!(combined(&a, &b, PairCovariance::Picked, c), d);
-        assert_eq!(combined(&a, &b, PairCovariance::Picked, 0.0), a);
         // Averaging with itself is the identity; an other without σ leaves the pick's.
         let same = mean_covariance(&a, &a);
         assert!((same.sigma_x - a.sigma_x).abs() < 1e-15 && (same.rho - a.rho).abs() < 1e-15);
         let blind = p(0.5, 0.5, f64::NAN, 0.01, 0.0, 0.5);
         assert_eq!(mean_covariance(&a, &blind), a);
-        // The names a card and the command use.
-        assert_eq!("mean".parse::<PairCovariance>(), Ok(PairCovariance::Mean));
-        assert_eq!("picked".parse::<PairCovariance>(), Ok(PairCovariance::Picked));
-        assert!("median".parse::<PairCovariance>().unwrap_err().contains("picked, mean"));
-        assert_eq!(serde_json::to_value(PairCovariance::Mean).unwrap(), "mean");
     }
 
     /// Where the members' means lie within the card's distance, the pair's mean is their
@@ -213,7 +202,7 @@ mod tests {
         // 0.004 × 1000 m east and 0.002 × 1200 m north apart: 4.66 m.
         let a = p(0.500, 0.500, 0.002, 0.004, 0.3, 0.7);
         let b = p(0.504, 0.498, 0.003, 0.002, -0.2, 0.6);
-        let q = combined(&a, &b, PairCovariance::Mean, 1.0);
+        let q = combined(&a, &b, 1.0);
         let cov = |r: &Prediction, sx: f64, sy: f64| {
             let (x, y) = (r.sigma_x * sx, r.sigma_y * sy);
             Matrix2::new(x * x, r.rho * x * y, r.rho * x * y, y * y)

@@ -14,8 +14,8 @@ pub(super) fn mean_median(e: &mut [f64]) -> (f64, f64) {
 /// (`NAME.json`, beside or above the members): the pair's calibration fitted on the first
 /// member's validation views (both members' own, checked), least NLL σ map then a quantile
 /// map ([`RadialMap`]), then with `deployed` the fix source's stage on the same places
-/// rendered like the deployed camera. `options` give the card's disagreement and
-/// covariance, and with `views` the number of validation draws the fit reads instead of the
+/// rendered like the deployed camera. `options` give the card's disagreement, fusion
+/// distance and tones, and with `views` the number of validation draws the fit reads instead of the
 /// card's `val_views` (the same draws extended: the views stay out of both members'
 /// training and test areas). `command` is recorded.
 pub fn fit_pair(
@@ -27,7 +27,7 @@ pub fn fit_pair(
     options: PairOptions,
     command: &str,
 ) -> Result<PairCard, NnError> {
-    let PairOptions { views, disagreement, covariance, fuse_within_m, familiarity_gain, tone } = options;
+    let PairOptions { views, disagreement, fuse_within_m, familiarity_gain, tone } = options;
     for t in &tone {
         t.check().map_err(|(field, v, reason)| NnError::BadConfig { field, value: v.to_string(), reason })?;
     }
@@ -42,7 +42,7 @@ pub fn fit_pair(
         return Err(NnError::BadConfig {
             field: "disagreement",
             value: disagreement.to_string(),
-            reason: "the share of the members' disagreement added to the picked covariance lies in [0, 100]",
+            reason: "the share of the members' disagreement added to the pair's covariance lies in [0, 100]",
         });
     }
     if check_fuse_within(fuse_within_m).is_err() {
@@ -85,7 +85,6 @@ pub fn fit_pair(
             calibration: None,
             deployed: None,
             disagreement,
-            covariance,
             fuse_within_m,
             tone,
             fit: None,

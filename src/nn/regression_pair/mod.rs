@@ -40,29 +40,6 @@ pub use fit::*;
 /// The `kind` of a pair's card.
 pub const PAIR_KIND: &str = "pilotage.regression-pair";
 
-/// Which covariance goes with the picked mean.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PairCovariance {
-    /// The picked member's own (calibrated) covariance.
-    #[default]
-    Picked,
-    /// The average of both members' calibrated covariances ([`mean_covariance`]): the
-    /// sharper member picks the mean, but not alone how sure the fix is.
-    Mean,
-}
-
-impl std::str::FromStr for PairCovariance {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "picked" => Ok(Self::Picked),
-            "mean" => Ok(Self::Mean),
-            _ => Err(format!("{s:?}: not one of picked, mean")),
-        }
-    }
-}
-
 /// How a pair reads its members' predictions as one: the card's settings that
 /// [`fit_pair`] takes. The default is the shipped card's (`fixtures/models/regression-pair.json`,
 /// docs/regression.md): 1200 validation draws, the members' disagreement added whole, both
@@ -75,8 +52,6 @@ pub struct PairOptions {
     pub views: Option<usize>,
     /// [`PairCard::disagreement`].
     pub disagreement: f64,
-    /// [`PairCard::covariance`].
-    pub covariance: PairCovariance,
     /// [`PairCard::fuse_within_m`].
     pub fuse_within_m: f64,
     /// The pair's calibration with its familiarity gain held at this value (`None`: fitted
@@ -92,10 +67,9 @@ impl PairOptions {
     pub const SHIPPED: Self = Self {
         views: Some(1200),
         disagreement: 1.0,
-        covariance: PairCovariance::Mean,
         fuse_within_m: 40.0,
         familiarity_gain: Some(0.0),
-        tone: [FrameTone { gamma: 1.0, mean_grey: 80.0, lift_only: true }, FrameTone::IDENTITY],
+        tone: [FrameTone { lift_to: 80.0 }, FrameTone::IDENTITY],
     };
 }
 
@@ -158,35 +132,23 @@ pub struct PairCard {
     /// The pair's calibration of the picked predictions' σ (each member's own calibration
     /// already applied); logit scale 1.
     pub calibration: Option<Calibration>,
-    /// The fix source's deployed-camera stage over that calibration.
-    #[serde(default)]
+    /// The fix source's deployed-camera stage over that calibration (null: none fitted).
     pub deployed: Option<DeployedScale>,
-    /// How much of the members' disagreement joins the picked covariance: Σ + c·ΔΔᵀ, Δ the
-    /// difference of the two means ([`with_disagreement`]; 0, the default, none).
-    #[serde(default)]
+    /// How much of the members' disagreement joins their average covariance: Σ + c·ΔΔᵀ, Δ
+    /// the difference of the two means ([`combined`]; 0: none).
     pub disagreement: f64,
-    /// The covariance that goes with the picked mean (`picked`, the default, or `mean`).
-    #[serde(default)]
-    pub covariance: PairCovariance,
     /// Where both members' means lie within this distance (m) of each other, the pair's mean
     /// is their precision-weighted mean ([`fused_mean`]) instead of the picked one; the
-    /// covariance stays the one `covariance` and `disagreement` give. 0, the default: the
-    /// picked mean always.
-    #[serde(default)]
+    /// covariance stays the one [`combined`] gives. 0: the picked mean always.
     pub fuse_within_m: f64,
     /// The tone curve each member reads the camera frames through, after the flat field
     /// ([`FrameTone`]; [`RegressionConfig::tone`], which the pair sets on each member when it
     /// loads them, in place of their own): a software exposure that lifts the shadows the
-    /// camera date's exposure crushes. The identity, the default and what a card written
-    /// before the option holds: the frames as they are. The pair's calibration and deployed
-    /// stage are fitted on frames so read (docs/log/regression.md, "Reading the frame's
-    /// exposure").
-    #[serde(default)]
+    /// camera date's exposure crushes. The pair's calibration and deployed stage are fitted
+    /// on frames so read (docs/regression.md).
     pub tone: [FrameTone; 2],
-    #[serde(default)]
     pub fit: Option<PairFitRecord>,
     /// How the pair was made (the command).
-    #[serde(default)]
     pub command: String,
 }
 
@@ -221,8 +183,6 @@ pub struct PairReading {
     pub picked: Vec<usize>,
     /// The card's [`PairCard::disagreement`].
     pub disagreement: f64,
-    /// The card's [`PairCard::covariance`].
-    pub covariance: PairCovariance,
     /// The card's [`PairCard::fuse_within_m`].
     pub fuse_within_m: f64,
     /// The area the predictions are normalised over.
@@ -235,7 +195,7 @@ impl PairReading {
         self.picked.iter().enumerate().map(|(i, &m)| self.raw[m][i]).collect()
     }
     /// The picked members' calibrated predictions as the pair reads them ([`combined`]: the
-    /// card's covariance, the members' disagreement added; then [`fused_mean`] within the
+    /// members' average covariance, their disagreement added; then [`fused_mean`] within the
     /// card's distance): what the pair's calibration reads.
     pub fn picked_calibrated(&self) -> Vec<Prediction> {
         self.picked
@@ -243,13 +203,7 @@ impl PairReading {
             .enumerate()
             .map(|(i, &m)| {
                 let (a, b) = (&self.calibrated[m][i], &self.calibrated[1 - m][i]);
-                fused_mean(
-                    &combined(a, b, self.covariance, self.disagreement),
-                    a,
-                    b,
-                    self.fuse_within_m,
-                    &self.roi,
-                )
+                fused_mean(&combined(a, b, self.disagreement), a, b, self.fuse_within_m, &self.roi)
             })
             .collect()
     }
@@ -303,7 +257,7 @@ fn load_member(path: &Path, card_path: &Path, k: usize) -> Result<Member, NnErro
             format!("members[{k}] {}: its card holds no calibration: recalibrate it first", path.display()),
         ));
     };
-    net.set_logit_scale(calibration.logit_scale, calibration.soften_mean);
+    net.set_logit_scale(calibration.logit_scale);
     Ok(Member { net, card, calibration, path: path.into() })
 }
 
@@ -356,7 +310,7 @@ impl RegressionPair {
             m.validate().map_err(|e| file_err(&cp, format!("calibration.radial: {e}")))?;
         }
         if let Some(c) = &card.calibration
-            && (c.logit_scale != 1.0 || c.soften_mean)
+            && c.logit_scale != 1.0
         {
             return Err(file_err(
                 &cp,
@@ -433,9 +387,9 @@ impl RegressionPair {
             let set = own.as_ref().unwrap_or(set);
             let input = head_input(&m.net, set)?;
             let c = m.calibration;
-            m.net.set_logit_scale(1.0, false);
+            m.net.set_logit_scale(1.0);
             let r = score_input(&m.net, &input, set);
-            m.net.set_logit_scale(c.logit_scale, c.soften_mean);
+            m.net.set_logit_scale(c.logit_scale);
             raw[k] = r?.into_iter().map(|s| s.prediction).collect();
             cal[k] = score_input(&m.net, &input, set)?
                 .into_iter()
@@ -448,7 +402,6 @@ impl RegressionPair {
             calibrated: cal,
             picked,
             disagreement: self.card.disagreement,
-            covariance: self.card.covariance,
             fuse_within_m: self.card.fuse_within_m,
             roi,
         })
@@ -495,8 +448,8 @@ impl RegressionPair {
             )
         });
         let k = pick(&a, &b);
-        let (cov, c) = (self.card.covariance, self.card.disagreement);
         let (p, o) = if k == 0 { (&a, &b) } else { (&b, &a) };
-        Ok((fused_mean(&combined(p, o, cov, c), p, o, self.card.fuse_within_m, &self.roi), k))
+        let q = combined(p, o, self.card.disagreement);
+        Ok((fused_mean(&q, p, o, self.card.fuse_within_m, &self.roi), k))
     }
 }
