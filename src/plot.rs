@@ -5,8 +5,8 @@
 //! Text needs a TrueType font: DejaVu Sans from Debian's `fonts-dejavu-core` (scripts/setup
 //! installs it), or the file that `$PILOTAGE_FONT` names.
 
-use crate::nav::Step;
-use crate::nav::flight::FlightLog;
+use crate::eval::fly::FlightLog;
+use crate::eval::fly::Step;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -137,7 +137,7 @@ where
         log.origin_lon_deg.to_radians(),
         0.0,
     ));
-    let fix_ne = |f: &crate::nav::FixRecord| {
+    let fix_ne = |f: &crate::eval::fly::ScoredFix| {
         f.position.map(|p| {
             let v = origin.latlon_to_ned(p);
             (v.e, v.n)

@@ -111,13 +111,12 @@ impl FlightRecorder {
         VizError::Recording { path: self.path.clone(), reason: e.to_string() }
     }
 
-    /// Logs one navigator step and its camera frame.
     /// Logs one navigator step and its camera frame. With `reference` (the navigator's map) and
     /// the camera's focal length `fx` (px), a fix step also logs the reference crop.
     pub fn step(
         &mut self,
-        frame: &crate::sim::Frame,
-        s: &crate::nav::Step,
+        frame: &crate::nav::CameraFrame,
+        s: &crate::eval::fly::Step,
         reference: Option<(&dyn crate::map::MapSource, f64)>,
     ) -> Result<(), VizError> {
         let r = &self.rec;
@@ -127,7 +126,7 @@ impl FlightRecorder {
             && s.t + 1e-9 >= self.next_fix_t
         {
             self.next_fix_t = s.t + self.frame_every;
-            let mpp = frame.sensors.baro_alt / fx;
+            let mpp = frame.telemetry.height_m / fx;
             let mut req = crate::map::RenderRequest::north_up(p, 400, 400, mpp).with_rotation(s.yaw);
             req.fill = Some(0);
             if let Ok(w) = map.render(&req) {
@@ -148,11 +147,8 @@ impl FlightRecorder {
                         .with_labels(["match", "truth"]),
                 )
                 .map_err(|e| self.err(e))?;
-                r.log(
-                    "fix/frame",
-                    &self.jpeg(frame.image.data.clone(), frame.image.width, frame.image.height)?,
-                )
-                .map_err(|e| self.err(e))?;
+                r.log("fix/frame", &self.jpeg(frame.pixels.clone(), frame.width, frame.height)?)
+                    .map_err(|e| self.err(e))?;
             }
         }
         if self.origin.is_none() {
@@ -162,11 +158,8 @@ impl FlightRecorder {
         }
         if s.t + 1e-9 >= self.next_frame_t {
             self.next_frame_t = s.t + self.frame_every;
-            r.log(
-                "camera/frame",
-                &self.jpeg(frame.image.data.clone(), frame.image.width, frame.image.height)?,
-            )
-            .map_err(|e| self.err(e))?;
+            r.log("camera/frame", &self.jpeg(frame.pixels.clone(), frame.width, frame.height)?)
+                .map_err(|e| self.err(e))?;
             // The odometry's inliers against the previous frame: where each is now, and the
             // flow from where it was (cleared on frames without them).
             if s.vo_matches.is_empty() {
@@ -333,13 +326,13 @@ impl FlightRecorder {
     }
 
     /// Logs the whole paths (static) and closes the file.
-    pub fn finish(self, log: &crate::nav::flight::FlightLog) -> Result<(), VizError> {
+    pub fn finish(self, log: &crate::eval::fly::FlightLog) -> Result<(), VizError> {
         let r = &self.rec;
         let s = &log.steps;
         for (name, f, rgb) in [
             (
                 "truth",
-                (|s: &crate::nav::Step| s.truth_ne) as fn(&crate::nav::Step) -> (f64, f64),
+                (|s: &crate::eval::fly::Step| s.truth_ne) as fn(&crate::eval::fly::Step) -> (f64, f64),
                 [0u8, 0, 0],
             ),
             ("fused", |s| s.estimate_ne, [20, 80, 220]),
@@ -356,7 +349,7 @@ impl FlightRecorder {
         for (name, f, rgb) in [
             (
                 "truth",
-                (|s: &crate::nav::Step| s.truth) as fn(&crate::nav::Step) -> crate::geo::LatLon,
+                (|s: &crate::eval::fly::Step| s.truth) as fn(&crate::eval::fly::Step) -> crate::geo::LatLon,
                 [0u8, 0, 0],
             ),
             ("fused", |s| s.estimate, [20, 80, 220]),

@@ -3,9 +3,9 @@
 //! TUM (for evo). ATE and RPE come from [`super::traj`], which matches evo.
 
 use super::traj::{self, Align, Pose, PoseRelation, Trajectory};
+use crate::eval::fly::FlightLog;
+use crate::eval::fly::Step;
 use crate::filters::FuseOutcome;
-use crate::nav::Step;
-use crate::nav::flight::FlightLog;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use std::path::Path;
 

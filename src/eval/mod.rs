@@ -6,6 +6,8 @@ pub mod cross_date;
 pub mod fixes;
 #[cfg(feature = "vision")]
 pub mod flight;
+#[cfg(feature = "vision")]
+pub mod fly;
 #[cfg(feature = "nn")]
 pub mod regress;
 pub mod traj;

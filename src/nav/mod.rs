@@ -23,22 +23,21 @@
 //!   `DeadReckoning`) widens the search window to `lost_search_px` and asks for a fix every frame
 //!   (or every `lost_fix_every` seconds).
 
-pub mod flight;
-
 use crate::camera::Camera;
 use crate::filters::{Ekf, FuseOutcome, HeadingFix, Health, InitialState, PositionFix};
 use crate::fix::ncc::{NccConfig, NccMatch, match_frame};
 use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
 use crate::map::MapSource;
-use crate::sim::Frame;
 use crate::vo::feature::FeatureOdometry;
 use nalgebra::Matrix2;
 use std::time::Instant;
 
 mod config;
+mod input;
 mod records;
 
 pub use config::*;
+pub use input::*;
 pub use records::*;
 
 /// What a fix request's answer does once it reaches the filter.
@@ -84,7 +83,7 @@ pub struct Navigator<'a> {
     ekf: Ekf,
     dead_reckoning: Ekf,
     vo_compass: Ekf,
-    last: Option<Frame>,
+    last: Option<CameraFrame>,
     last_compass_t: f64,
     last_fix_t: f64,
     vo_failures_in_a_row: u32,
@@ -200,7 +199,7 @@ impl<'a> Navigator<'a> {
     }
 
     /// The frame of the last step.
-    pub fn last_frame(&self) -> Option<&Frame> {
+    pub fn last_frame(&self) -> Option<&CameraFrame> {
         self.last.as_ref()
     }
 
@@ -229,14 +228,18 @@ impl<'a> Navigator<'a> {
     /// filter's gate is the only check: the covariance already says how far to trust it).
     /// `idx` is the index its record will have.
     #[cfg(feature = "nn")]
-    fn regression_fix(&self, r: &crate::fix::regression::Regression, frame: &Frame, idx: usize) -> Decision {
-        let t = frame.truth.t;
+    fn regression_fix(
+        &self,
+        r: &crate::fix::regression::Regression,
+        frame: &CameraFrame,
+        idx: usize,
+    ) -> Decision {
+        let t = frame.t;
         let k = self.vo.camera().intrinsics;
-        let mpp = frame.sensors.baro_alt / k.fx;
-        let truth_ne = self.origin.latlon_to_ned(frame.truth.position);
+        let mpp = frame.telemetry.height_m / k.fx;
         let mut rec = FixRecord::requested(t, FixSource::Regression, 0, f64::NAN);
         let yaw = self.ekf.state().yaw;
-        let o = match r.locate(&frame.image.data, k.width, k.height, mpp, yaw) {
+        let o = match r.locate(&frame.pixels, k.width, k.height, mpp, yaw) {
             Ok(o) => o,
             Err(e) => {
                 rec.skipped = Some(FixSkip::NoMatch(e.to_string()));
@@ -250,28 +253,19 @@ impl<'a> Navigator<'a> {
                 return Decision::none(rec);
             }
         };
-        self.answer(rec, fix.position, fix.covariance(), truth_ne, idx)
+        self.answer(rec, fix.position, fix.covariance(), idx)
     }
 
     /// A fix source's answer at `position` with covariance `cov` (north, east, m²), to be fused
-    /// at its frame's time; `truth_ne` for the record's error only. When the filter models an
+    /// at its frame's time. When the filter models an
     /// offset shared by fixes (`[nav.filter] fix_bias_std` > 0, EQUATIONS.md §2c), a regression
     /// fix carries it: its covariance, the whole error's, is split into the shared part σ_b² I
     /// (at most 80% of its smallest variance) and the rest, which is fused as the fix's own.
-    fn answer(
-        &self,
-        mut rec: FixRecord,
-        position: LatLon,
-        cov: Matrix2<f64>,
-        truth_ne: Ned,
-        idx: usize,
-    ) -> Decision {
+    fn answer(&self, mut rec: FixRecord, position: LatLon, cov: Matrix2<f64>, idx: usize) -> Decision {
         let ne = self.origin.latlon_to_ned(position);
         rec.position = Some(position);
         rec.sigma_m = cov.symmetric_eigenvalues().max().max(0.0).sqrt();
-        rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
-        let d = nalgebra::Vector2::new(ne.n - truth_ne.n, ne.e - truth_ne.e);
-        rec.d2 = cov.cholesky().map_or(f64::NAN, |c| d.dot(&c.solve(&d)));
+        rec.cov_ne = Some([[cov[(0, 0)], cov[(0, 1)]], [cov[(1, 0)], cov[(1, 1)]]]);
         let sb = self.ekf.config().fix_bias_std;
         let pf = match own_part(&cov, sb, self.cfg.fix_bias_share) {
             Some((own, a)) if rec.source == FixSource::Regression => PositionFix {
@@ -295,14 +289,13 @@ impl<'a> Navigator<'a> {
     fn retrieval_fix(
         &self,
         r: &crate::fix::retrieval::Retrieval,
-        frame: &Frame,
+        frame: &CameraFrame,
         lost: bool,
         idx: usize,
     ) -> Decision {
-        let t = frame.truth.t;
+        let t = frame.t;
         let k = self.vo.camera().intrinsics;
-        let mpp = frame.sensors.baro_alt / k.fx;
-        let truth_ne = self.origin.latlon_to_ned(frame.truth.position);
+        let mpp = frame.telemetry.height_m / k.fx;
         let mut rec = FixRecord::requested(t, FixSource::Retrieval, 0, f64::NAN);
         let floor = if lost { self.cfg.retrieval_lost_radius_m } else { self.cfg.retrieval_radius_min_m };
         let radius = (self.cfg.retrieval_radius_sigmas * self.ekf.position_std()).max(floor);
@@ -310,7 +303,7 @@ impl<'a> Navigator<'a> {
         let near = self.origin.to_geodetic(self.estimate_ne()).latlon();
         let area = radius.is_finite().then_some((near, radius));
         let yaw = self.ekf.state().yaw;
-        let o = match r.locate_within(&frame.image.data, k.width, k.height, mpp, yaw, area) {
+        let o = match r.locate_within(&frame.pixels, k.width, k.height, mpp, yaw, area) {
             Ok(o) => o,
             Err(e) => {
                 rec.skipped = Some(FixSkip::NoMatch(e.to_string()));
@@ -336,14 +329,14 @@ impl<'a> Navigator<'a> {
         rec.score = fix.score;
         rec.peak_ratio = fix.refined.peak_ratio();
         let c = fix.covariance;
-        self.answer(rec, fix.position, Matrix2::new(c[0][0], c[0][1], c[1][0], c[1][1]), truth_ne, idx)
+        self.answer(rec, fix.position, Matrix2::new(c[0][0], c[0][1], c[1][0], c[1][1]), idx)
     }
 
     /// Requests and checks one map fix for `frame` (`idx`: the index its record will have).
-    fn fix(&mut self, frame: &Frame, lost: bool, idx: usize) -> Decision {
-        let t = frame.truth.t;
+    fn fix(&mut self, frame: &CameraFrame, lost: bool, idx: usize) -> Decision {
+        let t = frame.t;
         let k = self.vo.camera().intrinsics;
-        let mpp = frame.sensors.baro_alt / k.fx;
+        let mpp = frame.telemetry.height_m / k.fx;
         let mut ncc = self.cfg.ncc;
         if lost {
             ncc.search_width = ncc.search_width.max(self.cfg.lost_search_px);
@@ -353,7 +346,7 @@ impl<'a> Navigator<'a> {
         if lost && self.ekf.position_std() > self.cfg.coarse_above_std && self.cfg.coarse_factor > 1 {
             // Coarse to fine: the frame and the reference at `coarse_factor`× the pixel size.
             if let Some(Ok((small, sw, sh))) =
-                crate::cv::downsample(&frame.image.data, k.width, k.height, self.cfg.coarse_factor)
+                crate::cv::downsample(&frame.pixels, k.width, k.height, self.cfg.coarse_factor)
             {
                 let cmpp = mpp * self.cfg.coarse_factor as f64;
                 let mut c = self.cfg.ncc;
@@ -369,11 +362,9 @@ impl<'a> Navigator<'a> {
                 }
             }
         }
-        let truth_ne = self.origin.latlon_to_ned(frame.truth.position);
         let mut rec = FixRecord::requested(t, FixSource::Ncc, ncc.search_width, self.cfg.fix_sigma);
         let yaw = self.ekf.state().yaw;
-        let mut result =
-            match_frame(&frame.image.data, k.width, k.height, mpp, yaw, prior, self.reference, &ncc);
+        let mut result = match_frame(&frame.pixels, k.width, k.height, mpp, yaw, prior, self.reference, &ncc);
         // A wide window near the edge of the map: shrink it until it fits.
         while matches!(result, Err(crate::fix::FixError::Map(_)))
             && ncc.search_width > self.cfg.ncc.search_width
@@ -381,7 +372,7 @@ impl<'a> Navigator<'a> {
             ncc.search_width = (ncc.search_width - 100).max(self.cfg.ncc.search_width);
             ncc.search_height = (ncc.search_height - 100).max(self.cfg.ncc.search_height);
             rec.search_px = ncc.search_width;
-            result = match_frame(&frame.image.data, k.width, k.height, mpp, yaw, prior, self.reference, &ncc);
+            result = match_frame(&frame.pixels, k.width, k.height, mpp, yaw, prior, self.reference, &ncc);
         }
         let m: NccMatch = match result {
             Ok(m) => m,
@@ -394,8 +385,8 @@ impl<'a> Navigator<'a> {
         rec.position = Some(m.position);
         rec.score = m.score;
         rec.peak_ratio = m.peak_ratio();
-        rec.error = (ne.n - truth_ne.n).hypot(ne.e - truth_ne.e);
-        rec.d2 = (rec.error / self.cfg.fix_sigma).powi(2);
+        let var = self.cfg.fix_sigma.powi(2);
+        rec.cov_ne = Some([[var, 0.0], [0.0, var]]);
         if m.score < self.cfg.min_fix_score {
             rec.skipped = Some(FixSkip::WeakPeak);
             return Decision::none(rec);
@@ -451,7 +442,7 @@ impl<'a> Navigator<'a> {
 
     /// Asks the configured fix source: retrieval (then regression for what it refuses),
     /// regression, or the NCC map matcher.
-    fn request_fix(&mut self, frame: &Frame, lost: bool, idx: usize) -> Decision {
+    fn request_fix(&mut self, frame: &CameraFrame, lost: bool, idx: usize) -> Decision {
         #[cfg(feature = "nn")]
         {
             if let Some(r) = self.retrieval {
@@ -475,25 +466,20 @@ impl<'a> Navigator<'a> {
     }
 
     /// Processes one frame: odometry from the previous frame, then a fix when due.
-    pub fn step(&mut self, frame: Frame) -> Step {
+    pub fn step(&mut self, frame: CameraFrame) -> Estimate {
         let mut times = StageTimes::default();
-        let alt = frame.sensors.baro_alt;
-        let t = frame.truth.t;
+        let alt = frame.telemetry.height_m;
+        let t = frame.t;
         let mut odometry = None;
         let mut vo_failed = false;
         let mut vo_matches = Vec::new();
         if let Some(prev) = &self.last {
             let c = Instant::now();
-            let att = |f: &Frame| crate::vo::Attitude { roll: f.sensors.roll, pitch: f.sensors.pitch };
+            let att =
+                |f: &CameraFrame| crate::vo::Attitude { roll: f.telemetry.roll, pitch: f.telemetry.pitch };
             let attitude = self.cfg.level_with_attitude.then(|| [att(prev), att(&frame)]);
-            let (m, matches) = self.vo.odometry_detailed(
-                &prev.image.data,
-                prev.truth.t,
-                &frame.image.data,
-                t,
-                alt,
-                attitude,
-            );
+            let (m, matches) =
+                self.vo.odometry_detailed(&prev.pixels, prev.t, &frame.pixels, t, alt, attitude);
             vo_matches = matches;
             times.vo = c.elapsed().as_secs_f64();
             let c = Instant::now();
@@ -550,7 +536,7 @@ impl<'a> Navigator<'a> {
             self.last_compass_t = t;
             let h = HeadingFix {
                 t,
-                heading: frame.sensors.compass_heading,
+                heading: frame.telemetry.heading,
                 var: self.cfg.compass_sigma_deg.to_radians().powi(2),
             };
             self.ekf.fuse_heading(&h);
@@ -597,38 +583,43 @@ impl<'a> Navigator<'a> {
         }
 
         let est = self.estimate_ne();
-        let estimate = self.origin.to_geodetic(est).latlon();
-        let truth = frame.truth.position;
-        let g = self.origin.latlon_to_ned(truth);
+        let state = self.ekf.state();
+        let p = self.ekf.covariance();
+        let m2 = |i: usize| [[p[(i, i)], p[(i, i + 1)]], [p[(i + 1, i)], p[(i + 1, i + 1)]]];
+        let velocity_cov = if self.ekf.config().body_frame_velocity {
+            // The body-frame velocity's covariance turned to north/east at the estimate's heading.
+            let (sn, cs) = state.yaw.sin_cos();
+            let r = Matrix2::new(cs, -sn, sn, cs);
+            let v = m2(crate::filters::state::V_N);
+            let c = r * Matrix2::new(v[0][0], v[0][1], v[1][0], v[1][1]) * r.transpose();
+            [[c[(0, 0)], c[(0, 1)]], [c[(1, 0)], c[(1, 1)]]]
+        } else {
+            m2(crate::filters::state::V_N)
+        };
         let dr = self.dead_reckoning.state();
         let dc = self.vo_compass.state();
-        let pc = self.ekf.position_covariance();
-        let step = Step {
+        let step = Estimate {
             t,
-            estimate,
-            truth,
+            estimate: self.origin.to_geodetic(est).latlon(),
             estimate_ne: (est.n, est.e),
-            truth_ne: (g.n, g.e),
-            error: (est.n - g.n).hypot(est.e - g.e),
             position_std: self.ekf.position_std(),
-            position_cov: [[pc[(0, 0)], pc[(0, 1)]], [pc[(1, 0)], pc[(1, 1)]]],
-            yaw: self.ekf.state().yaw,
-            truth_yaw: frame.truth.yaw,
-            heading_error: crate::geo::wrap_pi(self.ekf.state().yaw - frame.truth.yaw),
+            position_cov: m2(crate::filters::state::P_N),
+            velocity_ne: (state.v_n, state.v_e),
+            velocity_cov,
+            yaw: state.yaw,
+            yaw_std: p[(crate::filters::state::YAW, crate::filters::state::YAW)].max(0.0).sqrt(),
             odometry,
             vo_failed,
             vo_only_ne: (dr.p_n, dr.p_e),
             vo_only_yaw: dr.yaw,
             vo_compass_ne: (dc.p_n, dc.p_e),
             vo_compass_yaw: dc.yaw,
-            vo_compass_error: (dc.p_n - g.n).hypot(dc.p_e - g.e),
-            vo_only_error: (dr.p_n - g.n).hypot(dr.p_e - g.e),
             fix_only_ne: self.fix_only.map(|f| (f.n, f.e)),
-            fix_only_error: self.fix_only.map(|f| (f.n - g.n).hypot(f.e - g.e)),
             fix,
             delivered,
             vo_matches,
             health: self.ekf.health(),
+            resets: self.ekf.reset_counter(),
             lost,
             times,
         };

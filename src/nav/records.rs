@@ -66,8 +66,6 @@ pub struct FixRecord {
     pub position: Option<LatLon>,
     pub score: f64,
     pub peak_ratio: f64,
-    /// Distance of the match from the truth, m (evaluation only).
-    pub error: f64,
     /// Search window side, px (0 for a regression or retrieval fix).
     pub search_px: u32,
     /// Retrieval: the radius searched around the estimate, m (infinite: the whole map).
@@ -81,10 +79,9 @@ pub struct FixRecord {
     /// The fix's 1σ (major semi-axis), m: `fix_sigma` for a map match, the calibrated σ for
     /// a regression fix.
     pub sigma_m: f64,
-    /// The truth's squared Mahalanobis distance under the fix's own covariance (evaluation
-    /// only; NaN before an answer): the fix source's consistency apart from the filter's, χ²₂
-    /// mean 2 when its covariance is honest.
-    pub d2: f64,
+    /// The fix's own covariance (north, east), m², once the matcher answered: `fix_sigma`² I
+    /// for a map match, the source's for a regression or retrieval fix.
+    pub cov_ne: Option<[[f64; 2]; 2]>,
     /// The filter's outcome, when it was fused.
     pub outcome: Option<FuseOutcome>,
     pub skipped: Option<FixSkip>,
@@ -99,14 +96,13 @@ impl FixRecord {
             position: None,
             score: f64::NAN,
             peak_ratio: f64::NAN,
-            error: f64::NAN,
             search_px,
             search_m: f64::NAN,
             candidates: Vec::new(),
             latency_s: 0.0,
             delivered_t: None,
             sigma_m,
-            d2: f64::NAN,
+            cov_ne: None,
             outcome: None,
             skipped: None,
         }
@@ -121,47 +117,48 @@ pub struct StageTimes {
     pub fix: f64,
 }
 
-/// One navigator step, with the truth beside it for evaluation.
+/// What the navigator made of one camera frame: the estimate at the frame's time, its
+/// covariance and health, the baselines beside it, and what happened to each measurement.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct Step {
+pub struct Estimate {
+    /// The frame's time, s (the estimate's time of validity).
     pub t: f64,
     pub estimate: LatLon,
-    pub truth: LatLon,
-    /// Estimate and truth in the local frame of the start, m.
+    /// The estimate in the local frame of the start, m.
     pub estimate_ne: (f64, f64),
-    pub truth_ne: (f64, f64),
-    /// Horizontal error, m.
-    pub error: f64,
+    /// Largest horizontal position σ, m.
     pub position_std: f64,
     /// Position covariance (north, east), m².
     pub position_cov: [[f64; 2]; 2],
+    /// Velocity (north, east), m/s, and its covariance, (m/s)².
+    pub velocity_ne: (f64, f64),
+    pub velocity_cov: [[f64; 2]; 2],
+    /// Heading, rad clockwise from north, and its σ.
     pub yaw: f64,
-    pub truth_yaw: f64,
-    pub heading_error: f64,
+    pub yaw_std: f64,
     /// The odometry's fuse outcome; `None` on the first frame and when VO failed.
     pub odometry: Option<FuseOutcome>,
-    /// Feature VO found no usable homography between this frame and the previous one.
+    /// The odometry found no usable motion between this frame and the previous one.
     pub vo_failed: bool,
-    /// VO-only dead reckoning (baseline), local frame, and its error, m.
+    /// VO-only dead reckoning (baseline), local frame.
     pub vo_only_ne: (f64, f64),
     pub vo_only_yaw: f64,
-    pub vo_only_error: f64,
-    /// VO + compass dead reckoning (baseline), local frame, and its error, m.
+    /// VO + compass dead reckoning (baseline), local frame.
     pub vo_compass_ne: (f64, f64),
     pub vo_compass_yaw: f64,
-    pub vo_compass_error: f64,
     /// Fixes-only baseline: the last usable fix, held; `None` before the first.
     pub fix_only_ne: Option<(f64, f64)>,
-    pub fix_only_error: Option<f64>,
     /// The fix requested at this frame, if any, as it stood when requested (its filter
     /// outcome is set here only when it was fused in the same step).
     pub fix: Option<FixRecord>,
     /// Fix records whose answer reached the filter in this step (outcomes set).
     pub delivered: Vec<FixRecord>,
     /// The odometry's inlier correspondences (previous frame x, y → this frame x, y, px), when
-    /// the source reports them; `fly` keeps them only until the step is observed.
+    /// the source reports them; a flight keeps them only until the step is observed.
     pub vo_matches: Vec<[f32; 4]>,
     pub health: Health,
+    /// How many times the filter has reset its state (a jump in the estimate).
+    pub resets: u32,
     pub lost: bool,
     pub times: StageTimes,
 }

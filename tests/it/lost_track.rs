@@ -8,10 +8,10 @@
 use crate::common;
 
 use pilotage::camera::{Camera, Intrinsics};
+use pilotage::eval::fly::{FlightSetup, fly};
 use pilotage::filters::Health;
 use pilotage::geo::LatLon;
 use pilotage::nav::NavConfig;
-use pilotage::nav::flight::{FlightSetup, fly};
 use pilotage::sim::{FlatPatch, Photometric, Route, SensorConfig, TrajectoryConfig};
 
 #[test]

@@ -6,44 +6,15 @@ use crate::common;
 
 use pilotage::camera::{Camera, Intrinsics};
 use pilotage::filters::FuseOutcome;
-use pilotage::nav::{NavConfig, Navigator};
-use pilotage::sim::{Photometric, Route, SensorConfig, Simulator, TrajectoryConfig};
+use pilotage::nav::NavConfig;
+use pilotage::sim::{Photometric, Route, SensorConfig, TrajectoryConfig};
 
 #[test]
 fn a_cross_date_flight_stays_within_a_few_metres() {
-    let (wv3, wv2) = (common::wv3(), common::wv2());
-    let route =
-        Route::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml"))
-            .unwrap();
-    let cam = Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians()).unwrap());
-    let sim = Simulator::new(
-        &wv3,
-        cam,
-        &route,
-        &TrajectoryConfig::default(),
-        SensorConfig::default(),
-        Photometric::default(),
-        3,
-    )
-    .unwrap();
-    let mut nav: Option<Navigator> = None;
-    let mut steps = Vec::new();
-    for f in sim.take(900) {
-        let f = f.unwrap();
-        let n = nav.get_or_insert_with(|| {
-            // Start where the vehicle is, heading from the compass (σ 2°).
-            Navigator::new(
-                NavConfig::default(),
-                cam,
-                &wv2,
-                f.truth.position,
-                f.sensors.compass_heading,
-                f.truth.t,
-            )
-            .unwrap()
-        });
-        steps.push(n.step(f));
-    }
+    // The simulated camera's frames through the navigator, the truth joined to each estimate
+    // outside it (`eval::fly`).
+    let log = fly_loop(NavConfig::default(), 900);
+    let steps = log.steps;
     for s in steps.iter().step_by(50) {
         eprintln!(
             "t {:5.1}: error {:6.2} m, σ {:5.2} m, heading error {:+.2}°, fix {:?}",
@@ -59,7 +30,7 @@ fn a_cross_date_flight_stays_within_a_few_metres() {
     let max = steps.iter().map(|s| s.error).fold(0.0, f64::max);
     let head = steps.iter().map(|s| s.heading_error.abs()).sum::<f64>() / n;
     // The navigator's own records: a fix held for confirmation is updated when it is fused.
-    let records = nav.as_ref().unwrap().fixes();
+    let records = &log.fixes;
     let fixes = records.len();
     let accepted = records.iter().filter(|f| f.outcome.is_some_and(|o| o.changed_state())).count();
     let vo_ok = steps.iter().filter(|s| matches!(s.odometry, Some(FuseOutcome::Accepted { .. }))).count();
@@ -76,13 +47,13 @@ fn a_cross_date_flight_stays_within_a_few_metres() {
     assert!(accepted as f64 >= 0.8 * fixes as f64, "{accepted}/{fixes}");
 }
 
-/// The loop's first 600 frames with `nav`; returns the steps and the fix records.
-fn fly_loop(nav: NavConfig) -> (Vec<pilotage::nav::Step>, Vec<pilotage::nav::FixRecord>) {
+/// The loop's first `frames` frames with `nav` (seed 3, the default camera and sensors).
+fn fly_loop(nav: NavConfig, frames: usize) -> pilotage::eval::fly::FlightLog {
     let (wv3, wv2) = (common::wv3(), common::wv2());
     let route =
         Route::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml"))
             .unwrap();
-    let setup = pilotage::nav::flight::FlightSetup {
+    let setup = pilotage::eval::fly::FlightSetup {
         route,
         camera: Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians()).unwrap()),
         trajectory: TrajectoryConfig::default(),
@@ -90,10 +61,9 @@ fn fly_loop(nav: NavConfig) -> (Vec<pilotage::nav::Step>, Vec<pilotage::nav::Fix
         photometric: Photometric::default(),
         nav,
         seed: 3,
-        max_frames: Some(600),
+        max_frames: Some(frames),
     };
-    let log = pilotage::nav::flight::fly(&setup, &wv3, &wv2, |_, _, _, _| {}).unwrap();
-    (log.steps, log.fixes)
+    pilotage::eval::fly::fly(&setup, &wv3, &wv2, |_, _, _, _| {}).unwrap()
 }
 
 #[test]
@@ -103,10 +73,10 @@ fn a_late_fix_is_fused_at_its_own_frame_time() {
     // 0.5 s: five frames, 6 m of flight at 12 m/s. Fused at the time it arrives instead of the
     // time of its frame, every fix would pull the estimate 6 m back along the track.
     let late = NavConfig { fix_latency: FixLatency::Fixed, fix_latency_s: 0.5, ..NavConfig::default() };
-    let (s0, f0) = fly_loop(immediate);
-    let (s1, f1) = fly_loop(late);
-    let mean = |s: &[pilotage::nav::Step]| s.iter().map(|s| s.error).sum::<f64>() / s.len() as f64;
-    let accepted = |f: &[pilotage::nav::FixRecord]| {
+    let (l0, l1) = (fly_loop(immediate, 600), fly_loop(late, 600));
+    let ((s0, f0), (s1, f1)) = ((l0.steps, l0.fixes), (l1.steps, l1.fixes));
+    let mean = |s: &[pilotage::eval::fly::Step]| s.iter().map(|s| s.error).sum::<f64>() / s.len() as f64;
+    let accepted = |f: &[pilotage::eval::fly::ScoredFix]| {
         f.iter().filter(|f| matches!(f.outcome, Some(FuseOutcome::Accepted { .. }))).count()
     };
     let (m0, m1) = (mean(&s0), mean(&s1));
@@ -152,7 +122,7 @@ fn a_swaying_camera_flies_level_with_the_ahrs() {
         Route::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml"))
             .unwrap();
     let fly = |level: bool, sway_deg: f64| {
-        let setup = pilotage::nav::flight::FlightSetup {
+        let setup = pilotage::eval::fly::FlightSetup {
             route: route.clone(),
             camera: Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians()).unwrap()),
             trajectory: TrajectoryConfig { oscillation_deg: sway_deg, ..TrajectoryConfig::default() },
@@ -162,9 +132,9 @@ fn a_swaying_camera_flies_level_with_the_ahrs() {
             seed: 3,
             max_frames: Some(600),
         };
-        pilotage::nav::flight::fly(&setup, &wv3, &wv2, |_, _, _, _| {}).unwrap()
+        pilotage::eval::fly::fly(&setup, &wv3, &wv2, |_, _, _, _| {}).unwrap()
     };
-    let summary = |log: &pilotage::nav::flight::FlightLog| {
+    let summary = |log: &pilotage::eval::fly::FlightLog| {
         let s = &log.steps;
         let n = s.len() as f64;
         let mean = s.iter().map(|s| s.error).sum::<f64>() / n;

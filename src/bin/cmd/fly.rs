@@ -154,7 +154,7 @@ pub(super) fn bench(a: FlyArgs) -> Result<(), Box<dyn std::error::Error>> {
 pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::error::Error>> {
     use pilotage::camera::{Camera, Intrinsics};
     use pilotage::eval::flight::{self, Summary};
-    use pilotage::nav::flight::FlightSetup;
+    use pilotage::eval::fly::FlightSetup;
     a.threads.apply();
     let data = pilotage::data_dir();
     let route_path = a
@@ -214,7 +214,7 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
     let mut recorder =
         if bench { None } else { Some(pilotage::viz::FlightRecorder::create(&out.join("run.rrd"), 1.0)?) };
     let mut rec_err = None;
-    let observe = |f: &pilotage::sim::Frame, s: &pilotage::nav::Step, i: usize, n: usize| {
+    let observe = |f: &pilotage::nav::CameraFrame, s: &pilotage::eval::fly::Step, i: usize, n: usize| {
         pb.set_length(n as u64);
         pb.set_position(i as u64);
         if let Some(r) = recorder.as_mut()
@@ -264,14 +264,9 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
     let plugins =
         pilotage::nav::Plugins { vo, regression: regression.as_ref(), retrieval: retrieval.as_ref() };
     let log = match (dataset, route, &camera_map) {
-        (Some(d), _, _) => pilotage::nav::flight::fly_dataset(
-            d,
-            a.max_frames,
-            cfg.nav,
-            reference.as_ref(),
-            plugins,
-            observe,
-        )?,
+        (Some(d), _, _) => {
+            pilotage::eval::fly::fly_dataset(d, a.max_frames, cfg.nav, reference.as_ref(), plugins, observe)?
+        }
         (None, Some(route), Some(cm)) => {
             let setup = FlightSetup {
                 route,
@@ -283,7 +278,7 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
                 seed: cfg.seed,
                 max_frames: a.max_frames,
             };
-            pilotage::nav::flight::fly_with(&setup, cm.as_ref(), reference.as_ref(), plugins, observe)?
+            pilotage::eval::fly::fly_with(&setup, cm.as_ref(), reference.as_ref(), plugins, observe)?
         }
         _ => return Err("no frame source".into()),
     };

@@ -1,0 +1,29 @@
+//! What the navigator takes: camera frames stamped on the sensor clock, each with the vehicle's
+//! telemetry at its exposure. Any producer makes them: the simulator, a recorded flight, an
+//! image folder, a video or a live camera. Nothing here knows where the vehicle really is.
+
+/// The vehicle's telemetry at a frame's exposure, on the frame's clock.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Telemetry {
+    /// Roll and pitch, rad (the odometry levels the frames with them when
+    /// [`super::NavConfig::level_with_attitude`] is set).
+    pub roll: f64,
+    pub pitch: f64,
+    /// Height of the camera above the ground, m (a barometric altitude less the ground's
+    /// elevation): the frames' scale, m/px = height / fx.
+    pub height_m: f64,
+    /// Compass heading, rad clockwise from north.
+    pub heading: f64,
+}
+
+/// One grey camera frame as the navigator takes it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraFrame {
+    /// Sensor clock time of the exposure, s. Frames come in increasing time.
+    pub t: f64,
+    pub width: u32,
+    pub height: u32,
+    /// Grey levels, row-major, `width × height`.
+    pub pixels: Vec<u8>,
+    pub telemetry: Telemetry,
+}
