@@ -241,18 +241,20 @@ impl FlightRecorder {
                 (None, None) => String::new(),
             };
             let level = if f.outcome.is_some_and(|o| o.changed_state()) { "INFO" } else { "WARN" };
-            let search = match f.source {
-                crate::nav::FixSource::Ncc => format!("window {} px", f.search_px),
-                crate::nav::FixSource::Retrieval if f.search_m.is_finite() => {
-                    format!("{} candidates within {:.0} m", f.candidates.len(), f.search_m)
-                }
-                crate::nav::FixSource::Retrieval => format!("{} candidates, whole map", f.candidates.len()),
-                crate::nav::FixSource::Regression => format!("σ {:.1} m", f.sigma_m),
+            // What the source searched: a window, an index around the estimate, or nothing.
+            let search = if f.search_px > 0 {
+                format!("window {} px", f.search_px)
+            } else if f.search_m.is_finite() {
+                format!("{} candidates within {:.0} m, σ {:.1} m", f.candidates.len(), f.search_m, f.sigma_m)
+            } else if f.search_m.is_infinite() {
+                format!("{} candidates, whole map, σ {:.1} m", f.candidates.len(), f.sigma_m)
+            } else {
+                format!("σ {:.1} m", f.sigma_m)
             };
             r.log(
                 "log/fixes",
                 &rerun::TextLog::new(format!(
-                    "{:?} fix of the frame at {:.1} s, fused after {:.0} ms: {what}; score {:.3}, peak ratio {:.2}, error {:.2} m, {search}",
+                    "{} fix of the frame at {:.1} s, fused after {:.0} ms: {what}; score {:.3}, peak ratio {:.2}, error {:.2} m, {search}",
                     f.source,
                     f.t,
                     1e3 * f.latency_s,

@@ -274,17 +274,19 @@ pub fn fly_frames_with<'a>(
             // Start where the vehicle is (the last GNSS position before the outage), heading
             // from the compass. Boxed: the navigator holds three filters, too large for a
             // debug build's test-thread stack when kept inline in this frame.
+            let mut p = plugins.take().unwrap_or_default();
+            let fixes = p.fixes.take().unwrap_or_else(|| {
+                Box::new(crate::fix::ncc::NccFixSource { reference, cfg: nav_cfg.ncc_fix() })
+            });
             let mut n = Box::new(Navigator::new(
                 nav_cfg,
                 camera,
-                reference,
+                fixes,
                 truth.position,
                 frame.telemetry.heading,
                 frame.t,
             )?);
-            if let Some(p) = plugins.take() {
-                n.install(p);
-            }
+            n.install(p);
             nav = Some(n);
         }
         let n = nav.as_mut().expect("set above");

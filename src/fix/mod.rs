@@ -8,6 +8,9 @@
 //! - [`regression`] (feature `nn`): a network trained over the area regresses the position and
 //!   its Gaussian from one north-up view, no map or database at run time; calibrated σ, typed
 //!   rejections.
+//!
+//! Each source implements [`FixSource`] ([`source`]): the navigator asks through it and names
+//! none of them.
 
 pub mod index;
 #[cfg(feature = "vision")]
@@ -16,7 +19,9 @@ pub mod ncc;
 pub mod regression;
 #[cfg(all(feature = "vision", feature = "nn"))]
 pub mod retrieval;
+pub mod source;
 
+pub use source::*;
 use thiserror::Error;
 
 /// Errors of the fix sources.

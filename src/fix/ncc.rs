@@ -196,3 +196,90 @@ pub fn match_frame(
 pub fn phase_shift(a: &[u8], b: &[u8], width: u32, height: u32) -> Result<(f64, f64, f64), FixError> {
     Ok(crate::cv::phase_shift(&to_mat(a, width, height)?, &to_mat(b, width, height)?)?)
 }
+
+/// The map matcher's settings as a fix source ([`NccFixSource`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NccFixConfig {
+    /// The matcher itself, its search window the one used while on track.
+    pub ncc: NccConfig,
+    /// The fix's σ, m, each axis.
+    pub sigma_m: f64,
+    /// A match whose peak scores below this is refused as weak.
+    pub min_score: f64,
+    /// A match whose best/second peak ratio is below this is refused as ambiguous.
+    pub min_peak_ratio: f64,
+    /// The search window's side while lost, px.
+    pub lost_search_px: u32,
+    /// While lost with the prior's σ above this (m), a first search at `coarse_factor`
+    /// times the pixel size sets the prior of the full-resolution one.
+    pub coarse_above_std: f64,
+    pub coarse_factor: u32,
+}
+
+/// The reference map searched around the prior by [`match_frame`]: the navigator's default
+/// fix source. While lost the window widens to `lost_search_px` (shrunk again where it
+/// would leave the map) and, with the prior uncertain, a coarse search comes first. Its
+/// answers ask to be confirmed by the next frame's ([`super::FixAnswer::needs_confirmation`]).
+pub struct NccFixSource<'a> {
+    pub reference: &'a dyn MapSource,
+    pub cfg: NccFixConfig,
+}
+
+impl super::FixSource for NccFixSource<'_> {
+    fn fix(&self, req: &super::FixRequest) -> super::FixReport {
+        use super::{FixAnswer, FixRefusal, FixReport};
+        let c = &self.cfg;
+        let (w, h) = (req.width, req.height);
+        let mut ncc = c.ncc;
+        if req.lost {
+            ncc.search_width = ncc.search_width.max(c.lost_search_px);
+            ncc.search_height = ncc.search_height.max(c.lost_search_px);
+        }
+        let mut prior = req.prior;
+        if req.lost && req.prior_std_m > c.coarse_above_std && c.coarse_factor > 1 {
+            // Coarse to fine: the frame and the reference at `coarse_factor`× the pixel size.
+            if let Some(Ok((small, sw, sh))) = crate::cv::downsample(req.pixels, w, h, c.coarse_factor) {
+                let cmpp = req.mpp * c.coarse_factor as f64;
+                let mut cc = c.ncc;
+                cc.search_width = cc.search_width.max(sw + 16);
+                cc.search_height = cc.search_height.max(sh + 16);
+                cc.peak_exclusion = (cc.peak_exclusion / c.coarse_factor as i32).max(2);
+                if let Ok(m) = match_frame(&small, sw, sh, cmpp, req.yaw, prior, self.reference, &cc)
+                    && m.score >= c.min_score
+                    && m.peak_ratio() >= c.min_peak_ratio
+                {
+                    prior = m.position;
+                }
+            }
+        }
+        let mut rep = FixReport::new("ncc");
+        rep.sigma_m = c.sigma_m;
+        rep.search_px = ncc.search_width;
+        let mut result = match_frame(req.pixels, w, h, req.mpp, req.yaw, prior, self.reference, &ncc);
+        // A wide window near the edge of the map: shrink it until it fits.
+        while matches!(result, Err(FixError::Map(_))) && ncc.search_width > c.ncc.search_width {
+            ncc.search_width = (ncc.search_width - 100).max(c.ncc.search_width);
+            ncc.search_height = (ncc.search_height - 100).max(c.ncc.search_height);
+            rep.search_px = ncc.search_width;
+            result = match_frame(req.pixels, w, h, req.mpp, req.yaw, prior, self.reference, &ncc);
+        }
+        let m = match result {
+            Ok(m) => m,
+            Err(e) => return rep.refusing(FixRefusal::NoMatch(e.to_string())),
+        };
+        rep.answer = Some(FixAnswer {
+            position: m.position,
+            cov_ne: nalgebra::Matrix2::identity() * c.sigma_m.powi(2),
+            score: m.score,
+            peak_ratio: m.peak_ratio(),
+            needs_confirmation: true,
+            shares_bias: false,
+        });
+        if m.score < c.min_score {
+            rep.refused = Some(FixRefusal::WeakPeak);
+        } else if m.peak_ratio() < c.min_peak_ratio {
+            rep.refused = Some(FixRefusal::Ambiguous);
+        }
+        rep
+    }
+}

@@ -301,3 +301,31 @@ impl Regression {
 }
 
 pub use crate::nn::regression::major_sigma;
+
+/// The regression as a navigator's fix source: the frame read north-up at the navigator's
+/// heading; a usable prediction's calibrated covariance goes with it, and its error is in
+/// part an offset shared by successive fixes ([`super::FixAnswer::shares_bias`]).
+impl super::FixSource for Regression {
+    fn fix(&self, req: &super::FixRequest) -> super::FixReport {
+        use super::{FixAnswer, FixRefusal, FixReport};
+        let mut rep = FixReport::new("regression");
+        let o = match self.locate(req.pixels, req.width, req.height, req.mpp, req.yaw) {
+            Ok(o) => o,
+            Err(e) => return rep.refusing(FixRefusal::NoMatch(e.to_string())),
+        };
+        match o.result {
+            Ok(f) => {
+                rep.answer = Some(FixAnswer {
+                    position: f.position,
+                    cov_ne: f.covariance(),
+                    score: f64::NAN,
+                    peak_ratio: f64::NAN,
+                    needs_confirmation: false,
+                    shares_bias: true,
+                });
+                rep
+            }
+            Err(why) => rep.refusing(FixRefusal::Refused(why.to_string())),
+        }
+    }
+}

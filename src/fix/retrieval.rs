@@ -772,3 +772,60 @@ pub fn mean_unit(ds: &[Vec<f32>]) -> Vec<f32> {
     }
     m
 }
+
+/// How far around the prior a [`RetrievalFixSource`] searches the index: max(`min_m`,
+/// `sigmas` · σ), and at least `lost_m` while lost (infinite: the whole map).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SearchRadius {
+    pub sigmas: f64,
+    pub min_m: f64,
+    pub lost_m: f64,
+}
+
+/// Retrieval as a navigator's fix source: the index searched within [`SearchRadius`] of the
+/// prior, the candidates verified against the map.
+pub struct RetrievalFixSource<'s, 'a> {
+    pub retrieval: &'s Retrieval<'a>,
+    pub radius: SearchRadius,
+}
+
+impl super::FixSource for RetrievalFixSource<'_, '_> {
+    fn fix(&self, req: &super::FixRequest) -> super::FixReport {
+        use super::{FixAnswer, FixCandidate, FixRefusal, FixReport};
+        let mut rep = FixReport::new("retrieval");
+        let r = &self.radius;
+        let floor = if req.lost { r.lost_m } else { r.min_m };
+        let radius = (r.sigmas * req.prior_std_m).max(floor);
+        rep.search_m = radius;
+        let area = radius.is_finite().then_some((req.prior, radius));
+        let o = match self.retrieval.locate_within(req.pixels, req.width, req.height, req.mpp, req.yaw, area)
+        {
+            Ok(o) => o,
+            Err(e) => return rep.refusing(FixRefusal::NoMatch(e.to_string())),
+        };
+        rep.candidates = o
+            .candidates
+            .iter()
+            .map(|c| FixCandidate {
+                position: c.place,
+                similarity: c.hit.similarity,
+                score: c.verified.as_ref().map(|m| m.score),
+            })
+            .collect();
+        match o.result {
+            Ok(fix) => {
+                let c = fix.covariance;
+                rep.answer = Some(FixAnswer {
+                    position: fix.position,
+                    cov_ne: nalgebra::Matrix2::new(c[0][0], c[0][1], c[1][0], c[1][1]),
+                    score: fix.score,
+                    peak_ratio: fix.refined.peak_ratio(),
+                    needs_confirmation: false,
+                    shares_bias: false,
+                });
+                rep
+            }
+            Err(why) => rep.refusing(FixRefusal::Refused(why.to_string())),
+        }
+    }
+}

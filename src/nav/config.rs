@@ -181,6 +181,29 @@ pub enum FixLatency {
 }
 
 impl NavConfig {
+    /// The map matcher's settings as the default fix source takes them.
+    pub fn ncc_fix(&self) -> crate::fix::ncc::NccFixConfig {
+        crate::fix::ncc::NccFixConfig {
+            ncc: self.ncc,
+            sigma_m: self.fix_sigma,
+            min_score: self.min_fix_score,
+            min_peak_ratio: self.min_peak_ratio,
+            lost_search_px: self.lost_search_px,
+            coarse_above_std: self.coarse_above_std,
+            coarse_factor: self.coarse_factor,
+        }
+    }
+
+    /// The radius a retrieval fix source searches around the estimate.
+    #[cfg(feature = "nn")]
+    pub fn retrieval_radius(&self) -> crate::fix::retrieval::SearchRadius {
+        crate::fix::retrieval::SearchRadius {
+            sigmas: self.retrieval_radius_sigmas,
+            min_m: self.retrieval_radius_min_m,
+            lost_m: self.retrieval_lost_radius_m,
+        }
+    }
+
     /// Checks the fields the filter's own validation does not cover.
     pub fn validate(&self) -> Result<(), NavConfigError> {
         let bad = |field: &'static str, value: f64, reason: &'static str| {

@@ -1,8 +1,8 @@
 //! The navigator: camera frames → VO → the EKF, with absolute fixes on a schedule and whenever
-//! the position uncertainty grows past a threshold. The fixes come from one of: cross-date map
-//! matching around the estimate (NCC, the default), descriptor retrieval verified against the
-//! map (within the filter's uncertainty, widened when lost), direct regression, or retrieval
-//! with the regression answering what retrieval refuses ([`Plugins`]).
+//! the position uncertainty grows past a threshold. The fixes come from one
+//! [`crate::fix::FixSource`]: cross-date map matching around the estimate by default
+//! ([`NavConfig::ncc_fix`]), or any other ([`Plugins::fixes`]); the navigator names none of
+//! them.
 //!
 //! Latency: a fix's answer reaches the filter after the time it took ([`FixLatency`]: measured,
 //! fixed or none) and is fused at the time of the frame it came from, the filter replaying the
@@ -13,11 +13,12 @@
 //! last map fix that passed the quality checks, held until the next one, no filter).
 //!
 //! Fix policy, and why:
-//! - a match is used only when its NCC peak is strong and distinct (`min_fix_score`,
+//! - the map matcher answers only when its NCC peak is strong and distinct (`min_fix_score`,
 //!   `min_peak_ratio`): over repetitive or saturated ground (the large flat roofs in the
 //!   Longmont scene) the best peak can be a wrong one with a score close to the second;
 //! - when the filter is uncertain (σ above `confirm_above_std`), its innovation gate is wide
-//!   enough to let a wrong fix through, so a fix must be confirmed: the next frame's match must
+//!   enough to let a wrong fix through, so an answer that asks for it
+//!   ([`crate::fix::FixAnswer::needs_confirmation`]) must be confirmed: the next frame's must
 //!   agree with it after the VO motion between the two (`confirm_tolerance`);
 //! - lost track (VO failing `lost_after_vo_failures` times in a row, or the filter in
 //!   `DeadReckoning`) widens the search window to `lost_search_px` and asks for a fix every frame
@@ -25,9 +26,10 @@
 
 use crate::camera::Camera;
 use crate::filters::{Ekf, FuseOutcome, HeadingFix, Health, InitialState, PositionFix};
-use crate::fix::ncc::{NccConfig, NccMatch, match_frame};
+pub use crate::fix::FixCandidate;
+use crate::fix::ncc::NccConfig;
+use crate::fix::{FixAnswer, FixRequest, FixSource};
 use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
-use crate::map::MapSource;
 use crate::vo::feature::FeatureOdometry;
 use nalgebra::Matrix2;
 use std::time::Instant;
@@ -70,6 +72,7 @@ impl Decision {
 struct Pending {
     t: f64,
     fix_ne: Ned,
+    cov: Matrix2<f64>,
     est_ne: Ned,
     record_index: usize,
 }
@@ -78,7 +81,7 @@ struct Pending {
 pub struct Navigator<'a> {
     cfg: NavConfig,
     vo: Box<dyn crate::vo::OdometrySource + 'a>,
-    reference: &'a dyn MapSource,
+    fix_source: Box<dyn FixSource + 'a>,
     origin: LocalFrame,
     ekf: Ekf,
     dead_reckoning: Ekf,
@@ -94,19 +97,16 @@ pub struct Navigator<'a> {
     /// Every fix record so far (a pending one is updated when it is confirmed).
     fixes: Vec<FixRecord>,
     in_flight: Option<InFlight>,
-    #[cfg(feature = "nn")]
-    regression: Option<&'a crate::fix::regression::Regression>,
-    #[cfg(feature = "nn")]
-    retrieval: Option<&'a crate::fix::retrieval::Retrieval<'a>>,
 }
 
 impl<'a> Navigator<'a> {
     /// Starts at `start` (north/east 0 of the local frame) with heading `yaw` (rad), both
-    /// uncertain by the initial state's σ.
+    /// uncertain by the initial state's σ, taking its fixes from `fix_source` (the product's
+    /// default: the map matcher over the reference map, [`NavConfig::ncc_fix`]).
     pub fn new(
         cfg: NavConfig,
         camera: Camera,
-        reference: &'a dyn MapSource,
+        fix_source: Box<dyn FixSource + 'a>,
         start: LatLon,
         yaw: f64,
         t0: f64,
@@ -124,7 +124,7 @@ impl<'a> Navigator<'a> {
         Ok(Self {
             cfg,
             vo: Box::new(FeatureOdometry::new(camera)),
-            reference,
+            fix_source,
             origin,
             ekf: Ekf::new(cfg.filter, init)?,
             dead_reckoning: Ekf::new(cfg.filter, init)?,
@@ -138,10 +138,6 @@ impl<'a> Navigator<'a> {
             pending: None,
             fixes: Vec::new(),
             in_flight: None,
-            #[cfg(feature = "nn")]
-            regression: None,
-            #[cfg(feature = "nn")]
-            retrieval: None,
         })
     }
 
@@ -152,17 +148,9 @@ impl<'a> Navigator<'a> {
         self.vo = vo;
     }
 
-    /// Takes every absolute fix from direct regression from now on.
-    #[cfg(feature = "nn")]
-    pub fn set_regression(&mut self, r: &'a crate::fix::regression::Regression) {
-        self.regression = Some(r);
-    }
-
-    /// Takes every absolute fix from retrieval from now on (with a regression set too, it
-    /// answers the frames that retrieval refuses).
-    #[cfg(feature = "nn")]
-    pub fn set_retrieval(&mut self, r: &'a crate::fix::retrieval::Retrieval<'a>) {
-        self.retrieval = Some(r);
+    /// Takes every absolute fix from `source` from now on.
+    pub fn set_fix_source(&mut self, source: Box<dyn FixSource + 'a>) {
+        self.fix_source = source;
     }
 
     /// Installs the plugins that are set.
@@ -170,13 +158,8 @@ impl<'a> Navigator<'a> {
         if let Some(v) = p.vo {
             self.vo = v;
         }
-        #[cfg(feature = "nn")]
-        if let Some(r) = p.regression {
-            self.regression = Some(r);
-        }
-        #[cfg(feature = "nn")]
-        if let Some(r) = p.retrieval {
-            self.retrieval = Some(r);
+        if let Some(f) = p.fixes {
+            self.fix_source = f;
         }
     }
 
@@ -218,183 +201,72 @@ impl<'a> Navigator<'a> {
             || matches!(self.ekf.health(), Health::DeadReckoning)
     }
 
-    /// A map fix at `t`, `ne`, with the configured σ.
-    fn map_fix(&self, t: f64, ne: Ned) -> PositionFix {
-        let cov = Matrix2::identity() * self.cfg.fix_sigma.powi(2);
+    /// An answer to fuse at `t`, `ne`, with its own covariance `cov`, no offset shared.
+    fn own_fix(t: f64, ne: Ned, cov: Matrix2<f64>) -> PositionFix {
         PositionFix { t, north: ne.n, east: ne.e, cov, shares_bias: false, bias_loading: 1.0 }
     }
 
-    /// One direct regression fix for `frame`, to be fused with its own covariance (the
-    /// filter's gate is the only check: the covariance already says how far to trust it).
-    /// `idx` is the index its record will have.
-    #[cfg(feature = "nn")]
-    fn regression_fix(
-        &self,
-        r: &crate::fix::regression::Regression,
-        frame: &CameraFrame,
-        idx: usize,
-    ) -> Decision {
-        let t = frame.t;
-        let k = self.vo.camera().intrinsics;
-        let mpp = frame.telemetry.height_m / k.fx;
-        let mut rec = FixRecord::requested(t, FixSource::Regression, 0, f64::NAN);
-        let yaw = self.ekf.state().yaw;
-        let o = match r.locate(&frame.pixels, k.width, k.height, mpp, yaw) {
-            Ok(o) => o,
-            Err(e) => {
-                rec.skipped = Some(FixSkip::NoMatch(e.to_string()));
-                return Decision::none(rec);
-            }
-        };
-        let fix = match o.result {
-            Ok(f) => f,
-            Err(why) => {
-                rec.skipped = Some(FixSkip::Refused(why.to_string()));
-                return Decision::none(rec);
-            }
-        };
-        self.answer(rec, fix.position, fix.covariance(), idx)
-    }
-
-    /// A fix source's answer at `position` with covariance `cov` (north, east, m²), to be fused
-    /// at its frame's time. When the filter models an
-    /// offset shared by fixes (`[nav.filter] fix_bias_std` > 0, EQUATIONS.md §2c), a regression
-    /// fix carries it: its covariance, the whole error's, is split into the shared part σ_b² I
-    /// (at most 80% of its smallest variance) and the rest, which is fused as the fix's own.
-    fn answer(&self, mut rec: FixRecord, position: LatLon, cov: Matrix2<f64>, idx: usize) -> Decision {
-        let ne = self.origin.latlon_to_ned(position);
-        rec.position = Some(position);
+    /// A source's answer, fused at its frame's time. When the filter models an offset shared
+    /// by fixes (`[nav.filter] fix_bias_std` > 0, EQUATIONS.md §2c) and the answer says its
+    /// error is in part such an offset, its covariance, the whole error's, is split into the
+    /// shared part σ_b² I (at most 80% of its smallest variance) and the rest, which is fused
+    /// as the fix's own.
+    fn answer(&self, mut rec: FixRecord, a: &FixAnswer, idx: usize) -> Decision {
+        let ne = self.origin.latlon_to_ned(a.position);
+        let cov = a.cov_ne;
         rec.sigma_m = cov.symmetric_eigenvalues().max().max(0.0).sqrt();
-        rec.cov_ne = Some([[cov[(0, 0)], cov[(0, 1)]], [cov[(1, 0)], cov[(1, 1)]]]);
         let sb = self.ekf.config().fix_bias_std;
         let pf = match own_part(&cov, sb, self.cfg.fix_bias_share) {
-            Some((own, a)) if rec.source == FixSource::Regression => PositionFix {
+            Some((own, k)) if a.shares_bias => PositionFix {
                 t: rec.t,
                 north: ne.n,
                 east: ne.e,
                 cov: own,
                 shares_bias: true,
-                bias_loading: a,
+                bias_loading: k,
             },
-            _ => {
-                PositionFix { t: rec.t, north: ne.n, east: ne.e, cov, shares_bias: false, bias_loading: 1.0 }
-            }
+            _ => Self::own_fix(rec.t, ne, cov),
         };
         Decision { rec, plan: Plan { fusions: vec![(idx, pf)], fix_only: Some(ne) } }
     }
 
-    /// One retrieval fix for `frame`: the index searched within the radius that the filter's
-    /// σ allows (the whole map when `lost`), fused with the verification's covariance.
-    #[cfg(feature = "nn")]
-    fn retrieval_fix(
-        &self,
-        r: &crate::fix::retrieval::Retrieval,
-        frame: &CameraFrame,
-        lost: bool,
-        idx: usize,
-    ) -> Decision {
-        let t = frame.t;
+    /// Asks the fix source about `frame` and decides what its answer does (`idx`: the index
+    /// its record will have): refused, held for the next frame's to confirm, or fused.
+    fn request_fix(&mut self, frame: &CameraFrame, lost: bool, idx: usize) -> Decision {
         let k = self.vo.camera().intrinsics;
-        let mpp = frame.telemetry.height_m / k.fx;
-        let mut rec = FixRecord::requested(t, FixSource::Retrieval, 0, f64::NAN);
-        let floor = if lost { self.cfg.retrieval_lost_radius_m } else { self.cfg.retrieval_radius_min_m };
-        let radius = (self.cfg.retrieval_radius_sigmas * self.ekf.position_std()).max(floor);
-        rec.search_m = radius;
-        let near = self.origin.to_geodetic(self.estimate_ne()).latlon();
-        let area = radius.is_finite().then_some((near, radius));
-        let yaw = self.ekf.state().yaw;
-        let o = match r.locate_within(&frame.pixels, k.width, k.height, mpp, yaw, area) {
-            Ok(o) => o,
-            Err(e) => {
-                rec.skipped = Some(FixSkip::NoMatch(e.to_string()));
-                return Decision::none(rec);
-            }
-        };
-        rec.candidates = o
-            .candidates
-            .iter()
-            .map(|c| FixCandidate {
-                position: c.place,
-                similarity: c.hit.similarity,
-                score: c.verified.as_ref().map(|m| m.score),
-            })
-            .collect();
-        let fix = match o.result {
-            Ok(f) => f,
-            Err(why) => {
-                rec.skipped = Some(FixSkip::Refused(why.to_string()));
-                return Decision::none(rec);
-            }
-        };
-        rec.score = fix.score;
-        rec.peak_ratio = fix.refined.peak_ratio();
-        let c = fix.covariance;
-        self.answer(rec, fix.position, Matrix2::new(c[0][0], c[0][1], c[1][0], c[1][1]), idx)
-    }
-
-    /// Requests and checks one map fix for `frame` (`idx`: the index its record will have).
-    fn fix(&mut self, frame: &CameraFrame, lost: bool, idx: usize) -> Decision {
         let t = frame.t;
-        let k = self.vo.camera().intrinsics;
-        let mpp = frame.telemetry.height_m / k.fx;
-        let mut ncc = self.cfg.ncc;
-        if lost {
-            ncc.search_width = ncc.search_width.max(self.cfg.lost_search_px);
-            ncc.search_height = ncc.search_height.max(self.cfg.lost_search_px);
-        }
-        let mut prior = self.origin.to_geodetic(self.estimate_ne()).latlon();
-        if lost && self.ekf.position_std() > self.cfg.coarse_above_std && self.cfg.coarse_factor > 1 {
-            // Coarse to fine: the frame and the reference at `coarse_factor`× the pixel size.
-            if let Some(Ok((small, sw, sh))) =
-                crate::cv::downsample(&frame.pixels, k.width, k.height, self.cfg.coarse_factor)
-            {
-                let cmpp = mpp * self.cfg.coarse_factor as f64;
-                let mut c = self.cfg.ncc;
-                c.search_width = c.search_width.max(sw + 16);
-                c.search_height = c.search_height.max(sh + 16);
-                c.peak_exclusion = (c.peak_exclusion / self.cfg.coarse_factor as i32).max(2);
-                let yaw = self.ekf.state().yaw;
-                if let Ok(m) = match_frame(&small, sw, sh, cmpp, yaw, prior, self.reference, &c)
-                    && m.score >= self.cfg.min_fix_score
-                    && m.peak_ratio() >= self.cfg.min_peak_ratio
-                {
-                    prior = m.position;
-                }
-            }
-        }
-        let mut rec = FixRecord::requested(t, FixSource::Ncc, ncc.search_width, self.cfg.fix_sigma);
-        let yaw = self.ekf.state().yaw;
-        let mut result = match_frame(&frame.pixels, k.width, k.height, mpp, yaw, prior, self.reference, &ncc);
-        // A wide window near the edge of the map: shrink it until it fits.
-        while matches!(result, Err(crate::fix::FixError::Map(_)))
-            && ncc.search_width > self.cfg.ncc.search_width
-        {
-            ncc.search_width = (ncc.search_width - 100).max(self.cfg.ncc.search_width);
-            ncc.search_height = (ncc.search_height - 100).max(self.cfg.ncc.search_height);
-            rec.search_px = ncc.search_width;
-            result = match_frame(&frame.pixels, k.width, k.height, mpp, yaw, prior, self.reference, &ncc);
-        }
-        let m: NccMatch = match result {
-            Ok(m) => m,
-            Err(e) => {
-                rec.skipped = Some(FixSkip::NoMatch(e.to_string()));
-                return Decision::none(rec);
-            }
+        let req = FixRequest {
+            t,
+            pixels: &frame.pixels,
+            width: k.width,
+            height: k.height,
+            mpp: frame.telemetry.height_m / k.fx,
+            yaw: self.ekf.state().yaw,
+            prior: self.origin.to_geodetic(self.estimate_ne()).latlon(),
+            prior_std_m: self.ekf.position_std(),
+            lost,
         };
-        let ne = self.origin.latlon_to_ned(m.position);
-        rec.position = Some(m.position);
-        rec.score = m.score;
-        rec.peak_ratio = m.peak_ratio();
-        let var = self.cfg.fix_sigma.powi(2);
-        rec.cov_ne = Some([[var, 0.0], [0.0, var]]);
-        if m.score < self.cfg.min_fix_score {
-            rec.skipped = Some(FixSkip::WeakPeak);
+        let report = self.fix_source.fix(&req);
+        let mut rec = FixRecord::requested(t, report.source, report.search_px, report.sigma_m);
+        rec.search_m = report.search_m;
+        rec.candidates = report.candidates;
+        let Some(a) = report.answer else {
+            rec.skipped = Some(report.refused.map_or(FixSkip::NoMatch("no answer".into()), FixSkip::from));
+            return Decision::none(rec);
+        };
+        let c = a.cov_ne;
+        rec.position = Some(a.position);
+        rec.score = a.score;
+        rec.peak_ratio = a.peak_ratio;
+        rec.cov_ne = Some([[c[(0, 0)], c[(0, 1)]], [c[(1, 0)], c[(1, 1)]]]);
+        if let Some(why) = report.refused {
+            rec.skipped = Some(why.into());
             return Decision::none(rec);
         }
-        if m.peak_ratio() < self.cfg.min_peak_ratio {
-            rec.skipped = Some(FixSkip::Ambiguous);
-            return Decision::none(rec);
+        if !a.needs_confirmation {
+            return self.answer(rec, &a, idx);
         }
+        let ne = self.origin.latlon_to_ned(a.position);
         let mut fusions = Vec::new();
         let est = self.estimate_ne();
         if self.ekf.position_std() > self.cfg.confirm_above_std {
@@ -404,23 +276,24 @@ impl<'a> Navigator<'a> {
                     let d = ((ne.n - p.fix_ne.n) - (est.n - p.est_ne.n))
                         .hypot((ne.e - p.fix_ne.e) - (est.e - p.est_ne.e));
                     if d <= self.cfg.confirm_tolerance && t - p.t < 2.0 {
-                        fusions.push((p.record_index, self.map_fix(p.t, p.fix_ne)));
+                        fusions.push((p.record_index, Self::own_fix(p.t, p.fix_ne, p.cov)));
                         self.fixes[p.record_index].skipped = None;
-                        fusions.push((idx, self.map_fix(t, ne)));
+                        fusions.push((idx, Self::own_fix(t, ne, c)));
                     } else {
                         self.fixes[p.record_index].skipped = Some(FixSkip::Disagreed);
-                        self.pending = Some(Pending { t, fix_ne: ne, est_ne: est, record_index: idx });
+                        self.pending =
+                            Some(Pending { t, fix_ne: ne, cov: c, est_ne: est, record_index: idx });
                         rec.skipped = Some(FixSkip::Pending);
                     }
                 }
                 None => {
-                    self.pending = Some(Pending { t, fix_ne: ne, est_ne: est, record_index: idx });
+                    self.pending = Some(Pending { t, fix_ne: ne, cov: c, est_ne: est, record_index: idx });
                     rec.skipped = Some(FixSkip::Pending);
                 }
             }
         } else {
             self.pending = None;
-            fusions.push((idx, self.map_fix(t, ne)));
+            fusions.push((idx, Self::own_fix(t, ne, c)));
         }
         Decision { rec, plan: Plan { fusions, fix_only: Some(ne) } }
     }
@@ -438,31 +311,6 @@ impl<'a> Navigator<'a> {
         if f.fix_only.is_some() {
             self.fix_only = f.fix_only;
         }
-    }
-
-    /// Asks the configured fix source: retrieval (then regression for what it refuses),
-    /// regression, or the NCC map matcher.
-    fn request_fix(&mut self, frame: &CameraFrame, lost: bool, idx: usize) -> Decision {
-        #[cfg(feature = "nn")]
-        {
-            if let Some(r) = self.retrieval {
-                let d = self.retrieval_fix(r, frame, lost, idx);
-                return match (d.plan.fusions.is_empty(), self.regression) {
-                    (true, Some(g)) => {
-                        let mut e = self.regression_fix(g, frame, idx);
-                        // Keep what retrieval saw: its candidates and the radius it searched.
-                        e.rec.candidates = d.rec.candidates;
-                        e.rec.search_m = d.rec.search_m;
-                        e
-                    }
-                    _ => d,
-                };
-            }
-            if let Some(g) = self.regression {
-                return self.regression_fix(g, frame, idx);
-            }
-        }
-        self.fix(frame, lost, idx)
     }
 
     /// Processes one frame: odometry from the previous frame, then a fix when due.

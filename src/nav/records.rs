@@ -5,37 +5,9 @@ use super::*;
 pub struct Plugins<'a> {
     /// Frame-to-frame odometry (default: ORB features).
     pub vo: Option<Box<dyn crate::vo::OdometrySource + 'a>>,
-    /// Take every absolute fix from direct regression (issue 7) instead of the NCC matcher:
-    /// no reference map is read for fixes, each fix carries its own calibrated covariance.
-    #[cfg(feature = "nn")]
-    pub regression: Option<&'a crate::fix::regression::Regression>,
-    /// Take every absolute fix from retrieval (issue 6): the descriptor index searched around
-    /// the estimate (the whole map when lost), the candidates verified against the reference
-    /// map. With `regression` set too, a frame that retrieval refuses asks the regression.
-    #[cfg(feature = "nn")]
-    pub retrieval: Option<&'a crate::fix::retrieval::Retrieval<'a>>,
-}
-
-/// Which fix source answered a request.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum FixSource {
-    /// The frame correlated with the reference map around the estimate (`fix::ncc`).
-    Ncc,
-    /// Descriptor retrieval, then verification against the map (`fix::retrieval`).
-    Retrieval,
-    /// Direct regression of the position (`fix::regression`).
-    Regression,
-}
-
-/// A retrieval candidate, for the record and the rerun view.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct FixCandidate {
-    pub position: LatLon,
-    /// Descriptor similarity (inner product of unit vectors).
-    pub similarity: f32,
-    /// The verification's NCC score, when it ran.
-    pub score: Option<f64>,
+    /// The absolute fix source (default: the map matcher over the reference map, set from the
+    /// config: [`NavConfig::ncc_fix`]).
+    pub fixes: Option<Box<dyn crate::fix::FixSource + 'a>>,
 }
 
 /// Why a requested fix was not fused.
@@ -51,9 +23,21 @@ pub enum FixSkip {
     Pending,
     /// The next frame's match disagreed with the held one.
     Disagreed,
-    /// The regression or retrieval fix source refused the frame (too uncertain, outside its
-    /// area; weak, indistinct or ambiguous).
+    /// The fix source refused the frame (too uncertain, outside its area; weak, indistinct or
+    /// ambiguous candidates).
     Refused(String),
+}
+
+impl From<crate::fix::FixRefusal> for FixSkip {
+    fn from(r: crate::fix::FixRefusal) -> Self {
+        use crate::fix::FixRefusal as R;
+        match r {
+            R::NoMatch(e) => Self::NoMatch(e),
+            R::WeakPeak => Self::WeakPeak,
+            R::Ambiguous => Self::Ambiguous,
+            R::Refused(why) => Self::Refused(why),
+        }
+    }
 }
 
 /// One requested fix and what became of it.
@@ -61,12 +45,13 @@ pub enum FixSkip {
 pub struct FixRecord {
     /// The time of the frame the fix came from (and at which it is fused).
     pub t: f64,
-    pub source: FixSource,
+    /// The fix source's name ([`crate::fix::FixReport::source`]).
+    pub source: &'static str,
     /// The match's position (when the matcher answered).
     pub position: Option<LatLon>,
     pub score: f64,
     pub peak_ratio: f64,
-    /// Search window side, px (0 for a regression or retrieval fix).
+    /// Search window side, px (0 for a source that searches none).
     pub search_px: u32,
     /// Retrieval: the radius searched around the estimate, m (infinite: the whole map).
     pub search_m: f64,
@@ -76,8 +61,8 @@ pub struct FixRecord {
     pub latency_s: f64,
     /// When the answer reached the filter (the step's time; `None` when nothing was fused).
     pub delivered_t: Option<f64>,
-    /// The fix's 1σ (major semi-axis), m: `fix_sigma` for a map match, the calibrated σ for
-    /// a regression fix.
+    /// The fix's 1σ (major semi-axis), m: `fix_sigma` for a map match, the answer's own for
+    /// the other sources.
     pub sigma_m: f64,
     /// The fix's own covariance (north, east), m², once the matcher answered: `fix_sigma`² I
     /// for a map match, the source's for a regression or retrieval fix.
@@ -89,7 +74,7 @@ pub struct FixRecord {
 
 impl FixRecord {
     /// A fix requested at `t`, before the matcher has answered.
-    pub(super) fn requested(t: f64, source: FixSource, search_px: u32, sigma_m: f64) -> Self {
+    pub(super) fn requested(t: f64, source: &'static str, search_px: u32, sigma_m: f64) -> Self {
         Self {
             t,
             source,

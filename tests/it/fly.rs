@@ -317,7 +317,7 @@ fn retrieval_fixes_fly_the_145m_survey() {
     let mut fused = 0;
     for line in csv.lines().skip(1) {
         let c: Vec<&str> = line.split(',').collect();
-        assert_eq!(c[1], "Retrieval", "{line}");
+        assert_eq!(c[1], "retrieval", "{line}");
         let (t, latency): (f64, f64) = (c[0].parse().unwrap(), c[11].parse().unwrap());
         assert!(latency > 0.0, "{line}");
         if let Ok(at) = c[12].parse::<f64>() {

@@ -49,6 +49,15 @@ fn a_cross_date_flight_stays_within_a_few_metres() {
 
 /// The loop's first `frames` frames with `nav` (seed 3, the default camera and sensors).
 fn fly_loop(nav: NavConfig, frames: usize) -> pilotage::eval::fly::FlightLog {
+    fly_loop_with(nav, pilotage::nav::Plugins::default(), frames)
+}
+
+/// As [`fly_loop`], with `plugins`.
+fn fly_loop_with(
+    nav: NavConfig,
+    plugins: pilotage::nav::Plugins<'_>,
+    frames: usize,
+) -> pilotage::eval::fly::FlightLog {
     let (wv3, wv2) = (common::wv3(), common::wv2());
     let route =
         Route::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml"))
@@ -63,7 +72,15 @@ fn fly_loop(nav: NavConfig, frames: usize) -> pilotage::eval::fly::FlightLog {
         seed: 3,
         max_frames: Some(frames),
     };
-    pilotage::eval::fly::fly(&setup, &wv3, &wv2, |_, _, _, _| {}).unwrap()
+    pilotage::eval::fly::fly_with(&setup, &wv3, &wv2, plugins, |_, _, _, _| {}).unwrap()
+}
+
+/// The loop with `fixes` as the fix source.
+fn fly_loop_fixed_by(
+    fixes: Box<dyn pilotage::fix::FixSource + '_>,
+    frames: usize,
+) -> pilotage::eval::fly::FlightLog {
+    fly_loop_with(NavConfig::default(), pilotage::nav::Plugins { vo: None, fixes: Some(fixes) }, frames)
 }
 
 #[test]
@@ -155,4 +172,84 @@ fn a_swaying_camera_flies_level_with_the_ahrs() {
     assert!(m1 <= 3.0, "levelled fused mean {m1} m");
     assert!(v1 < 0.2 * v0, "VO-only {v1} m levelled vs {v0} m");
     assert!(f1 as f64 <= 1.3 * fl as f64 + 20.0, "VO failures {f1} levelled vs {fl} level");
+}
+
+/// A source that refuses every frame, naming why.
+struct Refusing;
+
+impl pilotage::fix::FixSource for Refusing {
+    fn fix(&self, _: &pilotage::fix::FixRequest) -> pilotage::fix::FixReport {
+        pilotage::fix::FixReport::new("refusing").refusing(pilotage::fix::FixRefusal::Refused("never".into()))
+    }
+}
+
+/// A source that answers each frame with a known place: the truth of its time (looked up by
+/// the request's time in the trajectory the simulator flies) shifted `north_m` north, σ 1 m.
+struct Shifted {
+    truth: Vec<pilotage::sim::Sample>,
+    north_m: f64,
+}
+
+impl pilotage::fix::FixSource for Shifted {
+    fn fix(&self, req: &pilotage::fix::FixRequest) -> pilotage::fix::FixReport {
+        let s = self.truth.iter().min_by(|a, b| (a.t - req.t).abs().total_cmp(&(b.t - req.t).abs())).unwrap();
+        let mut rep = pilotage::fix::FixReport::new("shifted");
+        let p = s.position;
+        let here = pilotage::geo::LocalFrame::new(pilotage::geo::Geodetic::new(p.lat, p.lon, 0.0));
+        rep.answer = Some(pilotage::fix::FixAnswer {
+            position: here.to_geodetic(pilotage::geo::Ned::new(self.north_m, 0.0, 0.0)).latlon(),
+            cov_ne: nalgebra::Matrix2::identity(),
+            score: f64::NAN,
+            peak_ratio: f64::NAN,
+            needs_confirmation: false,
+            shares_bias: false,
+        });
+        rep
+    }
+}
+
+/// The navigator asks whatever source it is given through `fix::FixSource`, and takes what it
+/// answers: a source that refuses every frame leaves every record refused under the source's
+/// name, nothing fused, and the fused estimate the VO + compass baseline's to the last bits
+/// (the same odometry and headings through the same filter); a source that answers with the
+/// truth shifted 10 m north (σ 1 m) pulls the estimate there: over the second half of 300
+/// frames the mean error's north part within 10 ± 1.5 m and its east part within ±1.5 m
+/// (measured 10.04 and −0.33 m; the bound is the fixes' σ and the VO drift between fixes,
+/// 1–2 m over 5 s).
+#[test]
+fn the_navigator_takes_its_fixes_from_any_source() {
+    let log = fly_loop_fixed_by(Box::new(Refusing), 300);
+    assert!(!log.fixes.is_empty());
+    for f in &log.fixes {
+        assert_eq!(f.source, "refusing");
+        assert_eq!(f.skipped, Some(pilotage::nav::FixSkip::Refused("never".into())), "{f:?}");
+        assert!(f.outcome.is_none() && f.position.is_none() && f.error.is_nan());
+    }
+    for s in &log.steps {
+        let d = (s.estimate_ne.0 - s.vo_compass_ne.0).hypot(s.estimate_ne.1 - s.vo_compass_ne.1);
+        assert!(d <= 1e-9, "t {}: fused and VO + compass {d} m apart", s.t);
+    }
+    let route =
+        Route::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml"))
+            .unwrap();
+    let truth = pilotage::sim::fly(&route, &TrajectoryConfig::default()).unwrap();
+    let log = fly_loop_fixed_by(Box::new(Shifted { truth, north_m: 10.0 }), 300);
+    let fused = log.fixes.iter().filter(|f| f.outcome.is_some_and(|o| o.changed_state())).count();
+    // A request every 5 s over the 30 s (the filter's σ stays under fix_when_std_above): 6,
+    // each fused (measured 6 of 6, NIS 0.05-1.1).
+    assert!(fused >= 5 && fused == log.fixes.len(), "{fused} of {} fused", log.fixes.len());
+    assert!(log.fixes.iter().all(|f| f.source == "shifted"));
+    // The record's error is against the truth, so each fix is 10 m off, its d² 100 (σ 1 m).
+    for f in log.fixes.iter().filter(|f| f.position.is_some()) {
+        assert!((f.error - 10.0).abs() < 0.01 && (f.d2 - 100.0).abs() < 0.5, "{} {}", f.error, f.d2);
+    }
+    let late = &log.steps[150..];
+    let n = late.len() as f64;
+    let north = late.iter().map(|s| s.estimate_ne.0 - s.truth_ne.0).sum::<f64>() / n;
+    let east = late.iter().map(|s| s.estimate_ne.1 - s.truth_ne.1).sum::<f64>() / n;
+    eprintln!(
+        "fused {fused} of {}; mean offset over the second half: {north:.2} m north, {east:.2} m east",
+        log.fixes.len()
+    );
+    assert!((north - 10.0).abs() <= 1.5 && east.abs() <= 1.5, "{north} {east}");
 }

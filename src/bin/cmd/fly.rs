@@ -261,8 +261,19 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
         )?),
         FixKind::Ncc | FixKind::Regression => None,
     };
-    let plugins =
-        pilotage::nav::Plugins { vo, regression: regression.as_ref(), retrieval: retrieval.as_ref() };
+    let radius = cfg.nav.retrieval_radius();
+    let fixes: Option<Box<dyn pilotage::fix::FixSource + '_>> = match (&retrieval, &regression) {
+        (Some(r), Some(g)) => Some(Box::new(pilotage::fix::Fallback {
+            first: pilotage::fix::retrieval::RetrievalFixSource { retrieval: r, radius },
+            then: g,
+        })),
+        (Some(r), None) => {
+            Some(Box::new(pilotage::fix::retrieval::RetrievalFixSource { retrieval: r, radius }))
+        }
+        (None, Some(g)) => Some(Box::new(g)),
+        (None, None) => None,
+    };
+    let plugins = pilotage::nav::Plugins { vo, fixes };
     let log = match (dataset, route, &camera_map) {
         (Some(d), _, _) => {
             pilotage::eval::fly::fly_dataset(d, a.max_frames, cfg.nav, reference.as_ref(), plugins, observe)?
