@@ -8,6 +8,8 @@ use pilotage::viz::Marker;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+#[path = "cmd/assets.rs"]
+mod assets;
 #[path = "cmd/eval_fixes.rs"]
 mod eval_fixes;
 #[path = "cmd/eval_regress.rs"]
@@ -28,6 +30,11 @@ mod train_cmd;
     about = "Navigate drones and boats without GNSS: visual odometry, map fixes and an EKF"
 )]
 struct Cli {
+    /// The folder of the trained models (default: `models/` in the data folder, the installed
+    /// `<prefix>/share/pilotage/models`, or `fixtures/models` of a checkout in the current
+    /// folder, the first that exists).
+    #[arg(long, global = true, env = "PILOTAGE_MODELS", value_name = "DIR")]
+    models: Option<PathBuf>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -225,6 +232,7 @@ fn finish<T>(cmd: &str, r: Result<T, Box<dyn std::error::Error>>) -> ExitCode {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    assets::set_models(cli.models);
     match cli.cmd {
         Cmd::Locate(a) => finish("locate", locate(a)),
         Cmd::Fly(a) => finish("fly", fly(a)),

@@ -10,6 +10,7 @@ mod eval_traj;
 mod fly;
 mod geo;
 mod geotiff;
+mod install;
 mod locate;
 mod lost_track;
 mod map_errors;

@@ -61,8 +61,12 @@ fn bench_times_each_stage_and_writes_nothing() {
     let _ = common::data();
     let dir = std::env::temp_dir().join(format!("pilotage-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
+    // Run from another folder: the default route is named (the binary finds its shipped files
+    // in a checkout only when run from it, tests/it/install.rs).
+    let route = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/survey.toml");
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-        .args(["bench", "--json", "--max-frames", "200"])
+        .args(["bench", "--json", "--max-frames", "200", "--route"])
+        .arg(&route)
         .current_dir(&dir)
         .env("PILOTAGE_DATA", common::data())
         .output()

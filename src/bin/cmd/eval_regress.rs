@@ -75,10 +75,6 @@ pub struct EvalRegressArgs {
     json: bool,
 }
 
-fn fixtures(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models").join(name)
-}
-
 pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     if a.validation && (a.views.is_some() || a.seed.is_some()) {
         return Err("--views and --seed pick test views: --validation scores the views the card names".into());
@@ -91,12 +87,16 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
     let cam_path = a.map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
     let cam = pilotage::map::open(&cam_path)?;
     let default_model = a.model.is_none();
-    let model = a.model.unwrap_or_else(|| fixtures("regression.safetensors"));
+    let model = match a.model {
+        Some(m) => m,
+        None => crate::assets::model("regression.safetensors")?,
+    };
     let mut compare = a.compare;
     if compare.is_empty() && default_model && !a.no_compare {
+        let models = crate::assets::dir("models")?;
         compare = ["regression-mse.safetensors", "regression-euclidean.safetensors"]
             .iter()
-            .map(|n| fixtures(n))
+            .map(|n| models.join(n))
             .filter(|p| p.exists())
             .collect();
     }

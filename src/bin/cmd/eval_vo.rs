@@ -29,8 +29,8 @@ pub struct EvalVoArgs {
     json: bool,
 }
 
-pub fn default_model() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/siamese.safetensors")
+pub fn default_model() -> Result<PathBuf, String> {
+    crate::assets::model("siamese.safetensors")
 }
 
 pub fn run(a: EvalVoArgs) -> Result<(), Box<dyn std::error::Error>> {
@@ -40,7 +40,10 @@ pub fn run(a: EvalVoArgs) -> Result<(), Box<dyn std::error::Error>> {
     a.threads.apply();
     let map_path = a.map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv3"));
     let map = pilotage::map::open(&map_path)?;
-    let model = a.model.unwrap_or_else(default_model);
+    let model = match a.model {
+        Some(m) => m,
+        None => default_model()?,
+    };
     let base = PairConfig::default();
     let hybrid = HybridOdometry::load(&model, base.camera()?)?;
     let mut sets = vo::standard_sets();

@@ -105,11 +105,14 @@ pub(super) fn odometry_source(
     camera: pilotage::camera::Camera,
 ) -> Result<Option<Box<dyn pilotage::vo::OdometrySource>>, Box<dyn std::error::Error>> {
     use pilotage::vo::hybrid::HybridOdometry;
-    let path = model.map(PathBuf::from).unwrap_or_else(eval_vo::default_model);
-    Ok(match kind {
-        VoKind::Features => None,
-        VoKind::Hybrid => Some(Box::new(HybridOdometry::load(&path, camera)?)),
-    })
+    if kind == VoKind::Features {
+        return Ok(None);
+    }
+    let path = match model {
+        Some(m) => PathBuf::from(m),
+        None => eval_vo::default_model()?,
+    };
+    Ok(Some(Box::new(HybridOdometry::load(&path, camera)?)))
 }
 
 /// `pilotage fly --config` file: every table and field optional.
@@ -157,9 +160,10 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
     use pilotage::eval::fly::FlightSetup;
     a.threads.apply();
     let data = pilotage::data_dir();
-    let route_path = a
-        .route
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/survey.toml"));
+    let route_path = match a.route {
+        Some(r) => r,
+        None => crate::assets::route("survey.toml")?,
+    };
     let map_path = a.map.unwrap_or_else(|| data.join("tiles/wv2"));
     let cam_path = a.camera_map.unwrap_or_else(|| data.join("tiles/wv3"));
     let cfg = load_fly_config(a.config.as_deref())?;
@@ -229,9 +233,10 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
     let vo_name = vo.as_ref().map_or("features", |v| v.name());
     let regression_path = match a.fixes {
         FixKind::Ncc | FixKind::Retrieval => None,
-        FixKind::Regression | FixKind::Both => Some(a.regression_model.clone().unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/regression-pair.json")
-        })),
+        FixKind::Regression | FixKind::Both => Some(match a.regression_model.clone() {
+            Some(m) => m,
+            None => crate::assets::model("regression-pair.json")?,
+        }),
     };
     let regression = match &regression_path {
         None => None,

@@ -124,8 +124,8 @@ pub struct BuildArgs {
     no_mirror: bool,
 }
 
-pub fn default_model() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/retrieval.safetensors")
+pub fn default_model() -> Result<PathBuf, String> {
+    crate::assets::model("retrieval.safetensors")
 }
 
 /// The retrieval fix source of `pilotage fly --fixes retrieval`: `model` (default: the shipped
@@ -139,7 +139,10 @@ pub fn retrieval_source<'a>(
     index: Option<&std::path::Path>,
     quiet: bool,
 ) -> Result<pilotage::fix::retrieval::Retrieval<'a>, Box<dyn std::error::Error>> {
-    let model = model.map(PathBuf::from).unwrap_or_else(default_model);
+    let model = match model {
+        Some(m) => PathBuf::from(m),
+        None => default_model()?,
+    };
     let (net, _) = pilotage::nn::DescriptorNet::load(&model, tch::Device::Cpu)
         .map_err(|e| format!("--retrieval-model {}: {e}", model.display()))?;
     let dir = match index {
@@ -189,7 +192,10 @@ pub fn run(cmd: IndexCmd) -> Result<(), Box<dyn std::error::Error>> {
         IndexCmd::Bench(b) => return bench(b),
     };
     a.threads.apply();
-    let model = a.model.unwrap_or_else(default_model);
+    let model = match a.model {
+        Some(m) => m,
+        None => default_model()?,
+    };
     let (net, _) = pilotage::nn::DescriptorNet::load(&model, tch::Device::Cpu)?;
     let map = pilotage::map::open(&a.map.unwrap_or_else(|| pilotage::data_dir().join("tiles/wv2")))?;
     let bar = indicatif::ProgressBar::new(0);

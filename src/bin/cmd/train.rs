@@ -277,8 +277,7 @@ fn run_regress(a: RegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         cfg.net.whitening = w;
     }
     if cfg.init_backbone.is_none() {
-        cfg.init_backbone =
-            Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/retrieval.safetensors"));
+        cfg.init_backbone = Some(crate::assets::model("retrieval.safetensors")?);
     }
     cfg.validate()?;
     if a.print_config {
