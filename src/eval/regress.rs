@@ -586,3 +586,70 @@ pub fn mean_footprint(set: &ViewSet) -> f64 {
 pub fn nominal() -> [f64; 3] {
     NOMINAL_COVERAGE
 }
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
+
+    /// `eval::regress::error_correlation` recovers a known exponential sharing. Twenty separate
+    /// fields of 200 fixes each over 1 km² (5 km apart, so no pair crosses between them; the bins
+    /// end at 500 m), each axis a Gaussian field with covariance 20 m² · exp(−d / 80 m) plus 15 m²
+    /// of the fix's own (variance 35 m², share 0.57: the clean validation views' figures,
+    /// docs/regression.md). Bounds: the share within 0.12 and the length within 30% (the spread of
+    /// the twenty fields' fit measured over seeds 1–10: share 0.52–0.69, length 61–88 m).
+    /// Independent errors of the same variance share next to nothing (share under 0.2; seeds
+    /// 1–12: no fit or at most 0.14, from the closest bin's 280 pairs), and a non-finite error is
+    /// refused by its index.
+    #[test]
+    fn the_error_correlation_recovers_a_known_sharing() {
+        use crate::eval::regress::error_correlation;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let normal = rand_distr::StandardNormal;
+        let (shared, length, own) = (20.0, 80.0, 15.0);
+        let (mut pts, mut errs, mut indep) = (Vec::new(), Vec::new(), Vec::new());
+        for field in 0..20 {
+            let n = 200;
+            let at: Vec<(f64, f64)> = (0..n)
+                .map(|_| {
+                    let u = rand_distr::Uniform::new(0.0, 1000.0).unwrap();
+                    (5000.0 * field as f64 + u.sample(&mut rng), u.sample(&mut rng))
+                })
+                .collect();
+            let c = nalgebra::DMatrix::from_fn(n, n, |i, j| {
+                let d = (at[i].0 - at[j].0).hypot(at[i].1 - at[j].1);
+                shared * (-d / length).exp() + if i == j { own } else { 0.0 }
+            });
+            let l = c.cholesky().unwrap().l();
+            let draw = |rng: &mut rand_chacha::ChaCha8Rng| {
+                let z = nalgebra::DVector::from_fn(n, |_, _| normal.sample(rng));
+                &l * z
+            };
+            let (e, nn) = (draw(&mut rng), draw(&mut rng));
+            for i in 0..n {
+                pts.push(at[i]);
+                errs.push((e[i], nn[i]));
+                let s: f64 = normal.sample(&mut rng);
+                let t: f64 = normal.sample(&mut rng);
+                indep.push((s * 35f64.sqrt(), t * 35f64.sqrt()));
+            }
+        }
+        let c = error_correlation(&pts, &errs).unwrap();
+        let f = c.fit.expect("a fit");
+        eprintln!("{c:#?}");
+        assert_eq!(c.fixes, 4000);
+        assert!((c.variance_m2 - 35.0).abs() < 3.0, "{}", c.variance_m2);
+        assert!((f.share - shared / (shared + own)).abs() < 0.12, "{f:?}");
+        assert!((f.length_m - length).abs() < 0.3 * length, "{f:?}");
+        assert!((f.bias_std_m - f.shared_m2.sqrt()).abs() < 1e-12);
+        assert!(
+            c.bins[0].correlation > c.bins[4].correlation && c.bins[4].correlation > c.bins[8].correlation
+        );
+        let i = error_correlation(&pts, &indep).unwrap();
+        assert!(i.fit.is_none_or(|f| f.share < 0.2), "{:?}", i.fit);
+        errs[7].1 = f64::NAN;
+        let e = error_correlation(&pts, &errs).unwrap_err().to_string();
+        assert!(e.contains("fix 7"), "{e}");
+        assert!(error_correlation(&pts[..3], &errs[..2]).is_err());
+    }
+}

@@ -1,6 +1,7 @@
-//! Direct regression fixes (issue 7): the loss and calibration arithmetic against closed forms,
-//! the model files (shared frozen backbone, its fingerprint, foreign files), the fix source's
-//! typed errors, and the shipped model on test views of the date it was never trained on.
+//! Direct regression fixes (issue 7). The loss and calibration arithmetic against closed forms is
+//! unit-tested beside it (`cargo test --lib`); here: the model files (shared frozen backbone, its
+//! fingerprint, foreign files), the fix source's typed errors, and the shipped model on test
+//! views of the date it was never trained on.
 #![cfg(feature = "nn")]
 #![allow(clippy::needless_range_loop)]
 
@@ -10,13 +11,8 @@ use common::{eval_json, num};
 use pilotage::fix::FixError;
 use pilotage::fix::regression::{Regression, RegressionFixConfig, RegressionRejection, major_sigma};
 use pilotage::map::GeoBounds;
-use pilotage::nn::pairs::Effects;
-use pilotage::nn::regression::{
-    Calibration, DeployedFit, Loss, NOMINAL_COVERAGE, Prediction, RadialMap, RegressionNet, Roi, coverage,
-    fit_deployed_scale, fit_temperature, loss,
-};
+use pilotage::nn::regression::{Calibration, NOMINAL_COVERAGE, Prediction, RegressionNet, Roi};
 use rand::SeedableRng;
-use rand_distr::Distribution;
 use std::path::{Path, PathBuf};
 use tch::Tensor;
 
@@ -143,155 +139,6 @@ print(" ".join("%.17g" % v for v in np.concatenate([r.mean(0), w.ravel()])))
     assert_eq!(fit_matched(&nan, &r, &r, d, s), Err(WhitenError::BadRows));
     assert_eq!(fit_matched(&q, &r, &r, d, 0.0), Err(WhitenError::Shrinkage));
     std::fs::remove_dir_all(&dir).ok();
-}
-
-/// The bivariate NLL of the loss function against its closed form, term by term, and the MSE
-/// and Euclidean losses against their definitions.
-#[test]
-fn losses_match_their_closed_forms() {
-    // Two views: (μx, μy, log σx, log σy, ρ) and the targets.
-    let rows = [[0.40f64, 0.55, -3.0, -2.5, 0.6], [0.70, 0.20, -4.0, -4.5, -0.3]];
-    let ys = [[0.43f64, 0.50], [0.69, 0.22]];
-    let o = Tensor::from_slice(&rows.concat().iter().map(|&v| v as f32).collect::<Vec<_>>()).view([2, 5]);
-    let y = Tensor::from_slice(&ys.concat().iter().map(|&v| v as f32).collect::<Vec<_>>()).view([2, 2]);
-    let mut nll = 0.0;
-    let (mut mse, mut euc) = (0.0, 0.0);
-    for (r, t) in rows.iter().zip(&ys) {
-        let (sx, sy, rho) = (r[2].exp(), r[3].exp(), r[4]);
-        let (dx, dy) = (t[0] - r[0], t[1] - r[1]);
-        // −log N(d; 0, Σ) + log 2π, Σ = [[sx², ρ sx sy], [ρ sx sy, sy²]].
-        let det = sx * sx * sy * sy * (1.0 - rho * rho);
-        let inv = [[sy * sy / det, -rho * sx * sy / det], [-rho * sx * sy / det, sx * sx / det]];
-        let q = dx * (inv[0][0] * dx + inv[0][1] * dy) + dy * (inv[1][0] * dx + inv[1][1] * dy);
-        nll += 0.5 * det.ln() + 0.5 * q;
-        mse += dx * dx + dy * dy;
-        euc += (dx * dx + dy * dy).sqrt();
-        // The prediction's Mahalanobis distance is the same quadratic form.
-        let p = Prediction { x: r[0], y: r[1], sigma_x: sx, sigma_y: sy, rho, familiarity: 1.0 };
-        assert!((p.mahalanobis2(t[0], t[1]) - q).abs() < 1e-9 * q.max(1.0));
-    }
-    let got = |k| loss(&o, &y, k).double_value(&[]);
-    assert!((got(Loss::Nll) - nll / 2.0).abs() < 1e-4, "{} vs {}", got(Loss::Nll), nll / 2.0);
-    assert!((got(Loss::Mse) - mse / 2.0).abs() < 1e-6);
-    assert!((got(Loss::Euclidean) - euc / 2.0).abs() < 1e-6);
-}
-
-/// Coverage of samples drawn from the model itself is nominal, and a temperature recovers the
-/// scale of a normal whose σ was understated by 2.5×.
-#[test]
-fn the_temperature_recovers_a_known_miscalibration() {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-    let n = rand_distr::StandardNormal;
-    // d² of a bivariate normal is χ²₂; scaled by 2.5² when σ was 2.5× too small.
-    let d2: Vec<f64> = (0..20_000)
-        .map(|_| {
-            let (a, b): (f64, f64) = (n.sample(&mut rng), n.sample(&mut rng));
-            6.25 * (a * a + b * b)
-        })
-        .collect();
-    let honest: Vec<f64> = d2.iter().map(|d| d / 6.25).collect();
-    let c = coverage(&honest, 1.0);
-    for k in 0..3 {
-        assert!((c[k] - NOMINAL_COVERAGE[k]).abs() < 0.01, "{k}: {} vs {}", c[k], NOMINAL_COVERAGE[k]);
-    }
-    let cal = fit_temperature(&d2);
-    assert!((cal.temperature - 2.5).abs() < 0.05, "T = {}", cal.temperature);
-    for k in 0..3 {
-        assert!((cal.coverage_after[k] - NOMINAL_COVERAGE[k]).abs() < 0.01);
-    }
-    assert!(cal.coverage_before[0] < 0.1, "{:?}", cal.coverage_before);
-}
-
-/// The quantile recalibration on a known heavy tail: 85% of errors a normal whose σ was
-/// overstated 2× and 15% one understated 4× (what the regression's recognised and mistaken
-/// views look like; no single σ scale fits that at 1σ, 2σ and 3σ). Fitted on 4 000 draws,
-/// then judged on 20 000 fresh ones: within 2.5 points of nominal at every level (the fit's
-/// sampling error is 0.8 points at 1σ, so the bound is 3 of those; on 400 draws, as the
-/// shipped map is fitted, it is 2.4). The map and its inverse agree, and a card's map that is
-/// not increasing is refused.
-#[test]
-fn the_quantile_recalibration_fits_a_heavy_tail() {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-    let n = rand_distr::StandardNormal;
-    let mut draw = |count: usize| -> Vec<f64> {
-        (0..count)
-            .map(|i| {
-                let (a, b): (f64, f64) = (n.sample(&mut rng), n.sample(&mut rng));
-                let s2 = if i % 20 < 17 { 0.25 } else { 16.0 };
-                s2 * (a * a + b * b)
-            })
-            .collect()
-    };
-    let (fit_on, judged) = (draw(4000), draw(20_000));
-    let best_t = fit_temperature(&judged);
-    let worst = (0..3).map(|k| (best_t.coverage_after[k] - NOMINAL_COVERAGE[k]).abs()).fold(0.0, f64::max);
-    assert!(worst > 0.05, "one temperature fits this tail ({worst}): the case proves nothing");
-    let m = RadialMap::fit(&fit_on).expect("400 values fit a map");
-    m.validate().unwrap();
-    let cal = Calibration { radial: Some(m), ..Calibration::IDENTITY };
-    let after: Vec<f64> = judged.iter().map(|&d| cal.radial_d2(d)).collect();
-    let c = coverage(&after, 1.0);
-    for k in 0..3 {
-        assert!(
-            (c[k] - NOMINAL_COVERAGE[k]).abs() < 0.025,
-            "{}σ: {} vs {}",
-            k + 1,
-            c[k],
-            NOMINAL_COVERAGE[k]
-        );
-    }
-    for k in [0.1, 0.8, 1.0, 2.0, 2.9, 3.0, 5.0] {
-        let r = cal.ellipse_radius(k);
-        assert!((m.rho(r) - k).abs() < 1e-9, "{k}: radius {r}, back {}", m.rho(r));
-    }
-    assert_eq!(Calibration::IDENTITY.ellipse_radius(2.0), 2.0);
-    assert_eq!(Calibration::IDENTITY.radial_d2(3.5), 3.5);
-    assert!(RadialMap::fit(&fit_on[..19]).is_none());
-    let mut bad = m;
-    bad.radius[5] = bad.radius[4];
-    assert!(bad.validate().unwrap_err().contains("radius[5]"));
-    // A card holding such a map is refused at load, naming the field.
-    let dir = tmp("radial");
-    for f in ["regression.safetensors", "retrieval.safetensors", "retrieval.json"] {
-        std::fs::copy(models().join(f), dir.join(f)).unwrap();
-    }
-    let mut card: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(models().join("regression.json")).unwrap()).unwrap();
-    card["calibration"]["radial"]["radius"][3] = serde_json::json!(-1.0);
-    std::fs::write(dir.join("regression.json"), card.to_string()).unwrap();
-    let e = RegressionNet::load(&dir.join("regression.safetensors"), tch::Device::Cpu).err().expect("loaded");
-    assert!(e.to_string().contains("calibration.radial") && e.to_string().contains("radius[3]"), "{e}");
-    std::fs::remove_dir_all(&dir).ok();
-}
-
-/// The deployed stage's fixed point on a known case: σ overstated 2× (d² = χ²₂ / 4), σ of
-/// 20–100 m against a 60 m limit. The fit must find 0.5, let the views whose σ shrinks under the
-/// limit in, and give the kept ones a mean d² of 2; with nothing under the limit it fits nothing.
-#[test]
-fn the_deployed_scale_recovers_a_known_overstatement() {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-    let n = rand_distr::StandardNormal;
-    let (mut major, mut d2) = (Vec::new(), Vec::new());
-    for i in 0..20_000 {
-        let (a, b): (f64, f64) = (n.sample(&mut rng), n.sample(&mut rng));
-        major.push(20.0 + 80.0 * (i as f64 / 20_000.0));
-        d2.push((a * a + b * b) / 4.0);
-    }
-    let d = fit_deployed_scale(&major, &d2, 60.0, 5.0, Effects::Clean).unwrap();
-    assert!((d.scale - 0.5).abs() < 0.01, "{d:?}");
-    assert!((d.mean_d2_after - 2.0).abs() < 0.02 && (d.mean_d2_before - 0.5).abs() < 0.02, "{d:?}");
-    // At scale 1 half the views pass 60 m (σ 20–60 of 20–100); at 0.5 all of them do (≤ 50 m).
-    assert!(d.kept + d.gated == 20_000 && d.gated < 10, "{d:?}");
-    for k in 0..3 {
-        assert!((d.coverage_after[k] - NOMINAL_COVERAGE[k]).abs() < 0.015, "{d:?}");
-    }
-    assert!(fit_deployed_scale(&[100.0; 10], &[1.0; 10], 60.0, 5.0, Effects::Clean).is_none());
-    assert!(fit_deployed_scale(&[], &[], 60.0, 5.0, Effects::Clean).is_none());
-    // Training fits it for the fix source's and the filter's defaults.
-    let f = DeployedFit::default();
-    assert_eq!(f.max_sigma_m, RegressionFixConfig::default().max_sigma_m);
-    assert_eq!(f.gate_sigma, pilotage::filters::Config::default().position_gate);
-    assert_eq!(f.effects, Effects::Clean);
 }
 
 #[test]
@@ -431,6 +278,22 @@ fn the_fix_source_gives_typed_errors_for_bad_frames() {
 
 fn path_str(p: &Path) -> &str {
     p.to_str().unwrap()
+}
+
+/// A card holding a quantile map that is not increasing is refused at load, naming the field.
+#[test]
+fn a_card_whose_quantile_map_is_not_increasing_is_refused() {
+    let dir = tmp("radial");
+    for f in ["regression.safetensors", "retrieval.safetensors", "retrieval.json"] {
+        std::fs::copy(models().join(f), dir.join(f)).unwrap();
+    }
+    let mut card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(models().join("regression.json")).unwrap()).unwrap();
+    card["calibration"]["radial"]["radius"][3] = serde_json::json!(-1.0);
+    std::fs::write(dir.join("regression.json"), card.to_string()).unwrap();
+    let e = RegressionNet::load(&dir.join("regression.safetensors"), tch::Device::Cpu).err().expect("loaded");
+    assert!(e.to_string().contains("calibration.radial") && e.to_string().contains("radius[3]"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// The shipped models on the 500 test views of the camera date (test squares of the held-out
@@ -1067,65 +930,6 @@ fn mirror_prototypes_are_the_carried_maps_mirrored_views() {
         RegressionNet::load(&dir.join("regression.safetensors"), tch::Device::Cpu).err().unwrap().to_string();
     assert!(e.contains("mirror_prototypes"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
-}
-
-/// `eval::regress::error_correlation` recovers a known exponential sharing. Twenty separate
-/// fields of 200 fixes each over 1 km² (5 km apart, so no pair crosses between them; the bins
-/// end at 500 m), each axis a Gaussian field with covariance 20 m² · exp(−d / 80 m) plus 15 m²
-/// of the fix's own (variance 35 m², share 0.57: the clean validation views' figures,
-/// docs/regression.md). Bounds: the share within 0.12 and the length within 30% (the spread of
-/// the twenty fields' fit measured over seeds 1–10: share 0.52–0.69, length 61–88 m).
-/// Independent errors of the same variance share next to nothing (share under 0.2; seeds
-/// 1–12: no fit or at most 0.14, from the closest bin's 280 pairs), and a non-finite error is
-/// refused by its index.
-#[test]
-fn the_error_correlation_recovers_a_known_sharing() {
-    use pilotage::eval::regress::error_correlation;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-    let normal = rand_distr::StandardNormal;
-    let (shared, length, own) = (20.0, 80.0, 15.0);
-    let (mut pts, mut errs, mut indep) = (Vec::new(), Vec::new(), Vec::new());
-    for field in 0..20 {
-        let n = 200;
-        let at: Vec<(f64, f64)> = (0..n)
-            .map(|_| {
-                let u = rand_distr::Uniform::new(0.0, 1000.0).unwrap();
-                (5000.0 * field as f64 + u.sample(&mut rng), u.sample(&mut rng))
-            })
-            .collect();
-        let c = nalgebra::DMatrix::from_fn(n, n, |i, j| {
-            let d = (at[i].0 - at[j].0).hypot(at[i].1 - at[j].1);
-            shared * (-d / length).exp() + if i == j { own } else { 0.0 }
-        });
-        let l = c.cholesky().unwrap().l();
-        let draw = |rng: &mut rand_chacha::ChaCha8Rng| {
-            let z = nalgebra::DVector::from_fn(n, |_, _| normal.sample(rng));
-            &l * z
-        };
-        let (e, nn) = (draw(&mut rng), draw(&mut rng));
-        for i in 0..n {
-            pts.push(at[i]);
-            errs.push((e[i], nn[i]));
-            let s: f64 = normal.sample(&mut rng);
-            let t: f64 = normal.sample(&mut rng);
-            indep.push((s * 35f64.sqrt(), t * 35f64.sqrt()));
-        }
-    }
-    let c = error_correlation(&pts, &errs).unwrap();
-    let f = c.fit.expect("a fit");
-    eprintln!("{c:#?}");
-    assert_eq!(c.fixes, 4000);
-    assert!((c.variance_m2 - 35.0).abs() < 3.0, "{}", c.variance_m2);
-    assert!((f.share - shared / (shared + own)).abs() < 0.12, "{f:?}");
-    assert!((f.length_m - length).abs() < 0.3 * length, "{f:?}");
-    assert!((f.bias_std_m - f.shared_m2.sqrt()).abs() < 1e-12);
-    assert!(c.bins[0].correlation > c.bins[4].correlation && c.bins[4].correlation > c.bins[8].correlation);
-    let i = error_correlation(&pts, &indep).unwrap();
-    assert!(i.fit.is_none_or(|f| f.share < 0.2), "{:?}", i.fit);
-    errs[7].1 = f64::NAN;
-    let e = error_correlation(&pts, &errs).unwrap_err().to_string();
-    assert!(e.contains("fix 7"), "{e}");
-    assert!(error_correlation(&pts[..3], &errs[..2]).is_err());
 }
 
 /// The fix offset's settings the regression-fixes flights use (`fixtures/configs/

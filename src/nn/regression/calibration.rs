@@ -483,3 +483,120 @@ pub fn fit_deployed_scale(
         coverage_after: coverage(&k, 1.0),
     })
 }
+
+#[cfg(test)]
+#[allow(clippy::needless_range_loop)]
+mod tests {
+    use super::*;
+    use crate::fix::regression::RegressionFixConfig;
+    use crate::nn::pairs::Effects;
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
+
+    /// Coverage of samples drawn from the model itself is nominal, and a temperature recovers the
+    /// scale of a normal whose σ was understated by 2.5×.
+    #[test]
+    fn the_temperature_recovers_a_known_miscalibration() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let n = rand_distr::StandardNormal;
+        // d² of a bivariate normal is χ²₂; scaled by 2.5² when σ was 2.5× too small.
+        let d2: Vec<f64> = (0..20_000)
+            .map(|_| {
+                let (a, b): (f64, f64) = (n.sample(&mut rng), n.sample(&mut rng));
+                6.25 * (a * a + b * b)
+            })
+            .collect();
+        let honest: Vec<f64> = d2.iter().map(|d| d / 6.25).collect();
+        let c = coverage(&honest, 1.0);
+        for k in 0..3 {
+            assert!((c[k] - NOMINAL_COVERAGE[k]).abs() < 0.01, "{k}: {} vs {}", c[k], NOMINAL_COVERAGE[k]);
+        }
+        let cal = fit_temperature(&d2);
+        assert!((cal.temperature - 2.5).abs() < 0.05, "T = {}", cal.temperature);
+        for k in 0..3 {
+            assert!((cal.coverage_after[k] - NOMINAL_COVERAGE[k]).abs() < 0.01);
+        }
+        assert!(cal.coverage_before[0] < 0.1, "{:?}", cal.coverage_before);
+    }
+
+    /// The quantile recalibration on a known heavy tail: 85% of errors a normal whose σ was
+    /// overstated 2× and 15% one understated 4× (what the regression's recognised and mistaken
+    /// views look like; no single σ scale fits that at 1σ, 2σ and 3σ). Fitted on 4 000 draws,
+    /// then judged on 20 000 fresh ones: within 2.5 points of nominal at every level (the fit's
+    /// sampling error is 0.8 points at 1σ, so the bound is 3 of those; on 400 draws, as the
+    /// shipped map is fitted, it is 2.4). The map and its inverse agree, and a map that is not
+    /// increasing is refused.
+    #[test]
+    fn the_quantile_recalibration_fits_a_heavy_tail() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let n = rand_distr::StandardNormal;
+        let mut draw = |count: usize| -> Vec<f64> {
+            (0..count)
+                .map(|i| {
+                    let (a, b): (f64, f64) = (n.sample(&mut rng), n.sample(&mut rng));
+                    let s2 = if i % 20 < 17 { 0.25 } else { 16.0 };
+                    s2 * (a * a + b * b)
+                })
+                .collect()
+        };
+        let (fit_on, judged) = (draw(4000), draw(20_000));
+        let best_t = fit_temperature(&judged);
+        let worst =
+            (0..3).map(|k| (best_t.coverage_after[k] - NOMINAL_COVERAGE[k]).abs()).fold(0.0, f64::max);
+        assert!(worst > 0.05, "one temperature fits this tail ({worst}): the case proves nothing");
+        let m = RadialMap::fit(&fit_on).expect("400 values fit a map");
+        m.validate().unwrap();
+        let cal = Calibration { radial: Some(m), ..Calibration::IDENTITY };
+        let after: Vec<f64> = judged.iter().map(|&d| cal.radial_d2(d)).collect();
+        let c = coverage(&after, 1.0);
+        for k in 0..3 {
+            assert!(
+                (c[k] - NOMINAL_COVERAGE[k]).abs() < 0.025,
+                "{}σ: {} vs {}",
+                k + 1,
+                c[k],
+                NOMINAL_COVERAGE[k]
+            );
+        }
+        for k in [0.1, 0.8, 1.0, 2.0, 2.9, 3.0, 5.0] {
+            let r = cal.ellipse_radius(k);
+            assert!((m.rho(r) - k).abs() < 1e-9, "{k}: radius {r}, back {}", m.rho(r));
+        }
+        assert_eq!(Calibration::IDENTITY.ellipse_radius(2.0), 2.0);
+        assert_eq!(Calibration::IDENTITY.radial_d2(3.5), 3.5);
+        assert!(RadialMap::fit(&fit_on[..19]).is_none());
+        let mut bad = m;
+        bad.radius[5] = bad.radius[4];
+        assert!(bad.validate().unwrap_err().contains("radius[5]"));
+    }
+
+    /// The deployed stage's fixed point on a known case: σ overstated 2× (d² = χ²₂ / 4), σ of
+    /// 20–100 m against a 60 m limit. The fit must find 0.5, let the views whose σ shrinks under the
+    /// limit in, and give the kept ones a mean d² of 2; with nothing under the limit it fits nothing.
+    #[test]
+    fn the_deployed_scale_recovers_a_known_overstatement() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let n = rand_distr::StandardNormal;
+        let (mut major, mut d2) = (Vec::new(), Vec::new());
+        for i in 0..20_000 {
+            let (a, b): (f64, f64) = (n.sample(&mut rng), n.sample(&mut rng));
+            major.push(20.0 + 80.0 * (i as f64 / 20_000.0));
+            d2.push((a * a + b * b) / 4.0);
+        }
+        let d = fit_deployed_scale(&major, &d2, 60.0, 5.0, Effects::Clean).unwrap();
+        assert!((d.scale - 0.5).abs() < 0.01, "{d:?}");
+        assert!((d.mean_d2_after - 2.0).abs() < 0.02 && (d.mean_d2_before - 0.5).abs() < 0.02, "{d:?}");
+        // At scale 1 half the views pass 60 m (σ 20–60 of 20–100); at 0.5 all of them do (≤ 50 m).
+        assert!(d.kept + d.gated == 20_000 && d.gated < 10, "{d:?}");
+        for k in 0..3 {
+            assert!((d.coverage_after[k] - NOMINAL_COVERAGE[k]).abs() < 0.015, "{d:?}");
+        }
+        assert!(fit_deployed_scale(&[100.0; 10], &[1.0; 10], 60.0, 5.0, Effects::Clean).is_none());
+        assert!(fit_deployed_scale(&[], &[], 60.0, 5.0, Effects::Clean).is_none());
+        // Training fits it for the fix source's and the filter's defaults.
+        let f = DeployedFit::default();
+        assert_eq!(f.max_sigma_m, RegressionFixConfig::default().max_sigma_m);
+        assert_eq!(f.gate_sigma, crate::filters::Config::default().position_gate);
+        assert_eq!(f.effects, Effects::Clean);
+    }
+}

@@ -594,3 +594,39 @@ pub(super) fn train_head(
     net.save(ckpt, cfg.loss, None, serde_json::to_value(&state).expect("state serialises"))?;
     Ok(state)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The bivariate NLL of the loss function against its closed form, term by term, and the MSE
+    /// and Euclidean losses against their definitions.
+    #[test]
+    fn losses_match_their_closed_forms() {
+        // Two views: (μx, μy, log σx, log σy, ρ) and the targets.
+        let rows = [[0.40f64, 0.55, -3.0, -2.5, 0.6], [0.70, 0.20, -4.0, -4.5, -0.3]];
+        let ys = [[0.43f64, 0.50], [0.69, 0.22]];
+        let o = Tensor::from_slice(&rows.concat().iter().map(|&v| v as f32).collect::<Vec<_>>()).view([2, 5]);
+        let y = Tensor::from_slice(&ys.concat().iter().map(|&v| v as f32).collect::<Vec<_>>()).view([2, 2]);
+        let mut nll = 0.0;
+        let (mut mse, mut euc) = (0.0, 0.0);
+        for (r, t) in rows.iter().zip(&ys) {
+            let (sx, sy, rho) = (r[2].exp(), r[3].exp(), r[4]);
+            let (dx, dy) = (t[0] - r[0], t[1] - r[1]);
+            // −log N(d; 0, Σ) + log 2π, Σ = [[sx², ρ sx sy], [ρ sx sy, sy²]].
+            let det = sx * sx * sy * sy * (1.0 - rho * rho);
+            let inv = [[sy * sy / det, -rho * sx * sy / det], [-rho * sx * sy / det, sx * sx / det]];
+            let q = dx * (inv[0][0] * dx + inv[0][1] * dy) + dy * (inv[1][0] * dx + inv[1][1] * dy);
+            nll += 0.5 * det.ln() + 0.5 * q;
+            mse += dx * dx + dy * dy;
+            euc += (dx * dx + dy * dy).sqrt();
+            // The prediction's Mahalanobis distance is the same quadratic form.
+            let p = Prediction { x: r[0], y: r[1], sigma_x: sx, sigma_y: sy, rho, familiarity: 1.0 };
+            assert!((p.mahalanobis2(t[0], t[1]) - q).abs() < 1e-9 * q.max(1.0));
+        }
+        let got = |k| loss(&o, &y, k).double_value(&[]);
+        assert!((got(Loss::Nll) - nll / 2.0).abs() < 1e-4, "{} vs {}", got(Loss::Nll), nll / 2.0);
+        assert!((got(Loss::Mse) - mse / 2.0).abs() < 1e-6);
+        assert!((got(Loss::Euclidean) - euc / 2.0).abs() < 1e-6);
+    }
+}
