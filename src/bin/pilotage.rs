@@ -32,8 +32,8 @@ mod train_cmd;
 struct Cli {
     /// The folder of the trained models (default: `models/` in the data folder, the installed
     /// `<prefix>/share/pilotage/models`, or `fixtures/models` of a checkout in the current
-    /// folder, the first that exists).
-    #[arg(long, global = true, env = "PILOTAGE_MODELS", value_name = "DIR")]
+    /// folder, the first that exists). `$PILOTAGE_MODELS` stands for it when it is not given.
+    #[arg(long, global = true, value_name = "DIR")]
     models: Option<PathBuf>,
     #[command(subcommand)]
     cmd: Cmd,
@@ -232,7 +232,11 @@ fn finish<T>(cmd: &str, r: Result<T, Box<dyn std::error::Error>>) -> ExitCode {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    assets::set_models(cli.models);
+    let models = match cli.models {
+        Some(d) => Some((d, "--models")),
+        None => std::env::var_os("PILOTAGE_MODELS").map(|d| (PathBuf::from(d), "$PILOTAGE_MODELS")),
+    };
+    assets::set_models(models);
     match cli.cmd {
         Cmd::Locate(a) => finish("locate", locate(a)),
         Cmd::Fly(a) => finish("fly", fly(a)),

@@ -32,8 +32,8 @@ fn prefix(name: &str, shipped: bool) -> PathBuf {
 }
 
 /// Installed and run from an empty folder, `pilotage fly` finds its default route and
-/// `eval regress` its default model in the installed folder; `--models` points elsewhere and
-/// wins; with no shipped files anywhere, each names every place it looked. Nothing reads the
+/// `eval regress` its default model in the installed folder; `--models` (or `$PILOTAGE_MODELS`)
+/// points elsewhere and wins; with no shipped files anywhere, each names every place it looked. Nothing reads the
 /// source tree (the binary's path and the current folder are the only clues it has).
 #[test]
 fn the_installed_binary_finds_its_files_from_any_folder() {
@@ -69,6 +69,15 @@ fn the_installed_binary_finds_its_files_from_any_folder() {
     let o = run(&bin, &["--models", "/nonexistent/models", "eval", "regress"], &common::data());
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("--models /nonexistent/models: not a folder"), "{e}");
+    let o = std::process::Command::new(&bin)
+        .args(["eval", "regress"])
+        .current_dir(&away)
+        .env("PILOTAGE_DATA", common::data())
+        .env("PILOTAGE_MODELS", "/nonexistent/models")
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("$PILOTAGE_MODELS /nonexistent/models: not a folder"), "{e}");
     // No shipped files anywhere: every place looked is named.
     let bare = prefix("bare", false);
     let o = run(&bare.join("bin/pilotage"), &["fly", "--max-frames", "5"], &empty);

@@ -10,10 +10,11 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-static MODELS: OnceLock<Option<PathBuf>> = OnceLock::new();
+static MODELS: OnceLock<Option<(PathBuf, &'static str)>> = OnceLock::new();
 
-/// Sets the `--models` folder for the rest of the process (once, from the command line).
-pub fn set_models(dir: Option<PathBuf>) {
+/// Sets the models folder the user gave for the rest of the process (once, from the command
+/// line or the environment), with where it was given (`--models`, `$PILOTAGE_MODELS`).
+pub fn set_models(dir: Option<(PathBuf, &'static str)>) {
     let _ = MODELS.set(dir);
 }
 
@@ -22,9 +23,9 @@ pub fn set_models(dir: Option<PathBuf>) {
 fn candidates(kind: &str) -> Vec<(PathBuf, String)> {
     let mut c = Vec::new();
     if kind == "models"
-        && let Some(Some(d)) = MODELS.get()
+        && let Some(Some((d, given))) = MODELS.get()
     {
-        c.push((d.clone(), "--models".into()));
+        c.push((d.clone(), given.to_string()));
     }
     let data = pilotage::data_dir();
     c.push((data.join(kind), format!("the data folder ({})", data.display())));
@@ -40,7 +41,7 @@ fn candidates(kind: &str) -> Vec<(PathBuf, String)> {
 /// The folder of shipped `kind` files, or an error naming every place looked.
 pub fn dir(kind: &str) -> Result<PathBuf, String> {
     let c = candidates(kind);
-    if let Some((d, why)) = c.first().filter(|(_, why)| why == "--models")
+    if let Some((d, why)) = c.first().filter(|(_, why)| why.starts_with("--") || why.starts_with('$'))
         && !d.is_dir()
     {
         return Err(format!("{why} {}: not a folder", d.display()));
