@@ -90,10 +90,14 @@ impl TruthTrack {
         self.t.push(t);
         self.ne.push(ne);
     }
-    /// The truth at a frame's time `t` (a record's time is its frame's, exactly).
+    /// The truth at a frame's time `t` (a record's time is its frame's, exactly); NaN for a
+    /// time no frame had.
     fn at(&self, t: f64) -> (f64, f64) {
-        let i = self.t.partition_point(|&x| x < t).min(self.t.len().saturating_sub(1));
-        self.ne.get(i).copied().unwrap_or((f64::NAN, f64::NAN))
+        let i = self.t.partition_point(|&x| x < t);
+        match self.t.get(i) {
+            Some(&x) if x == t => self.ne[i],
+            _ => (f64::NAN, f64::NAN),
+        }
     }
 }
 
