@@ -231,6 +231,7 @@ fn finish<T>(cmd: &str, r: Result<T, Box<dyn std::error::Error>>) -> ExitCode {
 }
 
 fn main() -> ExitCode {
+    pilotage::nn::keep_freed_memory();
     let cli = Cli::parse();
     let models = match cli.models {
         Some(d) => Some((d, "--models")),

@@ -145,3 +145,30 @@ pub(crate) fn relative_to(target: &std::path::Path, file: &std::path::Path) -> S
         _ => target.display().to_string(),
     }
 }
+
+/// Keeps freed memory in the process's heap instead of handing it back to the kernel at once
+/// (glibc's `mallopt`: blocks up to 32 MiB come from the heap, and the heap's free top is
+/// returned only above 512 MiB). libtorch's CPU tensors are large and short-lived: with glibc's
+/// defaults every batch's outputs are mapped afresh and their pages faulted in, which took 8 s
+/// of system time of the 41 s of `pilotage eval regress --no-compare` (3.1 M page faults), and
+/// none with this (docs/benchmarks.md). The peak memory stays the same.
+///
+/// Process-wide, so the library never calls it: the `pilotage` binary does at start, and an
+/// application that embeds the networks may. Elsewhere than Linux with glibc it does nothing.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn mallopt(param: std::ffi::c_int, value: std::ffi::c_int) -> std::ffi::c_int;
+        }
+        // glibc's malloc.h: M_TRIM_THRESHOLD -1, M_MMAP_THRESHOLD -3 (at most 32 MiB there).
+        const M_TRIM_THRESHOLD: std::ffi::c_int = -1;
+        const M_MMAP_THRESHOLD: std::ffi::c_int = -3;
+        // SAFETY: mallopt only sets two of the allocator's tuning parameters; it takes no
+        // pointer and is safe to call at any time from any thread.
+        unsafe {
+            mallopt(M_MMAP_THRESHOLD, 32 << 20);
+            mallopt(M_TRIM_THRESHOLD, 512 << 20);
+        }
+    }
+}

@@ -5,8 +5,12 @@ use pilotage::map::XyzTiles;
 use std::path::PathBuf;
 
 /// The data folder that scripts/setup fills. Tests fail (not skip) when it is missing: CI runs
-/// them through scripts/test, which runs scripts/setup first.
+/// them through scripts/test, which runs scripts/setup first. Every test that reads the data
+/// comes through here, so it also sets the allocator as the binary does
+/// (`pilotage::nn::keep_freed_memory`).
 pub fn data() -> PathBuf {
+    #[cfg(feature = "nn")]
+    pilotage::nn::keep_freed_memory();
     let d = pilotage::data_dir();
     let d = if d.is_absolute() { d } else { PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(d) };
     assert!(d.join("tiles/wv3").is_dir(), "{} has no tiles: run scripts/setup first", d.display());
