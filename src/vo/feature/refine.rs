@@ -74,15 +74,12 @@ pub(super) fn ncc_scores(
             ii2[(y + 1) * w1 + x + 1] = ii2[y * w1 + x + 1] + row2;
         }
     }
+    let mut dots = Vec::with_capacity(n * n);
+    Padded { tpl: &tpl, win: &win, p, pp, ww, n }.dots(&mut dots);
     out.clear();
     for dy in 0..n {
         for dx in 0..n {
-            let mut sti: i32 = 0;
-            for r in 0..p {
-                let t = &tpl[r * pp..(r + 1) * pp];
-                let o = (dy + r) * ww + dx;
-                sti += dot16(t, &win[o..o + pp]);
-            }
+            let sti = dots[dy * n + dx];
             let rect = |m: &[u64]| {
                 m[(dy + p) * w1 + dx + p] + m[dy * w1 + dx] - m[dy * w1 + dx + p] - m[(dy + p) * w1 + dx]
             };
@@ -94,13 +91,86 @@ pub(super) fn ncc_scores(
     }
 }
 
-/// Σ a·b over whole 16-lane blocks (values 0–255: no overflow below 2³¹ / 65 025 lanes).
-#[inline(always)]
-pub(super) fn dot16(a: &[i16], b: &[i16]) -> i32 {
-    a.chunks_exact(16)
-        .zip(b.chunks_exact(16))
-        .map(|(x, y)| x.iter().zip(y).map(|(&u, &v)| u as i32 * v as i32).sum::<i32>())
-        .sum()
+/// A template and its search window as [`ncc_scores`] lays them out: `tpl` is p rows of `pp`
+/// values (a multiple of 16, zero-padded), `win` rows of `ww` values, at least `n − 1 + p` of
+/// them, for n×n shifts.
+struct Padded<'a> {
+    tpl: &'a [i16],
+    win: &'a [i16],
+    p: usize,
+    pp: usize,
+    ww: usize,
+    n: usize,
+}
+
+impl Padded<'_> {
+    /// The template's dot product with the window at each shift, row-major into `dots`. Exact
+    /// integer sums (values 0–255: below 2³¹ for up to 33 000 products), so every path gives
+    /// the same numbers.
+    fn dots(&self, dots: &mut Vec<i32>) {
+        let Self { tpl, win, p, pp, ww, n } = *self;
+        assert!(
+            pp.is_multiple_of(16) && tpl.len() >= p * pp && ww >= n - 1 + pp && win.len() >= (n - 1 + p) * ww
+        );
+        dots.clear();
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 (checked just above); the sizes are checked above.
+                unsafe { self.dots_avx2(dots) };
+                return;
+            }
+        }
+        self.dots_generic(dots);
+    }
+
+    fn dots_generic(&self, dots: &mut Vec<i32>) {
+        let Self { tpl, win, p, pp, ww, n } = *self;
+        for dy in 0..n {
+            for dx in 0..n {
+                let mut s = 0i32;
+                for r in 0..p {
+                    let (t, o) = (&tpl[r * pp..(r + 1) * pp], (dy + r) * ww + dx);
+                    s += t.iter().zip(&win[o..o + pp]).map(|(&u, &v)| u as i32 * v as i32).sum::<i32>();
+                }
+                dots.push(s);
+            }
+        }
+    }
+
+    /// [`Self::dots`] with AVX2: 16 products a step (`vpmaddwd`), summed across lanes once per
+    /// shift.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn dots_avx2(&self, dots: &mut Vec<i32>) {
+        let Self { tpl, win, p, pp, ww, n } = *self;
+        use std::arch::x86_64::*;
+        let blocks = pp / 16;
+        for dy in 0..n {
+            for dx in 0..n {
+                let mut acc = _mm256_setzero_si256();
+                for r in 0..p {
+                    let (t, w) =
+                        (&tpl[r * pp..(r + 1) * pp], &win[(dy + r) * ww + dx..(dy + r) * ww + dx + pp]);
+                    for b in 0..blocks {
+                        // SAFETY: both slices hold `pp` = 16 × blocks values; loadu has no alignment
+                        // requirement.
+                        let (x, y) = unsafe {
+                            (
+                                _mm256_loadu_si256(t.as_ptr().add(16 * b) as *const __m256i),
+                                _mm256_loadu_si256(w.as_ptr().add(16 * b) as *const __m256i),
+                            )
+                        };
+                        acc = _mm256_add_epi32(acc, _mm256_madd_epi16(x, y));
+                    }
+                }
+                let s = _mm_add_epi32(_mm256_castsi256_si128(acc), _mm256_extracti128_si256::<1>(acc));
+                let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b01_00_11_10>(s));
+                let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b10_11_00_01>(s));
+                dots.push(_mm_cvtsi128_si32(s));
+            }
+        }
+    }
 }
 
 pub(super) fn parabolic(l: f64, c: f64, r: f64) -> f64 {
@@ -201,4 +271,62 @@ pub fn refine_homography(
     let h = to_matrix3(&hm)?;
     let (rms_px, spread_px) = support_geometry(&h, &q1, &q2);
     Ok(HomographyEstimate { h, matches: n, inliers: q1.len(), rms_px, spread_px })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// `ncc_scores` is OpenCV's `TM_CCOEFF_NORMED` (OpenCV sums in float: agreement to 1e-4)
+    /// except on a flat template, where it is 0, and the AVX2 and generic dot products are the same integers, on random texture with a
+    /// flat corner and patch sides that leave padding in the last 16-lane block.
+    #[test]
+    fn ncc_scores_is_opencvs_normed_correlation() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let (width, height) = (96usize, 80usize);
+        let img = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<u8> {
+            (0..width * height)
+                .map(|i| if i % width < 20 && i / width < 20 { 90 } else { rng.random::<u8>() })
+                .collect()
+        };
+        let (a, b) = (img(&mut rng), img(&mut rng));
+        for (p, n, ta, wb) in
+            [(31, 9, (30, 25), (26, 21)), (17, 5, (40, 40), (38, 39)), (15, 7, (0, 0), (1, 2))]
+        {
+            let mut out = Vec::new();
+            ncc_scores(&a, width, &b, ta, wb, p, n, &mut out);
+            let mat = |d: &[u8], x: i32, y: i32, s: i32| {
+                let m = to_mat(d, width as u32, height as u32).unwrap();
+                Mat::roi(&m, core::Rect::new(x, y, s, s)).unwrap().try_clone().unwrap()
+            };
+            let (t, w) = (mat(&a, ta.0, ta.1, p), mat(&b, wb.0, wb.1, p + n - 1));
+            let mut want = Mat::default();
+            opencv::imgproc::match_template_def(&w, &t, &mut want, opencv::imgproc::TM_CCOEFF_NORMED)
+                .unwrap();
+            if ta == (0, 0) {
+                // The template lies in the flat corner: 0 at every shift (OpenCV says 1).
+                assert!(out.iter().all(|&v| v == 0.0), "{out:?}");
+                continue;
+            }
+            for dy in 0..n {
+                for dx in 0..n {
+                    let (got, w) = (out[(dy * n + dx) as usize], *want.at_2d::<f32>(dy, dx).unwrap() as f64);
+                    assert!((got - w).abs() < 1e-4, "p {p}, shift ({dx}, {dy}): {got} against OpenCV's {w}");
+                }
+            }
+        }
+        // The two paths of the dot products, on the padded layout ncc_scores builds.
+        let (p, pp, n) = (31usize, 32usize, 9usize);
+        let ww = n - 1 + pp;
+        let tpl: Vec<i16> =
+            (0..p * pp).map(|i| if i % pp < p { rng.random::<u8>() as i16 } else { 0 }).collect();
+        let win: Vec<i16> = (0..(n - 1 + p) * ww).map(|_| rng.random::<u8>() as i16).collect();
+        let (mut fast, mut slow) = (Vec::new(), Vec::new());
+        let padded = Padded { tpl: &tpl, win: &win, p, pp, ww, n };
+        padded.dots(&mut fast);
+        padded.dots_generic(&mut slow);
+        assert_eq!(fast, slow);
+        assert_eq!(fast.len(), n * n);
+    }
 }
