@@ -9,6 +9,13 @@
 //! Radiometry: the lens's vignetting law ([`vignetting_loss`]) and a per-frame flat field
 //! ([`flatten_vignetting`]) that takes an estimated vignetting out of a grey frame before a
 //! network describes it.
+//!
+//! Real lenses: OpenCV's Brown–Conrady distortion, the calibration file it is read from, and the
+//! undistortion of frames before VO and fixes see them ([`lens`]).
+
+pub mod lens;
+
+pub use lens::{Calibration, CalibrationError, Distortion, Undistorter};
 
 use crate::geo::{Geodetic, LatLon, LocalFrame, Ned};
 use nalgebra::{Matrix3, Rotation3, Vector3};

@@ -1,8 +1,10 @@
 //! A recorded flight in the simulator's format (what `pilotage sim` writes) as a frame source:
 //! `run.toml` (camera: width, height, hfov_deg, tilt_deg; rate_hz), `groundtruth.csv`
 //! (t, lat_deg, lon_deg, alt_m, roll_deg, pitch_deg, yaw_deg), `sensors.csv` (t, roll_deg,
-//! pitch_deg, baro_alt_m, compass_deg) and `frames/000000.png`, … (8-bit grey). A real
-//! camera's recording converted to this layout flies the same way.
+//! pitch_deg, baro_alt_m, compass_deg) and `frames/000000.png`, … (8-bit grey). With a
+//! `calibration.yaml` (or `.json`: OpenCV's layout, [`crate::camera::Calibration`]) the camera
+//! is the calibration's, and every frame is undistorted before it is handed on. A real camera's
+//! recording converted to this layout flies the same way.
 
 use super::{Frame, Sample, SensorReading};
 use crate::camera::{Camera, Intrinsics};
@@ -18,6 +20,8 @@ pub enum DatasetError {
     Line { path: PathBuf, line: usize, why: String },
     #[error("{path}: field `{field}` = {value}: {why}")]
     Field { path: PathBuf, field: &'static str, value: String, why: String },
+    #[error(transparent)]
+    Calibration(#[from] crate::camera::CalibrationError),
 }
 
 #[derive(serde::Deserialize)]
@@ -60,6 +64,8 @@ fn read_csv(path: &Path, cols: usize) -> Result<Vec<Vec<f64>>, DatasetError> {
 pub struct Dataset {
     dir: PathBuf,
     pub camera: Camera,
+    /// The lens's undistortion, where the recording has a calibration file.
+    undistorter: Option<crate::camera::Undistorter>,
     truth: Vec<Vec<f64>>,
     sensors: Vec<Vec<f64>>,
     origin: LocalFrame,
@@ -90,6 +96,26 @@ impl Dataset {
                 why: "must be finite and within ±80°".into(),
             });
         }
+        let (k, undistorter) = match ["calibration.yaml", "calibration.yml", "calibration.json"]
+            .iter()
+            .map(|n| dir.join(n))
+            .find(|p| p.is_file())
+        {
+            Some(p) => {
+                let c = crate::camera::Calibration::load(&p)?;
+                let ck = c.intrinsics;
+                if (ck.width, ck.height) != (run.width, run.height) {
+                    return Err(DatasetError::Field {
+                        path: p,
+                        field: "image_width/image_height",
+                        value: format!("{}×{}", ck.width, ck.height),
+                        why: format!("run.toml's frames are {}×{}", run.width, run.height),
+                    });
+                }
+                (ck, (!c.distortion.is_none()).then(|| crate::camera::Undistorter::new(&c)))
+            }
+            None => (k, None),
+        };
         let camera = Camera { intrinsics: k, tilt: run.tilt_deg.to_radians() };
         let gt_path = dir.join("groundtruth.csv");
         let truth = read_csv(&gt_path, 7)?;
@@ -104,6 +130,7 @@ impl Dataset {
         Ok(Self {
             dir,
             camera,
+            undistorter,
             truth,
             sensors,
             origin: LocalFrame::new(Geodetic::new(lat, lon, 0.0)),
@@ -160,7 +187,10 @@ impl Dataset {
                 why: format!("{}×{} px, run.toml says {}×{}", img.width(), img.height(), k.width, k.height),
             });
         }
-        let data = img.into_luma8().into_raw();
+        let mut data = img.into_luma8().into_raw();
+        if let Some(u) = &self.undistorter {
+            data = u.apply(&data).map_err(|why| DatasetError::File { path: path.clone(), why })?;
+        }
         let request = RenderRequest::north_up(position, k.width, k.height, self.camera.nadir_gsd(g[3]));
         let image = Window { request, width: k.width, height: k.height, data, filled: 0 };
         Ok(Frame { index: i, truth, sensors, image })

@@ -15,9 +15,9 @@ pub use photometric::Photometric;
 pub use route::{Route, RouteError, Waypoint};
 pub use sensors::{SensorConfig, SensorReading, Sensors};
 pub use trajectory::{Sample, TrajectoryConfig, fly};
-pub use view::render_view;
+pub use view::{render_view, render_view_through};
 
-use crate::camera::{Camera, Pose};
+use crate::camera::{Camera, Distortion, Pose};
 use crate::map::{MapSource, Window};
 
 /// One step of a simulated flight: the truth, the sensors' readings, and the camera frame.
@@ -37,6 +37,7 @@ pub struct Simulator<'a> {
     samples: std::vec::IntoIter<Sample>,
     sensors: Sensors,
     photometric: Photometric,
+    lens: Distortion,
     seed: u64,
     index: usize,
 }
@@ -62,9 +63,16 @@ impl<'a> Simulator<'a> {
             samples: fly(route, trajectory)?.into_iter(),
             sensors: Sensors::new(sensors, seed)?,
             photometric,
+            lens: Distortion::default(),
             seed,
             index: 0,
         })
+    }
+
+    /// The camera's frames seen through `lens` (optics: before the photometric effects).
+    pub fn with_lens(mut self, lens: Distortion) -> Self {
+        self.lens = lens;
+        self
     }
 }
 
@@ -90,7 +98,7 @@ impl Iterator for Simulator<'_> {
         let index = self.index;
         self.index += 1;
         let sensors = self.sensors.read(&truth);
-        Some(render_view(self.map, &self.camera, &pose, None).map(|mut image| {
+        Some(render_view_through(self.map, &self.camera, &self.lens, &pose, None).map(|mut image| {
             let seed = self.seed.wrapping_mul(1_000_003).wrapping_add(index as u64);
             self.photometric.apply(&mut image.data, image.width, image.height, seed);
             Frame { index, truth, sensors, image }

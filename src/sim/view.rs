@@ -1,6 +1,6 @@
 //! Rendering a camera's view of a flat-ground map through the camera model.
 
-use crate::camera::{Camera, CameraError, Pose};
+use crate::camera::{Camera, CameraError, Distortion, Pose};
 use crate::geo::{Geodetic, LocalFrame, Ned};
 use crate::map::{MapError, MapSource, RenderRequest, Window};
 use thiserror::Error;
@@ -28,9 +28,22 @@ pub fn render_view(
     pose: &Pose,
     fill: Option<u8>,
 ) -> Result<Window, ViewError> {
+    render_view_through(map, camera, &Distortion::default(), pose, fill)
+}
+
+/// [`render_view`] through a lens: each pixel of the frame shows the ground point of the ideal
+/// pixel the lens maps there ([`Distortion::undistort_pixel`]), still one bilinear resampling
+/// of the map.
+pub fn render_view_through(
+    map: &dyn MapSource,
+    camera: &Camera,
+    lens: &Distortion,
+    pose: &Pose,
+    fill: Option<u8>,
+) -> Result<Window, ViewError> {
     pose.validate()?;
     let k = camera.intrinsics;
-    let level = pose.roll == 0.0 && pose.pitch == 0.0 && camera.tilt == 0.0;
+    let level = pose.roll == 0.0 && pose.pitch == 0.0 && camera.tilt == 0.0 && lens.is_none();
     let centred = k.fx == k.fy
         && (k.cx - 0.5 * (k.width as f64 - 1.0)).abs() < 1e-12
         && (k.cy - 0.5 * (k.height as f64 - 1.0)).abs() < 1e-12;
@@ -46,7 +59,12 @@ pub fn render_view(
     let mut ground = Vec::with_capacity(w * h);
     for v in 0..h {
         for u in 0..w {
-            let g = camera.pixel_to_ground(pose, u as f64, v as f64)?;
+            let (iu, iv) = lens.undistort_pixel(&k, u as f64, v as f64).ok_or(CameraError::BadParameter {
+                field: "distortion",
+                value: lens.k1,
+                reason: "the lens does not invert at a pixel of the frame",
+            })?;
+            let g = camera.pixel_to_ground(pose, iu, iv)?;
             ground.push((g.n, g.e));
         }
     }

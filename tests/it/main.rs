@@ -11,6 +11,7 @@ mod fly;
 mod geo;
 mod geotiff;
 mod install;
+mod lens;
 mod locate;
 mod lost_track;
 mod map_errors;

@@ -67,10 +67,14 @@ pub(super) struct SimArgs {
     /// Photometric: number of cloud shadows per frame.
     #[arg(long, default_value_t = 0)]
     pub(super) clouds: u32,
+    /// Lens distortion, OpenCV's Brown–Conrady coefficients `K1,K2[,P1,P2[,K3]]`: the frames are
+    /// taken through it, and the recording gains its calibration file (calibration.yaml).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub(super) lens: Vec<f64>,
 }
 
 pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
-    use pilotage::camera::{Camera, Intrinsics, Pose};
+    use pilotage::camera::{Camera, Distortion, Intrinsics, Pose};
     use pilotage::sim::{Route, Simulator, TrajectoryConfig};
     use std::io::Write as _;
     let map = pilotage::map::open(&a.map)?;
@@ -106,6 +110,22 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         intrinsics: Intrinsics::from_hfov(a.width, a.height, a.hfov_deg.to_radians())?,
         tilt: a.tilt_deg.to_radians(),
     };
+    let lens = match a.lens.as_slice() {
+        [] => None,
+        [k1, k2] => Some(Distortion::radial(*k1, *k2)),
+        [k1, k2, p1, p2] => Some(Distortion { k1: *k1, k2: *k2, p1: *p1, p2: *p2, k3: 0.0 }),
+        [k1, k2, p1, p2, k3] => Some(Distortion { k1: *k1, k2: *k2, p1: *p1, p2: *p2, k3: *k3 }),
+        other => {
+            return Err(format!(
+                "--lens: {} values, give K1,K2 or K1,K2,P1,P2 or K1,K2,P1,P2,K3",
+                other.len()
+            )
+            .into());
+        }
+    };
+    let calibration = lens
+        .map(|d| pilotage::camera::Calibration::new(cam.intrinsics, d, std::path::Path::new("--lens")))
+        .transpose()?;
     let simulator = Simulator::new(
         map.as_ref(),
         cam,
@@ -114,7 +134,8 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         pilotage::sim::SensorConfig::default(),
         photo,
         a.seed,
-    )?;
+    )?
+    .with_lens(lens.unwrap_or_default());
     let total = simulator.remaining();
     let duration = total.saturating_sub(1) as f64 / a.rate_hz;
     let n = a.max_frames.unwrap_or(total).min(total);
@@ -192,6 +213,10 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     );
     std::fs::write(a.out.join("run.toml"), run)
         .map_err(|e| format!("{}: {e}", a.out.join("run.toml").display()))?;
+    if let Some(c) = &calibration {
+        let p = a.out.join("calibration.yaml");
+        std::fs::write(&p, c.to_yaml()).map_err(|e| format!("{}: {e}", p.display()))?;
+    }
     let km = route.length() / 1000.0;
     println!("route   {}  ({} waypoints, {km:.2} km)", a.route.display(), route.waypoints.len());
     println!(
@@ -199,11 +224,12 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         total, a.rate_hz, duration, a.width, a.height
     );
     println!(
-        "output  {}/frames/, {}, {}, {}, run.toml",
+        "output  {}/frames/, {}, {}, {}, run.toml{}",
         a.out.display(),
         csv_path.display(),
         tum_path.display(),
-        sensors_path.display()
+        sensors_path.display(),
+        if calibration.is_some() { ", calibration.yaml" } else { "" }
     );
     Ok(())
 }
