@@ -14,8 +14,8 @@ use crate::fix::regression::{Regression, RegressionFixConfig, RegressionRejectio
 use crate::map::{GeoBounds, MapSource};
 use crate::nn::NnError;
 use crate::nn::regression::{
-    Calibration, DeployedScale, NOMINAL_COVERAGE, Part, Regions, RegressionCard, RegressionNet,
-    RegressionTrainState, Scored, ViewSet, coverage, head_input, score_input,
+    Calibration, DeployedScale, NOMINAL_COVERAGE, Part, Regions, RegressionCard, RegressionNet, Scored,
+    ViewSet, coverage, head_input, score_input,
 };
 use crate::nn::retrieval::CameraSampling;
 
@@ -329,9 +329,9 @@ pub fn test_set(
     card: &RegressionCard,
     cfg: &RegressEvalConfig,
 ) -> Result<ViewSet, NnError> {
-    let train: Option<RegressionTrainState> = serde_json::from_value(card.training.clone()).ok();
-    let held_out = train.as_ref().map_or(0.35, |t| t.config.held_out);
-    let mut camera = cfg.camera.or(train.as_ref().map(|t| t.config.camera)).unwrap_or_default();
+    let train = card.training_state()?;
+    let held_out = train.config.held_out;
+    let mut camera = cfg.camera.unwrap_or(train.config.camera);
     if let Some(e) = cfg.effects {
         camera.effects = e;
     }
@@ -377,7 +377,7 @@ pub fn evaluate_model(
     let errors_calibrated = scored_cal
         .as_ref()
         .map(|sc| errors_of(&sc.iter().collect::<Vec<_>>(), &footprints, view_m, roi.extent_m()));
-    let (epochs, train_seconds) = trained(&card);
+    let (epochs, train_seconds) = trained(&card)?;
     let meta = Meta {
         loss: card.loss.name().to_string(),
         head: "anchors".into(),
@@ -398,9 +398,9 @@ pub fn evaluate_model(
 }
 
 /// Epochs and training seconds from a card's record.
-fn trained(card: &RegressionCard) -> (usize, f64) {
-    let train: Option<RegressionTrainState> = serde_json::from_value(card.training.clone()).ok();
-    train.as_ref().map_or((0, f64::NAN), |s| (s.epoch, s.history.iter().map(|h| h.seconds).sum()))
+fn trained(card: &RegressionCard) -> Result<(usize, f64), NnError> {
+    let s = card.training_state()?;
+    Ok((s.epoch, s.history.iter().map(|h| h.seconds).sum()))
 }
 
 /// What a report says of a model besides its predictions.
@@ -436,8 +436,8 @@ pub fn evaluate_pair(
         let sc = scored_of(&roi, &reading.calibrated[k], set);
         sc.iter().map(Scored::error).sum::<f64>() / sc.len().max(1) as f64
     });
-    let (e0, t0) = trained(&pair.members[0].card);
-    let (_, t1) = trained(&pair.members[1].card);
+    let (e0, t0) = trained(&pair.members[0].card)?;
+    let (_, t1) = trained(&pair.members[1].card)?;
     let cal = pair.card.calibration;
     let meta = Meta {
         loss: "nll".into(),

@@ -296,6 +296,33 @@ fn a_card_whose_quantile_map_is_not_increasing_is_refused() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A card whose training record cannot be read (its split, camera and seeds) is an error when
+/// its views are rebuilt, naming the model and the field, never a default split.
+#[test]
+fn a_card_without_a_readable_training_record_is_refused() {
+    let dir = tmp("training");
+    for f in ["regression.safetensors", "retrieval.safetensors", "retrieval.json"] {
+        std::fs::copy(models().join(f), dir.join(f)).unwrap();
+    }
+    let mut card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(models().join("regression.json")).unwrap()).unwrap();
+    card["training"] = serde_json::json!({ "epoch": "many" });
+    std::fs::write(dir.join("regression.json"), card.to_string()).unwrap();
+    let model = dir.join("regression.safetensors");
+    let (_, c) = RegressionNet::load(&model, tch::Device::Cpu).unwrap();
+    let e = c.training_state().expect_err("read").to_string();
+    assert!(e.contains("training"), "{e}");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["eval", "regress", "--no-compare", "--views", "10", "--model"])
+        .arg(&model)
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("training") && e.contains("regression.json"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// The shipped models on the 500 test views of the camera date (test squares of the held-out
 /// east, seed 11), through `pilotage eval regress`: the loss comparison, the calibration, the
 /// fix source and the figures docs/regression.md reports, each bound from its measurement.

@@ -185,12 +185,12 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         pilotage::nn::regression::validation_set(cam.as_ref(), &card, effects)?
     } else {
         eprintln!("rendering {views} test views of {} ...", cam.name());
-        regress::test_set(cam.as_ref(), &card, &cfg)?
+        regress::test_set(cam.as_ref(), &card, &cfg)
+            .map_err(|e| format!("{}: {e}", model.with_extension("json").display()))?
     };
     let test_region = pilotage::nn::regression::Regions::of(
         &card.roi,
-        serde_json::from_value::<pilotage::nn::regression::RegressionTrainState>(card.training.clone())
-            .map_or(0.35, |t| t.config.held_out),
+        card.training_state().map_err(|e| format!("{}: {e}", model.display()))?.config.held_out,
         card.config.view_m,
     )
     .held_out;

@@ -20,6 +20,19 @@ pub struct RegressionCard {
     pub training: serde_json::Value,
 }
 
+impl RegressionCard {
+    /// How the head was trained: its split, camera and seeds, which the validation and test
+    /// views are rebuilt from. A card without a readable record is an error, never a default
+    /// split.
+    pub fn training_state(&self) -> Result<RegressionTrainState, NnError> {
+        serde_json::from_value(self.training.clone()).map_err(|e| NnError::BadConfig {
+            field: "training",
+            value: e.to_string(),
+            reason: "the card holds no readable training record (its split, camera and seeds)",
+        })
+    }
+}
+
 /// Where a frozen backbone's weights live.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct BackboneRef {

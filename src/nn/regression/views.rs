@@ -348,12 +348,7 @@ pub fn validation_views(
     effects: Option<crate::nn::pairs::Effects>,
     n: Option<usize>,
 ) -> Result<ViewSet, NnError> {
-    let st: RegressionTrainState =
-        serde_json::from_value(card.training.clone()).map_err(|e| NnError::BadConfig {
-            field: "training",
-            value: e.to_string(),
-            reason: "the card holds no training record to rebuild the validation views from",
-        })?;
+    let st = card.training_state()?;
     let c = &st.config;
     let regions = Regions::of(&card.roi, c.held_out, card.config.view_m);
     let camera = CameraSampling { effects: effects.unwrap_or(c.camera.effects), ..c.camera };
