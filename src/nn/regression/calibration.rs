@@ -194,36 +194,6 @@ pub fn coverage(d2: &[f64], temperature: f64) -> [f64; 3] {
     out
 }
 
-pub(super) fn worst_gap(c: &[f64; 3]) -> f64 {
-    (0..3).map(|k| (c[k] - NOMINAL_COVERAGE[k]).abs()).fold(0.0, f64::max)
-}
-
-/// The temperature whose 1σ/2σ/3σ coverage is closest to the nominal (the least worst of the
-/// three absolute gaps, on a log grid from 0.05 to 50 with 0.5% steps): the criterion
-/// itself, where the maximum-likelihood temperature (mean d² / 2) is dragged by a few gross
-/// errors into too wide 1σ ellipses. Exponent 1.
-pub fn fit_temperature(d2: &[f64]) -> Calibration {
-    let mut best = (f64::INFINITY, 1.0);
-    let mut t = 0.05;
-    while t <= 50.0 {
-        let g = worst_gap(&coverage(d2, t));
-        if g < best.0 - 1e-12 {
-            best = (g, t);
-        }
-        t *= 1.005;
-    }
-    Calibration {
-        temperature: best.1,
-        exponent: 1.0,
-        familiarity_gain: 0.0,
-        logit_scale: 1.0,
-        views: d2.len(),
-        coverage_before: coverage(d2, 1.0),
-        coverage_after: coverage(d2, best.1),
-        radial: None,
-    }
-}
-
 /// Mean NLL (m, with ln 2π) of the truth under the recalibrated normals.
 pub fn calibrated_nll(scored: &[Scored], roi: &Roi, cal: &Calibration) -> f64 {
     scored
@@ -488,6 +458,32 @@ pub fn fit_deployed_scale(
 #[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
+
+    /// A single temperature, the foil of the tests below: the one whose 1σ/2σ/3σ coverage is
+    /// closest to the nominal (the least worst of the three absolute gaps, on a log grid from
+    /// 0.05 to 50 with 0.5% steps). Exponent 1.
+    fn fit_temperature(d2: &[f64]) -> Calibration {
+        let mut best = (f64::INFINITY, 1.0);
+        let mut t = 0.05;
+        while t <= 50.0 {
+            let c = coverage(d2, t);
+            let g = (0..3).map(|k| (c[k] - NOMINAL_COVERAGE[k]).abs()).fold(0.0, f64::max);
+            if g < best.0 - 1e-12 {
+                best = (g, t);
+            }
+            t *= 1.005;
+        }
+        Calibration {
+            temperature: best.1,
+            exponent: 1.0,
+            familiarity_gain: 0.0,
+            logit_scale: 1.0,
+            views: d2.len(),
+            coverage_before: coverage(d2, 1.0),
+            coverage_after: coverage(d2, best.1),
+            radial: None,
+        }
+    }
     use crate::fix::regression::RegressionFixConfig;
     use crate::nn::pairs::Effects;
     use rand::SeedableRng;
