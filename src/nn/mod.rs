@@ -81,10 +81,23 @@ pub(crate) fn save_model(
     // that a crash never leaves a half-written model under the real name.
     let tmp = path.with_extension("tmp.safetensors");
     vs.save(&tmp).map_err(|e| NnError::File { path: tmp.clone(), reason: e.to_string() })?;
-    std::fs::rename(&tmp, path).map_err(|e| NnError::File { path: path.into(), reason: e.to_string() })?;
-    let cp = path.with_extension("json");
+    commit_model(&tmp, path, card)
+}
+
+/// Puts a model's weights, written in full at `tmp`, and its card in place: the card is written
+/// in full under NAME.tmp.json first, then the weights and the card are renamed over the old
+/// ones, so that a failed write leaves the old model whole.
+pub(crate) fn commit_model(
+    tmp: &std::path::Path,
+    path: &std::path::Path,
+    card: &impl serde::Serialize,
+) -> Result<(), NnError> {
+    let (cp, card_tmp) = (path.with_extension("json"), path.with_extension("tmp.json"));
     let text = serde_json::to_string_pretty(card).expect("a card serialises");
-    std::fs::write(&cp, text + "\n").map_err(|e| NnError::File { path: cp, reason: e.to_string() })
+    std::fs::write(&card_tmp, text + "\n")
+        .map_err(|e| NnError::File { path: card_tmp.clone(), reason: e.to_string() })?;
+    std::fs::rename(tmp, path).map_err(|e| NnError::File { path: path.into(), reason: e.to_string() })?;
+    std::fs::rename(&card_tmp, &cp).map_err(|e| NnError::File { path: cp, reason: e.to_string() })
 }
 
 /// The format of the model cards this build writes and reads: the `"format"` field beside

@@ -49,7 +49,8 @@ pub(super) fn is_head_var(name: &str) -> bool {
 }
 
 impl RegressionNet {
-    /// Writes the weights (atomically) and the card.
+    /// Writes the weights and the card, each in full before either replaces the old one
+    /// ([`crate::nn::commit_model`]).
     pub fn save(
         &self,
         path: &Path,
@@ -88,11 +89,7 @@ impl RegressionNet {
         let tmp = path.with_extension("tmp.safetensors");
         Tensor::write_safetensors(&vars, &tmp)
             .map_err(|e| NnError::File { path: tmp.clone(), reason: e.to_string() })?;
-        std::fs::rename(&tmp, path)
-            .map_err(|e| NnError::File { path: path.into(), reason: e.to_string() })?;
-        let cp = path.with_extension("json");
-        let text = serde_json::to_string_pretty(&card).expect("a card serialises");
-        std::fs::write(&cp, text + "\n").map_err(|e| NnError::File { path: cp, reason: e.to_string() })
+        crate::nn::commit_model(&tmp, path, &card)
     }
 
     /// Loads a model written by [`save`](Self::save), checking its kind, architecture, names and
