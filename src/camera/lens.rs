@@ -157,10 +157,10 @@ impl Calibration {
         // farthest corner of the frame (in normalised coordinates), so that every pixel is the
         // image of one ideal point.
         let k = &intrinsics;
-        let corner = [(0.0, 0.0), (k.width as f64 - 1.0, 0.0), (0.0, k.height as f64 - 1.0)]
-            .into_iter()
-            .chain([(k.width as f64 - 1.0, k.height as f64 - 1.0)])
+        let (w, h) = (k.width as f64 - 1.0, k.height as f64 - 1.0);
+        let corner = [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
             .map(|(u, v)| ((u - k.cx) / k.fx).hypot((v - k.cy) / k.fy))
+            .into_iter()
             .fold(0.0, f64::max);
         let mut r = 0.0;
         while distortion.distort(r, 0.0).0 < 1.02 * corner {
@@ -233,7 +233,7 @@ pub struct Undistorter {
     height: u32,
     /// Per ideal pixel: the raw frame's top-left neighbour's index and the bilinear weights of
     /// the right and lower neighbours; `u32::MAX` where the lens shows a point outside the frame.
-    taps: Vec<(u32, f32, f32)>,
+    taps: Vec<(u32, f64, f64)>,
     outside: usize,
 }
 
@@ -250,7 +250,7 @@ impl Undistorter {
                 if su >= 0.0 && sv >= 0.0 && su <= (w - 1) as f64 && sv <= (h - 1) as f64 {
                     // The last row and column read their own pixel (weight 0 beyond them).
                     let (xi, yi) = ((x0 as usize).min(w - 1), (y0 as usize).min(h - 1));
-                    taps.push(((yi * w + xi) as u32, (su - x0) as f32, (sv - y0) as f32));
+                    taps.push(((yi * w + xi) as u32, su - x0, sv - y0));
                 } else {
                     taps.push((u32::MAX, 0.0, 0.0));
                     outside += 1;
@@ -271,7 +271,7 @@ impl Undistorter {
         if frame.len() != w * h {
             return Err(format!("{} bytes for the calibration's {w}×{h} frame", frame.len()));
         }
-        let at = |i: usize| frame[i] as f32;
+        let at = |i: usize| frame[i] as f64;
         Ok(self
             .taps
             .iter()
@@ -282,9 +282,7 @@ impl Undistorter {
                 let i = i as usize;
                 let (x, y) = (i % w, i / w);
                 let (r, d) = (if x + 1 < w { 1 } else { 0 }, if y + 1 < h { w } else { 0 });
-                let top = at(i) + ax * (at(i + r) - at(i));
-                let bottom = at(i + d) + ax * (at(i + d + r) - at(i + d));
-                (top + ay * (bottom - top)).round().clamp(0.0, 255.0) as u8
+                crate::map::bilinear(at(i), at(i + r), at(i + d), at(i + d + r), ax, ay)
             })
             .collect())
     }

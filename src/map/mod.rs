@@ -17,6 +17,7 @@ pub use geotiff::GeoTiff;
 pub use grid::ReferenceGrid;
 pub use mbtiles::MbTiles;
 pub use pyramid::{TilePyramid, TileRange};
+pub(crate) use render::bilinear;
 pub use render::{RenderRequest, Window};
 pub use xyz::XyzTiles;
 

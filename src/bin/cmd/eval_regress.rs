@@ -179,18 +179,18 @@ pub fn run(a: EvalRegressArgs) -> Result<(), Box<dyn std::error::Error>> {
         let (n, c) = RegressionNet::load(&model, tch::Device::Cpu)?;
         (Some(n), None, c)
     };
+    let card_path = model.with_extension("json");
     let part = if a.validation { "validation" } else { "test" };
     let set = if a.validation {
         eprintln!("rendering {}'s validation views of {} ...", model.display(), cam.name());
         pilotage::nn::regression::validation_set(cam.as_ref(), &card, effects)?
     } else {
         eprintln!("rendering {views} test views of {} ...", cam.name());
-        regress::test_set(cam.as_ref(), &card, &cfg)
-            .map_err(|e| format!("{}: {e}", model.with_extension("json").display()))?
+        regress::test_set(cam.as_ref(), &card, &cfg).map_err(|e| format!("{}: {e}", card_path.display()))?
     };
     let test_region = pilotage::nn::regression::Regions::of(
         &card.roi,
-        card.training_state().map_err(|e| format!("{}: {e}", model.display()))?.config.held_out,
+        card.training_state().map_err(|e| format!("{}: {e}", card_path.display()))?.config.held_out,
         card.config.view_m,
     )
     .held_out;

@@ -458,6 +458,10 @@ pub fn fit_deployed_scale(
 #[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
+    use crate::fix::regression::RegressionFixConfig;
+    use crate::nn::pairs::Effects;
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
 
     /// A single temperature, the foil of the tests below: the one whose 1σ/2σ/3σ coverage is
     /// closest to the nominal (the least worst of the three absolute gaps, on a log grid from
@@ -484,10 +488,6 @@ mod tests {
             radial: None,
         }
     }
-    use crate::fix::regression::RegressionFixConfig;
-    use crate::nn::pairs::Effects;
-    use rand::SeedableRng;
-    use rand_distr::Distribution;
 
     /// Coverage of samples drawn from the model itself is nominal, and a temperature recovers the
     /// scale of a normal whose σ was understated by 2.5×.
