@@ -237,6 +237,9 @@ impl MapSource for GeoTiff {
     fn name(&self) -> String {
         self.path.display().to_string()
     }
+    fn files(&self) -> Option<std::path::PathBuf> {
+        Some(self.path.clone())
+    }
 
     fn bounds(&self) -> GeoBounds {
         let (x0, y0) = self.origin;

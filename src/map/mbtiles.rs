@@ -128,6 +128,9 @@ impl TilePyramid for MbTiles {
     fn pyramid_name(&self) -> String {
         self.path.display().to_string()
     }
+    fn storage(&self) -> Option<std::path::PathBuf> {
+        Some(self.path.clone())
+    }
     fn levels(&self) -> &BTreeMap<u8, TileRange> {
         &self.levels
     }

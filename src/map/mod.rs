@@ -91,6 +91,12 @@ pub trait MapSource: Send + Sync {
     fn native_resolution(&self) -> f64;
     /// Renders a window. Fails (or fills, when the request says so) where the window has no data.
     fn render(&self, req: &RenderRequest) -> Result<Window, MapError>;
+    /// The file or folder the source reads its data from, for caches of what is rendered from
+    /// it (`nn::cache` keys on its files' names, sizes and modification times); `None` for a
+    /// source held in memory.
+    fn files(&self) -> Option<std::path::PathBuf> {
+        None
+    }
 }
 
 /// Opens a map by its path: a folder of XYZ tiles, an `.mbtiles` file, or a GeoTIFF

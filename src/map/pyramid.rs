@@ -35,6 +35,10 @@ pub trait TilePyramid: Send + Sync {
     fn tile_cache(&self) -> (&TileCache, SourceId);
     /// Reads and decodes one tile from storage, bypassing the cache.
     fn load(&self, id: TileId) -> Result<Tile, MapError>;
+    /// The folder or file the tiles are stored in ([`MapSource::files`]).
+    fn storage(&self) -> Option<std::path::PathBuf> {
+        None
+    }
 
     /// One tile through the cache; `Ok(None)` outside the pyramid's ranges.
     fn tile(&self, id: TileId) -> Result<Option<Arc<Tile>>, MapError> {
@@ -191,5 +195,8 @@ impl<T: TilePyramid> MapSource for T {
     }
     fn render(&self, req: &RenderRequest) -> Result<Window, MapError> {
         render_pyramid(self, req)
+    }
+    fn files(&self) -> Option<std::path::PathBuf> {
+        self.storage()
     }
 }

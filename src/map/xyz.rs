@@ -94,6 +94,9 @@ impl TilePyramid for XyzTiles {
     fn pyramid_name(&self) -> String {
         self.root.display().to_string()
     }
+    fn storage(&self) -> Option<std::path::PathBuf> {
+        Some(self.root.clone())
+    }
     fn levels(&self) -> &BTreeMap<u8, TileRange> {
         &self.levels
     }

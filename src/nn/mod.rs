@@ -8,6 +8,7 @@
 //! what it reached). Loading checks one against the other, so a file of another architecture is
 //! an error that names it, never a silent partial load.
 
+pub mod cache;
 pub mod descriptor;
 pub mod pairs;
 pub mod regression;

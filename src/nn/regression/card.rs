@@ -127,6 +127,7 @@ impl RegressionNet {
             }
         }
         net.fingerprint = crate::nn::descriptor::file_fingerprint(path)?;
+        net.backbone_key = std::sync::OnceLock::new();
         Ok((net, card))
     }
 }

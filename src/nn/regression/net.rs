@@ -59,6 +59,9 @@ pub struct RegressionNet {
     /// Multiplies the anchors head's logits for the spread (a calibration's `logit_scale`;
     /// 1 = raw); the mean is the trained posterior's.
     pub(super) logit_scale: f64,
+    /// The content key of the backbone's and GeM's weights ([`crate::nn::cache`]), taken at
+    /// their first use; reset wherever they are loaded.
+    pub(super) backbone_key: std::sync::OnceLock<crate::nn::cache::Key>,
 }
 
 /// Bounds of log σ in normalised units: e^−9 of a 1 km area is 0.1 m, e^0 the whole area.
@@ -119,6 +122,7 @@ impl RegressionNet {
             fingerprint: 0,
             backbone_source: None,
             logit_scale: 1.0,
+            backbone_key: std::sync::OnceLock::new(),
         })
     }
 
@@ -153,7 +157,24 @@ impl RegressionNet {
             return Err(file_err("no backbone tensor to copy".into()));
         }
         self.backbone_source = Some((path.to_path_buf(), crate::nn::descriptor::file_fingerprint(path)?));
+        self.backbone_key = std::sync::OnceLock::new();
         Ok(())
+    }
+
+    /// The pooled backbone [N, 8c] of views [N, 1, S, S]. The backbone is frozen, so in
+    /// evaluation mode this is a function of the views and its weights alone, and is kept in
+    /// the cache where one is set ([`crate::nn::cache::Cache::from_env`]).
+    fn pooled_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let compute = || gem(&self.backbone.forward_t(x, train), &self.gem_p);
+        match crate::nn::cache::Cache::from_env() {
+            Some(cache) if !train => {
+                let weights = *self.backbone_key.get_or_init(|| {
+                    crate::nn::cache::weights_key(&self.vs, |n| !is_head_var(n) && !n.starts_with("fc."))
+                });
+                crate::nn::cache::rows(&cache, "backbone", weights, x, compute)
+            }
+            _ => compute(),
+        }
     }
 
     /// Anchors head: the prototypes and positions start from a random subset of training
@@ -190,7 +211,7 @@ impl RegressionNet {
 
     /// [`features_t`](Self::features_t) before the whitening.
     pub(super) fn raw_features_t(&self, x: &Tensor, train: bool) -> Tensor {
-        let f = gem(&self.backbone.forward_t(x, train), &self.gem_p);
+        let f = self.pooled_t(x, train);
         match &self.desc_fc {
             Some(fc) => {
                 let d = f.apply(fc);

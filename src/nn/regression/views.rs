@@ -1,4 +1,5 @@
 use super::*;
+use crate::nn::cache::{Cache, Hasher, Key, Reader, Writer};
 
 /// Where the views of each part are centred (their view discs lie inside the part).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -172,7 +173,8 @@ impl ViewSet {
         seed: u64,
         n: usize,
     ) -> Result<Self, NnError> {
-        Self::sample_where(camera_map, within, |_| true, sampling, net, seed, n)
+        let key = set_key(camera_map, within, b"all", sampling, net, seed, n);
+        cached(key, || Self::sample_where(camera_map, within, |_| true, sampling, net, seed, n))
     }
 
     /// `n` views of one part of the held-out checkerboard.
@@ -185,7 +187,19 @@ impl ViewSet {
         seed: u64,
         n: usize,
     ) -> Result<Self, NnError> {
-        Self::sample_where(camera_map, regions.held_out, |p| regions.part(p) == part, sampling, net, seed, n)
+        let which = serde_json::to_vec(&(regions, part)).unwrap_or_default();
+        let key = set_key(camera_map, regions.held_out, &which, sampling, net, seed, n);
+        cached(key, || {
+            Self::sample_where(
+                camera_map,
+                regions.held_out,
+                |p| regions.part(p) == part,
+                sampling,
+                net,
+                seed,
+                n,
+            )
+        })
     }
 
     /// `n` views centred in `within` where `keep` holds (draws that fail it are skipped).
@@ -230,6 +244,119 @@ impl ViewSet {
             .then(|| views.iter().map(|v| camera_discs(net, v)).collect::<Result<Vec<_>, _>>())
             .transpose()?;
         Ok(Self { views, inputs, discs })
+    }
+}
+
+/// The cache key of a view set ([`crate::nn::cache`]): everything its views and their reading
+/// are a function of. `None` (no caching) without a cache or for a map without files.
+fn set_key(
+    camera_map: &dyn MapSource,
+    within: GeoBounds,
+    which: &[u8],
+    sampling: CameraSampling,
+    net: &RegressionConfig,
+    seed: u64,
+    n: usize,
+) -> Option<(Cache, Key)> {
+    let cache = Cache::from_env()?;
+    let map = crate::nn::cache::map_key(camera_map)?;
+    let mut h = Hasher::new();
+    h.bytes(b"regression view set");
+    h.u64(map.0);
+    h.u64(map.1);
+    for v in [within.south, within.north, within.west, within.east] {
+        h.f64(v);
+    }
+    h.bytes(which);
+    h.bytes(&serde_json::to_vec(&sampling).ok()?);
+    h.bytes(&serde_json::to_vec(net).ok()?);
+    h.u64(seed);
+    h.u64(n as u64);
+    Some((cache, h.finish()))
+}
+
+/// The set `make` gives, read from the cache under `key` where it was stored before.
+fn cached(
+    key: Option<(Cache, Key)>,
+    make: impl FnOnce() -> Result<ViewSet, NnError>,
+) -> Result<ViewSet, NnError> {
+    let Some((cache, key)) = key else { return make() };
+    if let Some(set) = cache.get("views", key).and_then(|b| ViewSet::decode(&b)) {
+        return Ok(set);
+    }
+    let set = make()?;
+    cache.put("views", key, &set.encode());
+    Ok(set)
+}
+
+impl ViewSet {
+    fn encode(&self) -> Vec<u8> {
+        let mut w = Writer::default();
+        w.u64(self.views.len() as u64);
+        for v in &self.views {
+            w.bytes(&v.frame);
+            w.u64(v.width as u64);
+            w.u64(v.height as u64);
+            for x in [v.mpp, v.mpp_measured, v.position.lat, v.position.lon, v.heading, v.heading_measured] {
+                w.f64(x);
+            }
+        }
+        for i in &self.inputs {
+            w.f32s(i);
+        }
+        w.u64(self.discs.is_some() as u64);
+        for d in self.discs.iter().flatten() {
+            w.u64(d.len() as u64);
+            for disc in d {
+                w.f32s(&disc.input);
+                w.f64(disc.offset_ne[0]);
+                w.f64(disc.offset_ne[1]);
+            }
+        }
+        w.0
+    }
+
+    /// The set [`encode`](Self::encode) wrote; `None` for bytes of anything else.
+    fn decode(b: &[u8]) -> Option<ViewSet> {
+        let mut r = Reader(b);
+        let n = usize::try_from(r.u64()?).ok()?;
+        let mut views = Vec::with_capacity(n.min(1 << 16));
+        for _ in 0..n {
+            let frame = r.bytes()?;
+            let (width, height) = (u32::try_from(r.u64()?).ok()?, u32::try_from(r.u64()?).ok()?);
+            let mut x = [0.0; 6];
+            for v in &mut x {
+                *v = r.f64()?;
+            }
+            let [mpp, mpp_measured, lat, lon, heading, heading_measured] = x;
+            let position = LatLon { lat, lon };
+            views.push(CameraView {
+                frame,
+                width,
+                height,
+                mpp,
+                mpp_measured,
+                position,
+                heading,
+                heading_measured,
+            });
+        }
+        let inputs = (0..n).map(|_| r.f32s()).collect::<Option<Vec<_>>>()?;
+        let discs = match r.u64()? {
+            0 => None,
+            1 => Some(
+                (0..n)
+                    .map(|_| {
+                        let k = usize::try_from(r.u64()?).ok()?;
+                        (0..k)
+                            .map(|_| Some(ViewDisc { input: r.f32s()?, offset_ne: [r.f64()?, r.f64()?] }))
+                            .collect::<Option<Vec<_>>>()
+                    })
+                    .collect::<Option<Vec<_>>>()?,
+            ),
+            _ => return None,
+        };
+        r.done().then_some(ViewSet { views, inputs, discs })
     }
 }
 
