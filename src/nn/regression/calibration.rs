@@ -229,13 +229,25 @@ pub fn fit_calibration_nll_at(scored: &[Scored], roi: &Roi, gain: Option<f64>) -
             .map(|c| Calibration { familiarity_gain: g, ..c })
             .collect(),
     };
+    let n = scored.len().max(1) as f64;
+    let ln_2pi = (2.0 * std::f64::consts::PI).ln();
     for base in grid {
-        let mut t = 0.05;
+        // At one shape every calibrated σ is the temperature t times its σ at t = 1, so the
+        // covariance is t² times, its determinant t⁴ times and d² 1/t² times: the mean NLL
+        // ([`calibrated_nll`]) is ln 2π + 2 ln t + a + b / 2t², with a the mean ½ ln det and b
+        // the mean d² at t = 1, read off once per shape.
+        let unit = Calibration { temperature: 1.0, ..base };
+        let (mut a, mut b) = (0.0, 0.0);
+        for s in scored {
+            a += 0.5 * s.prediction.covariance_ne(roi, &unit).determinant().max(1e-300).ln();
+            b += s.d2_calibrated(roi, &unit);
+        }
+        let (a, b) = (a / n, b / n);
+        let mut t: f64 = 0.05;
         while t <= 50.0 {
-            let c = Calibration { temperature: t, ..base };
-            let nll = calibrated_nll(scored, roi, &c);
+            let nll = ln_2pi + 2.0 * t.ln() + a + 0.5 * b / (t * t);
             if nll < best.0 {
-                best = (nll, c);
+                best = (nll, Calibration { temperature: t, ..base });
             }
             t *= 1.03;
         }
@@ -487,6 +499,55 @@ mod tests {
             coverage_after: coverage(d2, best.1),
             radial: None,
         }
+    }
+
+    /// The temperature scan in closed form picks what evaluating [`calibrated_nll`] at every
+    /// grid point picks: on 300 synthetic predictions of spread σ, correlation and
+    /// familiarity, with errors drawn from a normal 1.7× as wide, the same temperature,
+    /// exponent and gain, and a least NLL within 1e-9 of the brute force's.
+    #[test]
+    fn the_closed_form_temperature_scan_is_the_brute_force_one() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let n = rand_distr::StandardNormal;
+        let d = f64::to_radians;
+        let b = crate::map::GeoBounds { south: d(40.15), north: d(40.16), west: d(-105.1), east: d(-105.09) };
+        let roi = Roi::new(b);
+        let scored: Vec<Scored> = (0..300)
+            .map(|_| {
+                let u = |r: &mut rand_chacha::ChaCha8Rng| rand::Rng::random_range(r, 0.0..1.0f64);
+                let (sx, sy) = (0.005 + 0.05 * u(&mut rng), 0.005 + 0.05 * u(&mut rng));
+                let p = Prediction {
+                    x: 0.5,
+                    y: 0.5,
+                    sigma_x: sx,
+                    sigma_y: sy,
+                    rho: 0.6 * (u(&mut rng) - 0.5),
+                    familiarity: 0.5 + 0.5 * u(&mut rng),
+                };
+                let (a, c): (f64, f64) = (n.sample(&mut rng), n.sample(&mut rng));
+                let truth = roi.denormalise(0.5 + 1.7 * sx * a, 0.5 + 1.7 * sy * c);
+                Scored::at(&roi, p, truth)
+            })
+            .collect();
+        let fast = fit_calibration_nll(&scored, &roi);
+        let mut brute = (f64::INFINITY, Calibration::IDENTITY);
+        for base in shapes(&scored) {
+            let mut t = 0.05;
+            while t <= 50.0 {
+                let c = Calibration { temperature: t, ..base };
+                let nll = calibrated_nll(&scored, &roi, &c);
+                if nll < brute.0 {
+                    brute = (nll, c);
+                }
+                t *= 1.03;
+            }
+        }
+        let b = brute.1;
+        assert_eq!(
+            (fast.temperature, fast.exponent, fast.familiarity_gain),
+            (b.temperature, b.exponent, b.familiarity_gain)
+        );
+        assert!((calibrated_nll(&scored, &roi, &fast) - brute.0).abs() < 1e-9);
     }
 
     /// Coverage of samples drawn from the model itself is nominal, and a temperature recovers the
