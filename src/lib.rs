@@ -19,6 +19,7 @@ pub mod nav;
 pub mod nn;
 #[cfg(feature = "vision")]
 pub mod plot;
+pub mod sensor;
 pub mod sim;
 pub mod stats;
 pub mod vo;

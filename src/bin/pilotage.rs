@@ -49,6 +49,11 @@ enum Cmd {
     /// *.tum, fixes.csv, report.json, run.rrd). Default: the 6.3 km Longmont survey, camera on
     /// WorldView-3, reference map WorldView-2. Also trajectory.png.
     Fly(FlyArgs),
+    /// Navigate a camera's recording: frames.csv, telemetry.csv and the calibration in a
+    /// folder (README "Run it on your own camera"; `pilotage sim` writes one). The estimates
+    /// stream out as CSV, TUM or JSON lines as each frame is navigated; the counts (drops,
+    /// unreadable frames, stale telemetry) and the latency p50/p99 go to stderr.
+    Run(RunArgs),
     /// Fly a route over a map: camera frames (through the camera model, with optional
     /// photometric effects), groundtruth.csv, groundtruth.tum (for evo), sensors.csv, run.toml.
     Sim(SimArgs),
@@ -78,11 +83,14 @@ enum Cmd {
 mod fly;
 #[path = "cmd/locate.rs"]
 mod locate;
+#[path = "cmd/run.rs"]
+mod run;
 #[path = "cmd/sim.rs"]
 mod sim;
 
 use fly::*;
 use locate::*;
+use run::*;
 use sim::*;
 
 #[derive(Subcommand)]
@@ -242,6 +250,7 @@ fn main() -> ExitCode {
         Cmd::Locate(a) => finish("locate", locate(a)),
         Cmd::Fly(a) => finish("fly", fly(a)),
         Cmd::Sim(a) => finish("sim", sim(a)),
+        Cmd::Run(a) => finish("run", run(a)),
         Cmd::Train(c) => finish("train", train_cmd::run(c)),
         Cmd::Index(c) => finish("index", index_cmd::run(c)),
         Cmd::Eval(c) => finish("eval", eval_traj(c)),

@@ -35,11 +35,10 @@ use nalgebra::Matrix2;
 use std::time::Instant;
 
 mod config;
-mod input;
 mod records;
 
+pub use crate::sensor::{CameraFrame, Telemetry};
 pub use config::*;
-pub use input::*;
 pub use records::*;
 
 /// What a fix request's answer does once it reaches the filter.

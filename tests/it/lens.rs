@@ -52,7 +52,9 @@ fn a_distorted_recording_flies_with_its_calibration_as_the_ideal_one() {
     let (ideal, distorted, bare) = (root.join("ideal"), root.join("distorted"), root.join("bare"));
     record(&ideal, None);
     record(&distorted, Some("-0.25,0.08"));
-    assert!(!ideal.join("calibration.yaml").exists());
+    // The ideal lens's recording carries its calibration too, without distortion.
+    let plain = pilotage::camera::Calibration::load(ideal.join("calibration.yaml")).unwrap();
+    assert!(plain.distortion.is_none());
     let cal = pilotage::camera::Calibration::load(distorted.join("calibration.yaml")).unwrap();
     assert_eq!(cal.distortion, pilotage::camera::Distortion::radial(-0.25, 0.08));
     // The same recording without its calibration file.

@@ -19,6 +19,7 @@ mod nav;
 mod regression;
 mod regression_pair;
 mod retrieval;
+mod run;
 mod sim;
 mod sim_effects;
 mod stack;

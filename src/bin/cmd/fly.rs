@@ -50,6 +50,14 @@ pub(super) struct FlyArgs {
     /// Print report.json to stdout instead of the table.
     #[arg(long)]
     pub(super) json: bool,
+    #[command(flatten)]
+    pub(super) est: EstimatorArgs,
+}
+
+/// What the navigator runs on: the odometry and the fix sources with their models (shared by
+/// `fly`, `bench` and `run`).
+#[derive(clap::Args)]
+pub(super) struct EstimatorArgs {
     /// Frame-to-frame odometry: `features` (ORB + refined homography, the default) or `hybrid`
     /// (the Siamese network seeding and checking the features, falling back to it).
     #[arg(long, value_enum, default_value_t = VoKind::Features)]
@@ -82,6 +90,80 @@ pub(super) struct FlyArgs {
     /// $PILOTAGE_DATA/index/ for this map and model, built the first time (about a minute).
     #[arg(long)]
     pub(super) index: Option<PathBuf>,
+}
+
+/// The fix sources' models that [`EstimatorArgs`] names, loaded once; the navigator's fix
+/// source borrows them ([`FixModels::source`]).
+pub(super) struct FixModels<'a> {
+    pub(super) regression_path: Option<PathBuf>,
+    regression: Option<pilotage::fix::regression::Regression>,
+    retrieval: Option<pilotage::fix::retrieval::Retrieval<'a>>,
+}
+
+impl<'a> FixModels<'a> {
+    /// Checks the flags against `--fixes` and loads what it needs; `reference` is the map the
+    /// fixes are made on (`map_path` names it for the retrieval index).
+    pub(super) fn load(
+        a: &EstimatorArgs,
+        reference: &'a dyn MapSource,
+        map_path: &std::path::Path,
+        quiet: bool,
+    ) -> Result<Self, Box<dyn std::error::Error>> {
+        if !matches!(a.fixes, FixKind::Retrieval | FixKind::Both)
+            && let Some(flag) =
+                [("--index", a.index.is_some()), ("--retrieval-model", a.retrieval_model.is_some())]
+                    .into_iter()
+                    .find_map(|(f, given)| given.then_some(f))
+        {
+            return Err(format!("{flag} is for --fixes retrieval or both").into());
+        }
+        if !matches!(a.fixes, FixKind::Regression | FixKind::Both) && a.regression_model.is_some() {
+            return Err("--regression-model is for --fixes regression or both".into());
+        }
+        let regression_path = match a.fixes {
+            FixKind::Ncc | FixKind::Retrieval => None,
+            FixKind::Regression | FixKind::Both => Some(match a.regression_model.clone() {
+                Some(m) => m,
+                None => crate::assets::model("regression-pair.json")?,
+            }),
+        };
+        let regression = match &regression_path {
+            None => None,
+            Some(p) => Some(
+                pilotage::fix::regression::Regression::load(p, Default::default())
+                    .map_err(|e| format!("--regression-model {}: {e}", p.display()))?,
+            ),
+        };
+        let retrieval = match a.fixes {
+            FixKind::Retrieval | FixKind::Both => Some(index_cmd::retrieval_source(
+                reference,
+                map_path,
+                a.retrieval_model.as_deref(),
+                a.index.as_deref(),
+                quiet,
+            )?),
+            FixKind::Ncc | FixKind::Regression => None,
+        };
+        Ok(Self { regression_path, regression, retrieval })
+    }
+
+    /// The navigator's fix source (`None`: its default, NCC on the reference map).
+    pub(super) fn source(
+        &self,
+        radius: pilotage::fix::retrieval::SearchRadius,
+    ) -> Option<Box<dyn pilotage::fix::FixSource + '_>> {
+        match (&self.retrieval, &self.regression) {
+            (Some(r), Some(g)) => Some(Box::new(pilotage::fix::Fallback {
+                first: pilotage::fix::retrieval::RetrievalFixSource { retrieval: r, radius },
+                then: g,
+            })),
+            (Some(r), None) => {
+                Some(Box::new(pilotage::fix::retrieval::RetrievalFixSource { retrieval: r, radius }))
+            }
+            (None, Some(g)) => Some(Box::new(g)),
+            (None, None) => None,
+        }
+    }
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -158,7 +240,7 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
     use pilotage::camera::{Camera, Intrinsics};
     use pilotage::eval::flight::{self, Summary};
     use pilotage::eval::fly::FlightSetup;
-    a.threads.apply();
+    a.est.threads.apply();
     let data = pilotage::data_dir();
     let route_path = match a.route {
         Some(r) => r,
@@ -229,55 +311,10 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
         }
     };
     let vo_camera = dataset.as_ref().map_or(camera, |d| d.camera);
-    let vo = odometry_source(a.vo, a.siamese_model.as_deref(), vo_camera)?;
+    let vo = odometry_source(a.est.vo, a.est.siamese_model.as_deref(), vo_camera)?;
     let vo_name = vo.as_ref().map_or("features", |v| v.name());
-    let regression_path = match a.fixes {
-        FixKind::Ncc | FixKind::Retrieval => None,
-        FixKind::Regression | FixKind::Both => Some(match a.regression_model.clone() {
-            Some(m) => m,
-            None => crate::assets::model("regression-pair.json")?,
-        }),
-    };
-    let regression = match &regression_path {
-        None => None,
-        Some(p) => Some(
-            pilotage::fix::regression::Regression::load(p, Default::default())
-                .map_err(|e| format!("--regression-model {}: {e}", p.display()))?,
-        ),
-    };
-    if !matches!(a.fixes, FixKind::Retrieval | FixKind::Both)
-        && let Some(flag) =
-            [("--index", a.index.is_some()), ("--retrieval-model", a.retrieval_model.is_some())]
-                .into_iter()
-                .find_map(|(f, given)| given.then_some(f))
-    {
-        return Err(format!("{flag} is for --fixes retrieval or both").into());
-    }
-    if !matches!(a.fixes, FixKind::Regression | FixKind::Both) && a.regression_model.is_some() {
-        return Err("--regression-model is for --fixes regression or both".into());
-    }
-    let retrieval = match a.fixes {
-        FixKind::Retrieval | FixKind::Both => Some(index_cmd::retrieval_source(
-            reference.as_ref(),
-            &map_path,
-            a.retrieval_model.as_deref(),
-            a.index.as_deref(),
-            a.json,
-        )?),
-        FixKind::Ncc | FixKind::Regression => None,
-    };
-    let radius = cfg.nav.retrieval_radius();
-    let fixes: Option<Box<dyn pilotage::fix::FixSource + '_>> = match (&retrieval, &regression) {
-        (Some(r), Some(g)) => Some(Box::new(pilotage::fix::Fallback {
-            first: pilotage::fix::retrieval::RetrievalFixSource { retrieval: r, radius },
-            then: g,
-        })),
-        (Some(r), None) => {
-            Some(Box::new(pilotage::fix::retrieval::RetrievalFixSource { retrieval: r, radius }))
-        }
-        (None, Some(g)) => Some(Box::new(g)),
-        (None, None) => None,
-    };
+    let models = FixModels::load(&a.est, reference.as_ref(), &map_path, a.json)?;
+    let fixes = models.source(cfg.nav.retrieval_radius());
     let plugins = pilotage::nav::Plugins { vo, fixes };
     let log = match (dataset, route, &camera_map) {
         (Some(d), _, _) => {
@@ -322,7 +359,7 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
         "camera_map": if a.dataset.is_some() { None } else { Some(&cam_path) },
         "reference_map": map_path,
         "odometry": vo_name,
-        "regression_model": regression_path,
+        "regression_model": models.regression_path,
         "origin_deg": [log.origin_lat_deg, log.origin_lon_deg],
         "config": cfg,
         "summary": summary,

@@ -68,7 +68,8 @@ pub(super) struct SimArgs {
     #[arg(long, default_value_t = 0)]
     pub(super) clouds: u32,
     /// Lens distortion, OpenCV's Brown–Conrady coefficients `K1,K2[,P1,P2[,K3]]`: the frames are
-    /// taken through it, and the recording gains its calibration file (calibration.yaml).
+    /// taken through it, and the recording's calibration.yaml carries it (an ideal lens's
+    /// without).
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub(super) lens: Vec<f64>,
 }
@@ -123,9 +124,11 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
             .into());
         }
     };
-    let calibration = lens
-        .map(|d| pilotage::camera::Calibration::new(cam.intrinsics, d, std::path::Path::new("--lens")))
-        .transpose()?;
+    let calibration = pilotage::camera::Calibration::new(
+        cam.intrinsics,
+        lens.unwrap_or_default(),
+        std::path::Path::new("--lens"),
+    )?;
     let simulator = Simulator::new(
         map.as_ref(),
         cam,
@@ -141,19 +144,20 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     let n = a.max_frames.unwrap_or(total).min(total);
     let frames = a.out.join("frames");
     std::fs::create_dir_all(&frames).map_err(|e| format!("cannot create {}: {e}", frames.display()))?;
-    let csv_path = a.out.join("groundtruth.csv");
-    let tum_path = a.out.join("groundtruth.tum");
-    let mut csv = std::io::BufWriter::new(
-        std::fs::File::create(&csv_path).map_err(|e| format!("{}: {e}", csv_path.display()))?,
-    );
-    let mut tum = std::io::BufWriter::new(
-        std::fs::File::create(&tum_path).map_err(|e| format!("{}: {e}", tum_path.display()))?,
-    );
+    let create = |p: &std::path::Path| {
+        std::fs::File::create(p).map(std::io::BufWriter::new).map_err(|e| format!("{}: {e}", p.display()))
+    };
+    let (csv_path, tum_path) = (a.out.join("groundtruth.csv"), a.out.join("groundtruth.tum"));
+    let (mut csv, mut tum) = (create(&csv_path)?, create(&tum_path)?);
     let sensors_path = a.out.join("sensors.csv");
-    let mut sen = std::io::BufWriter::new(
-        std::fs::File::create(&sensors_path).map_err(|e| format!("{}: {e}", sensors_path.display()))?,
-    );
+    let mut sen = create(&sensors_path)?;
     writeln!(sen, "t,roll_deg,pitch_deg,baro_alt_m,compass_deg")?;
+    // The same recording as a camera's folder (`pilotage run`, src/sensor/folder.rs): the frames'
+    // exposure times, and the telemetry with the start's GNSS position on its first row.
+    let (frames_path, telemetry_path) = (a.out.join("frames.csv"), a.out.join("telemetry.csv"));
+    let (mut frames_csv, mut tel) = (create(&frames_path)?, create(&telemetry_path)?);
+    writeln!(frames_csv, "t,file")?;
+    writeln!(tel, "t,roll_deg,pitch_deg,heading_deg,height_m,lat_deg,lon_deg")?;
     writeln!(csv, "t,lat_deg,lon_deg,alt_m,roll_deg,pitch_deg,yaw_deg")?;
     writeln!(
         tum,
@@ -172,6 +176,21 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
             r.pitch.to_degrees(),
             r.baro_alt,
             r.compass_heading.to_degrees()
+        )?;
+        writeln!(frames_csv, "{:.3},frames/{i:06}.png", r.t)?;
+        let gnss = if i == 0 {
+            format!("{:.9},{:.9}", s.position.lat_deg(), s.position.lon_deg())
+        } else {
+            ",".into()
+        };
+        writeln!(
+            tel,
+            "{:.3},{:.4},{:.4},{:.4},{:.3},{gnss}",
+            r.t,
+            r.roll.to_degrees(),
+            r.pitch.to_degrees(),
+            r.compass_heading.to_degrees(),
+            r.baro_alt
         )?;
         writeln!(
             csv,
@@ -199,6 +218,9 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         pb.inc(1);
     }
     pb.finish_and_clear();
+    for w in [&mut csv, &mut tum, &mut sen, &mut frames_csv, &mut tel] {
+        w.flush()?;
+    }
     let run = format!(
         "# Written by pilotage sim.\ncamera_map = {:?}\nreference_map = {:?}\nroute = {:?}\nseed = {}\nframes = {n}\nwidth = {}\nheight = {}\nhfov_deg = {}\ntilt_deg = {}\nrate_hz = {}\n",
         map.name(),
@@ -213,10 +235,8 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     );
     std::fs::write(a.out.join("run.toml"), run)
         .map_err(|e| format!("{}: {e}", a.out.join("run.toml").display()))?;
-    if let Some(c) = &calibration {
-        let p = a.out.join("calibration.yaml");
-        std::fs::write(&p, c.to_yaml()).map_err(|e| format!("{}: {e}", p.display()))?;
-    }
+    let p = a.out.join("calibration.yaml");
+    std::fs::write(&p, calibration.to_yaml()).map_err(|e| format!("{}: {e}", p.display()))?;
     let km = route.length() / 1000.0;
     println!("route   {}  ({} waypoints, {km:.2} km)", a.route.display(), route.waypoints.len());
     println!(
@@ -224,12 +244,13 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         total, a.rate_hz, duration, a.width, a.height
     );
     println!(
-        "output  {}/frames/, {}, {}, {}, run.toml{}",
+        "output  {}/frames/, {}, {}, {}, {}, {}, run.toml, calibration.yaml",
         a.out.display(),
         csv_path.display(),
         tum_path.display(),
         sensors_path.display(),
-        if calibration.is_some() { ", calibration.yaml" } else { "" }
+        frames_path.display(),
+        telemetry_path.display()
     );
     Ok(())
 }

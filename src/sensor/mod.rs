@@ -2,11 +2,15 @@
 //! telemetry at its exposure. Any producer makes them: the simulator, a recorded flight, an
 //! image folder, a video or a live camera. Nothing here knows where the vehicle really is.
 
+pub mod folder;
+
+pub use folder::{Folder, FolderCounts, FrameError, SourceError};
+
 /// The vehicle's telemetry at a frame's exposure, on the frame's clock.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Telemetry {
     /// Roll and pitch, rad (the odometry levels the frames with them when
-    /// [`super::NavConfig::level_with_attitude`] is set).
+    /// `nav::NavConfig::level_with_attitude` is set).
     pub roll: f64,
     pub pitch: f64,
     /// Height of the camera above the ground, m (a barometric altitude less the ground's

@@ -1,0 +1,398 @@
+use super::*;
+use pilotage::nav::{CameraFrame, Estimate};
+use std::collections::VecDeque;
+use std::io::Write as _;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+#[derive(clap::Args)]
+pub(super) struct RunArgs {
+    /// The camera's recording: a folder with frames.csv, telemetry.csv and the calibration
+    /// (src/sensor/folder.rs, README "Run it on your own camera"; `pilotage sim` writes one).
+    #[arg(long)]
+    pub(super) input: PathBuf,
+    /// The camera's calibration file (OpenCV's YAML or JSON, or ROS's camera_info YAML).
+    /// Default: the folder's calibration.yaml, .yml or .json.
+    #[arg(long)]
+    pub(super) calibration: Option<PathBuf>,
+    /// The camera's mount, degrees forward from nadir.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub(super) tilt_deg: f64,
+    /// Where the vehicle is at the first frame, `LAT,LON` in degrees. Default: the telemetry's
+    /// first GNSS reading (the last fix before the outage).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub(super) start: Vec<f64>,
+    /// The reference map the fixes are made on. Default: $PILOTAGE_DATA/tiles/wv2.
+    #[arg(long)]
+    pub(super) map: Option<PathBuf>,
+    /// TOML configuration; its [nav] table applies (`pilotage config` prints the defaults).
+    #[arg(long)]
+    pub(super) config: Option<PathBuf>,
+    /// The estimates' file (`-`: standard output).
+    #[arg(long, default_value = "-")]
+    pub(super) out: PathBuf,
+    /// The estimates' format: `csv` (every field of an estimate), `tum` (x east, y north, z 0,
+    /// the heading as a rotation about z: what `pilotage eval ape` and evo read) or `jsonl` (one
+    /// JSON object per estimate, covariances and records included).
+    #[arg(long, value_enum, default_value_t = OutFormat::Csv)]
+    pub(super) format: OutFormat,
+    /// Take the frames at their own pace (each at its exposure time after the first) instead
+    /// of as fast as the navigator goes. Frames that arrive while the navigator is busy wait in
+    /// a queue of --queue frames; when it is full, the oldest waiting frame is dropped, counted.
+    #[arg(long)]
+    pub(super) realtime: bool,
+    /// The queue's length with --realtime, frames (at least 1).
+    #[arg(long, default_value_t = 2)]
+    pub(super) queue: usize,
+    /// Stop after this many frames.
+    #[arg(long)]
+    pub(super) max_frames: Option<usize>,
+    /// The run's report (counts, latency) as JSON to this file, besides the table on stderr.
+    #[arg(long)]
+    pub(super) report: Option<PathBuf>,
+    #[command(flatten)]
+    pub(super) est: EstimatorArgs,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(super) enum OutFormat {
+    Csv,
+    Tum,
+    Jsonl,
+}
+
+/// Set by SIGINT: the reader stops, the frames already read are navigated and written.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+#[cfg(unix)]
+fn on_ctrl_c() {
+    extern "C" fn handler(_: std::ffi::c_int) {
+        INTERRUPTED.store(true, Ordering::SeqCst);
+    }
+    unsafe extern "C" {
+        fn signal(sig: std::ffi::c_int, handler: extern "C" fn(std::ffi::c_int)) -> usize;
+    }
+    const SIGINT: std::ffi::c_int = 2;
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        signal(SIGINT, handler);
+    }
+}
+
+#[cfg(not(unix))]
+fn on_ctrl_c() {}
+
+/// A bounded queue of frames that drops the oldest when full.
+struct Queue {
+    q: Mutex<(VecDeque<(CameraFrame, Instant)>, bool)>,
+    ready: Condvar,
+    room: Condvar,
+    cap: usize,
+}
+
+impl Queue {
+    /// Adds a frame (with the instant it arrived); returns whether one was dropped for it.
+    fn push(&self, f: CameraFrame, at: Instant) -> bool {
+        let mut g = self.q.lock().unwrap_or_else(|e| e.into_inner());
+        let dropped = g.0.len() >= self.cap && g.0.pop_front().is_some();
+        g.0.push_back((f, at));
+        self.ready.notify_one();
+        dropped
+    }
+    /// Adds a frame once there is room (as fast as possible: nothing is dropped).
+    fn push_waiting(&self, f: CameraFrame) {
+        let mut g = self.q.lock().unwrap_or_else(|e| e.into_inner());
+        while g.0.len() >= self.cap {
+            g = self.room.wait(g).unwrap_or_else(|e| e.into_inner());
+        }
+        g.0.push_back((f, Instant::now()));
+        self.ready.notify_one();
+    }
+    fn close(&self) {
+        self.q.lock().unwrap_or_else(|e| e.into_inner()).1 = true;
+        self.ready.notify_all();
+    }
+    /// The oldest waiting frame; `None` once closed and empty.
+    fn pop(&self) -> Option<(CameraFrame, Instant)> {
+        let mut g = self.q.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            if let Some(f) = g.0.pop_front() {
+                self.room.notify_one();
+                return Some(f);
+            }
+            if g.1 {
+                return None;
+            }
+            g = self.ready.wait(g).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+}
+
+/// The run's counts and latencies.
+#[derive(Debug, Default, serde::Serialize)]
+struct RunReport {
+    input: PathBuf,
+    frames_read: usize,
+    estimates: usize,
+    /// Frames the queue dropped (--realtime).
+    dropped: usize,
+    /// Frames whose image could not be read (named on stderr).
+    unreadable: usize,
+    /// Frames read on telemetry held over a gap.
+    stale_telemetry: usize,
+    vo_failures: usize,
+    fixes_requested: usize,
+    /// Fixes the filter fused (accepted, or a reset to agreeing fixes).
+    fixes_fused: usize,
+    resets: u32,
+    lost_frames: usize,
+    interrupted: bool,
+    /// From a frame's arrival (read, or due at its exposure time with --realtime) to its
+    /// estimate written, ms.
+    latency_p50_ms: f64,
+    latency_p99_ms: f64,
+    latency_max_ms: f64,
+    /// Estimates per second of wall time.
+    rate_hz: f64,
+    wall_s: f64,
+}
+
+fn write_estimate(w: &mut dyn std::io::Write, f: OutFormat, e: &Estimate) -> std::io::Result<()> {
+    match f {
+        OutFormat::Csv => writeln!(
+            w,
+            "{:.6},{:.9},{:.9},{:.4},{:.4},{:.4},{:.4},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:?},{},{},{}",
+            e.t,
+            e.estimate.lat.to_degrees(),
+            e.estimate.lon.to_degrees(),
+            e.estimate_ne.0,
+            e.estimate_ne.1,
+            e.velocity_ne.0,
+            e.velocity_ne.1,
+            e.yaw.to_degrees(),
+            e.yaw_std.to_degrees(),
+            e.position_cov[0][0],
+            e.position_cov[0][1],
+            e.position_cov[1][1],
+            e.velocity_cov[0][0],
+            e.velocity_cov[0][1],
+            e.velocity_cov[1][1],
+            e.health,
+            e.resets,
+            e.lost as u8,
+            e.vo_failed as u8,
+        ),
+        OutFormat::Tum => {
+            let half = 0.5 * (std::f64::consts::FRAC_PI_2 - e.yaw);
+            writeln!(
+                w,
+                "{:.6} {:.9} {:.9} 0 0 0 {:.9} {:.9}",
+                e.t,
+                e.estimate_ne.1,
+                e.estimate_ne.0,
+                half.sin(),
+                half.cos()
+            )
+        }
+        OutFormat::Jsonl => {
+            let mut e = e.clone();
+            e.vo_matches.clear();
+            serde_json::to_writer(&mut *w, &e)?;
+            writeln!(w)
+        }
+    }
+}
+
+const CSV_HEADER: &str = "t,lat_deg,lon_deg,north_m,east_m,vn_mps,ve_mps,heading_deg,heading_std_deg,cov_nn,cov_ne,cov_ee,vcov_nn,vcov_ne,vcov_ee,health,resets,lost,vo_failed";
+
+fn percentile_ms(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    1e3 * sorted[((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
+}
+
+pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
+    a.est.threads.apply();
+    if a.queue == 0 {
+        return Err("--queue 0: the queue holds at least one frame".into());
+    }
+    if !(a.tilt_deg.is_finite() && a.tilt_deg.abs() < 80.0) {
+        return Err(format!("--tilt-deg {}: must be finite and within ±80°", a.tilt_deg).into());
+    }
+    let cfg = load_fly_config(a.config.as_deref())?;
+    let map_path = a.map.clone().unwrap_or_else(|| pilotage::data_dir().join("tiles/wv2"));
+    let reference = pilotage::map::open(&map_path)?;
+    let mut folder = pilotage::sensor::Folder::open(&a.input, a.calibration.as_deref())?;
+    let camera = folder.camera(a.tilt_deg.to_radians());
+    let start = match a.start.as_slice() {
+        [] => folder.start().map(|(_, p)| p).ok_or_else(|| {
+            format!(
+                "{}: no GNSS reading (lat_deg, lon_deg) to start from: give --start LAT,LON",
+                a.input.join("telemetry.csv").display()
+            )
+        })?,
+        [la, lo] if la.is_finite() && lo.is_finite() && la.abs() <= 90.0 && lo.abs() <= 180.0 => {
+            LatLon::from_deg(*la, *lo)
+        }
+        other => return Err(format!("--start {other:?}: give LAT,LON in degrees").into()),
+    };
+    let vo = odometry_source(a.est.vo, a.est.siamese_model.as_deref(), camera)?;
+    let models = FixModels::load(&a.est, reference.as_ref(), &map_path, true)?;
+    let fixes = models.source(cfg.nav.retrieval_radius()).unwrap_or_else(|| {
+        Box::new(pilotage::fix::ncc::NccFixSource { reference: reference.as_ref(), cfg: cfg.nav.ncc_fix() })
+    });
+    let mut out: Box<dyn std::io::Write> = if a.out.as_os_str() == "-" {
+        Box::new(std::io::BufWriter::new(std::io::stdout().lock()))
+    } else {
+        Box::new(std::io::BufWriter::new(
+            std::fs::File::create(&a.out).map_err(|e| format!("--out {}: {e}", a.out.display()))?,
+        ))
+    };
+    match a.format {
+        OutFormat::Csv => writeln!(out, "{CSV_HEADER}")?,
+        OutFormat::Tum => writeln!(out, "# t x_east y_north z qx qy qz qw (local frame of the start)")?,
+        OutFormat::Jsonl => {}
+    }
+    on_ctrl_c();
+    let total = a.max_frames.map_or(folder.remaining(), |m| m.min(folder.remaining()));
+    let queue = Arc::new(Queue {
+        q: Mutex::new((VecDeque::new(), false)),
+        ready: Condvar::new(),
+        room: Condvar::new(),
+        cap: a.queue,
+    });
+    let mut report = RunReport { input: a.input.clone(), ..Default::default() };
+    let t0 = Instant::now();
+    let realtime = a.realtime;
+    let (mut latencies, mut nav_err) = (Vec::with_capacity(total), None);
+    let reader = {
+        let queue = Arc::clone(&queue);
+        std::thread::spawn(move || {
+            let (mut dropped, mut read, mut first_t) = (0usize, 0usize, None::<f64>);
+            for f in folder.by_ref() {
+                if INTERRUPTED.load(Ordering::SeqCst) || read >= total {
+                    break;
+                }
+                let f = match f {
+                    Ok(f) => f,
+                    Err(e) => {
+                        eprintln!("pilotage run: {e} (skipped)");
+                        continue;
+                    }
+                };
+                read += 1;
+                let due = match (realtime, first_t) {
+                    (true, Some(ft)) => {
+                        let due = t0 + Duration::from_secs_f64((f.t - ft).max(0.0));
+                        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                            std::thread::sleep(wait);
+                        }
+                        due
+                    }
+                    _ => Instant::now(),
+                };
+                first_t.get_or_insert(f.t);
+                if realtime {
+                    dropped += queue.push(f, due) as usize;
+                } else {
+                    queue.push_waiting(f);
+                }
+            }
+            queue.close();
+            (read, dropped, folder.counts)
+        })
+    };
+    let mut nav: Option<Box<pilotage::nav::Navigator>> = None;
+    let mut fixes = Some(fixes);
+    let mut vo = Some(vo);
+    while let Some((frame, arrived)) = queue.pop() {
+        if nav_err.is_some() {
+            continue;
+        }
+        if nav.is_none() {
+            let heading = frame.telemetry.heading;
+            match pilotage::nav::Navigator::new(
+                cfg.nav,
+                camera,
+                fixes.take().unwrap(),
+                start,
+                heading,
+                frame.t,
+            ) {
+                Ok(mut n) => {
+                    if let Some(v) = vo.take().flatten() {
+                        n.set_odometry(v);
+                    }
+                    nav = Some(Box::new(n));
+                }
+                Err(e) => {
+                    nav_err = Some(e.to_string());
+                    continue;
+                }
+            }
+        }
+        let e = nav.as_mut().expect("set above").step(frame);
+        if let Err(err) = write_estimate(&mut out, a.format, &e) {
+            nav_err = Some(format!("--out {}: {err}", a.out.display()));
+            continue;
+        }
+        latencies.push(arrived.elapsed().as_secs_f64());
+        report.estimates += 1;
+        report.vo_failures += e.vo_failed as usize;
+        report.lost_frames += e.lost as usize;
+        report.fixes_requested += e.fix.is_some() as usize;
+        report.fixes_fused += e
+            .delivered
+            .iter()
+            .filter(|r| {
+                use pilotage::filters::FuseOutcome::{Accepted, Reset};
+                matches!(r.outcome, Some(Accepted { .. } | Reset { .. }))
+            })
+            .count();
+        report.resets = e.resets;
+    }
+    out.flush().map_err(|e| format!("--out {}: {e}", a.out.display()))?;
+    let (read, dropped, counts) = reader.join().map_err(|_| "the frame reader stopped")?;
+    if let Some(e) = nav_err {
+        return Err(e.into());
+    }
+    report.frames_read = read;
+    report.dropped = dropped;
+    report.unreadable = counts.unreadable;
+    report.stale_telemetry = counts.stale_telemetry;
+    report.interrupted = INTERRUPTED.load(Ordering::SeqCst);
+    report.wall_s = t0.elapsed().as_secs_f64();
+    report.rate_hz = report.estimates as f64 / report.wall_s.max(1e-9);
+    latencies.sort_by(f64::total_cmp);
+    report.latency_p50_ms = percentile_ms(&latencies, 0.5);
+    report.latency_p99_ms = percentile_ms(&latencies, 0.99);
+    report.latency_max_ms = 1e3 * latencies.last().copied().unwrap_or(0.0);
+    eprintln!(
+        "pilotage run: {} frames read, {} estimates, {} dropped, {} unreadable, {} on stale telemetry{}\n\
+         latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms; {:.1} estimates/s; VO failed on {}, {} fixes fused of {} requested, {} resets",
+        report.frames_read,
+        report.estimates,
+        report.dropped,
+        report.unreadable,
+        report.stale_telemetry,
+        if report.interrupted { " (interrupted)" } else { "" },
+        report.latency_p50_ms,
+        report.latency_p99_ms,
+        report.latency_max_ms,
+        report.rate_hz,
+        report.vo_failures,
+        report.fixes_fused,
+        report.fixes_requested,
+        report.resets
+    );
+    if let Some(p) = &a.report {
+        std::fs::write(p, serde_json::to_string_pretty(&report)?)
+            .map_err(|e| format!("--report {}: {e}", p.display()))?;
+    }
+    if report.estimates == 0 {
+        return Err(format!("{}: no frame could be navigated", a.input.display()).into());
+    }
+    Ok(())
+}

@@ -1,0 +1,252 @@
+//! `pilotage run` (issue 39): a camera's recording folder (frames.csv, telemetry.csv,
+//! calibration.yaml) navigated as the live process does, against `pilotage fly` over the same
+//! recording, and what bad input gives.
+
+use crate::common;
+use std::path::{Path, PathBuf};
+
+fn pilotage() -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"));
+    c.env("PILOTAGE_DATA", common::data());
+    c
+}
+
+/// The first `frames` frames of the loop at 10 Hz (seed 3), recorded by `pilotage sim`.
+fn record(dir: &Path, frames: usize) {
+    let route = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml");
+    let o = pilotage()
+        .args(["sim", "--seed", "3", "--max-frames", &frames.to_string(), "--map"])
+        .arg(common::data().join("tiles/wv3"))
+        .arg("--route")
+        .arg(&route)
+        .arg("--out")
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// A TUM file's rows (t, x, y).
+fn tum(p: &Path) -> Vec<[f64; 3]> {
+    std::fs::read_to_string(p)
+        .unwrap()
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let v: Vec<f64> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
+            [v[0], v[1], v[2]]
+        })
+        .collect()
+}
+
+/// `pilotage eval ape tum REF EST --json`'s RMSE.
+fn ape(reference: &Path, estimate: &Path) -> f64 {
+    let o =
+        pilotage().args(["eval", "ape", "tum"]).args([reference, estimate]).arg("--json").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    common::num(&v, &["rmse"])
+}
+
+/// Equivalence: 300 frames recorded by `pilotage sim`, flown by `pilotage fly --dataset` (the
+/// simulator's reading of its own recording) and navigated by `pilotage run` from the folder's
+/// frames.csv, telemetry.csv and calibration.yaml (the camera's reading, the start from the
+/// telemetry's GNSS row): the same estimate at every frame to 1e-6 m (issue 39's bound;
+/// measured 0: the same arithmetic on the same input). The fix latency is the config's fixed
+/// one: a measured latency would make the two differ by the machine's timing. The truth is
+/// scored from the outside, `pilotage eval ape` on the recording's groundtruth.tum, and is the
+/// flight's own error.
+#[test]
+fn run_navigates_a_recording_as_fly_does() {
+    let root = std::env::temp_dir().join(format!("pilotage-run-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 300);
+    let config = root.join("fixed-latency.toml");
+    std::fs::write(&config, "[nav]\nfix_latency = \"fixed\"\nfix_latency_s = 0.05\n").unwrap();
+    let o = pilotage()
+        .args(["fly", "--json", "--dataset"])
+        .arg(&rec)
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(root.join("fly"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let flown: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (out, report) = (root.join("run.tum"), root.join("report.json"));
+    let o = pilotage()
+        .args(["run", "--format", "tum", "--input"])
+        .arg(&rec)
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&out)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    for (k, want) in [("frames_read", 300.0), ("estimates", 300.0), ("dropped", 0.0), ("unreadable", 0.0)] {
+        assert_eq!(common::num(&r, &[k]), want, "{k}: {r}");
+    }
+    assert!(common::num(&r, &["latency_p99_ms"]) >= common::num(&r, &["latency_p50_ms"]));
+    let (a, b) = (tum(&root.join("fly/estimate.tum")), tum(&out));
+    assert_eq!(a.len(), b.len());
+    let worst = a.iter().zip(&b).map(|(p, q)| {
+        assert!((p[0] - q[0]).abs() < 1e-6, "t {} against {}", p[0], q[0]);
+        (p[1] - q[1]).hypot(p[2] - q[2])
+    });
+    let worst = worst.fold(0.0, f64::max);
+    eprintln!("fly against run: largest difference {worst:e} m");
+    assert!(worst <= 1e-6, "{worst} m");
+    // Scored from the outside, against the recording's truth projected on the ground plane (the
+    // estimate is horizontal: z 0): the flight's own ATE, as `fly` computed it inside the
+    // evaluation.
+    let planar: String = std::fs::read_to_string(rec.join("groundtruth.tum"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let mut v: Vec<&str> = l.split_whitespace().collect();
+            v[3] = "0";
+            v.join(" ") + "\n"
+        })
+        .collect();
+    std::fs::write(root.join("truth.tum"), planar).unwrap();
+    let rmse = ape(&root.join("truth.tum"), &out);
+    let inside = common::num(&flown["summary"], &["fused", "ate_rmse"]);
+    eprintln!("ATE of run's estimates: {rmse:.3} m (fly's own: {inside:.3} m)");
+    assert!((rmse - inside).abs() <= 1e-3 * inside.max(1.0), "{rmse} against {inside}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// Bad input: a missing frame file is counted and skipped, the rest navigated; a repeated
+/// frame time, a non-finite telemetry value, an unknown telemetry column and a missing
+/// calibration are errors naming the file, line and field; without a GNSS row the start must
+/// be given.
+#[test]
+fn run_names_bad_input() {
+    let root = std::env::temp_dir().join(format!("pilotage-run-bad-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 30);
+    let run = |dir: &Path, extra: &[&str]| {
+        let o = pilotage()
+            .args(["run", "--input"])
+            .arg(dir)
+            .args(["--out", dir.join("est.csv").to_str().unwrap()])
+            .args(["--report", dir.join("report.json").to_str().unwrap()])
+            .args(extra)
+            .output()
+            .unwrap();
+        (o.status.success(), String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let frames = std::fs::read_to_string(rec.join("frames.csv")).unwrap();
+    let telemetry = std::fs::read_to_string(rec.join("telemetry.csv")).unwrap();
+    // A missing frame: counted, named, skipped.
+    std::fs::remove_file(rec.join("frames/000010.png")).unwrap();
+    let (ok, e) = run(&rec, &[]);
+    assert!(ok && e.contains("frames/000010.png") && e.contains("line 12"), "{e}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rec.join("report.json")).unwrap()).unwrap();
+    assert_eq!((common::num(&r, &["unreadable"]), common::num(&r, &["estimates"])), (1.0, 29.0), "{r}");
+    let csv = std::fs::read_to_string(rec.join("est.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 30, "header and 29 estimates");
+    // A repeated frame time.
+    let mut lines: Vec<String> = frames.lines().map(String::from).collect();
+    let t4 = lines[4].split(',').next().unwrap().to_string();
+    lines[5] = format!("{t4},{}", lines[5].split(',').nth(1).unwrap());
+    std::fs::write(rec.join("frames.csv"), lines.join("\n")).unwrap();
+    let (ok, e) = run(&rec, &[]);
+    assert!(!ok && e.contains("frames.csv, line 6") && e.contains("repeats"), "{e}");
+    std::fs::write(rec.join("frames.csv"), &frames).unwrap();
+    // A non-finite telemetry value, and an unknown column.
+    let bad = telemetry.replacen(
+        &telemetry.lines().nth(3).unwrap().split(',').nth(4).unwrap().to_string(),
+        "inf",
+        1,
+    );
+    std::fs::write(rec.join("telemetry.csv"), bad).unwrap();
+    let (ok, e) = run(&rec, &[]);
+    assert!(!ok && e.contains("telemetry.csv") && e.contains("not finite"), "{e}");
+    std::fs::write(rec.join("telemetry.csv"), telemetry.replacen("height_m", "hieght_m", 1)).unwrap();
+    let (ok, e) = run(&rec, &[]);
+    assert!(!ok && e.contains("unknown column `hieght_m`"), "{e}");
+    // No GNSS row: the start must be given.
+    let no_gnss: String = telemetry
+        .lines()
+        .map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            if v[0] == "t" { l.to_string() } else { format!("{},,", v[..5].join(",")) }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    std::fs::write(rec.join("telemetry.csv"), no_gnss).unwrap();
+    let (ok, e) = run(&rec, &[]);
+    assert!(!ok && e.contains("--start"), "{e}");
+    std::fs::write(rec.join("telemetry.csv"), &telemetry).unwrap();
+    // No calibration file.
+    std::fs::remove_file(rec.join("calibration.yaml")).unwrap();
+    let (ok, e) = run(&rec, &[]);
+    assert!(!ok && e.contains("calibration"), "{e}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// `--realtime` with frames 1 ms apart, faster than any navigator here (a frame takes 5 ms or
+/// more): the queue of 2 drops the oldest waiting frames and counts them, every frame read is
+/// either navigated or counted as dropped, the estimates come out in time order, and the last
+/// frame read is navigated (the end of the input flushes the queue).
+#[test]
+fn realtime_drops_the_oldest_frames_and_counts_them() {
+    let root = std::env::temp_dir().join(format!("pilotage-run-rt-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 30);
+    let squeeze = |name: &str| {
+        let text = std::fs::read_to_string(rec.join(name)).unwrap();
+        let out: Vec<String> = text
+            .lines()
+            .enumerate()
+            .map(|(i, l)| {
+                if i == 0 {
+                    return l.to_string();
+                }
+                let rest = l.split_once(',').unwrap().1;
+                format!("{:.3},{rest}", (i - 1) as f64 * 0.001)
+            })
+            .collect();
+        std::fs::write(rec.join(name), out.join("\n")).unwrap();
+    };
+    squeeze("frames.csv");
+    squeeze("telemetry.csv");
+    let (out, report) = (root.join("est.csv"), root.join("report.json"));
+    let o = pilotage()
+        .args(["run", "--realtime", "--queue", "2", "--input"])
+        .arg(&rec)
+        .arg("--out")
+        .arg(&out)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let (read, est, dropped) =
+        (common::num(&r, &["frames_read"]), common::num(&r, &["estimates"]), common::num(&r, &["dropped"]));
+    eprintln!("{r}");
+    assert_eq!(read, 30.0);
+    assert!(dropped > 0.0 && est + dropped == read, "{r}");
+    let t: Vec<f64> = std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(t.len() as f64, est);
+    assert!(t.windows(2).all(|w| w[1] > w[0]), "{t:?}");
+    assert!((t[t.len() - 1] - 0.029).abs() < 1e-9, "the last frame: {t:?}");
+    std::fs::remove_dir_all(&root).ok();
+}
