@@ -321,6 +321,32 @@ pub struct FolderCounts {
     pub stale_telemetry: usize,
 }
 
+/// The frames' stamps, read before any frame: the median interval, and the intervals off it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct FrameTiming {
+    pub median_interval_s: f64,
+    /// Intervals over 1.5 median ones: frames that never arrived.
+    pub gaps: usize,
+    pub max_interval_s: f64,
+    /// The largest difference of any other interval from the median, ms: the stamps' jitter.
+    pub max_jitter_ms: f64,
+}
+
+impl FrameTiming {
+    fn of(t: &[f64]) -> Self {
+        let mut d: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
+        if d.is_empty() {
+            return FrameTiming::default();
+        }
+        let med = crate::stats::median(&d);
+        d.sort_by(f64::total_cmp);
+        let gaps = d.iter().filter(|&&x| x > 1.5 * med).count();
+        let max_jitter_ms =
+            1e3 * d.iter().filter(|&&x| x <= 1.5 * med).map(|x| (x - med).abs()).fold(0.0, f64::max);
+        FrameTiming { median_interval_s: med, gaps, max_interval_s: d[d.len() - 1], max_jitter_ms }
+    }
+}
+
 /// A recording folder ([the layout](self)) as a source of [`CameraFrame`]s.
 pub struct Folder {
     frames_csv: PathBuf,
@@ -402,6 +428,11 @@ impl Folder {
     /// The first GNSS reading of the telemetry: where the vehicle was when it was last known.
     pub fn start(&self) -> Option<(f64, LatLon)> {
         self.telemetry.first_gnss()
+    }
+
+    /// The frames' stamps: gaps and jitter.
+    pub fn timing(&self) -> FrameTiming {
+        FrameTiming::of(&self.frames.iter().map(|f| f.t).collect::<Vec<_>>())
     }
 
     /// Frames still to come.

@@ -62,3 +62,19 @@ pub fn python_numbers(script: &str, args: &[&std::ffi::OsStr]) -> Vec<f64> {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     String::from_utf8_lossy(&o.stdout).split_whitespace().map(|t| t.parse().unwrap()).collect()
 }
+
+/// A TUM trajectory with every z set to 0 (`pilotage sim`'s groundtruth.tum on the ground
+/// plane, as the navigator's horizontal estimates are), written to `to`.
+pub fn planar_tum(from: &std::path::Path, to: &std::path::Path) {
+    let planar: String = std::fs::read_to_string(from)
+        .unwrap()
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let mut v: Vec<&str> = l.split_whitespace().collect();
+            v[3] = "0";
+            v.join(" ") + "\n"
+        })
+        .collect();
+    std::fs::write(to, planar).unwrap();
+}

@@ -45,7 +45,8 @@ fn fly(dir: &Path, config: &Path) -> Value {
 /// over the first 60 s of the loop, seed 3, against the same flight through an ideal lens:
 /// with its calibration the fused mean and max error within 10% of the ideal flight's (issue
 /// 39's bound; measured 1.62 m and 2.51 m against 1.66 m and 2.57 m), without it (the distorted
-/// frames read as a pinhole's) clearly worse.
+/// frames read as a pinhole's) clearly worse. The calibrated recording through `pilotage run`
+/// gives the same fused mean and max, scored by `pilotage eval ape`.
 #[test]
 fn a_distorted_recording_flies_with_its_calibration_as_the_ideal_one() {
     let root = std::env::temp_dir().join(format!("pilotage-lens-{}", std::process::id()));
@@ -93,6 +94,34 @@ fn a_distorted_recording_flies_with_its_calibration_as_the_ideal_one() {
     // two.
     assert!(vo(b) >= 1.25 * vo(c), "VO alone: uncalibrated {}, calibrated {}", vo(b), vo(c));
     assert!(fused(b, "max") >= 1.25 * fused(c, "max"), "{} {}", fused(b, "max"), fused(c, "max"));
+    // The calibrated recording through `pilotage run` (the camera folder's reading, issue 39's
+    // path): the same flight, so the same fused mean and max, scored from the outside by
+    // `pilotage eval ape` on the recording's truth on the ground plane.
+    let est = root.join("run.tum");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["run", "--format", "tum", "--input"])
+        .arg(&distorted)
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&est)
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    common::planar_tum(&distorted.join("groundtruth.tum"), &root.join("truth.tum"));
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["eval", "ape", "tum"])
+        .args([root.join("truth.tum"), est])
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ape: Value = serde_json::from_slice(&o.stdout).unwrap();
+    for k in ["mean", "max"] {
+        let (a, b) = (num(&ape, &[k]), fused(c, k));
+        assert!((a - b).abs() <= 1e-3 * b, "run's {k} {a} against fly's {b}");
+    }
     // A calibration of another frame size is refused, naming the file and the field.
     std::fs::write(
         bare.join("calibration.yaml"),

@@ -26,6 +26,27 @@ fn record(dir: &Path, frames: usize) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// `pilotage run --input REC --config CONFIG --format FORMAT --out OUT --report ROOT/report.json`,
+/// with a fixed fix latency (a measured one would tie the answer to the machine's timing): the
+/// report, read.
+fn navigate(root: &Path, rec: &Path, format: &str, out: &Path) -> serde_json::Value {
+    let (config, report) = (root.join("fixed-latency.toml"), root.join("report.json"));
+    std::fs::write(&config, "[nav]\nfix_latency = \"fixed\"\nfix_latency_s = 0.05\n").unwrap();
+    let o = pilotage()
+        .args(["run", "--format", format, "--input"])
+        .arg(rec)
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(out)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap()
+}
+
 /// A TUM file's rows (t, x, y).
 fn tum(p: &Path) -> Vec<[f64; 3]> {
     std::fs::read_to_string(p)
@@ -75,20 +96,8 @@ fn run_navigates_a_recording_as_fly_does() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let flown: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let (out, report) = (root.join("run.tum"), root.join("report.json"));
-    let o = pilotage()
-        .args(["run", "--format", "tum", "--input"])
-        .arg(&rec)
-        .arg("--config")
-        .arg(&config)
-        .arg("--out")
-        .arg(&out)
-        .arg("--report")
-        .arg(&report)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let out = root.join("run.tum");
+    let r = navigate(&root, &rec, "tum", &out);
     for (k, want) in [("frames_read", 300.0), ("estimates", 300.0), ("dropped", 0.0), ("unreadable", 0.0)] {
         assert_eq!(common::num(&r, &[k]), want, "{k}: {r}");
     }
@@ -105,17 +114,7 @@ fn run_navigates_a_recording_as_fly_does() {
     // Scored from the outside, against the recording's truth projected on the ground plane (the
     // estimate is horizontal: z 0): the flight's own ATE, as `fly` computed it inside the
     // evaluation.
-    let planar: String = std::fs::read_to_string(rec.join("groundtruth.tum"))
-        .unwrap()
-        .lines()
-        .filter(|l| !l.starts_with('#'))
-        .map(|l| {
-            let mut v: Vec<&str> = l.split_whitespace().collect();
-            v[3] = "0";
-            v.join(" ") + "\n"
-        })
-        .collect();
-    std::fs::write(root.join("truth.tum"), planar).unwrap();
+    common::planar_tum(&rec.join("groundtruth.tum"), &root.join("truth.tum"));
     let rmse = ape(&root.join("truth.tum"), &out);
     let inside = common::num(&flown["summary"], &["fused", "ate_rmse"]);
     eprintln!("ATE of run's estimates: {rmse:.3} m (fly's own: {inside:.3} m)");
@@ -248,5 +247,85 @@ fn realtime_drops_the_oldest_frames_and_counts_them() {
     assert_eq!(t.len() as f64, est);
     assert!(t.windows(2).all(|w| w[1] > w[0]), "{t:?}");
     assert!((t[t.len() - 1] - 0.029).abs() < 1e-9, "the last frame: {t:?}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// Timing faults (issue 39): 600 frames of the loop recorded with 5% of the frames never
+/// arriving, ±5 ms of stamp jitter and a 2 s telemetry gap, navigated by `run`: no panic, an
+/// estimate for every frame that arrived, each fault counted in the report (measured 29 gaps of
+/// the 32 dropped frames, the others next to one another; jitter up to 9.4 ms between stamps;
+/// 20 frames on held telemetry), and every estimate's error inside its own 3σ ellipse (the
+/// truth's squared Mahalanobis distance under the reported covariance ≤ 9; measured at most
+/// 1.15, mean error 0.89 m, max 2.04 m).
+#[test]
+fn timing_faults_are_counted_and_the_error_stays_inside_3_sigma() {
+    use pilotage::geo::{Geodetic, LatLon, LocalFrame};
+    let root = std::env::temp_dir().join(format!("pilotage-run-faults-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    let route = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml");
+    let o = pilotage()
+        .args(["sim", "--seed", "3", "--max-frames", "600", "--drop-frames", "0.05", "--jitter-ms", "5"])
+        .args(["--telemetry-gap", "20,2", "--map"])
+        .arg(common::data().join("tiles/wv3"))
+        .arg("--route")
+        .arg(&route)
+        .arg("--out")
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = root.join("est.csv");
+    let r = navigate(&root, &rec, "csv", &out);
+    eprintln!("{r}");
+    let frames: Vec<(f64, usize)> = std::fs::read_to_string(rec.join("frames.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let (t, f) = l.split_once(',').unwrap();
+            (t.parse().unwrap(), f[7..13].parse().unwrap())
+        })
+        .collect();
+    let arrived = frames.len() as f64;
+    assert!((540.0..=590.0).contains(&arrived), "{arrived} frames of 600 arrived");
+    assert_eq!(common::num(&r, &["estimates"]), arrived);
+    let gaps = common::num(&r, &["timing", "gaps"]);
+    assert!(gaps >= 0.8 * (600.0 - arrived) && gaps <= 600.0 - arrived, "{gaps} gaps");
+    let jitter = common::num(&r, &["timing", "max_jitter_ms"]);
+    assert!((5.0..=10.0).contains(&jitter), "jitter {jitter} ms");
+    // The 2 s gap at 10 Hz: about 20 frames read on held telemetry (fewer where frames dropped).
+    assert!((15.0..=21.0).contains(&common::num(&r, &["stale_telemetry"])), "{r}");
+    let truth: Vec<LatLon> = std::fs::read_to_string(rec.join("groundtruth.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            LatLon::from_deg(v[1], v[2])
+        })
+        .collect();
+    let lf = LocalFrame::new(Geodetic::new(truth[0].lat, truth[0].lon, 0.0));
+    let (mut worst, mut sum, mut max) = (0.0f64, 0.0, 0.0f64);
+    let rows: Vec<Vec<f64>> = std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').take(12).map(|x| x.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), frames.len());
+    for (e, (t, i)) in rows.iter().zip(&frames) {
+        assert_eq!(e[0], *t);
+        let g = lf.latlon_to_ned(truth[*i]);
+        let p = lf.latlon_to_ned(LatLon::from_deg(e[1], e[2]));
+        let (dn, de) = (g.n - p.n, g.e - p.e);
+        let (a, b, d) = (e[9], e[10], e[11]);
+        let d2 = (d * dn * dn - 2.0 * b * dn * de + a * de * de) / (a * d - b * b);
+        worst = worst.max(d2);
+        sum += dn.hypot(de);
+        max = max.max(dn.hypot(de));
+    }
+    eprintln!("mean error {:.2} m, max {max:.2} m, largest d² {worst:.2}", sum / rows.len() as f64);
+    assert!(worst <= 9.0, "an estimate outside its 3σ ellipse: d² {worst}");
     std::fs::remove_dir_all(&root).ok();
 }

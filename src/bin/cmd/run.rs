@@ -141,6 +141,9 @@ struct RunReport {
     unreadable: usize,
     /// Frames read on telemetry held over a gap.
     stale_telemetry: usize,
+    /// The frames' stamps: intervals over 1.5 median ones (frames that never arrived), the
+    /// longest interval, and the stamps' jitter about the median interval.
+    timing: pilotage::sensor::folder::FrameTiming,
     vo_failures: usize,
     fixes_requested: usize,
     /// Fixes the filter fused (accepted, or a reset to agreeing fixes).
@@ -226,6 +229,7 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     let reference = pilotage::map::open(&map_path)?;
     let mut folder = pilotage::sensor::Folder::open(&a.input, a.calibration.as_deref())?;
     let camera = folder.camera(a.tilt_deg.to_radians());
+    let timing = folder.timing();
     let start = match a.start.as_slice() {
         [] => folder.start().map(|(_, p)| p).ok_or_else(|| {
             format!(
@@ -263,7 +267,7 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         room: Condvar::new(),
         cap: a.queue,
     });
-    let mut report = RunReport { input: a.input.clone(), ..Default::default() };
+    let mut report = RunReport { input: a.input.clone(), timing, ..Default::default() };
     let t0 = Instant::now();
     let realtime = a.realtime;
     let (mut latencies, mut nav_err) = (Vec::with_capacity(total), None);
@@ -371,6 +375,7 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     report.latency_max_ms = 1e3 * latencies.last().copied().unwrap_or(0.0);
     eprintln!(
         "pilotage run: {} frames read, {} estimates, {} dropped, {} unreadable, {} on stale telemetry{}\n\
+         stamps: median interval {:.1} ms, {} gaps (longest {:.1} ms), jitter up to {:.1} ms\n\
          latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms; {:.1} estimates/s; VO failed on {}, {} fixes fused of {} requested, {} resets",
         report.frames_read,
         report.estimates,
@@ -378,6 +383,10 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         report.unreadable,
         report.stale_telemetry,
         if report.interrupted { " (interrupted)" } else { "" },
+        1e3 * timing.median_interval_s,
+        timing.gaps,
+        1e3 * timing.max_interval_s,
+        timing.max_jitter_ms,
         report.latency_p50_ms,
         report.latency_p99_ms,
         report.latency_max_ms,

@@ -72,11 +72,23 @@ pub(super) struct SimArgs {
     /// without).
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub(super) lens: Vec<f64>,
+    /// Timing fault of the camera folder (frames.csv): the share of frames after the first
+    /// that never arrive (left out of frames.csv; their images are still written).
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) drop_frames: f64,
+    /// Timing fault: each frame's stamp in frames.csv off its exposure by up to ± this, ms
+    /// (uniform).
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) jitter_ms: f64,
+    /// Timing fault: no telemetry sample from `START` for `SECONDS` s (`START,SECONDS`).
+    #[arg(long, value_delimiter = ',')]
+    pub(super) telemetry_gap: Vec<f64>,
 }
 
 pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     use pilotage::camera::{Camera, Distortion, Intrinsics, Pose};
     use pilotage::sim::{Route, Simulator, TrajectoryConfig};
+    use rand::{Rng, SeedableRng};
     use std::io::Write as _;
     let map = pilotage::map::open(&a.map)?;
     let route = Route::load(&a.route)?;
@@ -139,6 +151,19 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         a.seed,
     )?
     .with_lens(lens.unwrap_or_default());
+    if !(0.0..1.0).contains(&a.drop_frames) {
+        return Err(format!("--drop-frames {}: a share in [0, 1)", a.drop_frames).into());
+    }
+    // Stamps stay in order while the jitter is under half the frame interval.
+    if !(a.jitter_ms >= 0.0 && a.jitter_ms < 500.0 / a.rate_hz) {
+        return Err(format!("--jitter-ms {}: from 0 to under half the frame interval", a.jitter_ms).into());
+    }
+    let gap = match a.telemetry_gap.as_slice() {
+        [] => None,
+        [t0, d] if t0.is_finite() && d.is_finite() && *d > 0.0 => Some((*t0, t0 + d)),
+        other => return Err(format!("--telemetry-gap {other:?}: give START,SECONDS").into()),
+    };
+    let mut faults = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed ^ 0x7131_6e67);
     let total = simulator.remaining();
     let duration = total.saturating_sub(1) as f64 / a.rate_hz;
     let n = a.max_frames.unwrap_or(total).min(total);
@@ -177,21 +202,27 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
             r.baro_alt,
             r.compass_heading.to_degrees()
         )?;
-        writeln!(frames_csv, "{:.3},frames/{i:06}.png", r.t)?;
+        let dropped = i > 0 && a.drop_frames > 0.0 && faults.random::<f64>() < a.drop_frames;
+        let jitter = if a.jitter_ms > 0.0 { faults.random_range(-a.jitter_ms..=a.jitter_ms) } else { 0.0 };
+        if !dropped {
+            writeln!(frames_csv, "{:.4},frames/{i:06}.png", r.t + 1e-3 * jitter)?;
+        }
         let gnss = if i == 0 {
             format!("{:.9},{:.9}", s.position.lat_deg(), s.position.lon_deg())
         } else {
             ",".into()
         };
-        writeln!(
-            tel,
-            "{:.3},{:.4},{:.4},{:.4},{:.3},{gnss}",
-            r.t,
-            r.roll.to_degrees(),
-            r.pitch.to_degrees(),
-            r.compass_heading.to_degrees(),
-            r.baro_alt
-        )?;
+        if !gap.is_some_and(|(t0, t1)| (t0..t1).contains(&r.t)) {
+            writeln!(
+                tel,
+                "{:.3},{:.4},{:.4},{:.4},{:.3},{gnss}",
+                r.t,
+                r.roll.to_degrees(),
+                r.pitch.to_degrees(),
+                r.compass_heading.to_degrees(),
+                r.baro_alt
+            )?;
+        }
         writeln!(
             csv,
             "{:.3},{:.9},{:.9},{:.3},{:.4},{:.4},{:.4}",
