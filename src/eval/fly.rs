@@ -141,6 +141,8 @@ fn split(f: crate::sim::Frame) -> (CameraFrame, Sample) {
             pitch: s.pitch,
             height_m: s.baro_alt,
             heading: s.compass_heading,
+            heading_sigma: None,
+            heading_fresh: true,
         },
     };
     (frame, f.truth)

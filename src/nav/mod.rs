@@ -379,13 +379,14 @@ impl<'a> Navigator<'a> {
         self.ekf.predict(t);
         self.dead_reckoning.predict(t);
         self.vo_compass.predict(t);
-        if self.cfg.compass_every > 0.0 && t - self.last_compass_t >= self.cfg.compass_every - 1e-9 {
+        let tel = &frame.telemetry;
+        if self.cfg.compass_every > 0.0
+            && tel.heading_fresh
+            && t - self.last_compass_t >= self.cfg.compass_every - 1e-9
+        {
             self.last_compass_t = t;
-            let h = HeadingFix {
-                t,
-                heading: frame.telemetry.heading,
-                var: self.cfg.compass_sigma_deg.to_radians().powi(2),
-            };
+            let sigma = tel.heading_sigma.unwrap_or(self.cfg.compass_sigma_deg.to_radians());
+            let h = HeadingFix { t, heading: tel.heading, var: sigma.powi(2) };
             self.ekf.fuse_heading(&h);
             self.vo_compass.fuse_heading(&h);
         }

@@ -6,7 +6,8 @@
 //! - `telemetry.csv`: a header naming its columns, `t` first, then any of `roll_deg`,
 //!   `pitch_deg`, `heading_deg` (compass, clockwise from north), `height_m` (above the ground)
 //!   or `baro_alt_m` with `ground_elev_m`, and `lat_deg`, `lon_deg` (a GNSS reading: the start
-//!   position, never fused). Each row is one sample; an empty cell is no reading. Times strictly
+//!   position, never fused), and `heading_sigma_deg` (the compass reading's σ; without it the
+//!   navigator's `compass_sigma_deg`). Each row is one sample; an empty cell is no reading. Times strictly
 //!   increase. `heading_deg` and a height are required columns; roll and pitch are 0 without
 //!   theirs.
 //! - `calibration.yaml` (or `.yml`, `.json`; or a file named by the caller): OpenCV's or ROS's
@@ -56,8 +57,9 @@ pub struct TelemetrySample {
     /// rad
     pub roll: Option<f64>,
     pub pitch: Option<f64>,
-    /// Compass heading, rad clockwise from north.
+    /// Compass heading, rad clockwise from north, and its σ, rad.
     pub heading: Option<f64>,
+    pub heading_sigma: Option<f64>,
     /// Height of the camera above the ground, m.
     pub height_m: Option<f64>,
     pub gnss: Option<LatLon>,
@@ -99,6 +101,7 @@ pub struct TelemetryTrack {
     roll: Series,
     pitch: Series,
     heading: Series,
+    heading_sigma: Series,
     height: Series,
     gnss: Option<(f64, LatLon)>,
 }
@@ -112,6 +115,7 @@ impl TelemetryTrack {
                 (&mut k.roll, s.roll),
                 (&mut k.pitch, s.pitch),
                 (&mut k.heading, s.heading),
+                (&mut k.heading_sigma, s.heading_sigma),
                 (&mut k.height, s.height_m),
             ] {
                 if let Some(v) = v {
@@ -135,7 +139,9 @@ impl TelemetryTrack {
         let (height_m, s2) = self.height.at(t, false)?;
         let (roll, s3) = self.roll.at(t, true).unwrap_or((0.0, false));
         let (pitch, s4) = self.pitch.at(t, true).unwrap_or((0.0, false));
-        Some((Telemetry { roll, pitch, height_m, heading }, s1 || s2 || s3 || s4))
+        let heading_sigma = self.heading_sigma.at(t, false).map(|(v, _)| v);
+        let tel = Telemetry { roll, pitch, height_m, heading, heading_sigma, heading_fresh: !s1 };
+        Some((tel, s1 || s2 || s3 || s4))
     }
 
     /// The first GNSS reading, and its time.
@@ -205,11 +211,12 @@ fn check_increasing(path: &Path, line: usize, prev: Option<f64>, t: f64) -> Resu
 
 /// Reads `telemetry.csv` ([the layout](self)).
 pub fn read_telemetry(path: &Path) -> Result<Vec<TelemetrySample>, SourceError> {
-    const KNOWN: [&str; 9] = [
+    const KNOWN: [&str; 10] = [
         "t",
         "roll_deg",
         "pitch_deg",
         "heading_deg",
+        "heading_sigma_deg",
         "height_m",
         "baro_alt_m",
         "ground_elev_m",
@@ -289,6 +296,18 @@ pub fn read_telemetry(path: &Path) -> Result<Vec<TelemetrySample>, SourceError> 
             roll: get("roll_deg")?.map(f64::to_radians),
             pitch: get("pitch_deg")?.map(f64::to_radians),
             heading: get("heading_deg")?.map(f64::to_radians),
+            heading_sigma: match get("heading_sigma_deg")? {
+                Some(v) if v <= 0.0 => {
+                    return Err(SourceError::Field {
+                        path: path.to_path_buf(),
+                        line: *line,
+                        field: "heading_sigma_deg".into(),
+                        value: v.to_string(),
+                        why: "a σ must be > 0".into(),
+                    });
+                }
+                v => v.map(f64::to_radians),
+            },
             height_m,
             gnss,
         });
@@ -495,6 +514,7 @@ mod tests {
             roll: None,
             pitch: None,
             heading: Some(heading_deg.to_radians()),
+            heading_sigma: None,
             height_m: Some(h),
             gnss: None,
         }
@@ -518,7 +538,8 @@ mod tests {
         assert_eq!((g.height_m, stale), (110.0, true));
         // Before the first and after the last: held, marked.
         assert!(k.at(-1.0).unwrap().1 && k.at(3.0).unwrap().1);
-        // No roll or pitch readings: level.
+        // No roll or pitch readings: level. A held heading is not fresh; no σ read, none given.
         assert_eq!((a.roll, a.pitch), (0.0, 0.0));
+        assert!(a.heading_fresh && m.heading_fresh && !g.heading_fresh && g.heading_sigma.is_none());
     }
 }

@@ -18,6 +18,12 @@ pub struct Telemetry {
     pub height_m: f64,
     /// Compass heading, rad clockwise from north.
     pub heading: f64,
+    /// σ of this heading, rad; `None`: the navigator's `compass_sigma_deg`.
+    pub heading_sigma: Option<f64>,
+    /// Whether the heading was read at this exposure (or interpolated between readings around
+    /// it); false where an older reading was held over a gap, and the navigator then does not
+    /// fuse it as a compass measurement.
+    pub heading_fresh: bool,
 }
 
 /// One grey camera frame as the navigator takes it.

@@ -256,7 +256,8 @@ fn realtime_drops_the_oldest_frames_and_counts_them() {
 /// the 32 dropped frames, the others next to one another; jitter up to 9.4 ms between stamps;
 /// 20 frames on held telemetry), and every estimate's error inside its own 3σ ellipse (the
 /// truth's squared Mahalanobis distance under the reported covariance ≤ 9; measured at most
-/// 1.15, mean error 0.89 m, max 2.04 m).
+/// 1.58, mean error 1.35 m, max 2.66 m: the held heading is not fused as a compass reading
+/// through the gap).
 #[test]
 fn timing_faults_are_counted_and_the_error_stays_inside_3_sigma() {
     use pilotage::geo::{Geodetic, LatLon, LocalFrame};
@@ -327,5 +328,43 @@ fn timing_faults_are_counted_and_the_error_stays_inside_3_sigma() {
     }
     eprintln!("mean error {:.2} m, max {max:.2} m, largest d² {worst:.2}", sum / rows.len() as f64);
     assert!(worst <= 9.0, "an estimate outside its 3σ ellipse: d² {worst}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// A compass σ in telemetry.csv (`heading_sigma_deg`) is the σ the filter fuses the heading
+/// with: over 30 frames (three compass fuses at 1 s) the heading's σ ends lower with readings
+/// of σ 0.5° than of σ 10°, and the navigator's 3° (no column) lies between; a σ of 0 is an
+/// error naming the field.
+#[test]
+fn a_compass_sigma_per_sample_reaches_the_filter() {
+    let root = std::env::temp_dir().join(format!("pilotage-run-sigma-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 30);
+    let telemetry = std::fs::read_to_string(rec.join("telemetry.csv")).unwrap();
+    let with_sigma = |sigma: &str| -> String {
+        telemetry
+            .lines()
+            .enumerate()
+            .map(|(i, l)| format!("{l},{}\n", if i == 0 { "heading_sigma_deg" } else { sigma }))
+            .collect()
+    };
+    let last_heading_std = |name: &str| -> f64 {
+        let out = root.join(format!("{name}.csv"));
+        navigate(&root, &rec, "csv", &out);
+        let text = std::fs::read_to_string(&out).unwrap();
+        text.lines().last().unwrap().split(',').nth(8).unwrap().parse().unwrap()
+    };
+    let default = last_heading_std("default");
+    std::fs::write(rec.join("telemetry.csv"), with_sigma("0.5")).unwrap();
+    let sharp = last_heading_std("sharp");
+    std::fs::write(rec.join("telemetry.csv"), with_sigma("10")).unwrap();
+    let wide = last_heading_std("wide");
+    eprintln!("heading σ after 30 frames: {sharp:.3}° (σ 0.5°), {default:.3}° (3°), {wide:.3}° (10°)");
+    assert!(sharp < default && default < wide, "{sharp} {default} {wide}");
+    std::fs::write(rec.join("telemetry.csv"), with_sigma("0")).unwrap();
+    let o = pilotage().args(["run", "--input"]).arg(&rec).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("heading_sigma_deg") && e.contains("line 2"), "{e}");
     std::fs::remove_dir_all(&root).ok();
 }
