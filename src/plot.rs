@@ -194,7 +194,7 @@ where
 }
 
 /// The k-σ ellipse of a step's position covariance, as (east, north) points.
-pub fn ellipse_en(s: &Step, k: f64) -> Vec<(f64, f64)> {
+pub fn ellipse_en(s: &crate::nav::Estimate, k: f64) -> Vec<(f64, f64)> {
     let c = nalgebra::Matrix2::new(
         s.position_cov[0][0],
         s.position_cov[0][1],

@@ -370,3 +370,124 @@ impl FlightRecorder {
         Ok(())
     }
 }
+
+/// Where a live run's recording goes (`pilotage run --rerun`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Sink {
+    /// An .rrd file.
+    Save(std::path::PathBuf),
+    /// A viewer started for it.
+    Spawn,
+    /// A running viewer's gRPC proxy, `rerun+http://HOST:PORT/proxy`.
+    Connect(String),
+}
+
+/// The live process's recording: what the navigator made of each frame, with no truth (the
+/// camera frame with the odometry's inliers and flow, the estimate and its 2σ ellipse in the
+/// local frame and on the map, its σ and heading σ over time, every fix's outcome).
+#[cfg(feature = "vision")]
+pub struct LiveRecorder {
+    rec: rerun::RecordingStream,
+    name: String,
+    frame_every: f64,
+    next_frame_t: f64,
+}
+
+#[cfg(feature = "vision")]
+impl LiveRecorder {
+    /// Opens `sink`; camera frames are logged at most every `frame_every` s of sensor time.
+    pub fn create(sink: &Sink, frame_every: f64) -> Result<Self, VizError> {
+        let b = rerun::RecordingStreamBuilder::new("pilotage_run");
+        let (rec, name) = match sink {
+            Sink::Save(p) => (b.save(p), p.display().to_string()),
+            Sink::Spawn => (b.spawn(), "a spawned viewer".into()),
+            Sink::Connect(url) => (b.connect_grpc_opts(url.clone()), url.clone()),
+        };
+        let rec = rec.map_err(|e| VizError::Recording { path: name.clone(), reason: e.to_string() })?;
+        Ok(Self { rec, name, frame_every, next_frame_t: f64::NEG_INFINITY })
+    }
+
+    fn err(&self, e: impl std::fmt::Display) -> VizError {
+        VizError::Recording { path: self.name.clone(), reason: e.to_string() }
+    }
+
+    /// Logs one estimate and its frame.
+    pub fn estimate(
+        &mut self,
+        frame: &crate::nav::CameraFrame,
+        e: &crate::nav::Estimate,
+    ) -> Result<(), VizError> {
+        let r = &self.rec;
+        r.set_duration_secs("sensor_time", e.t);
+        if e.t + 1e-9 >= self.next_frame_t {
+            self.next_frame_t = e.t + self.frame_every;
+            let img = image::GrayImage::from_raw(frame.width, frame.height, frame.pixels.clone())
+                .ok_or_else(|| self.err("image buffer size"))?;
+            let mut jpeg = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80)
+                .encode_image(&img)
+                .map_err(|x| self.err(x))?;
+            let enc = rerun::EncodedImage::from_file_contents(jpeg).with_media_type(rerun::MediaType::JPEG);
+            r.log("camera/frame", &enc).map_err(|x| self.err(x))?;
+            if e.vo_matches.is_empty() {
+                r.log("camera/frame/flow", &rerun::Clear::flat()).map_err(|x| self.err(x))?;
+            } else {
+                r.log(
+                    "camera/frame/flow",
+                    &rerun::LineStrips2D::new(e.vo_matches.iter().map(|m| [[m[0], m[1]], [m[2], m[3]]]))
+                        .with_colors([rerun::Color::from_rgb(230, 200, 40)]),
+                )
+                .map_err(|x| self.err(x))?;
+            }
+        }
+        let ell = crate::plot::ellipse_en(e, 2.0);
+        r.log(
+            "world/estimate/ellipse",
+            &rerun::LineStrips2D::new([ell.iter().map(|&(x, y)| [x as f32, y as f32]).collect::<Vec<_>>()])
+                .with_colors([rerun::Color::from_rgb(20, 80, 220)]),
+        )
+        .map_err(|x| self.err(x))?;
+        r.log(
+            "world/estimate/now",
+            &rerun::Points2D::new([[e.estimate_ne.1 as f32, e.estimate_ne.0 as f32]])
+                .with_colors([rerun::Color::from_rgb(20, 80, 220)]),
+        )
+        .map_err(|x| self.err(x))?;
+        r.log(
+            "map/estimate/now",
+            &rerun::GeoPoints::from_lat_lon([[e.estimate.lat.to_degrees(), e.estimate.lon.to_degrees()]])
+                .with_radii([rerun::Radius::new_ui_points(5.0)])
+                .with_colors([rerun::Color::from_rgb(20, 80, 220)]),
+        )
+        .map_err(|x| self.err(x))?;
+        for (path, v) in
+            [("metrics/sigma_m", e.position_std), ("metrics/heading_std_deg", e.yaw_std.to_degrees())]
+        {
+            r.log(path, &rerun::Scalars::new([v])).map_err(|x| self.err(x))?;
+        }
+        for f in &e.delivered {
+            r.log(
+                "log/fixes",
+                &rerun::TextLog::new(format!(
+                    "{} fix of the frame at {:.2} s: {:?}, σ {:.1} m, after {:.0} ms",
+                    f.source,
+                    f.t,
+                    f.outcome,
+                    f.sigma_m,
+                    1e3 * f.latency_s
+                )),
+            )
+            .map_err(|x| self.err(x))?;
+        }
+        if e.vo_failed {
+            r.log("log/vo", &rerun::TextLog::new(format!("VO failed at {:.2} s", e.t)).with_level("WARN"))
+                .map_err(|x| self.err(x))?;
+        }
+        Ok(())
+    }
+
+    /// Flushes the recording.
+    pub fn finish(self) -> Result<(), VizError> {
+        self.rec.flush_blocking().map_err(|x| self.err(x))
+    }
+}

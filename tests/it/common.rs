@@ -78,3 +78,20 @@ pub fn planar_tum(from: &std::path::Path, to: &std::path::Path) {
         .collect();
     std::fs::write(to, planar).unwrap();
 }
+
+/// Checks a rerun recording with rerun itself (`rerun rrd verify`) and returns what it holds
+/// (`rerun rrd print`); a recording rerun cannot read fails the test with rerun's words.
+pub fn rrd_listing(rrd: &std::path::Path) -> String {
+    let rerun = |what: &str| {
+        std::process::Command::new(venv_bin("rerun")).args(["rrd", what]).arg(rrd).output().unwrap()
+    };
+    let v = rerun("verify");
+    assert!(
+        v.status.success(),
+        "rerun rrd verify {}: {}{}",
+        rrd.display(),
+        String::from_utf8_lossy(&v.stdout),
+        String::from_utf8_lossy(&v.stderr)
+    );
+    String::from_utf8_lossy(&rerun("print").stdout).into_owned()
+}

@@ -368,3 +368,39 @@ fn a_compass_sigma_per_sample_reaches_the_filter() {
     assert!(!o.status.success() && e.contains("heading_sigma_deg") && e.contains("line 2"), "{e}");
     std::fs::remove_dir_all(&root).ok();
 }
+
+/// `--rerun save FILE`: a recording that rerun itself verifies, holding the camera frames, the
+/// estimate and its 2σ ellipse in the local frame and on the map, and its σ over time (as
+/// `rerun rrd print` lists them); the estimates are those of a run without it. A mode that does
+/// not exist is named.
+#[test]
+fn run_records_what_it_navigates_for_rerun() {
+    let root = std::env::temp_dir().join(format!("pilotage-run-rrd-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 30);
+    let plain = root.join("plain.csv");
+    navigate(&root, &rec, "csv", &plain);
+    let (rrd, out) = (root.join("live.rrd"), root.join("est.csv"));
+    let o = pilotage()
+        .args(["run", "--input"])
+        .arg(&rec)
+        .arg("--config")
+        .arg(root.join("fixed-latency.toml"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--rerun", "save"])
+        .arg(&rrd)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), std::fs::read_to_string(&plain).unwrap());
+    let listing = common::rrd_listing(&rrd);
+    for e in ["/camera/frame", "/world/estimate/ellipse", "/map/estimate/now", "/metrics/sigma_m"] {
+        assert!(listing.contains(e), "{e} is not in the recording:\n{listing}");
+    }
+    let o = pilotage().args(["run", "--input"]).arg(&rec).args(["--rerun", "show"]).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("--rerun show"), "{e}");
+    std::fs::remove_dir_all(&root).ok();
+}

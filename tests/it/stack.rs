@@ -35,19 +35,7 @@ fn locate_writes_a_recording_that_rerun_verifies() {
     let line = stdout.lines().find(|l| l.starts_with("error")).expect("an error line");
     let err_m: f64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
     assert!(err_m < 5.0, "{line}");
-    let rrd = out.join("locate.rrd");
-    let v = std::process::Command::new(common::venv_bin("rerun"))
-        .args(["rrd", "verify"])
-        .arg(&rrd)
-        .output()
-        .unwrap();
-    assert!(
-        v.status.success(),
-        "rerun rrd verify {}: {}{}",
-        rrd.display(),
-        String::from_utf8_lossy(&v.stdout),
-        String::from_utf8_lossy(&v.stderr)
-    );
+    common::rrd_listing(&out.join("locate.rrd"));
     for f in ["frame.png", "reference.png"] {
         let img = image::open(out.join(f)).unwrap();
         assert!(img.width() >= 320);

@@ -48,6 +48,10 @@ pub(super) struct RunArgs {
     /// Stop after this many frames.
     #[arg(long)]
     pub(super) max_frames: Option<usize>,
+    /// Live visual debugging in rerun: `spawn` (a viewer started for it), `connect [URL]` (a
+    /// running viewer; default rerun+http://127.0.0.1:9876/proxy) or `save FILE` (.rrd).
+    #[arg(long, num_args = 1..=2, value_names = ["MODE", "ARG"])]
+    pub(super) rerun: Vec<String>,
     /// The run's report (counts, latency) as JSON to this file, besides the table on stderr.
     #[arg(long)]
     pub(super) report: Option<PathBuf>,
@@ -259,6 +263,20 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         OutFormat::Tum => writeln!(out, "# t x_east y_north z qx qy qz qw (local frame of the start)")?,
         OutFormat::Jsonl => {}
     }
+    let sink = match a.rerun.iter().map(String::as_str).collect::<Vec<_>>().as_slice() {
+        [] => None,
+        ["spawn"] => Some(pilotage::viz::Sink::Spawn),
+        ["connect"] => Some(pilotage::viz::Sink::Connect("rerun+http://127.0.0.1:9876/proxy".into())),
+        ["connect", url] => Some(pilotage::viz::Sink::Connect(url.to_string())),
+        ["save", file] => Some(pilotage::viz::Sink::Save(PathBuf::from(file))),
+        other => {
+            return Err(format!("--rerun {}: give spawn, connect [URL] or save FILE", other.join(" ")).into());
+        }
+    };
+    let mut recorder = match &sink {
+        Some(s) => Some(pilotage::viz::LiveRecorder::create(s, 0.0)?),
+        None => None,
+    };
     on_ctrl_c();
     let total = a.max_frames.map_or(folder.remaining(), |m| m.min(folder.remaining()));
     let queue = Arc::new(Queue {
@@ -337,7 +355,14 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
                 }
             }
         }
+        let shown = recorder.as_ref().map(|_| frame.clone());
         let e = nav.as_mut().expect("set above").step(frame);
+        if let (Some(r), Some(f)) = (recorder.as_mut(), &shown)
+            && let Err(err) = r.estimate(f, &e)
+        {
+            nav_err = Some(format!("--rerun: {err}"));
+            continue;
+        }
         if let Err(err) = write_estimate(&mut out, a.format, &e) {
             nav_err = Some(format!("--out {}: {err}", a.out.display()));
             continue;
@@ -358,6 +383,9 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         report.resets = e.resets;
     }
     out.flush().map_err(|e| format!("--out {}: {e}", a.out.display()))?;
+    if let Some(r) = recorder {
+        r.finish()?;
+    }
     let (read, dropped, counts) = reader.join().map_err(|_| "the frame reader stopped")?;
     if let Some(e) = nav_err {
         return Err(e.into());
