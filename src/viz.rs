@@ -79,6 +79,17 @@ pub struct FlightRecorder {
     origin: Option<(crate::geo::LocalFrame, (f64, f64))>,
 }
 
+/// A grey image as a JPEG (quality 80) for a recording: 10× smaller than raw pixels.
+#[cfg(feature = "vision")]
+fn jpeg(data: Vec<u8>, width: u32, height: u32) -> Result<rerun::EncodedImage, String> {
+    let img = image::GrayImage::from_raw(width, height, data).ok_or("image buffer size")?;
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 80)
+        .encode_image(&img)
+        .map_err(|e| e.to_string())?;
+    Ok(rerun::EncodedImage::from_file_contents(out).with_media_type(rerun::MediaType::JPEG))
+}
+
 #[cfg(feature = "vision")]
 impl FlightRecorder {
     pub fn create(path: &Path, frame_every: f64) -> Result<Self, VizError> {
@@ -96,15 +107,8 @@ impl FlightRecorder {
         })
     }
 
-    /// A grey image as a JPEG (quality 80) for the recording: 10× smaller than raw pixels.
     fn jpeg(&self, data: Vec<u8>, width: u32, height: u32) -> Result<rerun::EncodedImage, VizError> {
-        let img =
-            image::GrayImage::from_raw(width, height, data).ok_or_else(|| self.err("image buffer size"))?;
-        let mut out = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 80)
-            .encode_image(&img)
-            .map_err(|e| self.err(e))?;
-        Ok(rerun::EncodedImage::from_file_contents(out).with_media_type(rerun::MediaType::JPEG))
+        jpeg(data, width, height).map_err(|e| self.err(e))
     }
 
     fn err(&self, e: impl std::fmt::Display) -> VizError {
@@ -421,13 +425,7 @@ impl LiveRecorder {
         r.set_duration_secs("sensor_time", e.t);
         if e.t + 1e-9 >= self.next_frame_t {
             self.next_frame_t = e.t + self.frame_every;
-            let img = image::GrayImage::from_raw(frame.width, frame.height, frame.pixels.clone())
-                .ok_or_else(|| self.err("image buffer size"))?;
-            let mut jpeg = Vec::new();
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80)
-                .encode_image(&img)
-                .map_err(|x| self.err(x))?;
-            let enc = rerun::EncodedImage::from_file_contents(jpeg).with_media_type(rerun::MediaType::JPEG);
+            let enc = jpeg(frame.pixels.clone(), frame.width, frame.height).map_err(|x| self.err(x))?;
             r.log("camera/frame", &enc).map_err(|x| self.err(x))?;
             if e.vo_matches.is_empty() {
                 r.log("camera/frame/flow", &rerun::Clear::flat()).map_err(|x| self.err(x))?;

@@ -6,7 +6,6 @@ use super::traj::{self, Align, Pose, PoseRelation, Trajectory};
 use crate::eval::fly::FlightLog;
 use crate::eval::fly::Step;
 use crate::filters::FuseOutcome;
-use nalgebra::{Matrix3, Rotation3, Vector3};
 use std::path::Path;
 
 /// Error statistics of one estimate against the truth, m.
@@ -107,10 +106,7 @@ fn ne_trajectory(steps: &[Step], ne: impl Fn(&Step) -> (f64, f64), yaw: impl Fn(
             .iter()
             .map(|s| {
                 let (n, e) = ne(s);
-                let r: Matrix3<f64> =
-                    Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2 - yaw(s))
-                        .into_inner();
-                Pose::new(r, Vector3::new(e, n, 0.0))
+                Pose::planar(n, e, yaw(s))
             })
             .collect(),
     }

@@ -27,6 +27,23 @@ impl Pose {
         Self { r, t }
     }
 
+    /// A horizontal pose in the TUM convention the flights write: x east, y north, z 0 (up),
+    /// the heading `yaw` (rad clockwise from north) as a rotation about z.
+    pub fn planar(north: f64, east: f64, yaw: f64) -> Self {
+        let r = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2 - yaw);
+        Self::new(r.into_inner(), Vector3::new(east, north, 0.0))
+    }
+
+    /// The pose as a TUM row at time `t`: the stamp with 6 decimals, the position and the
+    /// quaternion with 9.
+    pub fn tum_row(&self, t: f64) -> String {
+        let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(self.r));
+        format!(
+            "{t:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}",
+            self.t.x, self.t.y, self.t.z, q.i, q.j, q.k, q.w
+        )
+    }
+
     /// `self⁻¹ · other` with the rigid inverse (evo's `relative_se3`).
     pub fn relative(&self, other: &Pose) -> Pose {
         let rt = self.r.transpose();
@@ -126,12 +143,7 @@ impl Trajectory {
         use std::fmt::Write;
         let mut s = String::from("# timestamp tx ty tz qx qy qz qw\n");
         for (t, p) in self.stamps.iter().zip(&self.poses) {
-            let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(p.r));
-            let _ = writeln!(
-                s,
-                "{t:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}",
-                p.t.x, p.t.y, p.t.z, q.i, q.j, q.k, q.w
-            );
+            let _ = writeln!(s, "{}", p.tum_row(*t));
         }
         std::fs::write(path, s)
     }

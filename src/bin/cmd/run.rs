@@ -191,16 +191,8 @@ fn write_estimate(w: &mut dyn std::io::Write, f: OutFormat, e: &Estimate) -> std
             e.vo_failed as u8,
         ),
         OutFormat::Tum => {
-            let half = 0.5 * (std::f64::consts::FRAC_PI_2 - e.yaw);
-            writeln!(
-                w,
-                "{:.6} {:.9} {:.9} 0 0 0 {:.9} {:.9}",
-                e.t,
-                e.estimate_ne.1,
-                e.estimate_ne.0,
-                half.sin(),
-                half.cos()
-            )
+            let pose = pilotage::eval::traj::Pose::planar(e.estimate_ne.0, e.estimate_ne.1, e.yaw);
+            writeln!(w, "{}", pose.tum_row(e.t))
         }
         OutFormat::Jsonl => {
             let mut e = e.clone();
@@ -212,13 +204,6 @@ fn write_estimate(w: &mut dyn std::io::Write, f: OutFormat, e: &Estimate) -> std
 }
 
 const CSV_HEADER: &str = "t,lat_deg,lon_deg,north_m,east_m,vn_mps,ve_mps,heading_deg,heading_std_deg,cov_nn,cov_ne,cov_ee,vcov_nn,vcov_ne,vcov_ee,health,resets,lost,vo_failed";
-
-fn percentile_ms(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    1e3 * sorted[((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
-}
 
 pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     a.est.threads.apply();
@@ -292,11 +277,9 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     let reader = {
         let queue = Arc::clone(&queue);
         std::thread::spawn(move || {
-            let (mut dropped, mut read, mut first_t) = (0usize, 0usize, None::<f64>);
-            for f in folder.by_ref() {
-                if INTERRUPTED.load(Ordering::SeqCst) || read >= total {
-                    break;
-                }
+            let (mut dropped, mut read, mut first) = (0usize, 0usize, None::<(f64, Instant)>);
+            while read < total && !INTERRUPTED.load(Ordering::SeqCst) {
+                let Some(f) = folder.next() else { break };
                 let f = match f {
                     Ok(f) => f,
                     Err(e) => {
@@ -305,9 +288,10 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
                     }
                 };
                 read += 1;
-                let due = match (realtime, first_t) {
-                    (true, Some(ft)) => {
-                        let due = t0 + Duration::from_secs_f64((f.t - ft).max(0.0));
+                // With --realtime a frame is due its exposure time after the first one's arrival.
+                let due = match (realtime, first) {
+                    (true, Some((ft, at))) => {
+                        let due = at + Duration::from_secs_f64((f.t - ft).max(0.0));
                         if let Some(wait) = due.checked_duration_since(Instant::now()) {
                             std::thread::sleep(wait);
                         }
@@ -315,7 +299,7 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
                     }
                     _ => Instant::now(),
                 };
-                first_t.get_or_insert(f.t);
+                first.get_or_insert((f.t, due));
                 if realtime {
                     dropped += queue.push(f, due) as usize;
                 } else {
@@ -398,8 +382,8 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     report.wall_s = t0.elapsed().as_secs_f64();
     report.rate_hz = report.estimates as f64 / report.wall_s.max(1e-9);
     latencies.sort_by(f64::total_cmp);
-    report.latency_p50_ms = percentile_ms(&latencies, 0.5);
-    report.latency_p99_ms = percentile_ms(&latencies, 0.99);
+    report.latency_p50_ms = 1e3 * pilotage::stats::nearest_rank_sorted(&latencies, 0.5);
+    report.latency_p99_ms = 1e3 * pilotage::stats::nearest_rank_sorted(&latencies, 0.99);
     report.latency_max_ms = 1e3 * latencies.last().copied().unwrap_or(0.0);
     eprintln!(
         "pilotage run: {} frames read, {} estimates, {} dropped, {} unreadable, {} on stale telemetry{}\n\
