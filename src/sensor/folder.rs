@@ -1,399 +1,30 @@
-//! A camera's recording as a folder: the frames, their exposure times and the vehicle's
-//! telemetry on the same clock, and the camera's calibration.
-//!
-//! - `frames.csv`: `t,file`, one row per frame: the exposure time, s, and the image's path
-//!   relative to the folder (PNG, JPEG, TIFF…; colour is read as grey). Times strictly increase.
-//! - `telemetry.csv`: a header naming its columns, `t` first, then any of `roll_deg`,
-//!   `pitch_deg`, `heading_deg` (compass, clockwise from north), `height_m` (above the ground)
-//!   or `baro_alt_m` with `ground_elev_m`, and `lat_deg`, `lon_deg` (a GNSS reading: the start
-//!   position, never fused), and `heading_sigma_deg` (the compass reading's σ; without it the
-//!   navigator's `compass_sigma_deg`). Each row is one sample; an empty cell is no reading. Times strictly
-//!   increase. `heading_deg` and a height are required columns; roll and pitch are 0 without
-//!   theirs.
-//! - `calibration.yaml` (or `.yml`, `.json`; or a file named by the caller): OpenCV's or ROS's
-//!   layout ([`crate::camera::Calibration`]). Frames are undistorted before they are handed on.
-//!
-//! Each frame gets the telemetry at its exposure: each reading interpolated between the samples
-//! around it (the heading the short way round), or, where the samples around it are more than
-//! [`MAX_GAP_S`] apart or it lies outside them, the nearest earlier one held (the frame is then
-//! counted as read on stale telemetry). A file that cannot be parsed is an error naming the file,
-//! line and field; a frame whose image is missing or corrupt is an error of that frame alone
-//! ([`FrameError`]), so a caller can count it and go on.
+//! An image folder: `frames.csv` with `t,file`, one row per frame: the exposure time, s, on the
+//! telemetry's clock, and the image's path relative to the folder (PNG, JPEG, TIFF…; colour is
+//! read as grey). Times strictly increase. The telemetry ([`super::telemetry`]) and the
+//! calibration ([`crate::camera::Calibration`]) lie beside it ([`super::Recording`]).
 
-use super::{CameraFrame, Telemetry};
-use crate::camera::{Calibration, Camera, Undistorter};
-use crate::geo::LatLon;
+use super::SourceError;
+use super::recording::{FrameError, Grey, Images};
+use super::table::{check_increasing, number, read_table};
 use std::path::{Path, PathBuf};
-
-/// Samples further apart than this are not interpolated between, s.
-pub const MAX_GAP_S: f64 = 0.5;
-
-#[derive(Debug, thiserror::Error)]
-pub enum SourceError {
-    #[error("{path}: {why}")]
-    File { path: PathBuf, why: String },
-    #[error("{path}, line {line}: {why}")]
-    Line { path: PathBuf, line: usize, why: String },
-    #[error("{path}, line {line}, field `{field}` = {value:?}: {why}")]
-    Field { path: PathBuf, line: usize, field: String, value: String, why: String },
-    #[error(transparent)]
-    Calibration(#[from] crate::camera::CalibrationError),
-}
-
-/// A frame that could not be read: the rest of the recording still can.
-#[derive(Debug, thiserror::Error)]
-#[error("{frames_csv}, line {line}: frame {path}: {why}")]
-pub struct FrameError {
-    pub frames_csv: PathBuf,
-    pub line: usize,
-    pub path: PathBuf,
-    pub why: String,
-}
-
-/// One telemetry sample; each reading is optional.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TelemetrySample {
-    pub t: f64,
-    /// rad
-    pub roll: Option<f64>,
-    pub pitch: Option<f64>,
-    /// Compass heading, rad clockwise from north, and its σ, rad.
-    pub heading: Option<f64>,
-    pub heading_sigma: Option<f64>,
-    /// Height of the camera above the ground, m.
-    pub height_m: Option<f64>,
-    pub gnss: Option<LatLon>,
-}
-
-/// One reading's samples, by time.
-#[derive(Debug, Clone, Default)]
-struct Series {
-    t: Vec<f64>,
-    v: Vec<f64>,
-}
-
-impl Series {
-    /// The value at `t` and whether it is stale (held, not interpolated).
-    fn at(&self, t: f64, angle: bool) -> Option<(f64, bool)> {
-        let i = self.t.partition_point(|&x| x < t);
-        if i < self.t.len() && self.t[i] == t {
-            return Some((self.v[i], false));
-        }
-        if i == 0 {
-            return self.v.first().map(|&v| (v, true));
-        }
-        let (t0, v0) = (self.t[i - 1], self.v[i - 1]);
-        match (self.t.get(i), self.v.get(i)) {
-            (Some(&t1), Some(&v1)) if t1 - t0 <= MAX_GAP_S => {
-                let w = (t - t0) / (t1 - t0);
-                let d = if angle { crate::geo::wrap_pi(v1 - v0) } else { v1 - v0 };
-                let v = v0 + w * d;
-                Some((if angle { crate::geo::wrap_pi(v) } else { v }, false))
-            }
-            _ => Some((v0, true)),
-        }
-    }
-}
-
-/// The telemetry of a recording, read at any time.
-#[derive(Debug, Clone, Default)]
-pub struct TelemetryTrack {
-    roll: Series,
-    pitch: Series,
-    heading: Series,
-    heading_sigma: Series,
-    height: Series,
-    gnss: Option<(f64, LatLon)>,
-}
-
-impl TelemetryTrack {
-    /// The track of `samples` (in increasing time).
-    pub fn new(samples: &[TelemetrySample]) -> Self {
-        let mut k = TelemetryTrack::default();
-        for s in samples {
-            for (series, v) in [
-                (&mut k.roll, s.roll),
-                (&mut k.pitch, s.pitch),
-                (&mut k.heading, s.heading),
-                (&mut k.heading_sigma, s.heading_sigma),
-                (&mut k.height, s.height_m),
-            ] {
-                if let Some(v) = v {
-                    series.t.push(s.t);
-                    series.v.push(v);
-                }
-            }
-            if k.gnss.is_none()
-                && let Some(g) = s.gnss
-            {
-                k.gnss = Some((s.t, g));
-            }
-        }
-        k
-    }
-
-    /// The telemetry at `t`, and whether a reading of it was held over a gap. `None` where the
-    /// track has no heading or no height at all.
-    pub fn at(&self, t: f64) -> Option<(Telemetry, bool)> {
-        let (heading, s1) = self.heading.at(t, true)?;
-        let (height_m, s2) = self.height.at(t, false)?;
-        let (roll, s3) = self.roll.at(t, true).unwrap_or((0.0, false));
-        let (pitch, s4) = self.pitch.at(t, true).unwrap_or((0.0, false));
-        let heading_sigma = self.heading_sigma.at(t, false).map(|(v, _)| v);
-        let tel = Telemetry { roll, pitch, height_m, heading, heading_sigma, heading_fresh: !s1 };
-        Some((tel, s1 || s2 || s3 || s4))
-    }
-
-    /// The first GNSS reading, and its time.
-    pub fn first_gnss(&self) -> Option<(f64, LatLon)> {
-        self.gnss
-    }
-}
-
-/// A CSV file's header names, then each row's 1-based line number and cells.
-type Table = (Vec<String>, Vec<(usize, Vec<String>)>);
-
-fn read_table(path: &Path) -> Result<Table, SourceError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| SourceError::File { path: path.to_path_buf(), why: e.to_string() })?;
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
-    let Some((_, head)) = lines.next() else {
-        return Err(SourceError::File { path: path.to_path_buf(), why: "empty: no header".into() });
-    };
-    let names: Vec<String> = head.split(',').map(|s| s.trim().to_string()).collect();
-    let mut rows = Vec::new();
-    for (i, l) in lines {
-        let cells: Vec<String> = l.split(',').map(|s| s.trim().to_string()).collect();
-        if cells.len() != names.len() {
-            return Err(SourceError::Line {
-                path: path.to_path_buf(),
-                line: i + 1,
-                why: format!("{} fields, the header has {}", cells.len(), names.len()),
-            });
-        }
-        rows.push((i + 1, cells));
-    }
-    Ok((names, rows))
-}
-
-/// A finite number in `cell`, or `None` for an empty cell.
-fn number(path: &Path, line: usize, field: &str, cell: &str) -> Result<Option<f64>, SourceError> {
-    if cell.is_empty() {
-        return Ok(None);
-    }
-    let bad = |why: &str| SourceError::Field {
-        path: path.to_path_buf(),
-        line,
-        field: field.to_string(),
-        value: cell.to_string(),
-        why: why.to_string(),
-    };
-    let x: f64 = cell.parse().map_err(|_| bad("not a number"))?;
-    if !x.is_finite() {
-        return Err(bad("not finite"));
-    }
-    Ok(Some(x))
-}
-
-/// Strictly increasing times: an equal or earlier time names its line.
-fn check_increasing(path: &Path, line: usize, prev: Option<f64>, t: f64) -> Result<(), SourceError> {
-    match prev {
-        Some(p) if t <= p => Err(SourceError::Field {
-            path: path.to_path_buf(),
-            line,
-            field: "t".into(),
-            value: t.to_string(),
-            why: format!("{} the previous row's {p}", if t == p { "repeats" } else { "is before" }),
-        }),
-        _ => Ok(()),
-    }
-}
-
-/// Reads `telemetry.csv` ([the layout](self)).
-pub fn read_telemetry(path: &Path) -> Result<Vec<TelemetrySample>, SourceError> {
-    const KNOWN: [&str; 10] = [
-        "t",
-        "roll_deg",
-        "pitch_deg",
-        "heading_deg",
-        "heading_sigma_deg",
-        "height_m",
-        "baro_alt_m",
-        "ground_elev_m",
-        "lat_deg",
-        "lon_deg",
-    ];
-    let (names, rows) = read_table(path)?;
-    let header_err = |why: String| SourceError::Line { path: path.to_path_buf(), line: 1, why };
-    if let Some(n) = names.iter().find(|n| !KNOWN.contains(&n.as_str())) {
-        return Err(header_err(format!("unknown column `{n}` (known: {})", KNOWN.join(", "))));
-    }
-    let col = |n: &str| names.iter().position(|x| x == n);
-    if col("t") != Some(0) {
-        return Err(header_err("the first column must be `t`".into()));
-    }
-    if col("heading_deg").is_none() {
-        return Err(header_err("no `heading_deg` column: the odometry needs the compass".into()));
-    }
-    let baro = match (col("height_m"), col("baro_alt_m"), col("ground_elev_m")) {
-        (Some(_), None, None) => false,
-        (None, Some(_), Some(_)) => true,
-        _ => return Err(header_err("give `height_m`, or `baro_alt_m` and `ground_elev_m`".into())),
-    };
-    if col("lat_deg").is_some() != col("lon_deg").is_some() {
-        return Err(header_err("`lat_deg` and `lon_deg` come together".into()));
-    }
-    let mut out: Vec<TelemetrySample> = Vec::with_capacity(rows.len());
-    for (line, cells) in &rows {
-        let get = |n: &str| -> Result<Option<f64>, SourceError> {
-            match col(n) {
-                Some(k) => number(path, *line, n, &cells[k]),
-                None => Ok(None),
-            }
-        };
-        let Some(t) = get("t")? else {
-            return Err(SourceError::Field {
-                path: path.to_path_buf(),
-                line: *line,
-                field: "t".into(),
-                value: String::new(),
-                why: "every sample needs its time".into(),
-            });
-        };
-        check_increasing(path, *line, out.last().map(|s| s.t), t)?;
-        let height_m = if baro {
-            match (get("baro_alt_m")?, get("ground_elev_m")?) {
-                (Some(a), Some(g)) => Some(a - g),
-                _ => None,
-            }
-        } else {
-            get("height_m")?
-        };
-        if let Some(h) = height_m.filter(|h| *h <= 0.0) {
-            return Err(SourceError::Field {
-                path: path.to_path_buf(),
-                line: *line,
-                field: if baro { "baro_alt_m".into() } else { "height_m".into() },
-                value: h.to_string(),
-                why: "the camera must be above the ground".into(),
-            });
-        }
-        let gnss = match (get("lat_deg")?, get("lon_deg")?) {
-            (Some(la), Some(lo)) if la.abs() <= 90.0 && lo.abs() <= 180.0 => Some(LatLon::from_deg(la, lo)),
-            (Some(la), Some(lo)) => {
-                return Err(SourceError::Field {
-                    path: path.to_path_buf(),
-                    line: *line,
-                    field: "lat_deg/lon_deg".into(),
-                    value: format!("{la},{lo}"),
-                    why: "outside ±90° / ±180°".into(),
-                });
-            }
-            _ => None,
-        };
-        out.push(TelemetrySample {
-            t,
-            roll: get("roll_deg")?.map(f64::to_radians),
-            pitch: get("pitch_deg")?.map(f64::to_radians),
-            heading: get("heading_deg")?.map(f64::to_radians),
-            heading_sigma: match get("heading_sigma_deg")? {
-                Some(v) if v <= 0.0 => {
-                    return Err(SourceError::Field {
-                        path: path.to_path_buf(),
-                        line: *line,
-                        field: "heading_sigma_deg".into(),
-                        value: v.to_string(),
-                        why: "a σ must be > 0".into(),
-                    });
-                }
-                v => v.map(f64::to_radians),
-            },
-            height_m,
-            gnss,
-        });
-    }
-    if !out.iter().any(|s| s.heading.is_some()) || !out.iter().any(|s| s.height_m.is_some()) {
-        return Err(SourceError::File {
-            path: path.to_path_buf(),
-            why: "no sample has a heading and a height".into(),
-        });
-    }
-    Ok(out)
-}
 
 /// One row of `frames.csv`.
 #[derive(Debug, Clone)]
 struct FrameEntry {
-    t: f64,
     file: PathBuf,
     line: usize,
 }
 
-/// What a folder's frames met on the way, counted.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
-pub struct FolderCounts {
-    /// Frames handed on.
-    pub frames: usize,
-    /// Frames whose image could not be read ([`FrameError`]).
-    pub unreadable: usize,
-    /// Frames whose telemetry was held over a gap.
-    pub stale_telemetry: usize,
-}
-
-/// The frames' stamps, read before any frame: the median interval, and the intervals off it.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
-pub struct FrameTiming {
-    pub median_interval_s: f64,
-    /// Intervals over 1.5 median ones: frames that never arrived.
-    pub gaps: usize,
-    pub max_interval_s: f64,
-    /// The largest difference of any other interval from the median, ms: the stamps' jitter.
-    pub max_jitter_ms: f64,
-}
-
-impl FrameTiming {
-    fn of(t: &[f64]) -> Self {
-        let mut d: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
-        if d.is_empty() {
-            return FrameTiming::default();
-        }
-        let med = crate::stats::median(&d);
-        d.sort_by(f64::total_cmp);
-        let gaps = d.iter().filter(|&&x| x > 1.5 * med).count();
-        let max_jitter_ms =
-            1e3 * d.iter().filter(|&&x| x <= 1.5 * med).map(|x| (x - med).abs()).fold(0.0, f64::max);
-        FrameTiming { median_interval_s: med, gaps, max_interval_s: d[d.len() - 1], max_jitter_ms }
-    }
-}
-
-/// A recording folder ([the layout](self)) as a source of [`CameraFrame`]s.
+/// The frames of an image folder.
 pub struct Folder {
     frames_csv: PathBuf,
+    stamps: Vec<f64>,
     frames: Vec<FrameEntry>,
-    telemetry: TelemetryTrack,
-    pub calibration: Calibration,
-    undistorter: Option<Undistorter>,
-    next: usize,
-    pub counts: FolderCounts,
 }
 
 impl Folder {
-    /// Opens `dir`, with the calibration at `calibration` or else the folder's own.
-    pub fn open(dir: &Path, calibration: Option<&Path>) -> Result<Self, SourceError> {
-        let cal_path = match calibration {
-            Some(p) => p.to_path_buf(),
-            None => ["calibration.yaml", "calibration.yml", "calibration.json"]
-                .iter()
-                .map(|n| dir.join(n))
-                .find(|p| p.is_file())
-                .ok_or_else(|| SourceError::File {
-                    path: dir.to_path_buf(),
-                    why: "no calibration.yaml, .yml or .json here (or give the camera's calibration file)"
-                        .into(),
-                })?,
-        };
-        let calibration = Calibration::load(&cal_path)?;
-        let undistorter = (!calibration.distortion.is_none()).then(|| Undistorter::new(&calibration));
+    /// Reads `dir/frames.csv`; the images are read as they are asked for.
+    pub fn open(dir: &Path) -> Result<Self, SourceError> {
         let frames_csv = dir.join("frames.csv");
         let (names, rows) = read_table(&frames_csv)?;
         if names != ["t", "file"] {
@@ -403,7 +34,7 @@ impl Folder {
                 why: format!("the header is {:?}, expected t,file", names.join(",")),
             });
         }
-        let mut frames: Vec<FrameEntry> = Vec::with_capacity(rows.len());
+        let (mut stamps, mut frames) = (Vec::with_capacity(rows.len()), Vec::with_capacity(rows.len()));
         for (line, cells) in rows {
             let t = number(&frames_csv, line, "t", &cells[0])?.ok_or_else(|| SourceError::Field {
                 path: frames_csv.clone(),
@@ -412,7 +43,7 @@ impl Folder {
                 value: String::new(),
                 why: "every frame needs its exposure time".into(),
             })?;
-            check_increasing(&frames_csv, line, frames.last().map(|f| f.t), t)?;
+            check_increasing(&frames_csv, line, stamps.last().copied(), t)?;
             if cells[1].is_empty() {
                 return Err(SourceError::Field {
                     path: frames_csv,
@@ -422,124 +53,28 @@ impl Folder {
                     why: "no image named".into(),
                 });
             }
-            frames.push(FrameEntry { t, file: dir.join(&cells[1]), line });
+            stamps.push(t);
+            frames.push(FrameEntry { file: dir.join(&cells[1]), line });
         }
         if frames.is_empty() {
             return Err(SourceError::File { path: frames_csv, why: "no frames".into() });
         }
-        let telemetry = TelemetryTrack::new(&read_telemetry(&dir.join("telemetry.csv"))?);
-        Ok(Folder {
-            frames_csv,
-            frames,
-            telemetry,
-            calibration,
-            undistorter,
-            next: 0,
-            counts: FolderCounts::default(),
-        })
-    }
-
-    /// The camera, mounted `tilt` rad forward from nadir.
-    pub fn camera(&self, tilt: f64) -> Camera {
-        Camera { intrinsics: self.calibration.intrinsics, tilt }
-    }
-
-    /// The first GNSS reading of the telemetry: where the vehicle was when it was last known.
-    pub fn start(&self) -> Option<(f64, LatLon)> {
-        self.telemetry.first_gnss()
-    }
-
-    /// The frames' stamps: gaps and jitter.
-    pub fn timing(&self) -> FrameTiming {
-        FrameTiming::of(&self.frames.iter().map(|f| f.t).collect::<Vec<_>>())
-    }
-
-    /// Frames still to come.
-    pub fn remaining(&self) -> usize {
-        self.frames.len() - self.next
-    }
-
-    fn read(&mut self, e: &FrameEntry) -> Result<CameraFrame, FrameError> {
-        let err = |why: String| FrameError {
-            frames_csv: self.frames_csv.clone(),
-            line: e.line,
-            path: e.file.clone(),
-            why,
-        };
-        let img = image::open(&e.file).map_err(|x| err(x.to_string()))?;
-        let k = self.calibration.intrinsics;
-        if (img.width(), img.height()) != (k.width, k.height) {
-            return Err(err(format!(
-                "{}×{} px, the calibration's camera is {}×{}",
-                img.width(),
-                img.height(),
-                k.width,
-                k.height
-            )));
-        }
-        let mut pixels = img.into_luma8().into_raw();
-        if let Some(u) = &self.undistorter {
-            pixels = u.apply(&pixels).map_err(err)?;
-        }
-        let (telemetry, stale) = self.telemetry.at(e.t).expect("the track has a heading and a height");
-        if stale {
-            self.counts.stale_telemetry += 1;
-        }
-        Ok(CameraFrame { t: e.t, width: k.width, height: k.height, pixels, telemetry })
+        Ok(Folder { frames_csv, stamps, frames })
     }
 }
 
-impl Iterator for Folder {
-    type Item = Result<CameraFrame, FrameError>;
-
-    fn next(&mut self) -> Option<Self::Item> {
-        let e = self.frames.get(self.next)?.clone();
-        self.next += 1;
-        let r = self.read(&e);
-        match &r {
-            Ok(_) => self.counts.frames += 1,
-            Err(_) => self.counts.unreadable += 1,
-        }
-        Some(r)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn sample(t: f64, heading_deg: f64, h: f64) -> TelemetrySample {
-        TelemetrySample {
-            t,
-            roll: None,
-            pitch: None,
-            heading: Some(heading_deg.to_radians()),
-            heading_sigma: None,
-            height_m: Some(h),
-            gnss: None,
-        }
+impl Images for Folder {
+    fn stamps(&self) -> &[f64] {
+        &self.stamps
     }
 
-    #[test]
-    fn telemetry_is_interpolated_the_short_way_and_held_over_gaps() {
-        let k = TelemetryTrack::new(&[
-            sample(0.0, 350.0, 100.0),
-            sample(0.2, 10.0, 110.0),
-            sample(2.2, 20.0, 90.0),
-        ]);
-        // At a sample: its value exactly.
-        let (a, stale) = k.at(0.2).unwrap();
-        assert_eq!((a.heading, a.height_m, stale), (10f64.to_radians(), 110.0, false));
-        // Between: 350° → 10° through north, not through 180°.
-        let (m, stale) = k.at(0.1).unwrap();
-        assert!((m.heading - 0.0).abs() < 1e-12 && (m.height_m - 105.0).abs() < 1e-9 && !stale, "{m:?}");
-        // Across the 2 s gap: the earlier sample held, and marked.
-        let (g, stale) = k.at(1.0).unwrap();
-        assert_eq!((g.height_m, stale), (110.0, true));
-        // Before the first and after the last: held, marked.
-        assert!(k.at(-1.0).unwrap().1 && k.at(3.0).unwrap().1);
-        // No roll or pitch readings: level. A held heading is not fresh; no σ read, none given.
-        assert_eq!((a.roll, a.pitch), (0.0, 0.0));
-        assert!(a.heading_fresh && m.heading_fresh && !g.heading_fresh && g.heading_sigma.is_none());
+    fn read(&mut self, i: usize) -> Result<Grey, FrameError> {
+        let img = image::open(&self.frames[i].file).map_err(|x| self.error(i, x.to_string()))?;
+        Ok((img.width(), img.height(), img.into_luma8().into_raw()))
+    }
+
+    fn error(&self, i: usize, why: String) -> FrameError {
+        let e = &self.frames[i];
+        FrameError::File { frames_csv: self.frames_csv.clone(), line: e.line, path: e.file.clone(), why }
     }
 }

@@ -3,8 +3,26 @@
 //! image folder, a video or a live camera. Nothing here knows where the vehicle really is.
 
 pub mod folder;
+pub mod recording;
+mod table;
+pub mod telemetry;
+#[cfg(feature = "vision")]
+pub mod video;
 
-pub use folder::{Folder, FolderCounts, FrameError, SourceError};
+pub use recording::{FrameError, FrameTiming, OpenOptions, Recording, RecordingCounts, Stamps};
+
+/// A recording that cannot be read at all: the file, line and field at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    #[error("{path}: {why}")]
+    File { path: std::path::PathBuf, why: String },
+    #[error("{path}, line {line}: {why}")]
+    Line { path: std::path::PathBuf, line: usize, why: String },
+    #[error("{path}, line {line}, field `{field}` = {value:?}: {why}")]
+    Field { path: std::path::PathBuf, line: usize, field: String, value: String, why: String },
+    #[error(transparent)]
+    Calibration(#[from] crate::camera::CalibrationError),
+}
 
 /// The vehicle's telemetry at a frame's exposure, on the frame's clock.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]

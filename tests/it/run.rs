@@ -13,9 +13,16 @@ fn pilotage() -> std::process::Command {
 
 /// The first `frames` frames of the loop at 10 Hz (seed 3), recorded by `pilotage sim`.
 fn record(dir: &Path, frames: usize) {
+    record_with(dir, frames, &[]);
+}
+
+/// [`record`] with more of `pilotage sim`'s flags.
+fn record_with(dir: &Path, frames: usize, extra: &[&str]) {
     let route = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml");
     let o = pilotage()
-        .args(["sim", "--seed", "3", "--max-frames", &frames.to_string(), "--map"])
+        .args(["sim", "--seed", "3", "--max-frames", &frames.to_string()])
+        .args(extra)
+        .arg("--map")
         .arg(common::data().join("tiles/wv3"))
         .arg("--route")
         .arg(&route)
@@ -119,6 +126,78 @@ fn run_navigates_a_recording_as_fly_does() {
     let inside = common::num(&flown["summary"], &["fused", "ate_rmse"]);
     eprintln!("ATE of run's estimates: {rmse:.3} m (fly's own: {inside:.3} m)");
     assert!((rmse - inside).abs() <= 1e-3 * inside.max(1.0), "{rmse} against {inside}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// A video (issue 39): 150 frames recorded by `pilotage sim --video` as video.mkv (FFV1,
+/// lossless) with video.csv's stamps, navigated by `run --input video.mkv` with the telemetry and
+/// calibration beside it: the same estimates as the folder's frames to 1e-6 m (lossless grey in,
+/// the same arithmetic: measured 0). The stamps from `--fps 10` instead of the sidecar (the
+/// frames were exposed at i / 10 s) give the same. A video shorter than its stamps counts the
+/// stamps it has no frame for as unreadable and navigates the rest; a file that is no video, a
+/// missing one and a video with no stamps are errors naming the file.
+#[test]
+fn a_video_is_navigated_as_its_folder_is() {
+    let root = std::env::temp_dir().join(format!("pilotage-run-video-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record_with(&rec, 150, &["--video"]);
+    let video = rec.join("video.mkv");
+    let folder = navigate(&root, &rec, "tum", &root.join("folder.tum"));
+    let r = navigate(&root, &video, "tum", &root.join("video.tum"));
+    assert_eq!((common::num(&r, &["estimates"]), common::num(&r, &["unreadable"])), (150.0, 0.0), "{r}");
+    let largest = |a: &Path, b: &Path| {
+        let (a, b) = (tum(a), tum(b));
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(&b)
+            .map(|(p, q)| {
+                assert!((p[0] - q[0]).abs() < 1e-6, "t {} against {}", p[0], q[0]);
+                (p[1] - q[1]).hypot(p[2] - q[2])
+            })
+            .fold(0.0, f64::max)
+    };
+    let d = largest(&root.join("folder.tum"), &root.join("video.tum"));
+    eprintln!("folder against video: largest difference {d:e} m; folder {folder}");
+    assert!(d <= 1e-6, "{d} m");
+    // The stamps from a frame rate.
+    let (config, fps) = (root.join("fixed-latency.toml"), root.join("fps.tum"));
+    let run = |input: &Path, extra: &[&str], out: &Path| {
+        pilotage()
+            .args(["run", "--format", "tum", "--input"])
+            .arg(input)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let o = run(&video, &["--fps", "10", "--t0", "0"], &fps);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let d = largest(&root.join("folder.tum"), &fps);
+    assert!(d <= 1e-6, "--fps 10: {d} m");
+    // Ten stamps more than the video has frames: counted, the rest navigated.
+    let stamps = std::fs::read_to_string(rec.join("video.csv")).unwrap();
+    let more: String = (150..160).map(|i| format!("{:.4}\n", i as f64 / 10.0)).collect();
+    std::fs::write(rec.join("video.csv"), format!("{stamps}{more}")).unwrap();
+    let r = navigate(&root, &video, "tum", &root.join("short.tum"));
+    assert_eq!((common::num(&r, &["estimates"]), common::num(&r, &["unreadable"])), (150.0, 10.0), "{r}");
+    // Not a video, no such file, no stamps.
+    let junk = root.join("junk.mkv");
+    std::fs::write(&junk, b"not a video at all").unwrap();
+    for (input, want) in
+        [(junk.clone(), "cannot be opened as a video"), (root.join("missing.mkv"), "no such file")]
+    {
+        let o = run(&input, &["--calibration", rec.join("calibration.yaml").to_str().unwrap()], &fps);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains(input.to_str().unwrap()) && e.contains(want), "{e}");
+    }
+    std::fs::remove_file(rec.join("video.csv")).unwrap();
+    let o = run(&video, &[], &fps);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("video.csv") && e.contains("no stamps"), "{e}");
     std::fs::remove_dir_all(&root).ok();
 }
 
@@ -264,18 +343,7 @@ fn timing_faults_are_counted_and_the_error_stays_inside_3_sigma() {
     let root = std::env::temp_dir().join(format!("pilotage-run-faults-{}", std::process::id()));
     std::fs::remove_dir_all(&root).ok();
     let rec = root.join("rec");
-    let route = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/routes/loop.toml");
-    let o = pilotage()
-        .args(["sim", "--seed", "3", "--max-frames", "600", "--drop-frames", "0.05", "--jitter-ms", "5"])
-        .args(["--telemetry-gap", "20,2", "--map"])
-        .arg(common::data().join("tiles/wv3"))
-        .arg("--route")
-        .arg(&route)
-        .arg("--out")
-        .arg(&rec)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    record_with(&rec, 600, &["--drop-frames", "0.05", "--jitter-ms", "5", "--telemetry-gap", "20,2"]);
     let out = root.join("est.csv");
     let r = navigate(&root, &rec, "csv", &out);
     eprintln!("{r}");

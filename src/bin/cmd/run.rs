@@ -8,14 +8,29 @@ use std::time::{Duration, Instant};
 
 #[derive(clap::Args)]
 pub(super) struct RunArgs {
-    /// The camera's recording: a folder with frames.csv, telemetry.csv and the calibration
-    /// (src/sensor/folder.rs, README "Run it on your own camera"; `pilotage sim` writes one).
+    /// The camera's recording: a folder with frames.csv (src/sensor/folder.rs), or a video
+    /// file OpenCV decodes (src/sensor/video.rs); the telemetry and the calibration beside it
+    /// (README "Run it on your own camera"; `pilotage sim` writes both kinds).
     #[arg(long)]
     pub(super) input: PathBuf,
     /// The camera's calibration file (OpenCV's YAML or JSON, or ROS's camera_info YAML).
-    /// Default: the folder's calibration.yaml, .yml or .json.
+    /// Default: calibration.yaml, .yml or .json in the folder, or beside the video.
     #[arg(long)]
     pub(super) calibration: Option<PathBuf>,
+    /// The telemetry file (src/sensor/telemetry.rs). Default: telemetry.csv in the folder, or
+    /// beside the video.
+    #[arg(long)]
+    pub(super) telemetry: Option<PathBuf>,
+    /// A video's exposure times: a CSV file with a `t` column, one row per frame. Default: the
+    /// video's name with the extension .csv.
+    #[arg(long, conflicts_with = "fps")]
+    pub(super) timestamps: Option<PathBuf>,
+    /// A video's frame rate instead of its stamps, Hz: frame i is exposed at --t0 + i / FPS.
+    #[arg(long, allow_hyphen_values = true)]
+    pub(super) fps: Option<f64>,
+    /// With --fps: the first frame's exposure time on the telemetry's clock, s.
+    #[arg(long, default_value_t = 0.0, requires = "fps", allow_hyphen_values = true)]
+    pub(super) t0: f64,
     /// The camera's mount, degrees forward from nadir.
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub(super) tilt_deg: f64,
@@ -147,7 +162,7 @@ struct RunReport {
     stale_telemetry: usize,
     /// The frames' stamps: intervals over 1.5 median ones (frames that never arrived), the
     /// longest interval, and the stamps' jitter about the median interval.
-    timing: pilotage::sensor::folder::FrameTiming,
+    timing: pilotage::sensor::FrameTiming,
     vo_failures: usize,
     fixes_requested: usize,
     /// Fixes the filter fused (accepted, or a reset to agreeing fixes).
@@ -216,14 +231,23 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     let cfg = load_fly_config(a.config.as_deref())?;
     let map_path = a.map.clone().unwrap_or_else(|| pilotage::data_dir().join("tiles/wv2"));
     let reference = pilotage::map::open(&map_path)?;
-    let mut folder = pilotage::sensor::Folder::open(&a.input, a.calibration.as_deref())?;
-    let camera = folder.camera(a.tilt_deg.to_radians());
-    let timing = folder.timing();
+    let opts = pilotage::sensor::OpenOptions {
+        calibration: a.calibration.clone(),
+        telemetry: a.telemetry.clone(),
+        stamps: match (&a.timestamps, a.fps) {
+            (Some(p), _) => Some(pilotage::sensor::Stamps::File(p.clone())),
+            (None, Some(fps)) => Some(pilotage::sensor::Stamps::Rate { fps, t0: a.t0 }),
+            (None, None) => None,
+        },
+    };
+    let mut recording = pilotage::sensor::Recording::open(&a.input, &opts)?;
+    let camera = recording.camera(a.tilt_deg.to_radians());
+    let timing = recording.timing();
     let start = match a.start.as_slice() {
-        [] => folder.start().map(|(_, p)| p).ok_or_else(|| {
+        [] => recording.start().map(|(_, p)| p).ok_or_else(|| {
             format!(
                 "{}: no GNSS reading (lat_deg, lon_deg) to start from: give --start LAT,LON",
-                a.input.join("telemetry.csv").display()
+                recording.telemetry_path().display()
             )
         })?,
         [la, lo] if la.is_finite() && lo.is_finite() && la.abs() <= 90.0 && lo.abs() <= 180.0 => {
@@ -263,7 +287,7 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         None => None,
     };
     on_ctrl_c();
-    let total = a.max_frames.map_or(folder.remaining(), |m| m.min(folder.remaining()));
+    let total = a.max_frames.map_or(recording.remaining(), |m| m.min(recording.remaining()));
     let queue = Arc::new(Queue {
         q: Mutex::new((VecDeque::new(), false)),
         ready: Condvar::new(),
@@ -279,7 +303,7 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         std::thread::spawn(move || {
             let (mut dropped, mut read, mut first) = (0usize, 0usize, None::<(f64, Instant)>);
             while read < total && !INTERRUPTED.load(Ordering::SeqCst) {
-                let Some(f) = folder.next() else { break };
+                let Some(f) = recording.next() else { break };
                 let f = match f {
                     Ok(f) => f,
                     Err(e) => {
@@ -307,7 +331,7 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
                 }
             }
             queue.close();
-            (read, dropped, folder.counts)
+            (read, dropped, recording.counts)
         })
     };
     let mut nav: Option<Box<pilotage::nav::Navigator>> = None;

@@ -83,6 +83,10 @@ pub(super) struct SimArgs {
     /// Timing fault: no telemetry sample from `START` for `SECONDS` s (`START,SECONDS`).
     #[arg(long, value_delimiter = ',')]
     pub(super) telemetry_gap: Vec<f64>,
+    /// Also record the camera as a video, `video.mkv` (FFV1, lossless), with its frames'
+    /// stamps in `video.csv`: the frames of frames.csv, the timing faults included.
+    #[arg(long)]
+    pub(super) video: bool,
 }
 
 pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
@@ -188,6 +192,16 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         tum,
         "# t x_east y_north z_up qx qy qz qw (body FLU to local ENU; origin at the first waypoint)"
     )?;
+    let (video_path, stamps_path) = (a.out.join("video.mkv"), a.out.join("video.csv"));
+    let mut video = match a.video {
+        true => {
+            let mut stamps = create(&stamps_path)?;
+            writeln!(stamps, "t")?;
+            let w = pilotage::sensor::video::Writer::create(&video_path, a.rate_hz, a.width, a.height)?;
+            Some((w, stamps))
+        }
+        false => None,
+    };
     let pb = indicatif::ProgressBar::new(n as u64);
     for frame in simulator.take(n) {
         let f = frame?;
@@ -206,6 +220,10 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         let jitter = if a.jitter_ms > 0.0 { faults.random_range(-a.jitter_ms..=a.jitter_ms) } else { 0.0 };
         if !dropped {
             writeln!(frames_csv, "{:.4},frames/{i:06}.png", r.t + 1e-3 * jitter)?;
+            if let Some((w, stamps)) = video.as_mut() {
+                w.write(&f.image.data)?;
+                writeln!(stamps, "{:.4}", r.t + 1e-3 * jitter)?;
+            }
         }
         let gnss = if i == 0 {
             format!("{:.9},{:.9}", s.position.lat_deg(), s.position.lon_deg())
@@ -251,6 +269,10 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     pb.finish_and_clear();
     for w in [&mut csv, &mut tum, &mut sen, &mut frames_csv, &mut tel] {
         w.flush()?;
+    }
+    if let Some((w, mut stamps)) = video {
+        w.finish()?;
+        stamps.flush()?;
     }
     let run = format!(
         "# Written by pilotage sim.\ncamera_map = {:?}\nreference_map = {:?}\nroute = {:?}\nseed = {}\nframes = {n}\nwidth = {}\nheight = {}\nhfov_deg = {}\ntilt_deg = {}\nrate_hz = {}\n",
