@@ -214,6 +214,10 @@ pub struct NccFixConfig {
     /// times the pixel size sets the prior of the full-resolution one.
     pub coarse_above_std: f64,
     pub coarse_factor: u32,
+    /// Frames wider than this, px, are matched at the integer fraction of their resolution
+    /// that brings them to it or under (area-averaged, the pixel size scaled alike): the
+    /// windows above are in pixels of a frame this wide.
+    pub match_width: u32,
 }
 
 /// The reference map searched around the prior by [`match_frame`]: the navigator's default
@@ -229,7 +233,27 @@ impl super::FixSource for NccFixSource<'_> {
     fn fix(&self, req: &super::FixRequest) -> super::FixReport {
         use super::{FixAnswer, FixRefusal, FixReport};
         let c = &self.cfg;
-        let (w, h) = (req.width, req.height);
+        let mut rep = FixReport::new("ncc");
+        rep.sigma_m = c.sigma_m;
+        // A frame wider than the windows are set for: matched at a fraction of its resolution.
+        let factor = req.width.div_ceil(c.match_width.max(1)).max(1);
+        let (small, (w, h), mpp) = if factor > 1 {
+            match crate::cv::downsample(req.pixels, req.width, req.height, factor) {
+                Some(Ok((p, sw, sh))) => (Some(p), (sw, sh), req.mpp * req.width as f64 / sw as f64),
+                Some(Err(e)) => return rep.refusing(FixRefusal::NoMatch(e.to_string())),
+                None => {
+                    return rep.refusing(FixRefusal::NoMatch(format!(
+                        "{} bytes for a {}×{} frame",
+                        req.pixels.len(),
+                        req.width,
+                        req.height
+                    )));
+                }
+            }
+        } else {
+            (None, (req.width, req.height), req.mpp)
+        };
+        let pixels = small.as_deref().unwrap_or(req.pixels);
         let mut ncc = c.ncc;
         if req.lost {
             ncc.search_width = ncc.search_width.max(c.lost_search_px);
@@ -238,8 +262,8 @@ impl super::FixSource for NccFixSource<'_> {
         let mut prior = req.prior;
         if req.lost && req.prior_std_m > c.coarse_above_std && c.coarse_factor > 1 {
             // Coarse to fine: the frame and the reference at `coarse_factor`× the pixel size.
-            if let Some(Ok((small, sw, sh))) = crate::cv::downsample(req.pixels, w, h, c.coarse_factor) {
-                let cmpp = req.mpp * c.coarse_factor as f64;
+            if let Some(Ok((small, sw, sh))) = crate::cv::downsample(pixels, w, h, c.coarse_factor) {
+                let cmpp = mpp * c.coarse_factor as f64;
                 let mut cc = c.ncc;
                 cc.search_width = cc.search_width.max(sw + 16);
                 cc.search_height = cc.search_height.max(sh + 16);
@@ -252,16 +276,14 @@ impl super::FixSource for NccFixSource<'_> {
                 }
             }
         }
-        let mut rep = FixReport::new("ncc");
-        rep.sigma_m = c.sigma_m;
         rep.search_px = ncc.search_width;
-        let mut result = match_frame(req.pixels, w, h, req.mpp, req.yaw, prior, self.reference, &ncc);
+        let mut result = match_frame(pixels, w, h, mpp, req.yaw, prior, self.reference, &ncc);
         // A wide window near the edge of the map: shrink it until it fits.
         while matches!(result, Err(FixError::Map(_))) && ncc.search_width > c.ncc.search_width {
             ncc.search_width = (ncc.search_width - 100).max(c.ncc.search_width);
             ncc.search_height = (ncc.search_height - 100).max(c.ncc.search_height);
             rep.search_px = ncc.search_width;
-            result = match_frame(req.pixels, w, h, req.mpp, req.yaw, prior, self.reference, &ncc);
+            result = match_frame(pixels, w, h, mpp, req.yaw, prior, self.reference, &ncc);
         }
         let m = match result {
             Ok(m) => m,

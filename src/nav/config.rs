@@ -36,6 +36,10 @@ pub struct NavConfig {
     /// ±310 m at 120 m AGL), then refine at full resolution around the coarse peak.
     pub coarse_above_std: f64,
     pub coarse_factor: u32,
+    /// Frames wider than this (px, default 320) are map-matched at an integer fraction of their
+    /// resolution (area-averaged), so that the matcher's windows (`ncc.search_width`,
+    /// `lost_search_px`, set for a 320 px wide frame) cover the same ground at any frame size.
+    pub fix_match_width: u32,
     /// Vehicle limits that VO must respect: an odometry step implying a faster turn (°/s) or a
     /// higher speed (m/s) is dropped as a VO failure (defaults 60 °/s and 40 m/s).
     pub max_turn_rate_deg_s: f64,
@@ -133,6 +137,7 @@ impl Default for NavConfig {
             lost_fix_every: 0.0,
             coarse_above_std: 30.0,
             coarse_factor: 4,
+            fix_match_width: 320,
             max_turn_rate_deg_s: 60.0,
             max_speed: 40.0,
             max_accel: 8.0,
@@ -191,6 +196,7 @@ impl NavConfig {
             lost_search_px: self.lost_search_px,
             coarse_above_std: self.coarse_above_std,
             coarse_factor: self.coarse_factor,
+            match_width: self.fix_match_width,
         }
     }
 
@@ -232,6 +238,9 @@ impl NavConfig {
                 self.retrieval_lost_radius_m,
                 "must be ≥ 0 (inf: whole map)",
             );
+        }
+        if self.fix_match_width < 16 {
+            return bad("fix_match_width", self.fix_match_width as f64, "must be at least 16 px");
         }
         if !(self.fix_every.is_finite() && self.fix_every > 0.0) {
             return bad("fix_every", self.fix_every, "must be finite and > 0");

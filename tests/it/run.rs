@@ -201,6 +201,32 @@ fn a_video_is_navigated_as_its_folder_is() {
     std::fs::remove_dir_all(&root).ok();
 }
 
+/// Any frame size (issue 39's 640×480 benchmark): the loop's first 300 frames recorded at
+/// 320×240 and at 640×480 (the same 60° field of view, half the pixel size) both get their map
+/// fixes: the wider frame is matched at half its resolution, in the windows set for 320 px
+/// (`[nav] fix_match_width`), so it fuses as many and flies as well. Measured: 6 of 7 fused at
+/// both sizes, ATE 1.897 m and 1.900 m; without the scaling, 0 of 300 (the 400 px window was
+/// narrower than the frame).
+#[test]
+fn a_wider_frame_gets_the_same_map_fixes() {
+    let root = std::env::temp_dir().join(format!("pilotage-run-size-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let mut ate = Vec::new();
+    for (w, h) in [("320", "240"), ("640", "480")] {
+        let rec = root.join(format!("rec-{w}"));
+        record_with(&rec, 300, &["--width", w, "--height", h]);
+        let out = root.join(format!("est-{w}.tum"));
+        let r = navigate(&root, &rec, "tum", &out);
+        let (fused, asked) = (common::num(&r, &["fixes_fused"]), common::num(&r, &["fixes_requested"]));
+        assert!(fused >= 5.0 && asked <= 10.0, "{w}×{h}: {fused} fixes fused of {asked}: {r}");
+        common::planar_tum(&rec.join("groundtruth.tum"), &root.join("truth.tum"));
+        ate.push(ape(&root.join("truth.tum"), &out));
+    }
+    eprintln!("ATE 320×240 {:.3} m, 640×480 {:.3} m", ate[0], ate[1]);
+    assert!(ate[1] <= 1.2 * ate[0], "{ate:?}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
 /// Bad input: a missing frame file is counted and skipped, the rest navigated; a repeated
 /// frame time, a non-finite telemetry value, an unknown telemetry column and a missing
 /// calibration are errors naming the file, line and field; without a GNSS row the start must
