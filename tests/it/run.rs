@@ -227,10 +227,10 @@ fn a_wider_frame_gets_the_same_map_fixes() {
     std::fs::remove_dir_all(&root).ok();
 }
 
-/// Bad input: a missing frame file is counted and skipped, the rest navigated; a repeated
-/// frame time, a non-finite telemetry value, an unknown telemetry column and a missing
-/// calibration are errors naming the file, line and field; without a GNSS row the start must
-/// be given.
+/// Bad input: a missing and a truncated frame file are counted and skipped, the rest
+/// navigated; a repeated and an out-of-order frame time, a non-finite telemetry value, an
+/// unknown telemetry column, a calibration's bad field and a missing calibration are errors
+/// naming the file, line and field; without a GNSS row the start must be given.
 #[test]
 fn run_names_bad_input() {
     let root = std::env::temp_dir().join(format!("pilotage-run-bad-{}", std::process::id()));
@@ -259,6 +259,26 @@ fn run_names_bad_input() {
     assert_eq!((common::num(&r, &["unreadable"]), common::num(&r, &["estimates"])), (1.0, 29.0), "{r}");
     let csv = std::fs::read_to_string(rec.join("est.csv")).unwrap();
     assert_eq!(csv.lines().count(), 30, "header and 29 estimates");
+    // A truncated image: counted, named with the decoder's words, skipped.
+    let png = std::fs::read(rec.join("frames/000011.png")).unwrap();
+    std::fs::write(rec.join("frames/000011.png"), &png[..png.len() / 2]).unwrap();
+    let (ok, e) = run(&rec, &[]);
+    assert!(ok && e.contains("frames/000011.png") && e.contains("line 13"), "{e}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rec.join("report.json")).unwrap()).unwrap();
+    assert_eq!((common::num(&r, &["unreadable"]), common::num(&r, &["estimates"])), (2.0, 28.0), "{r}");
+    // An out-of-order frame time.
+    let mut lines: Vec<String> = frames.lines().map(String::from).collect();
+    lines.swap(7, 8);
+    std::fs::write(rec.join("frames.csv"), lines.join("\n")).unwrap();
+    let (ok, e) = run(&rec, &[]);
+    assert!(!ok && e.contains("frames.csv, line 9") && e.contains("is before"), "{e}");
+    std::fs::write(rec.join("frames.csv"), &frames).unwrap();
+    // A calibration with a bad field.
+    let cal = std::fs::read_to_string(rec.join("calibration.yaml")).unwrap();
+    std::fs::write(rec.join("bad-cal.yaml"), cal.replace("image_width: 320", "image_width: -320")).unwrap();
+    let (ok, e) = run(&rec, &["--calibration", rec.join("bad-cal.yaml").to_str().unwrap()]);
+    assert!(!ok && e.contains("bad-cal.yaml") && e.contains("image_width"), "{e}");
     // A repeated frame time.
     let mut lines: Vec<String> = frames.lines().map(String::from).collect();
     let t4 = lines[4].split(',').next().unwrap().to_string();
