@@ -143,6 +143,7 @@ fn split(f: crate::sim::Frame) -> (CameraFrame, Sample) {
             heading: s.compass_heading,
             heading_sigma: None,
             heading_fresh: true,
+            gnss: None,
         },
     };
     (frame, f.truth)

@@ -64,6 +64,14 @@ pub struct NavConfig {
     /// filter does not average the noise down to a false precision.
     pub compass_every: f64,
     pub compass_sigma_deg: f64,
+    /// σ of a GNSS reading, each horizontal axis, m (default 2.5: a single-frequency receiver
+    /// in open sky, u-blox's NEO-M8 datasheet gives 2.5 m CEP). GNSS readings are never fused:
+    /// each is compared with the estimate ([`GnssCheck`](super::GnssCheck)), and one whose
+    /// squared Mahalanobis distance under the estimate's and the reading's covariance exceeds
+    /// `gnss_gate` (default 13.8: χ²₂ at 99.9%) disagrees: GNSS jammed, spoofed or the
+    /// estimate off.
+    pub gnss_sigma_m: f64,
+    pub gnss_gate: f64,
     /// When a fix's answer reaches the filter (default `measured`): see [`FixLatency`]. Either
     /// way it is fused at the time of the frame it came from, through the filter's delay
     /// horizon (`filter.delay_horizon`, 2 s), with the odometry since then replayed over it.
@@ -146,6 +154,8 @@ impl Default for NavConfig {
             vo_yaw_rate_slack_deg_s: 3.0,
             compass_every: 1.0,
             compass_sigma_deg: 3.0,
+            gnss_sigma_m: 2.5,
+            gnss_gate: 13.8,
             fix_latency: FixLatency::Measured,
             fix_latency_s: 0.25,
             level_with_attitude: false,
@@ -238,6 +248,12 @@ impl NavConfig {
                 self.retrieval_lost_radius_m,
                 "must be ≥ 0 (inf: whole map)",
             );
+        }
+        if !(self.gnss_sigma_m.is_finite() && self.gnss_sigma_m > 0.0) {
+            return bad("gnss_sigma_m", self.gnss_sigma_m, "must be finite and > 0");
+        }
+        if !(self.gnss_gate.is_finite() && self.gnss_gate > 0.0) {
+            return bad("gnss_gate", self.gnss_gate, "must be finite and > 0");
         }
         if self.fix_match_width < 16 {
             return bad("fix_match_width", self.fix_match_width as f64, "must be at least 16 px");

@@ -37,7 +37,7 @@ use std::time::Instant;
 mod config;
 mod records;
 
-pub use crate::sensor::{CameraFrame, Telemetry};
+pub use crate::sensor::{CameraFrame, GnssReading, Telemetry};
 pub use config::*;
 pub use records::*;
 
@@ -446,6 +446,26 @@ impl<'a> Navigator<'a> {
         };
         let dr = self.dead_reckoning.state();
         let dc = self.vo_compass.state();
+        let gnss = frame.telemetry.gnss.map(|g| {
+            let r = self.origin.latlon_to_ned(g.position);
+            let (dn, de) = (r.n - est.n, r.e - est.e);
+            let moved = state.v_n.hypot(state.v_e) * g.age_s;
+            let var = self.cfg.gnss_sigma_m.powi(2) + moved * moved;
+            let pc = m2(crate::filters::state::P_N);
+            let s = Matrix2::new(pc[0][0] + var, pc[0][1], pc[1][0], pc[1][1] + var);
+            let d2 = s.try_inverse().map_or(f64::INFINITY, |si| {
+                let v = nalgebra::Vector2::new(dn, de);
+                (v.transpose() * si * v)[(0, 0)]
+            });
+            GnssCheck {
+                reading: g.position,
+                age_s: g.age_s,
+                offset_ne: (dn, de),
+                distance_m: dn.hypot(de),
+                d2,
+                agrees: d2 <= self.cfg.gnss_gate,
+            }
+        });
         let step = Estimate {
             t,
             estimate: self.origin.to_geodetic(est).latlon(),
@@ -469,6 +489,7 @@ impl<'a> Navigator<'a> {
             health: self.ekf.health(),
             resets: self.ekf.reset_counter(),
             lost,
+            gnss,
             times,
         };
         self.last = Some(frame);

@@ -10,6 +10,22 @@ pub struct Plugins<'a> {
     pub fixes: Option<Box<dyn crate::fix::FixSource + 'a>>,
 }
 
+/// A GNSS reading compared with the estimate of its frame (never fused).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct GnssCheck {
+    pub reading: LatLon,
+    /// How long before the frame the reading was taken, s.
+    pub age_s: f64,
+    /// The reading less the estimate, north and east, m, and its length.
+    pub offset_ne: (f64, f64),
+    pub distance_m: f64,
+    /// The offset's squared Mahalanobis distance under the estimate's position covariance plus
+    /// the reading's (`gnss_sigma_m`, and the speed times its age, each axis).
+    pub d2: f64,
+    /// `d2` within `gnss_gate`.
+    pub agrees: bool,
+}
+
 /// Why a requested fix was not fused.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub enum FixSkip {
@@ -145,5 +161,7 @@ pub struct Estimate {
     /// How many times the filter has reset its state (a jump in the estimate).
     pub resets: u32,
     pub lost: bool,
+    /// The frame's GNSS reading against this estimate, when it came with one.
+    pub gnss: Option<GnssCheck>,
     pub times: StageTimes,
 }

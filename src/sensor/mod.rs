@@ -42,6 +42,17 @@ pub struct Telemetry {
     /// it); false where an older reading was held over a gap, and the navigator then does not
     /// fuse it as a compass measurement.
     pub heading_fresh: bool,
+    /// A GNSS reading taken since the previous frame (the latest), for monitoring: the
+    /// navigator compares it with its estimate and never fuses it.
+    pub gnss: Option<GnssReading>,
+}
+
+/// A GNSS position reading handed on with a frame.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct GnssReading {
+    pub position: crate::geo::LatLon,
+    /// How long before the frame's exposure it was taken, s (≥ 0).
+    pub age_s: f64,
 }
 
 /// One grey camera frame as the navigator takes it.

@@ -192,7 +192,8 @@ impl Recording {
         if let Some(u) = &self.undistorter {
             pixels = u.apply(&pixels).map_err(|why| self.images.error(i, why))?;
         }
-        let (telemetry, stale) = self.telemetry.at(t).expect("the track has a heading and a height");
+        let (mut telemetry, stale) = self.telemetry.at(t).expect("the track has a heading and a height");
+        telemetry.gnss = self.telemetry.gnss_since(i.checked_sub(1).map(|j| self.images.stamps()[j]), t);
         if stale {
             self.counts.stale_telemetry += 1;
         }

@@ -2,8 +2,9 @@
 //!
 //! `telemetry.csv`: a header naming its columns, `t` first, then any of `roll_deg`,
 //! `pitch_deg`, `heading_deg` (compass, clockwise from north), `height_m` (above the ground)
-//! or `baro_alt_m` with `ground_elev_m`, and `lat_deg`, `lon_deg` (a GNSS reading: the start
-//! position, never fused), and `heading_sigma_deg` (the compass reading's σ; without it the
+//! or `baro_alt_m` with `ground_elev_m`, and `lat_deg`, `lon_deg` (a GNSS reading: the first is
+//! the start position; each is handed on with the first frame at or after it, to be compared
+//! with the estimate, never fused), and `heading_sigma_deg` (the compass reading's σ; without it the
 //! navigator's `compass_sigma_deg`). Each row is one sample; an empty cell is no reading. Times
 //! strictly increase. `heading_deg` and a height are required columns; roll and pitch are 0
 //! without theirs.
@@ -74,7 +75,7 @@ pub struct TelemetryTrack {
     heading: Series,
     heading_sigma: Series,
     height: Series,
-    gnss: Option<(f64, LatLon)>,
+    gnss: Vec<(f64, LatLon)>,
 }
 
 impl TelemetryTrack {
@@ -94,10 +95,8 @@ impl TelemetryTrack {
                     series.v.push(v);
                 }
             }
-            if k.gnss.is_none()
-                && let Some(g) = s.gnss
-            {
-                k.gnss = Some((s.t, g));
+            if let Some(g) = s.gnss {
+                k.gnss.push((s.t, g));
             }
         }
         k
@@ -111,13 +110,25 @@ impl TelemetryTrack {
         let (roll, s3) = self.roll.at(t, true).unwrap_or((0.0, false));
         let (pitch, s4) = self.pitch.at(t, true).unwrap_or((0.0, false));
         let heading_sigma = self.heading_sigma.at(t, false).map(|(v, _)| v);
-        let tel = Telemetry { roll, pitch, height_m, heading, heading_sigma, heading_fresh: !s1 };
+        let tel = Telemetry { roll, pitch, height_m, heading, heading_sigma, heading_fresh: !s1, gnss: None };
         Some((tel, s1 || s2 || s3 || s4))
     }
 
     /// The first GNSS reading, and its time.
     pub fn first_gnss(&self) -> Option<(f64, LatLon)> {
-        self.gnss
+        self.gnss.first().copied()
+    }
+
+    /// The latest GNSS reading taken after `after` (exclusive; `None`: at most [`MAX_GAP_S`]
+    /// before `t`) and at or before `t`, as read at `t`.
+    pub fn gnss_since(&self, after: Option<f64>, t: f64) -> Option<super::GnssReading> {
+        let i = self.gnss.partition_point(|(x, _)| *x <= t);
+        let &(tg, position) = self.gnss.get(i.checked_sub(1)?)?;
+        let fresh = match after {
+            Some(a) => tg > a,
+            None => t - tg <= MAX_GAP_S,
+        };
+        fresh.then_some(super::GnssReading { position, age_s: t - tg })
     }
 }
 
@@ -270,5 +281,23 @@ mod tests {
         // No roll or pitch readings: level. A held heading is not fresh; no σ read, none given.
         assert_eq!((a.roll, a.pitch), (0.0, 0.0));
         assert!(a.heading_fresh && m.heading_fresh && !g.heading_fresh && g.heading_sigma.is_none());
+    }
+
+    #[test]
+    fn a_gnss_reading_goes_to_the_first_frame_at_or_after_it() {
+        let at = |t: f64, lat: f64| TelemetrySample {
+            gnss: Some(LatLon::from_deg(lat, 0.0)),
+            ..sample(t, 0.0, 100.0)
+        };
+        let k = TelemetryTrack::new(&[at(0.0, 1.0), sample(0.5, 0.0, 100.0), at(1.05, 2.0), at(1.08, 3.0)]);
+        // The first frame takes a reading up to MAX_GAP_S old; later frames only newer ones.
+        assert_eq!(k.gnss_since(None, 0.3).map(|g| g.age_s), Some(0.3));
+        assert!(k.gnss_since(None, 0.6).is_none());
+        assert!(k.gnss_since(Some(0.3), 1.0).is_none());
+        // Two readings since the last frame: the latest, its age.
+        let g = k.gnss_since(Some(1.0), 1.1).unwrap();
+        assert!((g.position.lat_deg() - 3.0).abs() < 1e-12 && (g.age_s - 0.02).abs() < 1e-12, "{g:?}");
+        assert!(k.gnss_since(Some(1.1), 1.2).is_none());
+        assert_eq!(k.first_gnss().map(|g| g.0), Some(0.0));
     }
 }

@@ -227,6 +227,81 @@ fn a_wider_frame_gets_the_same_map_fixes() {
     std::fs::remove_dir_all(&root).ok();
 }
 
+/// GNSS monitoring (issue 39: GNSS is read, never fused): 300 frames of the loop with a GNSS
+/// reading every second (the truth plus 1.5 m of noise per axis), then the same recording with
+/// the readings dragged north at 2 m/s from t = 15 s, as a spoofer drags a receiver. Honest,
+/// every reading agrees with the estimate (measured: 30 checked, d² at most 5.2 under the
+/// χ²₂ 99.9% gate of 13.8, largest distance 6.7 m); spoofed, none before 15 s disagrees, the
+/// first disagreement comes within 10 s of the spoofing's start (measured 21 s, the reading 12 m
+/// off), and every reading dragged 16 m or more (from 23 s; 7 of them) disagrees. The estimates of both runs are the same to the bit: nothing was fused.
+#[test]
+fn gnss_is_monitored_and_a_spoofed_drift_is_flagged() {
+    use pilotage::geo::{Geodetic, LatLon, LocalFrame, Ned};
+    let root = std::env::temp_dir().join(format!("pilotage-run-gnss-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record_with(&rec, 300, &["--gnss-every", "1"]);
+    let estimates = |out: &Path| -> Vec<(f64, String, Option<f64>)> {
+        std::fs::read_to_string(out)
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| {
+                let v: Vec<&str> = l.split(',').collect();
+                (v[0].parse().unwrap(), v[..19].join(","), v[20].parse().ok())
+            })
+            .collect()
+    };
+    let r = navigate(&root, &rec, "csv", &root.join("honest.csv"));
+    assert_eq!(common::num(&r, &["gnss_checked"]), 30.0, "{r}");
+    assert_eq!(common::num(&r, &["gnss_disagreed"]), 0.0, "{r}");
+    let honest = estimates(&root.join("honest.csv"));
+    let worst = honest.iter().filter_map(|e| e.2).fold(0.0, f64::max);
+    eprintln!(
+        "honest: largest d² {worst:.2}, largest distance {} m",
+        common::num(&r, &["gnss_max_distance_m"])
+    );
+    // Spoofed: every reading from 15 s on dragged north by 2 m/s.
+    let text = std::fs::read_to_string(rec.join("telemetry.csv")).unwrap();
+    let spoofed: Vec<String> = text
+        .lines()
+        .map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            let (Ok(t), Ok(lat), Ok(lon)) = (v[0].parse::<f64>(), v[5].parse::<f64>(), v[6].parse::<f64>())
+            else {
+                return l.to_string();
+            };
+            if t < 15.0 {
+                return l.to_string();
+            }
+            let lf = LocalFrame::new(Geodetic::new(lat.to_radians(), lon.to_radians(), 0.0));
+            let p: LatLon = lf.to_geodetic(Ned::new(2.0 * (t - 15.0), 0.0, 0.0)).latlon();
+            format!("{},{:.9},{:.9}", v[..5].join(","), p.lat_deg(), p.lon_deg())
+        })
+        .collect();
+    std::fs::write(rec.join("telemetry.csv"), spoofed.join("\n")).unwrap();
+    let r = navigate(&root, &rec, "csv", &root.join("spoofed.csv"));
+    eprintln!("{r}");
+    let first = common::num(&r, &["gnss_first_disagreement_t"]);
+    assert!((15.0..25.0).contains(&first), "first disagreement at {first} s");
+    let spoofed = estimates(&root.join("spoofed.csv"));
+    assert_eq!(spoofed.len(), honest.len());
+    let mut far = 0;
+    for (h, s) in honest.iter().zip(&spoofed) {
+        assert_eq!(h.1, s.1, "GNSS changed the estimate at t = {}", h.0);
+        if let Some(d2) = s.2 {
+            if h.0 < 15.0 {
+                assert!(d2 <= 13.8, "t {}: d² {d2} before the spoofing", h.0);
+            } else if h.0 >= 23.0 {
+                assert!(d2 > 13.8, "t {}: d² {d2} with the reading 16 m off or more", h.0);
+                far += 1;
+            }
+        }
+    }
+    assert_eq!(far, 7, "readings from 23 s on");
+    std::fs::remove_dir_all(&root).ok();
+}
+
 /// Bad input: a missing and a truncated frame file are counted and skipped, the rest
 /// navigated; a repeated and an out-of-order frame time, a non-finite telemetry value, an
 /// unknown telemetry column, a calibration's bad field and a missing calibration are errors

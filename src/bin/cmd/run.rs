@@ -169,6 +169,12 @@ struct RunReport {
     fixes_fused: usize,
     resets: u32,
     lost_frames: usize,
+    /// GNSS readings compared with the estimate (never fused), those outside `[nav] gnss_gate`,
+    /// the first of those, and the largest distance between a reading and its estimate, m.
+    gnss_checked: usize,
+    gnss_disagreed: usize,
+    gnss_first_disagreement_t: Option<f64>,
+    gnss_max_distance_m: f64,
     interrupted: bool,
     /// From a frame's arrival (read, or due at its exposure time with --realtime) to its
     /// estimate written, ms.
@@ -184,7 +190,7 @@ fn write_estimate(w: &mut dyn std::io::Write, f: OutFormat, e: &Estimate) -> std
     match f {
         OutFormat::Csv => writeln!(
             w,
-            "{:.6},{:.9},{:.9},{:.4},{:.4},{:.4},{:.4},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:?},{},{},{}",
+            "{:.6},{:.9},{:.9},{:.4},{:.4},{:.4},{:.4},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:?},{},{},{},{},{}",
             e.t,
             e.estimate.lat.to_degrees(),
             e.estimate.lon.to_degrees(),
@@ -204,6 +210,8 @@ fn write_estimate(w: &mut dyn std::io::Write, f: OutFormat, e: &Estimate) -> std
             e.resets,
             e.lost as u8,
             e.vo_failed as u8,
+            e.gnss.map(|g| format!("{:.3}", g.distance_m)).unwrap_or_default(),
+            e.gnss.map(|g| format!("{:.3}", g.d2)).unwrap_or_default(),
         ),
         OutFormat::Tum => {
             let pose = pilotage::eval::traj::Pose::planar(e.estimate_ne.0, e.estimate_ne.1, e.yaw);
@@ -218,7 +226,7 @@ fn write_estimate(w: &mut dyn std::io::Write, f: OutFormat, e: &Estimate) -> std
     }
 }
 
-const CSV_HEADER: &str = "t,lat_deg,lon_deg,north_m,east_m,vn_mps,ve_mps,heading_deg,heading_std_deg,cov_nn,cov_ne,cov_ee,vcov_nn,vcov_ne,vcov_ee,health,resets,lost,vo_failed";
+const CSV_HEADER: &str = "t,lat_deg,lon_deg,north_m,east_m,vn_mps,ve_mps,heading_deg,heading_std_deg,cov_nn,cov_ne,cov_ee,vcov_nn,vcov_ne,vcov_ee,health,resets,lost,vo_failed,gnss_distance_m,gnss_d2";
 
 pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     a.est.threads.apply();
@@ -389,6 +397,14 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
             })
             .count();
         report.resets = e.resets;
+        if let Some(g) = e.gnss {
+            report.gnss_checked += 1;
+            report.gnss_max_distance_m = report.gnss_max_distance_m.max(g.distance_m);
+            if !g.agrees {
+                report.gnss_disagreed += 1;
+                report.gnss_first_disagreement_t.get_or_insert(e.t);
+            }
+        }
     }
     out.flush().map_err(|e| format!("--out {}: {e}", a.out.display()))?;
     if let Some(r) = recorder {
@@ -412,7 +428,7 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     eprintln!(
         "pilotage run: {} frames read, {} estimates, {} dropped, {} unreadable, {} on stale telemetry{}\n\
          stamps: median interval {:.1} ms, {} gaps (longest {:.1} ms), jitter up to {:.1} ms\n\
-         latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms; {:.1} estimates/s; VO failed on {}, {} fixes fused of {} requested, {} resets",
+         latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms; {:.1} estimates/s; VO failed on {}, {} fixes fused of {} requested, {} resets{}",
         report.frames_read,
         report.estimates,
         report.dropped,
@@ -430,7 +446,18 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         report.vo_failures,
         report.fixes_fused,
         report.fixes_requested,
-        report.resets
+        report.resets,
+        match (report.gnss_checked, report.gnss_first_disagreement_t) {
+            (0, _) => String::new(),
+            (n, None) => format!(
+                "\nGNSS: {n} readings checked, all agree (largest distance {:.1} m)",
+                report.gnss_max_distance_m
+            ),
+            (n, Some(t)) => format!(
+                "\nGNSS: {} of {n} readings disagree with the estimate, the first at t = {t:.2} s (largest distance {:.1} m)",
+                report.gnss_disagreed, report.gnss_max_distance_m
+            ),
+        }
     );
     if let Some(p) = &a.report {
         std::fs::write(p, serde_json::to_string_pretty(&report)?)

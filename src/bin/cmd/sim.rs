@@ -83,6 +83,12 @@ pub(super) struct SimArgs {
     /// Timing fault: no telemetry sample from `START` for `SECONDS` s (`START,SECONDS`).
     #[arg(long, value_delimiter = ',')]
     pub(super) telemetry_gap: Vec<f64>,
+    /// GNSS readings in telemetry.csv every this many seconds, s (default 0: only the start's,
+    /// on the first row), each the truth plus Gaussian noise of --gnss-noise-m per axis.
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) gnss_every: f64,
+    #[arg(long, default_value_t = 1.5)]
+    pub(super) gnss_noise_m: f64,
     /// Also record the camera as a video, `video.mkv` (FFV1, lossless), with its frames'
     /// stamps in `video.csv`: the frames of frames.csv, the timing faults included.
     #[arg(long)]
@@ -168,6 +174,15 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         other => return Err(format!("--telemetry-gap {other:?}: give START,SECONDS").into()),
     };
     let mut faults = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed ^ 0x7131_6e67);
+    if !(a.gnss_every.is_finite() && a.gnss_every >= 0.0) {
+        return Err(format!("--gnss-every {}: seconds, ≥ 0", a.gnss_every).into());
+    }
+    if !(a.gnss_noise_m.is_finite() && a.gnss_noise_m >= 0.0) {
+        return Err(format!("--gnss-noise-m {}: metres, ≥ 0", a.gnss_noise_m).into());
+    }
+    let mut gnss_rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed ^ 0x676e_7373);
+    let gnss_noise = rand_distr::Normal::new(0.0, a.gnss_noise_m)?;
+    let mut last_gnss_slot = None;
     let total = simulator.remaining();
     let duration = total.saturating_sub(1) as f64 / a.rate_hz;
     let n = a.max_frames.unwrap_or(total).min(total);
@@ -225,8 +240,22 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
                 writeln!(stamps, "{:.4}", r.t + 1e-3 * jitter)?;
             }
         }
+        // The start's reading on the first row, exact; with --gnss-every one per period, noisy.
+        let slot = (a.gnss_every > 0.0).then(|| (r.t / a.gnss_every + 1e-9).floor() as i64);
         let gnss = if i == 0 {
+            last_gnss_slot = slot;
             format!("{:.9},{:.9}", s.position.lat_deg(), s.position.lon_deg())
+        } else if slot.is_some() && slot != last_gnss_slot {
+            use rand_distr::Distribution as _;
+            last_gnss_slot = slot;
+            let lf = pilotage::geo::LocalFrame::new(pilotage::geo::Geodetic::new(
+                s.position.lat,
+                s.position.lon,
+                0.0,
+            ));
+            let (dn, de) = (gnss_noise.sample(&mut gnss_rng), gnss_noise.sample(&mut gnss_rng));
+            let p = lf.to_geodetic(pilotage::geo::Ned::new(dn, de, 0.0)).latlon();
+            format!("{:.9},{:.9}", p.lat_deg(), p.lon_deg())
         } else {
             ",".into()
         };
