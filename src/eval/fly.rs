@@ -139,6 +139,8 @@ fn split(f: crate::sim::Frame) -> (CameraFrame, Sample) {
         telemetry: Telemetry {
             roll: s.roll,
             pitch: s.pitch,
+            roll_sigma: None,
+            pitch_sigma: None,
             height_m: s.baro_alt,
             heading: s.compass_heading,
             heading_sigma: None,

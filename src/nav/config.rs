@@ -85,7 +85,10 @@ pub struct NavConfig {
     /// add ~0.6 m of false motion to every frame. Measured on 600 frames of the loop swaying 3°
     /// at 0.3 Hz (tests/it/nav.rs): unlevelled the flight diverges (270 m); levelled with a
     /// 0.005° AHRS, fused 2.67 m, no VO failure (level flight: 1.66 m); with 0.02°, 288 of 600
-    /// steps fail the VO consistency gate (0.06 m of false motion per frame and axis).
+    /// steps fail the VO consistency gate (0.06 m of false motion per frame and axis) unless
+    /// the telemetry states the AHRS's σ (`Telemetry::roll_sigma`, `pitch_sigma`): the
+    /// levelled step then carries h²(σ₁² + σ₂²) more variance per axis and the gate allows for
+    /// it (0 failures, tests/it/run.rs).
     pub level_with_attitude: bool,
     /// Retrieval fixes search the index within max(`retrieval_radius_min_m`,
     /// `retrieval_radius_sigmas` · σ) of the estimate (defaults 60 m and 4): a far place that

@@ -330,6 +330,24 @@ impl<'a> Navigator<'a> {
             vo_matches = matches;
             times.vo = c.elapsed().as_secs_f64();
             let c = Instant::now();
+            // The AHRS's own error, where it levelled the frames and says how large: a tilt
+            // error δ moves a levelled view by h·δ on the ground (small angles), so the step
+            // carries h²(σ₁² + σ₂²) more per axis (pitch along x, roll along y), and the change
+            // of its implied velocity from the last step's (δ₀ − 2δ₁ + δ₂, over Δt) up to
+            // 3·h·√6·σ/Δt more.
+            let sigmas = |f: &CameraFrame| {
+                (f.telemetry.roll_sigma.unwrap_or(0.0), f.telemetry.pitch_sigma.unwrap_or(0.0))
+            };
+            let ((r1, p1), (r2, p2)) = (sigmas(prev), sigmas(&frame));
+            let levelled = attitude.is_some();
+            let m = m.map(|mut m| {
+                if levelled {
+                    m.cov[(0, 0)] += alt * alt * (p1 * p1 + p2 * p2);
+                    m.cov[(1, 1)] += alt * alt * (r1 * r1 + r2 * r2);
+                }
+                m
+            });
+            let tilt_sigma = if levelled { r1.max(p1).max(r2).max(p2) } else { 0.0 };
             let m = m.and_then(|m| {
                 let dt = (m.t1 - m.t0).max(1e-3);
                 if m.dtheta.abs().to_degrees() > self.cfg.max_turn_rate_deg_s * dt {
@@ -344,7 +362,9 @@ impl<'a> Navigator<'a> {
                             let dv = (rate.1 - vx).hypot(rate.2 - vy);
                             let dw = (rate.3 - w).abs().to_degrees();
                             let (lv, lw) = (
-                                self.cfg.max_accel * gap + self.cfg.vo_rate_slack,
+                                self.cfg.max_accel * gap
+                                    + self.cfg.vo_rate_slack
+                                    + 3.0 * alt * 6f64.sqrt() * tilt_sigma / dt,
                                 self.cfg.max_yaw_accel_deg_s2 * gap + self.cfg.vo_yaw_rate_slack_deg_s,
                             );
                             if dv > lv {

@@ -31,6 +31,10 @@ pub struct Telemetry {
     /// `nav::NavConfig::level_with_attitude` is set).
     pub roll: f64,
     pub pitch: f64,
+    /// σ of this roll and pitch, rad; `None`: not known, and the levelled odometry carries no
+    /// attitude error.
+    pub roll_sigma: Option<f64>,
+    pub pitch_sigma: Option<f64>,
     /// Height of the camera above the ground, m (a barometric altitude less the ground's
     /// elevation): the frames' scale, m/px = height / fx.
     pub height_m: f64,

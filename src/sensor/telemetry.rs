@@ -4,8 +4,9 @@
 //! `pitch_deg`, `heading_deg` (compass, clockwise from north), `height_m` (above the ground)
 //! or `baro_alt_m` with `ground_elev_m`, and `lat_deg`, `lon_deg` (a GNSS reading: the first is
 //! the start position; each is handed on with the first frame at or after it, to be compared
-//! with the estimate, never fused), and `heading_sigma_deg` (the compass reading's σ; without it the
-//! navigator's `compass_sigma_deg`). Each row is one sample; an empty cell is no reading. Times
+//! with the estimate, never fused), `heading_sigma_deg` (the compass reading's σ; without it the
+//! navigator's `compass_sigma_deg`), and `roll_sigma_deg`, `pitch_sigma_deg` (the AHRS's σ: the
+//! odometry levelled with its roll and pitch carries their error). Each row is one sample; an empty cell is no reading. Times
 //! strictly increase. `heading_deg` and a height are required columns; roll and pitch are 0
 //! without theirs.
 //!
@@ -32,6 +33,9 @@ pub struct TelemetrySample {
     /// Compass heading, rad clockwise from north, and its σ, rad.
     pub heading: Option<f64>,
     pub heading_sigma: Option<f64>,
+    /// σ of the roll and pitch readings, rad.
+    pub roll_sigma: Option<f64>,
+    pub pitch_sigma: Option<f64>,
     /// Height of the camera above the ground, m.
     pub height_m: Option<f64>,
     pub gnss: Option<LatLon>,
@@ -74,6 +78,8 @@ pub struct TelemetryTrack {
     pitch: Series,
     heading: Series,
     heading_sigma: Series,
+    roll_sigma: Series,
+    pitch_sigma: Series,
     height: Series,
     gnss: Vec<(f64, LatLon)>,
 }
@@ -88,6 +94,8 @@ impl TelemetryTrack {
                 (&mut k.pitch, s.pitch),
                 (&mut k.heading, s.heading),
                 (&mut k.heading_sigma, s.heading_sigma),
+                (&mut k.roll_sigma, s.roll_sigma),
+                (&mut k.pitch_sigma, s.pitch_sigma),
                 (&mut k.height, s.height_m),
             ] {
                 if let Some(v) = v {
@@ -109,8 +117,18 @@ impl TelemetryTrack {
         let (height_m, s2) = self.height.at(t, false)?;
         let (roll, s3) = self.roll.at(t, true).unwrap_or((0.0, false));
         let (pitch, s4) = self.pitch.at(t, true).unwrap_or((0.0, false));
-        let heading_sigma = self.heading_sigma.at(t, false).map(|(v, _)| v);
-        let tel = Telemetry { roll, pitch, height_m, heading, heading_sigma, heading_fresh: !s1, gnss: None };
+        let sigma = |s: &Series| s.at(t, false).map(|(v, _)| v);
+        let tel = Telemetry {
+            roll,
+            pitch,
+            roll_sigma: sigma(&self.roll_sigma),
+            pitch_sigma: sigma(&self.pitch_sigma),
+            height_m,
+            heading,
+            heading_sigma: sigma(&self.heading_sigma),
+            heading_fresh: !s1,
+            gnss: None,
+        };
         Some((tel, s1 || s2 || s3 || s4))
     }
 
@@ -134,10 +152,12 @@ impl TelemetryTrack {
 
 /// Reads `telemetry.csv` ([the layout](self)).
 pub fn read_telemetry(path: &Path) -> Result<Vec<TelemetrySample>, SourceError> {
-    const KNOWN: [&str; 10] = [
+    const KNOWN: [&str; 12] = [
         "t",
         "roll_deg",
         "pitch_deg",
+        "roll_sigma_deg",
+        "pitch_sigma_deg",
         "heading_deg",
         "heading_sigma_deg",
         "height_m",
@@ -201,6 +221,19 @@ pub fn read_telemetry(path: &Path) -> Result<Vec<TelemetrySample>, SourceError> 
                 why: "the camera must be above the ground".into(),
             });
         }
+        // A σ column, degrees: > 0 where given; in radians.
+        let sigma = |n: &str| -> Result<Option<f64>, SourceError> {
+            match get(n)? {
+                Some(v) if v <= 0.0 => Err(SourceError::Field {
+                    path: path.to_path_buf(),
+                    line: *line,
+                    field: n.into(),
+                    value: v.to_string(),
+                    why: "a σ must be > 0".into(),
+                }),
+                v => Ok(v.map(f64::to_radians)),
+            }
+        };
         let gnss = match (get("lat_deg")?, get("lon_deg")?) {
             (Some(la), Some(lo)) if la.abs() <= 90.0 && lo.abs() <= 180.0 => Some(LatLon::from_deg(la, lo)),
             (Some(la), Some(lo)) => {
@@ -219,18 +252,9 @@ pub fn read_telemetry(path: &Path) -> Result<Vec<TelemetrySample>, SourceError> 
             roll: get("roll_deg")?.map(f64::to_radians),
             pitch: get("pitch_deg")?.map(f64::to_radians),
             heading: get("heading_deg")?.map(f64::to_radians),
-            heading_sigma: match get("heading_sigma_deg")? {
-                Some(v) if v <= 0.0 => {
-                    return Err(SourceError::Field {
-                        path: path.to_path_buf(),
-                        line: *line,
-                        field: "heading_sigma_deg".into(),
-                        value: v.to_string(),
-                        why: "a σ must be > 0".into(),
-                    });
-                }
-                v => v.map(f64::to_radians),
-            },
+            heading_sigma: sigma("heading_sigma_deg")?,
+            roll_sigma: sigma("roll_sigma_deg")?,
+            pitch_sigma: sigma("pitch_sigma_deg")?,
             height_m,
             gnss,
         });
@@ -255,6 +279,8 @@ mod tests {
             pitch: None,
             heading: Some(heading_deg.to_radians()),
             heading_sigma: None,
+            roll_sigma: None,
+            pitch_sigma: None,
             height_m: Some(h),
             gnss: None,
         }

@@ -37,8 +37,13 @@ fn record_with(dir: &Path, frames: usize, extra: &[&str]) {
 /// with a fixed fix latency (a measured one would tie the answer to the machine's timing): the
 /// report, read.
 fn navigate(root: &Path, rec: &Path, format: &str, out: &Path) -> serde_json::Value {
+    navigate_with(root, rec, format, out, "")
+}
+
+/// [`navigate`] with more lines of the config's [nav] table.
+fn navigate_with(root: &Path, rec: &Path, format: &str, out: &Path, nav: &str) -> serde_json::Value {
     let (config, report) = (root.join("fixed-latency.toml"), root.join("report.json"));
-    std::fs::write(&config, "[nav]\nfix_latency = \"fixed\"\nfix_latency_s = 0.05\n").unwrap();
+    std::fs::write(&config, format!("[nav]\nfix_latency = \"fixed\"\nfix_latency_s = 0.05\n{nav}")).unwrap();
     let o = pilotage()
         .args(["run", "--format", format, "--input"])
         .arg(rec)
@@ -69,11 +74,15 @@ fn tum(p: &Path) -> Vec<[f64; 3]> {
 
 /// `pilotage eval ape tum REF EST --json`'s RMSE.
 fn ape(reference: &Path, estimate: &Path) -> f64 {
+    common::num(&ape_stats(reference, estimate), &["rmse"])
+}
+
+/// `pilotage eval ape tum REF EST --json`: rmse, mean, median, max…
+fn ape_stats(reference: &Path, estimate: &Path) -> serde_json::Value {
     let o =
         pilotage().args(["eval", "ape", "tum"]).args([reference, estimate]).arg("--json").output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    common::num(&v, &["rmse"])
+    serde_json::from_slice(&o.stdout).unwrap()
 }
 
 /// Equivalence: 300 frames recorded by `pilotage sim`, flown by `pilotage fly --dataset` (the
@@ -224,6 +233,47 @@ fn a_wider_frame_gets_the_same_map_fixes() {
     }
     eprintln!("ATE 320×240 {:.3} m, 640×480 {:.3} m", ate[0], ate[1]);
     assert!(ate[1] <= 1.2 * ate[0], "{ate:?}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// An AHRS that states its σ (issue 39: roll and pitch with σ): 600 frames of the loop on a
+/// body swaying 3° at 0.3 Hz with an AHRS whose independent per-sample error is 0.02° (as
+/// `[nav] level_with_attitude` documents, 0.06 m of false motion per frame and axis at 120 m),
+/// levelled with it. Told the σ (telemetry.csv's `roll_sigma_deg`, `pitch_sigma_deg`), the
+/// odometry carries the attitude's error and the consistency gate allows for it; not told,
+/// the gate refuses half the steps as velocity jumps. Measured: told, 0 VO failures and a mean
+/// error of 2.68 m; not told, 288 failures and 2.76 m (the map fixes bridge the refused steps,
+/// so the error hardly differs: what the σ buys is odometry that is used, not thrown away).
+#[test]
+fn an_ahrs_sigma_keeps_levelled_odometry_through_the_gate() {
+    let root = std::env::temp_dir().join(format!("pilotage-run-ahrs-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record_with(&rec, 600, &["--oscillation-deg", "3", "--attitude-std-deg", "0.02"]);
+    common::planar_tum(&rec.join("groundtruth.tum"), &root.join("truth.tum"));
+    let fly = |name: &str| {
+        let out = root.join(format!("{name}.tum"));
+        let r = navigate_with(&root, &rec, "tum", &out, "level_with_attitude = true\n");
+        let e = ape_stats(&root.join("truth.tum"), &out);
+        (common::num(&r, &["vo_failures"]), common::num(&e, &["mean"]))
+    };
+    let (told_failures, told_mean) = fly("told");
+    // The same telemetry without its σ columns.
+    let text = std::fs::read_to_string(rec.join("telemetry.csv")).unwrap();
+    let bare: Vec<String> =
+        text.lines().map(|l| l.split(',').take(7).collect::<Vec<_>>().join(",")).collect();
+    assert!(text.lines().next().unwrap().ends_with("roll_sigma_deg,pitch_sigma_deg"));
+    std::fs::write(rec.join("telemetry.csv"), bare.join("\n")).unwrap();
+    let (bare_failures, bare_mean) = fly("bare");
+    eprintln!(
+        "AHRS σ told: {told_failures} VO failures, mean error {told_mean:.2} m; not told: {bare_failures} failures, mean {bare_mean:.2} m"
+    );
+    assert!(told_failures <= 20.0, "{told_failures} VO failures with the σ told");
+    assert!(
+        bare_failures >= 5.0 * told_failures.max(10.0),
+        "{bare_failures} without against {told_failures}"
+    );
+    assert!(told_mean <= 3.0, "mean error {told_mean} m with the σ told (issue 8's fused bound)");
     std::fs::remove_dir_all(&root).ok();
 }
 

@@ -83,6 +83,11 @@ pub(super) struct SimArgs {
     /// Timing fault: no telemetry sample from `START` for `SECONDS` s (`START,SECONDS`).
     #[arg(long, value_delimiter = ',')]
     pub(super) telemetry_gap: Vec<f64>,
+    /// The AHRS's roll and pitch noise σ, degrees, independent per sample (default: the
+    /// simulator's 0.2°, not written); given, telemetry.csv also states it per sample
+    /// (`roll_sigma_deg`, `pitch_sigma_deg`), as an AHRS that reports its σ.
+    #[arg(long)]
+    pub(super) attitude_std_deg: Option<f64>,
     /// GNSS readings in telemetry.csv every this many seconds, s (default 0: only the start's,
     /// on the first row), each the truth plus Gaussian noise of --gnss-noise-m per axis.
     #[arg(long, default_value_t = 0.0)]
@@ -156,7 +161,12 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         cam,
         &route,
         &cfg,
-        pilotage::sim::SensorConfig::default(),
+        pilotage::sim::SensorConfig {
+            attitude_std_deg: a
+                .attitude_std_deg
+                .unwrap_or(pilotage::sim::SensorConfig::default().attitude_std_deg),
+            ..Default::default()
+        },
         photo,
         a.seed,
     )?
@@ -201,7 +211,12 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     let (frames_path, telemetry_path) = (a.out.join("frames.csv"), a.out.join("telemetry.csv"));
     let (mut frames_csv, mut tel) = (create(&frames_path)?, create(&telemetry_path)?);
     writeln!(frames_csv, "t,file")?;
-    writeln!(tel, "t,roll_deg,pitch_deg,heading_deg,height_m,lat_deg,lon_deg")?;
+    let ahrs_sigma = a.attitude_std_deg.map(|d| format!(",{d},{d}")).unwrap_or_default();
+    writeln!(
+        tel,
+        "t,roll_deg,pitch_deg,heading_deg,height_m,lat_deg,lon_deg{}",
+        if ahrs_sigma.is_empty() { "" } else { ",roll_sigma_deg,pitch_sigma_deg" }
+    )?;
     writeln!(csv, "t,lat_deg,lon_deg,alt_m,roll_deg,pitch_deg,yaw_deg")?;
     writeln!(
         tum,
@@ -262,7 +277,7 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
         if !gap.is_some_and(|(t0, t1)| (t0..t1).contains(&r.t)) {
             writeln!(
                 tel,
-                "{:.3},{:.4},{:.4},{:.4},{:.3},{gnss}",
+                "{:.3},{:.4},{:.4},{:.4},{:.3},{gnss}{ahrs_sigma}",
                 r.t,
                 r.roll.to_degrees(),
                 r.pitch.to_degrees(),
