@@ -33,7 +33,7 @@ fn prefix(name: &str, shipped: bool) -> PathBuf {
 
 /// Installed and run from an empty folder, `pilotage fly` finds its default route and
 /// `eval regress` its default model in the installed folder; `--models` (or `$PILOTAGE_MODELS`)
-/// points elsewhere and wins; with no shipped files anywhere, each names every place it looked. Nothing reads the
+/// points elsewhere and wins (a flight's regression fixes read the model from a copy); with no shipped files anywhere, each names every place it looked. Nothing reads the
 /// source tree (the binary's path and the current folder are the only clues it has).
 #[test]
 fn the_installed_binary_finds_its_files_from_any_folder() {
@@ -56,6 +56,19 @@ fn the_installed_binary_finds_its_files_from_any_folder() {
     assert!(out.join("trajectory.csv").is_file());
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(report["route"].as_str().unwrap().ends_with("share/pilotage/routes/survey.toml"), "{report}");
+    // `--models` to a copy of the models elsewhere: the flight's regression fixes read it.
+    let copy = p.join("my-models");
+    std::fs::create_dir_all(&copy).unwrap();
+    for e in std::fs::read_dir(p.join("share/pilotage/models")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), copy.join(e.file_name())).unwrap();
+    }
+    let args = ["--models", copy.to_str().unwrap(), "fly", "--fixes", "regression", "--max-frames", "20"];
+    let o = run(&bin, &[&args[..], &["--json", "--out", out.to_str().unwrap()]].concat(), &common::data());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let model = report["regression_model"].as_str().unwrap();
+    assert!(model.starts_with(copy.to_str().unwrap()), "{model}");
     // `--models` to a folder without the model: named, with the file it wanted.
     let empty = p.join("no-models");
     std::fs::create_dir_all(&empty).unwrap();
