@@ -22,6 +22,9 @@ pub struct SetSpec {
     /// Keep only pairs whose frames overlap at least this much (fraction of frame 1).
     pub min_overlap: f64,
     pub hard: bool,
+    /// Both views with exactly these effects instead of the `effects` draws ([`effect_sets`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub photometric: Option<crate::sim::Photometric>,
 }
 
 /// The sets of the issue-5 table.
@@ -33,6 +36,7 @@ pub fn standard_sets() -> Vec<SetSpec> {
         max_shift,
         min_overlap,
         hard,
+        photometric: None,
     };
     vec![
         s("clean", Effects::Clean, 0.0, 0.5, 0.5, false),
@@ -42,6 +46,42 @@ pub fn standard_sets() -> Vec<SetSpec> {
         s("low-texture", Effects::LowContrast, 0.0, 0.3, 0.0, true),
         s("large", Effects::Mixed, 0.3, 0.5, 0.0, true),
     ]
+}
+
+/// One camera effect at a time at the levels of issue 46's table, the rest off: `none`, then
+/// noise σ 2/4/8 grey levels, motion blur 1.5/3 px, haze 0.12/0.3, contrast 0.85/0.7, cloud
+/// shadows 3/6 (darkness 0.3), vignetting 0.2/0.4. Displacements up to 30% of the footprint.
+pub fn effect_sets() -> Vec<SetSpec> {
+    use crate::sim::Photometric;
+    let off = Photometric::default();
+    let levels: [(&'static str, Photometric); 14] = [
+        ("none", off),
+        ("noise-2", Photometric { noise_std: 2.0, ..off }),
+        ("noise-4", Photometric { noise_std: 4.0, ..off }),
+        ("noise-8", Photometric { noise_std: 8.0, ..off }),
+        ("blur-1.5", Photometric { blur_px: 1.5, ..off }),
+        ("blur-3", Photometric { blur_px: 3.0, ..off }),
+        ("haze-0.12", Photometric { haze: 0.12, ..off }),
+        ("haze-0.3", Photometric { haze: 0.3, ..off }),
+        ("contrast-0.85", Photometric { contrast: 0.85, ..off }),
+        ("contrast-0.7", Photometric { contrast: 0.7, ..off }),
+        ("clouds-3", Photometric { cloud_shadows: 3, cloud_darkness: 0.3, ..off }),
+        ("clouds-6", Photometric { cloud_shadows: 6, cloud_darkness: 0.3, ..off }),
+        ("vignetting-0.2", Photometric { vignetting: 0.2, ..off }),
+        ("vignetting-0.4", Photometric { vignetting: 0.4, ..off }),
+    ];
+    levels
+        .into_iter()
+        .map(|(name, p)| SetSpec {
+            name,
+            effects: Effects::Clean,
+            min_shift: 0.0,
+            max_shift: 0.3,
+            min_overlap: 0.0,
+            hard: false,
+            photometric: Some(p),
+        })
+        .collect()
 }
 
 /// Figures of one method on one set.
@@ -168,7 +208,10 @@ pub fn set_pairs(
     seed: u64,
 ) -> Result<Vec<Pair>, NnError> {
     let cfg = PairConfig { effects: set.effects, min_shift: set.min_shift, max_shift: set.max_shift, ..base };
-    let sampler = PairSampler::new(map, cfg, Region::HeldOut)?;
+    let mut sampler = PairSampler::new(map, cfg, Region::HeldOut)?;
+    if let Some(p) = set.photometric {
+        sampler = sampler.with_fixed_effects(p)?;
+    }
     let mut out = Vec::with_capacity(n);
     let mut k = 0u64;
     while out.len() < n {

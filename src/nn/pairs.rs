@@ -153,9 +153,22 @@ pub struct PairSampler<'a> {
     pub config: PairConfig,
     camera: Camera,
     area: GeoBounds,
+    /// Both views get these effects (each its own noise and shadows) instead of drawn ones.
+    fixed: Option<Photometric>,
 }
 
 impl<'a> PairSampler<'a> {
+    /// Both views of every pair with the effects `p` (validated) instead of the config's draws.
+    pub fn with_fixed_effects(mut self, p: Photometric) -> Result<Self, NnError> {
+        p.validate().map_err(|(field, value)| NnError::BadConfig {
+            field,
+            value: value.to_string(),
+            reason: "out of range",
+        })?;
+        self.fixed = Some(p);
+        Ok(self)
+    }
+
     pub fn new(map: &'a dyn MapSource, config: PairConfig, region: Region) -> Result<Self, NnError> {
         config.validate()?;
         let camera = config.camera()?;
@@ -166,7 +179,7 @@ impl<'a> PairSampler<'a> {
             Region::HeldOut => GeoBounds { west: split, ..b },
             Region::Whole => b,
         };
-        Ok(Self { map, config, camera, area })
+        Ok(Self { map, config, camera, area, fixed: None })
     }
 
     pub fn camera(&self) -> &Camera {
@@ -215,8 +228,10 @@ impl<'a> PairSampler<'a> {
                 (Err(e), _) | (_, Err(e)) => return Err(e.into()),
             };
             let (mut f1, mut f2) = (v1.data, v2.data);
-            let e1 = draw_effects(c.effects, &mut rng);
-            let e2 = draw_effects(c.effects, &mut rng);
+            let (e1, e2) = match self.fixed {
+                Some(p) => (p, p),
+                None => (draw_effects(c.effects, &mut rng), draw_effects(c.effects, &mut rng)),
+            };
             e1.apply(&mut f1, c.width, c.height, rng.random());
             e2.apply(&mut f2, c.width, c.height, rng.random());
             return Ok(Pair {

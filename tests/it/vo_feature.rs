@@ -326,3 +326,24 @@ fn the_frame_cache_changes_no_answer() {
     assert!(e.contains("features 500") && e.contains("features 2000"), "{e}");
     assert!(d1.len() > 100 && !d2.is_empty());
 }
+
+/// `pilotage eval vo --by-effect` (issue 46's table): one effect at a time on the same held-out
+/// pairs. Six cloud shadows, drawn anew on each view, break feature VO far more often than no
+/// effect at all (measured on 200 pairs: 60.5% against 8.5% failed; on these 40, 65% against
+/// 10%), the hybrid answers every pair, and the report states each set's camera effects.
+#[test]
+fn eval_vo_by_effect_reports_failures_per_effect() {
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .env("PILOTAGE_DATA", common::data())
+        .args(["eval", "vo", "--by-effect", "--sets", "none,clouds-6", "--pairs", "40", "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let sets = v["sets"].as_array().unwrap();
+    let failed = |i: usize, m: &str| 1.0 - common::num(&sets[i], &[m, "answered"]);
+    eprintln!("features failed: none {:.3}, clouds-6 {:.3}", failed(0, "features"), failed(1, "features"));
+    assert_eq!(sets[1]["set"]["photometric"]["cloud_shadows"], 6, "{}", sets[1]["set"]);
+    assert!(failed(1, "features") >= failed(0, "features") + 0.3, "{v}");
+    assert!(failed(0, "hybrid") == 0.0 && failed(1, "hybrid") == 0.0, "{v}");
+}

@@ -19,9 +19,15 @@ pub struct EvalVoArgs {
     pairs: usize,
     #[arg(long, default_value_t = 7)]
     seed: u64,
-    /// Only these sets (comma-separated: clean, mixed, blur, haze, low-texture, large).
+    /// Only these sets (comma-separated: clean, mixed, blur, haze, low-texture, large; with
+    /// --by-effect none, noise-2, noise-4, noise-8, blur-1.5, blur-3, haze-0.12, haze-0.3,
+    /// contrast-0.85, contrast-0.7, clouds-3, clouds-6, vignetting-0.2, vignetting-0.4).
     #[arg(long)]
     sets: Option<String>,
+    /// One camera effect at a time at issue 46's levels (src/eval/vo.rs `effect_sets`) instead
+    /// of the standard sets.
+    #[arg(long)]
+    by_effect: bool,
     #[command(flatten)]
     threads: crate::threads::Threads,
     /// Print one JSON object instead of the table.
@@ -46,13 +52,12 @@ pub fn run(a: EvalVoArgs) -> Result<(), Box<dyn std::error::Error>> {
     };
     let base = PairConfig::default();
     let hybrid = HybridOdometry::load(&model, base.camera()?)?;
-    let mut sets = vo::standard_sets();
+    let mut sets = if a.by_effect { vo::effect_sets() } else { vo::standard_sets() };
     if let Some(only) = &a.sets {
         let want: Vec<&str> = only.split(',').map(str::trim).collect();
         if let Some(bad) = want.iter().find(|w| !sets.iter().any(|s| s.name == **w)) {
-            return Err(
-                format!("--sets: no set {bad:?} (clean, mixed, blur, haze, low-texture, large)").into()
-            );
+            let names: Vec<&str> = sets.iter().map(|s| s.name).collect();
+            return Err(format!("--sets: no set {bad:?} ({})", names.join(", ")).into());
         }
         sets.retain(|s| want.contains(&s.name));
     }

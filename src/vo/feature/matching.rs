@@ -23,6 +23,39 @@ impl FrameFeatures {
     }
 }
 
+/// `frame` with its grey levels stretched linearly so that the darkest and the brightest
+/// `percent` % of its pixels reach 0 and 255 (0: the frame as it is). FAST's corner threshold
+/// is in grey levels, so a hazy, dim or flat-lit frame (or the Longmont tiles' own narrow
+/// range) yields few corners; ORB's binary tests are unchanged by a monotone stretch.
+pub fn stretched(frame: &[u8], percent: f64) -> std::borrow::Cow<'_, [u8]> {
+    if !(percent > 0.0 && percent < 50.0) || frame.is_empty() {
+        return std::borrow::Cow::Borrowed(frame);
+    }
+    let mut hist = [0usize; 256];
+    for &v in frame {
+        hist[v as usize] += 1;
+    }
+    let tail = (percent / 100.0 * frame.len() as f64).ceil() as usize;
+    let level = |order: &mut dyn Iterator<Item = usize>| {
+        let mut acc = 0;
+        for i in order {
+            acc += hist[i];
+            if acc >= tail.max(1) {
+                return i;
+            }
+        }
+        0
+    };
+    let (lo, hi) = (level(&mut (0..256)), level(&mut (0..256).rev()));
+    if hi <= lo {
+        return std::borrow::Cow::Borrowed(frame);
+    }
+    let scale = 255.0 / (hi - lo) as f64;
+    let lut: Vec<u8> =
+        (0..256).map(|v| ((v as f64 - lo as f64) * scale).round().clamp(0.0, 255.0) as u8).collect();
+    std::borrow::Cow::Owned(frame.iter().map(|&v| lut[v as usize]).collect())
+}
+
 /// Detects and describes a grey `width`×`height` frame's features with `cfg`'s detector.
 pub fn detect_features(
     frame: &[u8],
@@ -30,6 +63,8 @@ pub fn detect_features(
     height: u32,
     cfg: &OrbConfig,
 ) -> Result<FrameFeatures, FeatureError> {
+    let frame = stretched(frame, cfg.stretch_percent);
+    let frame = &frame[..];
     let m = to_mat(frame, width, height)?;
     let mut detector: core::Ptr<features2d::Feature2D> = if cfg.sift {
         features2d::SIFT::create(cfg.features, 3, 0.04, 10.0, 1.6)?.into()
@@ -380,5 +415,17 @@ mod tests {
                 assert_eq!(unsafe { hamming_knn_popcnt(&a, &b, k) }, want);
             }
         }
+    }
+
+    #[test]
+    fn a_stretch_spans_the_grey_range_and_keeps_the_order() {
+        let frame: Vec<u8> = (0..1000).map(|i| 100 + (i % 51) as u8).collect();
+        let s = super::stretched(&frame, 1.0);
+        assert_eq!((*s.iter().min().unwrap(), *s.iter().max().unwrap()), (0, 255));
+        let mut pairs: Vec<(u8, u8)> = frame.iter().copied().zip(s.iter().copied()).collect();
+        pairs.sort();
+        assert!(pairs.windows(2).all(|w| w[0].1 <= w[1].1), "the order of grey levels is kept");
+        assert!(matches!(super::stretched(&frame, 0.0), std::borrow::Cow::Borrowed(_)));
+        assert!(matches!(super::stretched(&[7u8; 100], 1.0), std::borrow::Cow::Borrowed(_)));
     }
 }

@@ -64,6 +64,13 @@ pub struct OrbConfig {
     /// match. n = `affine_tilts` (0: off, the default; 5 in the ASIFT paper). About 40
     /// simulated views per frame at n = 5: for real oblique photographs, not 10 Hz VO.
     pub affine_tilts: i32,
+    /// Before detection, each frame's grey levels are stretched so that its darkest and
+    /// brightest `stretch_percent` % reach 0 and 255 (`stretched` in matching.rs; default 0:
+    /// off). Measured at 1% with 1000 features, `pilotage eval vo --by-effect` (200 pairs a
+    /// set): feature failures on effect-free pairs 8.5% → 0, haze 0.3 20.5% → 3%, 3 cloud
+    /// shadows 45% → 7.5%; the default flight: 232 VO failures → 0, no frame lost, fused mean
+    /// 1.44 → 1.49 m, but VO-only drift 0.94 → 1.19% per 100 m (issue 46).
+    pub stretch_percent: f64,
 }
 
 /// The transform RANSAC fits between the matched features.
@@ -86,6 +93,7 @@ impl Default for OrbConfig {
             ransac_px: 2.0,
             min_inliers: 15,
             affine_tilts: 0,
+            stretch_percent: 0.0,
         }
     }
 }
