@@ -137,6 +137,10 @@ pub struct Estimate {
     /// Heading, rad clockwise from north, and its σ.
     pub yaw: f64,
     pub yaw_std: f64,
+    /// The filter's whole state covariance, row-major, N × N in the order of
+    /// `pilotage_filters::state::NAMES` (position, velocity, heading, VO scale, the clone, the
+    /// fixes' shared offset): the blocks above are parts of it.
+    pub covariance: Vec<f64>,
     /// The odometry's fuse outcome; `None` on the first frame and when VO failed.
     pub odometry: Option<FuseOutcome>,
     /// The odometry found no usable motion between this frame and the previous one.

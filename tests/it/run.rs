@@ -277,6 +277,45 @@ fn an_ahrs_sigma_keeps_levelled_odometry_through_the_gate() {
     std::fs::remove_dir_all(&root).ok();
 }
 
+/// `--format jsonl`: one JSON object per estimate with everything the navigator returns (issue
+/// 39: lat/lon, north/east, velocity, heading, the full covariance, health, resets, the
+/// measurement records): 30 lines for 30 frames, times increasing, the whole 11 × 11 state
+/// covariance symmetric, its position block the `position_cov` beside it.
+#[test]
+fn jsonl_estimates_carry_the_whole_covariance() {
+    let root = std::env::temp_dir().join(format!("pilotage-run-jsonl-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 30);
+    let out = root.join("est.jsonl");
+    navigate(&root, &rec, "jsonl", &out);
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 30);
+    let mut last = f64::NEG_INFINITY;
+    for e in &lines {
+        let t = common::num(e, &["t"]);
+        assert!(t > last, "{t} after {last}");
+        last = t;
+        for k in ["estimate", "estimate_ne", "velocity_ne", "yaw", "yaw_std", "health", "resets", "lost"] {
+            assert!(!e[k].is_null(), "{k} missing: {e}");
+        }
+        let c: Vec<f64> = e["covariance"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        assert_eq!(c.len(), 121);
+        for i in 0..11 {
+            assert!(c[i * 11 + i] >= 0.0);
+            for j in 0..11 {
+                assert!((c[i * 11 + j] - c[j * 11 + i]).abs() <= 1e-9 * c[i * 11 + j].abs().max(1e-12));
+            }
+        }
+        let pc = &e["position_cov"];
+        assert_eq!(c[0], pc[0][0].as_f64().unwrap());
+        assert_eq!(c[1], pc[0][1].as_f64().unwrap());
+        assert_eq!(c[12], pc[1][1].as_f64().unwrap());
+    }
+    std::fs::remove_dir_all(&root).ok();
+}
+
 /// GNSS monitoring (issue 39: GNSS is read, never fused): 300 frames of the loop with a GNSS
 /// reading every second (the truth plus 1.5 m of noise per axis), then the same recording with
 /// the readings dragged north at 2 m/s from t = 15 s, as a spoofer drags a receiver. Honest,
