@@ -3,7 +3,7 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
+use rand_distr::{Distribution, StandardNormal};
 
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -14,8 +14,13 @@ pub struct Photometric {
     pub contrast: f64,
     /// Output = 255·(v/255)^gamma (default 1).
     pub gamma: f64,
-    /// Gaussian noise σ, grey levels (default 0).
+    /// Gaussian noise σ, grey levels (default 0): the sensor's read (dark) noise.
     pub noise_std: f64,
+    /// Shot noise: the noise variance grows by this many grey levels² per grey level of
+    /// signal (default 0). With `noise_std` it is EMVA 1288's linear camera model,
+    /// σ²(y) = σ_d² + K·y for a signal of y grey levels above dark, K the system gain in grey
+    /// levels per electron: `noise_std` 1 and `shot_noise` 0.04 give σ 2.47 at mid-grey.
+    pub shot_noise: f64,
     /// Linear motion blur length, px (default 0), along `blur_angle_deg` (image x = 0°).
     pub blur_px: f64,
     pub blur_angle_deg: f64,
@@ -38,6 +43,7 @@ impl Default for Photometric {
             contrast: 1.0,
             gamma: 1.0,
             noise_std: 0.0,
+            shot_noise: 0.0,
             blur_px: 0.0,
             blur_angle_deg: 0.0,
             haze: 0.0,
@@ -69,8 +75,12 @@ impl Photometric {
                 return Err((f, v));
             }
         }
-        let nonneg =
-            [("noise_std", self.noise_std), ("blur_px", self.blur_px), ("cloud_size", self.cloud_size)];
+        let nonneg = [
+            ("noise_std", self.noise_std),
+            ("shot_noise", self.shot_noise),
+            ("blur_px", self.blur_px),
+            ("cloud_size", self.cloud_size),
+        ];
         for (f, v) in nonneg {
             if !(v.is_finite() && v >= 0.0) {
                 return Err((f, v));
@@ -155,14 +165,38 @@ impl Photometric {
                 }
             }
         }
-        let noise = (self.noise_std > 0.0).then(|| Normal::new(0.0, self.noise_std).expect("validated σ"));
+        let noisy = self.noise_std > 0.0 || self.shot_noise > 0.0;
+        let read_var = self.noise_std * self.noise_std;
         for (o, v) in img.iter_mut().zip(f) {
             let mut x = 128.0 + (v - 128.0) * self.contrast + self.brightness;
             x = 255.0 * (x.clamp(0.0, 255.0) / 255.0).powf(self.gamma);
-            if let Some(d) = &noise {
-                x += d.sample(&mut rng);
+            if noisy {
+                let z: f64 = StandardNormal.sample(&mut rng);
+                x += (read_var + self.shot_noise * x).sqrt() * z;
             }
             *o = x.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The variance of a flat frame's noise at two grey levels: EMVA 1288's σ_d² + K·y (and
+    /// the 1/12 of rounding to whole grey levels).
+    #[test]
+    fn shot_noise_grows_with_the_signal() {
+        let p = Photometric { noise_std: 1.0, shot_noise: 0.04, ..Default::default() };
+        for level in [32u8, 200] {
+            let mut img = vec![level; 320 * 240];
+            p.apply(&mut img, 320, 240, 7);
+            let n = img.len() as f64;
+            let mean = img.iter().map(|&v| v as f64).sum::<f64>() / n;
+            let var = img.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+            let want = 1.0 + 0.04 * level as f64 + 1.0 / 12.0;
+            assert!((var / want - 1.0).abs() < 0.05, "level {level}: variance {var}, model {want}");
+            assert!((mean - level as f64).abs() < 0.05, "level {level}: mean {mean}");
         }
     }
 }

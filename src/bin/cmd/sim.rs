@@ -46,6 +46,10 @@ pub(super) struct SimArgs {
     /// Photometric: Gaussian noise σ, grey levels.
     #[arg(long, default_value_t = 0.0)]
     pub(super) noise_std: f64,
+    /// Photometric: shot noise, grey levels² of variance per grey level of signal (EMVA
+    /// 1288's K; with --noise-std as the read noise: 1 and 0.04 give σ 2.47 at mid-grey).
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) shot_noise: f64,
     /// Photometric: brightness offset, grey levels.
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub(super) brightness: f64,
@@ -117,6 +121,7 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     };
     let photo = pilotage::sim::Photometric {
         noise_std: a.noise_std,
+        shot_noise: a.shot_noise,
         brightness: a.brightness,
         contrast: a.contrast,
         gamma: a.gamma,
