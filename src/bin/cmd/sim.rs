@@ -96,6 +96,7 @@ pub(super) struct SimArgs {
     /// on the first row), each the truth plus Gaussian noise of --gnss-noise-m per axis.
     #[arg(long, default_value_t = 0.0)]
     pub(super) gnss_every: f64,
+    /// The noise σ of those GNSS readings, m, each horizontal axis.
     #[arg(long, default_value_t = 1.5)]
     pub(super) gnss_noise_m: f64,
     /// Also record the camera as a video, `video.mkv` (FFV1, lossless), with its frames'
@@ -216,7 +217,8 @@ pub(super) fn sim(a: SimArgs) -> Result<(), Box<dyn std::error::Error>> {
     let (frames_path, telemetry_path) = (a.out.join("frames.csv"), a.out.join("telemetry.csv"));
     let (mut frames_csv, mut tel) = (create(&frames_path)?, create(&telemetry_path)?);
     writeln!(frames_csv, "t,file")?;
-    let ahrs_sigma = a.attitude_std_deg.map(|d| format!(",{d},{d}")).unwrap_or_default();
+    // A σ of 0 (a perfect AHRS) is not a σ telemetry.csv may state: no columns then.
+    let ahrs_sigma = a.attitude_std_deg.filter(|d| *d > 0.0).map(|d| format!(",{d},{d}")).unwrap_or_default();
     writeln!(
         tel,
         "t,roll_deg,pitch_deg,heading_deg,height_m,lat_deg,lon_deg{}",
