@@ -14,11 +14,17 @@ pub struct RefineConfig {
     pub min_score: f64,
     /// Fraction of the frame on each side left out of the grid (border, warp edges).
     pub margin: f64,
+    /// σ of a Gaussian, px, that smooths frame 1 and the warped frame 2 before the
+    /// correlation (default 1; 0: off). Sensor noise is white and the ground's texture is
+    /// not: at σ 1 the noise falls about 3.5× (1/(2√π σ)) and the texture much less, so the
+    /// patches of a noisy frame keep their correlation peak above `min_score`
+    /// (docs/camera.md).
+    pub smooth_sigma: f64,
 }
 
 impl Default for RefineConfig {
     fn default() -> Self {
-        Self { grid: (12, 9), patch: 31, search: 4, min_score: 0.7, margin: 0.12 }
+        Self { grid: (12, 9), patch: 31, search: 4, min_score: 0.7, margin: 0.12, smooth_sigma: 1.0 }
     }
 }
 
@@ -195,7 +201,28 @@ pub fn refine_homography(
     if f1.len() != f2.len() {
         return Err(FeatureError::BadFrame { width, height, len: f1.len() });
     }
-    let warped = crate::cv::warp_inverse(&m2, h0)?;
+    let mut warped = crate::cv::warp_inverse(&m2, h0)?;
+    let smoothed;
+    let f1 = if cfg.smooth_sigma > 0.0 {
+        let smooth = |m: &Mat| -> Result<Mat, FeatureError> {
+            let mut out = Mat::default();
+            let s = cfg.smooth_sigma;
+            opencv::imgproc::gaussian_blur(
+                m,
+                &mut out,
+                core::Size::new(0, 0),
+                s,
+                s,
+                core::BORDER_REFLECT_101,
+            )?;
+            Ok(out)
+        };
+        warped = smooth(&warped)?;
+        smoothed = smooth(&to_mat(f1, width, height)?)?;
+        smoothed.data_bytes()?
+    } else {
+        f1
+    };
     let wdata = warped.data_bytes()?;
     if wdata.len() != f1.len() {
         return Err(FeatureError::BadFrame { width, height, len: wdata.len() });
