@@ -68,6 +68,20 @@ pub struct Speed {
     pub fix_request_ms: f64,
 }
 
+/// χ²'s 99.73% point at 2 degrees of freedom (the 3σ of one dimension): −2 ln(1 − 0.9973).
+pub const CHI2_2_3SIGMA: f64 = 11.829;
+
+/// The squared Mahalanobis distance of a step's horizontal error under its position
+/// covariance (NaN when the covariance is singular or not finite).
+pub fn position_d2(s: &Step) -> f64 {
+    let m = nalgebra::Matrix2::from_fn(|i, j| s.position_cov[i][j]);
+    let e = nalgebra::Vector2::new(s.estimate_ne.0 - s.truth_ne.0, s.estimate_ne.1 - s.truth_ne.1);
+    match m.try_inverse() {
+        Some(inv) if m.determinant() > 0.0 => (e.transpose() * inv * e)[0],
+        _ => f64::NAN,
+    }
+}
+
 /// What `pilotage fly` prints and writes to report.json.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Summary {
@@ -76,6 +90,11 @@ pub struct Summary {
     pub fused: Errors,
     pub heading_error_mean_deg: f64,
     pub heading_error_max_deg: f64,
+    /// Share of frames whose horizontal error lies outside the estimate's own 3σ ellipse: its
+    /// squared Mahalanobis distance under the reported position covariance above χ²₂'s
+    /// 99.73% point, 11.83 (0.27% for an honest covariance; a frame with a singular or
+    /// non-finite covariance counts as outside).
+    pub beyond_3sigma: f64,
     /// RPE over 1 s (10 frames at 10 Hz), translation, m.
     pub rpe_1s_rmse: f64,
     pub vo_only: Errors,
@@ -144,6 +163,7 @@ impl Summary {
         let vc = ne_trajectory(s, |s| s.vo_compass_ne, |s| s.vo_compass_yaw);
         let fe: Vec<f64> = s.iter().filter_map(|s| s.fix_only_error).collect();
         let h: Vec<f64> = s.iter().map(|s| s.heading_error.abs().to_degrees()).collect();
+        let outside = s.iter().filter(|s| position_d2(s).is_nan() || position_d2(s) > CHI2_2_3SIGMA).count();
         let rate = (s.len() as f64 - 1.0) / duration_s.max(1e-9);
         let delta = (rate.round() as usize).max(1);
         let rpe = traj::rpe(
@@ -216,6 +236,7 @@ impl Summary {
             fused: errors(&e, ate(&fused))?,
             heading_error_mean_deg: h.iter().sum::<f64>() / n,
             heading_error_max_deg: h.iter().copied().fold(0.0, f64::max),
+            beyond_3sigma: outside as f64 / n,
             rpe_1s_rmse: rpe,
             vo_only: errors(&ve, ate(&vo))?,
             vo_compass: errors(&vce, ate(&vc))?,
@@ -287,6 +308,11 @@ impl Summary {
             o,
             "heading error mean {:.2}°, max {:.2}°; RPE (1 s) rmse {:.3} m",
             self.heading_error_mean_deg, self.heading_error_max_deg, self.rpe_1s_rmse
+        );
+        let _ = writeln!(
+            o,
+            "consistency: {:.2}% of the frames outside the estimate's own 3σ ellipse (0.27% for an honest covariance)",
+            100.0 * self.beyond_3sigma
         );
         let f = &self.fixes;
         let _ = writeln!(

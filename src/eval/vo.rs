@@ -105,6 +105,10 @@ pub struct MethodStats {
     /// Of the answered: share whose error lies within 1σ of the reported covariance, per axis
     /// (dx, dy, dθ) averaged.
     pub within_1sigma: f64,
+    /// Of the answered: the 68.3% quantile of |error| / σ per axis (dx, dy, dθ), σ from the
+    /// reported covariance: 1 where the σ is honest, below 1 where it is conservative (the
+    /// factor that would make it honest).
+    pub z68: [f64; 3],
     /// Mean wall time per pair, ms (this machine, libtorch's thread count as set).
     pub ms_per_pair: f64,
 }
@@ -170,8 +174,12 @@ fn stats(answers: &[Option<Answer>], pairs: &[Pair], ms: f64) -> MethodStats {
     let mut rot = Vec::new();
     let mut within10 = 0usize;
     let mut in1 = 0usize;
+    let mut z: [Vec<f64>; 3] = Default::default();
     for (a, p) in answers.iter().zip(pairs) {
         if let Some(a) = a {
+            for (k, v) in z.iter_mut().enumerate() {
+                v.push(a.z[k]);
+            }
             let gsd = p.footprint / p.width as f64;
             px.push(a.err_m / gsd);
             pct.push(100.0 * a.err_m / p.footprint);
@@ -197,6 +205,7 @@ fn stats(answers: &[Option<Answer>], pairs: &[Pair], ms: f64) -> MethodStats {
         median_rot_deg: q(&mut rot, 0.5),
         within_10pct: within10 as f64 / n,
         within_1sigma: if answered == 0 { f64::NAN } else { in1 as f64 / (3 * answered) as f64 },
+        z68: z.map(|mut v| q(&mut v, 0.683)),
         ms_per_pair: ms,
     }
 }

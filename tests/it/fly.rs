@@ -41,6 +41,10 @@ fn the_default_flight_stays_bounded_and_writes_its_files() {
     assert!(num(s, &["vo_failures"]) <= 0.02 * frames, "{} VO failures", s["vo_failures"]);
     assert!(num(s, &["lost_frames"]) <= 0.01 * frames, "{} lost frames", s["lost_frames"]);
     assert!(mean <= 2.0 && max <= 6.0, "fused mean {mean} m, max {max} m (issue 46)");
+    // The error stays inside the report's own 3σ: an honest covariance leaves 0.27% of the
+    // frames outside; a flight's frames are correlated, so allow 1% (measured: 0%).
+    let outside = num(s, &["beyond_3sigma"]);
+    assert!(outside <= 0.01, "{:.2}% of the frames outside 3σ", 100.0 * outside);
     // The report states the camera: the realistic one.
     assert_eq!(r["config"]["photometric"]["shot_noise"].as_f64(), Some(0.059));
     // The filter helps: the fused estimate beats both baselines by a wide margin.
@@ -245,6 +249,16 @@ fn pilotage_config_prints_a_file_that_fly_accepts() {
     let o = std::process::Command::new(bin).args(["config", "--config"]).arg(&f).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("fix_every = 2.5"));
+    // Every shipped config reads: the middle-effects camera sets its fields over the realistic
+    // camera's (its shot noise kept).
+    let mid =
+        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/configs/middle-effects.toml");
+    let o = std::process::Command::new(bin).args(["config", "--config"]).arg(&mid).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t = String::from_utf8_lossy(&o.stdout).into_owned();
+    for key in ["noise_std = 4.0", "shot_noise = 0.059", "cloud_shadows = 3", "blur_px = 1.5"] {
+        assert!(t.contains(key), "{key} missing from:\n{t}");
+    }
     // A partial [nav.filter] keeps the navigator's other filter settings.
     std::fs::write(&f, "[nav.filter]\naccel_noise = 1.5\n").unwrap();
     let o = std::process::Command::new(bin).args(["config", "--config"]).arg(&f).output().unwrap();
@@ -362,16 +376,17 @@ fn retrieval_fixes_fly_the_145m_survey() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The perfect camera (fixtures/configs/perfect-camera.toml) over the first 1500 frames of the
-/// survey: the config turns every effect of the default camera off, and the flight holds issue
-/// 46's bounds for the fused estimate (mean ≤ 2 m, max ≤ 6 m; the whole survey: docs/camera.md).
+/// The perfect camera (fixtures/configs/perfect-camera.toml) over the whole survey: the config
+/// turns every effect of the default camera off, and the flight holds issue 46's bounds for the
+/// fused estimate, which are the whole flight's (mean ≤ 2 m, max ≤ 6 m; docs/camera.md: 1.50 and
+/// 4.63 m; over the first 1500 frames alone, start included, the mean is 2.05 m).
 #[test]
 fn the_perfect_camera_config_turns_every_effect_off() {
     let dir = std::env::temp_dir().join(format!("pilotage-perfect-{}", std::process::id()));
     let cfg =
         std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/configs/perfect-camera.toml");
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-        .args(["fly", "--json", "--max-frames", "1500", "--config"])
+        .args(["fly", "--json", "--config"])
         .arg(&cfg)
         .arg("--out")
         .arg(&dir)
@@ -383,7 +398,7 @@ fn the_perfect_camera_config_turns_every_effect_off() {
     let p: pilotage::sim::Photometric = serde_json::from_value(v["config"]["photometric"].clone()).unwrap();
     assert!(p.is_perfect(), "{p:?}");
     let s = &v["summary"];
-    assert_eq!(num(s, &["speed", "frames"]), 1500.0);
+    assert_eq!(num(s, &["speed", "frames"]), 5122.0);
     let (mean, max) = (num(s, &["fused", "mean"]), num(s, &["fused", "max"]));
     assert!(mean <= 2.0 && max <= 6.0, "fused mean {mean} m, max {max} m");
     std::fs::remove_dir_all(&dir).ok();
