@@ -9,8 +9,9 @@
 //! odometry since then (its delay horizon). One request is in flight at a time.
 //!
 //! Beside the fused estimate it keeps the two baselines that issue 8 compares against: VO-only
-//! dead reckoning (a second filter fed the same odometry and nothing else) and fixes-only (the
-//! last map fix that passed the quality checks, held until the next one, no filter).
+//! dead reckoning (a second filter fed the same odometry and nothing else, with its VO scale
+//! held at one) and fixes-only (the last map fix that passed the quality checks, held until the
+//! next one, no filter).
 //!
 //! Fix policy, and why:
 //! - the map matcher answers only when its NCC peak is strong and distinct (`min_fix_score`,
@@ -122,13 +123,22 @@ impl<'a> Navigator<'a> {
             std_velocity: 20.0,
             ..InitialState::default()
         };
+        // VO-only dead reckoning has no absolute reference, so the VO scale is unobservable to
+        // it: estimated, it wanders with the linearisation (the odometry's Jacobian in the scale
+        // is the displacement, which the same odometry sets) and turns into drift. It holds the
+        // scale at the nominal 1 (σ 1e-5, the variance floor's, and no scale noise). VO +
+        // compass stays the fused filter without its fixes.
+        let baseline = (
+            crate::filters::Config { scale_noise: 0.0, ..cfg.filter },
+            InitialState { std_scale: 1e-5, ..init },
+        );
         Ok(Self {
             cfg,
             vo: Box::new(FeatureOdometry { orb: cfg.orb, ..FeatureOdometry::new(camera) }),
             fix_source,
             origin,
             ekf: Ekf::new(cfg.filter, init)?,
-            dead_reckoning: Ekf::new(cfg.filter, init)?,
+            dead_reckoning: Ekf::new(baseline.0, baseline.1)?,
             vo_compass: Ekf::new(cfg.filter, init)?,
             last: None,
             vo_ref: None,

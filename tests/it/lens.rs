@@ -80,9 +80,12 @@ fn a_distorted_recording_flies_with_its_calibration_as_the_ideal_one() {
         );
     }
     let [i, c, b] = &runs;
+    // The calibration leaves nothing of the lens's bending: no worse than the ideal flight by
+    // more than 10% (the undistorted frames are resampled, so the two flights' VO differ frame
+    // by frame and either may come out ahead: measured calibrated 1.59 m mean, ideal 1.78 m).
     for k in ["mean", "max"] {
         assert!(
-            (fused(c, k) - fused(i, k)).abs() <= 0.1 * fused(i, k),
+            fused(c, k) <= 1.1 * fused(i, k),
             "fused {k}: calibrated {}, ideal {}",
             fused(c, k),
             fused(i, k)

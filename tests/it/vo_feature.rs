@@ -181,12 +181,12 @@ fn the_covariance_follows_the_inlier_geometry() {
     // for the fit on other pairs; the upper half of σ holds the larger errors.
     assert!((0.54..=0.82).contains(&within), "{within}");
     assert!(high > 1.5 * low, "median error {high} (uncertain half) vs {low}");
-    // With the default floor (0.15 px) nothing is tighter than the floor.
+    // With the default floor (`sigma_px`) nothing is tighter than the floor.
     let floored = FeatureOdometry::new(base.camera().unwrap());
     let p = &set_pairs(&map, base, &standard_sets()[0], 1, 7).unwrap()[0];
     let o = floored.measure(&p.f1, 0.0, &p.f2, 0.1, p.altitude).unwrap();
     let gsd = p.footprint / p.width as f64;
-    assert!(o.cov[(0, 0)].sqrt() >= 0.15 * gsd - 1e-12);
+    assert!(o.cov[(0, 0)].sqrt() >= floored.sigma_px * gsd - 1e-12);
 }
 
 /// Levelling by the attitude: frames rendered through the camera model at one place and one

@@ -72,8 +72,11 @@ pub struct FeatureOdometry {
     pub orb: OrbConfig,
     pub refine: RefineConfig,
     /// Position noise of the refined homography at the frame centre, px (1σ per axis; default
-    /// 0.15). tests/it/vo_feature.rs measures 0.023 px mean, 0.047 px max on rendered same-date
-    /// frames; the margin is for real cameras (blur, noise, parallax, rolling shutter).
+    /// 0.05; the turn's σ is this over the quarter-height lever, × √2). On the held-out pairs
+    /// of `pilotage eval vo --by-effect` through the realistic camera's noise and vignetting
+    /// (the `camera` set) the 68.3% quantile of |error| / σ is 0.50–0.60 per axis: twice the
+    /// measured noise, the margin for what the simulator leaves out (parallax, rolling
+    /// shutter); under noise σ 8 it is about 1 (docs/camera.md).
     pub sigma_px: f64,
     /// κ of the covariance from the inlier geometry: the refined homography's inliers (n of
     /// them, RMS residual r px, RMS spread s px about their centroid) give σ = κ·r/√n px per
@@ -104,7 +107,7 @@ impl FeatureOdometry {
             camera,
             orb: OrbConfig::default(),
             refine: RefineConfig::default(),
-            sigma_px: 0.15,
+            sigma_px: 0.05,
             geometry_gain: 3.0,
             max_scale_change: 0.15,
             max_anisotropy: 0.1,
