@@ -163,7 +163,7 @@ impl Summary {
         let vc = ne_trajectory(s, |s| s.vo_compass_ne, |s| s.vo_compass_yaw);
         let fe: Vec<f64> = s.iter().filter_map(|s| s.fix_only_error).collect();
         let h: Vec<f64> = s.iter().map(|s| s.heading_error.abs().to_degrees()).collect();
-        let outside = s.iter().filter(|s| position_d2(s).is_nan() || position_d2(s) > CHI2_2_3SIGMA).count();
+        let outside = s.iter().map(position_d2).filter(|d2| d2.is_nan() || *d2 > CHI2_2_3SIGMA).count();
         let rate = (s.len() as f64 - 1.0) / duration_s.max(1e-9);
         let delta = (rate.round() as usize).max(1);
         let rpe = traj::rpe(

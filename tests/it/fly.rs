@@ -378,8 +378,8 @@ fn retrieval_fixes_fly_the_145m_survey() {
 
 /// The perfect camera (fixtures/configs/perfect-camera.toml) over the whole survey: the config
 /// turns every effect of the default camera off, and the flight holds issue 46's bounds for the
-/// fused estimate, which are the whole flight's (mean ≤ 2 m, max ≤ 6 m; docs/camera.md: 1.50 and
-/// 4.63 m; over the first 1500 frames alone, start included, the mean is 2.05 m).
+/// fused estimate, which are the whole flight's (mean ≤ 2 m, max ≤ 6 m; docs/camera.md: 1.39 and
+/// 4.06 m; over the first 1500 frames alone, start included, the mean is 1.95–2.05 m).
 #[test]
 fn the_perfect_camera_config_turns_every_effect_off() {
     let dir = std::env::temp_dir().join(format!("pilotage-perfect-{}", std::process::id()));

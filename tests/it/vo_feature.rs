@@ -189,6 +189,35 @@ fn the_covariance_follows_the_inlier_geometry() {
     assert!(o.cov[(0, 0)].sqrt() >= floored.sigma_px * gsd - 1e-12);
 }
 
+/// The VO σ's floor (`sigma_px`) is calibrated on the held-out pairs through the realistic
+/// camera's noise and vignetting (`eval vo --by-effect`'s `camera` set, seed 7): the 68.3%
+/// quantile of |error| / σ per translation axis is 0.54 / 0.60 on 200 pairs, twice the
+/// measured noise (docs/camera.md). Bounds: never overconfident (≤ 1), and not more than about
+/// 3× conservative (≥ 0.3; the old 0.15 px floor gave about 0.2).
+#[cfg(feature = "nn")]
+#[test]
+fn the_vo_sigma_is_calibrated_on_the_realistic_camera() {
+    use pilotage::eval::vo::{answer, effect_sets, set_pairs};
+    let map = common::wv3();
+    let base = pilotage::nn::PairConfig::default();
+    let vo = FeatureOdometry::new(base.camera().unwrap());
+    let set = effect_sets().into_iter().find(|s| s.name == "camera").unwrap();
+    let mut z: [Vec<f64>; 2] = Default::default();
+    for p in set_pairs(&map, base, &set, 80, 7).unwrap() {
+        let Ok(o) = vo.measure(&p.f1, 0.0, &p.f2, 0.1, p.altitude) else { continue };
+        let a = answer(&p, &o);
+        z[0].push(a.z[0]);
+        z[1].push(a.z[1]);
+    }
+    for (axis, mut v) in z.into_iter().enumerate() {
+        assert!(v.len() >= 76, "{} of 80 pairs answered", v.len());
+        v.sort_by(f64::total_cmp);
+        let z68 = pilotage::stats::quantile_sorted(&v, 0.683);
+        eprintln!("axis {axis}: z68 {z68:.3} over {} answers", v.len());
+        assert!((0.3..=1.0).contains(&z68), "axis {axis}: z68 {z68}");
+    }
+}
+
 /// Levelling by the attitude: frames rendered through the camera model at one place and one
 /// heading but different roll and pitch look shifted by h·tan(tilt); the levelled odometry
 /// (`measure_into` with each frame's attitude) finds no motion, the raw one the shift.
