@@ -12,6 +12,8 @@ use std::process::ExitCode;
 mod assets;
 #[path = "cmd/eval_fixes.rs"]
 mod eval_fixes;
+#[path = "cmd/eval_ncc.rs"]
+mod eval_ncc;
 #[path = "cmd/eval_regress.rs"]
 mod eval_regress;
 #[path = "cmd/eval_vo.rs"]
@@ -108,6 +110,9 @@ enum EvalCmd {
     /// Direct regression fixes: test camera views of the date the network was not trained on
     /// (errors in m and as fractions, calibration table, reliability plot, loss comparison).
     Regress(eval_regress::EvalRegressArgs),
+    /// NCC map-matching fixes on a random walk of their own: error, coverage under the fix's σ,
+    /// error by peak ratio, and the errors shared by separation with the fix offset's fit.
+    Ncc(eval_ncc::EvalNccArgs),
 }
 
 #[derive(clap::Args)]
@@ -165,6 +170,7 @@ fn eval_traj(cmd: EvalCmd) -> Result<(), Box<dyn std::error::Error>> {
         EvalCmd::Vo(a) => return eval_vo::run(a),
         EvalCmd::Fixes(a) => return eval_fixes::run(a),
         EvalCmd::Regress(a) => return eval_regress::run(a),
+        EvalCmd::Ncc(a) => return eval_ncc::run(a),
     };
     let read = |p: &PathBuf| match a.format {
         TrajFormat::Tum => Trajectory::read_tum(p),

@@ -1,5 +1,6 @@
 //! Evaluation: experiments and their statistics.
 
+pub mod correlation;
 #[cfg(feature = "vision")]
 pub mod cross_date;
 #[cfg(all(feature = "vision", feature = "nn"))]
@@ -8,6 +9,8 @@ pub mod fixes;
 pub mod flight;
 #[cfg(feature = "vision")]
 pub mod fly;
+#[cfg(feature = "vision")]
+pub mod ncc;
 #[cfg(feature = "nn")]
 pub mod regress;
 pub mod traj;

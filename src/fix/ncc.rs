@@ -223,7 +223,9 @@ pub struct NccFixConfig {
 /// The reference map searched around the prior by [`match_frame`]: the navigator's default
 /// fix source. While lost the window widens to `lost_search_px` (shrunk again where it
 /// would leave the map) and, with the prior uncertain, a coarse search comes first. Its
-/// answers ask to be confirmed by the next frame's ([`super::FixAnswer::needs_confirmation`]).
+/// answers ask to be confirmed by the next frame's ([`super::FixAnswer::needs_confirmation`]),
+/// and their error is mostly an offset shared with the fixes of nearby frames
+/// ([`super::FixAnswer::shares_bias`]; `pilotage eval ncc` measures how much).
 pub struct NccFixSource<'a> {
     pub reference: &'a dyn MapSource,
     pub cfg: NccFixConfig,
@@ -295,7 +297,7 @@ impl super::FixSource for NccFixSource<'_> {
             score: m.score,
             peak_ratio: m.peak_ratio(),
             needs_confirmation: true,
-            shares_bias: false,
+            shares_bias: true,
         });
         if m.score < c.min_score {
             rep.refused = Some(FixRefusal::WeakPeak);

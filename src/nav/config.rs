@@ -110,13 +110,19 @@ pub struct NavConfig {
     /// The feature VO's detector and matcher (`[nav.orb]`; default 1000 features on frames
     /// stretched at 1%, docs/camera.md).
     pub orb: crate::vo::feature::OrbConfig,
-    /// With `[nav.filter] fix_bias_std` > 0, how a regression fix splits its covariance between
-    /// the offset its fixes share and its own error (EQUATIONS.md §2c). 0 (default): σ_b² of
-    /// each variance is shared, at most 80% of the smallest. ρ₀ in (0, 1): that fraction of
-    /// each fix's smallest variance is shared, the offset loaded per fix (eq. 15b), so that
-    /// fixes whose σ run from 4 to 20 m share the same part of their error. `pilotage eval
-    /// regress --validation --effects clean` fits ρ₀, σ_b and L on a card's validation views
-    /// (the shipped card's: 0.65, 4.7 m, 67 m; docs/regression.md).
+    /// With `[nav.filter] fix_bias_std` > 0, how a fix whose answer says it shares an offset
+    /// (the NCC matcher's and the regression's) splits its covariance between the offset and
+    /// its own error (EQUATIONS.md §2c). ρ₀ in (0, 1): that fraction of each fix's smallest
+    /// variance is shared, the offset loaded per fix (eq. 15b), so that fixes whose σ differ
+    /// share the same part of their error; 0: σ_b² of each variance, at most 80% of the
+    /// smallest. Default 0.35 with `fix_bias_std` 1.2 m and `fix_bias_length` 113 m, the NCC
+    /// fixes' sharing that `pilotage eval ncc` fits on a walk of its own (1.41 m² shared,
+    /// decaying over 113 m: 0.35 of the 2 m fix's 4 m²; docs/camera.md). Consecutive frames see
+    /// the same ground and the two map dates are registered to each other to about a metre, so
+    /// fixes a few frames apart have nearly the same error, and while lost a fix comes every
+    /// frame. `pilotage eval regress --validation --effects clean` fits the regression card's
+    /// (0.65, 4.7 m, 67 m; fixtures/configs/regression-fixes.toml). Sources share one offset
+    /// state.
     pub fix_bias_share: f64,
     /// A `[nav.filter]` table in a file sets only the fields it names; the others keep the
     /// navigator's defaults below (not the filter crate's own, which differ).
@@ -189,7 +195,7 @@ impl Default for NavConfig {
             retrieval_lost_radius_m: 400.0,
             ncc: NccConfig::default(),
             orb: crate::vo::feature::OrbConfig::default(),
-            fix_bias_share: 0.0,
+            fix_bias_share: 0.35,
             // The velocity lives in the body frame (pilotage-filters EQUATIONS.md §2b), so the
             // predicted motion turns with the heading that VO's dθ drives. Noise tuned on the
             // default survey (docs/results.md, six settings tried): accel 0.7 m/s²/√Hz and
@@ -200,6 +206,8 @@ impl Default for NavConfig {
                 yaw_noise: 0.1,
                 accel_noise: 0.7,
                 body_frame_velocity: true,
+                fix_bias_std: 1.2,
+                fix_bias_length: 113.0,
                 ..crate::filters::Config::default()
             },
         }

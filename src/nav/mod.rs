@@ -73,6 +73,7 @@ struct Pending {
     t: f64,
     fix_ne: Ned,
     cov: Matrix2<f64>,
+    shares_bias: bool,
     est_ne: Ned,
     record_index: usize,
 }
@@ -225,21 +226,22 @@ impl<'a> Navigator<'a> {
     /// as the fix's own.
     fn answer(&self, mut rec: FixRecord, a: &FixAnswer, idx: usize) -> Decision {
         let ne = self.origin.latlon_to_ned(a.position);
-        let cov = a.cov_ne;
-        rec.sigma_m = cov.symmetric_eigenvalues().max().max(0.0).sqrt();
-        let sb = self.ekf.config().fix_bias_std;
-        let pf = match own_part(&cov, sb, self.cfg.fix_bias_share) {
-            Some((own, k)) if a.shares_bias => PositionFix {
-                t: rec.t,
-                north: ne.n,
-                east: ne.e,
-                cov: own,
-                shares_bias: true,
-                bias_loading: k,
-            },
-            _ => Self::own_fix(rec.t, ne, cov),
-        };
+        rec.sigma_m = a.cov_ne.symmetric_eigenvalues().max().max(0.0).sqrt();
+        let pf = self.fusion(rec.t, ne, a.cov_ne, a.shares_bias);
         Decision { rec, plan: Plan { fusions: vec![(idx, pf)], fix_only: Some(ne) } }
+    }
+
+    /// The fix to fuse for an answer at `t`, `ne` with covariance `cov`: its own covariance
+    /// alone, or, where it `shares_bias` and the filter models the offset, split as
+    /// [`Self::answer`] says.
+    fn fusion(&self, t: f64, ne: Ned, cov: Matrix2<f64>, shares_bias: bool) -> PositionFix {
+        let sb = self.ekf.config().fix_bias_std;
+        match own_part(&cov, sb, self.cfg.fix_bias_share) {
+            Some((own, k)) if shares_bias => {
+                PositionFix { t, north: ne.n, east: ne.e, cov: own, shares_bias: true, bias_loading: k }
+            }
+            _ => Self::own_fix(t, ne, cov),
+        }
     }
 
     /// Asks the fix source about `frame` and decides what its answer does (`idx`: the index
@@ -282,30 +284,31 @@ impl<'a> Navigator<'a> {
         let mut fusions = Vec::new();
         let est = self.estimate_ne();
         if self.ekf.position_std() > self.cfg.confirm_above_std {
+            let held =
+                Pending { t, fix_ne: ne, cov: c, shares_bias: a.shares_bias, est_ne: est, record_index: idx };
             match self.pending.take() {
                 Some(p) => {
                     // The two fixes' difference against the filter's (VO-driven) motion.
                     let d = ((ne.n - p.fix_ne.n) - (est.n - p.est_ne.n))
                         .hypot((ne.e - p.fix_ne.e) - (est.e - p.est_ne.e));
                     if d <= self.cfg.confirm_tolerance && t - p.t < 2.0 {
-                        fusions.push((p.record_index, Self::own_fix(p.t, p.fix_ne, p.cov)));
+                        fusions.push((p.record_index, self.fusion(p.t, p.fix_ne, p.cov, p.shares_bias)));
                         self.fixes[p.record_index].skipped = None;
-                        fusions.push((idx, Self::own_fix(t, ne, c)));
+                        fusions.push((idx, self.fusion(t, ne, c, a.shares_bias)));
                     } else {
                         self.fixes[p.record_index].skipped = Some(FixSkip::Disagreed);
-                        self.pending =
-                            Some(Pending { t, fix_ne: ne, cov: c, est_ne: est, record_index: idx });
+                        self.pending = Some(held);
                         rec.skipped = Some(FixSkip::Pending);
                     }
                 }
                 None => {
-                    self.pending = Some(Pending { t, fix_ne: ne, cov: c, est_ne: est, record_index: idx });
+                    self.pending = Some(held);
                     rec.skipped = Some(FixSkip::Pending);
                 }
             }
         } else {
             self.pending = None;
-            fusions.push((idx, Self::own_fix(t, ne, c)));
+            fusions.push((idx, self.fusion(t, ne, c, a.shares_bias)));
         }
         Decision { rec, plan: Plan { fusions, fix_only: Some(ne) } }
     }
@@ -604,7 +607,9 @@ mod shared_offset_tests {
             assert_eq!(e.field, "fix_bias_share", "{v}");
         }
         // A share without the offset state would be ignored: refused instead.
-        let e = NavConfig { fix_bias_share: 0.59, ..NavConfig::default() }.validate().unwrap_err();
+        let mut off = NavConfig { fix_bias_share: 0.59, ..NavConfig::default() };
+        off.filter.fix_bias_std = 0.0;
+        let e = off.validate().unwrap_err();
         assert!(e.field == "fix_bias_share" && e.reason.contains("fix_bias_std"), "{e}");
         let mut ok = NavConfig { fix_bias_share: 0.59, ..NavConfig::default() };
         ok.filter.fix_bias_std = 4.5;

@@ -403,3 +403,38 @@ fn the_perfect_camera_config_turns_every_effect_off() {
     assert!(mean <= 2.0 && max <= 6.0, "fused mean {mean} m, max {max} m");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Every camera effect at its middle value (fixtures/configs/middle-effects.toml, issue 46): no
+/// divergence, and the error inside the report's 3σ. VO fails on 31% of the frames over the
+/// texture-poor fields and the navigator is lost on 11%, where it asks for a map fix on every
+/// frame; the filter models what those fixes share (the offset `pilotage eval ncc` fits,
+/// docs/results.md). Measured on a quiet machine: fused mean 1.89 m, max 9.35 m, 1.46% of the
+/// frames outside 3σ (6.17% with the fixes taken as independent; 0.27% for an honest
+/// covariance). Bounds: mean ≤ 3 m and max ≤ 15 m (issue 8's default-flight bounds, with room for
+/// a wrong peak), at most 15% of the frames lost, at most 3% outside 3σ (the answers reach the
+/// filter after the time they took, which the suite's load changes).
+#[test]
+fn every_effect_at_its_middle_value_stays_inside_its_3sigma() {
+    let dir = std::env::temp_dir().join(format!("pilotage-middle-{}", std::process::id()));
+    let cfg =
+        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/configs/middle-effects.toml");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["fly", "--json", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&dir)
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let s = &v["summary"];
+    eprintln!("{}", serde_json::to_string_pretty(s).unwrap());
+    let frames = num(s, &["speed", "frames"]);
+    let (mean, max) = (num(s, &["fused", "mean"]), num(s, &["fused", "max"]));
+    assert!(mean <= 3.0 && max <= 15.0, "fused mean {mean} m, max {max} m");
+    assert!(num(s, &["lost_frames"]) <= 0.15 * frames, "{} lost frames", s["lost_frames"]);
+    let outside = num(s, &["beyond_3sigma"]);
+    assert!(outside <= 0.03, "{:.2}% of the frames outside 3σ", 100.0 * outside);
+    std::fs::remove_dir_all(&dir).ok();
+}

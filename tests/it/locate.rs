@@ -38,3 +38,53 @@ fn same_date_frames_are_found_to_a_fraction_of_a_pixel() {
     assert!(s.max < 0.5 * cfg.mpp, "max {:.3} m", s.max);
     assert!(trials.iter().all(|t| t.matched.score > 0.9), "same-date NCC should be near 1");
 }
+
+/// `pilotage eval ncc` on a walk the navigator's defaults were not fitted on (seed 11; they
+/// come from seed 7's: 1.41 m² shared over 113 m, 0.35 of the fix's 4 m²). The fixes the source
+/// accepts are not overconfident under its 2 m σ (z68 ≤ 1 and at least 98.9 − 5 % inside 3σ,
+/// the regression fixes' coverage rule; measured z68 0.46, 99.9%), their mean offset is the two
+/// dates' registration (DATA.md: about 0.8 m; measured 0.7 m), nearly all of an error is
+/// shared with the fixes of the next frames (the first bin's correlation: measured 0.95), and
+/// the walk's fit agrees with the shipped fix offset: the share within 0.12, the length within
+/// a factor 1.6 and σ_b within 25% (seeds 7 and 11: 0.35 and 0.28, 113 and 148 m, 1.19 and
+/// 1.05 m).
+#[test]
+fn the_ncc_fixes_share_the_offset_the_navigator_models() {
+    use pilotage::eval::ncc::{self, NccEvalConfig};
+    let nav = pilotage::nav::NavConfig::default();
+    let camera = pilotage::camera::Camera::nadir(
+        pilotage::camera::Intrinsics::from_hfov(320, 240, 60f64.to_radians()).unwrap(),
+    );
+    let cfg = NccEvalConfig { seed: 11, ..Default::default() };
+    let r = ncc::evaluate(
+        &common::wv3(),
+        &common::wv2(),
+        camera,
+        pilotage::sim::Photometric::realistic(),
+        &pilotage::sim::TrajectoryConfig::default(),
+        nav.ncc_fix(),
+        &cfg,
+    )
+    .unwrap();
+    let fit = r.correlation.fit.expect("a fit");
+    let share = r.share_of_sigma.unwrap();
+    eprintln!(
+        "{} of {} accepted, {:?}, offset {:?}, z68 {:.2}, coverage {:?}, first bin {:.2}; fit {fit:?}, share {share:.2}",
+        r.accepted,
+        r.requests,
+        r.error,
+        r.mean_error_ne,
+        r.z68,
+        r.coverage,
+        r.correlation.bins[0].correlation
+    );
+    assert!(r.accepted as f64 >= 0.9 * r.requests as f64, "{} of {}", r.accepted, r.requests);
+    assert!(r.z68 <= 1.0, "z68 {}", r.z68);
+    assert!(r.coverage[2] >= 0.989 - 0.05, "3σ coverage {}", r.coverage[2]);
+    assert!(r.mean_error_ne.0.hypot(r.mean_error_ne.1) <= 1.5, "offset {:?}", r.mean_error_ne);
+    assert!(r.correlation.bins[0].correlation >= 0.8, "{:?}", r.correlation.bins[0]);
+    assert!((share - nav.fix_bias_share).abs() <= 0.12, "share {share} against {}", nav.fix_bias_share);
+    let (l, sb) = (nav.filter.fix_bias_length, nav.filter.fix_bias_std);
+    assert!(fit.length_m >= l / 1.6 && fit.length_m <= l * 1.6, "length {} against {l}", fit.length_m);
+    assert!((fit.bias_std_m - sb).abs() <= 0.25 * sb, "σ_b {} against {sb}", fit.bias_std_m);
+}

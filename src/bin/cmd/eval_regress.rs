@@ -404,14 +404,7 @@ fn print_report(r: &RegressReport) {
             "{}: the fused fixes' errors shared by separation ({} fixes returned and inside the filter's gate, per-axis variance {:.1} m²)",
             m.model, c.fixes, c.variance_m2
         );
-        println!("| separation | pairs | mean separation | covariance | correlation |");
-        println!("|---|---|---|---|---|");
-        for b in &c.bins {
-            println!(
-                "| {:.0}–{:.0} m | {} | {:.1} m | {:.1} m² | {:.2} |",
-                b.from_m, b.to_m, b.pairs, b.mean_separation_m, b.covariance_m2, b.correlation
-            );
-        }
+        crate::eval_ncc::correlation_table(c);
         match &c.fit {
             Some(f) => println!(
                 "fit C(d) = {:.1} m² · exp(−d / {:.0} m) over {} bins (rms residual {:.1} m²): [nav] fix_bias_share = {:.2}, [nav.filter] fix_bias_std = {:.1}, fix_bias_length = {:.0}",
@@ -419,7 +412,7 @@ fn print_report(r: &RegressReport) {
             ),
             None => println!(
                 "no fit: fewer than two bins with {} pairs, or nothing shared",
-                regress::CORRELATION_MIN_PAIRS
+                pilotage::eval::correlation::CORRELATION_MIN_PAIRS
             ),
         }
     }
