@@ -182,8 +182,8 @@ pub fn evaluate(
     let lf = LocalFrame::new(Geodetic::new(origin.lat, origin.lon, 0.0));
     let mut fixes = Vec::new();
     let (mut weak, mut ambiguous, mut no_match) = (0, 0, 0);
-    for frame in sim {
-        let f = frame.map_err(|e| NccEvalError::Frame { index: fixes.len(), why: e.to_string() })?;
+    for (index, frame) in sim.enumerate() {
+        let f = frame.map_err(|e| NccEvalError::Frame { index, why: e.to_string() })?;
         if f.index % cfg.every != 0 {
             continue;
         }
