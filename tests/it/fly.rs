@@ -379,29 +379,16 @@ fn retrieval_fixes_fly_the_145m_survey() {
 /// The perfect camera (fixtures/configs/perfect-camera.toml) over the whole survey: the config
 /// turns every effect of the default camera off, and the flight holds issue 46's bounds for the
 /// fused estimate, which are the whole flight's (mean ≤ 2 m, max ≤ 6 m; docs/camera.md: 1.39 and
-/// 4.06 m; over the first 1500 frames alone, start included, the mean is 1.95–2.05 m).
+/// 4.10 m; over the first 1500 frames alone, start included, the mean is 1.95–2.05 m).
 #[test]
 fn the_perfect_camera_config_turns_every_effect_off() {
-    let dir = std::env::temp_dir().join(format!("pilotage-perfect-{}", std::process::id()));
-    let cfg =
-        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/configs/perfect-camera.toml");
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-        .args(["fly", "--json", "--config"])
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&dir)
-        .env("PILOTAGE_DATA", common::data())
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let v = fly_with_config("perfect-camera.toml");
     let p: pilotage::sim::Photometric = serde_json::from_value(v["config"]["photometric"].clone()).unwrap();
     assert!(p.is_perfect(), "{p:?}");
     let s = &v["summary"];
     assert_eq!(num(s, &["speed", "frames"]), 5122.0);
     let (mean, max) = (num(s, &["fused", "mean"]), num(s, &["fused", "max"]));
     assert!(mean <= 2.0 && max <= 6.0, "fused mean {mean} m, max {max} m");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// Every camera effect at its middle value (fixtures/configs/middle-effects.toml, issue 46): no
@@ -415,19 +402,7 @@ fn the_perfect_camera_config_turns_every_effect_off() {
 /// filter after the time they took, which the suite's load changes).
 #[test]
 fn every_effect_at_its_middle_value_stays_inside_its_3sigma() {
-    let dir = std::env::temp_dir().join(format!("pilotage-middle-{}", std::process::id()));
-    let cfg =
-        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/configs/middle-effects.toml");
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
-        .args(["fly", "--json", "--config"])
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&dir)
-        .env("PILOTAGE_DATA", common::data())
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let v = fly_with_config("middle-effects.toml");
     let s = &v["summary"];
     eprintln!("{}", serde_json::to_string_pretty(s).unwrap());
     let frames = num(s, &["speed", "frames"]);
@@ -436,5 +411,22 @@ fn every_effect_at_its_middle_value_stays_inside_its_3sigma() {
     assert!(num(s, &["lost_frames"]) <= 0.15 * frames, "{} lost frames", s["lost_frames"]);
     let outside = num(s, &["beyond_3sigma"]);
     assert!(outside <= 0.03, "{:.2}% of the frames outside 3σ", 100.0 * outside);
+}
+
+/// `pilotage fly --json --config fixtures/configs/NAME` through the real binary, its report
+/// read; a failing run fails the test with its stderr.
+fn fly_with_config(name: &str) -> Value {
+    let dir = std::env::temp_dir().join(format!("pilotage-fly-{name}-{}", std::process::id()));
+    let cfg = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/configs").join(name);
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"))
+        .args(["fly", "--json", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&dir)
+        .env("PILOTAGE_DATA", common::data())
+        .output()
+        .unwrap();
     std::fs::remove_dir_all(&dir).ok();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap()
 }
