@@ -1,7 +1,8 @@
 //! The outbound path per estimate: ODOMETRY and GLOBAL_POSITION_SENSOR encoded (PX4's two
 //! messages), unsigned and signed, and the same sent over UDP to 127.0.0.1; the NMEA epoch
-//! beside them. `cargo bench -p pilotage-link --bench encode` (figures in docs/integration.md;
-//! the goal is < 20 µs per estimate).
+//! beside them; and the inbound path: an autopilot's stream of 10 000 ATTITUDE frames parsed,
+//! unsigned and signed. `cargo bench -p pilotage-link --bench encode` (figures in
+//! docs/integration.md; the goal is < 20 µs per estimate).
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use pilotage_link::mav::{Encoder, MavConfig, Origin, Pose, Profile};
@@ -65,6 +66,35 @@ fn bench(c: &mut Criterion) {
             while rx.recv(&mut sink).is_ok() {}
         })
     });
+    for (name, key) in [("unsigned", None), ("signed", Some([7u8; 32]))] {
+        use mavlink::dialects::common::{ATTITUDE_DATA, MavMessage};
+        let mut config = MavConfig::new(Profile::Px4);
+        config.signing = key.map(|k| (k, 1));
+        let mut sender = Encoder::new(config);
+        let mut stream = Vec::new();
+        for i in 0..10_000u32 {
+            stream.extend(sender.frame(&MavMessage::ATTITUDE(ATTITUDE_DATA {
+                time_boot_ms: 20 * i,
+                roll: 0.01,
+                pitch: -0.02,
+                yaw: 1.0,
+                rollspeed: 0.0,
+                pitchspeed: 0.0,
+                yawspeed: 0.0,
+            })));
+        }
+        let mut out = Vec::with_capacity(10_000);
+        c.bench_function(&format!("inbound parse of 10 000 ATTITUDE frames, {name}"), |b| {
+            b.iter(|| {
+                let mut p = pilotage_link::inbound::Parser::new(key);
+                out.clear();
+                for chunk in stream.chunks(1500) {
+                    p.push(chunk, &mut out);
+                }
+                assert_eq!(out.len(), 10_000);
+            })
+        });
+    }
     let nmea = Nmea::default();
     c.bench_function("nmea epoch (six sentences)", |b| {
         b.iter(|| black_box(nmea.epoch(black_box(&p.solution))))

@@ -5,8 +5,11 @@
 //! The crate depends on no OpenCV, libtorch or rerun, so that a companion computer builds it
 //! alone.
 
+pub mod autopilot;
+pub mod inbound;
 pub mod mav;
 pub mod nmea;
+pub mod session;
 pub mod solution;
 
 pub use solution::{Quality, Solution, SolutionError};

@@ -24,9 +24,9 @@ use crate::solution::{Quality, Solution, SolutionError};
 #[allow(deprecated)] // SET_GPS_GLOBAL_ORIGIN: superseded, but what the stacks' receivers handle
 use ::mavlink::dialects::common::SET_GPS_GLOBAL_ORIGIN_DATA;
 use ::mavlink::dialects::common::{
-    COMMAND_INT_DATA, GLOBAL_POSITION_SENSOR_DATA, GlobalPositionFlags, GlobalPositionSrc, HEARTBEAT_DATA,
-    MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavState, MavType,
-    ODOMETRY_DATA, TIMESYNC_DATA,
+    COMMAND_INT_DATA, COMMAND_LONG_DATA, GLOBAL_POSITION_SENSOR_DATA, GlobalPositionFlags, GlobalPositionSrc,
+    HEARTBEAT_DATA, MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavState,
+    MavType, ODOMETRY_DATA, TIMESYNC_DATA,
 };
 use ::mavlink::{MAVLinkV2MessageRaw, MavHeader, SigningConfig, SigningData};
 
@@ -138,8 +138,8 @@ pub struct Origin {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pose {
     pub solution: Solution,
-    /// The frame's exposure on this computer's clock, µs (the clock TIMESYNC relates to the
-    /// autopilot's).
+    /// The frame's exposure on this computer's monotonic clock, µs: the clock the link answers
+    /// TIMESYNC with.
     pub exposure_us: u64,
     /// Roll and pitch of the body, rad (the autopilot's ATTITUDE; 0 when level by design).
     pub roll_rad: f64,
@@ -229,13 +229,18 @@ pub enum MavError {
 }
 
 /// Builds the outgoing frames, numbering them in one sequence, signing them when configured.
+///
+/// Every `time_usec` is on this computer's clock. Both autopilots convert it themselves: PX4's
+/// `Timesync::sync_stamp` (src/lib/timesync/Timesync.cpp) adds the offset it measured from its
+/// own TIMESYNC requests, which the link answers with this clock, and uses its arrival time
+/// until that has converged; ArduPilot's `correct_offboard_timestamp_usec_to_ms` estimates the
+/// offset from the arrival times. A stamp already on the autopilot's clock would be corrected
+/// twice.
 pub struct Encoder {
     config: MavConfig,
     signing: Option<SigningData>,
     sequence: u8,
     origin: Option<Origin>,
-    /// Autopilot clock − ours, µs, once TIMESYNC has measured it.
-    offset_us: Option<i64>,
 }
 
 impl Encoder {
@@ -243,31 +248,27 @@ impl Encoder {
         let signing = config
             .signing
             .map(|(key, link_id)| SigningData::from_config(SigningConfig::new(key, link_id, true, false)));
-        Self { config, signing, sequence: 0, origin: None, offset_us: None }
+        Self { config, signing, sequence: 0, origin: None }
     }
 
     pub fn config(&self) -> &MavConfig {
         &self.config
     }
 
+    /// Changes the profile (before the first position: the frames already sent are the
+    /// same for both).
+    pub fn set_profile(&mut self, profile: Profile) {
+        self.config.profile = profile;
+    }
+
+    /// Changes the autopilot's system id, the target of the origin and the stream requests.
+    pub fn set_target_system(&mut self, target_system: u8) {
+        self.config.target_system = target_system;
+    }
+
     /// The origin set so far.
     pub fn origin_set(&self) -> Option<Origin> {
         self.origin
-    }
-
-    /// Autopilot clock − ours, µs (None until TIMESYNC has measured it: times go out on our
-    /// clock until then).
-    pub fn clock_offset_us(&self) -> Option<i64> {
-        self.offset_us
-    }
-
-    /// Sets the autopilot clock's offset, µs (from [`TimeSync`]).
-    pub fn set_clock_offset_us(&mut self, offset_us: i64) {
-        self.offset_us = Some(offset_us);
-    }
-
-    fn to_autopilot_us(&self, ours_us: u64) -> u64 {
-        ours_us.saturating_add_signed(self.offset_us.unwrap_or(0))
     }
 
     /// One frame of `msg` with the next sequence number.
@@ -325,7 +326,7 @@ impl Encoder {
             longitude: degrees_e7(origin.lon_deg),
             altitude: (origin.alt_msl_m * 1000.0).round() as i32,
             target_system: self.config.target_system,
-            time_usec: self.to_autopilot_us(now_us),
+            time_usec: now_us,
         });
         let command = MavMessage::COMMAND_INT(COMMAND_INT_DATA {
             param1: f32::NAN,
@@ -396,7 +397,7 @@ impl Encoder {
             Quality::Invalid => -1,
         };
         Ok(ODOMETRY_DATA {
-            time_usec: self.to_autopilot_us(pose.exposure_us),
+            time_usec: pose.exposure_us,
             x: n as f32,
             y: e as f32,
             z: d as f32,
@@ -437,7 +438,7 @@ impl Encoder {
             GlobalPositionFlags::empty()
         };
         let msg = MavMessage::GLOBAL_POSITION_SENSOR(GLOBAL_POSITION_SENSOR_DATA {
-            time_usec: self.to_autopilot_us(now_us),
+            time_usec: now_us,
             processing_time: processing,
             lat: degrees_e7(s.lat_deg),
             lon: degrees_e7(s.lon_deg),
@@ -452,6 +453,24 @@ impl Encoder {
             flags,
         });
         Ok(self.frame(&msg))
+    }
+
+    /// COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL to the autopilot (component 1): message `id`
+    /// every `interval_us` (−1 stops it).
+    pub fn set_message_interval(&mut self, id: u32, interval_us: f32) -> Vec<u8> {
+        self.frame(&MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            param1: id as f32,
+            param2: interval_us,
+            param3: 0.0,
+            param4: 0.0,
+            param5: 0.0,
+            param6: 0.0,
+            param7: 0.0,
+            command: MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            target_system: self.config.target_system,
+            target_component: 1,
+            confirmation: 0,
+        }))
     }
 
     /// TIMESYNC: the answer to a request (`tc1` 0) is ours now in ns as `tc1`, their `ts1`
@@ -482,7 +501,8 @@ impl TimeSync {
     /// One answer: `ts1` and `now` ours, `tc1` theirs, all ns. Returns the offset now held, ns.
     pub fn answer(&mut self, ts1: i64, tc1: i64, now: i64) -> Option<i64> {
         let rtt = now - ts1;
-        if rtt < 0 || tc1 <= 0 {
+        // Not an answer to a request of ours: a round trip backwards or over 10 s.
+        if !(0..=10_000_000_000).contains(&rtt) || tc1 <= 0 {
             return self.offset_ns();
         }
         if self.samples.len() == Self::WINDOW {

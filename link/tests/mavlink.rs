@@ -127,17 +127,15 @@ fn odometry_carries_the_estimate_in_each_profiles_frames() {
         assert_eq!((o.velocity_covariance[0], o.velocity_covariance[6]), (0.09, 0.09));
         assert!(o.rollspeed.is_nan() && o.pitchspeed.is_nan() && o.yawspeed.is_nan());
         assert_eq!((o.quality, o.reset_counter), (100, 0));
-        assert_eq!(o.time_usec, 5_000_000, "our clock until TIMESYNC measured the offset");
+        assert_eq!(o.time_usec, 5_000_000, "the exposure, on our clock");
     }
 }
 
-/// The reset counter follows the filter's resets modulo 256, the quality its health, and
-/// the clock offset moves every time: exposure + offset.
+/// The reset counter follows the filter's resets modulo 256, the quality its health.
 #[test]
-fn reset_counter_quality_and_time_follow_the_filter_and_the_clock() {
+fn reset_counter_and_quality_follow_the_filter() {
     let mut enc = Encoder::new(MavConfig::new(Profile::Px4));
     enc.origin(ORIGIN, 0).unwrap();
-    enc.set_clock_offset_us(-1_234_567);
     for (resets, quality, want) in
         [(0, Quality::Valid, 100), (1, Quality::DeadReckoning, 50), (257, Quality::Invalid, -1)]
     {
@@ -146,7 +144,6 @@ fn reset_counter_quality_and_time_follow_the_filter_and_the_clock() {
         p.solution.quality = quality;
         let o = enc.odometry_message(&p).unwrap();
         assert_eq!((o.reset_counter, o.quality), ((resets % 256) as u8, want));
-        assert_eq!(o.time_usec, 5_000_000 - 1_234_567);
     }
 }
 

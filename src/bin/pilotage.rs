@@ -10,6 +10,8 @@ use std::process::ExitCode;
 
 #[path = "cmd/assets.rs"]
 mod assets;
+#[path = "cmd/autopilot_link.rs"]
+mod autopilot_link;
 #[path = "cmd/eval_fixes.rs"]
 mod eval_fixes;
 #[path = "cmd/eval_ncc.rs"]

@@ -15,6 +15,7 @@ mod lens;
 mod locate;
 mod lost_track;
 mod map_errors;
+mod mavlink;
 mod nav;
 mod regression;
 mod regression_pair;

@@ -5,14 +5,14 @@
 use crate::common;
 use std::path::{Path, PathBuf};
 
-fn pilotage() -> std::process::Command {
+pub(crate) fn pilotage() -> std::process::Command {
     let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_pilotage"));
     c.env("PILOTAGE_DATA", common::data());
     c
 }
 
 /// The first `frames` frames of the loop at 10 Hz (seed 3), recorded by `pilotage sim`.
-fn record(dir: &Path, frames: usize) {
+pub(crate) fn record(dir: &Path, frames: usize) {
     record_with(dir, frames, &[]);
 }
 

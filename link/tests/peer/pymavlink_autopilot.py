@@ -13,25 +13,12 @@ usage: pymavlink_autopilot.py COUNT [KEY_HEX]
 import json
 import math
 import socket
-import struct
 import sys
 
 from geographiclib.geodesic import Geodesic
 from pymavlink.dialects.v20 import common as mavlink2
 
-
-def bits(v):
-    return struct.unpack('<I', struct.pack('<f', v))[0]
-
-
-def plain(v):
-    if isinstance(v, float):
-        return {'f32': bits(v)}
-    if isinstance(v, (list, tuple)):
-        return [plain(x) for x in v]
-    if isinstance(v, (bytes, bytearray)):
-        return v.hex()
-    return v
+from mavjson import plain
 
 
 count = int(sys.argv[1])

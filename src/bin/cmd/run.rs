@@ -1,4 +1,5 @@
 use super::*;
+use crate::autopilot_link::{LinkThread, MavlinkReport, ProfileArg, pose_of};
 use pilotage::nav::{CameraFrame, Estimate};
 use std::collections::VecDeque;
 use std::io::Write as _;
@@ -70,6 +71,23 @@ pub(super) struct RunArgs {
     /// The run's report (counts, latency) as JSON to this file, besides the table on stderr.
     #[arg(long)]
     pub(super) report: Option<PathBuf>,
+    /// Puts the estimates on a MAVLink 2 link to the autopilot (docs/integration.md):
+    /// `udpout:HOST:PORT`, `udpin:HOST:PORT`, `tcp:HOST:PORT` or `serial:PATH:BAUD`. The
+    /// autopilot's ATTITUDE and ALTITUDE then give the frames' roll, pitch and height, and its
+    /// GPS_RAW_INT is compared with the estimate, never fused.
+    #[arg(long)]
+    pub(super) mavlink: Option<String>,
+    /// The autopilot: `px4`, `ardupilot`, or `auto` (the one its HEARTBEAT names).
+    #[arg(long, value_enum, default_value_t = ProfileArg::Auto, requires = "mavlink")]
+    pub(super) mavlink_profile: ProfileArg,
+    /// MAVLink 2 signing: the key file (64 hex digits, 32 raw bytes, or a passphrase hashed
+    /// with SHA-256); outgoing frames are signed and only signed incoming ones read.
+    #[arg(long, requires = "mavlink")]
+    pub(super) mavlink_key: Option<PathBuf>,
+    /// The EKF origin's altitude above mean sea level, m (the start's ground altitude plus
+    /// its height; the positions' altitude is this plus the height gained since).
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true, requires = "mavlink")]
+    pub(super) mavlink_origin_alt: f64,
     #[command(flatten)]
     pub(super) est: EstimatorArgs,
 }
@@ -184,6 +202,9 @@ struct RunReport {
     /// Estimates per second of wall time.
     rate_hz: f64,
     wall_s: f64,
+    /// With --mavlink: what the link sent and read.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    mavlink: Option<MavlinkReport>,
 }
 
 fn write_estimate(w: &mut dyn std::io::Write, f: OutFormat, e: &Estimate) -> std::io::Result<()> {
@@ -294,6 +315,17 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         Some(s) => Some(pilotage::viz::LiveRecorder::create(s, 0.0)?),
         None => None,
     };
+    if !a.mavlink_origin_alt.is_finite() {
+        return Err(format!("--mavlink-origin-alt {}: must be finite", a.mavlink_origin_alt).into());
+    }
+    let link = match &a.mavlink {
+        Some(ep) => {
+            Some(LinkThread::start(ep, a.mavlink_profile, a.mavlink_key.as_deref(), a.mavlink_origin_alt)?)
+        }
+        None => None,
+    };
+    let mut link_report = MavlinkReport::default();
+    let (mut height0, mut last_gnss) = (None::<f64>, None::<Instant>);
     on_ctrl_c();
     let total = a.max_frames.map_or(recording.remaining(), |m| m.min(recording.remaining()));
     let queue = Arc::new(Queue {
@@ -345,10 +377,36 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     let mut nav: Option<Box<pilotage::nav::Navigator>> = None;
     let mut fixes = Some(fixes);
     let mut vo = Some(vo);
-    while let Some((frame, arrived)) = queue.pop() {
+    while let Some((mut frame, arrived)) = queue.pop() {
         if nav_err.is_some() {
             continue;
         }
+        if let Some(l) = &link {
+            // The autopilot's telemetry over the recording's: attitude up to 0.2 s old, height
+            // up to 1 s, each GNSS reading once.
+            let v = l.view();
+            if let Some((roll, pitch, at)) = v.attitude
+                && arrived.saturating_duration_since(at) <= Duration::from_millis(200)
+            {
+                (frame.telemetry.roll, frame.telemetry.pitch) = (roll, pitch);
+                link_report.frames_on_link_attitude += 1;
+            }
+            if let Some((h, at)) = v.height
+                && arrived.saturating_duration_since(at) <= Duration::from_secs(1)
+            {
+                frame.telemetry.height_m = h.m;
+                link_report.frames_on_link_height += 1;
+            }
+            if let Some((position, at)) = v.gnss
+                && last_gnss != Some(at)
+            {
+                let age_s = arrived.saturating_duration_since(at).as_secs_f64();
+                frame.telemetry.gnss = Some(pilotage::sensor::GnssReading { position, age_s });
+                last_gnss = Some(at);
+                link_report.frames_with_link_gnss += 1;
+            }
+        }
+        let (roll, pitch, height) = (frame.telemetry.roll, frame.telemetry.pitch, frame.telemetry.height_m);
         if nav.is_none() {
             let heading = frame.telemetry.heading;
             match pilotage::nav::Navigator::new(
@@ -383,6 +441,10 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
             nav_err = Some(format!("--out {}: {err}", a.out.display()));
             continue;
         }
+        if let Some(l) = &link {
+            let h0 = *height0.get_or_insert(height);
+            l.send(pose_of(&e, roll, pitch, a.mavlink_origin_alt + (height - h0), l.us_of(arrived)));
+        }
         latencies.push(arrived.elapsed().as_secs_f64());
         report.estimates += 1;
         report.vo_failures += e.vo_failed as usize;
@@ -411,6 +473,11 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         r.finish()?;
     }
     let (read, dropped, counts) = reader.join().map_err(|_| "the frame reader stopped")?;
+    if let Some(l) = link {
+        let v = l.finish()?;
+        link_report.fill(&v);
+        report.mavlink = Some(link_report);
+    }
     if let Some(e) = nav_err {
         return Err(e.into());
     }
@@ -459,6 +526,25 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
             ),
         }
     );
+    if let Some(m) = &report.mavlink {
+        eprintln!(
+            "MAVLink ({}): {} estimates sent ({} held), {} frames out, {} heartbeats in, {} TIMESYNC answered, \
+             {} link losses; in: {} frames, {} CRC errors, {} unknown ids, {} bad signatures, {} unsigned rejected, {} sequence gaps",
+            m.profile.as_deref().unwrap_or("no profile"),
+            m.poses_sent,
+            m.poses_held,
+            m.frames_sent,
+            m.heartbeats_received,
+            m.timesync_answers_sent,
+            m.link_losses,
+            m.inbound_frames,
+            m.inbound_crc_errors,
+            m.inbound_unknown_ids,
+            m.inbound_bad_signatures,
+            m.inbound_unsigned_rejected,
+            m.inbound_sequence_gaps,
+        );
+    }
     if let Some(p) = &a.report {
         std::fs::write(p, serde_json::to_string_pretty(&report)?)
             .map_err(|e| format!("--report {}: {e}", p.display()))?;

@@ -1,0 +1,244 @@
+//! `pilotage run --mavlink`: the estimator on the wire to PX4 or ArduPilot (crate
+//! pilotage-link), and the autopilot's telemetry back into the frames.
+//!
+//! The link runs on its own thread, polling every 2 ms: HEARTBEAT, TIMESYNC and the stream
+//! requests keep their rates and a flood on the inbound side never stalls the navigator. The
+//! navigator hands each estimate over a channel and reads the latest attitude, height and GNSS
+//! reading from a shared view.
+
+use pilotage::nav::Estimate;
+use pilotage_link::autopilot::Height;
+use pilotage_link::mav::{Origin, Pose, Profile};
+use pilotage_link::session::{Endpoint, LinkConfig, LinkStats, MavLink, ProfileChoice};
+use pilotage_link::{Quality, Solution};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(super) enum ProfileArg {
+    Px4,
+    Ardupilot,
+    Auto,
+}
+
+/// What the navigator reads of the autopilot.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct View {
+    /// Roll, pitch, rad, and the instant they arrived.
+    pub attitude: Option<(f64, f64, Instant)>,
+    pub height: Option<(Height, Instant)>,
+    /// The latest GPS_RAW_INT with a fix: position, and the instant it arrived.
+    pub gnss: Option<(pilotage::geo::LatLon, Instant)>,
+    pub alive: bool,
+    pub profile: Option<Profile>,
+    pub stats: LinkStats,
+    pub heartbeats: u64,
+}
+
+pub(super) struct LinkThread {
+    poses: Option<mpsc::Sender<Pose>>,
+    view: Arc<Mutex<View>>,
+    stop: Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<Result<(), String>>>,
+    epoch: Instant,
+}
+
+impl LinkThread {
+    pub(super) fn start(
+        endpoint: &str,
+        profile: ProfileArg,
+        key: Option<&std::path::Path>,
+        origin_alt_m: f64,
+    ) -> Result<LinkThread, String> {
+        let endpoint: Endpoint = endpoint.parse().map_err(|e| format!("--mavlink: {e}"))?;
+        let choice = match profile {
+            ProfileArg::Px4 => ProfileChoice::Fixed(Profile::Px4),
+            ProfileArg::Ardupilot => ProfileChoice::Fixed(Profile::ArduPilot),
+            ProfileArg::Auto => ProfileChoice::Auto,
+        };
+        let mut config = LinkConfig::new(endpoint.clone(), choice);
+        config.key = key
+            .map(pilotage_link::session::read_key)
+            .transpose()
+            .map_err(|e| format!("--mavlink-key: {e}"))?;
+        let mut link = MavLink::open(config).map_err(|e| format!("--mavlink {endpoint:?}: {e}"))?;
+        let epoch = Instant::now() - Duration::from_micros(link.now_us());
+        let (tx, rx) = mpsc::channel::<Pose>();
+        let view = Arc::new(Mutex::new(View::default()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let handle = {
+            let (view, stop) = (Arc::clone(&view), Arc::clone(&stop));
+            std::thread::spawn(move || -> Result<(), String> {
+                let mut origin_set = false;
+                loop {
+                    let at = |us: u64| epoch + Duration::from_micros(us);
+                    link.poll().map_err(|e| format!("--mavlink: {e}"))?;
+                    let s = link.state();
+                    {
+                        let mut v = view.lock().unwrap_or_else(|e| e.into_inner());
+                        v.attitude = s.attitude.map(|a| (a.roll, a.pitch, at(a.at_us)));
+                        v.height = s.height.map(|h| (h, at(h.at_us)));
+                        v.gnss = s
+                            .gnss
+                            .filter(|g| g.fix_type as u8 >= 2)
+                            .map(|g| (pilotage::geo::LatLon::from_deg(g.lat_deg, g.lon_deg), at(g.at_us)));
+                        v.alive = link.alive();
+                        v.profile = link.profile();
+                        v.stats = link.stats();
+                        v.heartbeats = s.heartbeats;
+                    }
+                    let mut sent = false;
+                    loop {
+                        match rx.try_recv() {
+                            Ok(p) => {
+                                if !origin_set {
+                                    let sol = &p.solution;
+                                    link.set_origin(Origin {
+                                        lat_deg: sol.lat_deg,
+                                        lon_deg: sol.lon_deg,
+                                        alt_msl_m: origin_alt_m,
+                                    });
+                                    origin_set = true;
+                                }
+                                link.set_lost(p.solution.quality == Quality::Invalid);
+                                link.send_pose(&p).map_err(|e| e.to_string())?;
+                                sent = true;
+                            }
+                            Err(mpsc::TryRecvError::Empty) => break,
+                            Err(mpsc::TryRecvError::Disconnected) => {
+                                // The navigator is done: one last poll so that the last
+                                // answers go out, then stop.
+                                link.poll().map_err(|e| format!("--mavlink: {e}"))?;
+                                view.lock().unwrap_or_else(|e| e.into_inner()).stats = link.stats();
+                                return Ok(());
+                            }
+                        }
+                    }
+                    if stop.load(Ordering::SeqCst) && !sent {
+                        return Ok(());
+                    }
+                    std::thread::sleep(Duration::from_millis(2));
+                }
+            })
+        };
+        Ok(LinkThread { poses: Some(tx), view, stop, handle: Some(handle), epoch })
+    }
+
+    /// The link clock's reading of an instant, µs.
+    pub(super) fn us_of(&self, at: Instant) -> u64 {
+        at.saturating_duration_since(self.epoch).as_micros() as u64
+    }
+
+    pub(super) fn view(&self) -> View {
+        *self.view.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub(super) fn send(&self, pose: Pose) {
+        if let Some(tx) = &self.poses {
+            let _ = tx.send(pose);
+        }
+    }
+
+    /// Sends what is queued, stops the thread and returns its last view.
+    pub(super) fn finish(mut self) -> Result<View, String> {
+        self.poses.take();
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(h) = self.handle.take() {
+            h.join().map_err(|_| "--mavlink: the link thread stopped".to_string())??;
+        }
+        Ok(self.view())
+    }
+}
+
+/// The pose of an estimate: the navigator's position, velocity and heading with their
+/// covariances, the frame's roll and pitch, exposed at `exposure_us` on the link's clock; the
+/// altitude the origin's plus the height change since the start (the navigator estimates no
+/// altitude of its own: its variance is unknown).
+pub(super) fn pose_of(e: &Estimate, roll: f64, pitch: f64, alt_msl_m: f64, exposure_us: u64) -> Pose {
+    use pilotage::filters::Health;
+    let quality = if e.lost {
+        Quality::Invalid
+    } else {
+        match e.health {
+            Health::Healthy => Quality::Valid,
+            _ => Quality::DeadReckoning,
+        }
+    };
+    let utc_s =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+    Pose {
+        solution: Solution {
+            utc_s,
+            lat_deg: e.estimate.lat.to_degrees(),
+            lon_deg: e.estimate.lon.to_degrees(),
+            alt_msl_m,
+            vel_n: e.velocity_ne.0,
+            vel_e: e.velocity_ne.1,
+            heading_rad: e.yaw,
+            cov_ne: e.position_cov,
+            var_alt: f64::NAN,
+            quality,
+        },
+        exposure_us,
+        roll_rad: roll,
+        pitch_rad: pitch,
+        var_heading: e.yaw_std * e.yaw_std,
+        cov_vel_ne: e.velocity_cov,
+        resets: e.resets,
+    }
+}
+
+/// The link's part of the run's report.
+#[derive(Debug, Default, serde::Serialize)]
+pub(super) struct MavlinkReport {
+    pub profile: Option<String>,
+    pub frames_sent: u64,
+    pub poses_sent: u64,
+    pub poses_held: u64,
+    pub frames_dropped: u64,
+    pub heartbeats_received: u64,
+    pub timesync_answers_sent: u64,
+    pub link_losses: u64,
+    /// The first loss of the autopilot's HEARTBEAT, s after the link opened.
+    pub first_link_loss_s: Option<f64>,
+    /// Frames whose roll and pitch, and whose height, came from the autopilot.
+    pub frames_on_link_attitude: usize,
+    pub frames_on_link_height: usize,
+    pub frames_with_link_gnss: usize,
+    pub inbound_bytes: u64,
+    pub inbound_frames: u64,
+    pub inbound_crc_errors: u64,
+    pub inbound_unknown_ids: u64,
+    pub inbound_garbage_bytes: u64,
+    pub inbound_truncated: u64,
+    pub inbound_bad_signatures: u64,
+    pub inbound_unsigned_rejected: u64,
+    pub inbound_sequence_gaps: u64,
+}
+
+impl MavlinkReport {
+    pub(super) fn fill(&mut self, v: &View) {
+        let s = &v.stats;
+        self.profile = v.profile.map(|p| format!("{p:?}"));
+        self.frames_sent = s.frames_sent;
+        self.poses_sent = s.poses_sent;
+        self.poses_held = s.poses_held;
+        self.frames_dropped = s.frames_dropped;
+        self.heartbeats_received = v.heartbeats;
+        self.timesync_answers_sent = s.timesync_answers_sent;
+        self.link_losses = s.link_losses;
+        self.first_link_loss_s = s.first_link_loss_us.map(|u| u as f64 * 1e-6);
+        let c = &s.inbound;
+        self.inbound_bytes = c.bytes;
+        self.inbound_frames = c.frames;
+        self.inbound_crc_errors = c.crc_errors;
+        self.inbound_unknown_ids = c.unknown_ids;
+        self.inbound_garbage_bytes = c.garbage_bytes;
+        self.inbound_truncated = c.truncated;
+        self.inbound_bad_signatures = c.bad_signatures;
+        self.inbound_unsigned_rejected = c.unsigned_rejected;
+        self.inbound_sequence_gaps = c.sequence_gaps;
+    }
+}

@@ -1,0 +1,347 @@
+//! `pilotage run --mavlink` (issue 40) against pymavlink 2.4.50 playing the autopilot of the
+//! same recording (link/tests/peer/vehicle.py) over UDP on 127.0.0.1: what it receives, at what rate,
+//! in which frames, and whether its positions score as pilotage's own estimates do.
+
+use crate::run::{pilotage, record};
+use pilotage_link::mav::{Origin, Profile, sigma_max};
+use serde_json::Value;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+struct Flight {
+    /// What the vehicle received, in order.
+    messages: Vec<Value>,
+    counters: Value,
+    /// pilotage's own estimates (jsonl) and its report.
+    estimates: Vec<Value>,
+    report: Value,
+}
+
+/// Flies `rec` with `pilotage run --realtime --mavlink` to the vehicle playing `profile`;
+/// `vehicle_args` go to vehicle.py, `run_args` to pilotage.
+fn fly(root: &Path, rec: &Path, profile: &str, vehicle_args: &[&str], run_args: &[&str]) -> Flight {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("link/tests/peer/vehicle.py");
+    let mut vehicle = Command::new(crate::common::venv_bin("python"))
+        .arg(script)
+        .args(["--profile", profile, "--duration", "60", "--recording"])
+        .arg(rec)
+        .args(vehicle_args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(vehicle.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let port: u16 = line.trim().parse().unwrap_or_else(|_| panic!("vehicle said {line:?}"));
+    let (config, report, est) = (root.join("fixed.toml"), root.join("report.json"), root.join("est.jsonl"));
+    std::fs::write(&config, "[nav]\nfix_latency = \"fixed\"\nfix_latency_s = 0.05\n").unwrap();
+    let o = pilotage()
+        .args(["run", "--realtime", "--format", "jsonl", "--mavlink", &format!("udpout:127.0.0.1:{port}")])
+        .args(run_args)
+        .arg("--input")
+        .arg(rec)
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&est)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut f =
+        Flight { messages: Vec::new(), counters: Value::Null, estimates: Vec::new(), report: Value::Null };
+    for line in out.lines() {
+        let v: Value = serde_json::from_str(&line.unwrap()).unwrap();
+        if v["type"] == "COUNTERS" {
+            f.counters = v;
+        } else {
+            f.messages.push(v);
+        }
+    }
+    let status = vehicle.wait_with_output().unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    f.estimates =
+        std::fs::read_to_string(&est).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    f.report = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    f
+}
+
+fn f32_of(v: &Value) -> f32 {
+    f32::from_bits(v["f32"].as_u64().unwrap() as u32)
+}
+
+fn of_type<'a>(f: &'a Flight, t: &str) -> Vec<&'a Value> {
+    f.messages.iter().filter(|m| m["type"] == t).collect()
+}
+
+/// The truth at time `t` (groundtruth.csv, linear between rows): lat, lon in degrees.
+fn truth(rec: &Path) -> Vec<(f64, f64, f64)> {
+    let text = std::fs::read_to_string(rec.join("groundtruth.csv")).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').take(3).map(|x| x.parse().unwrap()).collect();
+            (v[0], v[1], v[2])
+        })
+        .collect()
+}
+
+fn truth_at(tr: &[(f64, f64, f64)], t: f64) -> (f64, f64) {
+    let i = tr.partition_point(|r| r.0 < t).clamp(1, tr.len() - 1);
+    let (a, b) = (tr[i - 1], tr[i]);
+    let w = ((t - a.0) / (b.0 - a.0)).clamp(0.0, 1.0);
+    (a.1 + w * (b.1 - a.1), a.2 + w * (b.2 - a.2))
+}
+
+/// RMS horizontal distance of (lat, lon) points from the truth at their times, m.
+fn ate(points: &[(f64, f64, f64)], tr: &[(f64, f64, f64)]) -> f64 {
+    let o = Origin { lat_deg: tr[0].1, lon_deg: tr[0].2, alt_msl_m: 0.0 };
+    let s: f64 = points
+        .iter()
+        .map(|&(t, lat, lon)| {
+            let (tl, tn) = truth_at(tr, t);
+            let (a, b) = Profile::Px4.local_ne(&o, lat, lon);
+            let (c, d) = Profile::Px4.local_ne(&o, tl, tn);
+            (a - c).powi(2) + (b - d).powi(2)
+        })
+        .sum();
+    (s / points.len() as f64).sqrt()
+}
+
+/// Both profiles, each picked from the vehicle's HEARTBEAT (`--mavlink-profile auto`), over
+/// 25 s of the loop: MAVLink 2 frames from system 1 component 197 with no CRC error and no
+/// sequence gap; ODOMETRY at 10 Hz ± 10% over the middle 20 s with `time_usec` increasing;
+/// the profile's frame ids; the origin before any position; `q`'s yaw the estimate's heading
+/// and the covariance the estimate's in float32; the positions received, put back through the
+/// profile's projection, on pilotage's own estimates within 1 cm and scoring the same ATE
+/// against the truth; the frames' attitude and height from the vehicle.
+#[test]
+fn the_autopilot_receives_the_estimates_at_10_hz_in_its_frames() {
+    let root = std::env::temp_dir().join(format!("pilotage-mavlink-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 250);
+    let tr = truth(&rec);
+    for (profile, want) in [("px4", Profile::Px4), ("ardupilot", Profile::ArduPilot)] {
+        let f = fly(&root, &rec, profile, &[], &[]);
+        assert_eq!(f.counters["crc_errors"].as_u64(), Some(0), "{}", f.counters);
+        let ours: Vec<&Value> = f.messages.iter().filter(|m| m["comp"] == 197).collect();
+        assert!(ours.iter().all(|m| m["sys"] == 1 && m["mavlink2"] == true), "{profile}");
+        for w in ours.windows(2) {
+            let (a, b) = (w[0]["seq"].as_u64().unwrap(), w[1]["seq"].as_u64().unwrap());
+            assert_eq!(b, (a + 1) % 256, "{profile}: a sequence gap after {}", w[0]);
+        }
+        let m = &f.report["mavlink"];
+        assert_eq!(m["profile"].as_str(), Some(format!("{want:?}").as_str()), "{m}");
+        let odo = of_type(&f, "ODOMETRY");
+        let first_pos = f.messages.iter().position(|m| m["type"] == "ODOMETRY").unwrap();
+        let origin_at = f.messages.iter().position(|m| m["type"] == "SET_GPS_GLOBAL_ORIGIN").unwrap();
+        assert!(origin_at < first_pos);
+        let og = &f.messages[origin_at]["fields"];
+        let origin = Origin {
+            lat_deg: og["latitude"].as_i64().unwrap() as f64 * 1e-7,
+            lon_deg: og["longitude"].as_i64().unwrap() as f64 * 1e-7,
+            alt_msl_m: og["altitude"].as_i64().unwrap() as f64 * 1e-3,
+        };
+        // The rate over the middle 20 s of reception.
+        let rx: Vec<f64> = odo.iter().map(|m| m["rx_s"].as_f64().unwrap()).collect();
+        let (t0, t1) = (rx[0] + 2.0, rx[0] + 22.0);
+        let n = rx.iter().filter(|&&t| t >= t0 && t < t1).count();
+        assert!((180..=220).contains(&n), "{profile}: {n} ODOMETRY in 20 s");
+        let stamps: Vec<u64> = odo.iter().map(|m| m["fields"]["time_usec"].as_u64().unwrap()).collect();
+        assert!(stamps.windows(2).all(|w| w[1] > w[0]), "{profile}: time_usec not increasing");
+        // Each ODOMETRY is one estimate: the same count once the profile was known.
+        let held = m["poses_held"].as_u64().unwrap() as usize;
+        assert_eq!(odo.len() + held, f.estimates.len(), "{m}");
+        let frame = if want == Profile::Px4 { 1 } else { 20 };
+        let (mut ours_pts, mut sent_pts) = (Vec::new(), Vec::new());
+        for (o, e) in odo.iter().zip(&f.estimates[held..]) {
+            let x = &o["fields"];
+            assert_eq!((x["frame_id"].as_u64(), x["child_frame_id"].as_u64()), (Some(frame), Some(12)));
+            let q: Vec<f64> = (0..4).map(|k| f64::from(f32_of(&x["q"][k]))).collect();
+            let yaw = (2.0 * (q[0] * q[3] + q[1] * q[2])).atan2(1.0 - 2.0 * (q[2] * q[2] + q[3] * q[3]));
+            let d = (yaw - e["yaw"].as_f64().unwrap() + std::f64::consts::PI)
+                .rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
+            assert!(d.abs() < 1e-5, "{profile}: yaw {yaw} vs {}", e["yaw"]);
+            let pc = &e["position_cov"];
+            let cov = [
+                [pc[0][0].as_f64().unwrap(), pc[0][1].as_f64().unwrap()],
+                [pc[1][0].as_f64().unwrap(), pc[1][1].as_f64().unwrap()],
+            ];
+            let s = sigma_max(&cov);
+            assert_eq!(f32_of(&x["pose_covariance"][0]), (s * s) as f32);
+            assert_eq!(f32_of(&x["pose_covariance"][6]), (s * s) as f32);
+            let ys = e["yaw_std"].as_f64().unwrap();
+            assert_eq!(f32_of(&x["pose_covariance"][20]), (ys * ys) as f32);
+            let (lat, lon) = want.global(&origin, f64::from(f32_of(&x["x"])), f64::from(f32_of(&x["y"])));
+            let t = e["t"].as_f64().unwrap();
+            let (el, eo) = (
+                e["estimate"]["lat"].as_f64().unwrap().to_degrees(),
+                e["estimate"]["lon"].as_f64().unwrap().to_degrees(),
+            );
+            let (a, b) = want.local_ne(&origin, lat, lon);
+            let (c, d) = want.local_ne(&origin, el, eo);
+            assert!((a - c).hypot(b - d) < 0.01, "{profile}: received ({a}, {b}) vs estimate ({c}, {d})");
+            sent_pts.push((t, lat, lon));
+            ours_pts.push((t, el, eo));
+        }
+        let (a_sent, a_ours) = (ate(&sent_pts, &tr), ate(&ours_pts, &tr));
+        assert!((a_sent - a_ours).abs() < 0.01, "{profile}: ATE {a_sent} received vs {a_ours} estimated");
+        assert!(a_ours < 10.0, "{profile}: ATE {a_ours} m");
+        let on_att = m["frames_on_link_attitude"].as_u64().unwrap() as f64;
+        assert!(on_att >= 0.95 * f.estimates.len() as f64, "{m}");
+        assert!(m["frames_on_link_height"].as_u64().unwrap() as f64 >= 0.95 * f.estimates.len() as f64);
+        assert!(m["timesync_answers_sent"].as_u64().unwrap() >= 20, "{m}");
+        eprintln!("{profile}: {} ODOMETRY, {n} in 20 s, ATE {a_ours:.2} m; {m}", odo.len());
+    }
+}
+
+/// The closed loop, one flight as PX4 with four events from the vehicle: its GNSS 300 m north
+/// from 5 s, the height 10 m up from 8 s, roll 5° more from 12 s, its HEARTBEAT stopped at 16 s.
+/// The GNSS reading is flagged as disagreeing within 2 s and never fused (the estimate stays
+/// within 20 m of the truth); the VO scale follows the height (the VO-only track's speed over
+/// the truth's grows by (h + 10)/h within 3%); ODOMETRY's `q` takes the roll step within 0.2 s;
+/// the link loss is reported 3 s after the last heartbeat, within 3 s of the stop, and the
+/// estimates go on.
+#[test]
+fn the_estimator_follows_the_autopilots_telemetry_and_flags_its_gnss() {
+    let root = std::env::temp_dir().join(format!("pilotage-mavlink-loop-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 250);
+    let tr = truth(&rec);
+    let events = [
+        "--gps",
+        "--gps-offset",
+        "5:300",
+        "--altitude-step",
+        "8:10",
+        "--roll-step",
+        "12:5",
+        "--heartbeat-stop",
+        "16",
+    ];
+    let f = fly(&root, &rec, "px4", &events, &["--mavlink-profile", "px4"]);
+    let (m, r) = (&f.report["mavlink"], &f.report);
+    // GNSS: flagged within 2 s of the 300 m jump (the recording's clock starts with the link's).
+    let first = r["gnss_first_disagreement_t"].as_f64().unwrap_or(f64::NAN);
+    assert!((5.0..=7.0).contains(&first), "first disagreement at {first} s: {r}");
+    assert!(m["frames_with_link_gnss"].as_u64().unwrap() >= 100, "{m}");
+    for e in &f.estimates {
+        let t = e["t"].as_f64().unwrap();
+        let (lat, lon) = (
+            e["estimate"]["lat"].as_f64().unwrap().to_degrees(),
+            e["estimate"]["lon"].as_f64().unwrap().to_degrees(),
+        );
+        let err = ate(&[(t, lat, lon)], &tr);
+        assert!(err < 20.0, "at {t} s the estimate is {err} m off: the GNSS was fused?");
+    }
+    // The VO scale: speed of the VO-only track over the truth's, before and after the step.
+    let speed_ratio = |from: f64, to: f64| {
+        let pts: Vec<(f64, f64, f64)> = f
+            .estimates
+            .iter()
+            .map(|e| {
+                let v = &e["vo_only_ne"];
+                (e["t"].as_f64().unwrap(), v[0].as_f64().unwrap(), v[1].as_f64().unwrap())
+            })
+            .filter(|p| p.0 >= from && p.0 <= to)
+            .collect();
+        let vo: f64 = pts.windows(2).map(|w| (w[1].1 - w[0].1).hypot(w[1].2 - w[0].2)).sum();
+        let o = Origin { lat_deg: tr[0].1, lon_deg: tr[0].2, alt_msl_m: 0.0 };
+        let truth_len: f64 = pts
+            .windows(2)
+            .map(|w| {
+                let (a, b) = (truth_at(&tr, w[0].0), truth_at(&tr, w[1].0));
+                let (an, ae) = Profile::Px4.local_ne(&o, a.0, a.1);
+                let (bn, be) = Profile::Px4.local_ne(&o, b.0, b.1);
+                (bn - an).hypot(be - ae)
+            })
+            .sum();
+        vo / truth_len
+    };
+    let h: f64 = {
+        let text = std::fs::read_to_string(rec.join("telemetry.csv")).unwrap();
+        let hs: Vec<f64> =
+            text.lines().skip(1).map(|l| l.split(',').nth(4).unwrap().parse().unwrap()).collect();
+        hs.iter().sum::<f64>() / hs.len() as f64
+    };
+    let (before, after) = (speed_ratio(2.0, 7.5), speed_ratio(9.0, 11.5));
+    let want = (h + 10.0) / h;
+    assert!(((after / before) / want - 1.0).abs() < 0.03, "VO scale {before} → {after}, want ×{want}");
+    // The roll step in q: roll of the ODOMETRY sent for each estimate against the telemetry's.
+    let tel: Vec<(f64, f64)> = std::fs::read_to_string(rec.join("telemetry.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            (v[0].parse().unwrap(), v[1].parse::<f64>().unwrap())
+        })
+        .collect();
+    let odo = of_type(&f, "ODOMETRY");
+    let mut checked = 0;
+    for (o, e) in odo.iter().zip(&f.estimates) {
+        let t = e["t"].as_f64().unwrap();
+        let x = &o["fields"];
+        let q: Vec<f64> = (0..4).map(|k| f64::from(f32_of(&x["q"][k]))).collect();
+        let roll =
+            (2.0 * (q[0] * q[1] + q[2] * q[3])).atan2(1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])).to_degrees();
+        let i = tel.partition_point(|p| p.0 < t).min(tel.len() - 1);
+        let step = if t >= 12.2 {
+            5.0
+        } else if t < 11.8 {
+            0.0
+        } else {
+            continue;
+        };
+        assert!(
+            (roll - tel[i].1 - step).abs() < 0.5,
+            "at {t} s: q's roll {roll}°, telemetry {}° + {step}°",
+            tel[i].1
+        );
+        checked += 1;
+    }
+    assert!(checked > 200);
+    // The link loss: 3 s after the last heartbeat, and the estimates go on.
+    assert_eq!(m["link_losses"].as_u64(), Some(1), "{m}");
+    let lost_at = m["first_link_loss_s"].as_f64().unwrap();
+    // The last heartbeat went out at 15 s (1 Hz): lost 3 s later, within 3 s of the stop.
+    assert!(lost_at > 17.9 && lost_at <= 19.0, "link loss reported at {lost_at} s");
+    let after_loss = odo.iter().filter(|o| o["rx_s"].as_f64().unwrap() > lost_at + 1.0).count();
+    assert!(after_loss >= 30, "{after_loss} ODOMETRY after the loss");
+    eprintln!(
+        "VO scale ×{:.3} (want ×{want:.3}); first disagreement {first:.2} s; loss at {lost_at:.2} s",
+        after / before
+    );
+}
+
+/// A wrong endpoint, a missing key file or a non-finite origin altitude stops `run` before it
+/// navigates, naming the flag and the value.
+#[test]
+fn bad_link_arguments_are_named() {
+    let root = std::env::temp_dir().join(format!("pilotage-mavlink-bad-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 3);
+    for (args, want) in [
+        (vec!["--mavlink", "udpout:127.0.0.1"], "no port"),
+        (vec!["--mavlink", "smoke:signals"], "unknown kind"),
+        (
+            vec!["--mavlink", "udpout:127.0.0.1:14550", "--mavlink-key", "/nonexistent/key"],
+            "/nonexistent/key",
+        ),
+        (
+            vec!["--mavlink", "udpout:127.0.0.1:14550", "--mavlink-origin-alt", "nan"],
+            "--mavlink-origin-alt NaN",
+        ),
+    ] {
+        let o = pilotage().arg("run").arg("--input").arg(&rec).args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(want), "{args:?}: {err}");
+    }
+}
