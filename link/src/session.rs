@@ -169,6 +169,15 @@ impl Transport {
     }
 }
 
+/// A serial port at `baud` (8N1) to write to: NMEA to an autopilot's GPS input, for example.
+pub fn open_serial_writer(path: &str, baud: u32) -> std::io::Result<Box<dyn Write + Send>> {
+    let port = serialport::new(path, baud)
+        .timeout(Duration::from_millis(500))
+        .open()
+        .map_err(|err| std::io::Error::other(format!("{path}: {err}")))?;
+    Ok(Box::new(port))
+}
+
 fn write_all_nonblocking(w: &mut impl Write, mut bytes: &[u8]) -> std::io::Result<()> {
     let deadline = Instant::now() + Duration::from_millis(50);
     while !bytes.is_empty() {

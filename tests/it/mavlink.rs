@@ -320,8 +320,8 @@ fn the_estimator_follows_the_autopilots_telemetry_and_flags_its_gnss() {
     );
 }
 
-/// A wrong endpoint, a missing key file or a non-finite origin altitude stops `run` before it
-/// navigates, naming the flag and the value.
+/// A wrong endpoint, a missing key file, a non-finite start altitude or an NMEA path that
+/// cannot be opened stops `run` before it navigates, naming the flag and the value.
 #[test]
 fn bad_link_arguments_are_named() {
     let root = std::env::temp_dir().join(format!("pilotage-mavlink-bad-{}", std::process::id()));
@@ -335,13 +335,80 @@ fn bad_link_arguments_are_named() {
             vec!["--mavlink", "udpout:127.0.0.1:14550", "--mavlink-key", "/nonexistent/key"],
             "/nonexistent/key",
         ),
-        (
-            vec!["--mavlink", "udpout:127.0.0.1:14550", "--mavlink-origin-alt", "nan"],
-            "--mavlink-origin-alt NaN",
-        ),
+        (vec!["--mavlink", "udpout:127.0.0.1:14550", "--start-alt-msl", "nan"], "--start-alt-msl NaN"),
+        (vec!["--nmea", "/nonexistent/dir/out.nmea"], "--nmea /nonexistent/dir/out.nmea"),
     ] {
         let o = pilotage().arg("run").arg("--input").arg(&rec).args(&args).output().unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(want), "{args:?}: {err}");
+    }
+}
+
+/// `pilotage run --nmea FILE`: one epoch per estimate, every sentence read by pynmea2 1.19.0
+/// with its checksum checked; GGA's position on the estimate's within 1e-7°, its altitude the
+/// start's plus the height gained, RMC at GGA's time, and GST's semi-major axis the estimate's
+/// √λmax to the 3 decimals written.
+#[test]
+fn nmea_epochs_carry_the_estimates() {
+    let root = std::env::temp_dir().join(format!("pilotage-nmea-run-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 60);
+    let (config, est, nmea, report) =
+        (root.join("fixed.toml"), root.join("est.jsonl"), root.join("out.nmea"), root.join("report.json"));
+    std::fs::write(&config, "[nav]\nfix_latency = \"fixed\"\nfix_latency_s = 0.05\n").unwrap();
+    let o = pilotage()
+        .args(["run", "--format", "jsonl", "--start-alt-msl", "1600", "--input"])
+        .arg(&rec)
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&est)
+        .arg("--nmea")
+        .arg(&nmea)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!((r["nmea_epochs"].as_u64(), r["nmea_dropped"].as_u64()), (Some(60), Some(0)), "{r}");
+    let script = r#"
+import sys, pynmea2
+for line in open(sys.argv[1], newline=''):
+    m = pynmea2.parse(line.strip(), check=True)
+    t = m.sentence_type
+    if t == 'GGA':
+        gga = m.timestamp
+        print(repr(m.latitude), repr(m.longitude), m.altitude)
+    elif t == 'RMC':
+        print((m.timestamp == gga) * 1)
+    elif t == 'GST':
+        print(m.std_dev_major)
+"#;
+    let v = crate::common::python_numbers(script, &[nmea.as_os_str()]);
+    assert_eq!(v.len(), 60 * 5);
+    let estimates: Vec<Value> =
+        std::fs::read_to_string(&est).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let h: Vec<f64> = std::fs::read_to_string(rec.join("telemetry.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(4).unwrap().parse().unwrap())
+        .collect();
+    for (i, (n, e)) in v.chunks(5).zip(&estimates).enumerate() {
+        let (lat, lon) = (
+            e["estimate"]["lat"].as_f64().unwrap().to_degrees(),
+            e["estimate"]["lon"].as_f64().unwrap().to_degrees(),
+        );
+        assert!((n[0] - lat).abs() < 1e-7 && (n[1] - lon).abs() < 1e-7, "epoch {i}: {n:?} vs {lat} {lon}");
+        assert!((n[2] - (1600.0 + h[i] - h[0])).abs() < 0.006, "epoch {i}: altitude {}", n[2]);
+        assert_eq!(n[3], 1.0, "epoch {i}: RMC's time is GGA's");
+        let pc = &e["position_cov"];
+        let cov = [
+            [pc[0][0].as_f64().unwrap(), pc[0][1].as_f64().unwrap()],
+            [pc[1][0].as_f64().unwrap(), pc[1][1].as_f64().unwrap()],
+        ];
+        assert!((n[4] - sigma_max(&cov)).abs() < 0.0006, "epoch {i}: GST {} vs {}", n[4], sigma_max(&cov));
     }
 }

@@ -242,3 +242,69 @@ impl MavlinkReport {
         self.inbound_sequence_gaps = c.sequence_gaps;
     }
 }
+
+/// `pilotage run --nmea`: each estimate as one NMEA 0183 epoch (GGA, RMC, GST, GSA, VTG, HDT)
+/// to a file, a PTY or a serial port, from a thread of its own so that a slow port never holds
+/// the navigator: at most 16 epochs wait, and one that finds the queue full is dropped,
+/// counted.
+pub(super) struct NmeaThread {
+    tx: Option<mpsc::SyncSender<Solution>>,
+    handle: Option<std::thread::JoinHandle<Result<u64, String>>>,
+    pub(super) dropped: u64,
+}
+
+impl NmeaThread {
+    /// `target`: a path (a file, a PTY, a FIFO), or `PATH:BAUD` for a serial port set to that
+    /// rate (8N1).
+    pub(super) fn start(target: &str) -> Result<NmeaThread, String> {
+        let mut w: Box<dyn std::io::Write + Send> = match target.rsplit_once(':') {
+            Some((path, baud)) if baud.chars().all(|c| c.is_ascii_digit()) && !baud.is_empty() => {
+                let b: u32 = baud
+                    .parse()
+                    .map_err(|_| format!("--nmea {target}: the baud rate {baud} is too large"))?;
+                pilotage_link::session::open_serial_writer(path, b)
+                    .map_err(|e| format!("--nmea {target}: {e}"))?
+            }
+            _ => Box::new(
+                std::fs::OpenOptions::new()
+                    .write(true)
+                    .create(true)
+                    .truncate(true)
+                    .open(target)
+                    .map_err(|e| format!("--nmea {target}: {e}"))?,
+            ),
+        };
+        let nmea = pilotage_link::nmea::Nmea::default();
+        let (tx, rx) = mpsc::sync_channel::<Solution>(16);
+        let target = target.to_string();
+        let handle = std::thread::spawn(move || -> Result<u64, String> {
+            let mut written = 0u64;
+            for s in rx {
+                let text = nmea.epoch(&s).map_err(|e| format!("--nmea: {e}"))?;
+                w.write_all(text.as_bytes())
+                    .and_then(|_| w.flush())
+                    .map_err(|e| format!("--nmea {target}: {e}"))?;
+                written += 1;
+            }
+            Ok(written)
+        });
+        Ok(NmeaThread { tx: Some(tx), handle: Some(handle), dropped: 0 })
+    }
+
+    pub(super) fn send(&mut self, s: Solution) {
+        if let Some(tx) = &self.tx
+            && tx.try_send(s).is_err()
+        {
+            self.dropped += 1;
+        }
+    }
+
+    /// Writes what waits and returns the epochs written.
+    pub(super) fn finish(mut self) -> Result<u64, String> {
+        self.tx.take();
+        match self.handle.take() {
+            Some(h) => h.join().map_err(|_| "--nmea: the writer stopped".to_string())?,
+            None => Ok(0),
+        }
+    }
+}

@@ -1,5 +1,5 @@
 use super::*;
-use crate::autopilot_link::{LinkThread, MavlinkReport, ProfileArg, pose_of};
+use crate::autopilot_link::{LinkThread, MavlinkReport, NmeaThread, ProfileArg, pose_of};
 use pilotage::nav::{CameraFrame, Estimate};
 use std::collections::VecDeque;
 use std::io::Write as _;
@@ -84,10 +84,15 @@ pub(super) struct RunArgs {
     /// with SHA-256); outgoing frames are signed and only signed incoming ones read.
     #[arg(long, requires = "mavlink")]
     pub(super) mavlink_key: Option<PathBuf>,
-    /// The EKF origin's altitude above mean sea level, m (the start's ground altitude plus
-    /// its height; the positions' altitude is this plus the height gained since).
-    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true, requires = "mavlink")]
-    pub(super) mavlink_origin_alt: f64,
+    /// Writes each estimate as NMEA 0183 (GGA, RMC, GST, GSA, VTG, HDT; docs/integration.md)
+    /// for an autopilot that reads a GPS: a file or PTY path, or `PATH:BAUD` for a serial port.
+    #[arg(long)]
+    pub(super) nmea: Option<String>,
+    /// The start's altitude above mean sea level, m (its ground's altitude plus its height):
+    /// the MAVLink origin's altitude (default 0), and with the height gained since, the
+    /// altitude of the positions sent (NMEA leaves it empty when not given).
+    #[arg(long, allow_hyphen_values = true)]
+    pub(super) start_alt_msl: Option<f64>,
     #[command(flatten)]
     pub(super) est: EstimatorArgs,
 }
@@ -202,6 +207,11 @@ struct RunReport {
     /// Estimates per second of wall time.
     rate_hz: f64,
     wall_s: f64,
+    /// With --nmea: the epochs written, and those dropped because the port was behind.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    nmea_epochs: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    nmea_dropped: Option<u64>,
     /// With --mavlink: what the link sent and read.
     #[serde(skip_serializing_if = "Option::is_none")]
     mavlink: Option<MavlinkReport>,
@@ -315,15 +325,19 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         Some(s) => Some(pilotage::viz::LiveRecorder::create(s, 0.0)?),
         None => None,
     };
-    if !a.mavlink_origin_alt.is_finite() {
-        return Err(format!("--mavlink-origin-alt {}: must be finite", a.mavlink_origin_alt).into());
+    if let Some(alt) = a.start_alt_msl.filter(|v| !(v.is_finite() && v.abs() < 1.0e5)) {
+        return Err(format!("--start-alt-msl {alt}: must be finite, within ±100 km").into());
     }
     let link = match &a.mavlink {
-        Some(ep) => {
-            Some(LinkThread::start(ep, a.mavlink_profile, a.mavlink_key.as_deref(), a.mavlink_origin_alt)?)
-        }
+        Some(ep) => Some(LinkThread::start(
+            ep,
+            a.mavlink_profile,
+            a.mavlink_key.as_deref(),
+            a.start_alt_msl.unwrap_or(0.0),
+        )?),
         None => None,
     };
+    let mut nmea = a.nmea.as_deref().map(NmeaThread::start).transpose()?;
     let mut link_report = MavlinkReport::default();
     let (mut height0, mut last_gnss) = (None::<f64>, None::<Instant>);
     on_ctrl_c();
@@ -441,9 +455,24 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
             nav_err = Some(format!("--out {}: {err}", a.out.display()));
             continue;
         }
-        if let Some(l) = &link {
+        if link.is_some() || nmea.is_some() {
             let h0 = *height0.get_or_insert(height);
-            l.send(pose_of(&e, roll, pitch, a.mavlink_origin_alt + (height - h0), l.us_of(arrived)));
+            let exposure_us = link.as_ref().map_or(0, |l| l.us_of(arrived));
+            let alt = a.start_alt_msl.unwrap_or(0.0) + (height - h0);
+            let pose = pose_of(&e, roll, pitch, alt, exposure_us);
+            if let Some(n) = nmea.as_mut() {
+                let mut s = pose.solution;
+                if a.start_alt_msl.is_none() {
+                    s.alt_msl_m = f64::NAN;
+                }
+                // The UTC of the frame's arrival: its exposure, as far as this computer knows.
+                let utc = std::time::SystemTime::now() - arrived.elapsed();
+                s.utc_s = utc.duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+                n.send(s);
+            }
+            if let Some(l) = &link {
+                l.send(pose);
+            }
         }
         latencies.push(arrived.elapsed().as_secs_f64());
         report.estimates += 1;
@@ -473,6 +502,11 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         r.finish()?;
     }
     let (read, dropped, counts) = reader.join().map_err(|_| "the frame reader stopped")?;
+    if let Some(n) = nmea.take() {
+        let dropped = n.dropped;
+        report.nmea_epochs = Some(n.finish()?);
+        report.nmea_dropped = Some(dropped);
+    }
     if let Some(l) = link {
         let v = l.finish()?;
         link_report.fill(&v);
