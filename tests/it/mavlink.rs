@@ -412,3 +412,29 @@ for line in open(sys.argv[1], newline=''):
         assert!((n[4] - sigma_max(&cov)).abs() < 0.0006, "epoch {i}: GST {} vs {}", n[4], sigma_max(&cov));
     }
 }
+
+/// A flood on the inbound link: 10 000 datagrams/s for 5 s (valid frames, wrong CRCs, unknown
+/// ids, frames cut short and random bytes, in turn) while the flight goes on. `run` neither
+/// fails nor stalls: ODOMETRY keeps 10 Hz ± 10% through the flood, and each kind of bad input
+/// is counted (at least 95% of what was sent: the kernel may drop datagrams under the flood).
+#[test]
+fn a_flood_of_bad_input_neither_stalls_nor_goes_uncounted() {
+    let root = std::env::temp_dir().join(format!("pilotage-mavlink-flood-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 200);
+    let f = fly(&root, &rec, "px4", &["--flood", "6:5"], &["--mavlink-profile", "px4"]);
+    let m = &f.report["mavlink"];
+    let sent = &f.counters["flood"];
+    let n = |v: &Value| v.as_u64().unwrap() as f64;
+    assert!(n(&sent["valid"]) >= 45_000.0 / 5.0, "the flood was short: {sent}");
+    let odo: Vec<f64> = of_type(&f, "ODOMETRY").iter().map(|o| o["rx_s"].as_f64().unwrap()).collect();
+    let during = odo.iter().filter(|&&t| (6.5..10.5).contains(&t)).count();
+    assert!((36..=44).contains(&during), "{during} ODOMETRY in the 4 s of the flood");
+    assert!(n(&m["inbound_crc_errors"]) >= 0.95 * n(&sent["bad_crc"]), "{m} {sent}");
+    assert!(n(&m["inbound_unknown_ids"]) >= 0.95 * n(&sent["unknown_id"]), "{m} {sent}");
+    assert!(n(&m["inbound_truncated"]) >= 0.95 * n(&sent["truncated"]), "{m} {sent}");
+    assert!(n(&m["inbound_frames"]) >= 0.95 * n(&sent["valid"]), "{m} {sent}");
+    assert!(n(&m["inbound_garbage_bytes"]) >= 0.95 * 40.0 * n(&sent["random"]), "{m} {sent}");
+    eprintln!("flood: {sent}; during it {during} ODOMETRY in 4 s; {m}");
+}

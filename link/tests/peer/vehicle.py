@@ -8,7 +8,9 @@ groundtruth.csv), GPS_RAW_INT at 5 Hz when asked (groundtruth.csv's position), a
 request at 1 Hz; it answers pilotage's TIMESYNC requests. Events change what it sends at a
 time after the start: the height raised (`--altitude-step T:METRES`), a roll step (`--roll-step
 T:DEGREES`), the heartbeat stopped (`--heartbeat-stop T`), the GNSS moved north
-(`--gps-offset T:METRES`). After `--duration` seconds, or 2 s without a frame from pilotage, it
+(`--gps-offset T:METRES`), a flood of 10 000 datagrams/s for a while (`--flood T:SECONDS`:
+in turn a valid SYS_STATUS, one with a wrong CRC, one of an unknown id, one cut short and 40
+random bytes; their counts printed). After `--duration` seconds, or 2 s without a frame from pilotage, it
 prints one JSON object per message received (header, signature flag, receive time, fields with
 every float as its float32 bits) and the parser's counters.
 
@@ -19,6 +21,7 @@ import bisect
 import csv
 import json
 import math
+import os
 import socket
 import time
 
@@ -35,6 +38,7 @@ ap.add_argument('--altitude-step', default=None)
 ap.add_argument('--roll-step', default=None)
 ap.add_argument('--heartbeat-stop', type=float, default=None)
 ap.add_argument('--gps-offset', default=None)
+ap.add_argument('--flood', default=None, help='T:SECONDS of 10 000 datagrams/s of bad input')
 args = ap.parse_args()
 
 
@@ -46,6 +50,7 @@ def step(spec):
 
 
 alt_step, roll_step, gps_offset = step(args.altitude_step), step(args.roll_step), step(args.gps_offset)
+flood = step(args.flood)
 hb_stop = math.inf if args.heartbeat_stop is None else args.heartbeat_stop
 
 
@@ -91,6 +96,28 @@ mav.robust_parsing = True
 autopilot = mavlink2.MAV_AUTOPILOT_PX4 if args.profile == 'px4' else mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
 
 received = []
+flood_sent = {'valid': 0, 'bad_crc': 0, 'unknown_id': 0, 'truncated': 0, 'random': 0}
+
+
+def flood_batch(n):
+    # One datagram each: what an autopilot's link could carry when it goes wrong.
+    out = []
+    for i in range(n):
+        kind = ('valid', 'bad_crc', 'unknown_id', 'truncated', 'random')[i % 5]
+        m = mavlink2.MAVLink_sys_status_message(0, 0, 0, 500, 12000, -1, -1, 0, 0, 0, 0, 0, 0)
+        buf = bytearray(m.pack(mav))
+        if kind == 'bad_crc':
+            buf[-1] ^= 0x5A
+        elif kind == 'unknown_id':
+            buf[7:10] = (11030).to_bytes(3, 'little')
+        elif kind == 'truncated':
+            buf = buf[:-5]
+        elif kind == 'random':
+            buf = bytearray(os.urandom(40))
+        flood_sent[kind] += 1
+        out.append(bytes(buf))
+    return out
+
 sock.settimeout(args.duration + 30)
 data, peer = sock.recvfrom(65536)
 out.peer = peer
@@ -150,9 +177,14 @@ while True:
         mav.gps_raw_int_send(int((now - boot) * 1e6), 3, int(round(lat * 1e7)), int(round(lon * 1e7)), 1600000,
                              80, 120, 0, 0, 12, 0, 1500, 2500, 0, 0, 0)
         next_gps += 0.2
+    if flood[0] <= el < flood[0] + flood[1]:
+        # 10 000 datagrams a second, in bursts every few ms as the clock allows.
+        due = int(10000 * (el - flood[0])) - sum(flood_sent.values())
+        for d in flood_batch(min(max(due, 0), 200)):
+            sock.sendto(d, out.peer)
     time.sleep(0.002)
 
 for r in received:
     print(json.dumps(r))
 print(json.dumps({'type': 'COUNTERS', 'total_packets': mav.total_packets_received,
-                  'crc_errors': mav.total_receive_errors}), flush=True)
+                  'crc_errors': mav.total_receive_errors, 'flood': flood_sent}), flush=True)
