@@ -114,8 +114,8 @@ fn ate(points: &[(f64, f64, f64)], tr: &[(f64, f64, f64)]) -> f64 {
 /// Both profiles, each picked from the vehicle's HEARTBEAT (`--mavlink-profile auto`), over
 /// 25 s of the loop: MAVLink 2 frames from system 1 component 197 with no CRC error and no
 /// sequence gap; ODOMETRY at 10 Hz ± 10% over the middle 20 s with `time_usec` increasing;
-/// the profile's frame ids; the origin before any position; `q`'s yaw the estimate's heading
-/// and the covariance the estimate's in float32; the positions received, put back through the
+/// the profile's frame ids; the origin before any position; `q`'s yaw the estimate's heading,
+/// the covariance the estimate's in float32, `reset_counter` its resets and `quality` its health; the positions received, put back through the
 /// profile's projection, on pilotage's own estimates within 1 cm and scoring the same ATE
 /// against the truth; the frames' attitude and height from the vehicle.
 #[test]
@@ -177,6 +177,14 @@ fn the_autopilot_receives_the_estimates_at_10_hz_in_its_frames() {
             assert_eq!(f32_of(&x["pose_covariance"][6]), (s * s) as f32);
             let ys = e["yaw_std"].as_f64().unwrap();
             assert_eq!(f32_of(&x["pose_covariance"][20]), (ys * ys) as f32);
+            // The filter's resets and health.
+            assert_eq!(x["reset_counter"].as_u64(), Some(e["resets"].as_u64().unwrap() % 256));
+            let quality = match (e["lost"].as_bool().unwrap(), e["health"].as_str().unwrap()) {
+                (true, _) => -1,
+                (false, "Healthy") => 100,
+                _ => 50,
+            };
+            assert_eq!(x["quality"].as_i64(), Some(quality), "{}", e["health"]);
             let (lat, lon) = want.global(&origin, f64::from(f32_of(&x["x"])), f64::from(f32_of(&x["y"])));
             let t = e["t"].as_f64().unwrap();
             let (el, eo) = (
