@@ -1,14 +1,14 @@
 //! What the autopilot tells the link: its liveness and type (HEARTBEAT), attitude (ATTITUDE),
 //! the height that scales VO (ALTITUDE, else GLOBAL_POSITION_INT's `relative_alt`), its GNSS
-//! receiver (GPS_RAW_INT, compared with our estimate, never fused), and TIMESYNC, which is
-//! answered (requests) or measured (answers to ours).
+//! receiver (GPS_RAW_INT, for the navigator's GNSS monitor, which compares it with the
+//! estimate and never fuses it), and TIMESYNC, which is answered (requests) or measured
+//! (answers to ours).
 //!
 //! Times are this computer's monotonic clock in µs (`now_us`, given by the caller), the clock
 //! the link answers TIMESYNC with.
 
 use crate::inbound::Received;
 use crate::mav::{Profile, TimeSync};
-use crate::solution::Solution;
 use ::mavlink::dialects::common::{GpsFixType, MavAutopilot, MavMessage, MavType};
 
 /// A link is lost when no HEARTBEAT came from the autopilot for this long, µs (MAVLink's
@@ -61,49 +61,6 @@ pub struct GnssReading {
 
 /// The range error that turns a receiver's HDOP into a σ when it gives no `h_acc`, m.
 pub const GNSS_UERE_M: f64 = 3.0;
-
-/// The verdict on a GNSS reading against our estimate.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum GnssVerdict {
-    /// Within 5σ of ours and its own σ combined.
-    Agrees,
-    /// A fix beyond 5σ: spoofed, or the estimate is wrong; never fused either way.
-    Disagrees,
-    /// No fix (fix type below 2D): jammed, or no sky.
-    NoFix,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GnssCheck {
-    pub distance_m: f64,
-    /// The combined σ the distance is judged by, m.
-    pub sigma_m: f64,
-    pub verdict: GnssVerdict,
-}
-
-/// The gate, in combined σ.
-pub const GNSS_GATE_SIGMA: f64 = 5.0;
-
-/// A reading against a solution: the horizontal distance (equirectangular at their mean
-/// latitude, exact to < 0.01% over the kilometres that matter here) and √(λmax of ours + the
-/// receiver's σ²), gated at [`GNSS_GATE_SIGMA`].
-pub fn check_gnss(solution: &Solution, reading: &GnssReading) -> GnssCheck {
-    let lat = 0.5 * (solution.lat_deg + reading.lat_deg);
-    let dn = (reading.lat_deg - solution.lat_deg).to_radians() * 6_371_008.8;
-    let de = (reading.lon_deg - solution.lon_deg).to_radians() * 6_371_008.8 * lat.to_radians().cos();
-    let distance_m = dn.hypot(de);
-    let ours = crate::mav::sigma_max(&solution.cov_ne);
-    let theirs = reading.sigma_m.unwrap_or(GNSS_UERE_M);
-    let sigma_m = ours.hypot(theirs);
-    let verdict = if (reading.fix_type as u8) < (GpsFixType::GPS_FIX_TYPE_2D_FIX as u8) {
-        GnssVerdict::NoFix
-    } else if distance_m > GNSS_GATE_SIGMA * sigma_m {
-        GnssVerdict::Disagrees
-    } else {
-        GnssVerdict::Agrees
-    };
-    GnssCheck { distance_m, sigma_m, verdict }
-}
 
 /// A TIMESYNC the link must send: the answer to the autopilot's request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

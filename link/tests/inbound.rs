@@ -3,10 +3,9 @@
 
 use mavlink::dialects::common::*;
 use mavlink::{MAVLinkV1MessageRaw, MAVLinkV2MessageRaw, MavHeader, SigningConfig, SigningData};
-use pilotage_link::autopilot::{AutopilotState, GnssVerdict, HeightSource, check_gnss};
+use pilotage_link::autopilot::{AutopilotState, HeightSource};
 use pilotage_link::inbound::{Parser, Received};
 use pilotage_link::mav::Profile;
-use pilotage_link::{Quality, Solution};
 use proptest::prelude::*;
 
 /// A frame as the autopilot (system 1, component 1) sends it.
@@ -349,55 +348,43 @@ fn timesync_requests_are_answered_and_answers_measured() {
     assert_eq!(s.timesync.offset_ns(), Some(6_998_000_000));
 }
 
-/// GPS_RAW_INT against the estimate: 300 m off with 2 m and 1.5 m σ disagrees; 4 m off
-/// agrees; no fix is its own verdict; never fused (the state only holds it).
+/// GPS_RAW_INT: position from degE7, σ from `h_acc` (mm), else HDOP × 3 m, else none; the fix
+/// type kept for the monitor (the navigator's, tests/it/mavlink.rs, judges it).
 #[test]
-fn a_gnss_reading_300_m_off_disagrees() {
-    let sol = Solution {
-        utc_s: 0.0,
-        lat_deg: 40.14,
-        lon_deg: -105.14,
-        alt_msl_m: f64::NAN,
-        vel_n: 0.0,
-        vel_e: 0.0,
-        heading_rad: 0.0,
-        cov_ne: [[4.0, 0.0], [0.0, 1.0]],
-        var_alt: f64::NAN,
-        quality: Quality::Valid,
-    };
+fn a_gnss_reading_is_taken_with_its_sigma() {
     let mut s = AutopilotState::default();
     s.handle(&received(heartbeat(MavAutopilot::MAV_AUTOPILOT_PX4), 1, 1), 0);
-    let gps = |dlat_m: f64, fix: GpsFixType| {
+    let gps = |h_acc: u32, eph: u16, fix: GpsFixType| {
         MavMessage::GPS_RAW_INT(GPS_RAW_INT_DATA {
             time_usec: 0,
-            lat: ((40.14 + dlat_m / 111_195.0) * 1e7).round() as i32,
-            lon: (-105.14e7f64).round() as i32,
+            lat: 401_400_000,
+            lon: -1_051_400_000,
             alt: 0,
-            eph: 80,
+            eph,
             epv: 120,
             vel: 0,
             cog: 0,
             fix_type: fix,
             satellites_visible: 12,
             alt_ellipsoid: 0,
-            h_acc: 1500,
+            h_acc,
             v_acc: 2500,
             vel_acc: 0,
             hdg_acc: 0,
             yaw: 0,
         })
     };
-    for (off, fix, want) in [
-        (300.0, GpsFixType::GPS_FIX_TYPE_3D_FIX, GnssVerdict::Disagrees),
-        (4.0, GpsFixType::GPS_FIX_TYPE_3D_FIX, GnssVerdict::Agrees),
-        (0.0, GpsFixType::GPS_FIX_TYPE_NO_FIX, GnssVerdict::NoFix),
+    for (h_acc, eph, fix, sigma) in [
+        (1500, 80, GpsFixType::GPS_FIX_TYPE_3D_FIX, Some(1.5)),
+        (0, 80, GpsFixType::GPS_FIX_TYPE_3D_FIX, Some(2.4)),
+        (0, u16::MAX, GpsFixType::GPS_FIX_TYPE_NO_FIX, None),
     ] {
-        s.handle(&received(gps(off, fix), 1, 1), 100);
+        s.handle(&received(gps(h_acc, eph, fix), 1, 1), 100);
         let g = s.gnss.unwrap();
-        assert_eq!(g.sigma_m, Some(1.5));
-        let c = check_gnss(&sol, &g);
-        assert_eq!(c.verdict, want, "{c:?}");
-        assert!((c.distance_m - off).abs() < 0.05 * off.max(1.0), "{c:?}");
-        assert!((c.sigma_m - 2.5).abs() < 1e-9);
+        assert_eq!((g.lat_deg, g.lon_deg, g.fix_type), (40.14, -105.14, fix));
+        match (g.sigma_m, sigma) {
+            (Some(a), Some(b)) => assert!((a - b).abs() < 1e-9, "{a} vs {b}"),
+            (a, b) => assert_eq!(a, b),
+        }
     }
 }

@@ -11,7 +11,6 @@ use pilotage_link::autopilot::Height;
 use pilotage_link::mav::{Origin, Pose, Profile};
 use pilotage_link::session::{Endpoint, LinkConfig, LinkStats, MavLink, ProfileChoice};
 use pilotage_link::{Quality, Solution};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -31,7 +30,6 @@ pub(super) struct View {
     pub height: Option<(Height, Instant)>,
     /// The latest GPS_RAW_INT with a fix: position, and the instant it arrived.
     pub gnss: Option<(pilotage::geo::LatLon, Instant)>,
-    pub alive: bool,
     pub profile: Option<Profile>,
     pub stats: LinkStats,
     pub heartbeats: u64,
@@ -40,7 +38,6 @@ pub(super) struct View {
 pub(super) struct LinkThread {
     poses: Option<mpsc::Sender<Pose>>,
     view: Arc<Mutex<View>>,
-    stop: Arc<AtomicBool>,
     handle: Option<std::thread::JoinHandle<Result<(), String>>>,
     epoch: Instant,
 }
@@ -67,9 +64,8 @@ impl LinkThread {
         let epoch = Instant::now() - Duration::from_micros(link.now_us());
         let (tx, rx) = mpsc::channel::<Pose>();
         let view = Arc::new(Mutex::new(View::default()));
-        let stop = Arc::new(AtomicBool::new(false));
         let handle = {
-            let (view, stop) = (Arc::clone(&view), Arc::clone(&stop));
+            let view = Arc::clone(&view);
             std::thread::spawn(move || -> Result<(), String> {
                 let mut origin_set = false;
                 loop {
@@ -84,12 +80,10 @@ impl LinkThread {
                             .gnss
                             .filter(|g| g.fix_type as u8 >= 2)
                             .map(|g| (pilotage::geo::LatLon::from_deg(g.lat_deg, g.lon_deg), at(g.at_us)));
-                        v.alive = link.alive();
                         v.profile = link.profile();
                         v.stats = link.stats();
                         v.heartbeats = s.heartbeats;
                     }
-                    let mut sent = false;
                     loop {
                         match rx.try_recv() {
                             Ok(p) => {
@@ -104,7 +98,6 @@ impl LinkThread {
                                 }
                                 link.set_lost(p.solution.quality == Quality::Invalid);
                                 link.send_pose(&p).map_err(|e| e.to_string())?;
-                                sent = true;
                             }
                             Err(mpsc::TryRecvError::Empty) => break,
                             Err(mpsc::TryRecvError::Disconnected) => {
@@ -116,14 +109,11 @@ impl LinkThread {
                             }
                         }
                     }
-                    if stop.load(Ordering::SeqCst) && !sent {
-                        return Ok(());
-                    }
                     std::thread::sleep(Duration::from_millis(2));
                 }
             })
         };
-        Ok(LinkThread { poses: Some(tx), view, stop, handle: Some(handle), epoch })
+        Ok(LinkThread { poses: Some(tx), view, handle: Some(handle), epoch })
     }
 
     /// The link clock's reading of an instant, µs.
@@ -141,10 +131,10 @@ impl LinkThread {
         }
     }
 
-    /// Sends what is queued, stops the thread and returns its last view.
+    /// Sends what is queued, stops the thread (it ends once the channel is closed and empty)
+    /// and returns its last view.
     pub(super) fn finish(mut self) -> Result<View, String> {
         self.poses.take();
-        self.stop.store(true, Ordering::SeqCst);
         if let Some(h) = self.handle.take() {
             h.join().map_err(|_| "--mavlink: the link thread stopped".to_string())??;
         }
@@ -153,10 +143,18 @@ impl LinkThread {
 }
 
 /// The pose of an estimate: the navigator's position, velocity and heading with their
-/// covariances, the frame's roll and pitch, exposed at `exposure_us` on the link's clock; the
+/// covariances, the frame's roll and pitch, exposed at `exposure_us` on the link's clock and at
+/// `utc_s` (s since the Unix epoch); the
 /// altitude the origin's plus the height change since the start (the navigator estimates no
 /// altitude of its own: its variance is unknown).
-pub(super) fn pose_of(e: &Estimate, roll: f64, pitch: f64, alt_msl_m: f64, exposure_us: u64) -> Pose {
+pub(super) fn pose_of(
+    e: &Estimate,
+    roll: f64,
+    pitch: f64,
+    alt_msl_m: f64,
+    exposure_us: u64,
+    utc_s: f64,
+) -> Pose {
     use pilotage::filters::Health;
     let quality = if e.lost {
         Quality::Invalid
@@ -166,8 +164,6 @@ pub(super) fn pose_of(e: &Estimate, roll: f64, pitch: f64, alt_msl_m: f64, expos
             _ => Quality::DeadReckoning,
         }
     };
-    let utc_s =
-        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
     Pose {
         solution: Solution {
             utc_s,

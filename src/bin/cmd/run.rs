@@ -459,15 +459,15 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
             let h0 = *height0.get_or_insert(height);
             let exposure_us = link.as_ref().map_or(0, |l| l.us_of(arrived));
             let alt = a.start_alt_msl.unwrap_or(0.0) + (height - h0);
-            let pose = pose_of(&e, roll, pitch, alt, exposure_us);
+            // The UTC of the frame's arrival: its exposure, as far as this computer knows.
+            let utc = std::time::SystemTime::now() - arrived.elapsed();
+            let utc_s = utc.duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+            let pose = pose_of(&e, roll, pitch, alt, exposure_us, utc_s);
             if let Some(n) = nmea.as_mut() {
                 let mut s = pose.solution;
                 if a.start_alt_msl.is_none() {
                     s.alt_msl_m = f64::NAN;
                 }
-                // The UTC of the frame's arrival: its exposure, as far as this computer knows.
-                let utc = std::time::SystemTime::now() - arrived.elapsed();
-                s.utc_s = utc.duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
                 n.send(s);
             }
             if let Some(l) = &link {
