@@ -1,6 +1,8 @@
 //! NMEA 0183 sentences from a [`Solution`]: GGA (fix), RMC (recommended minimum, within the
-//! same epoch as GGA), GST (error statistics from the covariance's eigen-decomposition), GSA
-//! (DOP and fix type), VTG (course and speed) and HDT (true heading). Each sentence is `$`,
+//! same epoch as GGA), GST (error statistics from the covariance's eigen-decomposition), GBS
+//! (the expected 1σ errors in latitude, longitude and altitude, which gpsd reports as TPV's
+//! `epy`, `epx` and `epv`), GSA (DOP and fix type), VTG (course and speed) and HDT (true
+//! heading). Each sentence is `$`,
 //! talker and body, `*`, the XOR of the characters between `$` and `*` as two hex digits, and
 //! CR LF (NMEA 0183 v4.11 §5.3). Latitude and longitude carry 7 decimals of arc minutes
 //! (1.7e-9°); times and dates are UTC.
@@ -201,6 +203,24 @@ impl Nmea {
         Ok(sentence(&b))
     }
 
+    /// GBS (NMEA 3.0, the integrity sentence): UTC of the GGA fix, the expected error (1σ, m) in
+    /// latitude, longitude and altitude (empty when unknown), then the four fields on a failed
+    /// satellite left empty: a vision estimate has none. The σ are GST's.
+    pub fn gbs(&self, s: &Solution) -> Result<String, SolutionError> {
+        s.validate()?;
+        let (time, _) = time_date(s.utc_s);
+        let mut b = self.head("GBS");
+        write!(
+            b,
+            ",{time},{:.3},{:.3},{},,,,",
+            s.cov_ne[0][0].sqrt(),
+            s.cov_ne[1][1].sqrt(),
+            opt(s.var_alt.sqrt(), 3),
+        )
+        .expect("writing to a String");
+        Ok(sentence(&b))
+    }
+
     /// GSA: automatic mode, fix type 3 (3D: altitude known), 2 (2D) or 1 (no fix), twelve empty
     /// satellite fields, PDOP, HDOP, VDOP.
     pub fn gsa(&self, s: &Solution) -> Result<String, SolutionError> {
@@ -246,9 +266,11 @@ impl Nmea {
         Ok(sentence(&format!("{},{h:.2},T", self.head("HDT"))))
     }
 
-    /// One epoch's sentences in the order receivers send them: GGA, RMC, GST, GSA, VTG, HDT.
+    /// One epoch's sentences in the order receivers send them: GGA, RMC, GST, GBS, GSA, VTG,
+    /// HDT.
     pub fn epoch(&self, s: &Solution) -> Result<String, SolutionError> {
-        Ok([self.gga(s)?, self.rmc(s)?, self.gst(s)?, self.gsa(s)?, self.vtg(s)?, self.hdt(s)?].concat())
+        Ok([self.gga(s)?, self.rmc(s)?, self.gst(s)?, self.gbs(s)?, self.gsa(s)?, self.vtg(s)?, self.hdt(s)?]
+            .concat())
     }
 
     fn hdop(&self, s: &Solution) -> f64 {

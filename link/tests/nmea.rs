@@ -99,7 +99,7 @@ fn one_epoch_states_time_motion_and_quality() {
     let all = w.epoch(&s).unwrap();
     let lines: Vec<String> = all.split_inclusive("\r\n").map(str::to_owned).collect();
     let kinds: Vec<String> = lines.iter().map(|l| fields(l)[0].clone()).collect();
-    assert_eq!(kinds, ["GPGGA", "GPRMC", "GPGST", "GPGSA", "GPVTG", "GPHDT"]);
+    assert_eq!(kinds, ["GPGGA", "GPRMC", "GPGST", "GPGBS", "GPGSA", "GPVTG", "GPHDT"]);
     let gga = fields(&lines[0]);
     assert_eq!((gga[1].as_str(), gga[6].as_str(), gga[7].as_str()), ("165052.37", "1", "12"));
     assert_eq!((gga[8].as_str(), gga[9].as_str(), gga[10].as_str()), ("2.00", "1510.25", "M"));
@@ -109,20 +109,21 @@ fn one_epoch_states_time_motion_and_quality() {
         ("165052.37", "A", "241226", "A")
     );
     assert_eq!((rmc[7].as_str(), rmc[8].as_str()), ("23.326", "90.00"));
-    let vtg = fields(&lines[4]);
+    let vtg = fields(&lines[5]);
     assert_eq!(
         (vtg[1].as_str(), vtg[5].as_str(), vtg[7].as_str(), vtg[9].as_str()),
         ("90.00", "23.326", "43.200", "A")
     );
-    assert_eq!(fields(&lines[5])[1], "95.00");
-    let gsa = fields(&lines[3]);
+    assert_eq!(fields(&lines[6])[1], "95.00");
+    let gsa = fields(&lines[4]);
     assert_eq!((gsa[1].as_str(), gsa[2].as_str()), ("A", "3"));
     assert_eq!((gsa[15].as_str(), gsa[16].as_str(), gsa[17].as_str()), ("2.50", "2.00", "1.50"));
 }
 
 /// GST from the covariance's eigen-decomposition: an ellipse of σ 3 m along 30° and 1 m
 /// across, built as R diag(9, 1) Rᵀ, reads back as 3.000 / 1.000 / 30.00°, with σ lat and
-/// σ lon the square roots of the diagonal; the orientation stays in [0°, 180°).
+/// σ lon the square roots of the diagonal; the orientation stays in [0°, 180°). GBS repeats
+/// the three σ.
 #[test]
 fn gst_states_the_error_ellipse() {
     let w = Nmea::default();
@@ -138,6 +139,11 @@ fn gst_states_the_error_ellipse() {
         assert!((g[7].parse::<f64>().unwrap() - cov[1][1].sqrt()).abs() < 1e-3);
         assert_eq!(g[8], "1.500");
         assert!((sol.horizontal_sigma() - 3.0).abs() < 1e-12);
+        // GBS carries GST's σ latitude, longitude and altitude, and no failed satellite.
+        let b = fields(&w.gbs(&sol).unwrap());
+        assert_eq!((b[0].as_str(), b[1].as_str()), ("GPGBS", g[1].as_str()));
+        assert_eq!(b[2..5], g[6..9]);
+        assert!(b.len() == 9 && b[5..].iter().all(String::is_empty), "{b:?}");
     }
 }
 

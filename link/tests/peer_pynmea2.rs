@@ -22,12 +22,14 @@ for line in open(sys.argv[1], newline=''):
         print('SPD', m.spd_over_grnd, m.true_course, m.datestamp.isoformat(), m.timestamp.isoformat())
     if t == 'GST':
         print('GST', m.std_dev_major, m.std_dev_minor, m.orientation, m.std_dev_latitude, m.std_dev_longitude)
+    if t == 'GBS':
+        print('GBS', m.lat_err, m.lon_err, m.alt_err)
     if t == 'HDT':
         print('HDT', m.heading)
 "#;
 
 /// Twenty solutions over both hemispheres, each with its own velocity, heading and ellipse:
-/// pynmea2 accepts all 120 sentences with their checksums and reads the positions back within
+/// pynmea2 accepts all 140 sentences with their checksums and reads the positions back within
 /// 1e-7° (the issue's bound), speed, course and heading to the digits written (±0.005) and the
 /// ellipse to ±0.0005 m and ±0.005°.
 #[test]
@@ -60,8 +62,8 @@ fn pynmea2_reads_every_sentence_as_sent() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let out = String::from_utf8(o.stdout).unwrap();
     let lines: Vec<Vec<&str>> = out.lines().map(|l| l.split_whitespace().collect()).collect();
-    assert_eq!(lines.len(), 20 * 5, "{out}");
-    for (s, l) in sols.iter().zip(lines.chunks(5)) {
+    assert_eq!(lines.len(), 20 * 6, "{out}");
+    for (s, l) in sols.iter().zip(lines.chunks(6)) {
         for p in &l[0..2] {
             let (lat, lon): (f64, f64) = (p[1].parse().unwrap(), p[2].parse().unwrap());
             assert!((lat - s.lat_deg).abs() < 1e-7 && (lon - s.lon_deg).abs() < 1e-7, "{p:?} for {s:?}");
@@ -81,12 +83,17 @@ fn pynmea2_reads_every_sentence_as_sent() {
         assert!((num(l[3][3]) - e.orientation_rad.to_degrees()).abs() < 0.005, "{:?}", l[3]);
         assert!((num(l[3][4]) - s.cov_ne[0][0].sqrt()).abs() < 0.0005);
         assert!((num(l[3][5]) - s.cov_ne[1][1].sqrt()).abs() < 0.0005);
-        assert_eq!(l[4][0], "HDT");
-        assert!((num(l[4][1]) - s.heading_rad.rem_euclid(std::f64::consts::TAU).to_degrees()).abs() < 0.005);
+        assert_eq!(l[4][0], "GBS");
+        let sigma = [s.cov_ne[0][0].sqrt(), s.cov_ne[1][1].sqrt(), s.var_alt.sqrt()];
+        for (v, want) in l[4][1..].iter().zip(sigma) {
+            assert!((num(v) - want).abs() < 0.0005, "{:?}", l[4]);
+        }
+        assert_eq!(l[5][0], "HDT");
+        assert!((num(l[5][1]) - s.heading_rad.rem_euclid(std::f64::consts::TAU).to_degrees()).abs() < 0.005);
     }
     // The first epoch's date and time as pynmea2 reads them, in UTC.
     assert_eq!(
-        &lines[0..5].iter().find(|l| l[0] == "SPD").unwrap()[3..5],
+        &lines[0..6].iter().find(|l| l[0] == "SPD").unwrap()[3..5],
         ["2026-12-24", "16:50:52.370000+00:00"]
     );
 }

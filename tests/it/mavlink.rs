@@ -421,6 +421,148 @@ for line in open(sys.argv[1], newline=''):
     }
 }
 
+/// Children killed when the test ends, whichever way it ends.
+struct Reaped(Vec<std::process::Child>);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            c.kill().ok();
+            c.wait().ok();
+        }
+    }
+}
+
+/// Debian's gpsd 3.22, read-only (`-b`), reads `pilotage run --realtime --nmea` through a socat
+/// PTY pair as it reads a receiver's serial port. Each TPV it reports is in mode 3 at an
+/// estimate's position within 1e-7° (gpsd prints 9 decimals); its `epx`/`epy` (gpsd's
+/// driver_nmea0183.c takes them from GBS, 1σ) are the estimate's √P_ee and √P_nn, which GST
+/// states too, to the 3 decimals written; and gpsd's GST report is the estimate's ellipse.
+/// gpsd may miss the epochs before it has synchronised to the stream, at most 10 of the 60.
+#[test]
+fn gpsd_reads_the_nmea_stream_as_a_receiver() {
+    let root = std::env::temp_dir().join(format!("pilotage-gpsd-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 60);
+    let (ours, theirs) = (root.join("pty-pilotage"), root.join("pty-gpsd"));
+    let mut kids = Reaped(Vec::new());
+    kids.0.push(
+        Command::new("socat")
+            .arg(format!("pty,raw,echo=0,link={}", ours.display()))
+            .arg(format!("pty,raw,echo=0,link={}", theirs.display()))
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("socat (Debian's, scripts/setup)"),
+    );
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while !(ours.exists() && theirs.exists()) {
+        assert!(std::time::Instant::now() < deadline, "socat made no PTY pair in 10 s");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    kids.0.push(
+        Command::new("gpsd")
+            .args(["-N", "-n", "-b", "-S", &port.to_string()])
+            .arg(&theirs)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("gpsd (Debian's, scripts/setup)"),
+    );
+    let stream = loop {
+        match std::net::TcpStream::connect(("127.0.0.1", port)) {
+            Ok(s) => break s,
+            Err(e) => {
+                assert!(std::time::Instant::now() < deadline, "gpsd on port {port}: {e}");
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+        }
+    };
+    use std::io::Write;
+    (&stream).write_all(b"?WATCH={\"enable\":true,\"json\":true};\n").unwrap();
+    stream.set_read_timeout(Some(std::time::Duration::from_secs(3))).unwrap();
+    let reader = std::thread::spawn(move || {
+        // Until gpsd has been silent for 3 s after the run.
+        let mut reports = Vec::new();
+        for line in BufReader::new(stream).lines() {
+            let Ok(line) = line else { break };
+            match serde_json::from_str::<Value>(&line) {
+                Ok(v) => reports.push(v),
+                // gpsd 3.22 prints the attitude it takes from HDT as broken JSON (",,", a missing
+                // comma, fields it never set): its own bug, in a report this test does not read.
+                Err(_) if line.starts_with("{\"class\":\"ATT\"") => {}
+                Err(e) => panic!("gpsd: {e}: {line}"),
+            }
+        }
+        reports
+    });
+    let est = root.join("est.jsonl");
+    let o = pilotage()
+        .args(["run", "--realtime", "--format", "jsonl", "--start-alt-msl", "1600", "--input"])
+        .arg(&rec)
+        .arg("--out")
+        .arg(&est)
+        .arg("--nmea")
+        .arg(&ours)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let reports = reader.join().unwrap();
+    let text: String = reports.iter().map(|r| format!("{r}\n")).collect();
+    std::fs::write(root.join("gpsd.jsonl"), text).unwrap();
+    let estimates: Vec<Value> =
+        std::fs::read_to_string(&est).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let f = |v: &Value| v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"));
+    let mut matched = std::collections::BTreeSet::new();
+    let mut last = std::collections::BTreeMap::new();
+    for tpv in reports.iter().filter(|r| r["class"] == "TPV" && r["lat"].is_number()) {
+        assert_eq!(tpv["mode"], 3, "{tpv}");
+        let (lat, lon) = (f(&tpv["lat"]), f(&tpv["lon"]));
+        let (i, e) = estimates
+            .iter()
+            .enumerate()
+            .min_by(|a, b| {
+                let d = |e: &Value| {
+                    (f(&e["estimate"]["lat"]).to_degrees() - lat).abs()
+                        + (f(&e["estimate"]["lon"]).to_degrees() - lon).abs()
+                };
+                d(a.1).total_cmp(&d(b.1))
+            })
+            .unwrap();
+        let (elat, elon) = (f(&e["estimate"]["lat"]).to_degrees(), f(&e["estimate"]["lon"]).to_degrees());
+        assert!(
+            (lat - elat).abs() < 1e-7 && (lon - elon).abs() < 1e-7,
+            "{tpv} vs estimate {i}: {elat} {elon}"
+        );
+        matched.insert(i);
+        // gpsd reports a TPV as each sentence of an epoch adds to it; the epoch's last one
+        // carries GBS's errors.
+        if let Some(t) = tpv["time"].as_str() {
+            last.insert(t.to_string(), (i, tpv));
+        }
+    }
+    assert!(matched.len() >= 50 && last.len() >= 50, "gpsd reported {} of the 60 epochs", last.len());
+    for (i, tpv) in last.values() {
+        let pc = &estimates[*i]["position_cov"];
+        let (sn, se) = (f(&pc[0][0]).sqrt(), f(&pc[1][1]).sqrt());
+        assert!(
+            (f(&tpv["epy"]) - sn).abs() < 0.0006 && (f(&tpv["epx"]) - se).abs() < 0.0006,
+            "{tpv} vs estimate {i}: σ north {sn}, σ east {se}"
+        );
+    }
+    let mut gst_seen = 0;
+    for gst in reports.iter().filter(|r| r["class"] == "GST") {
+        let Some(&(i, _)) = gst["time"].as_str().and_then(|t| last.get(t)) else { continue };
+        let pc = &estimates[i]["position_cov"];
+        let cov = [[f(&pc[0][0]), f(&pc[0][1])], [f(&pc[1][0]), f(&pc[1][1])]];
+        assert!((f(&gst["major"]) - sigma_max(&cov)).abs() < 0.0006, "{gst} vs estimate {i}");
+        assert!((f(&gst["lat"]) - cov[0][0].sqrt()).abs() < 0.0006, "{gst} vs estimate {i}");
+        gst_seen += 1;
+    }
+    assert!(gst_seen >= 50, "gpsd's GST matched {gst_seen} epochs");
+}
+
 /// A flood on the inbound link: 10 000 datagrams/s for 5 s (valid frames, wrong CRCs, unknown
 /// ids, frames cut short and random bytes, in turn) while the flight goes on. `run` neither
 /// fails nor stalls: ODOMETRY keeps 10 Hz ± 10% through the flood, and each kind of bad input

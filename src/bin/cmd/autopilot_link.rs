@@ -239,7 +239,7 @@ impl MavlinkReport {
     }
 }
 
-/// `pilotage run --nmea`: each estimate as one NMEA 0183 epoch (GGA, RMC, GST, GSA, VTG, HDT)
+/// `pilotage run --nmea`: each estimate as one NMEA 0183 epoch (GGA, RMC, GST, GBS, GSA, VTG, HDT)
 /// to a file, a PTY or a serial port, from a thread of its own so that a slow port never holds
 /// the navigator: at most 16 epochs wait, and one that finds the queue full is dropped,
 /// counted.

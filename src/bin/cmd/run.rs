@@ -84,7 +84,7 @@ pub(super) struct RunArgs {
     /// with SHA-256); outgoing frames are signed and only signed incoming ones read.
     #[arg(long, requires = "mavlink")]
     pub(super) mavlink_key: Option<PathBuf>,
-    /// Writes each estimate as NMEA 0183 (GGA, RMC, GST, GSA, VTG, HDT; docs/integration.md)
+    /// Writes each estimate as NMEA 0183 (GGA, RMC, GST, GBS, GSA, VTG, HDT; docs/integration.md)
     /// for an autopilot that reads a GPS: a file or PTY path, or `PATH:BAUD` for a serial port.
     #[arg(long)]
     pub(super) nmea: Option<String>,
