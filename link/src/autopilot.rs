@@ -1,15 +1,16 @@
 //! What the autopilot tells the link: its liveness and type (HEARTBEAT), attitude (ATTITUDE),
 //! the height that scales VO (ALTITUDE, else GLOBAL_POSITION_INT's `relative_alt`), its GNSS
 //! receiver (GPS_RAW_INT, for the navigator's GNSS monitor, which compares it with the
-//! estimate and never fuses it), and TIMESYNC, which is answered (requests) or measured
-//! (answers to ours).
+//! estimate and never fuses it), TIMESYNC, which is answered (requests) or measured
+//! (answers to ours), and an operator's position fix (MAV_CMD_EXTERNAL_POSITION_ESTIMATE),
+//! from the autopilot or a ground station, which is acknowledged and handed to the navigator.
 //!
 //! Times are this computer's monotonic clock in µs (`now_us`, given by the caller), the clock
 //! the link answers TIMESYNC with.
 
 use crate::inbound::Received;
 use crate::mav::{Profile, TimeSync};
-use ::mavlink::dialects::common::{GpsFixType, MavAutopilot, MavMessage, MavType};
+use ::mavlink::dialects::common::{GpsFixType, MavAutopilot, MavCmd, MavMessage, MavResult, MavType};
 
 /// A link is lost when no HEARTBEAT came from the autopilot for this long, µs (MAVLink's
 /// heartbeat protocol: 1 Hz, a link lost after several missed).
@@ -71,9 +72,41 @@ pub struct TimesyncAnswer {
     pub target_component: u8,
 }
 
+/// An operator's position fix: MAV_CMD_EXTERNAL_POSITION_ESTIMATE (43003, common.xml: "for
+/// occasional position resets that may be provided by an external system such as a remote
+/// pilot using landmarks over a video link"), in COMMAND_INT (x, y degE7) or COMMAND_LONG
+/// (param5, param6 degrees), param3 the 1σ accuracy in m.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExternalPosition {
+    /// Received, our clock, µs.
+    pub at_us: u64,
+    pub lat_deg: f64,
+    pub lon_deg: f64,
+    pub sigma_m: f64,
+    /// Who sent it (a ground station, usually, through the autopilot).
+    pub system_id: u8,
+    pub component_id: u8,
+}
+
+/// What the link must send in answer to a message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Reply {
+    Timesync(TimesyncAnswer),
+    /// COMMAND_ACK to the sender of a command addressed to us.
+    Ack {
+        command: MavCmd,
+        result: MavResult,
+        target_system: u8,
+        target_component: u8,
+    },
+}
+
 /// The autopilot as the link sees it.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct AutopilotState {
+    /// Our own system and component ids: commands addressed to them (or to all) are ours.
+    pub our_system: u8,
+    pub our_component: u8,
     /// The autopilot's system and component ids and type, from its first HEARTBEAT.
     pub system_id: Option<u8>,
     pub component_id: Option<u8>,
@@ -87,9 +120,43 @@ pub struct AutopilotState {
     pub timesync_requests_answered: u64,
     /// Messages from other systems or components than the autopilot's (ignored).
     pub others: u64,
+    /// The latest accepted operator's position fix (the navigator takes it by its `at_us`).
+    pub external_position: Option<ExternalPosition>,
+    /// Operator's position fixes accepted, and refused (a position out of range or a σ that
+    /// is not a positive number: COMMAND_ACK MAV_RESULT_DENIED).
+    pub external_positions: u64,
+    pub external_positions_refused: u64,
+}
+
+impl Default for AutopilotState {
+    fn default() -> Self {
+        Self::new(1, crate::mav::COMPONENT_ID)
+    }
 }
 
 impl AutopilotState {
+    /// Nothing heard yet; commands addressed to `our_system`/`our_component` are ours.
+    pub fn new(our_system: u8, our_component: u8) -> Self {
+        Self {
+            our_system,
+            our_component,
+            system_id: None,
+            component_id: None,
+            autopilot: None,
+            last_heartbeat_us: None,
+            heartbeats: 0,
+            attitude: None,
+            height: None,
+            gnss: None,
+            timesync: TimeSync::default(),
+            timesync_requests_answered: 0,
+            others: 0,
+            external_position: None,
+            external_positions: 0,
+            external_positions_refused: 0,
+        }
+    }
+
     /// The profile its HEARTBEAT names.
     pub fn profile(&self) -> Option<Profile> {
         self.autopilot.and_then(Profile::from_autopilot)
@@ -100,9 +167,12 @@ impl AutopilotState {
         self.last_heartbeat_us.is_some_and(|t| now_us.saturating_sub(t) <= HEARTBEAT_TIMEOUT_US)
     }
 
-    /// Takes one message received at `now_us`; returns the TIMESYNC answer to send, if it was
-    /// a request.
-    pub fn handle(&mut self, r: &Received, now_us: u64) -> Option<TimesyncAnswer> {
+    /// Takes one message received at `now_us`; returns what to send in answer: the TIMESYNC
+    /// answer to a request, or the COMMAND_ACK of a command addressed to us.
+    pub fn handle(&mut self, r: &Received, now_us: u64) -> Option<Reply> {
+        if let Some(reply) = self.command(r, now_us) {
+            return Some(reply);
+        }
         if let MavMessage::HEARTBEAT(h) = &r.message {
             // The first autopilot that beats is ours: not a GCS, not a companion, not "invalid".
             let is_autopilot = h.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID
@@ -179,18 +249,75 @@ impl AutopilotState {
                 let now_ns = now_us as i64 * 1000;
                 if t.tc1 == 0 {
                     self.timesync_requests_answered += 1;
-                    return Some(TimesyncAnswer {
+                    return Some(Reply::Timesync(TimesyncAnswer {
                         tc1: now_ns,
                         ts1: t.ts1,
                         target_system: r.system_id,
                         target_component: r.component_id,
-                    });
+                    }));
                 }
                 self.timesync.answer(t.ts1, t.tc1, now_ns);
             }
             _ => {}
         }
         None
+    }
+
+    /// A command addressed to us (our system and component, or either as 0, all) from any
+    /// sender: MAV_CMD_EXTERNAL_POSITION_ESTIMATE is taken, or refused when its position or
+    /// σ is not usable; any other command addressed to our component is answered
+    /// MAV_RESULT_UNSUPPORTED. Commands for others, and broadcast ones we do not take, get no
+    /// answer (None).
+    fn command(&mut self, r: &Received, now_us: u64) -> Option<Reply> {
+        let (command, target, lat, lon, sigma) = match &r.message {
+            MavMessage::COMMAND_INT(c) => (
+                c.command,
+                (c.target_system, c.target_component),
+                f64::from(c.x) * 1e-7,
+                f64::from(c.y) * 1e-7,
+                f64::from(c.param3),
+            ),
+            MavMessage::COMMAND_LONG(c) => (
+                c.command,
+                (c.target_system, c.target_component),
+                f64::from(c.param5),
+                f64::from(c.param6),
+                f64::from(c.param3),
+            ),
+            _ => return None,
+        };
+        let mine = |v: u8, ours: u8| v == 0 || v == ours;
+        if !(mine(target.0, self.our_system) && mine(target.1, self.our_component)) {
+            return None;
+        }
+        let result = if command != MavCmd::MAV_CMD_EXTERNAL_POSITION_ESTIMATE {
+            if target.1 == 0 {
+                // Broadcast to every component: another one's to answer.
+                return None;
+            }
+            MavResult::MAV_RESULT_UNSUPPORTED
+        } else if lat.is_finite()
+            && lat.abs() <= 90.0
+            && lon.is_finite()
+            && lon.abs() <= 180.0
+            && sigma.is_finite()
+            && sigma > 0.0
+        {
+            self.external_position = Some(ExternalPosition {
+                at_us: now_us,
+                lat_deg: lat,
+                lon_deg: lon,
+                sigma_m: sigma,
+                system_id: r.system_id,
+                component_id: r.component_id,
+            });
+            self.external_positions += 1;
+            MavResult::MAV_RESULT_ACCEPTED
+        } else {
+            self.external_positions_refused += 1;
+            MavResult::MAV_RESULT_DENIED
+        };
+        Some(Reply::Ack { command, result, target_system: r.system_id, target_component: r.component_id })
     }
 
     fn is_ours(&self, r: &Received) -> bool {

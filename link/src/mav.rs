@@ -24,9 +24,9 @@ use crate::solution::{Quality, Solution, SolutionError};
 #[allow(deprecated)] // SET_GPS_GLOBAL_ORIGIN: superseded, but what the stacks' receivers handle
 use ::mavlink::dialects::common::SET_GPS_GLOBAL_ORIGIN_DATA;
 use ::mavlink::dialects::common::{
-    COMMAND_INT_DATA, COMMAND_LONG_DATA, GLOBAL_POSITION_SENSOR_DATA, GlobalPositionFlags, GlobalPositionSrc,
-    HEARTBEAT_DATA, MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavState,
-    MavType, ODOMETRY_DATA, TIMESYNC_DATA,
+    COMMAND_ACK_DATA, COMMAND_INT_DATA, COMMAND_LONG_DATA, GLOBAL_POSITION_SENSOR_DATA, GlobalPositionFlags,
+    GlobalPositionSrc, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage,
+    MavModeFlag, MavResult, MavState, MavType, ODOMETRY_DATA, TIMESYNC_DATA,
 };
 use ::mavlink::{MAVLinkV2MessageRaw, MavHeader, SigningConfig, SigningData};
 
@@ -477,6 +477,24 @@ impl Encoder {
     /// echoed; a request of ours carries `tc1` 0 and our time in ns as `ts1`.
     pub fn timesync(&mut self, tc1: i64, ts1: i64, target_system: u8, target_component: u8) -> Vec<u8> {
         self.frame(&MavMessage::TIMESYNC(TIMESYNC_DATA { tc1, ts1, target_system, target_component }))
+    }
+
+    /// COMMAND_ACK of `command` with `result`, to its sender.
+    pub fn command_ack(
+        &mut self,
+        command: MavCmd,
+        result: MavResult,
+        target_system: u8,
+        target_component: u8,
+    ) -> Vec<u8> {
+        self.frame(&MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command,
+            result,
+            progress: 0,
+            result_param2: 0,
+            target_system,
+            target_component,
+        }))
     }
 }
 

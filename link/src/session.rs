@@ -7,7 +7,7 @@
 //! [`MavLink::poll`] never blocks: call it often (each estimate, and from a timer); it reads
 //! whatever has arrived. [`MavLink::send_pose`] sends one estimate.
 
-use crate::autopilot::AutopilotState;
+use crate::autopilot::{AutopilotState, Reply};
 use crate::inbound::{Counters, Parser, Received};
 use crate::mav::{Encoder, MavConfig, MavError, Origin, Pose, Profile};
 use std::io::{ErrorKind, Read, Write};
@@ -272,6 +272,7 @@ pub struct LinkStats {
     pub poses_held: u64,
     pub frames_dropped: u64,
     pub timesync_answers_sent: u64,
+    pub command_acks_sent: u64,
     pub inbound: Counters,
     /// When the autopilot's HEARTBEAT stopped for more than 3 s, and how often, our clock µs.
     pub link_losses: u64,
@@ -312,7 +313,7 @@ impl MavLink {
         Ok(Self {
             transport,
             parser: Parser::new(config.key),
-            state: AutopilotState::default(),
+            state: AutopilotState::new(config.system_id, config.component_id),
             encoder,
             profile,
             config,
@@ -400,10 +401,18 @@ impl MavLink {
         }
         let now = self.now_us();
         for r in &got {
-            if let Some(a) = self.state.handle(r, now) {
-                let f = self.encoder.timesync(a.tc1, a.ts1, a.target_system, a.target_component);
-                self.send(f)?;
-                self.stats.timesync_answers_sent += 1;
+            match self.state.handle(r, now) {
+                Some(Reply::Timesync(a)) => {
+                    let f = self.encoder.timesync(a.tc1, a.ts1, a.target_system, a.target_component);
+                    self.send(f)?;
+                    self.stats.timesync_answers_sent += 1;
+                }
+                Some(Reply::Ack { command, result, target_system, target_component }) => {
+                    let f = self.encoder.command_ack(command, result, target_system, target_component);
+                    self.send(f)?;
+                    self.stats.command_acks_sent += 1;
+                }
+                None => {}
             }
         }
         self.inbox = got;

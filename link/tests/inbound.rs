@@ -3,7 +3,7 @@
 
 use mavlink::dialects::common::*;
 use mavlink::{MAVLinkV1MessageRaw, MAVLinkV2MessageRaw, MavHeader, SigningConfig, SigningData};
-use pilotage_link::autopilot::{AutopilotState, HeightSource};
+use pilotage_link::autopilot::{AutopilotState, HeightSource, Reply};
 use pilotage_link::inbound::{Parser, Received};
 use pilotage_link::mav::Profile;
 use proptest::prelude::*;
@@ -335,7 +335,7 @@ fn timesync_requests_are_answered_and_answers_measured() {
     let mut s = AutopilotState::default();
     s.handle(&received(heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA), 1, 1), 0);
     let req = MavMessage::TIMESYNC(TIMESYNC_DATA { tc1: 0, ts1: 777, target_system: 0, target_component: 0 });
-    let a = s.handle(&received(req, 1, 1), 2_000_000).unwrap();
+    let Some(Reply::Timesync(a)) = s.handle(&received(req, 1, 1), 2_000_000) else { panic!("no answer") };
     assert_eq!((a.tc1, a.ts1, a.target_system, a.target_component), (2_000_000_000, 777, 1, 1));
     // Ours sent at 3.0 s, answered with their 10.0 s, back at 3.004 s: offset 6.998 s.
     let ans = MavMessage::TIMESYNC(TIMESYNC_DATA {
@@ -346,6 +346,95 @@ fn timesync_requests_are_answered_and_answers_measured() {
     });
     assert!(s.handle(&received(ans, 1, 1), 3_004_000).is_none());
     assert_eq!(s.timesync.offset_ns(), Some(6_998_000_000));
+}
+
+/// MAV_CMD_EXTERNAL_POSITION_ESTIMATE from a ground station (system 255, component 190), in
+/// COMMAND_INT (degE7) and COMMAND_LONG (degrees): taken and acknowledged ACCEPTED when it is
+/// addressed to us (system 1, component 197, or either as 0); a position out of range or a σ
+/// that is NaN, zero or negative is DENIED and not taken; another command addressed to us is
+/// UNSUPPORTED; a command for another component, or a broadcast we do not take, gets no answer.
+#[test]
+fn an_operators_position_fix_is_taken_or_refused_and_acknowledged() {
+    let cmd = MavCmd::MAV_CMD_EXTERNAL_POSITION_ESTIMATE;
+    let int = |command: MavCmd, tc: u8, lat: f64, sigma: f32| {
+        MavMessage::COMMAND_INT(COMMAND_INT_DATA {
+            param1: 12.5,
+            param2: 0.0,
+            param3: sigma,
+            param4: f32::NAN,
+            x: (lat * 1e7).round() as i32,
+            y: -1_051_437_939,
+            z: f32::NAN,
+            command,
+            target_system: 1,
+            target_component: tc,
+            frame: MavFrame::MAV_FRAME_GLOBAL,
+            current: 0,
+            autocontinue: 0,
+        })
+    };
+    let long = |lat: f32, lon: f32, sigma: f32| {
+        MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            param1: 12.5,
+            param2: 0.0,
+            param3: sigma,
+            param4: f32::NAN,
+            param5: lat,
+            param6: lon,
+            param7: f32::NAN,
+            command: cmd,
+            target_system: 0,
+            target_component: 197,
+            confirmation: 0,
+        })
+    };
+    let ack = |result: MavResult| {
+        Some(Reply::Ack { command: cmd, result, target_system: 255, target_component: 190 })
+    };
+    let mut s = AutopilotState::new(1, 197);
+    s.handle(&received(heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA), 1, 1), 0);
+    assert_eq!(
+        s.handle(&received(int(cmd, 197, 40.1349912, 5.0), 255, 190), 10),
+        ack(MavResult::MAV_RESULT_ACCEPTED)
+    );
+    let x = s.external_position.unwrap();
+    assert!((x.lat_deg - 40.1349912).abs() < 1e-9 && (x.lon_deg + 105.1437939).abs() < 1e-9, "{x:?}");
+    assert_eq!((x.at_us, x.sigma_m, x.system_id, x.component_id), (10, 5.0, 255, 190));
+    assert_eq!(
+        s.handle(&received(int(cmd, 0, 40.2, 3.0), 255, 190), 20),
+        ack(MavResult::MAV_RESULT_ACCEPTED)
+    );
+    assert_eq!(s.external_position.map(|x| (x.at_us, x.sigma_m)), Some((20, 3.0)));
+    assert_eq!(
+        s.handle(&received(long(40.3, -105.1, 2.0), 255, 190), 30),
+        ack(MavResult::MAV_RESULT_ACCEPTED)
+    );
+    assert!(s.external_position.is_some_and(|x| (x.lat_deg - 40.3).abs() < 1e-5 && x.at_us == 30));
+    for bad in [
+        int(cmd, 197, 40.1, f32::NAN),
+        int(cmd, 197, 40.1, 0.0),
+        int(cmd, 197, 40.1, -1.0),
+        int(cmd, 197, 91.0, 5.0),
+        long(40.3, f32::INFINITY, 2.0),
+        long(f32::NAN, -105.1, 2.0),
+    ] {
+        assert_eq!(s.handle(&received(bad, 255, 190), 40), ack(MavResult::MAV_RESULT_DENIED));
+    }
+    assert_eq!((s.external_positions, s.external_positions_refused), (3, 6));
+    assert_eq!(s.external_position.map(|x| x.at_us), Some(30), "a refused fix replaces nothing");
+    let other = int(MavCmd::MAV_CMD_DO_SET_MODE, 197, 0.0, 0.0);
+    assert_eq!(
+        s.handle(&received(other, 255, 190), 50),
+        Some(Reply::Ack {
+            command: MavCmd::MAV_CMD_DO_SET_MODE,
+            result: MavResult::MAV_RESULT_UNSUPPORTED,
+            target_system: 255,
+            target_component: 190
+        })
+    );
+    assert_eq!(s.handle(&received(int(MavCmd::MAV_CMD_DO_SET_MODE, 0, 0.0, 0.0), 255, 190), 60), None);
+    assert_eq!(s.handle(&received(int(cmd, 1, 40.1, 5.0), 255, 190), 70), None, "the autopilot's own");
+    assert_eq!(s.external_positions, 3);
 }
 
 /// GPS_RAW_INT: position from degE7, σ from `h_acc` (mm), else HDOP × 3 m, else none; the fix

@@ -199,6 +199,26 @@ impl<'a> Navigator<'a> {
         self.last.as_ref()
     }
 
+    /// Puts the estimate at `position`, σ `sigma_m` on each axis, at the filter's time (the
+    /// last frame's): an operator's position fix, such as MAVLink's
+    /// MAV_CMD_EXTERNAL_POSITION_ESTIMATE. The filter's position is reset (its reset counter
+    /// goes up by one; nothing older is replayed across it), a fix held for confirmation is
+    /// dropped, and the fixes-only baseline moves there too; the VO baselines are left alone.
+    /// A position or σ that is not finite, or σ ≤ 0, changes nothing (`NotFinite`).
+    pub fn reset_position(&mut self, position: LatLon, sigma_m: f64) -> FuseOutcome {
+        if !(sigma_m.is_finite() && sigma_m > 0.0 && position.lat.is_finite() && position.lon.is_finite()) {
+            return FuseOutcome::NotFinite;
+        }
+        let ne = self.origin.latlon_to_ned(position);
+        let t = self.ekf.state().t;
+        let o = self.ekf.reset_to(t, ne.n, ne.e, Matrix2::identity() * sigma_m * sigma_m);
+        if matches!(o, FuseOutcome::Reset { .. }) {
+            self.pending = None;
+            self.fix_only = Some(Ned::new(ne.n, ne.e, 0.0));
+        }
+        o
+    }
+
     /// Every fix requested so far.
     pub fn fixes(&self) -> &[FixRecord] {
         &self.fixes

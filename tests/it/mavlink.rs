@@ -328,6 +328,76 @@ fn the_estimator_follows_the_autopilots_telemetry_and_flags_its_gnss() {
     );
 }
 
+/// An operator's position fix forces a filter reset, end to end (ArduPilot profile). The run
+/// starts 100 m north of where the vehicle is (a wrong `--start`: the map matcher then finds
+/// look-alike ground near the wrong start, and the estimate stays about 100 m off). A ground
+/// station (system 255, component 190, through the vehicle) sends
+/// MAV_CMD_EXTERNAL_POSITION_ESTIMATE at 5 s with accuracy NaN, refused (COMMAND_ACK DENIED, no
+/// reset), and at 8 s with the truth's position and σ 3 m: acknowledged ACCEPTED, the filter
+/// reset once (the estimates' `resets` 0 → 1), ODOMETRY's `reset_counter` 0 before and 1 from
+/// within 0.5 s after (never 2), and the estimate within 10 m of the truth from 1 s after on.
+#[test]
+fn an_operators_position_fix_resets_the_filter_once() {
+    let root = std::env::temp_dir().join(format!("pilotage-mavlink-reset-{}", std::process::id()));
+    std::fs::remove_dir_all(&root).ok();
+    let rec = root.join("rec");
+    record(&rec, 250);
+    let tr = truth(&rec);
+    let start = format!("{:.9},{:.9}", tr[0].1 + 100.0 / 111_132.0, tr[0].2);
+    let events = ["--position-estimate", "5:nan", "--position-estimate", "8:3"];
+    let f = fly(&root, &rec, "ardupilot", &events, &["--mavlink-profile", "ardupilot", "--start", &start]);
+    let m = &f.report["mavlink"];
+    assert_eq!(
+        (m["external_positions_accepted"].as_u64(), m["external_positions_refused"].as_u64()),
+        (Some(1), Some(1)),
+        "{m}"
+    );
+    assert_eq!(m["external_positions_applied"].as_u64(), Some(1), "{m}");
+    let acks: Vec<(u64, u64, u64, u64)> = of_type(&f, "COMMAND_ACK")
+        .iter()
+        .map(|a| {
+            let x = &a["fields"];
+            let n = |k: &str| x[k].as_u64().unwrap();
+            (n("command"), n("result"), n("target_system"), n("target_component"))
+        })
+        .collect();
+    // MAV_RESULT_DENIED is 2, MAV_RESULT_ACCEPTED 0.
+    assert_eq!(acks, [(43003, 2, 255, 190), (43003, 0, 255, 190)]);
+    let err = |e: &Value| {
+        let t = e["t"].as_f64().unwrap();
+        let (lat, lon) = (
+            e["estimate"]["lat"].as_f64().unwrap().to_degrees(),
+            e["estimate"]["lon"].as_f64().unwrap().to_degrees(),
+        );
+        (t, ate(&[(t, lat, lon)], &tr), e["resets"].as_u64().unwrap())
+    };
+    let errs: Vec<(f64, f64, u64)> = f.estimates.iter().map(err).collect();
+    let before: Vec<_> = errs.iter().filter(|e| (2.0..5.0).contains(&e.0)).collect();
+    assert!(before.iter().all(|e| e.1 > 50.0 && e.2 == 0), "the wrong start held: {before:?}");
+    let first_reset = errs.iter().find(|e| e.2 > 0).expect("no reset");
+    assert!((8.0..8.5).contains(&first_reset.0), "reset at {first_reset:?}");
+    let after: Vec<_> = errs.iter().filter(|e| e.0 >= first_reset.0 + 1.0).collect();
+    assert!(after.len() > 100 && after.iter().all(|e| e.1 < 10.0 && e.2 == 1), "after the reset: {after:?}");
+    let counters: Vec<(f64, u64)> = of_type(&f, "ODOMETRY")
+        .iter()
+        .map(|o| (o["rx_s"].as_f64().unwrap(), o["fields"]["reset_counter"].as_u64().unwrap()))
+        .collect();
+    let step = counters.iter().position(|c| c.1 == 1).expect("reset_counter never 1");
+    assert!(
+        counters[..step].iter().all(|c| c.1 == 0) && counters[step..].iter().all(|c| c.1 == 1),
+        "{counters:?}"
+    );
+    assert!((8.0..8.5).contains(&counters[step].0), "reset_counter 1 first at {} s", counters[step].0);
+    eprintln!(
+        "kidnapped: error {:.1}–{:.1} m before; reset at {:.2} s (ODOMETRY {:.2} s); after: max {:.2} m",
+        before.iter().map(|e| e.1).fold(f64::INFINITY, f64::min),
+        before.iter().map(|e| e.1).fold(0.0, f64::max),
+        first_reset.0,
+        counters[step].0,
+        after.iter().map(|e| e.1).fold(0.0, f64::max)
+    );
+}
+
 /// A wrong endpoint, a missing key file, a non-finite start altitude or an NMEA path that
 /// cannot be opened stops `run` before it navigates, naming the flag and the value.
 #[test]

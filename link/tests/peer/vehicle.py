@@ -10,7 +10,10 @@ time after the start: the height raised (`--altitude-step T:METRES`), a roll ste
 T:DEGREES`), the heartbeat stopped (`--heartbeat-stop T`), the GNSS moved north
 (`--gps-offset T:METRES`), a flood of 10 000 datagrams/s for a while (`--flood T:SECONDS`:
 in turn a valid SYS_STATUS, one with a wrong CRC, one of an unknown id, one cut short and 40
-random bytes; their counts printed). After `--duration` seconds, or 2 s without a frame from pilotage, it
+random bytes; their counts printed), and an operator's position fix from a ground station
+(system 255, component 190) routed through the autopilot (`--position-estimate T:SIGMA`, any
+number of them: COMMAND_INT MAV_CMD_EXTERNAL_POSITION_ESTIMATE to component 197 with the truth's
+position at T and SIGMA, `nan` allowed, as its accuracy). After `--duration` seconds, or 2 s without a frame from pilotage, it
 prints one JSON object per message received (header, signature flag, receive time, fields with
 every float as its float32 bits) and the parser's counters.
 
@@ -39,6 +42,7 @@ ap.add_argument('--roll-step', default=None)
 ap.add_argument('--heartbeat-stop', type=float, default=None)
 ap.add_argument('--gps-offset', default=None)
 ap.add_argument('--flood', default=None, help='T:SECONDS of 10 000 datagrams/s of bad input')
+ap.add_argument('--position-estimate', action='append', default=[], help='T:SIGMA, from a GCS')
 args = ap.parse_args()
 
 
@@ -52,6 +56,7 @@ def step(spec):
 alt_step, roll_step, gps_offset = step(args.altitude_step), step(args.roll_step), step(args.gps_offset)
 flood = step(args.flood)
 hb_stop = math.inf if args.heartbeat_stop is None else args.heartbeat_stop
+estimates = sorted(step(e) for e in args.position_estimate)
 
 
 def table(path):
@@ -93,6 +98,7 @@ class Out:
 out = Out()
 mav = mavlink2.MAVLink(out, srcSystem=1, srcComponent=1)
 mav.robust_parsing = True
+gcs = mavlink2.MAVLink(out, srcSystem=255, srcComponent=190)
 autopilot = mavlink2.MAV_AUTOPILOT_PX4 if args.profile == 'px4' else mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
 
 received = []
@@ -177,6 +183,12 @@ while True:
         mav.gps_raw_int_send(int((now - boot) * 1e6), 3, int(round(lat * 1e7)), int(round(lon * 1e7)), 1600000,
                              80, 120, 0, 0, 12, 0, 1500, 2500, 0, 0, 0)
         next_gps += 0.2
+    while estimates and el >= estimates[0][0]:
+        _, sigma = estimates.pop(0)
+        lat, lon = at(truth, truth_t, t, 'lat_deg'), at(truth, truth_t, t, 'lon_deg')
+        nan = float('nan')
+        gcs.command_int_send(1, 197, mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_CMD_EXTERNAL_POSITION_ESTIMATE,
+                             0, 0, el, 0.0, sigma, nan, int(round(lat * 1e7)), int(round(lon * 1e7)), nan)
     if flood[0] <= el < flood[0] + flood[1]:
         # 10 000 datagrams a second, in bursts every few ms as the clock allows.
         due = int(10000 * (el - flood[0])) - sum(flood_sent.values())

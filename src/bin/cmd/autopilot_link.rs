@@ -7,7 +7,7 @@
 //! reading from a shared view.
 
 use pilotage::nav::Estimate;
-use pilotage_link::autopilot::Height;
+use pilotage_link::autopilot::{ExternalPosition, Height};
 use pilotage_link::mav::{Origin, Pose, Profile};
 use pilotage_link::session::{Endpoint, LinkConfig, LinkStats, MavLink, ProfileChoice};
 use pilotage_link::{Quality, Solution};
@@ -33,6 +33,11 @@ pub(super) struct View {
     pub profile: Option<Profile>,
     pub stats: LinkStats,
     pub heartbeats: u64,
+    /// The latest operator's position fix accepted (MAV_CMD_EXTERNAL_POSITION_ESTIMATE), and
+    /// the instant it arrived; the counts of those accepted and refused.
+    pub external: Option<(ExternalPosition, Instant)>,
+    pub external_accepted: u64,
+    pub external_refused: u64,
 }
 
 pub(super) struct LinkThread {
@@ -83,6 +88,9 @@ impl LinkThread {
                         v.profile = link.profile();
                         v.stats = link.stats();
                         v.heartbeats = s.heartbeats;
+                        v.external = s.external_position.map(|x| (x, at(x.at_us)));
+                        (v.external_accepted, v.external_refused) =
+                            (s.external_positions, s.external_positions_refused);
                     }
                     loop {
                         match rx.try_recv() {
@@ -196,6 +204,12 @@ pub(super) struct MavlinkReport {
     pub frames_dropped: u64,
     pub heartbeats_received: u64,
     pub timesync_answers_sent: u64,
+    pub command_acks_sent: u64,
+    /// Operator's position fixes (MAV_CMD_EXTERNAL_POSITION_ESTIMATE) accepted and refused by
+    /// the link, and those the navigator reset to.
+    pub external_positions_accepted: u64,
+    pub external_positions_refused: u64,
+    pub external_positions_applied: usize,
     pub link_losses: u64,
     /// The first loss of the autopilot's HEARTBEAT, s after the link opened.
     pub first_link_loss_s: Option<f64>,
@@ -224,6 +238,9 @@ impl MavlinkReport {
         self.frames_dropped = s.frames_dropped;
         self.heartbeats_received = v.heartbeats;
         self.timesync_answers_sent = s.timesync_answers_sent;
+        self.command_acks_sent = s.command_acks_sent;
+        (self.external_positions_accepted, self.external_positions_refused) =
+            (v.external_accepted, v.external_refused);
         self.link_losses = s.link_losses;
         self.first_link_loss_s = s.first_link_loss_us.map(|u| u as f64 * 1e-6);
         let c = &s.inbound;

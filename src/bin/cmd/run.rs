@@ -340,6 +340,7 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     let mut nmea = a.nmea.as_deref().map(NmeaThread::start).transpose()?;
     let mut link_report = MavlinkReport::default();
     let (mut height0, mut last_gnss) = (None::<f64>, None::<Instant>);
+    let (mut last_external, mut external) = (None::<Instant>, None);
     on_ctrl_c();
     let total = a.max_frames.map_or(recording.remaining(), |m| m.min(recording.remaining()));
     let queue = Arc::new(Queue {
@@ -419,6 +420,12 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
                 last_gnss = Some(at);
                 link_report.frames_with_link_gnss += 1;
             }
+            if let Some((x, at)) = v.external
+                && last_external != Some(at)
+            {
+                last_external = Some(at);
+                external = Some(x);
+            }
         }
         let (roll, pitch, height) = (frame.telemetry.roll, frame.telemetry.pitch, frame.telemetry.height_m);
         if nav.is_none() {
@@ -442,6 +449,12 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
                     continue;
                 }
             }
+        }
+        if let Some(x) = external.take() {
+            // An operator's position fix: the filter reset there before this frame's step.
+            let position = pilotage::geo::LatLon::from_deg(x.lat_deg, x.lon_deg);
+            let o = nav.as_mut().expect("set above").reset_position(position, x.sigma_m);
+            link_report.external_positions_applied += usize::from(o.changed_state());
         }
         let shown = recorder.as_ref().map(|_| frame.clone());
         let e = nav.as_mut().expect("set above").step(frame);
