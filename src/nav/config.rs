@@ -70,8 +70,9 @@ pub struct NavConfig {
     /// filter does not average the noise down to a false precision.
     pub compass_every: f64,
     pub compass_sigma_deg: f64,
-    /// σ of a GNSS reading, each horizontal axis, m (default 2.5: a single-frequency receiver
-    /// in open sky, u-blox's NEO-M8 datasheet gives 2.5 m CEP). GNSS readings are never fused:
+    /// σ of a GNSS reading, each horizontal axis, m, where the receiver states none (default
+    /// 2.5: a single-frequency receiver in open sky, u-blox's NEO-M8 datasheet gives 2.5 m
+    /// CEP; one that states its own, MAVLink's `h_acc`, is judged by that). GNSS readings are never fused:
     /// each is compared with the estimate ([`GnssCheck`](super::GnssCheck)), and one whose
     /// squared Mahalanobis distance under the estimate's and the reading's covariance exceeds
     /// `gnss_gate` (default 13.8: χ²₂ at 99.9%) disagrees: GNSS jammed, spoofed or the

@@ -506,7 +506,8 @@ impl<'a> Navigator<'a> {
             let r = self.origin.latlon_to_ned(g.position);
             let (dn, de) = (r.n - est.n, r.e - est.e);
             let moved = state.v_n.hypot(state.v_e) * g.age_s;
-            let var = self.cfg.gnss_sigma_m.powi(2) + moved * moved;
+            let sigma_m = g.sigma_m.filter(|s| s.is_finite() && *s > 0.0).unwrap_or(self.cfg.gnss_sigma_m);
+            let var = sigma_m * sigma_m + moved * moved;
             let pc = m2(crate::filters::state::P_N);
             let s = Matrix2::new(pc[0][0] + var, pc[0][1], pc[1][0], pc[1][1] + var);
             let d2 = s.try_inverse().map_or(f64::INFINITY, |si| {
@@ -518,6 +519,7 @@ impl<'a> Navigator<'a> {
                 age_s: g.age_s,
                 offset_ne: (dn, de),
                 distance_m: dn.hypot(de),
+                sigma_m,
                 d2,
                 agrees: d2 <= self.cfg.gnss_gate,
             }

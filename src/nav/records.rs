@@ -19,8 +19,11 @@ pub struct GnssCheck {
     /// The reading less the estimate, north and east, m, and its length.
     pub offset_ne: (f64, f64),
     pub distance_m: f64,
+    /// The reading's σ each axis, m: the receiver's own where it states one, else
+    /// `gnss_sigma_m`.
+    pub sigma_m: f64,
     /// The offset's squared Mahalanobis distance under the estimate's position covariance plus
-    /// the reading's (`gnss_sigma_m`, and the speed times its age, each axis).
+    /// the reading's (`sigma_m`, and the speed times its age, each axis).
     pub d2: f64,
     /// `d2` within `gnss_gate`.
     pub agrees: bool,

@@ -57,6 +57,10 @@ pub struct GnssReading {
     pub position: crate::geo::LatLon,
     /// How long before the frame's exposure it was taken, s (≥ 0).
     pub age_s: f64,
+    /// The receiver's own horizontal σ, m, where it states one (MAVLink GPS_RAW_INT `h_acc`,
+    /// taken for each axis: conservative if it is the horizontal radius); `None`: the
+    /// navigator's `[nav] gnss_sigma_m`.
+    pub sigma_m: Option<f64>,
 }
 
 /// One grey camera frame as the navigator takes it.

@@ -146,7 +146,7 @@ impl TelemetryTrack {
             Some(a) => tg > a,
             None => t - tg <= MAX_GAP_S,
         };
-        fresh.then_some(super::GnssReading { position, age_s: t - tg })
+        fresh.then_some(super::GnssReading { position, age_s: t - tg, sigma_m: None })
     }
 }
 

@@ -117,7 +117,8 @@ fn ate(points: &[(f64, f64, f64)], tr: &[(f64, f64, f64)]) -> f64 {
 /// the profile's frame ids; the origin before any position; `q`'s yaw the estimate's heading,
 /// the covariance the estimate's in float32, `reset_counter` its resets and `quality` its health; the positions received, put back through the
 /// profile's projection, on pilotage's own estimates within 1 cm and scoring the same ATE
-/// against the truth; the frames' attitude and height from the vehicle.
+/// against the truth; the frames' attitude and height from the vehicle; its GNSS, 25 m off,
+/// judged by the σ its receiver states (GPS_RAW_INT `h_acc`).
 #[test]
 fn the_autopilot_receives_the_estimates_at_10_hz_in_its_frames() {
     let root = std::env::temp_dir().join(format!("pilotage-mavlink-{}", std::process::id()));
@@ -125,8 +126,12 @@ fn the_autopilot_receives_the_estimates_at_10_hz_in_its_frames() {
     let rec = root.join("rec");
     record(&rec, 250);
     let tr = truth(&rec);
-    for (profile, want) in [("px4", Profile::Px4), ("ardupilot", Profile::ArduPilot)] {
-        let f = fly(&root, &rec, profile, &[], &[]);
+    // The vehicle's GNSS 25 m north of the truth throughout: a receiver stating 1.5 m (as PX4)
+    // is judged by its own σ and disagrees on every reading; one stating 30 m (as ArduPilot)
+    // agrees on every one.
+    for (profile, want, hacc) in [("px4", Profile::Px4, 1.5), ("ardupilot", Profile::ArduPilot, 30.0)] {
+        let gps = ["--gps", "--gps-offset", "0:25", "--gps-hacc", &hacc.to_string()];
+        let f = fly(&root, &rec, profile, &gps, &[]);
         assert_eq!(f.counters["crc_errors"].as_u64(), Some(0), "{}", f.counters);
         let ours: Vec<&Value> = f.messages.iter().filter(|m| m["comp"] == 197).collect();
         assert!(ours.iter().all(|m| m["sys"] == 1 && m["mavlink2"] == true), "{profile}");
@@ -204,6 +209,19 @@ fn the_autopilot_receives_the_estimates_at_10_hz_in_its_frames() {
         assert!(on_att >= 0.95 * f.estimates.len() as f64, "{m}");
         assert!(m["frames_on_link_height"].as_u64().unwrap() as f64 >= 0.95 * f.estimates.len() as f64);
         assert!(m["timesync_answers_sent"].as_u64().unwrap() >= 20, "{m}");
+        // The link's readings (the recording's own is its first row's, at t = 0), once the
+        // estimate's σ is below 5 m (the start's 10 m alone would cover 25 m).
+        let checks: Vec<&Value> = f
+            .estimates
+            .iter()
+            .filter(|e| e["t"].as_f64() > Some(0.0) && e["position_std"].as_f64() < Some(5.0))
+            .map(|e| &e["gnss"])
+            .filter(|g| g.is_object())
+            .collect();
+        assert!(checks.len() >= 100, "{profile}: {} GNSS readings checked", checks.len());
+        assert!(checks.iter().all(|g| g["sigma_m"].as_f64() == Some(hacc)), "{profile}: {:?}", checks[0]);
+        let disagreed = checks.iter().filter(|g| g["agrees"] == false).count();
+        assert_eq!(disagreed, if hacc < 2.0 { checks.len() } else { 0 }, "{profile}: σ {hacc} m");
         eprintln!("{profile}: {} ODOMETRY, {n} in 20 s, ATE {a_ours:.2} m; {m}", odo.len());
     }
 }

@@ -4,7 +4,8 @@ Binds a UDP port on 127.0.0.1 and prints it. From the first datagram that `pilot
 --mavlink udpout:127.0.0.1:PORT` sends, it plays the recording's telemetry on the wall clock,
 as PX4 or ArduPilot would stream it (system 1, component 1): HEARTBEAT at 1 Hz, ATTITUDE at
 50 Hz and ALTITUDE at 10 Hz (telemetry.csv's roll, pitch and height; the yaw from
-groundtruth.csv), GPS_RAW_INT at 5 Hz when asked (groundtruth.csv's position), and a TIMESYNC
+groundtruth.csv), GPS_RAW_INT at 5 Hz when asked (groundtruth.csv's position, `h_acc` from
+`--gps-hacc`, default 1.5 m), and a TIMESYNC
 request at 1 Hz; it answers pilotage's TIMESYNC requests. Events change what it sends at a
 time after the start: the height raised (`--altitude-step T:METRES`), a roll step (`--roll-step
 T:DEGREES`), the heartbeat stopped (`--heartbeat-stop T`), the GNSS moved north
@@ -37,6 +38,7 @@ ap.add_argument('--profile', choices=['px4', 'ardupilot'], required=True)
 ap.add_argument('--recording', required=True)
 ap.add_argument('--duration', type=float, default=60.0)
 ap.add_argument('--gps', action='store_true', help='send GPS_RAW_INT at 5 Hz')
+ap.add_argument('--gps-hacc', type=float, default=1.5, help="GPS_RAW_INT's h_acc, m")
 ap.add_argument('--altitude-step', default=None)
 ap.add_argument('--roll-step', default=None)
 ap.add_argument('--heartbeat-stop', type=float, default=None)
@@ -181,7 +183,7 @@ while True:
         lat = at(truth, truth_t, t, 'lat_deg') + (gps_offset[1] / 111195.0 if el >= gps_offset[0] else 0.0)
         lon = at(truth, truth_t, t, 'lon_deg')
         mav.gps_raw_int_send(int((now - boot) * 1e6), 3, int(round(lat * 1e7)), int(round(lon * 1e7)), 1600000,
-                             80, 120, 0, 0, 12, 0, 1500, 2500, 0, 0, 0)
+                             80, 120, 0, 0, 12, 0, int(round(args.gps_hacc * 1000)), 2500, 0, 0, 0)
         next_gps += 0.2
     while estimates and el >= estimates[0][0]:
         _, sigma = estimates.pop(0)

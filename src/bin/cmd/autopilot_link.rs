@@ -28,8 +28,9 @@ pub(super) struct View {
     /// Roll, pitch, rad, and the instant they arrived.
     pub attitude: Option<(f64, f64, Instant)>,
     pub height: Option<(Height, Instant)>,
-    /// The latest GPS_RAW_INT with a fix: position, and the instant it arrived.
-    pub gnss: Option<(pilotage::geo::LatLon, Instant)>,
+    /// The latest GPS_RAW_INT with a fix: position, the receiver's σ if it states one, and the
+    /// instant it arrived.
+    pub gnss: Option<(pilotage::geo::LatLon, Option<f64>, Instant)>,
     pub profile: Option<Profile>,
     pub stats: LinkStats,
     pub heartbeats: u64,
@@ -81,10 +82,9 @@ impl LinkThread {
                         let mut v = view.lock().unwrap_or_else(|e| e.into_inner());
                         v.attitude = s.attitude.map(|a| (a.roll, a.pitch, at(a.at_us)));
                         v.height = s.height.map(|h| (h, at(h.at_us)));
-                        v.gnss = s
-                            .gnss
-                            .filter(|g| g.fix_type as u8 >= 2)
-                            .map(|g| (pilotage::geo::LatLon::from_deg(g.lat_deg, g.lon_deg), at(g.at_us)));
+                        v.gnss = s.gnss.filter(|g| g.fix_type as u8 >= 2).map(|g| {
+                            (pilotage::geo::LatLon::from_deg(g.lat_deg, g.lon_deg), g.sigma_m, at(g.at_us))
+                        });
                         v.profile = link.profile();
                         v.stats = link.stats();
                         v.heartbeats = s.heartbeats;

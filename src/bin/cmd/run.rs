@@ -412,11 +412,11 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
                 frame.telemetry.height_m = h.m;
                 link_report.frames_on_link_height += 1;
             }
-            if let Some((position, at)) = v.gnss
+            if let Some((position, sigma_m, at)) = v.gnss
                 && last_gnss != Some(at)
             {
                 let age_s = arrived.saturating_duration_since(at).as_secs_f64();
-                frame.telemetry.gnss = Some(pilotage::sensor::GnssReading { position, age_s });
+                frame.telemetry.gnss = Some(pilotage::sensor::GnssReading { position, age_s, sigma_m });
                 last_gnss = Some(at);
                 link_report.frames_with_link_gnss += 1;
             }
