@@ -24,9 +24,10 @@ use crate::solution::{Quality, Solution, SolutionError};
 #[allow(deprecated)] // SET_GPS_GLOBAL_ORIGIN: superseded, but what the stacks' receivers handle
 use ::mavlink::dialects::common::SET_GPS_GLOBAL_ORIGIN_DATA;
 use ::mavlink::dialects::common::{
-    COMMAND_ACK_DATA, COMMAND_INT_DATA, COMMAND_LONG_DATA, GLOBAL_POSITION_SENSOR_DATA, GlobalPositionFlags,
-    GlobalPositionSrc, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage,
-    MavModeFlag, MavResult, MavState, MavType, ODOMETRY_DATA, TIMESYNC_DATA,
+    COMMAND_ACK_DATA, COMMAND_INT_DATA, COMMAND_LONG_DATA, GLOBAL_POSITION_SENSOR_DATA, GPS_INPUT_DATA,
+    GlobalPositionFlags, GlobalPositionSrc, GpsFixType, GpsInputIgnoreFlags, HEARTBEAT_DATA, MavAutopilot,
+    MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavResult, MavState, MavType, ODOMETRY_DATA,
+    TIMESYNC_DATA,
 };
 use ::mavlink::{MAVLinkV2MessageRaw, MavHeader, SigningConfig, SigningData};
 
@@ -455,6 +456,75 @@ impl Encoder {
         Ok(self.frame(&msg))
     }
 
+    /// GPS_INPUT (#232) for ArduPilot's MAVLink GPS (`GPS1_TYPE` = 14), as its
+    /// `AP_GPS_MAV::handle_msg` reads it: fix type 3 with an altitude, 2 without (the altitude
+    /// then ignored), none while lost; lat/lon degE7; HDOP (and VDOP) the σ over 1 m, as in
+    /// NMEA; the velocity north and east (vertical ignored: not estimated); `horiz_accuracy`
+    /// the conservative horizontal σ, `speed_accuracy` the velocity's, `vert_accuracy` the
+    /// altitude's (ignored when unknown); `yaw` the heading in cdeg, 36000 for north (0 means
+    /// "no yaw" to ArduPilot); `time_week` and `time_week_ms` the exposure in GPS time (UTC +
+    /// [`GPS_UTC_LEAP_S`]), which ArduPilot jitter-corrects; `time_usec` the exposure on our
+    /// clock; 10 satellites, a stand-in for its arming checks as in NMEA.
+    pub fn gps_input(&mut self, pose: &Pose) -> Result<Vec<u8>, MavError> {
+        let s = &pose.solution;
+        s.validate()?;
+        let gps_s = s.utc_s - GPS_EPOCH_UNIX_S + GPS_UTC_LEAP_S;
+        if !(gps_s.is_finite() && gps_s >= 0.0) {
+            return Err(MavError::Pose {
+                field: "solution.utc_s",
+                value: s.utc_s.to_string(),
+                reason: "must be after the GPS epoch, 1980-01-06",
+            });
+        }
+        let week = (gps_s / SECONDS_PER_WEEK).floor();
+        let week_ms =
+            ((gps_s - week * SECONDS_PER_WEEK) * 1000.0).round().min(SECONDS_PER_WEEK * 1000.0 - 1.0);
+        let mut ignore = GpsInputIgnoreFlags::GPS_INPUT_IGNORE_FLAG_VEL_VERT;
+        let has_alt = s.alt_msl_m.is_finite();
+        if !has_alt {
+            ignore |= GpsInputIgnoreFlags::GPS_INPUT_IGNORE_FLAG_ALT;
+        }
+        let sigma_alt = s.var_alt.sqrt();
+        if !sigma_alt.is_finite() {
+            ignore |= GpsInputIgnoreFlags::GPS_INPUT_IGNORE_FLAG_VDOP
+                | GpsInputIgnoreFlags::GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY;
+        }
+        let speed_sigma = sigma_max(&pose.cov_vel_ne);
+        if !speed_sigma.is_finite() {
+            ignore |= GpsInputIgnoreFlags::GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY;
+        }
+        let fix_type = match (s.quality, has_alt) {
+            (Quality::Invalid, _) => GpsFixType::GPS_FIX_TYPE_NO_FIX,
+            (_, true) => GpsFixType::GPS_FIX_TYPE_3D_FIX,
+            (_, false) => GpsFixType::GPS_FIX_TYPE_2D_FIX,
+        };
+        let sigma = sigma_max(&s.cov_ne);
+        let cdeg = (s.heading_rad.rem_euclid(std::f64::consts::TAU).to_degrees() * 100.0).round() as u16;
+        let or_zero = |v: f64| if v.is_finite() { v as f32 } else { 0.0 };
+        let msg = MavMessage::GPS_INPUT(GPS_INPUT_DATA {
+            time_usec: pose.exposure_us,
+            time_week_ms: week_ms as u32,
+            lat: degrees_e7(s.lat_deg),
+            lon: degrees_e7(s.lon_deg),
+            alt: or_zero(s.alt_msl_m),
+            hdop: sigma as f32,
+            vdop: or_zero(sigma_alt),
+            vn: s.vel_n as f32,
+            ve: s.vel_e as f32,
+            vd: 0.0,
+            speed_accuracy: or_zero(speed_sigma),
+            horiz_accuracy: sigma as f32,
+            vert_accuracy: or_zero(sigma_alt),
+            ignore_flags: ignore,
+            time_week: week as u16,
+            gps_id: 0,
+            fix_type,
+            satellites_visible: 10,
+            yaw: if cdeg == 0 || cdeg >= 36000 { 36000 } else { cdeg },
+        });
+        Ok(self.frame(&msg))
+    }
+
     /// COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL to the autopilot (component 1): message `id`
     /// every `interval_us` (−1 stops it).
     pub fn set_message_interval(&mut self, id: u32, interval_us: f32) -> Vec<u8> {
@@ -497,6 +567,13 @@ impl Encoder {
         }))
     }
 }
+
+/// The GPS epoch, 1980-01-06 00:00:00 UTC, in Unix seconds.
+pub const GPS_EPOCH_UNIX_S: f64 = 315_964_800.0;
+/// GPS time less UTC, s: 18 since 2017-01-01, the last leap second (IERS Bulletin C has
+/// announced none since).
+pub const GPS_UTC_LEAP_S: f64 = 18.0;
+const SECONDS_PER_WEEK: f64 = 604_800.0;
 
 /// Degrees as the int32 degE7 that MAVLink carries, rounded to the nearest.
 pub fn degrees_e7(deg: f64) -> i32 {

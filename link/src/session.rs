@@ -220,6 +220,8 @@ pub struct LinkConfig {
     pub sensor_id: u8,
     /// MAVLink 2 signing, both ways: outgoing frames signed, incoming ones required to be.
     pub key: Option<[u8; 32]>,
+    /// ArduPilot: GPS_INPUT with every pose, besides ODOMETRY (PX4 does not read it).
+    pub gps_input: bool,
     /// ATTITUDE and ALTITUDE as requested of the autopilot, Hz.
     pub attitude_hz: f32,
     pub altitude_hz: f32,
@@ -234,6 +236,7 @@ impl LinkConfig {
             component_id: crate::mav::COMPONENT_ID,
             sensor_id: 1,
             key: None,
+            gps_input: false,
             attitude_hz: 50.0,
             altitude_hz: 10.0,
         }
@@ -457,7 +460,7 @@ impl MavLink {
     }
 
     /// Sends one estimate: the origin first if it has not gone out, then ODOMETRY (and for
-    /// PX4 GLOBAL_POSITION_SENSOR). A pose the encoder refuses is an error naming its field;
+    /// PX4 GLOBAL_POSITION_SENSOR; for ArduPilot GPS_INPUT if configured). A pose the encoder refuses is an error naming its field;
     /// with no profile yet (auto) it is held, counted.
     pub fn send_pose(&mut self, pose: &Pose) -> Result<(), LinkError> {
         let now = self.now_us();
@@ -477,8 +480,10 @@ impl MavLink {
             out.extend(enc.origin(origin, now)?);
         }
         out.push(enc.odometry(pose)?);
-        if enc.config().profile == Profile::Px4 {
-            out.push(enc.global_position(pose, now)?);
+        match enc.config().profile {
+            Profile::Px4 => out.push(enc.global_position(pose, now)?),
+            Profile::ArduPilot if self.config.gps_input => out.push(enc.gps_input(pose)?),
+            Profile::ArduPilot => {}
         }
         for f in out {
             self.send(f).map_err(LinkError::Io)?;

@@ -188,6 +188,46 @@ fn global_position_sensor_carries_the_fix_for_px4s_aux_global_position() {
     assert_eq!(g.flags.bits(), 1, "GLOBAL_POSITION_UNHEALTHY");
 }
 
+/// GPS_INPUT for ArduPilot: a 3D fix; 2D with the altitude ignored when it is unknown; no fix
+/// when lost; VDOP and the vertical accuracy ignored without an altitude variance; a heading
+/// of north as 36000 cdeg (0 is "no yaw" to ArduPilot); a time before the GPS epoch refused
+/// by name, nothing sent.
+#[test]
+fn gps_input_states_each_quality_and_what_is_unknown() {
+    use mavlink::dialects::common::{GpsFixType, GpsInputIgnoreFlags as F};
+    let mut enc = Encoder::new(MavConfig::new(Profile::ArduPilot));
+    let read = |enc: &mut Encoder, p: &Pose| {
+        let (_, _, _, msg) = parse(&enc.gps_input(p).unwrap());
+        let MavMessage::GPS_INPUT(g) = msg else { panic!("{msg:?}") };
+        g
+    };
+    let mut p = pose(40.123_456_78, -105.987_654_32, 0.0);
+    let g = read(&mut enc, &p);
+    assert_eq!(
+        (g.lat, g.lon, g.fix_type, g.yaw),
+        (401_234_568, -1_059_876_543, GpsFixType::GPS_FIX_TYPE_3D_FIX, 36000)
+    );
+    assert_eq!(g.ignore_flags, F::GPS_INPUT_IGNORE_FLAG_VEL_VERT);
+    assert_eq!((g.alt, g.vert_accuracy, g.vn, g.ve), (1610.0, 1.5, 3.0, 11.0));
+    p.solution.heading_rad = 270f64.to_radians();
+    p.solution.alt_msl_m = f64::NAN;
+    p.solution.var_alt = f64::NAN;
+    let g = read(&mut enc, &p);
+    assert_eq!((g.fix_type, g.yaw), (GpsFixType::GPS_FIX_TYPE_2D_FIX, 27000));
+    let want = F::GPS_INPUT_IGNORE_FLAG_VEL_VERT
+        | F::GPS_INPUT_IGNORE_FLAG_ALT
+        | F::GPS_INPUT_IGNORE_FLAG_VDOP
+        | F::GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY;
+    assert_eq!(g.ignore_flags, want);
+    p.solution.quality = Quality::Invalid;
+    assert_eq!(read(&mut enc, &p).fix_type, GpsFixType::GPS_FIX_TYPE_NO_FIX);
+    p.solution.utc_s = 315_964_800.0 - 100.0;
+    let e = enc.gps_input(&p).unwrap_err();
+    assert!(e.to_string().contains("solution.utc_s"), "{e}");
+    let (seq, ..) = parse(&enc.heartbeat(false));
+    assert_eq!(seq, 3, "only the three GPS_INPUT frames went out before");
+}
+
 /// Signed frames verify with the key and fail with another; the sequence wraps at 256.
 #[test]
 fn signed_frames_verify_with_the_key_only() {

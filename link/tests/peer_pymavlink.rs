@@ -4,7 +4,7 @@
 //! frames, every float exactly what the encoder computed, and the positions' axes and signs
 //! checked against geographiclib's geodesic from the origin.
 
-use pilotage_link::mav::{Encoder, MavConfig, Origin, Pose, Profile};
+use pilotage_link::mav::{Encoder, MavConfig, Origin, Pose, Profile, sigma_max};
 use pilotage_link::{Quality, Solution};
 use serde_json::Value;
 use std::io::{BufRead, BufReader, Write};
@@ -68,7 +68,8 @@ fn fly(
     peer_key: Option<[u8; 32]>,
 ) -> (Vec<Pose>, Received, usize) {
     let poses = poses();
-    let per_pose = if profile == Profile::Px4 { 2 } else { 1 };
+    // PX4: ODOMETRY and GLOBAL_POSITION_SENSOR; ArduPilot: ODOMETRY and GPS_INPUT.
+    let per_pose = 2;
     let sent = 1 + 2 + poses.len() * per_pose + poses.len() / 10;
     let mut cmd = Command::new(venv_python());
     cmd.arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peer/pymavlink_autopilot.py"))
@@ -105,6 +106,8 @@ fn fly(
         send(enc.odometry(p).unwrap());
         if profile == Profile::Px4 {
             send(enc.global_position(p, p.exposure_us + 60_000).unwrap());
+        } else {
+            send(enc.gps_input(p).unwrap());
         }
         if i % 10 == 9 {
             send(enc.heartbeat(false));
@@ -217,6 +220,38 @@ fn pymavlink_reads_every_frame_of_both_profiles() {
                 );
                 assert_eq!(f["processing_time"].as_u64(), Some(60_000));
                 assert_eq!((f["source"].as_u64(), f["id"].as_u64()), (Some(2), Some(1)));
+            }
+        } else {
+            // GPS_INPUT as ArduPilot's AP_GPS_MAV reads it. The first pose is exposed at
+            // 2026-12-24 16:50:52.37 UTC: GPS week 2450, 406 270 370 ms into it (Python's
+            // datetime, 18 leap seconds); each next one 100 ms later.
+            let g: Vec<&Value> = rx.messages.iter().filter(|m| m["type"] == "GPS_INPUT").collect();
+            assert_eq!(g.len(), poses.len());
+            for (i, (m, p)) in g.iter().zip(&poses).enumerate() {
+                let f = &m["fields"];
+                let s = &p.solution;
+                let n = |k: &str| f[k].as_u64().unwrap();
+                let lat = f["lat"].as_i64().unwrap() as f64 * 1e-7;
+                let lon = f["lon"].as_i64().unwrap() as f64 * 1e-7;
+                assert!((lat - s.lat_deg).abs() <= 0.5e-7 && (lon - s.lon_deg).abs() <= 0.5e-7, "{f}");
+                assert_eq!((n("time_week"), n("time_week_ms")), (2450, 406_270_370 + 100 * i as u64), "{f}");
+                assert_eq!((n("time_usec"), n("gps_id"), n("satellites_visible")), (p.exposure_us, 0, 10));
+                // 3D fix; only the vertical velocity ignored (GPS_INPUT_IGNORE_FLAG_VEL_VERT).
+                assert_eq!((n("fix_type"), n("ignore_flags")), (3, 16), "{f}");
+                let sigma = sigma_max(&s.cov_ne) as f32;
+                assert!(same(f32_of(&f["horiz_accuracy"]), sigma) && same(f32_of(&f["hdop"]), sigma));
+                assert!(
+                    same(f32_of(&f["vert_accuracy"]), 2.0) && same(f32_of(&f["alt"]), s.alt_msl_m as f32)
+                );
+                assert!(same(f32_of(&f["speed_accuracy"]), 0.3), "√λmax of diag(0.04, 0.09)");
+                assert!(same(f32_of(&f["vn"]), s.vel_n as f32) && same(f32_of(&f["ve"]), s.vel_e as f32));
+                let deg = s.heading_rad.rem_euclid(std::f64::consts::TAU).to_degrees();
+                let yaw = n("yaw") as f64 * 0.01;
+                let dyaw = (yaw - deg + 180.0).rem_euclid(360.0) - 180.0;
+                assert!(
+                    (1.0..=36000.0).contains(&(n("yaw") as f64)) && dyaw.abs() <= 0.005,
+                    "{yaw} vs {deg}"
+                );
             }
         }
     }

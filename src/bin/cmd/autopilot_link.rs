@@ -54,6 +54,7 @@ impl LinkThread {
         profile: ProfileArg,
         key: Option<&std::path::Path>,
         origin_alt_m: f64,
+        gps_input: bool,
     ) -> Result<LinkThread, String> {
         let endpoint: Endpoint = endpoint.parse().map_err(|e| format!("--mavlink: {e}"))?;
         let choice = match profile {
@@ -62,6 +63,7 @@ impl LinkThread {
             ProfileArg::Auto => ProfileChoice::Auto,
         };
         let mut config = LinkConfig::new(endpoint.clone(), choice);
+        config.gps_input = gps_input;
         config.key = key
             .map(pilotage_link::session::read_key)
             .transpose()

@@ -84,6 +84,10 @@ pub(super) struct RunArgs {
     /// with SHA-256); outgoing frames are signed and only signed incoming ones read.
     #[arg(long, requires = "mavlink")]
     pub(super) mavlink_key: Option<PathBuf>,
+    /// ArduPilot: GPS_INPUT besides ODOMETRY, each estimate as a MAVLink GPS for
+    /// `GPS1_TYPE` = 14 (PX4 does not read GPS_INPUT).
+    #[arg(long, requires = "mavlink")]
+    pub(super) mavlink_gps_input: bool,
     /// Writes each estimate as NMEA 0183 (GGA, RMC, GST, GBS, GSA, VTG, HDT; docs/integration.md)
     /// for an autopilot that reads a GPS: a file or PTY path, or `PATH:BAUD` for a serial port.
     #[arg(long)]
@@ -328,12 +332,18 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     if let Some(alt) = a.start_alt_msl.filter(|v| !(v.is_finite() && v.abs() < 1.0e5)) {
         return Err(format!("--start-alt-msl {alt}: must be finite, within ±100 km").into());
     }
+    if a.mavlink_gps_input && a.mavlink_profile == ProfileArg::Px4 {
+        return Err(
+            "--mavlink-gps-input: PX4 does not read GPS_INPUT (ArduPilot's GPS1_TYPE = 14 does)".into()
+        );
+    }
     let link = match &a.mavlink {
         Some(ep) => Some(LinkThread::start(
             ep,
             a.mavlink_profile,
             a.mavlink_key.as_deref(),
             a.start_alt_msl.unwrap_or(0.0),
+            a.mavlink_gps_input,
         )?),
         None => None,
     };
