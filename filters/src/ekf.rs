@@ -175,6 +175,20 @@ impl<const H: usize> Ekf<H> {
         self.live.p.fixed_view::<2, 2>(P_N, P_N).into_owned()
     }
 
+    /// Horizontal velocity covariance, north/east, (m/s)²: with a body-frame velocity state
+    /// ([`Config::body_frame_velocity`]) its block turned to north/east at the estimated
+    /// heading, as [`Ekf::state`] turns the velocity (the heading's own uncertainty not
+    /// included).
+    pub fn velocity_covariance_ne(&self) -> Matrix2<f64> {
+        let v = self.live.p.fixed_view::<2, 2>(V_N, V_N).into_owned();
+        if !self.cfg.body_frame_velocity {
+            return v;
+        }
+        let (sn, cs) = crate::math::sin_cos(self.live.x[YAW]);
+        let r = Matrix2::new(cs, -sn, sn, cs);
+        r * v * r.transpose()
+    }
+
     /// The offset shared by the fixes marked [`PositionFix::shares_bias`] (north, east, m) and
     /// its covariance; zero when [`Config::fix_bias_std`] is 0.
     pub fn fix_bias(&self) -> (Vector2<f64>, Matrix2<f64>) {

@@ -490,16 +490,8 @@ impl<'a> Navigator<'a> {
         let state = self.ekf.state();
         let p = self.ekf.covariance();
         let m2 = |i: usize| [[p[(i, i)], p[(i, i + 1)]], [p[(i + 1, i)], p[(i + 1, i + 1)]]];
-        let velocity_cov = if self.ekf.config().body_frame_velocity {
-            // The body-frame velocity's covariance turned to north/east at the estimate's heading.
-            let (sn, cs) = state.yaw.sin_cos();
-            let r = Matrix2::new(cs, -sn, sn, cs);
-            let v = m2(crate::filters::state::V_N);
-            let c = r * Matrix2::new(v[0][0], v[0][1], v[1][0], v[1][1]) * r.transpose();
-            [[c[(0, 0)], c[(0, 1)]], [c[(1, 0)], c[(1, 1)]]]
-        } else {
-            m2(crate::filters::state::V_N)
-        };
+        let c = self.ekf.velocity_covariance_ne();
+        let velocity_cov = [[c[(0, 0)], c[(0, 1)]], [c[(1, 0)], c[(1, 1)]]];
         let dr = self.dead_reckoning.state();
         let dc = self.vo_compass.state();
         let gnss = frame.telemetry.gnss.map(|g| {

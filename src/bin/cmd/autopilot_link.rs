@@ -152,12 +152,13 @@ impl LinkThread {
     }
 }
 
-/// The pose of an estimate: the navigator's position, velocity and heading with their
-/// covariances, the frame's roll and pitch, exposed at `exposure_us` on the link's clock and at
-/// `utc_s` (s since the Unix epoch); the
-/// altitude the origin's plus the height change since the start (the navigator estimates no
-/// altitude of its own: its variance is unknown).
+/// The pose of the navigator's estimate of the frame just stepped (its filter's, through
+/// pilotage-link's `filter::pose`, the path a companion computer running the filter alone
+/// takes), with the frame's roll and pitch, exposed at `exposure_us` on the link's clock and at
+/// `utc_s` (s since the Unix epoch); the altitude the origin's plus the height change since the
+/// start (the navigator estimates no altitude of its own: its variance is unknown).
 pub(super) fn pose_of(
+    nav: &pilotage::nav::Navigator,
     e: &Estimate,
     roll: f64,
     pitch: f64,
@@ -165,35 +166,21 @@ pub(super) fn pose_of(
     exposure_us: u64,
     utc_s: f64,
 ) -> Pose {
-    use pilotage::filters::Health;
-    let quality = if e.lost {
-        Quality::Invalid
-    } else {
-        match e.health {
-            Health::Healthy => Quality::Valid,
-            _ => Quality::DeadReckoning,
-        }
+    let origin = nav.origin();
+    let to_lat_lon = |n: f64, east: f64| {
+        let p = origin.to_geodetic(pilotage::geo::Ned::new(n, east, 0.0)).latlon();
+        (p.lat_deg(), p.lon_deg())
     };
-    Pose {
-        solution: Solution {
-            utc_s,
-            lat_deg: e.estimate.lat.to_degrees(),
-            lon_deg: e.estimate.lon.to_degrees(),
-            alt_msl_m,
-            vel_n: e.velocity_ne.0,
-            vel_e: e.velocity_ne.1,
-            heading_rad: e.yaw,
-            cov_ne: e.position_cov,
-            var_alt: f64::NAN,
-            quality,
-        },
+    let frame = pilotage_link::filter::FrameInfo {
         exposure_us,
+        utc_s,
         roll_rad: roll,
         pitch_rad: pitch,
-        var_heading: e.yaw_std * e.yaw_std,
-        cov_vel_ne: e.velocity_cov,
-        resets: e.resets,
-    }
+        alt_msl_m,
+        var_alt: f64::NAN,
+        lost: e.lost,
+    };
+    pilotage_link::filter::pose(nav.filter(), to_lat_lon, &frame)
 }
 
 /// The link's part of the run's report.
