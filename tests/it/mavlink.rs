@@ -354,9 +354,10 @@ fn the_estimator_follows_the_autopilots_telemetry_and_flags_its_gnss() {
 /// reset), and at 8 s with the truth's position and σ 3 m: acknowledged ACCEPTED, the filter
 /// reset once (the estimates' `resets` 0 → 1), ODOMETRY's `reset_counter` 0 before and 1 from
 /// within 0.6 s after (never 2), and the estimate within 10 m of the truth from 1 s after on.
-/// The flight also sends GPS_INPUT (`--mavlink-gps-input`): one per ODOMETRY, each on its
-/// estimate within 1e-7°, a 3D fix, `horiz_accuracy` the estimate's √λmax, and its GPS week
-/// time 100 ms ± 50 ms after the one before and within 5 s of this computer's UTC + 18 s.
+/// The flight (`--profile ardupilot`, the spelling of `--mavlink-profile`) also sends
+/// GPS_INPUT (`--mavlink-gps-input`): one per ODOMETRY, each on its estimate within 1e-7°, a
+/// 3D fix, `horiz_accuracy` the estimate's √λmax, and its GPS week time 100 ms ± 50 ms after
+/// the one before and within 5 s of this computer's UTC + 18 s.
 #[test]
 fn an_operators_position_fix_resets_the_filter_once() {
     let root = std::env::temp_dir().join(format!("pilotage-mavlink-reset-{}", std::process::id()));
@@ -366,7 +367,7 @@ fn an_operators_position_fix_resets_the_filter_once() {
     let tr = truth(&rec);
     let start = format!("{:.9},{:.9}", tr[0].1 + 100.0 / 111_132.0, tr[0].2);
     let events = ["--position-estimate", "5:nan", "--position-estimate", "8:3"];
-    let run = ["--mavlink-profile", "ardupilot", "--mavlink-gps-input", "--start", &start];
+    let run = ["--profile", "ardupilot", "--mavlink-gps-input", "--start", &start];
     let f = fly(&root, &rec, "ardupilot", &events, &run);
     let m = &f.report["mavlink"];
     assert_eq!(

@@ -77,8 +77,9 @@ pub(super) struct RunArgs {
     /// GPS_RAW_INT is compared with the estimate, never fused.
     #[arg(long)]
     pub(super) mavlink: Option<String>,
-    /// The autopilot: `px4`, `ardupilot`, or `auto` (the one its HEARTBEAT names).
-    #[arg(long, value_enum, default_value_t = ProfileArg::Auto, requires = "mavlink")]
+    /// The autopilot: `px4`, `ardupilot`, or `auto` (the one its HEARTBEAT names). `--profile`
+    /// is the same flag.
+    #[arg(long, alias = "profile", value_enum, default_value_t = ProfileArg::Auto, requires = "mavlink")]
     pub(super) mavlink_profile: ProfileArg,
     /// MAVLink 2 signing: the key file (64 hex digits, 32 raw bytes, or a passphrase hashed
     /// with SHA-256); outgoing frames are signed and only signed incoming ones read.
