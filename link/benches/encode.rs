@@ -1,5 +1,6 @@
 //! The outbound path per estimate: ODOMETRY and GLOBAL_POSITION_SENSOR encoded (PX4's two
-//! messages), unsigned and signed, and the same sent over UDP to 127.0.0.1; the NMEA epoch
+//! messages), unsigned and signed, and the same sent over UDP to 127.0.0.1; ArduPilot's ODOMETRY
+//! with GPS_INPUT; the NMEA epoch
 //! beside them; and the inbound path: an autopilot's stream of 10 000 ATTITUDE frames parsed,
 //! unsigned and signed. `cargo bench -p pilotage-link --bench encode` (figures in
 //! docs/integration.md; the goal is < 20 µs per estimate).
@@ -51,6 +52,15 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    let mut enc = Encoder::new(MavConfig::new(Profile::ArduPilot));
+    enc.origin(ORIGIN, 0).unwrap();
+    c.bench_function("ardupilot estimate encode with GPS_INPUT, unsigned", |b| {
+        b.iter(|| {
+            let o = enc.odometry(black_box(&p)).unwrap();
+            let g = enc.gps_input(black_box(&p)).unwrap();
+            black_box((o, g))
+        })
+    });
     let rx = UdpSocket::bind("127.0.0.1:0").unwrap();
     let to = rx.local_addr().unwrap();
     let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -96,7 +106,7 @@ fn bench(c: &mut Criterion) {
         });
     }
     let nmea = Nmea::default();
-    c.bench_function("nmea epoch (six sentences)", |b| {
+    c.bench_function("nmea epoch (seven sentences)", |b| {
         b.iter(|| black_box(nmea.epoch(black_box(&p.solution))))
     });
 }
