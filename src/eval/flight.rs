@@ -35,6 +35,8 @@ pub struct FixCounts {
     pub rejected: usize,
     /// Refused before the filter: weak or ambiguous peak, no match, or not confirmed.
     pub refused: usize,
+    /// Of those, refused because a map tile the match needed could not be read.
+    pub refused_unreadable_map: usize,
     /// Median error of the fixes that the filter fused, m.
     pub fused_error_median: f64,
     pub fused_error_max: f64,
@@ -110,6 +112,8 @@ pub struct Summary {
     /// Fixes-only (held between fixes), from the first usable fix on.
     pub fixes_only: Option<Errors>,
     pub fixes: FixCounts,
+    /// The map tiles a fix needed that could not be read (corrupt, truncated), sorted.
+    pub unreadable_map_tiles: Vec<std::path::PathBuf>,
     pub resets: u32,
     pub vo_failures: usize,
     /// Frames flagged as lost track.
@@ -177,6 +181,13 @@ impl Summary {
         .map(|r| r.stats.rmse)
         .unwrap_or(f64::NAN);
         let mut fixes = FixCounts { requested: log.fixes.len(), ..FixCounts::default() };
+        let mut unreadable = std::collections::BTreeSet::new();
+        for f in &log.fixes {
+            if let Some(crate::nav::FixSkip::MapUnreadable { path, .. }) = &f.skipped {
+                fixes.refused_unreadable_map += 1;
+                unreadable.insert(path.clone());
+            }
+        }
         let mut fused_err = Vec::new();
         let mut fused_d2 = Vec::new();
         let mut nis = Vec::new();
@@ -256,6 +267,7 @@ impl Summary {
                 x
             }),
             fixes,
+            unreadable_map_tiles: unreadable.into_iter().collect(),
             resets: log.resets,
             vo_failures: s.iter().filter(|s| s.vo_failed).count(),
             lost_frames: s.iter().filter(|s| s.lost).count(),
@@ -309,6 +321,17 @@ impl Summary {
             "heading error mean {:.2}°, max {:.2}°; RPE (1 s) rmse {:.3} m",
             self.heading_error_mean_deg, self.heading_error_max_deg, self.rpe_1s_rmse
         );
+        if !self.unreadable_map_tiles.is_empty() {
+            let names: Vec<String> =
+                self.unreadable_map_tiles.iter().map(|p| p.display().to_string()).collect();
+            let _ = writeln!(
+                o,
+                "map: {} unreadable tiles refused {} fixes: {}",
+                names.len(),
+                self.fixes.refused_unreadable_map,
+                names.join(", ")
+            );
+        }
         let _ = writeln!(
             o,
             "consistency: {:.2}% of the frames outside the estimate's own 3σ ellipse (0.27% for an honest covariance)",

@@ -280,8 +280,15 @@ impl super::FixSource for NccFixSource<'_> {
         }
         rep.search_px = ncc.search_width;
         let mut result = match_frame(pixels, w, h, mpp, req.yaw, prior, self.reference, &ncc);
-        // A wide window near the edge of the map: shrink it until it fits.
-        while matches!(result, Err(FixError::Map(_))) && ncc.search_width > c.ncc.search_width {
+        // A wide window near the edge of the map: shrink it until it fits (an unreadable tile
+        // is refused by name at once).
+        while matches!(
+            result,
+            Err(FixError::Map(
+                crate::map::MapError::OutsideMap { .. } | crate::map::MapError::MissingTile { .. }
+            ))
+        ) && ncc.search_width > c.ncc.search_width
+        {
             ncc.search_width = (ncc.search_width - 100).max(c.ncc.search_width);
             ncc.search_height = (ncc.search_height - 100).max(c.ncc.search_height);
             rep.search_px = ncc.search_width;
@@ -289,7 +296,7 @@ impl super::FixSource for NccFixSource<'_> {
         }
         let m = match result {
             Ok(m) => m,
-            Err(e) => return rep.refusing(FixRefusal::NoMatch(e.to_string())),
+            Err(e) => return rep.refusing(FixRefusal::from_error(&e)),
         };
         rep.answer = Some(FixAnswer {
             position: m.position,

@@ -311,7 +311,7 @@ impl super::FixSource for Regression {
         let mut rep = FixReport::new("regression");
         let o = match self.locate(req.pixels, req.width, req.height, req.mpp, req.yaw) {
             Ok(o) => o,
-            Err(e) => return rep.refusing(FixRefusal::NoMatch(e.to_string())),
+            Err(e) => return rep.refusing(FixRefusal::from_error(&e)),
         };
         match o.result {
             Ok(f) => {

@@ -801,7 +801,7 @@ impl super::FixSource for RetrievalFixSource<'_, '_> {
         let o = match self.retrieval.locate_within(req.pixels, req.width, req.height, req.mpp, req.yaw, area)
         {
             Ok(o) => o,
-            Err(e) => return rep.refusing(FixRefusal::NoMatch(e.to_string())),
+            Err(e) => return rep.refusing(FixRefusal::from_error(&e)),
         };
         rep.candidates = o
             .candidates

@@ -66,6 +66,26 @@ pub enum FixRefusal {
     /// The source refused the frame (too uncertain, outside its area; weak, indistinct or
     /// ambiguous candidates).
     Refused(String),
+    /// A map tile the match needed could not be read (corrupt, truncated, unreadable): the
+    /// file and why.
+    MapUnreadable { path: std::path::PathBuf, reason: String },
+}
+
+impl FixRefusal {
+    /// The refusal for a match that failed with `e`: an unreadable map tile by name, anything
+    /// else as no match.
+    pub fn from_error(e: &super::FixError) -> Self {
+        use crate::map::MapError;
+        match e {
+            super::FixError::Map(MapError::CorruptTile { path, reason, .. }) => {
+                Self::MapUnreadable { path: path.clone(), reason: reason.clone() }
+            }
+            super::FixError::Map(MapError::Io { path, source }) => {
+                Self::MapUnreadable { path: path.clone(), reason: source.to_string() }
+            }
+            e => Self::NoMatch(e.to_string()),
+        }
+    }
 }
 
 /// What a source did with one request.

@@ -45,6 +45,8 @@ pub enum FixSkip {
     /// The fix source refused the frame (too uncertain, outside its area; weak, indistinct or
     /// ambiguous candidates).
     Refused(String),
+    /// A map tile the match needed could not be read: the file and why.
+    MapUnreadable { path: std::path::PathBuf, reason: String },
 }
 
 impl From<crate::fix::FixRefusal> for FixSkip {
@@ -55,6 +57,7 @@ impl From<crate::fix::FixRefusal> for FixSkip {
             R::WeakPeak => Self::WeakPeak,
             R::Ambiguous => Self::Ambiguous,
             R::Refused(why) => Self::Refused(why),
+            R::MapUnreadable { path, reason } => Self::MapUnreadable { path, reason },
         }
     }
 }

@@ -160,3 +160,91 @@ fn nan_and_nonsense_requests_name_the_field() {
         other => panic!("{other:?}"),
     }
 }
+
+/// Twenty tiles of the reference map's z18 level under the start of a recorded flight broken
+/// (ten overwritten with random bytes, ten truncated to 50 bytes), and `pilotage run` flown over
+/// it: the run goes on, every fix that needed a broken tile is refused for that reason (not as
+/// weak or ambiguous), the report lists each unreadable tile (only broken ones) and counts those
+/// fixes, and stderr names each tile once, as a warning.
+#[test]
+fn a_run_over_broken_tiles_names_them_and_refuses_their_fixes() {
+    let root = temp("broken-tiles");
+    let map = root.join("map");
+    copy_level(&common::data().join("tiles/wv2"), &map, 18);
+    let rec = root.join("rec");
+    crate::run::record(&rec, 150);
+    let first = std::fs::read_to_string(rec.join("telemetry.csv")).unwrap();
+    let row: Vec<f64> = first.lines().nth(1).unwrap().split(',').map(|v| v.parse().unwrap()).collect();
+    let (start, _, _) = WebMercator::tile_of(18, LatLon::from_deg(row[5], row[6])).unwrap();
+    let tiles = XyzTiles::open(&map).unwrap();
+    let mut broken = Vec::new();
+    let mut seed = 0x2545_f491_4f6c_dd1du64;
+    for dx in -2i64..=2 {
+        for dy in -2i64..=1 {
+            let id =
+                pilotage::geo::TileId::new(18, (start.x as i64 + dx) as u32, (start.y as i64 + dy) as u32);
+            let path = tiles.tile_path(id);
+            assert!(path.exists(), "{} is not in the copied level", path.display());
+            if broken.len() % 2 == 0 {
+                let noise: Vec<u8> = (0..600)
+                    .map(|_| {
+                        seed ^= seed << 13;
+                        seed ^= seed >> 7;
+                        seed ^= seed << 17;
+                        (seed >> 24) as u8
+                    })
+                    .collect();
+                std::fs::write(&path, noise).unwrap();
+            } else {
+                let bytes = std::fs::read(&path).unwrap();
+                std::fs::write(&path, &bytes[..50]).unwrap();
+            }
+            broken.push(path);
+        }
+    }
+    assert_eq!(broken.len(), 20);
+    let (config, report) = (root.join("fixed.toml"), root.join("report.json"));
+    std::fs::write(&config, "[nav]\nfix_latency = \"fixed\"\nfix_latency_s = 0.05\n").unwrap();
+    let o = crate::run::pilotage()
+        .args(["run", "--format", "jsonl", "--input"])
+        .arg(&rec)
+        .arg("--map")
+        .arg(&map)
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(root.join("est.jsonl"))
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["estimates"].as_u64(), Some(150), "{r}");
+    let listed: Vec<PathBuf> = r["unreadable_map_tiles"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| PathBuf::from(p.as_str().unwrap()))
+        .collect();
+    assert!(!listed.is_empty() && listed.iter().all(|p| broken.contains(p)), "{listed:?}");
+    let refused = r["fixes_refused_unreadable_map"].as_u64().unwrap();
+    assert!(refused >= 10, "{refused} fixes refused over broken tiles: {r}");
+    for p in &listed {
+        let warned = stderr
+            .lines()
+            .filter(|l| l.contains("warning: map tile") && l.contains(&p.display().to_string()));
+        assert_eq!(warned.count(), 1, "{} warned once: {stderr}", p.display());
+    }
+    // The estimates' fix records say why, naming the file.
+    let est = std::fs::read_to_string(root.join("est.jsonl")).unwrap();
+    let named = est
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|e| e["fix"]["skipped"]["MapUnreadable"]["path"].is_string())
+        .count();
+    assert_eq!(named as u64, refused, "every such refusal carries its tile");
+    eprintln!("{} tiles named, {refused} of {} fixes refused over them", listed.len(), r["fixes_requested"]);
+    std::fs::remove_dir_all(&root).ok();
+}

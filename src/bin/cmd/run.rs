@@ -195,6 +195,10 @@ struct RunReport {
     fixes_requested: usize,
     /// Fixes the filter fused (accepted, or a reset to agreeing fixes).
     fixes_fused: usize,
+    /// Map tiles a fix needed that could not be read (each named on stderr once), and the
+    /// fixes refused for them.
+    unreadable_map_tiles: Vec<PathBuf>,
+    fixes_refused_unreadable_map: usize,
     resets: u32,
     lost_frames: usize,
     /// GNSS readings compared with the estimate (never fused), those outside `[nav] gnss_gate`,
@@ -503,6 +507,18 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         report.vo_failures += e.vo_failed as usize;
         report.lost_frames += e.lost as usize;
         report.fixes_requested += e.fix.is_some() as usize;
+        if let Some(pilotage::nav::FixSkip::MapUnreadable { path, reason }) =
+            e.fix.as_ref().and_then(|f| f.skipped.as_ref())
+        {
+            report.fixes_refused_unreadable_map += 1;
+            if !report.unreadable_map_tiles.contains(path) {
+                eprintln!(
+                    "pilotage run: warning: map tile {} is unreadable ({reason}); fixes that need it are refused",
+                    path.display()
+                );
+                report.unreadable_map_tiles.push(path.clone());
+            }
+        }
         report.fixes_fused += e
             .delivered
             .iter()
