@@ -2,10 +2,9 @@
 //! same epoch as GGA), GST (error statistics from the covariance's eigen-decomposition), GBS
 //! (the expected 1σ errors in latitude, longitude and altitude, which gpsd reports as TPV's
 //! `epy`, `epx` and `epv`), GSA (DOP and fix type), VTG (course and speed) and HDT (true
-//! heading). Each sentence is `$`,
-//! talker and body, `*`, the XOR of the characters between `$` and `*` as two hex digits, and
-//! CR LF (NMEA 0183 v4.11 §5.3). Latitude and longitude carry 7 decimals of arc minutes
-//! (1.7e-9°); times and dates are UTC.
+//! heading). Each sentence is `$`, talker and body, `*`, the XOR of the characters between `$`
+//! and `*` as two hex digits, and CR LF (NMEA 0183 v4.11 §5.3). Latitude and longitude carry
+//! 7 decimals of arc minutes (1.7e-9°); times and dates are UTC.
 //!
 //! A vision estimate has no satellites. The fields that describe them carry stand-ins that
 //! autopilots' GPS checks read ([`NmeaConfig::satellites`]; the DOPs as σ over

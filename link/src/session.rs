@@ -460,8 +460,8 @@ impl MavLink {
     }
 
     /// Sends one estimate: the origin first if it has not gone out, then ODOMETRY (and for
-    /// PX4 GLOBAL_POSITION_SENSOR; for ArduPilot GPS_INPUT if configured). A pose the encoder refuses is an error naming its field;
-    /// with no profile yet (auto) it is held, counted.
+    /// PX4 GLOBAL_POSITION_SENSOR; for ArduPilot GPS_INPUT if configured). A pose the encoder
+    /// refuses is an error naming its field; with no profile yet (auto) it is held, counted.
     pub fn send_pose(&mut self, pose: &Pose) -> Result<(), LinkError> {
         let now = self.now_us();
         if self.profile.is_none() {

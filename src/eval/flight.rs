@@ -182,12 +182,6 @@ impl Summary {
         .unwrap_or(f64::NAN);
         let mut fixes = FixCounts { requested: log.fixes.len(), ..FixCounts::default() };
         let mut unreadable = std::collections::BTreeSet::new();
-        for f in &log.fixes {
-            if let Some(crate::nav::FixSkip::MapUnreadable { path, .. }) = &f.skipped {
-                fixes.refused_unreadable_map += 1;
-                unreadable.insert(path.clone());
-            }
-        }
         let mut fused_err = Vec::new();
         let mut fused_d2 = Vec::new();
         let mut nis = Vec::new();
@@ -211,7 +205,13 @@ impl Summary {
                 }
                 (Some(FuseOutcome::Rejected { .. }), _) => fixes.rejected += 1,
                 (Some(_), _) => fixes.refused += 1,
-                (None, _) => fixes.refused += 1,
+                (None, skipped) => {
+                    fixes.refused += 1;
+                    if let Some(crate::nav::FixSkip::MapUnreadable { path, .. }) = skipped {
+                        fixes.refused_unreadable_map += 1;
+                        unreadable.insert(path.clone());
+                    }
+                }
             }
         }
         if let Some(st) = super::ErrorStats::of(&fused_err) {

@@ -6,7 +6,6 @@
 //! navigator hands each estimate over a channel and reads the latest attitude, height and GNSS
 //! reading from a shared view.
 
-use pilotage::nav::Estimate;
 use pilotage_link::autopilot::{ExternalPosition, Height};
 use pilotage_link::mav::{Origin, Pose, Profile};
 use pilotage_link::session::{Endpoint, LinkConfig, LinkStats, MavLink, ProfileChoice};
@@ -159,7 +158,7 @@ impl LinkThread {
 /// start (the navigator estimates no altitude of its own: its variance is unknown).
 pub(super) fn pose_of(
     nav: &pilotage::nav::Navigator,
-    e: &Estimate,
+    lost: bool,
     roll: f64,
     pitch: f64,
     alt_msl_m: f64,
@@ -178,7 +177,7 @@ pub(super) fn pose_of(
         pitch_rad: pitch,
         alt_msl_m,
         var_alt: f64::NAN,
-        lost: e.lost,
+        lost,
     };
     pilotage_link::filter::pose(nav.filter(), to_lat_lon, &frame)
 }

@@ -490,7 +490,8 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
             // The UTC of the frame's arrival: its exposure, as far as this computer knows.
             let utc = std::time::SystemTime::now() - arrived.elapsed();
             let utc_s = utc.duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
-            let pose = pose_of(nav.as_ref().expect("set above"), &e, roll, pitch, alt, exposure_us, utc_s);
+            let pose =
+                pose_of(nav.as_ref().expect("set above"), e.lost, roll, pitch, alt, exposure_us, utc_s);
             if let Some(n) = nmea.as_mut() {
                 let mut s = pose.solution;
                 if a.start_alt_msl.is_none() {
