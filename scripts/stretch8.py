@@ -1,22 +1,31 @@
-"""Stretch an 11-bit panchromatic GeoTIFF to 8 bits for display and networks.
+"""Stretch one band of a GeoTIFF to 8 bits for display and networks.
 
-Linear map of [p1, p99] (1st and 99th percentile of the non-zero pixels) onto [1, 255], clipped.
-0 is kept for "no data". The georeferencing is copied unchanged. Run by scripts/setup with
-Debian's python3 (python3-gdal, numpy). Usage: stretch8.py SRC.tif DST.tif
+Linear map of [p1, p99] (1st and 99th percentile of the valid pixels) onto [1, 255], clipped.
+0 is kept for "no data": by default a pixel ≤ 0 has none (the DigitalGlobe samples' fill);
+--zero-is-data counts every pixel as data (8-bit rasters whose 0 is dark ground, such as deep
+water). The georeferencing is copied unchanged. Run by scripts/setup with Debian's python3
+(python3-gdal, numpy). Usage: stretch8.py [--band N] [--zero-is-data] SRC.tif DST.tif
 """
-import sys
+import argparse
 
 import numpy as np
 from osgeo import gdal
 
 gdal.UseExceptions()
-src, dst = sys.argv[1], sys.argv[2]
+ap = argparse.ArgumentParser()
+ap.add_argument("--band", type=int, default=1)
+ap.add_argument("--zero-is-data", action="store_true")
+ap.add_argument("src")
+ap.add_argument("dst")
+args = ap.parse_args()
+src, dst = args.src, args.dst
 ds = gdal.Open(src)
-band = ds.GetRasterBand(1).ReadAsArray().astype(np.float64)
-valid = band[band > 0]
+band = ds.GetRasterBand(args.band).ReadAsArray().astype(np.float64)
+nodata = np.zeros(band.shape, bool) if args.zero_is_data else band <= 0
+valid = band[~nodata]
 p1, p99 = np.percentile(valid, [1.0, 99.0])
 out = np.clip(1.0 + (band - p1) * 254.0 / (p99 - p1), 1.0, 255.0)
-out[band <= 0] = 0
+out[nodata] = 0
 drv = gdal.GetDriverByName("GTiff")
 o = drv.Create(dst, ds.RasterXSize, ds.RasterYSize, 1, gdal.GDT_Byte, ["COMPRESS=DEFLATE"])
 o.SetGeoTransform(ds.GetGeoTransform())
