@@ -97,6 +97,46 @@ pub trait MapSource: Send + Sync {
     fn files(&self) -> Option<std::path::PathBuf> {
         None
     }
+    /// The resolutions the source stores, finest last: a pyramid's zoom levels, or the one
+    /// level of a raster (`zoom` `None`).
+    fn resolution_levels(&self) -> Vec<MapLevel> {
+        vec![MapLevel { zoom: None, mpp: self.native_resolution(), parts: 1 }]
+    }
+    /// Reads every stored part (every tile of every level of a pyramid), bypassing the cache,
+    /// and lists those that cannot be read; `progress(done, total)` after each. A raster was
+    /// decoded whole when it was opened, so it has nothing left to check.
+    fn check(&self, _progress: &mut dyn FnMut(usize, usize)) -> MapCheck {
+        MapCheck { parts: 1, unreadable: Vec::new() }
+    }
+}
+
+/// One stored resolution of a map ([`MapSource::resolution_levels`]).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MapLevel {
+    /// The Web Mercator zoom of a pyramid's level; `None` for a raster.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub zoom: Option<u8>,
+    /// Ground resolution at the centre of the map's bounds, m/px.
+    pub mpp: f64,
+    /// Tiles at this level (1 for a raster).
+    pub parts: usize,
+}
+
+/// What [`MapSource::check`] found.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MapCheck {
+    /// Parts read (tiles, or 1 for a raster).
+    pub parts: usize,
+    pub unreadable: Vec<UnreadablePart>,
+}
+
+/// A stored part of a map that cannot be read.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct UnreadablePart {
+    /// The tile, `z/x/y`.
+    pub tile: String,
+    /// The error, naming the file (or the MBTiles row).
+    pub reason: String,
 }
 
 /// Opens a map by its path: a folder of XYZ tiles, an `.mbtiles` file, or a GeoTIFF

@@ -199,4 +199,38 @@ impl<T: TilePyramid> MapSource for T {
     fn files(&self) -> Option<std::path::PathBuf> {
         self.storage()
     }
+    fn resolution_levels(&self) -> Vec<super::MapLevel> {
+        let lat = pyramid_bounds(self).centre().lat;
+        TilePyramid::levels(self)
+            .iter()
+            .map(|(&z, r)| super::MapLevel {
+                zoom: Some(z),
+                mpp: 1.0 / WebMercator::pixels_per_metre(lat, z).0,
+                parts: ((r.x_max - r.x_min + 1) as usize) * ((r.y_max - r.y_min + 1) as usize),
+            })
+            .collect()
+    }
+    fn check(&self, progress: &mut dyn FnMut(usize, usize)) -> super::MapCheck {
+        let ranges: Vec<(u8, TileRange)> = TilePyramid::levels(self).iter().map(|(&z, &r)| (z, r)).collect();
+        let total: usize = ranges
+            .iter()
+            .map(|(_, r)| ((r.x_max - r.x_min + 1) as usize) * ((r.y_max - r.y_min + 1) as usize))
+            .sum();
+        let mut done = 0;
+        let mut unreadable = Vec::new();
+        for (z, r) in ranges {
+            for x in r.x_min..=r.x_max {
+                for y in r.y_min..=r.y_max {
+                    let id = TileId::new(z, x, y);
+                    if let Err(e) = self.load(id) {
+                        unreadable
+                            .push(super::UnreadablePart { tile: id.to_string(), reason: e.to_string() });
+                    }
+                    done += 1;
+                    progress(done, total);
+                }
+            }
+        }
+        super::MapCheck { parts: total, unreadable }
+    }
 }
