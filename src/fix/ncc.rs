@@ -202,8 +202,10 @@ pub fn phase_shift(a: &[u8], b: &[u8], width: u32, height: u32) -> Result<(f64, 
 pub struct NccFixConfig {
     /// The matcher itself, its search window the one used while on track.
     pub ncc: NccConfig,
-    /// The fix's σ, m, each axis.
+    /// The fix's σ, m, each axis: the larger of `sigma_m` and `sigma_px` pixels of the
+    /// coarser of the frame's and the map's ground resolution.
     pub sigma_m: f64,
+    pub sigma_px: f64,
     /// A match whose peak scores below this is refused as weak.
     pub min_score: f64,
     /// A match whose best/second peak ratio is below this is refused as ambiguous.
@@ -236,7 +238,8 @@ impl super::FixSource for NccFixSource<'_> {
         use super::{FixAnswer, FixRefusal, FixReport};
         let c = &self.cfg;
         let mut rep = FixReport::new("ncc");
-        rep.sigma_m = c.sigma_m;
+        let sigma = c.sigma_m.max(c.sigma_px * req.mpp.max(self.reference.native_resolution()));
+        rep.sigma_m = sigma;
         // A frame wider than the windows are set for: matched at a fraction of its resolution.
         let factor = req.width.div_ceil(c.match_width.max(1)).max(1);
         let (small, (w, h), mpp) = if factor > 1 {
@@ -300,7 +303,7 @@ impl super::FixSource for NccFixSource<'_> {
         };
         rep.answer = Some(FixAnswer {
             position: m.position,
-            cov_ne: nalgebra::Matrix2::identity() * c.sigma_m.powi(2),
+            cov_ne: nalgebra::Matrix2::identity() * sigma.powi(2),
             score: m.score,
             peak_ratio: m.peak_ratio(),
             needs_confirmation: true,

@@ -8,8 +8,13 @@ pub struct NavConfig {
     pub fix_every: f64,
     /// ... and whenever the position σ exceeds this, m (default 8).
     pub fix_when_std_above: f64,
-    /// σ given to a map fix, m (default 2: DATA.md's cross-date p95 is 2.5 m).
+    /// σ given to a map fix, m (default 2: DATA.md's cross-date p95 is 2.5 m), or
+    /// `fix_sigma_px` pixels of the coarser of the frame's and the map's ground resolution
+    /// where that is larger (default 0.65: the per-axis RMS error of the NCC fixes over the
+    /// 10 m Chicago raster at 2800 m, 46 fixes of seeds 4–6, docs/areas.md; on Longmont's
+    /// 0.43–0.52 m pixels it is 0.3 m, and the 2 m holds).
     pub fix_sigma: f64,
+    pub fix_sigma_px: f64,
     /// Least NCC peak score for a fix to be used (default 0.15; correct cross-date matches
     /// over the Longmont survey score 0.24–0.8).
     pub min_fix_score: f64,
@@ -17,7 +22,8 @@ pub struct NavConfig {
     pub min_peak_ratio: f64,
     /// Above this position σ (m), a fix must be confirmed by the next frame's (default 6).
     pub confirm_above_std: f64,
-    /// Two fixes agree when their difference matches the VO motion within this, m (default 3).
+    /// Two fixes agree when their difference matches the VO motion within this, m (default 3),
+    /// scaled by the fix's σ over `fix_sigma` where the fix states a larger σ than that.
     pub confirm_tolerance: f64,
     /// VO failures in a row that count as lost track (default 5).
     pub lost_after_vo_failures: u32,
@@ -27,6 +33,17 @@ pub struct NavConfig {
     /// a second at 10 Hz, 14 px of motion at the survey's speed; 0: always the frame before).
     /// The motion of a short gap is measured, not coasted through: a turn keeps its rotation.
     pub vo_bridge_frames: u32,
+    /// VO's baseline: each frame is measured against the keyframe (the last frame whose step
+    /// was fused, or the one before it), and a step is fused only once the image has moved by
+    /// `vo_min_baseline_px` (the translation · fx / altitude plus the rotation · the frame's
+    /// half-diagonal) or spans `vo_max_baseline_s`; the frame then becomes the keyframe. A
+    /// shorter step is neither fused nor a failure. At 8000 m and 60 m/s the ground moves
+    /// 0.2 px per frame at 10 Hz, where a frame-to-frame step's sub-pixel error would be most
+    /// of the motion. Defaults 2 px and 1 s (below the filter's 2 s delay horizon, which a
+    /// step's start must stay inside); the Longmont flights move 2.3–2.8 px per frame and so
+    /// fuse every frame; 0 px fuses every step.
+    pub vo_min_baseline_px: f64,
+    pub vo_max_baseline_s: f64,
     /// Search window side when lost, px (default 800; normal: `ncc.search_width`). Where the
     /// window would reach outside the map it shrinks towards the normal size.
     pub lost_search_px: u32,
@@ -167,12 +184,15 @@ impl Default for NavConfig {
             fix_every: 5.0,
             fix_when_std_above: 8.0,
             fix_sigma: 2.0,
+            fix_sigma_px: 0.65,
             min_fix_score: 0.15,
             min_peak_ratio: 1.1,
             confirm_above_std: 6.0,
             confirm_tolerance: 3.0,
             lost_after_vo_failures: 5,
             vo_bridge_frames: 5,
+            vo_min_baseline_px: 2.0,
+            vo_max_baseline_s: 1.0,
             lost_search_px: 800,
             lost_fix_every: 0.0,
             coarse_above_std: 30.0,
@@ -236,6 +256,7 @@ impl NavConfig {
         crate::fix::ncc::NccFixConfig {
             ncc: self.ncc,
             sigma_m: self.fix_sigma,
+            sigma_px: self.fix_sigma_px,
             min_score: self.min_fix_score,
             min_peak_ratio: self.min_peak_ratio,
             lost_search_px: self.lost_search_px,
@@ -293,6 +314,19 @@ impl NavConfig {
         if !(self.gnss_gate.is_finite() && self.gnss_gate > 0.0) {
             return bad("gnss_gate", self.gnss_gate, "must be finite and > 0");
         }
+        if !finite_nonneg(self.vo_min_baseline_px) {
+            return bad("vo_min_baseline_px", self.vo_min_baseline_px, "must be finite and ≥ 0");
+        }
+        if !(self.vo_max_baseline_s.is_finite()
+            && self.vo_max_baseline_s > 0.0
+            && self.vo_max_baseline_s < self.filter.delay_horizon)
+        {
+            return bad(
+                "vo_max_baseline_s",
+                self.vo_max_baseline_s,
+                "must be > 0 and below filter.delay_horizon: a step must start inside the filter's history",
+            );
+        }
         if self.fix_match_width < 16 {
             return bad("fix_match_width", self.fix_match_width as f64, "must be at least 16 px");
         }
@@ -301,6 +335,9 @@ impl NavConfig {
         }
         if !finite_nonneg(self.lost_fix_every) {
             return bad("lost_fix_every", self.lost_fix_every, "must be finite and ≥ 0");
+        }
+        if !finite_nonneg(self.fix_sigma_px) {
+            return bad("fix_sigma_px", self.fix_sigma_px, "must be finite and ≥ 0");
         }
         if self.fix_sigma.is_nan() || self.fix_sigma <= 0.0 {
             return bad("fix_sigma", self.fix_sigma, "must be > 0");

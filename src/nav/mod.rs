@@ -311,7 +311,8 @@ impl<'a> Navigator<'a> {
                     // The two fixes' difference against the filter's (VO-driven) motion.
                     let d = ((ne.n - p.fix_ne.n) - (est.n - p.est_ne.n))
                         .hypot((ne.e - p.fix_ne.e) - (est.e - p.est_ne.e));
-                    if d <= self.cfg.confirm_tolerance && t - p.t < 2.0 {
+                    let scale = (c[(0, 0)].max(c[(1, 1)]).sqrt() / self.cfg.fix_sigma).max(1.0);
+                    if d <= self.cfg.confirm_tolerance * scale && t - p.t < 2.0 {
                         fusions.push((p.record_index, self.fusion(p.t, p.fix_ne, p.cov, p.shares_bias)));
                         self.fixes[p.record_index].skipped = None;
                         fusions.push((idx, self.fusion(t, ne, c, a.shares_bias)));
@@ -355,6 +356,7 @@ impl<'a> Navigator<'a> {
         let t = frame.t;
         let mut odometry = None;
         let mut vo_failed = false;
+        let mut deferred = false;
         let mut vo_matches = Vec::new();
         if let Some(prev) = self.vo_ref.as_ref().or(self.last.as_ref()) {
             let c = Instant::now();
@@ -384,6 +386,20 @@ impl<'a> Navigator<'a> {
                 m
             });
             let tilt_sigma = if levelled { r1.max(p1).max(r2).max(p2) } else { 0.0 };
+            // The baseline: a step shorter than `vo_min_baseline_px` on the image (and younger
+            // than `vo_max_baseline_s`) is not fused; its reference stays the keyframe. The
+            // first step is fused whatever its length: it gives the filter its velocity.
+            let fx = self.vo.camera().intrinsics.fx;
+            let half_diag = 0.5 * (frame.width as f64).hypot(frame.height as f64);
+            if let Ok(o) = &m
+                && self.last_vo_rate.is_some()
+                && alt > 0.0
+                && o.t1 - o.t0 < self.cfg.vo_max_baseline_s
+                && o.dx.hypot(o.dy) * fx / alt + o.dtheta.abs() * half_diag < self.cfg.vo_min_baseline_px
+            {
+                deferred = true;
+            }
+            let m = if deferred { Err(String::new()) } else { m };
             let m = m.and_then(|m| {
                 let dt = (m.t1 - m.t0).max(1e-3);
                 if m.dtheta.abs().to_degrees() > self.cfg.max_turn_rate_deg_s * dt {
@@ -424,6 +440,7 @@ impl<'a> Navigator<'a> {
                     self.vo_compass.fuse_odometry(&m);
                     self.vo_failures_in_a_row = 0;
                 }
+                Err(_) if deferred => self.vo_failures_in_a_row = 0,
                 Err(_) => {
                     vo_failed = true;
                     self.vo_failures_in_a_row += 1;
@@ -543,8 +560,8 @@ impl<'a> Navigator<'a> {
             gnss,
             times,
         };
-        let bridging =
-            vo_failed && self.vo_failures_in_a_row <= self.cfg.vo_bridge_frames && self.last.is_some();
+        let bridging = deferred
+            || (vo_failed && self.vo_failures_in_a_row <= self.cfg.vo_bridge_frames && self.last.is_some());
         if !bridging {
             self.vo_ref = None;
         } else if self.vo_ref.is_none() {
