@@ -6,6 +6,7 @@
 
 pub use pilotage_filters as filters;
 
+pub mod area;
 pub mod camera;
 #[cfg(feature = "vision")]
 mod cv;

@@ -8,6 +8,8 @@ use pilotage::viz::Marker;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+#[path = "cmd/area.rs"]
+mod area_cmd;
 #[path = "cmd/assets.rs"]
 mod assets;
 #[path = "cmd/autopilot_link.rs"]
@@ -65,6 +67,10 @@ enum Cmd {
     /// descriptors for retrieval fixes), `train regress` (direct position regression).
     #[command(subcommand)]
     Train(train_cmd::TrainCmd),
+    /// Area folders: `area prepare` makes one from a map (docs/areas.md); `fly`, `run` and
+    /// `config` take it with --area.
+    #[command(subcommand)]
+    Area(area_cmd::AreaCmd),
     /// Descriptor indexes of reference maps for retrieval fixes: `index build`.
     #[command(subcommand)]
     Index(index_cmd::IndexCmd),
@@ -261,14 +267,9 @@ fn main() -> ExitCode {
         Cmd::Run(a) => finish("run", run(a)),
         Cmd::Train(c) => finish("train", train_cmd::run(c)),
         Cmd::Index(c) => finish("index", index_cmd::run(c)),
+        Cmd::Area(c) => finish("area", area_cmd::run(c)),
         Cmd::Eval(c) => finish("eval", eval_traj(c)),
         Cmd::Bench(a) => finish("bench", bench(a)),
-        Cmd::Config(a) => finish(
-            "config",
-            load_fly_config(a.config.as_deref()).and_then(|c| {
-                print!("# pilotage fly configuration (pilotage config)\n{}", toml::to_string(&c)?);
-                Ok(())
-            }),
-        ),
+        Cmd::Config(a) => finish("config", config(a)),
     }
 }

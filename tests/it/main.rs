@@ -4,6 +4,7 @@
 
 mod common;
 
+mod area;
 mod cache;
 mod camera;
 mod eval_traj;

@@ -5,6 +5,13 @@ pub(super) struct ConfigArgs {
     /// A configuration file to check and print merged over the defaults.
     #[arg(long)]
     pub(super) config: Option<PathBuf>,
+    /// An area folder (`pilotage area prepare`): print what a flight over it at --altitude
+    /// would use, and whether that altitude suits each fix source there.
+    #[arg(long, requires = "altitude")]
+    pub(super) area: Option<PathBuf>,
+    /// Height above the ground for --area, m.
+    #[arg(long, requires = "area")]
+    pub(super) altitude: Option<f64>,
 }
 
 pub(super) fn load_fly_config(
@@ -27,9 +34,11 @@ pub(super) struct FlyArgs {
     #[arg(long)]
     pub(super) route: Option<PathBuf>,
     /// The reference map the navigator fixes against. Default: $PILOTAGE_DATA/tiles/wv2.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "area")]
     pub(super) map: Option<PathBuf>,
-    /// The map the simulated camera sees. Default: $PILOTAGE_DATA/tiles/wv3 (another date).
+    /// The map the simulated camera sees. Default: $PILOTAGE_DATA/tiles/wv3 (another date), or
+    /// with --area the area's own map (the camera then differs from it by the photometric
+    /// effects alone).
     #[arg(long)]
     pub(super) camera_map: Option<PathBuf>,
     /// TOML configuration with optional tables [nav], [nav.filter], [nav.ncc], [trajectory],
@@ -88,8 +97,13 @@ pub(super) struct EstimatorArgs {
     pub(super) threads: crate::threads::Threads,
     /// The index for --fixes retrieval/both (`pilotage index build`). Default: the one kept in
     /// $PILOTAGE_DATA/index/ for this map and model, built the first time (about a minute).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "area")]
     pub(super) index: Option<PathBuf>,
+    /// An area folder (`pilotage area prepare`) in place of --map and --index: its map, its
+    /// index (refused when built with another descriptor model), and its altitude bands
+    /// (a flight outside the band of a fix source it uses is refused, with the reason).
+    #[arg(long)]
+    pub(super) area: Option<PathBuf>,
 }
 
 /// The fix sources' models that [`EstimatorArgs`] names, loaded once; the navigator's fix
@@ -107,6 +121,7 @@ impl<'a> FixModels<'a> {
         a: &EstimatorArgs,
         reference: &'a dyn MapSource,
         map_path: &std::path::Path,
+        area: Option<&area_cmd::Area>,
         quiet: bool,
     ) -> Result<Self, Box<dyn std::error::Error>> {
         if !matches!(a.fixes, FixKind::Retrieval | FixKind::Both)
@@ -134,17 +149,46 @@ impl<'a> FixModels<'a> {
                     .map_err(|e| format!("--regression-model {}: {e}", p.display()))?,
             ),
         };
+        let index = match (area, a.fixes) {
+            (Some(area), FixKind::Retrieval | FixKind::Both) => {
+                let model = match &a.retrieval_model {
+                    Some(m) => m.clone(),
+                    None => index_cmd::default_model()?,
+                };
+                let fp = pilotage::nn::descriptor::file_fingerprint(&model)
+                    .map_err(|e| format!("--retrieval-model {}: {e}", model.display()))?;
+                Some(area.index(&model, fp)?)
+            }
+            _ => a.index.clone(),
+        };
         let retrieval = match a.fixes {
             FixKind::Retrieval | FixKind::Both => Some(index_cmd::retrieval_source(
                 reference,
                 map_path,
                 a.retrieval_model.as_deref(),
-                a.index.as_deref(),
+                index.as_deref(),
                 quiet,
             )?),
             FixKind::Ncc | FixKind::Regression => None,
         };
         Ok(Self { regression_path, regression, retrieval })
+    }
+
+    /// The fix sources these models make, each with its model's view disc (metres, pixels):
+    /// what an area's altitude bands are checked for. Retrieval verifies with the matcher.
+    pub(super) fn area_sources(&self, kind: FixKind) -> Vec<(pilotage::area::Source, Option<(f64, f64)>)> {
+        use pilotage::area::Source;
+        let mut v = Vec::new();
+        if matches!(kind, FixKind::Ncc | FixKind::Retrieval | FixKind::Both) {
+            v.push((Source::Ncc, None));
+        }
+        if let Some(r) = &self.retrieval {
+            v.push((Source::Retrieval, Some((r.net.config.view_m, r.net.config.input as f64))));
+        }
+        if let Some(g) = &self.regression {
+            v.push((Source::Regression, Some((g.config().view_m, g.config().input as f64))));
+        }
+        v
     }
 
     /// The navigator's fix source (`None`: its default, NCC on the reference map).
@@ -255,8 +299,16 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
         Some(r) => r,
         None => crate::assets::route("survey.toml")?,
     };
-    let map_path = a.map.unwrap_or_else(|| data.join("tiles/wv2"));
-    let cam_path = a.camera_map.unwrap_or_else(|| data.join("tiles/wv3"));
+    let area = a.est.area.as_deref().map(area_cmd::Area::open).transpose()?;
+    let map_path = match &area {
+        Some(ar) => ar.map_path(),
+        None => a.map.unwrap_or_else(|| data.join("tiles/wv2")),
+    };
+    let cam_path = match (a.camera_map, &area) {
+        (Some(c), _) => c,
+        (None, Some(_)) => map_path.clone(),
+        (None, None) => data.join("tiles/wv3"),
+    };
     let cfg = load_fly_config(a.config.as_deref())?;
     let reference = pilotage::map::open(&map_path)?;
     let camera = Camera::nadir(Intrinsics::from_hfov(320, 240, 60f64.to_radians())?);
@@ -270,6 +322,20 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
             let route = pilotage::sim::Route::load(&route_path)?;
             route.check_inside(&route_path, &cm.bounds(), &cm.name())?;
             route.check_inside(&route_path, &reference.bounds(), &reference.name())?;
+            if let Some((i, w)) =
+                route.waypoints.iter().enumerate().find(|(_, w)| w.speed_mps >= cfg.nav.max_speed)
+            {
+                return Err(format!(
+                    "--route {}: waypoint {} flies at {} m/s, at or above [nav] max_speed = {} m/s, the \
+                     vehicle limit every VO step is checked against: give the vehicle's own limit \
+                     (fixtures/configs/fixed-wing.toml)",
+                    route_path.display(),
+                    i + 1,
+                    w.speed_mps,
+                    cfg.nav.max_speed
+                )
+                .into());
+            }
             Some(route)
         }
         None => None,
@@ -322,7 +388,12 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
     let vo_camera = dataset.as_ref().map_or(camera, |d| d.camera);
     let vo = odometry_source(a.est.vo, a.est.siamese_model.as_deref(), vo_camera)?;
     let vo_name = vo.as_ref().map_or("features", |v| v.name());
-    let models = FixModels::load(&a.est, reference.as_ref(), &map_path, a.json)?;
+    let models = FixModels::load(&a.est, reference.as_ref(), &map_path, area.as_ref(), a.json)?;
+    if let (Some(ar), Some(r)) = (&area, &route) {
+        let alts: Vec<f64> = r.waypoints.iter().map(|w| w.alt_m).collect();
+        ar.check_altitudes(&models.area_sources(a.est.fixes), &camera.intrinsics, &cfg.nav, &alts)
+            .map_err(|e| format!("--route {}: {e}", route_path.display()))?;
+    }
     let fixes = models.source(cfg.nav.retrieval_radius());
     let plugins = pilotage::nav::Plugins { vo, fixes };
     let log = match (dataset, route, &camera_map) {
@@ -367,6 +438,7 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
         "dataset": a.dataset,
         "camera_map": if a.dataset.is_some() { None } else { Some(&cam_path) },
         "reference_map": map_path,
+        "area": a.est.area,
         "odometry": vo_name,
         "regression_model": models.regression_path,
         "origin_deg": [log.origin_lat_deg, log.origin_lon_deg],
@@ -385,5 +457,59 @@ pub(super) fn fly_or_bench(a: FlyArgs, bench: bool) -> Result<(), Box<dyn std::e
         println!("{}", summary.table());
         println!("wrote {}", out.display());
     }
+    Ok(())
+}
+
+/// `pilotage config`: the effective configuration as TOML; with --area and --altitude, first
+/// (as TOML comments) what a flight over that area at that height would see and whether each
+/// fix source supports it there.
+pub(super) fn config(a: ConfigArgs) -> Result<(), Box<dyn std::error::Error>> {
+    let c = load_fly_config(a.config.as_deref())?;
+    if let (Some(dir), Some(h)) = (&a.area, a.altitude) {
+        if !(h.is_finite() && h > 0.0) {
+            return Err(format!("--altitude {h}: must be a height above the ground, m").into());
+        }
+        let area = area_cmd::Area::open(dir)?;
+        let cam = area_cmd::fly_camera();
+        let gsd = pilotage::area::camera_gsd(&cam, h);
+        let map_mpp = area.card.map.native_mpp;
+        let search = area_cmd::search_px(&c.nav);
+        println!("# area {} at {h} m above the ground", dir.display());
+        for line in area_cmd::summary(&area.card).lines() {
+            println!("#   {line}");
+        }
+        println!(
+            "# camera: {:.3} m/px ({:.2}× the map's {map_mpp:.3} m/px), footprint {:.0} × {:.0} m ({:.0} map px across)",
+            gsd,
+            map_mpp / gsd,
+            gsd * cam.width as f64,
+            gsd * cam.height as f64,
+            gsd * cam.width as f64 / map_mpp
+        );
+        println!(
+            "# matcher: search window {search:.0} px = {:.0} m, lost search {} px = {:.0} m",
+            search * gsd,
+            c.nav.lost_search_px,
+            c.nav.lost_search_px as f64 * gsd
+        );
+        for (name, sc) in [
+            ("ncc", &area.card.ncc),
+            ("retrieval", &area.card.retrieval),
+            ("regression", &area.card.regression),
+        ] {
+            let verdict = match &sc.band {
+                Some(b) => match b.check(h) {
+                    Ok(()) => format!("supported at {h} m ({:.0}–{:.0} m)", b.min_m, b.max_m),
+                    Err(r) => format!("NOT SUPPORTED at {h} m: {r}"),
+                },
+                None => format!("NOT SUPPORTED on this map: {}", sc.reason.as_deref().unwrap_or("?")),
+            };
+            println!("# {name}: {verdict}");
+            if verdict.contains("NOT SUPPORTED") {
+                eprintln!("pilotage config: {name} fixes: {verdict}");
+            }
+        }
+    }
+    print!("# pilotage fly configuration (pilotage config)\n{}", toml::to_string(&c)?);
     Ok(())
 }

@@ -40,7 +40,7 @@ pub(super) struct RunArgs {
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub(super) start: Vec<f64>,
     /// The reference map the fixes are made on. Default: $PILOTAGE_DATA/tiles/wv2.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "area")]
     pub(super) map: Option<PathBuf>,
     /// TOML configuration; its [nav] table applies (`pilotage config` prints the defaults).
     #[arg(long)]
@@ -277,7 +277,11 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         return Err(format!("--tilt-deg {}: must be finite and within ±80°", a.tilt_deg).into());
     }
     let cfg = load_fly_config(a.config.as_deref())?;
-    let map_path = a.map.clone().unwrap_or_else(|| pilotage::data_dir().join("tiles/wv2"));
+    let area = a.est.area.as_deref().map(area_cmd::Area::open).transpose()?;
+    let map_path = match &area {
+        Some(ar) => ar.map_path(),
+        None => a.map.clone().unwrap_or_else(|| pilotage::data_dir().join("tiles/wv2")),
+    };
     let reference = pilotage::map::open(&map_path)?;
     let opts = pilotage::sensor::OpenOptions {
         calibration: a.calibration.clone(),
@@ -304,7 +308,7 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
         other => return Err(format!("--start {other:?}: give LAT,LON in degrees").into()),
     };
     let vo = odometry_source(a.est.vo, a.est.siamese_model.as_deref(), camera)?;
-    let models = FixModels::load(&a.est, reference.as_ref(), &map_path, true)?;
+    let models = FixModels::load(&a.est, reference.as_ref(), &map_path, area.as_ref(), true)?;
     let fixes = models.source(cfg.nav.retrieval_radius()).unwrap_or_else(|| {
         Box::new(pilotage::fix::ncc::NccFixSource { reference: reference.as_ref(), cfg: cfg.nav.ncc_fix() })
     });
