@@ -200,3 +200,49 @@ fn area_prepare_lists_every_unreadable_tile() {
     assert_eq!(c["retrieval"]["supported"].as_bool(), Some(false));
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// `run --area` says at run time when the telemetry's height leaves the band of a fix source
+/// it uses: the loop recorded at 100 m over an area of Longmont's z16 level alone (1.83 m/px,
+/// whose ncc band starts at 1.83/4 · 277.13 = 127 m) is navigated, every frame is counted
+/// outside the band in the report, and stderr warns once with the height, the source and the
+/// band's reason.
+#[test]
+fn run_over_an_area_says_when_the_height_leaves_its_band() {
+    let root = temp("run-band");
+    let map = root.join("map");
+    let src = common::data().join("tiles/wv2/16");
+    for x in std::fs::read_dir(&src).unwrap().flatten() {
+        let xd = map.join("16").join(x.file_name());
+        std::fs::create_dir_all(&xd).unwrap();
+        for y in std::fs::read_dir(x.path()).unwrap().flatten() {
+            std::fs::copy(y.path(), xd.join(y.file_name())).unwrap();
+        }
+    }
+    let area = root.join("area");
+    prepare(&map, &area);
+    let lo = num(&card(&area), &["ncc", "band", "min_m"]);
+    assert!((lo - 126.7).abs() < 1.0, "ncc band from {lo} m");
+    let rec = root.join("rec");
+    crate::run::record(&rec, 30);
+    let report = root.join("report.json");
+    let o = pilotage()
+        .args(["run", "--input"])
+        .arg(&rec)
+        .arg("--area")
+        .arg(&area)
+        .arg("--out")
+        .arg(root.join("est.csv"))
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["frames_outside_area_band"].as_u64(), r["estimates"].as_u64(), "{r}");
+    assert_eq!(r["estimates"].as_u64(), Some(30), "{r}");
+    let warned: Vec<&str> = stderr.lines().filter(|l| l.contains("outside what the area supports")).collect();
+    assert_eq!(warned.len(), 1, "{stderr}");
+    assert!(warned[0].contains("ncc fixes") && warned[0].contains("below 127 m"), "{}", warned[0]);
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -199,6 +199,9 @@ struct RunReport {
     /// fixes refused for them.
     unreadable_map_tiles: Vec<PathBuf>,
     fixes_refused_unreadable_map: usize,
+    /// With --area: frames whose height is outside the band of a fix source the run uses (the
+    /// first is warned on stderr with the reason).
+    frames_outside_area_band: usize,
     resets: u32,
     lost_frames: usize,
     /// GNSS readings compared with the estimate (never fused), those outside `[nav] gnss_gate`,
@@ -309,6 +312,20 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
     };
     let vo = odometry_source(a.est.vo, a.est.siamese_model.as_deref(), camera)?;
     let models = FixModels::load(&a.est, reference.as_ref(), &map_path, area.as_ref(), true)?;
+    // The heights each fix source supports over the area, for this camera.
+    let bands = match &area {
+        Some(ar) => models
+            .area_sources(a.est.fixes)
+            .into_iter()
+            .map(|(s, view)| {
+                ar.card
+                    .band(&ar.dir, s, &camera.intrinsics, area_cmd::search_px(&cfg.nav), view)
+                    .map(|b| (s.name(), b))
+            })
+            .collect::<Result<Vec<_>, _>>()?,
+        None => Vec::new(),
+    };
+    let mut band_warned = false;
     let fixes = models.source(cfg.nav.retrieval_radius()).unwrap_or_else(|| {
         Box::new(pilotage::fix::ncc::NccFixSource { reference: reference.as_ref(), cfg: cfg.nav.ncc_fix() })
     });
@@ -447,6 +464,16 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
             }
         }
         let (roll, pitch, height) = (frame.telemetry.roll, frame.telemetry.pitch, frame.telemetry.height_m);
+        if let Some((name, why)) = bands.iter().find_map(|(n, b)| b.check(height).err().map(|w| (n, w))) {
+            report.frames_outside_area_band += 1;
+            if !band_warned {
+                band_warned = true;
+                eprintln!(
+                    "pilotage run: warning: at t = {:.2} s the height {height} m is outside what the area supports for {name} fixes ({why}); counted in the report",
+                    frame.t
+                );
+            }
+        }
         if nav.is_none() {
             let heading = frame.telemetry.heading;
             match pilotage::nav::Navigator::new(
