@@ -19,6 +19,21 @@ fn prepare(map: &Path, out: &Path) -> String {
     stdout
 }
 
+/// Copies Longmont's WorldView-2 z16 level (1.83 m/px) into `map`; its tiles, sorted.
+fn copy_z16(map: &Path) -> Vec<PathBuf> {
+    let mut tiles = Vec::new();
+    for x in std::fs::read_dir(common::data().join("tiles/wv2/16")).unwrap().flatten() {
+        let xd = map.join("16").join(x.file_name());
+        std::fs::create_dir_all(&xd).unwrap();
+        for y in std::fs::read_dir(x.path()).unwrap().flatten() {
+            std::fs::copy(y.path(), xd.join(y.file_name())).unwrap();
+            tiles.push(xd.join(y.file_name()));
+        }
+    }
+    tiles.sort();
+    tiles
+}
+
 fn card(area: &Path) -> toml::Table {
     toml::from_str(&std::fs::read_to_string(area.join("area.toml")).unwrap()).unwrap()
 }
@@ -171,17 +186,7 @@ fn an_area_refuses_altitudes_models_and_formats_it_was_not_made_for() {
 fn area_prepare_lists_every_unreadable_tile() {
     let root = temp("tiles");
     let map = root.join("map");
-    let src = common::data().join("tiles/wv2/16");
-    let mut tiles = Vec::new();
-    for x in std::fs::read_dir(&src).unwrap().flatten() {
-        let xd = map.join("16").join(x.file_name());
-        std::fs::create_dir_all(&xd).unwrap();
-        for y in std::fs::read_dir(x.path()).unwrap().flatten() {
-            std::fs::copy(y.path(), xd.join(y.file_name())).unwrap();
-            tiles.push(xd.join(y.file_name()));
-        }
-    }
-    tiles.sort();
+    let tiles = copy_z16(&map);
     assert!(tiles.len() >= 4, "{} tiles at z16", tiles.len());
     std::fs::write(&tiles[0], b"not a png at all").unwrap();
     let bytes = std::fs::read(&tiles[2]).unwrap();
@@ -210,14 +215,7 @@ fn area_prepare_lists_every_unreadable_tile() {
 fn run_over_an_area_says_when_the_height_leaves_its_band() {
     let root = temp("run-band");
     let map = root.join("map");
-    let src = common::data().join("tiles/wv2/16");
-    for x in std::fs::read_dir(&src).unwrap().flatten() {
-        let xd = map.join("16").join(x.file_name());
-        std::fs::create_dir_all(&xd).unwrap();
-        for y in std::fs::read_dir(x.path()).unwrap().flatten() {
-            std::fs::copy(y.path(), xd.join(y.file_name())).unwrap();
-        }
-    }
+    copy_z16(&map);
     let area = root.join("area");
     prepare(&map, &area);
     let lo = num(&card(&area), &["ncc", "band", "min_m"]);
