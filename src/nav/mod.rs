@@ -399,48 +399,51 @@ impl<'a> Navigator<'a> {
             {
                 deferred = true;
             }
-            let m = if deferred { Err(String::new()) } else { m };
-            let m = m.and_then(|m| {
-                let dt = (m.t1 - m.t0).max(1e-3);
-                if m.dtheta.abs().to_degrees() > self.cfg.max_turn_rate_deg_s * dt {
-                    Err(format!("turn {:.1}° in {dt:.2} s", m.dtheta.to_degrees()))
-                } else if m.dx.hypot(m.dy) > self.cfg.max_speed * dt {
-                    Err(format!("{:.1} m in {dt:.2} s", m.dx.hypot(m.dy)))
-                } else {
-                    let rate = (m.t1, m.dx / dt, m.dy / dt, m.dtheta / dt);
-                    let verdict = match self.last_vo_rate {
-                        Some((t, vx, vy, w)) => {
-                            let gap = (m.t1 - t).max(dt);
-                            let dv = (rate.1 - vx).hypot(rate.2 - vy);
-                            let dw = (rate.3 - w).abs().to_degrees();
-                            let (lv, lw) = (
-                                self.cfg.max_accel * gap
-                                    + self.cfg.vo_rate_slack
-                                    + 3.0 * alt * 6f64.sqrt() * tilt_sigma / dt,
-                                self.cfg.max_yaw_accel_deg_s2 * gap + self.cfg.vo_yaw_rate_slack_deg_s,
-                            );
-                            if dv > lv {
-                                Err(format!("velocity jumps by {dv:.2} m/s (limit {lv:.2})"))
-                            } else if dw > lw {
-                                Err(format!("turn rate jumps by {dw:.1}°/s (limit {lw:.1})"))
-                            } else {
-                                Ok(m)
+            let m = if deferred {
+                m
+            } else {
+                m.and_then(|m| {
+                    let dt = (m.t1 - m.t0).max(1e-3);
+                    if m.dtheta.abs().to_degrees() > self.cfg.max_turn_rate_deg_s * dt {
+                        Err(format!("turn {:.1}° in {dt:.2} s", m.dtheta.to_degrees()))
+                    } else if m.dx.hypot(m.dy) > self.cfg.max_speed * dt {
+                        Err(format!("{:.1} m in {dt:.2} s", m.dx.hypot(m.dy)))
+                    } else {
+                        let rate = (m.t1, m.dx / dt, m.dy / dt, m.dtheta / dt);
+                        let verdict = match self.last_vo_rate {
+                            Some((t, vx, vy, w)) => {
+                                let gap = (m.t1 - t).max(dt);
+                                let dv = (rate.1 - vx).hypot(rate.2 - vy);
+                                let dw = (rate.3 - w).abs().to_degrees();
+                                let (lv, lw) = (
+                                    self.cfg.max_accel * gap
+                                        + self.cfg.vo_rate_slack
+                                        + 3.0 * alt * 6f64.sqrt() * tilt_sigma / dt,
+                                    self.cfg.max_yaw_accel_deg_s2 * gap + self.cfg.vo_yaw_rate_slack_deg_s,
+                                );
+                                if dv > lv {
+                                    Err(format!("velocity jumps by {dv:.2} m/s (limit {lv:.2})"))
+                                } else if dw > lw {
+                                    Err(format!("turn rate jumps by {dw:.1}°/s (limit {lw:.1})"))
+                                } else {
+                                    Ok(m)
+                                }
                             }
-                        }
-                        None => Ok(m),
-                    };
-                    self.last_vo_rate = Some(rate);
-                    verdict
-                }
-            });
+                            None => Ok(m),
+                        };
+                        self.last_vo_rate = Some(rate);
+                        verdict
+                    }
+                })
+            };
             match m {
+                Ok(_) if deferred => self.vo_failures_in_a_row = 0,
                 Ok(m) => {
                     odometry = Some(self.ekf.fuse_odometry(&m));
                     self.dead_reckoning.fuse_odometry(&m);
                     self.vo_compass.fuse_odometry(&m);
                     self.vo_failures_in_a_row = 0;
                 }
-                Err(_) if deferred => self.vo_failures_in_a_row = 0,
                 Err(_) => {
                     vo_failed = true;
                     self.vo_failures_in_a_row += 1;

@@ -21,15 +21,12 @@ fn prepare(map: &Path, out: &Path) -> String {
 
 /// Copies Longmont's WorldView-2 z16 level (1.83 m/px) into `map`; its tiles, sorted.
 fn copy_z16(map: &Path) -> Vec<PathBuf> {
-    let mut tiles = Vec::new();
-    for x in std::fs::read_dir(common::data().join("tiles/wv2/16")).unwrap().flatten() {
-        let xd = map.join("16").join(x.file_name());
-        std::fs::create_dir_all(&xd).unwrap();
-        for y in std::fs::read_dir(x.path()).unwrap().flatten() {
-            std::fs::copy(y.path(), xd.join(y.file_name())).unwrap();
-            tiles.push(xd.join(y.file_name()));
-        }
-    }
+    crate::map_errors::copy_level(&common::data().join("tiles/wv2"), map, 16);
+    let mut tiles: Vec<PathBuf> = std::fs::read_dir(map.join("16"))
+        .unwrap()
+        .flatten()
+        .flat_map(|x| std::fs::read_dir(x.path()).unwrap().flatten().map(|y| y.path()))
+        .collect();
     tiles.sort();
     tiles
 }

@@ -15,8 +15,8 @@ fn temp(name: &str) -> PathBuf {
     d
 }
 
-/// Copies the z18 level of a pyramid (100 tiles) into a new folder.
-fn copy_level(src: &Path, dst: &Path, z: u8) {
+/// Copies level `z` of a pyramid (Longmont's z18: 100 tiles) into a new folder.
+pub(crate) fn copy_level(src: &Path, dst: &Path, z: u8) {
     for x in std::fs::read_dir(src.join(z.to_string())).unwrap().flatten() {
         let xd = dst.join(z.to_string()).join(x.file_name());
         std::fs::create_dir_all(&xd).unwrap();

@@ -39,9 +39,12 @@ pub fn fly_camera() -> pilotage::camera::Intrinsics {
     pilotage::camera::Intrinsics::from_hfov(320, 240, 60f64.to_radians()).expect("a valid camera")
 }
 
-/// The NCC matcher's search window, px: what bounds an area's usable altitude from above.
-pub fn search_px(nav: &pilotage::nav::NavConfig) -> f64 {
-    nav.ncc.search_width.min(nav.ncc.search_height) as f64 * nav.fix_match_width.max(1) as f64 / 320.0
+/// The NCC matcher's search window in `cam`'s pixels: what bounds an area's usable altitude from
+/// above. A frame wider than `fix_match_width` is matched at an integer fraction of its
+/// resolution (fix::ncc), so the window spans that many more of its pixels.
+pub fn search_px(nav: &pilotage::nav::NavConfig, cam: &pilotage::camera::Intrinsics) -> f64 {
+    let factor = cam.width.div_ceil(nav.fix_match_width.max(1)).max(1);
+    (nav.ncc.search_width.min(nav.ncc.search_height) * factor) as f64
 }
 
 pub fn run(cmd: AreaCmd) -> Result<(), Box<dyn std::error::Error>> {
@@ -135,7 +138,7 @@ fn build(a: &PrepareArgs, dir: &Path) -> Result<(), Box<dyn std::error::Error>> 
         &a.map,
         check,
         &cam,
-        search_px(&nav),
+        search_px(&nav, &cam),
         Ok((net.config.view_m, net.config.input as f64)),
         regression_view,
         command.clone(),
@@ -256,7 +259,14 @@ impl Area {
         altitudes: &[f64],
     ) -> Result<(), Box<dyn std::error::Error>> {
         for &(s, view) in sources {
-            self.card.check_altitudes(&self.dir, s, cam, search_px(nav), view, altitudes.iter().copied())?;
+            self.card.check_altitudes(
+                &self.dir,
+                s,
+                cam,
+                search_px(nav, cam),
+                view,
+                altitudes.iter().copied(),
+            )?;
         }
         Ok(())
     }

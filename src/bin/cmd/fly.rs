@@ -473,7 +473,7 @@ pub(super) fn config(a: ConfigArgs) -> Result<(), Box<dyn std::error::Error>> {
         let cam = area_cmd::fly_camera();
         let gsd = pilotage::area::camera_gsd(&cam, h);
         let map_mpp = area.card.map.native_mpp;
-        let search = area_cmd::search_px(&c.nav);
+        let search = area_cmd::search_px(&c.nav, &cam);
         println!("# area {} at {h} m above the ground", dir.display());
         for line in area_cmd::summary(&area.card).lines() {
             println!("#   {line}");

@@ -319,7 +319,13 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
             .into_iter()
             .map(|(s, view)| {
                 ar.card
-                    .band(&ar.dir, s, &camera.intrinsics, area_cmd::search_px(&cfg.nav), view)
+                    .band(
+                        &ar.dir,
+                        s,
+                        &camera.intrinsics,
+                        area_cmd::search_px(&cfg.nav, &camera.intrinsics),
+                        view,
+                    )
                     .map(|b| (s.name(), b))
             })
             .collect::<Result<Vec<_>, _>>()?,
