@@ -1,19 +1,21 @@
 //! The descriptor index of a reference map: unit descriptors of reference views on a grid,
-//! stored on disk and loaded memory-mapped, searched exactly.
+//! stored on disk and loaded memory-mapped, searched exactly or through a graph.
 //!
 //! **Exact search** (inner product over every vector, 8-lane accumulators that the compiler
 //! vectorises): the database of a map is small (a 1 km² map on a 15 m grid is about 3 800
-//! vectors, 2 MB at D = 128), where a brute-force scan is both exact and faster than a graph or
-//! tree index. docs/retrieval.md holds the measurements against annoy and faiss on the same
-//! vectors.
+//! vectors, 2 MB at D = 128), where a brute-force scan is both exact and fast. From
+//! [`GRAPH_MIN_ENTRIES`] entries on, `pilotage index build` adds a graph ([`super::hnsw`],
+//! `graph.bin`), and [`DescriptorIndex::search`] walks it instead. docs/retrieval.md and
+//! docs/areas.md hold the measurements against annoy, faiss and usearch on the same vectors.
 //!
-//! A folder holds two files:
+//! A folder holds two files, and a third with a graph:
 //! - `index.json`, the manifest: the descriptor model's fingerprint and configuration, the
 //!   grid, the reference map, how it was built;
 //! - `vectors.bin`: a 32-byte header (magic `PLTGIDX1`, format version u32, D u32, count u64,
 //!   model fingerprint u64, all little-endian), `count`×D f32 descriptors, then `count`
 //!   positions (latitude, longitude in degrees, f64), then, when the manifest names a
-//!   whitening, its mean (D f32) and matrix (D×D f32, row-major).
+//!   whitening, its mean (D f32) and matrix (D×D f32, row-major);
+//! - `graph.bin` when the manifest names a graph (format in [`super::hnsw`]).
 //!
 //! **Whitening** ([`Whitening`]): the descriptors of one map are not spread evenly over the unit
 //! sphere: a few directions carry most of their variance (what every view of this ground shares)
@@ -27,6 +29,7 @@
 //! file, a file of another model or another D is an error naming the file.
 
 use super::FixError;
+use super::hnsw::{GraphParams, MappedGraph};
 use crate::geo::LatLon;
 use std::path::{Path, PathBuf};
 
@@ -69,7 +72,26 @@ pub struct IndexManifest {
     /// alone).
     #[serde(default)]
     pub mirrored: bool,
+    /// The graph index in `graph.bin` that [`DescriptorIndex::search`] walks instead of the
+    /// exact scan (None, or absent from the manifest: exact search only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub graph: Option<GraphInfo>,
 }
+
+/// How an index's graph was built ([`super::hnsw`]).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GraphInfo {
+    pub params: GraphParams,
+    pub build_seconds: f64,
+}
+
+/// The size from which `pilotage index build` adds a graph by default: there the exact scan
+/// costs about 1 ms a query (docs/areas.md) and the graph finds the same top 5.
+pub const GRAPH_MIN_ENTRIES: usize = 20_000;
+
+/// A multi-disc search through the graph takes this many times k of each disc's best hits.
+pub const DISC_CANDIDATES: usize = 4;
 
 /// How an index's whitening was fitted (its numbers live in `vectors.bin`).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -155,6 +177,8 @@ pub struct DescriptorIndex {
     /// Each entry's grid node, when the entries lie on the manifest's grid (every index that
     /// `build_index` writes): what a multi-disc search interpolates on.
     lattice: Option<Lattice>,
+    graph: Option<MappedGraph>,
+    ef_search: usize,
 }
 
 /// Where the entries lie on the index's grid.
@@ -170,6 +194,15 @@ struct Lattice {
 }
 
 impl Lattice {
+    /// The entry at node (r, c), if the node is on the grid and holds one.
+    fn entry(&self, r: i64, c: i64) -> Option<usize> {
+        if r < 0 || c < 0 || r as usize >= self.rows || c as usize >= self.cols {
+            return None;
+        }
+        let e = self.entry_at[r as usize * self.cols + c as usize];
+        (e != u32::MAX).then_some(e as usize)
+    }
+
     fn of(grid: &serde_json::Value, count: usize, position: impl Fn(usize) -> LatLon) -> Option<Self> {
         let g: crate::map::ReferenceGrid = serde_json::from_value(grid.clone()).ok()?;
         if g.spacing_m.is_nan()
@@ -226,6 +259,9 @@ pub fn manifest_path(dir: &Path) -> PathBuf {
 pub fn vectors_path(dir: &Path) -> PathBuf {
     dir.join("vectors.bin")
 }
+pub fn graph_path(dir: &Path) -> PathBuf {
+    dir.join("graph.bin")
+}
 
 fn bad(path: &Path, reason: impl Into<String>) -> FixError {
     FixError::BadIndex { path: path.to_path_buf(), reason: reason.into() }
@@ -243,6 +279,30 @@ impl DescriptorIndex {
         positions: &[LatLon],
         whitening: Option<&Whitening>,
     ) -> Result<(), FixError> {
+        if vectors.iter().any(|v| v.len() != manifest.dim) {
+            return Err(bad(dir, "vectors, positions and the manifest disagree on count or D"));
+        }
+        let stored: Vec<Vec<f32>> = match whitening {
+            Some(w) => vectors
+                .iter()
+                .map(|v| w.apply(v).ok_or_else(|| bad(dir, "a reference descriptor whitens to nothing")))
+                .collect::<Result<_, _>>()?,
+            None => vectors.to_vec(),
+        };
+        Self::write_stored(dir, manifest, fingerprint, &stored, positions, whitening)
+    }
+
+    /// As [`write`](Self::write), for vectors already in the stored space (whitened by
+    /// `whitening` when there is one). A graph the folder held is removed; add one with
+    /// [`add_graph`](Self::add_graph).
+    pub fn write_stored(
+        dir: &Path,
+        manifest: &IndexManifest,
+        fingerprint: u64,
+        vectors: &[Vec<f32>],
+        positions: &[LatLon],
+        whitening: Option<&Whitening>,
+    ) -> Result<(), FixError> {
         let d = manifest.dim;
         if vectors.len() != positions.len()
             || vectors.len() != manifest.count
@@ -253,14 +313,18 @@ impl DescriptorIndex {
         if manifest.whitening != whitening.map(|w| w.info) || whitening.is_some_and(|w| w.dim != d) {
             return Err(bad(dir, "the whitening and the manifest's record of it disagree"));
         }
-        let stored: Vec<Vec<f32>> = match whitening {
-            Some(w) => vectors
-                .iter()
-                .map(|v| w.apply(v).ok_or_else(|| bad(dir, "a reference descriptor whitens to nothing")))
-                .collect::<Result<_, _>>()?,
-            None => vectors.to_vec(),
-        };
-        let vectors = &stored;
+        if manifest.graph.is_some() {
+            return Err(bad(
+                dir,
+                "a manifest written with new vectors cannot name a graph yet (add_graph builds it)",
+            ));
+        }
+        match std::fs::remove_file(graph_path(dir)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(bad(&graph_path(dir), e.to_string()));
+            }
+            _ => {}
+        }
         std::fs::create_dir_all(dir).map_err(|e| bad(dir, e.to_string()))?;
         let mut bytes = Vec::with_capacity(HEADER + vectors.len() * (4 * d + 16));
         bytes.extend_from_slice(MAGIC);
@@ -282,18 +346,43 @@ impl DescriptorIndex {
                 bytes.extend_from_slice(&x.to_le_bytes());
             }
         }
-        let write = |path: PathBuf, data: &[u8]| -> Result<(), FixError> {
-            let tmp = path.with_extension("tmp");
-            std::fs::write(&tmp, data).map_err(|e| bad(&tmp, e.to_string()))?;
-            std::fs::rename(&tmp, &path).map_err(|e| bad(&path, e.to_string()))
-        };
-        write(vectors_path(dir), &bytes)?;
+        write_file(vectors_path(dir), &bytes)?;
         let text = serde_json::to_string_pretty(manifest).expect("a manifest serialises") + "\n";
-        write(manifest_path(dir), text.as_bytes())
+        write_file(manifest_path(dir), text.as_bytes())
     }
 
-    /// Opens an index folder, memory-mapping its vectors.
+    /// Builds the graph of the index in `dir` with `params` (progress: nodes inserted) and
+    /// writes it as `graph.bin`, then the manifest naming it; each through a temporary name,
+    /// so an interrupted build leaves the index as it was. Returns the build's seconds.
+    pub fn add_graph(dir: &Path, params: &GraphParams, progress: impl FnMut(usize)) -> Result<f64, FixError> {
+        // The graph it has (if any) is replaced, so it is not opened: it may be the reason.
+        let index = Self::open_with(dir, false)?;
+        let t = std::time::Instant::now();
+        let graph = super::hnsw::build(index.vectors(), index.dim, params, progress)
+            .map_err(|e| bad(&graph_path(dir), e.to_string()))?;
+        let seconds = t.elapsed().as_secs_f64();
+        write_file(graph_path(dir), &graph.to_bytes())?;
+        let mut manifest = index.manifest.clone();
+        manifest.graph = Some(GraphInfo { params: *params, build_seconds: seconds });
+        drop(index);
+        let text = serde_json::to_string_pretty(&manifest).expect("a manifest serialises") + "\n";
+        write_file(manifest_path(dir), text.as_bytes())?;
+        Ok(seconds)
+    }
+
+    /// Opens an index folder, memory-mapping its vectors (and its graph when the manifest
+    /// names one).
     pub fn open(dir: &Path) -> Result<Self, FixError> {
+        Self::open_with(dir, true)
+    }
+
+    /// As [`open`](Self::open), without the graph: every search is exact (what rebuilding a
+    /// graph that is stale or damaged starts from).
+    pub fn open_without_graph(dir: &Path) -> Result<Self, FixError> {
+        Self::open_with(dir, false)
+    }
+
+    fn open_with(dir: &Path, with_graph: bool) -> Result<Self, FixError> {
         if cfg!(target_endian = "big") {
             return Err(bad(dir, "index files are little-endian; this machine is big-endian"));
         }
@@ -374,9 +463,29 @@ impl DescriptorIndex {
                 Some(Whitening { dim, mean: mean.to_vec(), matrix: matrix.to_vec(), info })
             }
         };
-        let mut index =
-            Self { manifest, dir: dir.to_path_buf(), map, dim, count, fingerprint, whitening, lattice: None };
+        let mut index = Self {
+            manifest,
+            dir: dir.to_path_buf(),
+            map,
+            dim,
+            count,
+            fingerprint,
+            whitening,
+            lattice: None,
+            graph: None,
+            ef_search: 0,
+        };
         index.lattice = Lattice::of(&index.manifest.grid, count, |i| index.position(i));
+        if let Some(info) = index.manifest.graph.filter(|_| with_graph) {
+            let gp = graph_path(dir);
+            info.params.check().map_err(|(f, v, r)| bad(&mp, format!("{f} = {v}: {r}")))?;
+            let file = std::fs::File::open(&gp)
+                .map_err(|e| bad(&gp, format!("the manifest names a graph, but it cannot be opened: {e}")))?;
+            let check = super::hnsw::vectors_check(index.vectors(), dim);
+            index.graph =
+                Some(MappedGraph::open(&file, dim, count, check).map_err(|e| bad(&gp, e.to_string()))?);
+            index.ef_search = info.params.ef_search;
+        }
         Ok(index)
     }
 
@@ -429,16 +538,55 @@ impl DescriptorIndex {
     }
 
     /// The `k` entries most similar to the descriptor `query` (largest inner product after
-    /// [`project`](Self::project)), best first. Exact.
+    /// [`project`](Self::project)), best first: through the graph when the index has one
+    /// (approximate), else exact.
     pub fn search(&self, query: &[f32], k: usize) -> Result<Vec<Hit>, FixError> {
         let q = self.project(query)?;
-        Ok(search_exact(self.vectors(), self.dim, &q, k))
+        self.search_stored(&q, k)
     }
 
     /// As [`search`](Self::search) for a query already in the stored space ([`project`](Self::project)ed).
     pub fn search_projected(&self, query: &[f32], k: usize) -> Result<Vec<Hit>, FixError> {
         self.check_query(query)?;
+        self.search_stored(query, k)
+    }
+
+    /// As [`search_projected`](Self::search_projected), always by the exact scan.
+    pub fn search_exact_projected(&self, query: &[f32], k: usize) -> Result<Vec<Hit>, FixError> {
+        self.check_query(query)?;
         Ok(search_exact(self.vectors(), self.dim, query, k))
+    }
+
+    fn search_stored(&self, query: &[f32], k: usize) -> Result<Vec<Hit>, FixError> {
+        match &self.graph {
+            Some(g) => g
+                .search(self.vectors(), self.dim, query, k, self.ef_search)
+                .map_err(|e| bad(&graph_path(&self.dir), e.to_string())),
+            None => Ok(search_exact(self.vectors(), self.dim, query, k)),
+        }
+    }
+
+    /// Whether searches walk a graph.
+    pub fn has_graph(&self) -> bool {
+        self.graph.is_some()
+    }
+
+    /// Size of graph.bin, bytes (0 without a graph).
+    pub fn graph_bytes(&self) -> usize {
+        self.graph.as_ref().map_or(0, |g| g.file_bytes())
+    }
+
+    /// The candidate list of graph searches (the manifest's `ef_search` at open).
+    pub fn set_ef_search(&mut self, ef: usize) -> Result<(), FixError> {
+        if ef == 0 {
+            return Err(FixError::BadConfig {
+                field: "graph ef_search",
+                value: "0".into(),
+                reason: "must be at least 1",
+            });
+        }
+        self.ef_search = ef;
+        Ok(())
     }
 
     /// As [`search`](Self::search), among the entries whose place lies within `radius_m` of
@@ -475,7 +623,9 @@ impl DescriptorIndex {
     /// (cut at 3σ; an offset of zero reads g itself); a disc whose point falls off the
     /// indexed ground does not count. `area` keeps only entries within (centre, radius m).
     /// Hit similarities are these mean scores. With one disc at offset zero this is
-    /// [`search`](Self::search) (or [`search_near`](Self::search_near)).
+    /// [`search`](Self::search) (or [`search_near`](Self::search_near)). An index with a graph
+    /// searched without an area scores only the places its discs' graph hits point to
+    /// ([`DISC_CANDIDATES`]), with the same exact scores.
     pub fn search_discs(
         &self,
         discs: &[DiscQuery],
@@ -517,17 +667,17 @@ impl DescriptorIndex {
         };
         let vectors = self.vectors();
         let (n, dim) = (self.count, self.dim);
-        let mut sum = vec![0f64; n];
-        let mut counted = vec![0u32; n];
-        for d in discs {
-            let q = self.project(d.descriptor)?;
-            let sims: Vec<f32> = vectors.chunks_exact(dim).map(|v| dot(v, &q)).collect();
-            // The offset in grid steps; every entry sits on a node, so one stencil of node
-            // offsets and weights serves them all.
-            let (fr, fc) = (d.offset_ne[0] / lat.spacing_m, d.offset_ne[1] / lat.spacing_m);
-            let stencil: Vec<(i64, i64, f64)> = if d.offset_ne == [0.0, 0.0] {
-                vec![(0, 0, 1.0)]
-            } else {
+        let projected: Vec<Vec<f32>> =
+            discs.iter().map(|d| self.project(d.descriptor)).collect::<Result<_, _>>()?;
+        // Per disc, its offset in grid steps and one stencil of node offsets and weights: every
+        // entry sits on a node, so the stencil serves them all.
+        let stencils: Vec<Vec<(i64, i64, f64)>> = discs
+            .iter()
+            .map(|d| {
+                let (fr, fc) = (d.offset_ne[0] / lat.spacing_m, d.offset_ne[1] / lat.spacing_m);
+                if d.offset_ne == [0.0, 0.0] {
+                    return vec![(0, 0, 1.0)];
+                }
                 let reach = (3.0 * kernel_m / lat.spacing_m).ceil() as i64 + 1;
                 let (br, bc) = (fr.round() as i64, fc.round() as i64);
                 let mut st = Vec::new();
@@ -540,29 +690,49 @@ impl DescriptorIndex {
                     }
                 }
                 st
-            };
-            for (g, &(r, c)) in lat.node_of.iter().enumerate() {
+            })
+            .collect();
+        // The places scored: every entry, or, with a graph and no search area, the places
+        // that some disc's best graph hits point back to (approximate).
+        let candidates: Option<Vec<usize>> = match (&self.graph, area) {
+            (Some(_), None) => Some(self.disc_candidates(lat, discs, &projected, k)?),
+            _ => None,
+        };
+        let full: Vec<Vec<f32>> = match candidates {
+            None => {
+                projected.iter().map(|q| vectors.chunks_exact(dim).map(|v| dot(v, q)).collect()).collect()
+            }
+            Some(_) => Vec::new(),
+        };
+        let sim = |d: usize, e: usize| match full.get(d) {
+            Some(all) => all[e],
+            None => dot(&vectors[e * dim..(e + 1) * dim], &projected[d]),
+        };
+        let score = |g: usize| -> Option<f64> {
+            let (r, c) = lat.node_of[g];
+            let (mut sum, mut counted) = (0.0, 0u32);
+            for (d, stencil) in stencils.iter().enumerate() {
                 let (mut ws, mut s) = (0.0, 0.0);
-                for &(dr, dc, w) in &stencil {
-                    let (rr, cc) = (r as i64 + dr, c as i64 + dc);
-                    if rr < 0 || cc < 0 || rr as usize >= lat.rows || cc as usize >= lat.cols {
-                        continue;
-                    }
-                    let e = lat.entry_at[rr as usize * lat.cols + cc as usize];
-                    if e != u32::MAX {
+                for &(dr, dc, w) in stencil {
+                    if let Some(e) = lat.entry(r as i64 + dr, c as i64 + dc) {
                         ws += w;
-                        s += w * sims[e as usize] as f64;
+                        s += w * sim(d, e) as f64;
                     }
                 }
                 if ws > 1e-9 {
-                    sum[g] += s / ws;
-                    counted[g] += 1;
+                    sum += s / ws;
+                    counted += 1;
                 }
             }
-        }
-        let mut hits: Vec<Hit> = (0..n)
-            .filter(|&g| counted[g] > 0 && keep(g))
-            .map(|g| Hit { id: g, similarity: (sum[g] / counted[g] as f64) as f32 })
+            (counted > 0).then(|| sum / counted as f64)
+        };
+        let places: Box<dyn Iterator<Item = usize>> = match &candidates {
+            Some(c) => Box::new(c.iter().copied()),
+            None => Box::new(0..n),
+        };
+        let mut hits: Vec<Hit> = places
+            .filter(|&g| keep(g))
+            .filter_map(|g| score(g).map(|s| Hit { id: g, similarity: s as f32 }))
             .collect();
         let order = |a: &Hit, b: &Hit| b.similarity.total_cmp(&a.similarity).then(a.id.cmp(&b.id));
         if separation_m > 0.0 {
@@ -595,6 +765,32 @@ impl DescriptorIndex {
         Ok(hits)
     }
 
+    /// The places a multi-disc search scores when it walks the graph: for each disc, its
+    /// `DISC_CANDIDATES`·k best graph hits, each moved back by the disc's offset to the node
+    /// the camera would stand on, with that node's eight neighbours.
+    fn disc_candidates(
+        &self,
+        lat: &Lattice,
+        discs: &[DiscQuery],
+        projected: &[Vec<f32>],
+        k: usize,
+    ) -> Result<Vec<usize>, FixError> {
+        let mut out = std::collections::BTreeSet::new();
+        for (d, q) in discs.iter().zip(projected) {
+            let (fr, fc) = (d.offset_ne[0] / lat.spacing_m, d.offset_ne[1] / lat.spacing_m);
+            for h in self.search_stored(q, DISC_CANDIDATES * k.max(1))? {
+                let (r, c) = lat.node_of[h.id];
+                let (r0, c0) = ((r as f64 - fr).round() as i64, (c as f64 - fc).round() as i64);
+                for dr in -1..=1 {
+                    for dc in -1..=1 {
+                        out.extend(lat.entry(r0 + dr, c0 + dc));
+                    }
+                }
+            }
+        }
+        Ok(out.into_iter().collect())
+    }
+
     fn check_query(&self, query: &[f32]) -> Result<(), FixError> {
         if query.len() != self.dim {
             return Err(bad(
@@ -607,6 +803,13 @@ impl DescriptorIndex {
         }
         Ok(())
     }
+}
+
+/// Writes `data` to `path` through a temporary name, then renames it.
+fn write_file(path: PathBuf, data: &[u8]) -> Result<(), FixError> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, data).map_err(|e| bad(&tmp, e.to_string()))?;
+    std::fs::rename(&tmp, &path).map_err(|e| bad(&path, e.to_string()))
 }
 
 /// Inner product of two equally long slices: AVX2 + FMA where the CPU has them (checked at

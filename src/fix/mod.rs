@@ -12,6 +12,7 @@
 //! Each source implements [`FixSource`] ([`source`]): the navigator asks through it and names
 //! none of them.
 
+pub mod hnsw;
 pub mod index;
 #[cfg(feature = "vision")]
 pub mod ncc;

@@ -628,6 +628,11 @@ pub struct IndexOptions {
     /// fix describes its query discs the same way, twice the network's work for a ranking
     /// chosen on the development queries (docs/retrieval.md).
     pub mirrored: bool,
+    /// Add a graph ([`super::hnsw`]) with these settings when the index holds at least
+    /// `graph_min_entries` entries (default [`super::index::GRAPH_MIN_ENTRIES`]; 0: always,
+    /// `usize::MAX`: never).
+    pub graph: super::hnsw::GraphParams,
+    pub graph_min_entries: usize,
 }
 
 /// Offset of the four extra views averaged into every reference descriptor, m. Chosen on the
@@ -641,6 +646,8 @@ impl Default for IndexOptions {
             whitening: Some(super::index::DEFAULT_SHRINKAGE),
             reference_offset_m: DEFAULT_REFERENCE_OFFSET_M,
             mirrored: true,
+            graph: super::hnsw::DEFAULT_GRAPH,
+            graph_min_entries: super::index::GRAPH_MIN_ENTRIES,
         }
     }
 }
@@ -659,7 +666,7 @@ impl IndexOptions {
                 reason: "must be finite, from 0 to the grid spacing",
             });
         }
-        Ok(())
+        self.graph.check().map_err(|(field, value, reason)| FixError::BadConfig { field, value, reason })
     }
 }
 
@@ -753,8 +760,12 @@ pub fn build_index(
         whitening: whitening.as_ref().map(|w| w.info),
         reference_offset_m: offset,
         mirrored: options.mirrored,
+        graph: None,
     };
     DescriptorIndex::write(out, &manifest, net.fingerprint, &vectors, &positions, whitening.as_ref())?;
+    if vectors.len() >= options.graph_min_entries {
+        DescriptorIndex::add_graph(out, &options.graph, |_| {})?;
+    }
     DescriptorIndex::open(out)
 }
 

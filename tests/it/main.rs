@@ -11,6 +11,7 @@ mod eval_traj;
 mod fly;
 mod geo;
 mod geotiff;
+mod graph;
 mod install;
 mod lens;
 mod locate;

@@ -26,7 +26,7 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 /// The index of the reference date, built once per test run through `pilotage index build`.
-fn shipped_index() -> &'static Path {
+pub(crate) fn shipped_index() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let out = tmp("index");
@@ -410,6 +410,7 @@ fn manifest(d: usize, n: usize, fp: u64) -> IndexManifest {
         whitening: None,
         reference_offset_m: 0.0,
         mirrored: false,
+        graph: None,
     }
 }
 
