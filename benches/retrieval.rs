@@ -130,6 +130,15 @@ fn bench(c: &mut Criterion) {
             black_box(r.index.search_discs(&q, 7.0, 20, None, 20.0).unwrap())
         })
     });
+    // In flight: within the navigator's prior, 150 m around the camera (the grid's nodes there).
+    g.bench_function("search, three discs, top 20 separated, 150 m prior", |b| {
+        b.iter(|| {
+            let k = i % discs.len();
+            i += 1;
+            let q: Vec<DiscQuery> = discs[k].iter().map(|x| x.query()).collect();
+            black_box(r.index.search_discs(&q, 7.0, 20, Some((views[k].position, 150.0)), 20.0).unwrap())
+        })
+    });
     g.bench_function("search top 20, one disc, D 256", |b| {
         b.iter(|| {
             let q = &descriptors[i % descriptors.len()];

@@ -184,6 +184,9 @@ pub struct DescriptorIndex {
 /// Where the entries lie on the index's grid.
 #[derive(Debug, Clone)]
 struct Lattice {
+    frame: crate::geo::LocalFrame,
+    north0: f64,
+    east0: f64,
     spacing_m: f64,
     rows: usize,
     cols: usize,
@@ -201,6 +204,21 @@ impl Lattice {
         }
         let e = self.entry_at[r as usize * self.cols + c as usize];
         (e != u32::MAX).then_some(e as usize)
+    }
+
+    /// The entries on the nodes of the box around `centre` that holds every point within
+    /// `radius_m` of it (with two nodes and 1% to spare for the two frames' difference).
+    fn near(&self, centre: LatLon, radius_m: f64) -> Vec<usize> {
+        let p = self.frame.latlon_to_ned(centre);
+        let reach = (radius_m * 1.01) / self.spacing_m + 2.0;
+        let (fr, fc) = ((p.n - self.north0) / self.spacing_m, (p.e - self.east0) / self.spacing_m);
+        let span = |f: f64, len: usize| {
+            let lo = (f - reach).floor().max(0.0);
+            let hi = (f + reach).ceil().min(len as f64 - 1.0);
+            (lo as i64, hi as i64)
+        };
+        let ((r0, r1), (c0, c1)) = (span(fr, self.rows), span(fc, self.cols));
+        (r0..=r1).flat_map(|r| (c0..=c1).filter_map(move |c| self.entry(r, c))).collect()
     }
 
     fn of(grid: &serde_json::Value, count: usize, position: impl Fn(usize) -> LatLon) -> Option<Self> {
@@ -232,7 +250,16 @@ impl Lattice {
             entry_at[r * g.cols + c] = i as u32;
             node_of.push((r as u32, c as u32));
         }
-        Some(Self { spacing_m: g.spacing_m, rows: g.rows, cols: g.cols, entry_at, node_of })
+        Some(Self {
+            frame,
+            north0: g.north0,
+            east0: g.east0,
+            spacing_m: g.spacing_m,
+            rows: g.rows,
+            cols: g.cols,
+            entry_at,
+            node_of,
+        })
     }
 }
 
@@ -600,7 +627,22 @@ impl DescriptorIndex {
     ) -> Result<Vec<Hit>, FixError> {
         let query = &self.project(query)?[..];
         let keep = self.within(centre, radius_m)?;
-        Ok(scan_where(self.vectors(), self.dim, query, k, keep))
+        match &self.lattice {
+            // On a grid: only the nodes around the centre are looked at.
+            Some(lat) => {
+                let (v, d) = (self.vectors(), self.dim);
+                let mut hits: Vec<Hit> = lat
+                    .near(centre, radius_m)
+                    .into_iter()
+                    .filter(|&i| keep(i))
+                    .map(|i| Hit { id: i, similarity: dot(&v[i * d..(i + 1) * d], query) })
+                    .collect();
+                hits.sort_by(|a, b| b.similarity.total_cmp(&a.similarity).then(a.id.cmp(&b.id)));
+                hits.truncate(k);
+                Ok(hits)
+            }
+            None => Ok(scan_where(self.vectors(), self.dim, query, k, keep)),
+        }
     }
 
     /// Whether entry i lies within `radius_m` of `centre` (a search area), checked usable.
@@ -661,10 +703,6 @@ impl DescriptorIndex {
                 "its entries do not lie on its manifest's grid, so a multi-disc query cannot be interpolated: rebuild it with `pilotage index build`",
             ));
         };
-        let keep: Box<dyn Fn(usize) -> bool + '_> = match area {
-            None => Box::new(|_| true),
-            Some((centre, radius_m)) => Box::new(self.within(centre, radius_m)?),
-        };
         let vectors = self.vectors();
         let (n, dim) = (self.count, self.dim);
         let projected: Vec<Vec<f32>> =
@@ -692,17 +730,22 @@ impl DescriptorIndex {
                 st
             })
             .collect();
-        // The places scored: every entry, or, with a graph and no search area, the places
-        // that some disc's best graph hits point back to (approximate).
-        let candidates: Option<Vec<usize>> = match (&self.graph, area) {
-            (Some(_), None) => Some(self.disc_candidates(lat, discs, &projected, k)?),
-            _ => None,
-        };
-        let full: Vec<Vec<f32>> = match candidates {
-            None => {
-                projected.iter().map(|q| vectors.chunks_exact(dim).map(|v| dot(v, q)).collect()).collect()
+        // The places scored: those in the search area (found on the grid around its centre),
+        // or, with a graph and no area, those that some disc's best graph hits point back to
+        // (approximate), or every entry.
+        let candidates: Option<Vec<usize>> = match (area, &self.graph) {
+            (Some((centre, radius_m)), _) => {
+                let keep = self.within(centre, radius_m)?;
+                Some(lat.near(centre, radius_m).into_iter().filter(|&g| keep(g)).collect())
             }
-            Some(_) => Vec::new(),
+            (None, Some(_)) => Some(self.disc_candidates(lat, discs, &projected, k)?),
+            (None, None) => None,
+        };
+        // Every similarity at once when most places are scored (each entry serves the stencils
+        // of several places), else each where a stencil needs it.
+        let full: Vec<Vec<f32>> = match &candidates {
+            Some(c) if 4 * c.len() < n => Vec::new(),
+            _ => projected.iter().map(|q| vectors.chunks_exact(dim).map(|v| dot(v, q)).collect()).collect(),
         };
         let sim = |d: usize, e: usize| match full.get(d) {
             Some(all) => all[e],
@@ -730,10 +773,8 @@ impl DescriptorIndex {
             Some(c) => Box::new(c.iter().copied()),
             None => Box::new(0..n),
         };
-        let mut hits: Vec<Hit> = places
-            .filter(|&g| keep(g))
-            .filter_map(|g| score(g).map(|s| Hit { id: g, similarity: s as f32 }))
-            .collect();
+        let mut hits: Vec<Hit> =
+            places.filter_map(|g| score(g).map(|s| Hit { id: g, similarity: s as f32 })).collect();
         let order = |a: &Hit, b: &Hit| b.similarity.total_cmp(&a.similarity).then(a.id.cmp(&b.id));
         if separation_m > 0.0 {
             // Greedy: best first, each hit at least `separation_m` from those taken.
