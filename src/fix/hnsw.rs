@@ -6,9 +6,10 @@
 //!
 //! Each node gets a level drawn from ⌊−ln U · 1/ln m⌋. A query descends the upper levels
 //! greedily from the entry node and then runs a best-first search with a candidate list of
-//! `ef` on level 0; the similarity is the inner product of the stored vectors. Links are chosen
-//! by the paper's neighbour heuristic (its algorithm 4, without keeping pruned links): a
-//! candidate is kept only if it is more similar to the node than to every link kept so far.
+//! `ef` on level 0, on 8-bit codes of the vectors; its best [`RERANK`]·k are ranked by the
+//! inner product of the stored f32 vectors. The graph is built on the f32 vectors. Links are
+//! chosen by the paper's neighbour heuristic (its algorithm 4, without keeping pruned links):
+//! a candidate is kept only if it is more similar to the node than to every link kept so far.
 //! Level 0 keeps up to 2·m links per node, the upper levels m.
 //!
 //! `graph.bin` (little-endian): a 64-byte header (magic `PLTGHNSW`, format u32, m u32, m0 u32,
@@ -45,8 +46,9 @@ pub struct GraphParams {
     pub seed: u64,
 }
 
-/// The shipped graph settings, chosen on the grown index of docs/areas.md (R@5 relative to
-/// the exact search within 1 point at 1 million entries).
+/// The shipped graph settings, measured on the grown databases of docs/areas.md: at 100 000
+/// entries ef 96 finds 98.5% of the exact top 5 and the exact search's R@5; at a million,
+/// 87% (R@5 85.4% against 90.8%).
 pub const DEFAULT_GRAPH: GraphParams = GraphParams { m: 16, ef_construction: 100, ef_search: 96, seed: 1 };
 
 impl GraphParams {
