@@ -87,7 +87,8 @@ pub struct GraphInfo {
 }
 
 /// The size from which `pilotage index build` adds a graph by default: there the exact scan
-/// costs about 1 ms a query (docs/areas.md) and the graph finds the same top 5.
+/// costs about 0.5 ms a query (docs/areas.md: 170 µs at 10 000 entries, 3.9 ms at 100 000)
+/// and the graph finds the exact top 5 (recall@5 1.000 at 10 000 entries).
 pub const GRAPH_MIN_ENTRIES: usize = 20_000;
 
 /// A multi-disc search through the graph takes this many times k of each disc's best hits.
