@@ -382,8 +382,16 @@ impl<const H: usize> Ekf<H> {
             let rec = self.history.get(i).input;
             apply(&mut s, &rec, &self.cfg);
         }
+        if let Input::Position(_) = input {
+            // Rejected fixes change no state and so are not in the history: the live memory
+            // holds every one since the last accepted fix (eq. 18), delayed ones included.
+            s.rejected = self.live.rejected;
+        }
         let (o, nis) = apply(&mut s, &input, &self.cfg);
         if !o.changed_state() {
+            if let FuseOutcome::Rejected { .. } = o {
+                self.live.rejected = s.rejected;
+            }
             return (o, nis);
         }
         self.history.insert(ins, Record { input, after: s });

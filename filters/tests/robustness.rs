@@ -61,37 +61,65 @@ fn spoofed_fixes_are_never_accepted_and_true_ones_are() {
     assert!(share >= 0.95, "{share}");
 }
 
-#[test]
-fn a_filter_started_500_m_off_is_reset_within_5_fixes() {
+/// The filter believes it is within 10 m (σ) but is 500 m off; the seed-77 flight's fixes
+/// reach it `delay` odometry steps after their own (0: at once). Returns the fix count at the
+/// first reset, the error after 120 s and the filter.
+fn lost_start(delay: usize) -> (Option<usize>, f64, Ekf) {
     let spec = sim::FlightSpec::default();
     let flight = sim::fly(&spec, 77);
-    // The filter believes it is within 10 m (σ) but is 500 m off.
     let init = InitialState { p_n: flight.init.p_n + 400.0, p_e: flight.init.p_e - 300.0, ..flight.init };
     let mut f: Ekf = Ekf::new(spec.cfg, init).unwrap();
-    let mut fixes_seen = 0;
-    let mut reset_at = None;
-    let mut next_fix = 0;
+    let (mut fixes_seen, mut reset_at, mut next_fix) = (0, None, 0);
+    let mut queue: Vec<(usize, PositionFix)> = Vec::new();
     for (k, o) in flight.odometry.iter().enumerate().take(1200) {
         f.fuse_odometry(o);
         if next_fix < flight.fixes.len() && flight.fix_after[next_fix] == k {
+            queue.push((k + delay, flight.fixes[next_fix]));
+            next_fix += 1;
+        }
+        while let Some(&(due, m)) = queue.first()
+            && due <= k
+        {
+            queue.remove(0);
+            assert!(delay == 0 || m.t < f.time(), "a late fix must reach the filter after its time");
             fixes_seen += 1;
-            if let FuseOutcome::Reset { counter } = f.fuse_position(&flight.fixes[next_fix]) {
+            if let FuseOutcome::Reset { counter } = f.fuse_position(&m) {
                 assert_eq!(counter, 1);
                 reset_at.get_or_insert(fixes_seen);
             }
-            next_fix += 1;
         }
     }
     let t = flight.truth[1200];
     let s = f.state();
     let err = (s.p_n - t.p_n).hypot(s.p_e - t.p_e);
-    eprintln!("reset at fix {reset_at:?}; error after 120 s {err:.2} m; health {:?}", f.health());
+    eprintln!(
+        "delay {delay}: reset at fix {reset_at:?}; error after 120 s {err:.2} m; health {:?}",
+        f.health()
+    );
+    (reset_at, err, f)
+}
+
+#[test]
+fn a_filter_started_500_m_off_is_reset_within_5_fixes() {
+    let (reset_at, err, f) = lost_start(0);
     // Issue 4: a reset brings it back within 5 fixes.
     assert!(reset_at.is_some_and(|n| n <= 5), "{reset_at:?}");
     // And it stays back: within 3σ of a 5 m fix after the fixes that followed.
     assert!(err < 15.0, "{err}");
     assert_eq!(f.reset_counter(), 1);
     assert_eq!(f.health(), Health::Healthy);
+}
+
+/// The same lost start with every fix delivered 0.3 s late (three odometry steps), as a fix
+/// worker's answers are: they are fused at their own time through the history (eq. 19), and
+/// their rejections must count towards the rebase (eq. 18) as on-time ones do. Without that
+/// the filter never reset and was 623 m off after 120 s.
+#[test]
+fn a_filter_started_500_m_off_is_reset_by_late_fixes_too() {
+    let (reset_at, err, f) = lost_start(3);
+    assert!(reset_at.is_some_and(|n| n <= 5), "{reset_at:?}");
+    assert!(err < 15.0, "{err}");
+    assert_eq!(f.reset_counter(), 1);
 }
 
 fn bits(f: &Ekf) -> Vec<u64> {
