@@ -377,12 +377,13 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
     fused.write_tum(dir.join("estimate.tum"))?;
     vo.write_tum(dir.join("vo_only.tum"))?;
     let mut c = String::from(
-        "t,truth_lat_deg,truth_lon_deg,est_lat_deg,est_lon_deg,truth_n,truth_e,est_n,est_e,error_m,sigma_m,cov_nn,cov_ne,cov_ee,yaw_deg,truth_yaw_deg,vo_only_n,vo_only_e,vo_only_error_m,fix_only_error_m,vo_failed,health\n",
+        "t,truth_lat_deg,truth_lon_deg,est_lat_deg,est_lon_deg,truth_n,truth_e,est_n,est_e,error_m,sigma_m,cov_nn,cov_ne,cov_ee,yaw_deg,truth_yaw_deg,vo_only_n,vo_only_e,vo_only_error_m,fix_only_error_m,vo_failed,health,vo_scale,fix_bias_n,fix_bias_e\n",
     );
+    use crate::filters::state::{B_E, B_N, SCALE};
     for s in &log.steps {
         let _ = writeln!(
             c,
-            "{:.3},{:.9},{:.9},{:.9},{:.9},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{:?}",
+            "{:.3},{:.9},{:.9},{:.9},{:.9},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{:?},{:.5},{:.3},{:.3}",
             s.t,
             s.truth.lat.to_degrees(),
             s.truth.lon.to_degrees(),
@@ -404,7 +405,10 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
             s.vo_only_error,
             s.fix_only_error.map_or(String::new(), |e| format!("{e:.3}")),
             s.vo_failed as u8,
-            s.health
+            s.health,
+            s.state.get(SCALE).copied().unwrap_or(f64::NAN),
+            s.state.get(B_N).copied().unwrap_or(f64::NAN),
+            s.state.get(B_E).copied().unwrap_or(f64::NAN),
         );
     }
     std::fs::write(dir.join("trajectory.csv"), c)?;

@@ -547,6 +547,7 @@ impl<'a> Navigator<'a> {
             yaw: state.yaw,
             yaw_std: p[(crate::filters::state::YAW, crate::filters::state::YAW)].max(0.0).sqrt(),
             covariance: p.transpose().iter().copied().collect(),
+            state: self.ekf.state_vector().iter().copied().collect(),
             odometry,
             vo_failed,
             vo_only_ne: (dr.p_n, dr.p_e),

@@ -147,6 +147,9 @@ pub struct Estimate {
     /// `pilotage_filters::state::NAMES` (position, velocity, heading, VO scale, the clone, the
     /// fixes' shared offset): the blocks above are parts of it.
     pub covariance: Vec<f64>,
+    /// The filter's whole state vector in the same order (the VO scale factor and the fixes'
+    /// shared offset among it; the velocity entries are in the filter's own frame).
+    pub state: Vec<f64>,
     /// The odometry's fuse outcome; `None` on the first frame and when VO failed.
     pub odometry: Option<FuseOutcome>,
     /// The odometry found no usable motion between this frame and its reference (the previous

@@ -64,6 +64,20 @@ fn the_default_flight_stays_bounded_and_writes_its_files() {
     {
         assert!(out.join(f).is_file(), "{f} missing");
     }
+    // trajectory.csv carries the filter's VO scale and the fixes' shared offset: the
+    // simulated camera's true scale is 1 (flat ground at the telemetry's height), and the
+    // offset's σ is 1.2 m (`[nav.filter] fix_bias_std`). Measured over the whole survey:
+    // scale 0.996–1.008, |offset| ≤ 1.0 m; bounds 3% and 5σ.
+    let csv = std::fs::read_to_string(out.join("trajectory.csv")).unwrap();
+    let mut rows = csv.lines();
+    let head: Vec<&str> = rows.next().unwrap().split(',').collect();
+    let col = |name: &str| head.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no {name} column"));
+    let (cs, cn, ce) = (col("vo_scale"), col("fix_bias_n"), col("fix_bias_e"));
+    for row in rows {
+        let c: Vec<f64> = row.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect();
+        assert!((c[cs] - 1.0).abs() <= 0.03, "VO scale {} in {row}", c[cs]);
+        assert!(c[cn].hypot(c[ce]) <= 6.0, "fix offset ({}, {}) in {row}", c[cn], c[ce]);
+    }
     let png = image::open(out.join("trajectory.png")).unwrap();
     assert_eq!((png.width(), png.height()), (1600, 1000));
 
