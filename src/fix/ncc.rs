@@ -202,10 +202,13 @@ pub fn phase_shift(a: &[u8], b: &[u8], width: u32, height: u32) -> Result<(f64, 
 pub struct NccFixConfig {
     /// The matcher itself, its search window the one used while on track.
     pub ncc: NccConfig,
-    /// The fix's σ, m, each axis: the larger of `sigma_m` and `sigma_px` pixels of the
-    /// coarser of the frame's and the map's ground resolution.
+    /// The fix's σ, m, each axis: the larger of `sigma_m` and, in pixels of the coarser of
+    /// the frame's and the map's ground resolution, the larger of `sigma_px` and
+    /// `sigma_ratio_px` / (r − 1), r being the match's best/second peak ratio: a peak that
+    /// barely stands out of the window's others sits off the true place by more.
     pub sigma_m: f64,
     pub sigma_px: f64,
+    pub sigma_ratio_px: f64,
     /// A match whose peak scores below this is refused as weak.
     pub min_score: f64,
     /// A match whose best/second peak ratio is below this is refused as ambiguous.
@@ -220,6 +223,13 @@ pub struct NccFixConfig {
     /// that brings them to it or under (area-averaged, the pixel size scaled alike): the
     /// windows above are in pixels of a frame this wide.
     pub match_width: u32,
+}
+
+/// A match's σ per axis in ground pixels ([`NccFixConfig::sigma_px`], `sigma_ratio_px`)
+/// for its best/second peak ratio.
+pub fn fix_sigma_px(c: &NccFixConfig, peak_ratio: f64) -> f64 {
+    let excess = if peak_ratio.is_nan() { 1e-3 } else { (peak_ratio - 1.0).max(1e-3) };
+    c.sigma_px.max(c.sigma_ratio_px / excess)
 }
 
 /// The reference map searched around the prior by [`match_frame`]: the navigator's default
@@ -238,8 +248,8 @@ impl super::FixSource for NccFixSource<'_> {
         use super::{FixAnswer, FixRefusal, FixReport};
         let c = &self.cfg;
         let mut rep = FixReport::new("ncc");
-        let sigma = c.sigma_m.max(c.sigma_px * req.mpp.max(self.reference.native_resolution()));
-        rep.sigma_m = sigma;
+        let ground_px = req.mpp.max(self.reference.native_resolution());
+        rep.sigma_m = c.sigma_m.max(c.sigma_px * ground_px);
         // A frame wider than the windows are set for: matched at a fraction of its resolution.
         let factor = req.width.div_ceil(c.match_width.max(1)).max(1);
         let (small, (w, h), mpp) = if factor > 1 {
@@ -301,6 +311,8 @@ impl super::FixSource for NccFixSource<'_> {
             Ok(m) => m,
             Err(e) => return rep.refusing(FixRefusal::from_error(&e)),
         };
+        let sigma = c.sigma_m.max(fix_sigma_px(c, m.peak_ratio()) * ground_px);
+        rep.sigma_m = sigma;
         rep.answer = Some(FixAnswer {
             position: m.position,
             cov_ne: nalgebra::Matrix2::identity() * sigma.powi(2),
@@ -315,5 +327,26 @@ impl super::FixSource for NccFixSource<'_> {
             rep.refused = Some(FixRefusal::Ambiguous);
         }
         rep
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The σ model of [`fix_sigma_px`]: the floor for a distinct peak, k / (r − 1) for one that
+    /// barely stands out, and a large finite σ (never NaN) for a ratio below 1 or not a number.
+    #[test]
+    fn a_fix_sigma_grows_as_its_peak_stops_standing_out() {
+        let nav = crate::nav::NavConfig::default();
+        let c = nav.ncc_fix();
+        assert_eq!(fix_sigma_px(&c, 10.0), c.sigma_px);
+        assert_eq!(fix_sigma_px(&c, f64::INFINITY), c.sigma_px);
+        assert!((fix_sigma_px(&c, 1.35) - c.sigma_ratio_px / 0.35).abs() < 1e-12);
+        assert!(fix_sigma_px(&c, 1.1) > fix_sigma_px(&c, 1.5));
+        for r in [f64::NAN, 0.5, f64::NEG_INFINITY] {
+            let s = fix_sigma_px(&c, r);
+            assert!(s.is_finite() && s >= c.sigma_ratio_px * 1e3 - 1e-9, "r {r}: {s}");
+        }
     }
 }

@@ -8,13 +8,20 @@ pub struct NavConfig {
     pub fix_every: f64,
     /// ... and whenever the position σ exceeds this, m (default 8).
     pub fix_when_std_above: f64,
-    /// σ given to a map fix, m (default 2: DATA.md's cross-date p95 is 2.5 m), or
-    /// `fix_sigma_px` pixels of the coarser of the frame's and the map's ground resolution
-    /// where that is larger (default 0.65: the per-axis RMS error of the NCC fixes over the
-    /// 10 m Chicago raster at 2800 m, 46 fixes of seeds 4–6, docs/areas.md; on Longmont's
-    /// 0.43–0.52 m pixels it is 0.3 m, and the 2 m holds).
+    /// σ given to a map fix, m (default 2: DATA.md's cross-date p95 is 2.5 m), or, where
+    /// that is larger, in pixels of the coarser of the frame's and the map's ground
+    /// resolution the larger of `fix_sigma_px` and `fix_sigma_ratio_px` / (r − 1), r the
+    /// match's best/second peak ratio (defaults 0.3 and 0.7). Calibrated on the 266 NCC fixes
+    /// of the Chicago (10 m) and Georgia (12.2 m) loops, seeds 0 and 21 (docs/areas.md):
+    /// errors fall from 4–5 px at r ≈ 1.1–1.3 to 0.03–0.1 px above r 6, and k = 0.7 is the
+    /// least on a 0.05 grid that keeps every one of them inside 3σ (97.7% inside 2σ; 0.65
+    /// leaves 0.8% outside, the Gaussian likelihood's best, 0.5, 2.3%). Their 2 m term hides
+    /// the floor; 0.3 px keeps the worst well-separated fix seen there (0.94 px at r 5.1)
+    /// within 3.1σ. On Longmont's 0.43–0.52 m pixels the 2 m holds above r ≈ 1.16–1.18; the
+    /// few fixes closer to `min_peak_ratio` get up to 3.6 m.
     pub fix_sigma: f64,
     pub fix_sigma_px: f64,
+    pub fix_sigma_ratio_px: f64,
     /// Least NCC peak score for a fix to be used (default 0.15; correct cross-date matches
     /// over the Longmont survey score 0.24–0.8).
     pub min_fix_score: f64,
@@ -184,7 +191,8 @@ impl Default for NavConfig {
             fix_every: 5.0,
             fix_when_std_above: 8.0,
             fix_sigma: 2.0,
-            fix_sigma_px: 0.65,
+            fix_sigma_px: 0.3,
+            fix_sigma_ratio_px: 0.7,
             min_fix_score: 0.15,
             min_peak_ratio: 1.1,
             confirm_above_std: 6.0,
@@ -257,6 +265,7 @@ impl NavConfig {
             ncc: self.ncc,
             sigma_m: self.fix_sigma,
             sigma_px: self.fix_sigma_px,
+            sigma_ratio_px: self.fix_sigma_ratio_px,
             min_score: self.min_fix_score,
             min_peak_ratio: self.min_peak_ratio,
             lost_search_px: self.lost_search_px,
@@ -338,6 +347,9 @@ impl NavConfig {
         }
         if !finite_nonneg(self.fix_sigma_px) {
             return bad("fix_sigma_px", self.fix_sigma_px, "must be finite and ≥ 0");
+        }
+        if !finite_nonneg(self.fix_sigma_ratio_px) {
+            return bad("fix_sigma_ratio_px", self.fix_sigma_ratio_px, "must be finite and ≥ 0");
         }
         if self.fix_sigma.is_nan() || self.fix_sigma <= 0.0 {
             return bad("fix_sigma", self.fix_sigma, "must be > 0");
