@@ -338,8 +338,18 @@ mod tests {
     /// barely stands out, and a large finite σ (never NaN) for a ratio below 1 or not a number.
     #[test]
     fn a_fix_sigma_grows_as_its_peak_stops_standing_out() {
-        let nav = crate::nav::NavConfig::default();
-        let c = nav.ncc_fix();
+        let c = NccFixConfig {
+            ncc: NccConfig::default(),
+            sigma_m: 2.0,
+            sigma_px: 0.3,
+            sigma_ratio_px: 0.7,
+            min_score: 0.15,
+            min_peak_ratio: 1.1,
+            lost_search_px: 800,
+            coarse_above_std: 30.0,
+            coarse_factor: 4,
+            match_width: 320,
+        };
         assert_eq!(fix_sigma_px(&c, 10.0), c.sigma_px);
         assert_eq!(fix_sigma_px(&c, f64::INFINITY), c.sigma_px);
         assert!((fix_sigma_px(&c, 1.35) - c.sigma_ratio_px / 0.35).abs() < 1e-12);
