@@ -118,6 +118,10 @@ pub struct Summary {
     pub vo_failures: usize,
     /// Frames flagged as lost track.
     pub lost_frames: usize,
+    /// The largest factor the odometry's covariance was fused with (`[nav]
+    /// vo_noise_adapt_fixes`), and the share of the frames it was above 1.
+    pub vo_noise_factor_max: f64,
+    pub vo_noise_inflated: f64,
     pub speed: Speed,
 }
 
@@ -271,6 +275,8 @@ impl Summary {
             resets: log.resets,
             vo_failures: s.iter().filter(|s| s.vo_failed).count(),
             lost_frames: s.iter().filter(|s| s.lost).count(),
+            vo_noise_factor_max: s.iter().map(|s| s.vo_noise_factor).fold(1.0, f64::max),
+            vo_noise_inflated: s.iter().filter(|s| s.vo_noise_factor > 1.0).count() as f64 / n,
             speed,
         })
     }
@@ -332,6 +338,14 @@ impl Summary {
                 names.join(", ")
             );
         }
+        if self.vo_noise_factor_max > 1.0 {
+            let _ = writeln!(
+                o,
+                "VO noise: the fixes disagreed with VO beyond its covariance; taken up to {:.1}× its own, on {:.0}% of the frames",
+                self.vo_noise_factor_max,
+                100.0 * self.vo_noise_inflated
+            );
+        }
         let _ = writeln!(
             o,
             "consistency: {:.2}% of the frames outside the estimate's own 3σ ellipse (0.27% for an honest covariance)",
@@ -377,13 +391,13 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
     fused.write_tum(dir.join("estimate.tum"))?;
     vo.write_tum(dir.join("vo_only.tum"))?;
     let mut c = String::from(
-        "t,truth_lat_deg,truth_lon_deg,est_lat_deg,est_lon_deg,truth_n,truth_e,est_n,est_e,error_m,sigma_m,cov_nn,cov_ne,cov_ee,yaw_deg,truth_yaw_deg,vo_only_n,vo_only_e,vo_only_error_m,fix_only_error_m,vo_failed,health,vo_scale,fix_bias_n,fix_bias_e\n",
+        "t,truth_lat_deg,truth_lon_deg,est_lat_deg,est_lon_deg,truth_n,truth_e,est_n,est_e,error_m,sigma_m,cov_nn,cov_ne,cov_ee,yaw_deg,truth_yaw_deg,vo_only_n,vo_only_e,vo_only_error_m,fix_only_error_m,vo_failed,health,vo_scale,fix_bias_n,fix_bias_e,vo_noise_factor\n",
     );
     use crate::filters::state::{B_E, B_N, SCALE};
     for s in &log.steps {
         let _ = writeln!(
             c,
-            "{:.3},{:.9},{:.9},{:.9},{:.9},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{:?},{:.5},{:.3},{:.3}",
+            "{:.3},{:.9},{:.9},{:.9},{:.9},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{:?},{:.5},{:.3},{:.3},{:.3}",
             s.t,
             s.truth.lat.to_degrees(),
             s.truth.lon.to_degrees(),
@@ -409,11 +423,12 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
             s.state.get(SCALE).copied().unwrap_or(f64::NAN),
             s.state.get(B_N).copied().unwrap_or(f64::NAN),
             s.state.get(B_E).copied().unwrap_or(f64::NAN),
+            s.vo_noise_factor,
         );
     }
     std::fs::write(dir.join("trajectory.csv"), c)?;
     let mut f = String::from(
-        "t,source,lat_deg,lon_deg,error_m,sigma_m,score,peak_ratio,search_px,search_m,candidates,latency_s,fused_at,d2,outcome\n",
+        "t,source,lat_deg,lon_deg,error_m,sigma_m,score,peak_ratio,search_px,search_m,candidates,latency_s,fused_at,d2,outcome,heading_deg,heading_sigma_deg,heading_error_deg,heading_outcome\n",
     );
     for r in &log.fixes {
         let (la, lo) = r.position.map_or((f64::NAN, f64::NAN), |p| (p.lat.to_degrees(), p.lon.to_degrees()));
@@ -422,9 +437,11 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
             (None, Some(s)) => format!("{s:?}"),
             (None, None) => String::new(),
         };
+        let (hd, hs) = r.heading.map_or((f64::NAN, f64::NAN), |(h, s)| (h.to_degrees(), s.to_degrees()));
+        let ho = r.heading_outcome.map_or(String::new(), |o| format!("{o:?}"));
         let _ = writeln!(
             f,
-            "{:.3},{},{la:.9},{lo:.9},{:.3},{:.3},{:.4},{:.4},{},{:.1},{},{:.4},{},{:.4},\"{}\"",
+            "{:.3},{},{la:.9},{lo:.9},{:.3},{:.3},{:.4},{:.4},{},{:.1},{},{:.4},{},{:.4},\"{}\",{hd:.3},{hs:.3},{:.3},\"{}\"",
             r.t,
             r.source,
             r.error,
@@ -437,7 +454,9 @@ pub fn write_trajectories(log: &FlightLog, dir: &Path) -> std::io::Result<()> {
             r.latency_s,
             r.delivered_t.map_or(String::new(), |t| format!("{t:.3}")),
             r.d2,
-            what.replace('"', "'")
+            what.replace('"', "'"),
+            r.heading_error.to_degrees(),
+            ho.replace('"', "'")
         );
     }
     std::fs::write(dir.join("fixes.csv"), f)

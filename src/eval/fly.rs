@@ -22,11 +22,16 @@ pub struct ScoredFix {
     /// answer): the fix source's consistency apart from the filter's, χ²₂ mean 2 when its
     /// covariance is honest.
     pub d2: f64,
+    /// The fix's heading minus the truth's, rad (NaN where the fix measured none).
+    pub heading_error: f64,
 }
 
 impl ScoredFix {
-    /// `record` against the truth `truth_ne` (local frame, m) of its frame.
-    pub fn of(record: FixRecord, origin: &LocalFrame, truth_ne: (f64, f64)) -> Self {
+    /// `record` against the truth `truth` (local frame north and east, m; heading, rad) of
+    /// its frame.
+    pub fn of(record: FixRecord, origin: &LocalFrame, truth: (f64, f64, f64)) -> Self {
+        let truth_ne = (truth.0, truth.1);
+        let heading_error = record.heading.map_or(f64::NAN, |(h, _)| crate::geo::wrap_pi(h - truth.2));
         let (mut error, mut d2) = (f64::NAN, f64::NAN);
         if let Some(p) = record.position {
             let ne = origin.latlon_to_ned(p);
@@ -37,7 +42,7 @@ impl ScoredFix {
                 d2 = cov.cholesky().map_or(f64::NAN, |c| d.dot(&c.solve(&d)));
             }
         }
-        Self { record, error, d2 }
+        Self { record, error, d2, heading_error }
     }
 }
 
@@ -82,21 +87,21 @@ impl std::ops::Deref for Step {
 #[derive(Debug, Clone, Default)]
 struct TruthTrack {
     t: Vec<f64>,
-    ne: Vec<(f64, f64)>,
+    ne: Vec<(f64, f64, f64)>,
 }
 
 impl TruthTrack {
-    fn push(&mut self, t: f64, ne: (f64, f64)) {
+    fn push(&mut self, t: f64, ne: (f64, f64), yaw: f64) {
         self.t.push(t);
-        self.ne.push(ne);
+        self.ne.push((ne.0, ne.1, yaw));
     }
-    /// The truth at a frame's time `t` (a record's time is its frame's, exactly); NaN for a
-    /// time no frame had.
-    fn at(&self, t: f64) -> (f64, f64) {
+    /// The truth (north, east, heading) at a frame's time `t` (a record's time is its
+    /// frame's, exactly); NaN for a time no frame had.
+    fn at(&self, t: f64) -> (f64, f64, f64) {
         let i = self.t.partition_point(|&x| x < t);
         match self.t.get(i) {
             Some(&x) if x == t => self.ne[i],
-            _ => (f64::NAN, f64::NAN),
+            _ => (f64::NAN, f64::NAN, f64::NAN),
         }
     }
 }
@@ -300,7 +305,7 @@ pub fn fly_frames_with<'a>(
         }
         let n = nav.as_mut().expect("set above");
         let g = n.origin().latlon_to_ned(truth.position);
-        track.push(frame.t, (g.n, g.e));
+        track.push(frame.t, (g.n, g.e), truth.yaw);
         let estimate = n.step(frame);
         let mut step = Step::join(estimate, &truth, n.origin(), &track);
         if let Some(f) = n.last_frame() {

@@ -223,6 +223,79 @@ pub struct NccFixConfig {
     /// that brings them to it or under (area-averaged, the pixel size scaled alike): the
     /// windows above are in pixels of a frame this wide.
     pub match_width: u32,
+    /// The frame's rotation is searched up to this far either side of the prior's heading,
+    /// degrees, in steps of `heading_step_deg` (0: the prior's heading is taken as true). The
+    /// search runs around the matched place, in a window `heading_margin_px` wider than the
+    /// frame on each side, and the full window is then searched again at the heading found:
+    /// a frame matched 2–3° off its heading lands tens of metres off on a coarse map.
+    pub heading_search_deg: f64,
+    pub heading_step_deg: f64,
+    pub heading_margin_px: u32,
+    /// The heading's 1σ, rad: the fix's σ in pixels ([`fix_sigma_px`]) times this, over the
+    /// frame's half width in pixels (a position error of σ px at the frame's edge).
+    pub heading_sigma_gain: f64,
+}
+
+/// Where the frame's match peaks over its rotation about `yaw`: the rotation, rad, found by a
+/// hill climb over `heading_step_deg` steps from `yaw` and a parabola through the best step
+/// and its neighbours. `None` when the best lies at `heading_search_deg` (the peak may be
+/// beyond), when no step scores at all, or when the search is off.
+#[allow(clippy::too_many_arguments)]
+pub fn search_heading(
+    frame: &[u8],
+    width: u32,
+    height: u32,
+    mpp: f64,
+    yaw: f64,
+    at: LatLon,
+    map: &dyn MapSource,
+    c: &NccFixConfig,
+) -> Option<f64> {
+    let step = c.heading_step_deg;
+    if !(c.heading_search_deg > 0.0 && step > 0.0 && step.is_finite()) {
+        return None;
+    }
+    let kmax = (c.heading_search_deg / step).floor() as i32;
+    if kmax < 1 {
+        return None;
+    }
+    let mut cfg = c.ncc;
+    cfg.search_width = width + 2 * c.heading_margin_px.max(2);
+    cfg.search_height = height + 2 * c.heading_margin_px.max(2);
+    cfg.min_texture_fraction = 0.0;
+    let score = |k: i32| -> f64 {
+        match match_frame(frame, width, height, mpp, yaw + (k as f64 * step).to_radians(), at, map, &cfg) {
+            Ok(m) if m.score.is_finite() => m.score,
+            _ => f64::NEG_INFINITY,
+        }
+    };
+    let mut s = std::collections::BTreeMap::new();
+    for k in -1..=1 {
+        s.insert(k, score(k));
+    }
+    let mut best = 0;
+    loop {
+        for (&k, &v) in &s {
+            if v > s[&best] {
+                best = k;
+            }
+        }
+        if !s[&best].is_finite() || best.abs() >= kmax {
+            return None;
+        }
+        let missing: Vec<i32> = [best - 1, best + 1].into_iter().filter(|k| !s.contains_key(k)).collect();
+        if missing.is_empty() {
+            break;
+        }
+        for k in missing {
+            s.insert(k, score(k));
+        }
+    }
+    let (l, r) = (s[&(best - 1)], s[&(best + 1)]);
+    if !(l.is_finite() && r.is_finite()) {
+        return None;
+    }
+    Some(((best as f64 + parabolic(l, s[&best], r)) * step).to_radians())
 }
 
 /// A match's σ per axis in ground pixels ([`NccFixConfig::sigma_px`], `sigma_ratio_px`)
@@ -307,10 +380,24 @@ impl super::FixSource for NccFixSource<'_> {
             rep.search_px = ncc.search_width;
             result = match_frame(pixels, w, h, mpp, req.yaw, prior, self.reference, &ncc);
         }
-        let m = match result {
+        let mut m = match result {
             Ok(m) => m,
             Err(e) => return rep.refusing(FixRefusal::from_error(&e)),
         };
+        let mut heading = None;
+        if m.score >= c.min_score
+            && let Some(d) = search_heading(pixels, w, h, mpp, req.yaw, m.position, self.reference, c)
+        {
+            // The whole window again at the heading found: the place, its score and ratio there.
+            if let Ok(m2) = match_frame(pixels, w, h, mpp, req.yaw + d, prior, self.reference, &ncc)
+                && m2.score >= m.score
+            {
+                m = m2;
+                let r = fix_sigma_px(c, m.peak_ratio());
+                heading =
+                    Some((crate::geo::wrap_pi(req.yaw + d), c.heading_sigma_gain * r / (0.5 * w as f64)));
+            }
+        }
         let sigma = c.sigma_m.max(fix_sigma_px(c, m.peak_ratio()) * ground_px);
         rep.sigma_m = sigma;
         rep.answer = Some(FixAnswer {
@@ -320,6 +407,7 @@ impl super::FixSource for NccFixSource<'_> {
             peak_ratio: m.peak_ratio(),
             needs_confirmation: true,
             shares_bias: true,
+            heading,
         });
         if m.score < c.min_score {
             rep.refused = Some(FixRefusal::WeakPeak);
@@ -349,6 +437,10 @@ mod tests {
             coarse_above_std: 30.0,
             coarse_factor: 4,
             match_width: 320,
+            heading_search_deg: 5.0,
+            heading_step_deg: 1.0,
+            heading_margin_px: 8,
+            heading_sigma_gain: 1.0,
         };
         assert_eq!(fix_sigma_px(&c, 10.0), c.sigma_px);
         assert_eq!(fix_sigma_px(&c, f64::INFINITY), c.sigma_px);

@@ -322,6 +322,7 @@ impl super::FixSource for Regression {
                     peak_ratio: f64::NAN,
                     needs_confirmation: false,
                     shares_bias: true,
+                    heading: None,
                 });
                 rep
             }

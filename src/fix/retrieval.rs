@@ -833,6 +833,7 @@ impl super::FixSource for RetrievalFixSource<'_, '_> {
                     peak_ratio: fix.refined.peak_ratio(),
                     needs_confirmation: false,
                     shares_bias: false,
+                    heading: None,
                 });
                 rep
             }

@@ -52,6 +52,9 @@ pub struct FixAnswer {
     /// Its error is in part an offset shared with the source's other fixes, which the filter
     /// models when `[nav.filter] fix_bias_std` > 0 (EQUATIONS.md §2c).
     pub shares_bias: bool,
+    /// The frame's up direction the match found, rad clockwise from north, and its 1σ, rad
+    /// (`None` where the source measures none): the navigator fuses it as a heading fix.
+    pub heading: Option<(f64, f64)>,
 }
 
 /// Why a request gave nothing to fuse. Not an error: the navigator carries on without it.

@@ -11,17 +11,30 @@ pub struct NavConfig {
     /// σ given to a map fix, m (default 2: DATA.md's cross-date p95 is 2.5 m), or, where
     /// that is larger, in pixels of the coarser of the frame's and the map's ground
     /// resolution the larger of `fix_sigma_px` and `fix_sigma_ratio_px` / (r − 1), r the
-    /// match's best/second peak ratio (defaults 0.3 and 0.7). Calibrated on the 266 NCC fixes
-    /// of the Chicago (10 m) and Georgia (12.2 m) loops, seeds 0 and 21 (docs/areas.md):
-    /// errors fall from 4–5 px at r ≈ 1.1–1.3 to 0.03–0.1 px above r 6, and k = 0.7 is the
-    /// least on a 0.05 grid that keeps every one of them inside 3σ (97.7% inside 2σ; 0.65
-    /// leaves 0.8% outside, the Gaussian likelihood's best, 0.5, 2.3%). Their 2 m term hides
-    /// the floor; 0.3 px keeps the worst well-separated fix seen there (0.94 px at r 5.1)
-    /// within 3.1σ. On Longmont's 0.43–0.52 m pixels the 2 m holds above r ≈ 1.16–1.18; the
-    /// few fixes closer to `min_peak_ratio` get up to 3.6 m.
+    /// match's best/second peak ratio (defaults 0.1 and 0.2). Calibrated on the 117 NCC fixes
+    /// of the Chicago (10 m) and Georgia (12.2 m) loops with the heading search (docs/areas.md):
+    /// all have r ≥ 2 and errors of at most 0.12 px (median 0.02–0.06 px), so every one lies
+    /// within 1.1σ. The likelihood's best (0.02 px, k 0.05) is the same-date simulator's and
+    /// leaves some 5σ out; these keep about 4× that for a real camera against an older map,
+    /// and k covers the peaks barely above `min_peak_ratio` that those loops did not have.
     pub fix_sigma: f64,
     pub fix_sigma_px: f64,
     pub fix_sigma_ratio_px: f64,
+    /// A map fix also searches the frame's rotation up to `fix_heading_search_deg` either side
+    /// of the filter's heading, in steps of `fix_heading_step_deg` (defaults 5° and 1°; 0:
+    /// off), matches again at the heading found and gives it to the filter as a heading fix of
+    /// σ `fix_heading_sigma_gain` × the fix's σ in pixels over the frame's half width (rad),
+    /// once the filter has taken the fix's position. The gain, 3.15, is the 68.3% quantile of
+    /// |error| / that σ over the 115 headings of the Chicago and Georgia loops (errors 0.01–0.19°;
+    /// all within 1.7σ).
+    pub fix_heading_search_deg: f64,
+    pub fix_heading_step_deg: f64,
+    pub fix_heading_sigma_gain: f64,
+    /// The odometry's covariance is scaled by a factor that the mean NIS of each
+    /// `vo_noise_adapt_fixes` position fixes (accepted or rejected by the gate) moves, between 1 and
+    /// `vo_noise_factor_max` (defaults 6 and 100; 0: off): `Navigator::adapt_vo_noise`.
+    pub vo_noise_adapt_fixes: u32,
+    pub vo_noise_factor_max: f64,
     /// Least NCC peak score for a fix to be used (default 0.15; correct cross-date matches
     /// over the Longmont survey score 0.24–0.8).
     pub min_fix_score: f64,
@@ -191,8 +204,13 @@ impl Default for NavConfig {
             fix_every: 5.0,
             fix_when_std_above: 8.0,
             fix_sigma: 2.0,
-            fix_sigma_px: 0.3,
-            fix_sigma_ratio_px: 0.7,
+            fix_sigma_px: 0.1,
+            fix_sigma_ratio_px: 0.2,
+            fix_heading_search_deg: 5.0,
+            fix_heading_step_deg: 1.0,
+            fix_heading_sigma_gain: 3.15,
+            vo_noise_adapt_fixes: 6,
+            vo_noise_factor_max: 100.0,
             min_fix_score: 0.15,
             min_peak_ratio: 1.1,
             confirm_above_std: 6.0,
@@ -272,6 +290,10 @@ impl NavConfig {
             coarse_above_std: self.coarse_above_std,
             coarse_factor: self.coarse_factor,
             match_width: self.fix_match_width,
+            heading_search_deg: self.fix_heading_search_deg,
+            heading_step_deg: self.fix_heading_step_deg,
+            heading_margin_px: 8,
+            heading_sigma_gain: self.fix_heading_sigma_gain,
         }
     }
 
@@ -350,6 +372,29 @@ impl NavConfig {
         }
         if !finite_nonneg(self.fix_sigma_ratio_px) {
             return bad("fix_sigma_ratio_px", self.fix_sigma_ratio_px, "must be finite and ≥ 0");
+        }
+        if !(finite_nonneg(self.fix_heading_search_deg) && self.fix_heading_search_deg <= 45.0) {
+            return bad("fix_heading_search_deg", self.fix_heading_search_deg, "must be in [0, 45]");
+        }
+        if self.fix_heading_search_deg > 0.0
+            && !(self.fix_heading_step_deg.is_finite()
+                && self.fix_heading_step_deg > 0.0
+                && self.fix_heading_step_deg <= self.fix_heading_search_deg)
+        {
+            return bad(
+                "fix_heading_step_deg",
+                self.fix_heading_step_deg,
+                "must be > 0 and at most fix_heading_search_deg",
+            );
+        }
+        if !(self.fix_heading_sigma_gain.is_finite() && self.fix_heading_sigma_gain > 0.0) {
+            return bad("fix_heading_sigma_gain", self.fix_heading_sigma_gain, "must be finite and > 0");
+        }
+        if self.vo_noise_adapt_fixes == 1 {
+            return bad("vo_noise_adapt_fixes", 1.0, "must be 0 (off) or at least 2");
+        }
+        if !(self.vo_noise_factor_max.is_finite() && self.vo_noise_factor_max >= 1.0) {
+            return bad("vo_noise_factor_max", self.vo_noise_factor_max, "must be finite and ≥ 1");
         }
         if self.fix_sigma.is_nan() || self.fix_sigma <= 0.0 {
             return bad("fix_sigma", self.fix_sigma, "must be > 0");

@@ -100,6 +100,8 @@ pub struct Navigator<'a> {
     /// Every fix record so far (a pending one is updated when it is confirmed).
     fixes: Vec<FixRecord>,
     in_flight: Option<InFlight>,
+    /// The factor on the odometry's covariance ([`NavConfig::vo_noise_adapt_fixes`]).
+    vo_noise: VoNoise,
 }
 
 impl<'a> Navigator<'a> {
@@ -147,6 +149,7 @@ impl<'a> Navigator<'a> {
             last_fix_t: t0,
             vo_failures_in_a_row: 0,
             last_vo_rate: None,
+            vo_noise: VoNoise::new(cfg.vo_noise_adapt_fixes, cfg.vo_noise_factor_max),
             fix_only: None,
             pending: None,
             fixes: Vec::new(),
@@ -290,6 +293,7 @@ impl<'a> Navigator<'a> {
         };
         let c = a.cov_ne;
         rec.position = Some(a.position);
+        rec.heading = a.heading;
         rec.score = a.score;
         rec.peak_ratio = a.peak_ratio;
         rec.cov_ne = Some([[c[(0, 0)], c[(0, 1)]], [c[(1, 0)], c[(1, 1)]]]);
@@ -339,6 +343,20 @@ impl<'a> Navigator<'a> {
     fn deliver(&mut self, f: Plan, now: f64, delivered: &mut Vec<FixRecord>) {
         for (i, pf) in f.fusions {
             let o = self.ekf.fuse_position(&pf);
+            let gate2 = self.ekf.config().position_gate.powi(2);
+            match o {
+                FuseOutcome::Accepted { nis, .. } => self.vo_noise.observe(nis, gate2),
+                FuseOutcome::Rejected { test_ratio } => self.vo_noise.observe(test_ratio * gate2, gate2),
+                _ => {}
+            }
+            // The heading the match was found at, where the filter took its place: a match
+            // in the wrong place has no heading to give either.
+            if let Some((heading, sigma)) = self.fixes[i].heading
+                && o.changed_state()
+            {
+                let h = HeadingFix { t: pf.t, heading, var: sigma * sigma };
+                self.fixes[i].heading_outcome = Some(self.ekf.fuse_heading(&h));
+            }
             let r = &mut self.fixes[i];
             r.outcome = Some(o);
             r.delivered_t = Some(now);
@@ -347,6 +365,11 @@ impl<'a> Navigator<'a> {
         if f.fix_only.is_some() {
             self.fix_only = f.fix_only;
         }
+    }
+
+    /// The factor on the odometry's covariance now ([`Self::adapt_vo_noise`]; 1: as VO says).
+    pub fn vo_noise_factor(&self) -> f64 {
+        self.vo_noise.factor
     }
 
     /// Processes one frame: odometry from the previous frame, then a fix when due.
@@ -439,6 +462,8 @@ impl<'a> Navigator<'a> {
             match m {
                 Ok(_) if deferred => self.vo_failures_in_a_row = 0,
                 Ok(m) => {
+                    let mut m = m;
+                    m.cov *= self.vo_noise.factor;
                     odometry = Some(self.ekf.fuse_odometry(&m));
                     self.dead_reckoning.fuse_odometry(&m);
                     self.vo_compass.fuse_odometry(&m);
@@ -560,6 +585,7 @@ impl<'a> Navigator<'a> {
             vo_matches,
             health: self.ekf.health(),
             resets: self.ekf.reset_counter(),
+            vo_noise_factor: self.vo_noise.factor,
             lost,
             gnss,
             times,
@@ -649,5 +675,151 @@ mod shared_offset_tests {
         let mut ok = NavConfig { fix_bias_share: 0.59, ..NavConfig::default() };
         ok.filter.fix_bias_std = 4.5;
         assert!(ok.validate().is_ok());
+    }
+}
+
+/// Covariance matching on the position fixes that reached the gate (Mehra 1972): their NIS
+/// is χ² with 2 degrees of freedom while the filter's covariance is honest, so the mean of `n`
+/// of them exceeds χ²₂ₙ(99%) / n (4.37 for n = 6) one time in a hundred. Above that the odometry, the only
+/// input between fixes, is noisier than it says (VO over cloud shadows that move with the
+/// wind, blur, a lens or rolling shutter its model lacks): the factor on its covariance is
+/// multiplied by the mean / 2, up to `max`. With a factor above 1, a mean below 2 (the filter
+/// now less sure than its fixes show) brings it back by the same rule, never under 1: the
+/// factor settles where the fixes' NIS averages 2. Each NIS counts at most the gate's square,
+/// so that one wrong fix among `n` moves it by a bounded step (×2.9 at most for n = 6), and a
+/// filter too sure of itself to accept fixes widens too.
+#[derive(Debug, Clone)]
+pub(crate) struct VoNoise {
+    n: usize,
+    max: f64,
+    nis: Vec<f64>,
+    pub(crate) factor: f64,
+}
+
+impl VoNoise {
+    /// `n` fixes per decision (0: off) and the largest factor.
+    pub(crate) fn new(n: u32, max: f64) -> Self {
+        Self { n: n as usize, max, nis: Vec::new(), factor: 1.0 }
+    }
+
+    /// One fix's NIS, counted up to `cap` (the gate's square).
+    pub(crate) fn observe(&mut self, nis: f64, cap: f64) {
+        if self.n == 0 || !nis.is_finite() {
+            return;
+        }
+        self.nis.push(nis.clamp(0.0, if cap.is_finite() { cap } else { f64::MAX }));
+        if self.nis.len() < self.n {
+            return;
+        }
+        let mean = self.nis.iter().sum::<f64>() / self.n as f64;
+        self.nis.clear();
+        if mean > chi2_mean_band(self.n).1 || (self.factor > 1.0 && mean < 2.0) {
+            self.factor = (self.factor * mean / 2.0).clamp(1.0, self.max);
+        }
+    }
+}
+
+/// The 1% and 99% quantiles of the mean of `n` independent χ²₂ values (χ²₂ₙ / n), by the
+/// Wilson–Hilferty approximation (within 2% of the table from n = 3 on).
+fn chi2_mean_band(n: usize) -> (f64, f64) {
+    let k = 2.0 * n as f64;
+    let q = |z: f64| {
+        let a = 2.0 / (9.0 * k);
+        (1.0 - a + z * a.sqrt()).powi(3)
+    };
+    // χ²ₖ / k by Wilson–Hilferty, k = 2n; the mean of n values is 2 × that.
+    (2.0 * q(-2.326_348), 2.0 * q(2.326_348))
+}
+
+#[cfg(test)]
+mod vo_noise_tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// χ²₂ values (exponential, mean 2) times `scale`.
+    fn chi2(rng: &mut rand_chacha::ChaCha8Rng, scale: f64) -> f64 {
+        -2.0 * (1.0 - rng.random::<f64>()).ln() * scale
+    }
+
+    #[test]
+    fn the_band_is_the_chi2_tables() {
+        // χ²₁₂ 1% and 99%: 3.571 and 26.217, over 6; χ²₂₀: 8.260 and 37.566, over 10.
+        for (n, lo, hi) in [(6, 3.571 / 6.0, 26.217 / 6.0), (10, 8.260 / 10.0, 37.566 / 10.0)] {
+            let (l, h) = chi2_mean_band(n);
+            assert!((l / lo - 1.0).abs() < 0.02 && (h / hi - 1.0).abs() < 0.02, "{n}: {l} {h}");
+        }
+    }
+
+    #[test]
+    fn the_new_settings_are_refused_by_name_out_of_range() {
+        let d = NavConfig::default();
+        let bad = [
+            ("vo_noise_adapt_fixes", NavConfig { vo_noise_adapt_fixes: 1, ..d }),
+            ("vo_noise_factor_max", NavConfig { vo_noise_factor_max: 0.5, ..d }),
+            ("vo_noise_factor_max", NavConfig { vo_noise_factor_max: f64::NAN, ..d }),
+            ("fix_heading_search_deg", NavConfig { fix_heading_search_deg: 50.0, ..d }),
+            ("fix_heading_search_deg", NavConfig { fix_heading_search_deg: f64::NAN, ..d }),
+            ("fix_heading_step_deg", NavConfig { fix_heading_step_deg: 0.0, ..d }),
+            ("fix_heading_step_deg", NavConfig { fix_heading_step_deg: 6.0, ..d }),
+            ("fix_heading_sigma_gain", NavConfig { fix_heading_sigma_gain: 0.0, ..d }),
+        ];
+        for (field, c) in bad {
+            assert_eq!(c.validate().unwrap_err().field, field);
+        }
+        // The search off leaves its step unused.
+        assert!(NavConfig { fix_heading_search_deg: 0.0, fix_heading_step_deg: 0.0, ..d }.validate().is_ok());
+        assert!(NavConfig { vo_noise_adapt_fixes: 0, ..d }.validate().is_ok());
+    }
+
+    /// Honest fixes leave the factor at 1 at nine decisions in ten or more; fixes ten times the NIS it expects
+    /// raise it above the warning's 4 at the first decision, up to the cap; honest ones
+    /// again bring it back to 1; one wrong fix among six moves it by at most the bound its
+    /// cap gives, (25 + 5 × 2) / 6 / 2 ≈ 2.9; NaN and an adaptation that is off change
+    /// nothing.
+    #[test]
+    fn the_vo_noise_factor_follows_the_fixes_nis() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut v = VoNoise::new(6, 100.0);
+        let (mut at_one, mut top) = (0, 1f64);
+        for i in 0..3000 {
+            v.observe(chi2(&mut rng, 1.0), 25.0);
+            at_one += usize::from(i % 6 == 5 && v.factor == 1.0);
+            top = top.max(v.factor);
+        }
+        eprintln!("honest: {at_one} of 500 decisions at 1, factor up to {top:.2}");
+        // Without the filter's feedback (a larger factor lowers the NIS that follows) a false
+        // alarm lasts until a window's mean falls under 2: measured 483 of 500 at 1.
+        assert!(at_one >= 450, "{at_one} of 500 decisions at 1, factor up to {top}");
+        let mut v = VoNoise::new(6, 100.0);
+        for _ in 0..6 {
+            v.observe(chi2(&mut rng, 10.0), 25.0);
+        }
+        assert!(v.factor >= 4.0, "{}", v.factor);
+        for _ in 0..60 {
+            v.observe(chi2(&mut rng, 10.0), 25.0);
+        }
+        assert_eq!(v.factor, 100.0);
+        let mut back = None;
+        for i in 0..3000 {
+            v.observe(chi2(&mut rng, 1.0), 25.0);
+            if v.factor == 1.0 {
+                back = Some(i);
+                break;
+            }
+        }
+        assert!(back.is_some(), "still {} after 3000 honest fixes", v.factor);
+        let mut v = VoNoise::new(6, 100.0);
+        v.observe(1e6, 25.0);
+        for _ in 0..5 {
+            v.observe(2.0, 25.0);
+        }
+        assert!(v.factor > 1.0 && v.factor <= 35.0 / 12.0 + 1e-12, "{}", v.factor);
+        let mut off = VoNoise::new(0, 100.0);
+        for _ in 0..60 {
+            off.observe(50.0, 25.0);
+            v.observe(f64::NAN, 25.0);
+        }
+        assert_eq!(off.factor, 1.0);
+        assert!(v.nis.is_empty());
     }
 }

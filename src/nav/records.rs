@@ -92,6 +92,10 @@ pub struct FixRecord {
     /// The filter's outcome, when it was fused.
     pub outcome: Option<FuseOutcome>,
     pub skipped: Option<FixSkip>,
+    /// The heading the match found and its 1σ, rad (where the source measures one), and the
+    /// filter's outcome for it (fused just after the position, when that was taken).
+    pub heading: Option<(f64, f64)>,
+    pub heading_outcome: Option<FuseOutcome>,
 }
 
 impl FixRecord {
@@ -112,6 +116,8 @@ impl FixRecord {
             cov_ne: None,
             outcome: None,
             skipped: None,
+            heading: None,
+            heading_outcome: None,
         }
     }
 }
@@ -174,6 +180,9 @@ pub struct Estimate {
     pub health: Health,
     /// How many times the filter has reset its state (a jump in the estimate).
     pub resets: u32,
+    /// The factor the odometry's covariance is fused with, after the accepted fixes' NIS
+    /// (`[nav] vo_noise_adapt_fixes`; 1: as VO states it).
+    pub vo_noise_factor: f64,
     pub lost: bool,
     /// The frame's GNSS reading against this estimate, when it came with one.
     pub gnss: Option<GnssCheck>,

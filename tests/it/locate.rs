@@ -88,3 +88,79 @@ fn the_ncc_fixes_share_the_offset_the_navigator_models() {
     assert!(fit.length_m >= l / 1.6 && fit.length_m <= l * 1.6, "length {} against {l}", fit.length_m);
     assert!((fit.bias_std_m - sb).abs() <= 0.25 * sb, "σ_b {} against {sb}", fit.bias_std_m);
 }
+
+/// A frame turned 3° from the filter's heading, the other date's map searched: the NCC fix
+/// source finds the frame's own heading (the search of `[nav] fix_heading_search_deg`) and
+/// matches it there. Bounds: each heading within 3σ of its own stated σ and within half the
+/// turn (measured: 0.02–1.14°, σ 0.36–4°); the median position error below the 2 m
+/// `fix_sigma` and no worse than the same fixes' at the prior's heading (measured 1.07 m
+/// against 2.15 m; the worst 4.7 m against 8.4 m).
+#[test]
+fn a_frame_turned_off_the_prior_heading_is_matched_at_its_own() {
+    use pilotage::fix::{FixRequest, FixSource, ncc::NccFixSource};
+    use pilotage::geo::{Geodetic, LatLon, LocalFrame, Ned};
+    use pilotage::map::{MapSource, RenderRequest};
+    let (wv3, wv2) = (common::wv3(), common::wv2());
+    let nav = pilotage::nav::NavConfig::default();
+    let on = nav.ncc_fix();
+    let off = pilotage::fix::ncc::NccFixConfig { heading_search_deg: 0.0, ..on };
+    let area = cross_date::common_area(&wv3, &wv2, 300.0);
+    let (mpp, (w, h)) = (0.45, (320u32, 240u32));
+    let (mut err_on, mut err_off, mut found) = (Vec::new(), Vec::new(), 0);
+    for i in 0..12 {
+        let (a, b) = ((i as f64 * 0.618_034 + 0.1) % 1.0, (i as f64 * 0.381_966 + 0.3) % 1.0);
+        let truth =
+            LatLon::new(area.south + a * (area.north - area.south), area.west + b * (area.east - area.west));
+        let yaw = (i as f64 * 31.0).to_radians();
+        let turn = if i % 2 == 0 { 3f64 } else { -3.0 }.to_radians();
+        let frame = wv3.render(&RenderRequest::north_up(truth, w, h, mpp).with_rotation(yaw)).unwrap();
+        let lf = LocalFrame::new(Geodetic::new(truth.lat, truth.lon, 0.0));
+        let prior = lf.to_geodetic(Ned::new(6.0, -8.0, 0.0)).latlon();
+        let req = FixRequest {
+            t: 0.0,
+            pixels: &frame.data,
+            width: w,
+            height: h,
+            mpp,
+            yaw: yaw - turn,
+            prior,
+            prior_std_m: 5.0,
+            lost: false,
+        };
+        let dist = |p: LatLon| {
+            let d = lf.latlon_to_ned(p);
+            d.n.hypot(d.e)
+        };
+        let a_on = NccFixSource { reference: &wv2, cfg: on }.fix(&req).answer.expect("a match");
+        let a_off = NccFixSource { reference: &wv2, cfg: off }.fix(&req).answer.expect("a match");
+        assert!(a_off.heading.is_none());
+        let (e_on, e_off) = (dist(a_on.position), dist(a_off.position));
+        let dh = a_on.heading.map(|(h, s)| (pilotage::geo::wrap_pi(h - yaw).to_degrees(), s.to_degrees()));
+        eprintln!(
+            "frame {i}: heading error, σ {dh:.2?}°, position {e_on:.2} m (at the prior's heading {e_off:.2} m)"
+        );
+        if let Some((hd, s)) = a_on.heading {
+            found += 1;
+            let e = pilotage::geo::wrap_pi(hd - yaw).abs();
+            assert!(
+                e <= 3.0 * s && e < 0.5 * turn.abs(),
+                "frame {i}: heading {:.2}° off, σ {:.2}°",
+                e.to_degrees(),
+                s.to_degrees()
+            );
+        }
+        err_on.push(e_on);
+        err_off.push(e_off);
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (m_on, m_off) = (median(&mut err_on), median(&mut err_off));
+    eprintln!("headings found {found}/12; median error {m_on:.2} m, at the prior's heading {m_off:.2} m");
+    assert!(found >= 10, "{found} of 12 frames gave a heading");
+    assert!(
+        m_on < nav.fix_sigma && m_on <= m_off,
+        "median {m_on:.2} m against {m_off:.2} m at the prior's heading"
+    );
+}

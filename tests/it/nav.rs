@@ -203,6 +203,7 @@ impl pilotage::fix::FixSource for Shifted {
             peak_ratio: f64::NAN,
             needs_confirmation: false,
             shares_bias: false,
+            heading: None,
         });
         rep
     }

@@ -202,6 +202,10 @@ struct RunReport {
     /// With --area: frames whose height is outside the band of a fix source the run uses (the
     /// first is warned on stderr with the reason).
     frames_outside_area_band: usize,
+    /// The largest factor on the odometry's covariance that the fixes' NIS set (`[nav]
+    /// vo_noise_adapt_fixes`; 1: VO as consistent as it says); from 4 on (σ × 2) it is warned
+    /// on stderr once.
+    vo_noise_factor_max: f64,
     resets: u32,
     lost_frames: usize,
     /// GNSS readings compared with the estimate (never fused), those outside `[nav] gnss_gate`,
@@ -541,6 +545,15 @@ pub(super) fn run(a: RunArgs) -> Result<(), Box<dyn std::error::Error>> {
             }
         }
         latencies.push(arrived.elapsed().as_secs_f64());
+        if e.vo_noise_factor >= 4.0 && report.vo_noise_factor_max < 4.0 {
+            eprintln!(
+                "pilotage run: warning: at t = {:.2} s the map fixes disagree with VO by more than its covariance allows: VO's noise is now taken as {:.1}× its own (its σ × {:.1}); the error may grow faster between fixes",
+                e.t,
+                e.vo_noise_factor,
+                e.vo_noise_factor.sqrt()
+            );
+        }
+        report.vo_noise_factor_max = report.vo_noise_factor_max.max(e.vo_noise_factor);
         report.estimates += 1;
         report.vo_failures += e.vo_failed as usize;
         report.lost_frames += e.lost as usize;
