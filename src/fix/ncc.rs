@@ -231,9 +231,15 @@ pub struct NccFixConfig {
     pub heading_search_deg: f64,
     pub heading_step_deg: f64,
     pub heading_margin_px: u32,
-    /// The heading's 1σ, rad: the fix's σ in pixels ([`fix_sigma_px`]) times this, over the
-    /// frame's half width in pixels (a position error of σ px at the frame's edge).
+    /// The heading's 1σ, rad: the fix's σ in ground pixels, the larger of [`fix_sigma_px`] and
+    /// `sigma_m` over the ground pixel, times this, over the frame's half width in pixels (a
+    /// position error of σ px at the frame's edge).
     pub heading_sigma_gain: f64,
+    /// The search's heading and its match are taken only where that match's best/second peak
+    /// ratio is at least this, the range the heading's σ was calibrated over, and the σ is at
+    /// most `heading_step_deg`; otherwise the match at the prior's heading stands, with no
+    /// heading.
+    pub heading_min_peak_ratio: f64,
 }
 
 /// Where the frame's match peaks over its rotation about `yaw`: the rotation, rad, found by a
@@ -385,17 +391,28 @@ impl super::FixSource for NccFixSource<'_> {
             Err(e) => return rep.refusing(FixRefusal::from_error(&e)),
         };
         let mut heading = None;
+        // The search runs where its heading can be finer than its step: not on a map whose
+        // `sigma_m` floor spans many pixels (Longmont's 2 m over 0.45 m pixels: 5° at best).
+        let finest = c.heading_sigma_gain * c.sigma_px.max(c.sigma_m / ground_px) / (0.5 * w as f64);
         if m.score >= c.min_score
+            && finest <= c.heading_step_deg.to_radians()
             && let Some(d) = search_heading(pixels, w, h, mpp, req.yaw, m.position, self.reference, c)
         {
-            // The whole window again at the heading found: the place, its score and ratio there.
+            // The whole window again at the heading found: its place, score and ratio replace
+            // the first match's where the peak stands out as far as the heading's σ was
+            // calibrated for and that σ is finer than the search's step (a fine map, whose
+            // 2 m floor spans many pixels, learns nothing from it); otherwise the match at
+            // the prior's heading stands.
             if let Ok(m2) = match_frame(pixels, w, h, mpp, req.yaw + d, prior, self.reference, &ncc)
                 && m2.score >= m.score
+                && m2.peak_ratio() >= c.heading_min_peak_ratio
             {
-                m = m2;
-                let r = fix_sigma_px(c, m.peak_ratio());
-                heading =
-                    Some((crate::geo::wrap_pi(req.yaw + d), c.heading_sigma_gain * r / (0.5 * w as f64)));
+                let px = fix_sigma_px(c, m2.peak_ratio()).max(c.sigma_m / ground_px);
+                let sigma = c.heading_sigma_gain * px / (0.5 * w as f64);
+                if sigma <= c.heading_step_deg.to_radians() {
+                    m = m2;
+                    heading = Some((crate::geo::wrap_pi(req.yaw + d), sigma));
+                }
             }
         }
         let sigma = c.sigma_m.max(fix_sigma_px(c, m.peak_ratio()) * ground_px);
@@ -441,6 +458,7 @@ mod tests {
             heading_step_deg: 1.0,
             heading_margin_px: 8,
             heading_sigma_gain: 1.0,
+            heading_min_peak_ratio: 2.0,
         };
         assert_eq!(fix_sigma_px(&c, 10.0), c.sigma_px);
         assert_eq!(fix_sigma_px(&c, f64::INFINITY), c.sigma_px);

@@ -23,13 +23,20 @@ pub struct NavConfig {
     /// A map fix also searches the frame's rotation up to `fix_heading_search_deg` either side
     /// of the filter's heading, in steps of `fix_heading_step_deg` (defaults 5° and 1°; 0:
     /// off), matches again at the heading found and gives it to the filter as a heading fix of
-    /// σ `fix_heading_sigma_gain` × the fix's σ in pixels over the frame's half width (rad),
+    /// σ `fix_heading_sigma_gain` × the fix's σ in ground pixels (the larger of its pixel
+    /// term and the 2 m `fix_sigma` over the ground pixel) over the frame's half width (rad),
     /// once the filter has taken the fix's position. The gain, 3.15, is the 68.3% quantile of
-    /// |error| / that σ over the 115 headings of the Chicago and Georgia loops (errors 0.01–0.19°;
-    /// all within 1.7σ).
+    /// |error| / (gain × the pixel term's σ) over the 115 headings of the Chicago and Georgia
+    /// loops (errors 0.01–0.19°, all within 1.7σ); the metre floor only widens it. Where it
+    /// could not be finer than the step (Longmont's 2 m over 0.45 m pixels: 5°), the search
+    /// does not run.
     pub fix_heading_search_deg: f64,
     pub fix_heading_step_deg: f64,
     pub fix_heading_sigma_gain: f64,
+    /// ... for a match whose best/second peak ratio is at least this (default 2: every one of
+    /// those 115 headings; below it, on the Longmont loop's first turns at r 1.1–1.45, the
+    /// search's headings were 1–5° off at σ 0.5–0.7°).
+    pub fix_heading_min_peak_ratio: f64,
     /// The odometry's covariance is scaled by a factor that the mean NIS of each
     /// `vo_noise_adapt_fixes` position fixes (accepted or rejected by the gate) moves, between 1 and
     /// `vo_noise_factor_max` (defaults 6 and 100; 0: off): `Navigator::adapt_vo_noise`.
@@ -209,6 +216,7 @@ impl Default for NavConfig {
             fix_heading_search_deg: 5.0,
             fix_heading_step_deg: 1.0,
             fix_heading_sigma_gain: 3.15,
+            fix_heading_min_peak_ratio: 2.0,
             vo_noise_adapt_fixes: 6,
             vo_noise_factor_max: 100.0,
             min_fix_score: 0.15,
@@ -294,6 +302,7 @@ impl NavConfig {
             heading_step_deg: self.fix_heading_step_deg,
             heading_margin_px: 8,
             heading_sigma_gain: self.fix_heading_sigma_gain,
+            heading_min_peak_ratio: self.fix_heading_min_peak_ratio,
         }
     }
 
@@ -385,6 +394,13 @@ impl NavConfig {
                 "fix_heading_step_deg",
                 self.fix_heading_step_deg,
                 "must be > 0 and at most fix_heading_search_deg",
+            );
+        }
+        if !(self.fix_heading_min_peak_ratio.is_finite() && self.fix_heading_min_peak_ratio >= 1.0) {
+            return bad(
+                "fix_heading_min_peak_ratio",
+                self.fix_heading_min_peak_ratio,
+                "must be finite and ≥ 1",
             );
         }
         if !(self.fix_heading_sigma_gain.is_finite() && self.fix_heading_sigma_gain > 0.0) {

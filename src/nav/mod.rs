@@ -343,8 +343,10 @@ impl<'a> Navigator<'a> {
     fn deliver(&mut self, f: Plan, now: f64, delivered: &mut Vec<FixRecord>) {
         for (i, pf) in f.fusions {
             let o = self.ekf.fuse_position(&pf);
+            // While lost, the fixes measure the dead reckoning's drift, not VO's noise.
             let gate2 = self.ekf.config().position_gate.powi(2);
             match o {
+                _ if self.lost() => {}
                 FuseOutcome::Accepted { nis, .. } => self.vo_noise.observe(nis, gate2),
                 FuseOutcome::Rejected { test_ratio } => self.vo_noise.observe(test_ratio * gate2, gate2),
                 _ => {}
@@ -678,9 +680,10 @@ mod shared_offset_tests {
     }
 }
 
-/// Covariance matching on the position fixes that reached the gate (Mehra 1972): their NIS
-/// is χ² with 2 degrees of freedom while the filter's covariance is honest, so the mean of `n`
-/// of them exceeds χ²₂ₙ(99%) / n (4.37 for n = 6) one time in a hundred. Above that the odometry, the only
+/// Covariance matching on the position fixes that reached the gate while the navigator is not
+/// lost (Mehra 1972): their NIS is χ² with 2 degrees of freedom while the filter's covariance
+/// is honest, so the mean of `n` of them exceeds χ²₂ₙ(99%) / n (4.37 for n = 6) one time in a
+/// hundred. Above that the odometry, the only
 /// input between fixes, is noisier than it says (VO over cloud shadows that move with the
 /// wind, blur, a lens or rolling shutter its model lacks): the factor on its covariance is
 /// multiplied by the mean / 2, up to `max`. With a factor above 1, a mean below 2 (the filter
@@ -762,6 +765,7 @@ mod vo_noise_tests {
             ("fix_heading_step_deg", NavConfig { fix_heading_step_deg: 0.0, ..d }),
             ("fix_heading_step_deg", NavConfig { fix_heading_step_deg: 6.0, ..d }),
             ("fix_heading_sigma_gain", NavConfig { fix_heading_sigma_gain: 0.0, ..d }),
+            ("fix_heading_min_peak_ratio", NavConfig { fix_heading_min_peak_ratio: 0.5, ..d }),
         ];
         for (field, c) in bad {
             assert_eq!(c.validate().unwrap_err().field, field);

@@ -89,78 +89,111 @@ fn the_ncc_fixes_share_the_offset_the_navigator_models() {
     assert!((fit.bias_std_m - sb).abs() <= 0.25 * sb, "σ_b {} against {sb}", fit.bias_std_m);
 }
 
-/// A frame turned 3° from the filter's heading, the other date's map searched: the NCC fix
-/// source finds the frame's own heading (the search of `[nav] fix_heading_search_deg`) and
-/// matches it there. Bounds: each heading within 3σ of its own stated σ and within half the
-/// turn (measured: 0.02–1.14°, σ 0.36–4°); the median position error below the 2 m
-/// `fix_sigma` and no worse than the same fixes' at the prior's heading (measured 1.07 m
-/// against 2.15 m; the worst 4.7 m against 8.4 m).
-#[test]
-fn a_frame_turned_off_the_prior_heading_is_matched_at_its_own() {
+/// One frame of [`turned_frames`]: the heading error and σ (rad), the peak ratio, and the
+/// position errors with and without the heading search, m.
+type TurnedFrame = (Option<(f64, f64)>, f64, f64, f64);
+
+/// Frames of `camera` at `mpp`, turned 3° from the prior's heading (alternately each way), each
+/// searched on `reference` by the default NCC fix source with and without the heading search,
+/// the prior 10 m off: per frame, the heading found and its σ (error against the truth, rad),
+/// the peak ratio, and the position errors with and without the search, m.
+fn turned_frames(
+    camera: &dyn pilotage::map::MapSource,
+    reference: &dyn pilotage::map::MapSource,
+    mpp: f64,
+) -> Vec<TurnedFrame> {
     use pilotage::fix::{FixRequest, FixSource, ncc::NccFixSource};
     use pilotage::geo::{Geodetic, LatLon, LocalFrame, Ned};
-    use pilotage::map::{MapSource, RenderRequest};
-    let (wv3, wv2) = (common::wv3(), common::wv2());
-    let nav = pilotage::nav::NavConfig::default();
-    let on = nav.ncc_fix();
+    use pilotage::map::RenderRequest;
+    let on = pilotage::nav::NavConfig::default().ncc_fix();
     let off = pilotage::fix::ncc::NccFixConfig { heading_search_deg: 0.0, ..on };
-    let area = cross_date::common_area(&wv3, &wv2, 300.0);
-    let (mpp, (w, h)) = (0.45, (320u32, 240u32));
-    let (mut err_on, mut err_off, mut found) = (Vec::new(), Vec::new(), 0);
-    for i in 0..12 {
-        let (a, b) = ((i as f64 * 0.618_034 + 0.1) % 1.0, (i as f64 * 0.381_966 + 0.3) % 1.0);
-        let truth =
-            LatLon::new(area.south + a * (area.north - area.south), area.west + b * (area.east - area.west));
-        let yaw = (i as f64 * 31.0).to_radians();
-        let turn = if i % 2 == 0 { 3f64 } else { -3.0 }.to_radians();
-        let frame = wv3.render(&RenderRequest::north_up(truth, w, h, mpp).with_rotation(yaw)).unwrap();
-        let lf = LocalFrame::new(Geodetic::new(truth.lat, truth.lon, 0.0));
-        let prior = lf.to_geodetic(Ned::new(6.0, -8.0, 0.0)).latlon();
-        let req = FixRequest {
-            t: 0.0,
-            pixels: &frame.data,
-            width: w,
-            height: h,
-            mpp,
-            yaw: yaw - turn,
-            prior,
-            prior_std_m: 5.0,
-            lost: false,
-        };
-        let dist = |p: LatLon| {
-            let d = lf.latlon_to_ned(p);
-            d.n.hypot(d.e)
-        };
-        let a_on = NccFixSource { reference: &wv2, cfg: on }.fix(&req).answer.expect("a match");
-        let a_off = NccFixSource { reference: &wv2, cfg: off }.fix(&req).answer.expect("a match");
-        assert!(a_off.heading.is_none());
-        let (e_on, e_off) = (dist(a_on.position), dist(a_off.position));
-        let dh = a_on.heading.map(|(h, s)| (pilotage::geo::wrap_pi(h - yaw).to_degrees(), s.to_degrees()));
-        eprintln!(
-            "frame {i}: heading error, σ {dh:.2?}°, position {e_on:.2} m (at the prior's heading {e_off:.2} m)"
-        );
-        if let Some((hd, s)) = a_on.heading {
-            found += 1;
-            let e = pilotage::geo::wrap_pi(hd - yaw).abs();
+    let (w, h) = (320u32, 240u32);
+    let margin = 0.5 * (on.ncc.search_width as f64).hypot(on.ncc.search_height as f64) * mpp + 20.0;
+    let area = cross_date::common_area(camera, reference, margin);
+    (0..12)
+        .filter_map(|i| {
+            let (a, b) = ((i as f64 * 0.618_034 + 0.1) % 1.0, (i as f64 * 0.381_966 + 0.3) % 1.0);
+            let truth = LatLon::new(
+                area.south + a * (area.north - area.south),
+                area.west + b * (area.east - area.west),
+            );
+            let yaw = (i as f64 * 31.0).to_radians();
+            let turn = if i % 2 == 0 { 3f64 } else { -3.0 }.to_radians();
+            let frame = camera.render(&RenderRequest::north_up(truth, w, h, mpp).with_rotation(yaw)).unwrap();
+            let lf = LocalFrame::new(Geodetic::new(truth.lat, truth.lon, 0.0));
+            let prior = lf.to_geodetic(Ned::new(6.0, -8.0, 0.0)).latlon();
+            let req = FixRequest {
+                t: 0.0,
+                pixels: &frame.data,
+                width: w,
+                height: h,
+                mpp,
+                yaw: yaw - turn,
+                prior,
+                prior_std_m: 5.0,
+                lost: false,
+            };
+            let dist = |p: LatLon| {
+                let d = lf.latlon_to_ned(p);
+                d.n.hypot(d.e)
+            };
+            // A frame over water or a flat roof has no match to give (refused as texture-less).
+            let a_on = NccFixSource { reference, cfg: on }.fix(&req).answer?;
+            let a_off = NccFixSource { reference, cfg: off }.fix(&req).answer?;
+            assert!(a_off.heading.is_none());
+            let heading = a_on.heading.map(|(hd, s)| (pilotage::geo::wrap_pi(hd - yaw), s));
+            eprintln!(
+                "frame {i}: r {:.2}, heading error, σ {:.2?}°, position {:.2} m (at the prior's heading {:.2} m)",
+                a_on.peak_ratio,
+                heading.map(|(e, s)| (e.to_degrees(), s.to_degrees())),
+                dist(a_on.position),
+                dist(a_off.position)
+            );
+            Some((heading, a_on.peak_ratio, dist(a_on.position), dist(a_off.position)))
+        })
+        .collect()
+}
+
+/// A frame turned 3° from the filter's heading is matched at its own heading (the search of
+/// `[nav] fix_heading_search_deg`). On the Chicago raster at 2800 m (10 m pixels, the frames
+/// from the same raster), the range the heading's σ was calibrated on: of the frames not over
+/// the lake (at least 10 of 12), all but one give a heading within 0.5° (those flights' worst:
+/// 0.19°), each within 3σ at a peak ratio of at least 2, and the places are 0.06–1.8 m off
+/// against 17–57 m at the prior's heading. Across the two Longmont dates (0.45 m pixels) the
+/// search does not run: the 2 m `fix_sigma` over the pixel would make its heading 5° uncertain
+/// at best, coarser than its 1° step. There every fix is the one at the prior's heading.
+#[test]
+fn a_frame_turned_off_the_prior_heading_is_matched_at_its_own() {
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let longmont = turned_frames(&common::wv3(), &common::wv2(), 0.45);
+    assert_eq!(longmont.len(), 12);
+    for (i, f) in longmont.iter().enumerate() {
+        assert!(f.0.is_none() && f.2 == f.3, "Longmont frame {i}: {f:?}");
+    }
+    let chicago = pilotage::map::GeoTiff::open(common::data().join("rasters/chicago_10m.tif")).unwrap();
+    let coarse = turned_frames(&chicago, &chicago, 2800.0 / (160.0 / 30f64.to_radians().tan()));
+    for (i, f) in coarse.iter().enumerate() {
+        if let Some((e, s)) = f.0 {
             assert!(
-                e <= 3.0 * s && e < 0.5 * turn.abs(),
-                "frame {i}: heading {:.2}° off, σ {:.2}°",
+                f.1 >= 2.0 && e.abs() <= 3.0 * s,
+                "frame {i}: r {:.2}, {:.2}° off at σ {:.2}°",
+                f.1,
                 e.to_degrees(),
                 s.to_degrees()
             );
         }
-        err_on.push(e_on);
-        err_off.push(e_off);
     }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let (m_on, m_off) = (median(&mut err_on), median(&mut err_off));
-    eprintln!("headings found {found}/12; median error {m_on:.2} m, at the prior's heading {m_off:.2} m");
-    assert!(found >= 10, "{found} of 12 frames gave a heading");
+    let given = coarse.iter().filter(|f| f.0.is_some_and(|(e, _)| e.abs().to_degrees() < 0.5)).count();
+    assert!(coarse.len() >= 10, "{} Chicago frames matched", coarse.len());
+    let (m_on, m_off) =
+        (median(coarse.iter().map(|f| f.2).collect()), median(coarse.iter().map(|f| f.3).collect()));
+    assert!(m_on < 0.1 * m_off, "median {m_on:.2} m against {m_off:.2} m at the prior's heading");
     assert!(
-        m_on < nav.fix_sigma && m_on <= m_off,
-        "median {m_on:.2} m against {m_off:.2} m at the prior's heading"
+        given + 1 >= coarse.len(),
+        "{given} of {} Chicago frames gave a heading within 0.5°",
+        coarse.len()
     );
 }
