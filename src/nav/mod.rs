@@ -369,7 +369,8 @@ impl<'a> Navigator<'a> {
         }
     }
 
-    /// The factor on the odometry's covariance now ([`Self::adapt_vo_noise`]; 1: as VO says).
+    /// The factor on the odometry's covariance now ([`NavConfig::vo_noise_adapt_fixes`]; 1: as
+    /// VO says).
     pub fn vo_noise_factor(&self) -> f64 {
         self.vo_noise.factor
     }
@@ -464,9 +465,9 @@ impl<'a> Navigator<'a> {
             match m {
                 Ok(_) if deferred => self.vo_failures_in_a_row = 0,
                 Ok(m) => {
-                    let mut m = m;
-                    m.cov *= self.vo_noise.factor;
-                    odometry = Some(self.ekf.fuse_odometry(&m));
+                    // The filter takes VO as noisy as the fixes show; the VO baselines as it says.
+                    let inflated = crate::filters::Odometry { cov: m.cov * self.vo_noise.factor, ..m };
+                    odometry = Some(self.ekf.fuse_odometry(&inflated));
                     self.dead_reckoning.fuse_odometry(&m);
                     self.vo_compass.fuse_odometry(&m);
                     self.vo_failures_in_a_row = 0;
@@ -683,14 +684,13 @@ mod shared_offset_tests {
 /// Covariance matching on the position fixes that reached the gate while the navigator is not
 /// lost (Mehra 1972): their NIS is χ² with 2 degrees of freedom while the filter's covariance
 /// is honest, so the mean of `n` of them exceeds χ²₂ₙ(99%) / n (4.37 for n = 6) one time in a
-/// hundred. Above that the odometry, the only
-/// input between fixes, is noisier than it says (VO over cloud shadows that move with the
-/// wind, blur, a lens or rolling shutter its model lacks): the factor on its covariance is
-/// multiplied by the mean / 2, up to `max`. With a factor above 1, a mean below 2 (the filter
-/// now less sure than its fixes show) brings it back by the same rule, never under 1: the
-/// factor settles where the fixes' NIS averages 2. Each NIS counts at most the gate's square,
-/// so that one wrong fix among `n` moves it by a bounded step (×2.9 at most for n = 6), and a
-/// filter too sure of itself to accept fixes widens too.
+/// hundred. Above that the odometry, the only input between fixes, is noisier than it says (VO
+/// over cloud shadows that move with the wind, blur, a lens or rolling shutter its model lacks):
+/// the factor on its covariance is multiplied by the mean / 2, up to `max`. With a factor above
+/// 1, a mean below 2 (the filter now less sure than its fixes show) brings it back by the same
+/// rule, never under 1: the factor settles where the fixes' NIS averages 2. Each NIS counts at
+/// most the gate's square, so that one wrong fix among `n` moves it by a bounded step (×2.9 at
+/// most for n = 6), and a filter too sure of itself to accept fixes widens too.
 #[derive(Debug, Clone)]
 pub(crate) struct VoNoise {
     n: usize,
@@ -716,22 +716,17 @@ impl VoNoise {
         }
         let mean = self.nis.iter().sum::<f64>() / self.n as f64;
         self.nis.clear();
-        if mean > chi2_mean_band(self.n).1 || (self.factor > 1.0 && mean < 2.0) {
+        if mean > chi2_mean_upper(self.n) || (self.factor > 1.0 && mean < 2.0) {
             self.factor = (self.factor * mean / 2.0).clamp(1.0, self.max);
         }
     }
 }
 
-/// The 1% and 99% quantiles of the mean of `n` independent χ²₂ values (χ²₂ₙ / n), by the
-/// Wilson–Hilferty approximation (within 2% of the table from n = 3 on).
-fn chi2_mean_band(n: usize) -> (f64, f64) {
-    let k = 2.0 * n as f64;
-    let q = |z: f64| {
-        let a = 2.0 / (9.0 * k);
-        (1.0 - a + z * a.sqrt()).powi(3)
-    };
-    // χ²ₖ / k by Wilson–Hilferty, k = 2n; the mean of n values is 2 × that.
-    (2.0 * q(-2.326_348), 2.0 * q(2.326_348))
+/// The 99% quantile of the mean of `n` independent χ²₂ values (χ²₂ₙ / n), by the
+/// Wilson–Hilferty approximation of χ²ₖ / k with k = 2n (within 2% of the table from n = 3 on).
+fn chi2_mean_upper(n: usize) -> f64 {
+    let a = 2.0 / (9.0 * 2.0 * n as f64);
+    2.0 * (1.0 - a + 2.326_348 * a.sqrt()).powi(3)
 }
 
 #[cfg(test)]
@@ -745,11 +740,11 @@ mod vo_noise_tests {
     }
 
     #[test]
-    fn the_band_is_the_chi2_tables() {
-        // χ²₁₂ 1% and 99%: 3.571 and 26.217, over 6; χ²₂₀: 8.260 and 37.566, over 10.
-        for (n, lo, hi) in [(6, 3.571 / 6.0, 26.217 / 6.0), (10, 8.260 / 10.0, 37.566 / 10.0)] {
-            let (l, h) = chi2_mean_band(n);
-            assert!((l / lo - 1.0).abs() < 0.02 && (h / hi - 1.0).abs() < 0.02, "{n}: {l} {h}");
+    fn the_trigger_is_the_chi2_tables() {
+        // χ²₁₂ 99%: 26.217, over 6; χ²₂₀: 37.566, over 10.
+        for (n, hi) in [(6, 26.217 / 6.0), (10, 37.566 / 10.0)] {
+            let h = chi2_mean_upper(n);
+            assert!((h / hi - 1.0).abs() < 0.02, "{n}: {h}");
         }
     }
 
@@ -775,8 +770,8 @@ mod vo_noise_tests {
         assert!(NavConfig { vo_noise_adapt_fixes: 0, ..d }.validate().is_ok());
     }
 
-    /// Honest fixes leave the factor at 1 at nine decisions in ten or more; fixes ten times the NIS it expects
-    /// raise it above the warning's 4 at the first decision, up to the cap; honest ones
+    /// Honest fixes leave the factor at 1 at nine decisions in ten or more; fixes ten times the
+    /// NIS it expects raise it above the warning's 4 at the first decision, up to the cap; honest ones
     /// again bring it back to 1; one wrong fix among six moves it by at most the bound its
     /// cap gives, (25 + 5 × 2) / 6 / 2 ≈ 2.9; NaN and an adaptation that is off change
     /// nothing.
